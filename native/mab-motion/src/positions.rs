@@ -1,0 +1,157 @@
+//! World positions `(frames, points, 3)` and their observation mask `(frames, points)`.
+
+use crate::{Error, Result};
+use glam::DVec3;
+
+/// Positions in metres, y up, one flat row-major buffer `[frame][point][xyz]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Positions {
+    pub frames: usize,
+    pub points: usize,
+    pub data: Vec<f64>,
+}
+
+impl Positions {
+    pub fn zeros(frames: usize, points: usize) -> Self {
+        Positions {
+            frames,
+            points,
+            data: vec![0.0; frames * points * 3],
+        }
+    }
+
+    pub fn from_vec(frames: usize, points: usize, data: Vec<f64>) -> Result<Self> {
+        if data.len() != frames * points * 3 {
+            return Err(Error::Shape(format!(
+                "{} values for {frames} frames x {points} points x 3",
+                data.len()
+            )));
+        }
+        Ok(Positions {
+            frames,
+            points,
+            data,
+        })
+    }
+
+    #[inline]
+    pub fn get(&self, frame: usize, point: usize) -> DVec3 {
+        let i = (frame * self.points + point) * 3;
+        DVec3::new(self.data[i], self.data[i + 1], self.data[i + 2])
+    }
+
+    #[inline]
+    pub fn set(&mut self, frame: usize, point: usize, p: DVec3) {
+        let i = (frame * self.points + point) * 3;
+        self.data[i] = p.x;
+        self.data[i + 1] = p.y;
+        self.data[i + 2] = p.z;
+    }
+
+    /// The 3 coordinates of one frame's point.
+    #[inline]
+    pub fn xyz(&self, frame: usize, point: usize) -> &[f64] {
+        let i = (frame * self.points + point) * 3;
+        &self.data[i..i + 3]
+    }
+
+    /// One frame's points as a flat slice of `points * 3` values.
+    #[inline]
+    pub fn frame(&self, frame: usize) -> &[f64] {
+        let n = self.points * 3;
+        &self.data[frame * n..(frame + 1) * n]
+    }
+
+    #[inline]
+    pub fn frame_mut(&mut self, frame: usize) -> &mut [f64] {
+        let n = self.points * 3;
+        &mut self.data[frame * n..(frame + 1) * n]
+    }
+
+    /// A copy of the frames `start..end`.
+    pub fn slice_frames(&self, start: usize, end: usize) -> Positions {
+        let n = self.points * 3;
+        Positions {
+            frames: end - start,
+            points: self.points,
+            data: self.data[start * n..end * n].to_vec(),
+        }
+    }
+}
+
+/// Which entries are observed: `true` = observed, `false` = missing.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Mask {
+    pub frames: usize,
+    pub points: usize,
+    pub data: Vec<bool>,
+}
+
+impl Mask {
+    pub fn all_observed(frames: usize, points: usize) -> Self {
+        Mask {
+            frames,
+            points,
+            data: vec![true; frames * points],
+        }
+    }
+
+    pub fn from_vec(frames: usize, points: usize, data: Vec<bool>) -> Result<Self> {
+        if data.len() != frames * points {
+            return Err(Error::Shape(format!(
+                "mask of {} values for {frames} frames x {points} points",
+                data.len()
+            )));
+        }
+        Ok(Mask {
+            frames,
+            points,
+            data,
+        })
+    }
+
+    #[inline]
+    pub fn observed(&self, frame: usize, point: usize) -> bool {
+        self.data[frame * self.points + point]
+    }
+
+    #[inline]
+    pub fn set(&mut self, frame: usize, point: usize, observed: bool) {
+        self.data[frame * self.points + point] = observed;
+    }
+
+    pub fn missing_count(&self) -> usize {
+        self.data.iter().filter(|o| !**o).count()
+    }
+
+    /// Maximal runs of missing frames of one point, as `(first, last)` inclusive.
+    pub fn gaps(&self, point: usize) -> Vec<(usize, usize)> {
+        let mut out = Vec::new();
+        let mut start = None;
+        for f in 0..self.frames {
+            match (self.observed(f, point), start) {
+                (false, None) => start = Some(f),
+                (true, Some(s)) => {
+                    out.push((s, f - 1));
+                    start = None;
+                }
+                _ => {}
+            }
+        }
+        if let Some(s) = start {
+            out.push((s, self.frames - 1));
+        }
+        out
+    }
+
+    /// Same shape as `positions`, or an error saying how they differ.
+    pub fn check_shape(&self, positions: &Positions) -> Result<()> {
+        if self.frames != positions.frames || self.points != positions.points {
+            return Err(Error::Shape(format!(
+                "mask is {} x {}, positions are {} x {}",
+                self.frames, self.points, positions.frames, positions.points
+            )));
+        }
+        Ok(())
+    }
+}
