@@ -17,6 +17,7 @@ pub mod bvh;
 pub mod c3d;
 pub mod error;
 pub mod fill;
+pub mod io;
 pub mod kinematics;
 pub mod masks;
 pub mod metrics;

@@ -1,0 +1,1 @@
+//! The MAB network (being written).
