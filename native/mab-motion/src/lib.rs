@@ -15,6 +15,7 @@ pub mod amc;
 pub mod asf;
 pub mod bvh;
 pub mod c3d;
+pub mod cmu;
 pub mod error;
 pub mod fill;
 pub mod io;
