@@ -1,1 +1,539 @@
-//! (being written)
+//! Bidirectional LSTM, `(B, T, I) -> (B, T, 2H)`: the forward direction's hidden state in the
+//! first `H` channels, the backward direction's (run from the last frame to the first, then put
+//! back in frame order) in the last `H`. Gates are stacked i, f, g, o as in PyTorch, with two
+//! biases per direction (`b_ih`, `b_hh`) so weights map one to one onto `nn.LSTM`.
+//!
+//! Two implementations of the same function:
+//! - [`BiLstm::forward`], used by the network: the input projection of every frame and both
+//!   directions is one matmul, then the recurrence runs inside one candle custom op in plain
+//!   Rust over f32 buffers, the two directions on two threads, storing the gates for a
+//!   hand-written backward pass (backpropagation through time). Driving candle one step at a
+//!   time costs dozens of tiny ops per frame, and its backward grows badly with the sequence.
+//! - [`BiLstm::forward_reference`]: the textbook step loop in candle ops, differentiated by
+//!   candle's autograd. Slow; kept so tests can check the custom op against it.
+
+use std::sync::Mutex;
+
+use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::error::{Error, Result};
+
+/// The weights of one direction, PyTorch's layout.
+#[derive(Clone, Debug)]
+pub struct LstmDirection {
+    /// `(4H, I)`
+    pub w_ih: Tensor,
+    /// `(4H, H)`
+    pub w_hh: Tensor,
+    /// `(4H)`
+    pub b_ih: Tensor,
+    /// `(4H)`
+    pub b_hh: Tensor,
+}
+
+impl LstmDirection {
+    fn new(input: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(LstmDirection {
+            w_ih: vb.get((4 * hidden, input), "w_ih")?,
+            w_hh: vb.get((4 * hidden, hidden), "w_hh")?,
+            b_ih: vb.get(4 * hidden, "b_ih")?,
+            b_hh: vb.get(4 * hidden, "b_hh")?,
+        })
+    }
+}
+
+/// A bidirectional LSTM layer; weights `fwd.{w_ih,w_hh,b_ih,b_hh}` and `bwd.{...}`.
+#[derive(Clone, Debug)]
+pub struct BiLstm {
+    pub fwd: LstmDirection,
+    pub bwd: LstmDirection,
+    input: usize,
+    hidden: usize,
+}
+
+impl BiLstm {
+    pub fn new(input: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        if input == 0 || hidden == 0 {
+            return Err(Error::Config(format!(
+                "BiLSTM sizes must be positive (input {input}, hidden {hidden})"
+            )));
+        }
+        Ok(BiLstm {
+            fwd: LstmDirection::new(input, hidden, vb.pp("fwd"))?,
+            bwd: LstmDirection::new(input, hidden, vb.pp("bwd"))?,
+            input,
+            hidden,
+        })
+    }
+
+    pub fn input_size(&self) -> usize {
+        self.input
+    }
+
+    pub fn hidden_size(&self) -> usize {
+        self.hidden
+    }
+
+    fn check_input(&self, x: &Tensor) -> Result<(usize, usize)> {
+        let (b, t, i) = x.dims3()?;
+        if i != self.input {
+            return Err(Error::Shape(format!(
+                "BiLSTM expects {} input channels, got {i}",
+                self.input
+            )));
+        }
+        if b == 0 || t == 0 {
+            return Err(Error::Shape(format!(
+                "BiLSTM input is empty ({b} sequences of {t} frames)"
+            )));
+        }
+        Ok((b, t))
+    }
+
+    /// `x: (B, T, I) -> (B, T, 2H)` through the custom op (CPU only).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t) = self.check_input(x)?;
+        if !x.device().is_cpu() {
+            // The recurrence is written for host memory; elsewhere the step loop still works.
+            return self.forward_reference(x);
+        }
+        let h = self.hidden;
+        let w_ih = Tensor::cat(&[&self.fwd.w_ih, &self.bwd.w_ih], 0)?;
+        let gx = x
+            .reshape((b * t, self.input))?
+            .matmul(&w_ih.t()?)?
+            .reshape((b, t, 8 * h))?;
+        let w_hh = Tensor::stack(&[&self.fwd.w_hh, &self.bwd.w_hh], 0)?;
+        let bias = Tensor::cat(
+            &[
+                (&self.fwd.b_ih + &self.fwd.b_hh)?,
+                (&self.bwd.b_ih + &self.bwd.b_hh)?,
+            ],
+            0,
+        )?;
+        let record = gx.track_op() || w_hh.track_op() || bias.track_op();
+        let op = BiLstmOp {
+            batch: b,
+            time: t,
+            hidden: h,
+            record,
+            saved: Mutex::new(None),
+        };
+        let out = if record {
+            gx.apply_op3(&w_hh, &bias, op)?
+        } else {
+            gx.apply_op3_no_bwd(&w_hh, &bias, &op)?
+        };
+        Ok(out)
+    }
+
+    /// The same function as [`BiLstm::forward`] as a step loop of candle ops.
+    pub fn forward_reference(&self, x: &Tensor) -> Result<Tensor> {
+        self.check_input(x)?;
+        let f = reference_direction(x, &self.fwd, false)?;
+        let b = reference_direction(x, &self.bwd, true)?;
+        Ok(Tensor::cat(&[f, b], 2)?)
+    }
+}
+
+fn sigmoid_ops(x: &Tensor) -> candle_core::Result<Tensor> {
+    (x.neg()?.exp()? + 1.0)?.recip()
+}
+
+fn reference_direction(x: &Tensor, d: &LstmDirection, reverse: bool) -> Result<Tensor> {
+    let (b, t, _) = x.dims3()?;
+    let h = d.w_hh.dim(1)?;
+    let w_ih_t = d.w_ih.t()?;
+    let w_hh_t = d.w_hh.t()?;
+    let mut hs = Tensor::zeros((b, h), x.dtype(), x.device())?;
+    let mut cs = hs.clone();
+    let mut outs: Vec<Option<Tensor>> = vec![None; t];
+    for s in 0..t {
+        let ti = if reverse { t - 1 - s } else { s };
+        let xt = x.narrow(1, ti, 1)?.squeeze(1)?.contiguous()?;
+        let g = (xt.matmul(&w_ih_t)? + hs.matmul(&w_hh_t)?)?
+            .broadcast_add(&d.b_ih)?
+            .broadcast_add(&d.b_hh)?;
+        let i = sigmoid_ops(&g.narrow(1, 0, h)?)?;
+        let f = sigmoid_ops(&g.narrow(1, h, h)?)?;
+        let gg = g.narrow(1, 2 * h, h)?.tanh()?;
+        let o = sigmoid_ops(&g.narrow(1, 3 * h, h)?)?;
+        cs = ((f * &cs)? + (i * gg)?)?;
+        hs = (o * cs.tanh()?)?;
+        outs[ti] = Some(hs.clone());
+    }
+    let outs: Vec<Tensor> = outs.into_iter().flatten().collect();
+    Ok(Tensor::stack(&outs, 1)?)
+}
+
+/// What the forward pass keeps for the backward pass, all `[direction][step][batch][..]` with
+/// steps in processing order (step `s` of the backward direction is frame `T − 1 − s`).
+struct Saved {
+    /// Activated gates i, f, g, o: `4H` per row.
+    gates: Vec<f32>,
+    /// Cell states: `H` per row.
+    cells: Vec<f32>,
+    /// `tanh` of the cell states.
+    tanh_c: Vec<f32>,
+    /// Hidden states.
+    hidden: Vec<f32>,
+}
+
+/// The recurrence of both directions. Inputs: `gx (B, T, 8H)` the input projection without
+/// bias (forward direction's gates in the first `4H`), `w_hh (2, 4H, H)`, `bias (8H)` the sum of
+/// both biases per direction. Output `(B, T, 2H)`.
+struct BiLstmOp {
+    batch: usize,
+    time: usize,
+    hidden: usize,
+    record: bool,
+    saved: Mutex<Option<Saved>>,
+}
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    l.contiguous_offsets()
+        .and_then(|(a, b)| data.get(a..b))
+        .ok_or_else(|| candle_core::Error::Msg(format!("bilstm: {what} is not contiguous")))
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Frame index of processing step `s` for direction `dir`.
+fn frame_of(dir: usize, s: usize, t: usize) -> usize {
+    if dir == 0 {
+        s
+    } else {
+        t - 1 - s
+    }
+}
+
+/// Per-direction views of the saved buffers, for one thread.
+struct DirBufs<'a> {
+    gates: &'a mut [f32],
+    cells: &'a mut [f32],
+    tanh_c: &'a mut [f32],
+    hidden: &'a mut [f32],
+}
+
+/// Shapes shared by the forward and backward steps.
+#[derive(Clone, Copy)]
+struct Dims {
+    batch: usize,
+    time: usize,
+    hidden: usize,
+}
+
+/// One forward step of one direction: gates from `gx + bias + rec`, then the cell update.
+fn forward_step(
+    d: Dims,
+    dir: usize,
+    s: usize,
+    gx: &[f32],
+    bias: &[f32],
+    rec: Option<&[f32]>,
+    buf: DirBufs<'_>,
+) {
+    let Dims {
+        batch,
+        time,
+        hidden: h,
+    } = d;
+    let g4 = 4 * h;
+    let ti = frame_of(dir, s, time);
+    let (cells_before, cells_now) = buf.cells.split_at_mut(s * batch * h);
+    for b in 0..batch {
+        let gx_row = &gx[(b * time + ti) * 8 * h + dir * g4..][..g4];
+        let row = (s * batch + b) * g4;
+        let g = &mut buf.gates[row..row + g4];
+        for j in 0..g4 {
+            g[j] = gx_row[j] + bias[j];
+        }
+        if let Some(rec) = rec {
+            for (gj, rj) in g.iter_mut().zip(&rec[b * g4..(b + 1) * g4]) {
+                *gj += rj;
+            }
+        }
+        for v in &mut g[..2 * h] {
+            *v = sigmoid(*v);
+        }
+        for v in &mut g[2 * h..3 * h] {
+            *v = v.tanh();
+        }
+        for v in &mut g[3 * h..] {
+            *v = sigmoid(*v);
+        }
+        let c_now = &mut cells_now[b * h..(b + 1) * h];
+        let hrow = (s * batch + b) * h;
+        let tc = &mut buf.tanh_c[hrow..hrow + h];
+        let hs = &mut buf.hidden[hrow..hrow + h];
+        for k in 0..h {
+            let c_prev = if s == 0 {
+                0.0
+            } else {
+                cells_before[((s - 1) * batch + b) * h + k]
+            };
+            let c = g[h + k] * c_prev + g[k] * g[2 * h + k];
+            c_now[k] = c;
+            tc[k] = c.tanh();
+            hs[k] = g[3 * h + k] * tc[k];
+        }
+    }
+}
+
+/// One backward step of one direction: from `dh` (output gradient plus the recurrent part) and
+/// the carried `dc`, the gradient of the gate pre-activations (into `dgates`) and the new `dc`.
+#[allow(clippy::too_many_arguments)]
+fn backward_step(
+    d: Dims,
+    dir: usize,
+    s: usize,
+    grad_out: &[f32],
+    dh_rec: &[f32],
+    dc: &mut [f32],
+    saved: (&[f32], &[f32], &[f32]),
+    dgates: &mut [f32],
+) {
+    let Dims {
+        batch,
+        time,
+        hidden: h,
+    } = d;
+    let g4 = 4 * h;
+    let (gates, cells, tanh_c) = saved;
+    let ti = frame_of(dir, s, time);
+    for b in 0..batch {
+        let row = (s * batch + b) * g4;
+        let g = &gates[row..row + g4];
+        let dg = &mut dgates[row..row + g4];
+        let go = &grad_out[(b * time + ti) * 2 * h + dir * h..][..h];
+        let hrow = (s * batch + b) * h;
+        let tc = &tanh_c[hrow..hrow + h];
+        for k in 0..h {
+            let dh = go[k] + dh_rec[b * h + k];
+            let (i, f, gg, o) = (g[k], g[h + k], g[2 * h + k], g[3 * h + k]);
+            let c_prev = if s == 0 {
+                0.0
+            } else {
+                cells[((s - 1) * batch + b) * h + k]
+            };
+            let dcv = dc[b * h + k] + dh * o * (1.0 - tc[k] * tc[k]);
+            dg[k] = dcv * gg * i * (1.0 - i);
+            dg[h + k] = dcv * c_prev * f * (1.0 - f);
+            dg[2 * h + k] = dcv * i * (1.0 - gg * gg);
+            dg[3 * h + k] = dh * tc[k] * o * (1.0 - o);
+            dc[b * h + k] = dcv * f;
+        }
+    }
+}
+
+/// `(2, B, K) @ (2, K, N)` through candle's matmul, which is the fastest gemm at hand.
+fn batched_matmul(lhs: &[f32], rows: usize, rhs: &Tensor) -> candle_core::Result<Vec<f32>> {
+    let k = rhs.dim(1)?;
+    let lhs = Tensor::from_slice(lhs, (2, rows, k), &Device::Cpu)?;
+    lhs.matmul(rhs)?.flatten_all()?.to_vec1::<f32>()
+}
+
+impl CustomOp3 for BiLstmOp {
+    fn name(&self) -> &'static str {
+        "mab-bilstm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = Dims {
+            batch: self.batch,
+            time: self.time,
+            hidden: self.hidden,
+        };
+        let (bsz, t, h) = (d.batch, d.time, d.hidden);
+        let g4 = 4 * h;
+        let gx = contiguous(s1, l1, "gx")?;
+        let whh = contiguous(s2, l2, "w_hh")?;
+        let bias = contiguous(s3, l3, "bias")?;
+        if gx.len() != bsz * t * 2 * g4 || whh.len() != 2 * g4 * h || bias.len() != 2 * g4 {
+            return Err(candle_core::Error::Msg(format!(
+                "bilstm: buffer sizes {}, {}, {} do not fit B={bsz} T={t} H={h}",
+                gx.len(),
+                whh.len(),
+                bias.len()
+            )));
+        }
+        let whh_t = Tensor::from_slice(whh, (2, g4, h), &Device::Cpu)?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let mut gates = vec![0f32; 2 * t * bsz * g4];
+        let mut cells = vec![0f32; 2 * t * bsz * h];
+        let mut tanh_c = vec![0f32; 2 * t * bsz * h];
+        let mut hidden = vec![0f32; 2 * t * bsz * h];
+        let mut hprev = vec![0f32; 2 * bsz * h];
+        let (gs, hsz) = (t * bsz * g4, t * bsz * h);
+        for s in 0..t {
+            let rec = if s == 0 {
+                None
+            } else {
+                for dir in 0..2 {
+                    let src = dir * hsz + (s - 1) * bsz * h;
+                    hprev[dir * bsz * h..(dir + 1) * bsz * h]
+                        .copy_from_slice(&hidden[src..src + bsz * h]);
+                }
+                Some(batched_matmul(&hprev, bsz, &whh_t)?)
+            };
+            let (g0, g1) = gates.split_at_mut(gs);
+            let (c0, c1) = cells.split_at_mut(hsz);
+            let (t0, t1) = tanh_c.split_at_mut(hsz);
+            let (h0, h1) = hidden.split_at_mut(hsz);
+            let (r0, r1) = match &rec {
+                Some(r) => {
+                    let (a, b) = r.split_at(bsz * g4);
+                    (Some(a), Some(b))
+                }
+                None => (None, None),
+            };
+            let (b0, b1) = bias.split_at(g4);
+            let buf0 = DirBufs {
+                gates: g0,
+                cells: c0,
+                tanh_c: t0,
+                hidden: h0,
+            };
+            let buf1 = DirBufs {
+                gates: g1,
+                cells: c1,
+                tanh_c: t1,
+                hidden: h1,
+            };
+            rayon::join(
+                || forward_step(d, 0, s, gx, b0, r0, buf0),
+                || forward_step(d, 1, s, gx, b1, r1, buf1),
+            );
+        }
+        let mut out = vec![0f32; bsz * t * 2 * h];
+        for dir in 0..2 {
+            for s in 0..t {
+                let ti = frame_of(dir, s, t);
+                for b in 0..bsz {
+                    let src = dir * hsz + (s * bsz + b) * h;
+                    let dst = (b * t + ti) * 2 * h + dir * h;
+                    out[dst..dst + h].copy_from_slice(&hidden[src..src + h]);
+                }
+            }
+        }
+        if self.record {
+            let saved = Saved {
+                gates,
+                cells,
+                tanh_c,
+                hidden,
+            };
+            if let Ok(mut slot) = self.saved.lock() {
+                *slot = Some(saved);
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((bsz, t, 2 * h))))
+    }
+
+    fn bwd(
+        &self,
+        _gx: &Tensor,
+        w_hh: &Tensor,
+        _bias: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = Dims {
+            batch: self.batch,
+            time: self.time,
+            hidden: self.hidden,
+        };
+        let (bsz, t, h) = (d.batch, d.time, d.hidden);
+        let g4 = 4 * h;
+        let slot = self
+            .saved
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("bilstm: saved state poisoned".into()))?;
+        let saved = slot.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg("bilstm: backward without a recorded forward".into())
+        })?;
+        let grad_out = grad_res
+            .to_device(&Device::Cpu)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let whh = w_hh.detach().to_device(&Device::Cpu)?.contiguous()?;
+        let (gs, hsz) = (t * bsz * g4, t * bsz * h);
+        let mut dgates = vec![0f32; 2 * gs];
+        let mut dh_rec = vec![0f32; 2 * bsz * h];
+        let mut dc = vec![0f32; 2 * bsz * h];
+        let mut dg_step = vec![0f32; 2 * bsz * g4];
+        for s in (0..t).rev() {
+            let (dg0, dg1) = dgates.split_at_mut(gs);
+            let (dc0, dc1) = dc.split_at_mut(bsz * h);
+            let (dh0, dh1) = dh_rec.split_at(bsz * h);
+            let sv0 = (
+                &saved.gates[..gs],
+                &saved.cells[..hsz],
+                &saved.tanh_c[..hsz],
+            );
+            let sv1 = (
+                &saved.gates[gs..],
+                &saved.cells[hsz..],
+                &saved.tanh_c[hsz..],
+            );
+            let go = &grad_out[..];
+            rayon::join(
+                || backward_step(d, 0, s, go, dh0, dc0, sv0, dg0),
+                || backward_step(d, 1, s, go, dh1, dc1, sv1, dg1),
+            );
+            if s > 0 {
+                for dir in 0..2 {
+                    let src = dir * gs + s * bsz * g4;
+                    dg_step[dir * bsz * g4..(dir + 1) * bsz * g4]
+                        .copy_from_slice(&dgates[src..src + bsz * g4]);
+                }
+                dh_rec = batched_matmul(&dg_step, bsz, &whh)?;
+            }
+        }
+        let mut dgx = vec![0f32; bsz * t * 2 * g4];
+        let mut dbias = vec![0f32; 2 * g4];
+        for dir in 0..2 {
+            let db = &mut dbias[dir * g4..(dir + 1) * g4];
+            for s in 0..t {
+                let ti = frame_of(dir, s, t);
+                for b in 0..bsz {
+                    let src = dir * gs + (s * bsz + b) * g4;
+                    let row = &dgates[src..src + g4];
+                    let dst = (b * t + ti) * 2 * g4 + dir * g4;
+                    dgx[dst..dst + g4].copy_from_slice(row);
+                    for (a, v) in db.iter_mut().zip(row) {
+                        *a += v;
+                    }
+                }
+            }
+        }
+        // The recurrent weight's gradient is one large product per direction:
+        // sum over steps of dgates_s^T h_{s-1}.
+        let mut hprev = vec![0f32; 2 * hsz];
+        for dir in 0..2 {
+            let n = (t - 1) * bsz * h;
+            hprev[dir * hsz + bsz * h..(dir + 1) * hsz]
+                .copy_from_slice(&saved.hidden[dir * hsz..dir * hsz + n]);
+        }
+        let dev = w_hh.device();
+        let dg_t = Tensor::from_vec(dgates, (2, t * bsz, g4), &Device::Cpu)?;
+        let hp = Tensor::from_vec(hprev, (2, t * bsz, h), &Device::Cpu)?;
+        let dwhh = dg_t.transpose(1, 2)?.matmul(&hp)?.to_device(dev)?;
+        let dgx = Tensor::from_vec(dgx, (bsz, t, 2 * g4), dev)?;
+        let dbias = Tensor::from_vec(dbias, 2 * g4, dev)?;
+        Ok((Some(dgx), Some(dwhh), Some(dbias)))
+    }
+}

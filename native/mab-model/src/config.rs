@@ -1,1 +1,178 @@
-//! (being written)
+//! The network's configuration: layer sizes, window and frame rate. Serialised as JSON into the
+//! model file, so a checkpoint says what network it holds.
+//!
+//! Choices the paper leaves open, and ours:
+//! - Input per frame: `points × 3` normalised positions with missing entries zeroed, then
+//!   `points × 3` mask channels (1 = observed). The paper only multiplies the mask into the
+//!   positions; with the mask as input a zero can never be mistaken for a position.
+//! - Activation: LeakyReLU with slope 0.01 after every encoder layer and every decoder layer but
+//!   the last, which is linear (positions are normalised to [−1, 1] but a linear output does not
+//!   saturate near the edges the way tanh would).
+//! - Position information: fixed sinusoidal encodings (Vaswani et al.) added to the encoder's
+//!   output before the attention. Fixed rather than learned, so the network accepts windows of
+//!   any length, including ones longer than it was trained on.
+//! - Attention: 4 heads × 128 with a residual connection (the BiLSTM sees `x + attention(x)`).
+//! - Dropout 0.4 on the BiLSTM's output (the paper puts its dropout "on the LSTM").
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Nonlinearity between fully connected layers.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    Relu,
+    LeakyRelu { slope: f32 },
+    Tanh,
+}
+
+/// How the attention learns where a frame sits in the window.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
+#[serde(rename_all = "snake_case")]
+pub enum PositionEncoding {
+    /// Fixed sin/cos encodings added to the attention's input.
+    Sinusoidal,
+    /// No position information (the BiLSTM still sees order).
+    None,
+}
+
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default)]
+pub struct Config {
+    /// Points (joints taken as markers) per frame.
+    pub points: usize,
+    /// Coordinates per point.
+    pub coords: usize,
+    /// Output sizes of the encoder's fully connected layers; the last is the attention's width.
+    pub encoder_hidden: Vec<usize>,
+    pub attention_heads: usize,
+    pub head_dim: usize,
+    pub position: PositionEncoding,
+    /// Hidden units per direction of the bidirectional LSTM (its output is twice this).
+    pub lstm_hidden: usize,
+    /// Dropout probability on the BiLSTM's output, used in training only.
+    pub dropout: f32,
+    /// Output sizes of the decoder's hidden layers; a last layer to `points × coords` follows.
+    pub decoder_hidden: Vec<usize>,
+    pub activation: Activation,
+    /// Frames per window in training and inference.
+    pub window: usize,
+    /// Capture rate the model was trained at (frames per second).
+    pub fps: f32,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            points: 31,
+            coords: 3,
+            encoder_hidden: vec![256, 512, 512],
+            attention_heads: 4,
+            head_dim: 128,
+            position: PositionEncoding::Sinusoidal,
+            lstm_hidden: 256,
+            dropout: 0.4,
+            decoder_hidden: vec![512, 256],
+            activation: Activation::LeakyRelu { slope: 0.01 },
+            window: 64,
+            fps: 120.0,
+        }
+    }
+}
+
+impl Config {
+    /// Position channels per frame (`points × coords`), which is also the output width.
+    pub fn channels(&self) -> usize {
+        self.points * self.coords
+    }
+
+    /// Input width per frame: positions then mask channels.
+    pub fn input_dim(&self) -> usize {
+        2 * self.channels()
+    }
+
+    pub fn output_dim(&self) -> usize {
+        self.channels()
+    }
+
+    /// Width of the attention (and of the encoder's last layer).
+    pub fn model_dim(&self) -> usize {
+        self.attention_heads * self.head_dim
+    }
+
+    /// Width of the BiLSTM's output (both directions).
+    pub fn lstm_output(&self) -> usize {
+        2 * self.lstm_hidden
+    }
+
+    /// Checks that the sizes fit together; every constructor calls it.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        if self.points == 0 || self.coords == 0 {
+            return bad(format!(
+                "points ({}) and coords ({}) must be positive",
+                self.points, self.coords
+            ));
+        }
+        if self.encoder_hidden.is_empty() {
+            return bad("the encoder needs at least one layer".into());
+        }
+        if let Some(i) = self.encoder_hidden.iter().position(|&h| h == 0) {
+            return bad(format!("encoder layer {i} has width 0"));
+        }
+        if let Some(i) = self.decoder_hidden.iter().position(|&h| h == 0) {
+            return bad(format!("decoder layer {i} has width 0"));
+        }
+        if self.attention_heads == 0 || self.head_dim == 0 {
+            return bad("attention heads and head_dim must be positive".into());
+        }
+        let last = self.encoder_hidden[self.encoder_hidden.len() - 1];
+        if last != self.model_dim() {
+            return bad(format!(
+                "the encoder's last layer ({last}) must equal heads × head_dim ({} × {} = {})",
+                self.attention_heads,
+                self.head_dim,
+                self.model_dim()
+            ));
+        }
+        if self.position == PositionEncoding::Sinusoidal && self.model_dim() % 2 != 0 {
+            return bad(format!(
+                "sinusoidal positions need an even width, not {}",
+                self.model_dim()
+            ));
+        }
+        if self.lstm_hidden == 0 {
+            return bad("lstm_hidden must be positive".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout {} is not in [0, 1)", self.dropout));
+        }
+        if let Activation::LeakyRelu { slope } = self.activation {
+            if !slope.is_finite() {
+                return bad(format!("leaky ReLU slope {slope} is not finite"));
+            }
+        }
+        if self.window == 0 {
+            return bad("window must be at least one frame".into());
+        }
+        if !(self.fps.is_finite() && self.fps > 0.0) {
+            return bad(format!("fps {} must be positive", self.fps));
+        }
+        Ok(())
+    }
+
+    /// The configuration as JSON (the form stored in the model file).
+    pub fn to_json(&self) -> String {
+        // Serialising plain numbers, strings and vectors cannot fail.
+        serde_json::to_string(self).unwrap_or_default()
+    }
+
+    /// Parses and validates a configuration stored as JSON.
+    pub fn from_json(text: &str) -> Result<Self> {
+        let cfg: Config = serde_json::from_str(text)
+            .map_err(|e| Error::Config(format!("config JSON: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}

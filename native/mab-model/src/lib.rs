@@ -6,6 +6,7 @@ pub mod attention;
 pub mod bilstm;
 pub mod config;
 pub mod data;
+pub mod error;
 pub mod infer;
 pub mod modelfile;
 pub mod network;
