@@ -83,6 +83,31 @@ pub struct Joint {
     pub end: Option<DVec3>,
 }
 
+impl Joint {
+    /// This joint's origin in its parent's rest frame for one frame, given the frame's values
+    /// of this joint's channels (`values[k]` belongs to `channels[k]`).
+    ///
+    /// Translation channels *replace* the matching component of `offset` rather than add to
+    /// it. That is the common reading of BVH (Blender's and MotionBuilder's importers): the
+    /// Bandai Namco files give every joint six channels and store the OFFSET itself in each
+    /// frame's position channels, so adding would double every bone. It is also ASF/AMC's: the
+    /// AMC root translation is the root's position, not a displacement from `:root position`.
+    /// Axes without a translation channel keep `offset`.
+    pub fn local_origin(&self, values: &[f64]) -> DVec3 {
+        let mut origin = self.offset;
+        for (channel, v) in self.channels.iter().zip(values) {
+            if let Channel::Translation(axis) = channel {
+                match axis {
+                    Axis::X => origin.x = *v,
+                    Axis::Y => origin.y = *v,
+                    Axis::Z => origin.z = *v,
+                }
+            }
+        }
+        origin
+    }
+}
+
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub enum PointKind {
     /// The joint's origin.
