@@ -1,0 +1,522 @@
+//! Forward and inverse kinematics: hand-computed cases on small skeletons, then real data.
+
+use glam::{DQuat, DVec3};
+use mab_motion::kinematics::{
+    clip_from_poses, forward, forward_pose, forward_poses, interpolate_reference, inverse,
+    joint_origins, known_joints, pose_from_frame, pose_to_frame, poses_from_clip, repair_poses,
+    rest_point_lengths, Pose,
+};
+use mab_motion::rotation::compose_inner_first;
+use mab_motion::{Axis, Channel, Clip, Joint, Mask, Positions, Skeleton, SourceFormat};
+
+// ---------------------------------------------------------------------------------------------
+// Small skeletons built by hand
+
+fn joint(name: &str, parent: Option<usize>, offset: [f64; 3], channels: &[Channel]) -> Joint {
+    Joint {
+        name: name.into(),
+        parent,
+        offset: DVec3::from_array(offset),
+        axis: DQuat::IDENTITY,
+        channels: channels.to_vec(),
+        end: None,
+    }
+}
+
+const POS: [Channel; 3] = [
+    Channel::Translation(Axis::X),
+    Channel::Translation(Axis::Y),
+    Channel::Translation(Axis::Z),
+];
+const ZXY: [Channel; 3] = [
+    Channel::Rotation(Axis::Z),
+    Channel::Rotation(Axis::X),
+    Channel::Rotation(Axis::Y),
+];
+const XYZ: [Channel; 3] = [
+    Channel::Rotation(Axis::X),
+    Channel::Rotation(Axis::Y),
+    Channel::Rotation(Axis::Z),
+];
+
+fn bvh_skeleton(joints: Vec<Joint>) -> Skeleton {
+    Skeleton {
+        name: "hand".into(),
+        joints,
+        metres_per_unit: 1.0,
+        angles_in_degrees: true,
+        source: SourceFormat::Bvh,
+    }
+}
+
+fn assert_points(got: &[DVec3], want: &[[f64; 3]]) {
+    assert_eq!(got.len(), want.len(), "{got:?}");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            g.distance(DVec3::from_array(*w)) < 1e-12,
+            "point {i}: got {g:?}, want {w:?}"
+        );
+    }
+}
+
+/// Root (6 channels, ZXY), A at (0,1,0), B at (0,1,0) with an End Site (1,0,0).
+fn bvh_chain() -> Skeleton {
+    let root_channels: Vec<Channel> = POS.iter().chain(ZXY.iter()).copied().collect();
+    let mut b = joint("B", Some(1), [0.0, 1.0, 0.0], &ZXY);
+    b.end = Some(DVec3::new(1.0, 0.0, 0.0));
+    bvh_skeleton(vec![
+        joint("Root", None, [0.0, 0.0, 0.0], &root_channels),
+        joint("A", Some(0), [0.0, 1.0, 0.0], &ZXY),
+        b,
+    ])
+}
+
+#[test]
+fn bvh_chain_with_right_angles() {
+    let skel = bvh_chain();
+    // Root at (1,2,3), turned Rz(90°) (x→y, y→−x); A turned Rx(90°) (y→z, z→−y).
+    let frame = [1.0, 2.0, 3.0, 90.0, 0.0, 0.0, 0.0, 90.0, 0.0, 0.0, 0.0, 0.0];
+    let pose = pose_from_frame(&skel, &frame).unwrap();
+    let got = forward_pose(&skel, &pose).unwrap();
+    // A    = (1,2,3) + Rz·(0,1,0)          = (1,2,3) + (−1,0,0) = (0,2,3)
+    // B    = A + Rz·Rx·(0,1,0) = A + Rz·(0,0,1) = (0,2,4)
+    // Bend = B + Rz·Rx·(1,0,0) = B + Rz·(1,0,0) = (0,3,4)
+    assert_points(
+        &got,
+        &[
+            [1.0, 2.0, 3.0],
+            [0.0, 2.0, 3.0],
+            [0.0, 2.0, 4.0],
+            [0.0, 3.0, 4.0],
+        ],
+    );
+    // Joint origins leave out the End Site.
+    let origins = joint_origins(&skel, &pose).unwrap();
+    assert_points(
+        &origins,
+        &[[1.0, 2.0, 3.0], [0.0, 2.0, 3.0], [0.0, 2.0, 4.0]],
+    );
+    // Units: the same skeleton in centimetres answers in metres.
+    let mut cm = skel.clone();
+    cm.metres_per_unit = 0.01;
+    let got = forward_pose(&cm, &pose).unwrap();
+    assert!((got[3] - DVec3::new(0.0, 0.03, 0.04)).length() < 1e-14);
+}
+
+#[test]
+fn bvh_channel_order_is_outer_first() {
+    let mut zxy = joint("Root", None, [0.0, 0.0, 0.0], &ZXY);
+    zxy.end = Some(DVec3::Z);
+    let mut xyz = zxy.clone();
+    xyz.channels = XYZ.to_vec();
+    // Both turn 90° about Z and 90° about X; only the order differs.
+    // ZXY: Rz·Rx·(0,0,1) = Rz·(0,−1,0) = (1,0,0).
+    let skel = bvh_skeleton(vec![zxy]);
+    let p = forward_pose(&skel, &pose_from_frame(&skel, &[90.0, 90.0, 0.0]).unwrap()).unwrap();
+    assert_points(&p, &[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
+    // XYZ: Rx·Ry·Rz·(0,0,1) = Rx·(0,0,1) = (0,−1,0).
+    let skel = bvh_skeleton(vec![xyz]);
+    let p = forward_pose(&skel, &pose_from_frame(&skel, &[90.0, 0.0, 90.0]).unwrap()).unwrap();
+    assert_points(&p, &[[0.0, 0.0, 0.0], [0.0, -1.0, 0.0]]);
+}
+
+/// ASF root plus bone `b` (axis 0 0 90 XYZ = Rz(90°), direction x, length 2, dof rx) and
+/// bone `c` on its end (axis identity, direction y, length 1, dof rx rz).
+fn asf_chain() -> Skeleton {
+    let root_channels: Vec<Channel> = POS
+        .iter()
+        .chain(
+            [
+                Channel::Rotation(Axis::X),
+                Channel::Rotation(Axis::Y),
+                Channel::Rotation(Axis::Z),
+            ]
+            .iter(),
+        )
+        .copied()
+        .collect();
+    let mut b = joint("b", Some(0), [0.0, 0.0, 0.0], &[Channel::Rotation(Axis::X)]);
+    b.axis = compose_inner_first(
+        &[Axis::X, Axis::Y, Axis::Z],
+        &[0.0, 0.0, 90f64.to_radians()],
+    );
+    b.end = Some(DVec3::new(2.0, 0.0, 0.0));
+    let mut c = joint(
+        "c",
+        Some(1),
+        [2.0, 0.0, 0.0],
+        &[Channel::Rotation(Axis::X), Channel::Rotation(Axis::Z)],
+    );
+    c.end = Some(DVec3::new(0.0, 1.0, 0.0));
+    Skeleton {
+        name: "hand-asf".into(),
+        joints: vec![joint("root", None, [0.0, 0.0, 0.0], &root_channels), b, c],
+        metres_per_unit: 0.0254 / 0.45,
+        angles_in_degrees: true,
+        source: SourceFormat::Asf,
+    }
+}
+
+#[test]
+fn asf_axis_conjugation_and_inner_first_dofs() {
+    let skel = asf_chain();
+    let m = skel.metres_per_unit;
+    // b: rx = 90° about the bone's own x, which its axis Rz(90°) turns onto world y:
+    // local = C·Rx(90°)·C⁻¹ = Ry(90°) (z→x, x→−z); b's end = Ry·(2,0,0) = (0,0,−2).
+    // (Without the conjugation it would stay at (2,0,0).)
+    let frame = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 90.0, 0.0, 0.0];
+    let p = forward_pose(&skel, &pose_from_frame(&skel, &frame).unwrap()).unwrap();
+    let want = [[0.0, 0.0, 0.0], [0.0, 0.0, -2.0], [0.0, 1.0, -2.0]];
+    for (g, w) in p.iter().zip(want) {
+        assert!(
+            g.distance(DVec3::from_array(w) * m) < 1e-12,
+            "{g:?} vs {w:?}"
+        );
+    }
+    // c: dof rx rz = (90°, 90°) applies rx first: Rz·Rx·(0,1,0) = Rz·(0,0,1) = (0,0,1);
+    // then b's Ry(90°) turns it to (1,0,0): c's end = (0,0,−2) + (1,0,0).
+    let frame = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 90.0, 90.0, 90.0];
+    let p = forward_pose(&skel, &pose_from_frame(&skel, &frame).unwrap()).unwrap();
+    assert!(
+        p[2].distance(DVec3::new(1.0, 0.0, -2.0) * m) < 1e-12,
+        "{:?}",
+        p[2]
+    );
+    // Root translation (AMC values are the root's position) and rotation rx ry rz = Rz·Ry·Rx:
+    // rz = 90° alone turns b's end (0,0,−2) to itself, so use ry = 90°: Ry·(0,0,−2) = (−2,0,0).
+    let frame = [1.0, 2.0, 3.0, 0.0, 90.0, 0.0, 90.0, 0.0, 0.0];
+    let p = forward_pose(&skel, &pose_from_frame(&skel, &frame).unwrap()).unwrap();
+    assert!(p[0].distance(DVec3::new(1.0, 2.0, 3.0) * m) < 1e-12);
+    assert!(
+        p[1].distance(DVec3::new(-1.0, 2.0, 3.0) * m) < 1e-12,
+        "{:?}",
+        p[1]
+    );
+    // Rest lengths are the bone lengths.
+    let lengths = rest_point_lengths(&skel).unwrap();
+    assert!((lengths[1] - 2.0 * m).abs() < 1e-15 && (lengths[2] - m).abs() < 1e-15);
+    assert_eq!(lengths[0], 0.0);
+}
+
+#[test]
+fn pose_to_frame_round_trips_three_axis_joints_exactly() {
+    let skel = bvh_chain();
+    let frame = [
+        0.5, -1.0, 2.0, 10.0, -35.0, 170.0, -80.0, 20.0, 45.0, 5.0, 60.0, -120.0,
+    ];
+    let pose = pose_from_frame(&skel, &frame).unwrap();
+    let back = pose_to_frame(&skel, &pose).unwrap();
+    let again = pose_from_frame(&skel, &back).unwrap();
+    let (p, q) = (
+        forward_pose(&skel, &pose).unwrap(),
+        forward_pose(&skel, &again).unwrap(),
+    );
+    for (a, b) in p.iter().zip(&q) {
+        assert!(a.distance(*b) < 1e-12);
+    }
+    for (a, b) in pose.rotations.iter().zip(&again.rotations) {
+        assert!(a.dot(*b).abs() > 1.0 - 1e-12);
+    }
+    assert_eq!(&back[..3], &frame[..3]);
+}
+
+#[test]
+fn pose_to_frame_finds_the_nearest_one_axis_rotation() {
+    let skel = asf_chain();
+    let mut pose = Pose::rest(&skel);
+    // b can only turn about its x (world y after its axis); ask for a turn that also tilts.
+    let wanted = DQuat::from_rotation_y(0.7) * DQuat::from_rotation_x(0.2);
+    pose.rotations[1] = wanted;
+    let frame = pose_to_frame(&skel, &pose).unwrap();
+    let got = pose_from_frame(&skel, &frame).unwrap().rotations[1];
+    let best = got.dot(wanted).abs();
+    for i in 0..3600 {
+        let a = (i as f64 / 10.0).to_radians();
+        let d = DQuat::from_rotation_y(a).dot(wanted).abs();
+        assert!(d <= best + 1e-12, "{a}: {d} beats {best}");
+    }
+    assert!(
+        (frame[6] - 0.7f64.to_degrees()).abs() < 1e-9,
+        "{}",
+        frame[6]
+    );
+}
+
+#[test]
+fn non_root_translation_channels_replace_the_offset() {
+    let channels: Vec<Channel> = POS.iter().chain(ZXY.iter()).copied().collect();
+    let mut a = joint("A", Some(0), [0.0, 5.0, 0.0], &channels);
+    a.end = Some(DVec3::X);
+    let skel = bvh_skeleton(vec![joint("Root", None, [0.0, 0.0, 0.0], &channels), a]);
+    let frame = [0.0; 6]
+        .iter()
+        .chain(&[0.0, 5.0, 0.0, 0.0, 0.0, 0.0])
+        .copied()
+        .collect::<Vec<_>>();
+    let p = forward_pose(&skel, &pose_from_frame(&skel, &frame).unwrap()).unwrap();
+    assert_points(&p, &[[0.0, 0.0, 0.0], [0.0, 5.0, 0.0], [1.0, 5.0, 0.0]]);
+    let pose = pose_from_frame(
+        &skel,
+        &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0],
+    )
+    .unwrap();
+    assert_eq!(pose.offsets[1], DVec3::new(1.0, 2.0, 3.0));
+    assert_eq!(pose_to_frame(&skel, &pose).unwrap()[6..9], [1.0, 2.0, 3.0]);
+}
+
+#[test]
+fn shape_errors_instead_of_panics() {
+    let skel = bvh_chain();
+    assert!(pose_from_frame(&skel, &[0.0; 3]).is_err());
+    let clip = Clip {
+        frames: 2,
+        channels: 5,
+        fps: 120.0,
+        data: vec![0.0; 10],
+    };
+    let err = forward(&skel, &clip).unwrap_err().to_string();
+    assert!(err.contains("channels"), "{err}");
+    let mut pose = Pose::rest(&skel);
+    pose.rotations.pop();
+    assert!(forward_pose(&skel, &pose).is_err());
+    let targets = Positions::zeros(2, 3);
+    assert!(inverse(&skel, &targets, &[Pose::rest(&skel), Pose::rest(&skel)]).is_err());
+    let mut targets = Positions::zeros(1, 4);
+    targets.data[5] = f64::NAN;
+    let err = inverse(&skel, &targets, &[Pose::rest(&skel)])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("\"A\"") && err.contains("frame 0"), "{err}");
+}
+
+/// A 4-joint chain with a branch: root with two children (so its rotation is fixed by two
+/// directions), one of which has a child.
+fn branching() -> Skeleton {
+    let root_channels: Vec<Channel> = POS.iter().chain(ZXY.iter()).copied().collect();
+    let mut l = joint("L", Some(1), [0.0, -2.0, 0.0], &ZXY);
+    l.end = Some(DVec3::new(0.0, 0.0, 1.0));
+    let mut r = joint("R", Some(0), [-1.0, 0.0, 0.5], &ZXY);
+    r.end = Some(DVec3::new(0.0, -3.0, 0.0));
+    bvh_skeleton(vec![
+        joint("Root", None, [0.0, 0.0, 0.0], &root_channels),
+        joint("U", Some(0), [1.0, 0.0, 0.0], &ZXY),
+        l,
+        r,
+    ])
+}
+
+#[test]
+fn inverse_reproduces_hand_built_poses() {
+    let skel = branching();
+    let frames = [
+        [
+            0.1, 0.9, -0.3, 30.0, -20.0, 75.0, 10.0, 80.0, -40.0, 5.0, -60.0, 33.0, 120.0, 15.0,
+            -9.0,
+        ],
+        [
+            -2.0, 1.0, 0.5, -170.0, 85.0, 3.0, 90.0, 90.0, 90.0, -45.0, 10.0, 0.0, 0.0, 0.0, 179.0,
+        ],
+    ];
+    let truth: Vec<Pose> = frames
+        .iter()
+        .map(|f| pose_from_frame(&skel, f).unwrap())
+        .collect();
+    let targets = forward_poses(&skel, &truth).unwrap();
+    // A reference that is wrong everywhere still meets every target, because each joint is
+    // pinned by a bone (the root by two).
+    let wrong = vec![Pose::rest(&skel); 2];
+    let solved = inverse(&skel, &targets, &wrong).unwrap();
+    let again = forward_poses(&skel, &solved).unwrap();
+    let err = max_distance(&targets, &again);
+    assert!(err < 1e-9, "max error {err}");
+    // The root's rotation is fully determined by its two children, whatever the reference.
+    for (s, t) in solved.iter().zip(&truth) {
+        assert!(s.rotations[0].dot(t.rotations[0]).abs() > 1.0 - 1e-12);
+    }
+    // With the true poses as reference, the true rotations come back.
+    let solved = inverse(&skel, &targets, &truth).unwrap();
+    for (s, t) in solved.iter().zip(&truth) {
+        for (a, b) in s.rotations.iter().zip(&t.rotations) {
+            assert!(a.dot(*b).abs() > 1.0 - 1e-12, "{a:?} vs {b:?}");
+        }
+    }
+}
+
+#[test]
+fn inverse_turns_a_single_bone_by_the_smallest_rotation() {
+    // Root + one bone: the bone has one direction, so the twist about it comes from the
+    // reference, and the turn is the shortest arc.
+    let mut a = joint("A", Some(0), [0.0, 0.0, 0.0], &ZXY);
+    a.end = Some(DVec3::new(0.0, 2.0, 0.0));
+    let skel = bvh_skeleton(vec![joint("Root", None, [0.0, 0.0, 0.0], &POS), a]);
+    // Reference: A twisted 30° about its own bone (y). Target: the end at (2,0,0), a 90° swing
+    // about −z from (0,2,0). Expected local rotation: Rz(−90°)·Ry(30°).
+    let mut reference = Pose::rest(&skel);
+    reference.rotations[1] = DQuat::from_rotation_y(30f64.to_radians());
+    let targets =
+        Positions::from_vec(1, 3, vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0]).unwrap();
+    let solved = inverse(&skel, &targets, &[reference]).unwrap();
+    let want =
+        DQuat::from_rotation_z(-90f64.to_radians()) * DQuat::from_rotation_y(30f64.to_radians());
+    assert!(
+        solved[0].rotations[1].dot(want).abs() > 1.0 - 1e-12,
+        "{:?}",
+        solved[0].rotations[1]
+    );
+}
+
+#[test]
+fn coincident_joints_give_no_nan() {
+    // cgspeed-style: joints on top of their parents and zero End Sites.
+    let root_channels: Vec<Channel> = POS.iter().chain(ZXY.iter()).copied().collect();
+    let mut tip = joint("Tip", Some(2), [0.0, 0.0, 0.0], &ZXY);
+    tip.end = Some(DVec3::ZERO);
+    let skel = bvh_skeleton(vec![
+        joint("Root", None, [0.0, 0.0, 0.0], &root_channels),
+        joint("Same", Some(0), [0.0, 0.0, 0.0], &ZXY),
+        joint("Arm", Some(1), [0.0, 3.0, 0.0], &ZXY),
+        tip,
+    ]);
+    let truth = pose_from_frame(
+        &skel,
+        &[
+            1.0, 2.0, 3.0, 10.0, 20.0, 30.0, 40.0, -50.0, 60.0, 0.0, 0.0, 0.0, 7.0, 8.0, 9.0,
+        ],
+    )
+    .unwrap();
+    let targets = forward_poses(&skel, std::slice::from_ref(&truth)).unwrap();
+    let solved = inverse(&skel, &targets, &[Pose::rest(&skel)]).unwrap();
+    for q in &solved[0].rotations {
+        assert!(q.is_finite() && q.is_normalized(), "{q:?}");
+    }
+    let again = forward_poses(&skel, &solved).unwrap();
+    assert!(again.data.iter().all(|v| v.is_finite()));
+    assert!(max_distance(&targets, &again) < 1e-9);
+    let frame = pose_to_frame(&skel, &solved[0]).unwrap();
+    assert!(frame.iter().all(|v| v.is_finite()));
+    let lengths = rest_point_lengths(&skel).unwrap();
+    assert_eq!(lengths, vec![0.0, 0.0, 3.0, 0.0, 0.0]);
+}
+
+#[test]
+fn interpolated_reference_slerps_across_a_gap() {
+    let skel = branching();
+    let turn = |deg: f64| {
+        let mut p = Pose::rest(&skel);
+        p.rotations[1] = DQuat::from_rotation_z(deg.to_radians());
+        p.root_translation = DVec3::new(deg, 0.0, 0.0);
+        p
+    };
+    // Frames 0..5; joint U unknown in frames 1..=3 (known 0° at 0, 80° at 4); the root unknown
+    // in frame 4 only (it holds frame 3's value, the last known one).
+    let poses = vec![turn(0.0), turn(999.0), turn(999.0), turn(999.0), turn(80.0)];
+    let mut known = Mask::all_observed(5, 4);
+    for f in 1..=3 {
+        known.set(f, 1, false);
+    }
+    known.set(4, 0, false);
+    let got = interpolate_reference(&poses, &known).unwrap();
+    for (f, want) in [(1, 20.0), (2, 40.0), (3, 60.0)] {
+        let q = got[f].rotations[1];
+        let w = DQuat::from_rotation_z(f64::to_radians(want));
+        assert!(q.dot(w).abs() > 1.0 - 1e-12, "frame {f}");
+    }
+    assert_eq!(got[4].root_translation.x, 999.0);
+    assert_eq!(got[0], poses[0]);
+    assert!(interpolate_reference(&poses, &Mask::all_observed(4, 4)).is_err());
+}
+
+#[test]
+fn known_joints_follow_the_points_that_pin_them() {
+    let skel = branching();
+    // Points: 0 Root, 1 U, 2 L, 3 L_end, 4 R, 5 R_end.
+    let mut observed = Mask::all_observed(2, 6);
+    observed.set(1, 3, false); // L's end missing in frame 1 → L unknown there
+    observed.set(0, 1, false); // U's origin missing in frame 0 → the root (pinned by U, R) unknown
+    let known = known_joints(&skel, &observed).unwrap();
+    assert!(!known.observed(1, 2) && known.observed(1, 1) && known.observed(1, 0));
+    assert!(!known.observed(0, 0) && known.observed(0, 1) && known.observed(0, 2));
+}
+
+#[test]
+fn repair_poses_keeps_untouched_joints_and_meets_filled_points() {
+    let skel = branching();
+    let n = 9;
+    let truth: Vec<Pose> = (0..n)
+        .map(|f| {
+            let t = f as f64;
+            let frame = [
+                t * 0.1,
+                1.0,
+                0.0,
+                5.0 * t,
+                2.0 * t,
+                -3.0 * t,
+                10.0 + t,
+                20.0,
+                3.0 * t,
+                -5.0 * t,
+                40.0,
+                2.0,
+                7.0,
+                t,
+                0.0,
+            ];
+            pose_from_frame(&skel, &frame).unwrap()
+        })
+        .collect();
+    let positions = forward_poses(&skel, &truth).unwrap();
+    // L's end (point 3) missing in frames 3..=5; the original L rotations there are garbage.
+    let mut observed = Mask::all_observed(n, 6);
+    let mut original = truth.clone();
+    for (f, pose) in original.iter_mut().enumerate().take(6).skip(3) {
+        observed.set(f, 3, false);
+        pose.rotations[2] = DQuat::from_rotation_x(2.0);
+    }
+    let repaired = repair_poses(&skel, &positions, &original, &observed).unwrap();
+    let again = forward_poses(&skel, &repaired).unwrap();
+    assert!(max_distance(&positions, &again) < 1e-9);
+    for f in 0..n {
+        for j in 0..4 {
+            if (3..=5).contains(&f) && j == 2 {
+                // Solved: not the garbage, and twist interpolated from frames 2 and 6.
+                assert!(repaired[f].rotations[j].dot(original[f].rotations[j]).abs() < 0.99);
+            } else {
+                assert_eq!(
+                    repaired[f].rotations[j], original[f].rotations[j],
+                    "{f} {j}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn clip_from_poses_keeps_angles_continuous() {
+    let skel = bvh_chain();
+    // Root spinning about y past ±180°: the written angles must keep increasing.
+    let poses: Vec<Pose> = (0..40)
+        .map(|f| {
+            let mut p = Pose::rest(&skel);
+            p.rotations[0] = DQuat::from_rotation_y((10.0 * f as f64).to_radians());
+            p
+        })
+        .collect();
+    let clip = clip_from_poses(&skel, &poses, 30.0).unwrap();
+    for f in 1..clip.frames {
+        let (a, b) = (clip.frame(f - 1)[5], clip.frame(f)[5]);
+        assert!((b - a - 10.0).abs() < 1e-9, "frame {f}: {a} → {b}");
+    }
+    let back = poses_from_clip(&skel, &clip).unwrap();
+    for (a, b) in back.iter().zip(&poses) {
+        assert!(a.rotations[0].dot(b.rotations[0]).abs() > 1.0 - 1e-12);
+    }
+}
+
+fn max_distance(a: &Positions, b: &Positions) -> f64 {
+    assert_eq!((a.frames, a.points), (b.frames, b.points));
+    (0..a.frames)
+        .flat_map(|f| (0..a.points).map(move |p| (f, p)))
+        .map(|(f, p)| a.get(f, p).distance(b.get(f, p)))
+        .fold(0.0, f64::max)
+}
