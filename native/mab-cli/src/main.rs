@@ -1,1 +1,51 @@
-fn main() {}
+//! `mab`: inspect mocap files, fill gaps in position arrays, and benchmark the fillers.
+
+mod bench;
+mod fill;
+mod inspect;
+mod npy;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "mab", version, about = "Repair occluded motion capture")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Describe a mocap file (ASF, AMC, BVH, C3D): skeleton, frames, rate, units, gaps.
+    Inspect {
+        file: PathBuf,
+        /// The ASF skeleton for an AMC file (default: NN.asf beside NN_MM.amc).
+        #[arg(long)]
+        asf: Option<PathBuf>,
+        /// Print the joint (point) order with parents.
+        #[arg(long)]
+        joints: bool,
+    },
+    /// Fill the masked entries of a (T, J, 3) position array (PROTOCOL.md's interchange).
+    Fill(fill::FillArgs),
+    /// Run the accuracy protocols of PROTOCOL.md on the suggested test split.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Inspect { file, asf, joints } => inspect::run(&file, asf.as_deref(), joints),
+        Command::Fill(args) => fill::run(&args),
+        Command::Bench(args) => bench::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(message) => {
+            eprintln!("mab: {message}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,234 @@
+//! `mab bench`: PROTOCOL.md's accuracy protocols on the suggested test split, every method on
+//! the same masks, printed as the paper's Tables 1–3 are laid out (one column per category ×
+//! setting, one row per method).
+
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use mab_motion::fill::{self as filler, FillOptions, Method};
+use mab_motion::masks::{Protocol, Setting};
+use mab_motion::metrics::{self, ErrorSums};
+use mab_motion::{amc, asf, cmu, kinematics, Positions};
+use serde::Serialize;
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// The data folder holding cmu/subjects (default: ../shared/data beside the repository).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Protocols to run: A, B, C, or a comma-separated list.
+    #[arg(long, default_value = "A,B")]
+    protocol: String,
+    /// Methods to compare, comma-separated.
+    #[arg(long, default_value = "linear,spline,pca")]
+    methods: String,
+    /// Also write every figure to this JSON file.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// A test clip as the protocols see it: 31 world points per frame, blank frames dropped.
+struct TestClip {
+    name: String,
+    category: &'static str,
+    truth: Positions,
+    parents: Vec<Option<usize>>,
+    bone_lengths: Vec<f64>,
+}
+
+#[derive(Serialize)]
+struct Row {
+    protocol: String,
+    setting: String,
+    category: String,
+    method: String,
+    rmse_mm: f64,
+    mpjpe_mm: f64,
+    ble_mm: f64,
+    rmse_normalised: f64,
+    masked_points: usize,
+    seconds: f64,
+}
+
+pub fn run(args: &BenchArgs) -> Result<(), String> {
+    let data = args.data.clone().unwrap_or_else(cmu::data_dir);
+    let protocols = args
+        .protocol
+        .split(',')
+        .map(|p| p.trim().parse::<Protocol>().map_err(|e| e.to_string()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let methods = args
+        .methods
+        .split(',')
+        .map(|m| match m.trim() {
+            "mab" => {
+                Err("method 'mab' is not available yet: the trained model has not landed".into())
+            }
+            other => other.parse::<Method>().map_err(|e| e.to_string()),
+        })
+        .collect::<Result<Vec<_>, String>>()?;
+    let clips = load_test_clips(&data)?;
+
+    let settings: Vec<Setting> = protocols.iter().flat_map(|p| p.settings()).collect();
+    let bar = ProgressBar::new((clips.len() * settings.len() * methods.len()) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg}")
+            .map_err(|e| e.to_string())?
+            .progress_chars("=> "),
+    );
+    // (setting name, category, method) → pooled sums and seconds spent filling.
+    let mut pooled: HashMap<(String, &str, Method), (ErrorSums, f64)> = HashMap::new();
+    for clip in &clips {
+        for setting in &settings {
+            let mask = setting
+                .mask(&clip.name, clip.truth.frames, clip.truth.points)
+                .map_err(|e| e.to_string())?;
+            let opts = FillOptions {
+                max_gap: 0,
+                parents: Some(clip.parents.clone()),
+            };
+            for method in &methods {
+                bar.set_message(format!("{} {} {}", clip.name, setting, method));
+                let start = Instant::now();
+                let filled = filler::fill(*method, &clip.truth, &mask, &opts)
+                    .map_err(|e| format!("{} {setting} {method}: {e}", clip.name))?;
+                let seconds = start.elapsed().as_secs_f64();
+                let sums = metrics::evaluate(
+                    &clip.truth,
+                    &filled.positions,
+                    &mask,
+                    &clip.parents,
+                    &clip.bone_lengths,
+                )
+                .map_err(|e| format!("{} {setting} {method}: {e}", clip.name))?;
+                let entry = pooled
+                    .entry((key(setting), clip.category, *method))
+                    .or_default();
+                entry.0.add(&sums);
+                entry.1 += seconds;
+                bar.inc(1);
+            }
+        }
+    }
+    bar.finish_and_clear();
+
+    let mut rows = Vec::new();
+    for protocol in &protocols {
+        println!(
+            "\nProtocol {protocol}: {} — suggested test split, {} clips, masks seeded per clip",
+            protocol.description(),
+            clips.len()
+        );
+        let columns: Vec<(&str, Setting)> = cmu::TEST_SPLIT
+            .iter()
+            .flat_map(|(cat, _)| protocol.settings().into_iter().map(move |s| (*cat, s)))
+            .collect();
+        let metric_list: [(&str, fn(&ErrorSums) -> f64); 4] = [
+            ("RMSE (mm)", ErrorSums::rmse_mm),
+            ("BLE (mm)", ErrorSums::ble_mm),
+            ("MPJPE (mm)", ErrorSums::mpjpe_mm),
+            ("RMSE (normalised units)", ErrorSums::rmse_normalised),
+        ];
+        for (title, metric) in metric_list {
+            println!("\n{title}");
+            let header: Vec<String> = columns
+                .iter()
+                .map(|(cat, s)| format!("{} {}", short(cat), s))
+                .collect();
+            println!("| method | {} |", header.join(" | "));
+            println!("| --- |{}", " --- |".repeat(columns.len()));
+            for method in &methods {
+                let cells: Vec<String> = columns
+                    .iter()
+                    .map(|(cat, s)| match pooled.get(&(key(s), *cat, *method)) {
+                        Some((sums, _)) => format_figure(metric(sums), title),
+                        None => "-".into(),
+                    })
+                    .collect();
+                println!("| {method} | {} |", cells.join(" | "));
+            }
+        }
+        for (cat, s) in &columns {
+            for method in &methods {
+                if let Some((sums, seconds)) = pooled.get(&(key(s), *cat, *method)) {
+                    rows.push(Row {
+                        protocol: protocol.to_string(),
+                        setting: s.name(),
+                        category: cat.to_string(),
+                        method: method.to_string(),
+                        rmse_mm: sums.rmse_mm(),
+                        mpjpe_mm: sums.mpjpe_mm(),
+                        ble_mm: sums.ble_mm(),
+                        rmse_normalised: sums.rmse_normalised(),
+                        masked_points: sums.points,
+                        seconds: *seconds,
+                    });
+                }
+            }
+        }
+    }
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&serde_json::json!({
+            "data": data.display().to_string(),
+            "clips": clips.iter().map(|c| (&c.name, c.category, c.truth.frames)).collect::<Vec<_>>(),
+            "rows": rows,
+        }))
+        .map_err(|e| e.to_string())?;
+        std::fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// Settings are keyed by protocol and name (a setting holds an f64, so it is not `Ord`).
+fn key(s: &Setting) -> String {
+    format!("{}:{}", s.protocol(), s.name())
+}
+
+fn short(category: &str) -> &str {
+    match category {
+        "walking" => "walk",
+        "basketball" => "bball",
+        "everyday" => "every",
+        other => other,
+    }
+}
+
+fn format_figure(v: f64, title: &str) -> String {
+    if title.contains("normalised") {
+        format!("{v:.4}")
+    } else {
+        format!("{v:.1}")
+    }
+}
+
+fn load_test_clips(data: &std::path::Path) -> Result<Vec<TestClip>, String> {
+    let mut out = Vec::new();
+    for (category, names) in cmu::TEST_SPLIT {
+        for name in names {
+            let (asf_path, amc_path) = cmu::clip_paths(data, name);
+            let skel = asf::read_asf(&asf_path).map_err(|e| e.to_string())?;
+            let clip = amc::read_amc(&amc_path, &skel)
+                .map_err(|e| e.to_string())?
+                .without_blank_frames();
+            let truth = kinematics::forward(&skel, &clip).map_err(|e| e.to_string())?;
+            let points = skel.points();
+            if points.len() != 31 {
+                return Err(format!(
+                    "{}: expected the 31 CMU points, found {}",
+                    asf_path.display(),
+                    points.len()
+                ));
+            }
+            out.push(TestClip {
+                name: name.to_string(),
+                category,
+                truth,
+                parents: points.iter().map(|p| p.parent).collect(),
+                bone_lengths: kinematics::rest_point_lengths(&skel).map_err(|e| e.to_string())?,
+            });
+        }
+    }
+    Ok(out)
+}

@@ -1,0 +1,134 @@
+//! `mab fill`: the one-clip interchange of PROTOCOL.md.
+
+use crate::npy;
+use clap::Args;
+use mab_motion::fill::{self as filler, FillOptions, Method};
+use mab_motion::{Mask, Positions};
+use std::path::{Path, PathBuf};
+
+#[derive(Args)]
+pub struct FillArgs {
+    /// Positions, float32 or float64, shape (T, J, 3), metres, y up.
+    #[arg(long)]
+    input: PathBuf,
+    /// Observation mask, uint8 or bool, shape (T, J), 1 = observed.
+    #[arg(long)]
+    mask: PathBuf,
+    /// Where to write the filled positions (float32, (T, J, 3)).
+    #[arg(long)]
+    output: PathBuf,
+    /// linear, spline, pca or mab.
+    #[arg(long, default_value = "spline")]
+    method: String,
+    /// A model file for --method mab (default: the embedded model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// ASF skeleton giving parents and bone lengths (its points must match J).
+    #[arg(long)]
+    skeleton: Option<PathBuf>,
+    /// The clip's frame rate.
+    #[arg(long, default_value_t = 120.0)]
+    fps: f64,
+    /// Leave gaps longer than N frames unfilled (NaN); 0 fills everything.
+    #[arg(long, default_value_t = 0)]
+    max_gap: usize,
+    /// Also write a uint8 (T, J) mask of the entries the method filled.
+    #[arg(long)]
+    filled: Option<PathBuf>,
+}
+
+pub fn run(args: &FillArgs) -> Result<(), String> {
+    let method =
+        match args.method.as_str() {
+            "mab" => return Err(
+                "method 'mab' is not available yet: the trained MAB model has not landed in this \
+                 build; use linear, spline or pca"
+                    .into(),
+            ),
+            other => other.parse::<Method>().map_err(|e| e.to_string())?,
+        };
+    if args.model.is_some() {
+        return Err("--model only applies to --method mab".into());
+    }
+    if !(args.fps.is_finite() && args.fps > 0.0) {
+        return Err(format!("--fps must be a positive number, not {}", args.fps));
+    }
+    let (positions, mask) = read_inputs(&args.input, &args.mask)?;
+    let parents = match &args.skeleton {
+        Some(path) => Some(skeleton_parents(path, positions.points)?),
+        None => None,
+    };
+    let opts = FillOptions {
+        max_gap: args.max_gap,
+        parents,
+    };
+    let filled = filler::fill(method, &positions, &mask, &opts).map_err(|e| e.to_string())?;
+    let out: Vec<f32> = filled.positions.data.iter().map(|v| *v as f32).collect();
+    npy::write_f32(&args.output, &[positions.frames, positions.points, 3], &out)?;
+    if let Some(path) = &args.filled {
+        let m: Vec<u8> = filled.filled.data.iter().map(|b| *b as u8).collect();
+        npy::write_u8(path, &[positions.frames, positions.points], &m)?;
+    }
+    Ok(())
+}
+
+/// Reads X (T, J, 3) and M (T, J), checking dtypes, shapes and observed values.
+pub fn read_inputs(input: &Path, mask_path: &Path) -> Result<(Positions, Mask), String> {
+    let x = npy::read(input)?;
+    let m = npy::read(mask_path)?;
+    let [frames, points, 3] = x.shape[..] else {
+        return Err(format!(
+            "{}: positions must have shape (T, J, 3), not {:?}",
+            input.display(),
+            x.shape
+        ));
+    };
+    if m.shape != [frames, points] {
+        return Err(format!(
+            "{}: mask must have shape ({frames}, {points}) to match the positions, not {:?}",
+            mask_path.display(),
+            m.shape
+        ));
+    }
+    let data = x.to_f64().ok_or_else(|| {
+        format!(
+            "{}: positions must be float32 or float64, not {}",
+            input.display(),
+            x.dtype_name()
+        )
+    })?;
+    let observed = m.to_bool().ok_or_else(|| {
+        format!(
+            "{}: mask must be uint8 or bool, not {}",
+            mask_path.display(),
+            m.dtype_name()
+        )
+    })?;
+    let positions = Positions::from_vec(frames, points, data).map_err(|e| e.to_string())?;
+    let mask = Mask::from_vec(frames, points, observed).map_err(|e| e.to_string())?;
+    for f in 0..frames {
+        for j in 0..points {
+            if mask.observed(f, j) && positions.xyz(f, j).iter().any(|v| !v.is_finite()) {
+                return Err(format!(
+                    "{}: observed entry at frame {f}, joint {j} is not finite",
+                    input.display()
+                ));
+            }
+        }
+    }
+    Ok((positions, mask))
+}
+
+/// Parents of the points of an ASF skeleton, which must have `points` of them.
+fn skeleton_parents(path: &Path, points: usize) -> Result<Vec<Option<usize>>, String> {
+    let skel = mab_motion::asf::read_asf(path).map_err(|e| e.to_string())?;
+    let pts = skel.points();
+    if pts.len() != points {
+        return Err(format!(
+            "{}: the skeleton has {} points but the positions have {points} joints",
+            path.display(),
+            pts.len()
+        ));
+    }
+    Ok(pts.iter().map(|p| p.parent).collect())
+}
