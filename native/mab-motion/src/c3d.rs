@@ -40,7 +40,8 @@ pub enum C3dUnits {
 }
 
 impl C3dUnits {
-    /// Metres per file unit.
+    /// Metres per file unit (NaN for an `Other` unit the reader does not know; the reader
+    /// itself only returns units it can convert).
     pub fn metres_per_unit(&self) -> f64 {
         match self {
             C3dUnits::Millimetres => 0.001,
@@ -151,6 +152,9 @@ pub struct C3d {
     pub processor: C3dProcessor,
     /// The header's number of the first frame (usually 1).
     pub first_frame: usize,
+    /// `POINT:Y_SCREEN`, the axis the file's viewer draws upwards (`"+Z"` in a z-up lab),
+    /// where the file says; positions are not rotated to it.
+    pub y_screen: Option<String>,
     /// Metres, axes as stored in the file (often z up); 0.0 where `mask` is false.
     pub positions: Positions,
     /// Residual per sample in metres (the stored residual byte times `|POINT:SCALE|`, then
@@ -201,6 +205,14 @@ pub fn parse_c3d(bytes: &[u8], file: &Path) -> Result<C3d> {
         .into_iter()
         .map(Option::unwrap_or_default)
         .collect();
+    let y_screen = match params.get("POINT", "Y_SCREEN") {
+        Some(p) => p
+            .strings(&input)?
+            .into_iter()
+            .next()
+            .filter(|s| !s.is_empty()),
+        None => None,
+    };
 
     Ok(C3d {
         labels,
@@ -211,6 +223,7 @@ pub fn parse_c3d(bytes: &[u8], file: &Path) -> Result<C3d> {
         storage: layout.storage,
         processor: header.processor,
         first_frame: header.first_frame as usize,
+        y_screen,
         positions,
         residuals,
         mask,

@@ -363,6 +363,7 @@ fn cmu_02_01_markers_are_a_walking_person_in_metres_z_up() {
     let Some(dir) = c3d_dir() else { return };
     let c = read(&dir, "02_01.c3d");
     assert_eq!(c.first_frame, 50);
+    assert_eq!(c.y_screen.as_deref(), Some("+Z"));
     let (lo, hi) = bounds(&c);
     eprintln!("02_01: observed bounds {lo:?} .. {hi:?} m");
     // Stored axes: z is up in this file (POINT:Y_SCREEN +Z); markers run from the feet on the
@@ -725,6 +726,7 @@ fn check_small(fixture: &Fixture, c: &C3d) {
     assert_eq!((c.frames(), c.points()), (4, 3));
     assert_eq!(c.rate, 60.0);
     assert_eq!(c.first_frame, 7);
+    assert_eq!(c.y_screen, None);
     assert_eq!(c.units, C3dUnits::Millimetres);
     let proc = match fixture.processor {
         84 => C3dProcessor::Intel,
