@@ -520,3 +520,290 @@ fn max_distance(a: &Positions, b: &Positions) -> f64 {
         .map(|(f, p)| a.get(f, p).distance(b.get(f, p)))
         .fold(0.0, f64::max)
 }
+
+// ---------------------------------------------------------------------------------------------
+// Real data: the CMU clips and the BVH files of the shared data folder
+
+use mab_motion::{amc, asf, bvh, PointKind};
+use std::path::{Path, PathBuf};
+
+/// `$MAB_DATA`, else `<repo>/../shared/data`; without it these tests fail unless
+/// `MAB_ALLOW_NO_DATA=1` says that is expected.
+fn data_dir() -> Option<PathBuf> {
+    let dir = match std::env::var_os("MAB_DATA") {
+        Some(d) => PathBuf::from(d),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+    };
+    if dir.join("cmu").is_dir() {
+        return Some(dir);
+    }
+    if std::env::var("MAB_ALLOW_NO_DATA").as_deref() == Ok("1") {
+        eprintln!(
+            "no data at {} (MAB_ALLOW_NO_DATA=1): skipping",
+            dir.display()
+        );
+        return None;
+    }
+    panic!(
+        "shared data not found at {}: set MAB_DATA, or MAB_ALLOW_NO_DATA=1 to skip",
+        dir.display()
+    );
+}
+
+fn files_with(dir: &Path, ext: &str) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                todo.push(p);
+            } else if p
+                .extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| e.eq_ignore_ascii_case(ext))
+            {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn cmu_clip(dir: &Path, name: &str) -> (Skeleton, Clip) {
+    let subject = name.split('_').next().unwrap();
+    let base = dir.join("cmu/subjects").join(subject);
+    let skel = asf::read_asf(&base.join(format!("{subject}.asf"))).unwrap();
+    let clip = amc::read_amc(&base.join(format!("{name}.amc")), &skel).unwrap();
+    (skel, clip.without_blank_frames())
+}
+
+/// Largest `| ‖p − parent‖ − rest length |` over every frame and point, metres, leaving out
+/// points whose joint moves its own origin (non-root translation channels).
+fn worst_length_drift(skel: &Skeleton, positions: &Positions) -> (f64, String) {
+    let rest = rest_point_lengths(skel).unwrap();
+    let points = skel.points();
+    let mut worst = (0.0, String::new());
+    for (i, p) in points.iter().enumerate() {
+        let Some(parent) = p.parent else { continue };
+        let moves = skel.joints[p.joint].parent.is_some()
+            && p.kind == PointKind::Origin
+            && skel.joints[p.joint]
+                .channels
+                .iter()
+                .any(|c| matches!(c, Channel::Translation(_)));
+        if moves {
+            continue;
+        }
+        for f in 0..positions.frames {
+            let d = (positions.get(f, i).distance(positions.get(f, parent)) - rest[i]).abs();
+            if d > worst.0 {
+                worst = (d, format!("point {:?} frame {f}", p.name));
+            }
+        }
+    }
+    worst
+}
+
+#[test]
+fn bone_lengths_hold_in_every_frame_of_every_file() {
+    let Some(dir) = data_dir() else { return };
+    let mut worst = (0.0, String::new());
+    let mut files = 0;
+    let mut frames = 0;
+    for asf_path in files_with(&dir.join("cmu/subjects"), "asf") {
+        let skel = asf::read_asf(&asf_path).unwrap();
+        for amc_path in files_with(asf_path.parent().unwrap(), "amc") {
+            let clip = amc::read_amc(&amc_path, &skel).unwrap();
+            let positions = forward(&skel, &clip).unwrap();
+            assert_eq!(positions.points, 31);
+            let (d, at) = worst_length_drift(&skel, &positions);
+            if d > worst.0 {
+                worst = (d, format!("{}: {at}", amc_path.display()));
+            }
+            files += 1;
+            frames += clip.frames;
+        }
+    }
+    assert_eq!(files, 171);
+    eprintln!(
+        "AMC: {files} clips, {frames} frames, worst bone length drift {:.3e} m ({})",
+        worst.0, worst.1
+    );
+    assert!(worst.0 < 1e-6, "{worst:?}");
+    let mut worst = (0.0, String::new());
+    let mut files = 0;
+    for path in files_with(&dir.join("cmu/bvh"), "bvh")
+        .into_iter()
+        .chain(files_with(&dir.join("foreign"), "bvh"))
+    {
+        let (skel, clip) = bvh::read_bvh(&path).unwrap();
+        let positions = forward(&skel, &clip).unwrap();
+        let (d, at) = worst_length_drift(&skel, &positions);
+        if d > worst.0 {
+            worst = (d, format!("{}: {at}", path.display()));
+        }
+        files += 1;
+    }
+    assert_eq!(files, 47 + 17);
+    eprintln!(
+        "BVH: {files} files, worst bone length drift {:.3e} m ({})",
+        worst.0, worst.1
+    );
+    assert!(worst.0 < 1e-6, "{worst:?}");
+}
+
+/// For each point of `a`, the point of `b` nearest to it in frame 0.
+fn match_points(a: &Positions, b: &Positions) -> Vec<usize> {
+    (0..a.points)
+        .map(|i| {
+            (0..b.points)
+                .min_by(|&x, &y| {
+                    let dx = a.get(0, i).distance(b.get(0, x));
+                    let dy = a.get(0, i).distance(b.get(0, y));
+                    dx.total_cmp(&dy)
+                })
+                .unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn amc_through_bvh_gives_the_same_points() {
+    let Some(dir) = data_dir() else { return };
+    let tmp = std::env::temp_dir().join(format!("mab-kin-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let mut worst: f64 = 0.0;
+    for name in [
+        "02_01", "09_10", "13_29", "16_15", "86_01", "131_04", "135_02",
+    ] {
+        let (skel, clip) = cmu_clip(&dir, name);
+        let want = forward(&skel, &clip).unwrap();
+        let (bskel, bclip) = bvh::from_asf(&skel, &clip).unwrap();
+        let path = tmp.join(format!("{name}.bvh"));
+        bvh::write_bvh_file(&path, &bskel, &bclip).unwrap();
+        let (rskel, rclip) = bvh::read_bvh(&path).unwrap();
+        assert!((rskel.metres_per_unit - skel.metres_per_unit).abs() < 1e-15);
+        let got = forward(&rskel, &rclip).unwrap();
+        let map = match_points(&want, &got);
+        // The ASF bone end is the next BVH joint's origin or an End Site, never a point that
+        // only happens to be near.
+        let bpoints = rskel.points();
+        for (i, &k) in map.iter().enumerate() {
+            let p = &skel.points()[i];
+            let q = &bpoints[k];
+            let ok = match (p.kind, q.kind) {
+                (PointKind::End, PointKind::End) => {
+                    rskel.joints[q.joint].name == skel.joints[p.joint].name
+                }
+                (PointKind::End, PointKind::Origin) => {
+                    rskel.joints[q.joint]
+                        .parent
+                        .map(|j| rskel.joints[j].name.as_str())
+                        == Some(skel.joints[p.joint].name.as_str())
+                }
+                (PointKind::Origin, PointKind::Origin) => q.joint == 0 && p.joint == 0,
+                _ => false,
+            };
+            assert!(
+                ok,
+                "{name}: ASF point {:?} matched BVH point {:?}",
+                p.name, q.name
+            );
+        }
+        for f in 0..want.frames {
+            for (i, &k) in map.iter().enumerate() {
+                let d = want.get(f, i).distance(got.get(f, k));
+                worst = worst.max(d);
+                assert!(d < 1e-4, "{name} frame {f} point {i}: {d} m");
+            }
+        }
+    }
+    std::fs::remove_dir_all(&tmp).ok();
+    eprintln!("AMC vs from_asf → write_bvh → read_bvh: worst point distance {worst:.3e} m");
+}
+
+/// Marks frames `first..=last` unknown for every joint.
+fn unknown_frames(frames: usize, joints: usize, first: usize, last: usize) -> Mask {
+    let mut m = Mask::all_observed(frames, joints);
+    for f in first..=last {
+        for j in 0..joints {
+            m.set(f, j, false);
+        }
+    }
+    m
+}
+
+struct RoundTrip {
+    true_reference: f64,
+    interpolated: f64,
+    interpolated_channels: f64,
+}
+
+/// FK → IK → FK with (a) the true poses as reference and (b) a reference slerped across a
+/// 30-frame range from the frames 10 before and 10 after it. Worst point errors in metres.
+fn ik_round_trip(skel: &Skeleton, clip: &Clip, what: &str) -> RoundTrip {
+    let truth = poses_from_clip(skel, clip).unwrap();
+    let targets = forward_poses(skel, &truth).unwrap();
+    let solved = inverse(skel, &targets, &truth).unwrap();
+    let a = max_distance(&targets, &forward_poses(skel, &solved).unwrap());
+    // With the truth as reference, the truth comes back.
+    for (f, (s, t)) in solved.iter().zip(&truth).enumerate() {
+        for (j, (x, y)) in s.rotations.iter().zip(&t.rotations).enumerate() {
+            assert!(
+                x.dot(*y).abs() > 1.0 - 1e-9,
+                "{what} frame {f} joint {j}: {x:?} vs {y:?}"
+            );
+        }
+    }
+    let start = clip.frames / 3;
+    let (first, last) = (start, start + 29);
+    assert!(last + 10 < clip.frames, "{what} is too short");
+    let known = unknown_frames(clip.frames, skel.joints.len(), first - 9, last + 9);
+    let reference = interpolate_reference(&truth, &known).unwrap();
+    let range = targets.slice_frames(first, last + 1);
+    let solved = inverse(skel, &range, &reference[first..=last]).unwrap();
+    let b = max_distance(&range, &forward_poses(skel, &solved).unwrap());
+    // Written back as channel values: exact for 3-axis joints, nearest for the others.
+    let clip = clip_from_poses(skel, &solved, clip.fps).unwrap();
+    let c = max_distance(&range, &forward(skel, &clip).unwrap());
+    RoundTrip {
+        true_reference: a,
+        interpolated: b,
+        interpolated_channels: c,
+    }
+}
+
+#[test]
+fn inverse_kinematics_round_trips_real_clips() {
+    let Some(dir) = data_dir() else { return };
+    let mut worst = (0.0f64, 0.0f64);
+    for name in ["02_01", "13_29", "14_04", "86_01", "135_02"] {
+        let (skel, clip) = cmu_clip(&dir, name);
+        let r = ik_round_trip(&skel, &clip, name);
+        eprintln!(
+            "{name}: true reference {:.2e} m, interpolated {:.2e} m, via channels {:.2e} m",
+            r.true_reference, r.interpolated, r.interpolated_channels
+        );
+        assert!(r.true_reference < 1e-3 && r.interpolated < 1e-3, "{name}");
+        worst = (worst.0.max(r.true_reference), worst.1.max(r.interpolated));
+    }
+    for name in ["08_01_1", "131_01", "39_05_2"] {
+        let (skel, clip) = bvh::read_bvh(&dir.join("cmu/bvh").join(format!("{name}.bvh"))).unwrap();
+        let r = ik_round_trip(&skel, &clip, name);
+        eprintln!(
+            "{name}: true reference {:.2e} m, interpolated {:.2e} m, via channels {:.2e} m",
+            r.true_reference, r.interpolated, r.interpolated_channels
+        );
+        // Every cgspeed joint has three rotation channels, so channels lose nothing.
+        assert!(
+            r.true_reference < 1e-3 && r.interpolated < 1e-3 && r.interpolated_channels < 1e-3,
+            "{name}"
+        );
+    }
+    eprintln!(
+        "IK round trip, worst: true reference {:.2e} m, interpolated {:.2e} m",
+        worst.0, worst.1
+    );
+}
