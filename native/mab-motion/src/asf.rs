@@ -122,6 +122,12 @@ pub fn parse_asf(text: &str, file: &Path) -> Result<Skeleton> {
                 "documentation" => Section::Documentation,
                 "root" => {
                     root_line = ln;
+                    root = Some(RootSpec {
+                        order: Vec::new(),
+                        axis_order: [Axis::X, Axis::Y, Axis::Z],
+                        position: DVec3::ZERO,
+                        orientation: [0.0; 3],
+                    });
                     Section::Root
                 }
                 "bonedata" => Section::Bonedata,
@@ -176,12 +182,9 @@ pub fn parse_asf(text: &str, file: &Path) -> Result<Skeleton> {
                 _ => {}
             },
             Section::Root => {
-                let spec = root.get_or_insert(RootSpec {
-                    order: Vec::new(),
-                    axis_order: [Axis::X, Axis::Y, Axis::Z],
-                    position: DVec3::ZERO,
-                    orientation: [0.0; 3],
-                });
+                let Some(spec) = root.as_mut() else {
+                    return Err(err(ln, "a :root entry outside :root".into()));
+                };
                 match key.as_str() {
                     "order" => spec.order = parse_root_order(args, file, ln)?,
                     "axis" => match args {

@@ -228,7 +228,9 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
                 ));
             }
             let end = match words.next() {
-                Some(o) if o.text.eq_ignore_ascii_case("OFFSET") => read_offset(&mut words, file)?,
+                Some(o) if o.text.eq_ignore_ascii_case("OFFSET") => {
+                    read_offset(&mut words, o, file)?
+                }
                 Some(o) => {
                     return Err(err(
                         o.line,
@@ -257,7 +259,7 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
             }
             open.offset_seen = true;
             let joint = open.joint;
-            joints[joint].offset = read_offset(&mut words, file)?;
+            joints[joint].offset = read_offset(&mut words, t, file)?;
         } else if kw.eq_ignore_ascii_case("CHANNELS") {
             let Some(open) = stack.last_mut() else {
                 return Err(err(t.line, "CHANNELS outside of ROOT".into()));
@@ -447,78 +449,58 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
     Ok((skel, clip))
 }
 
-fn read_offset(words: &mut Words, file: &Path) -> Result<DVec3> {
-    let mut toks = Vec::with_capacity(3);
-    for _ in 0..3 {
-        match words.next() {
-            Some(t) => toks.push(t),
-            None => {
-                return Err(Error::parse(
-                    file,
-                    words.last_line,
-                    "unexpected end of file: expected three OFFSET numbers".to_string(),
-                ))
-            }
-        }
+/// `OFFSET x y z`, all on the keyword's line (as every BVH writer puts them), so that a
+/// missing number is reported on its own line rather than as the next line's keyword.
+fn read_offset(words: &mut Words, at: Tok, file: &Path) -> Result<DVec3> {
+    let rest = words.rest_of_line();
+    if rest.len() != 3 {
+        return Err(Error::parse(
+            file,
+            at.line,
+            format!("expected 3 numbers after OFFSET, found {}", rest.len()),
+        ));
     }
     let mut v = [0.0; 3];
-    for (o, t) in v.iter_mut().zip(&toks) {
+    for (o, t) in v.iter_mut().zip(&rest) {
         *o = number(t.text, file, t.line, "an OFFSET coordinate")?;
     }
     Ok(DVec3::from(v))
 }
 
+/// `CHANNELS n name...`, all on the keyword's line.
 fn read_channels(words: &mut Words, at: Tok, file: &Path) -> Result<Vec<Channel>> {
-    let count_tok = words.next().ok_or_else(|| {
-        Error::parse(
-            file,
-            words.last_line,
-            "unexpected end of file: expected the channel count".to_string(),
-        )
-    })?;
+    let err = |msg: String| Error::parse(file, at.line, msg);
+    let rest = words.rest_of_line();
+    let Some((count_tok, names)) = rest.split_first() else {
+        return Err(err(
+            "expected the number of CHANNELS and their names".to_string()
+        ));
+    };
     let count: usize = count_tok.text.parse().map_err(|_| {
-        Error::parse(
-            file,
-            count_tok.line,
-            format!(
-                "expected the number of CHANNELS, found {}",
-                quote(count_tok.text)
-            ),
-        )
+        err(format!(
+            "expected the number of CHANNELS, found {}",
+            quote(count_tok.text)
+        ))
     })?;
     if count > 6 {
-        return Err(Error::parse(
-            file,
-            count_tok.line,
-            format!("a joint has at most 6 channels, not {count}"),
-        ));
+        return Err(err(format!("a joint has at most 6 channels, not {count}")));
+    }
+    if names.len() != count {
+        return Err(err(format!(
+            "CHANNELS declares {count} channels but names {}",
+            names.len()
+        )));
     }
     let mut out = Vec::with_capacity(count);
-    for _ in 0..count {
-        let t = words.next().ok_or_else(|| {
-            Error::parse(
-                file,
-                words.last_line,
-                "unexpected end of file: expected a channel name".to_string(),
-            )
-        })?;
+    for t in names {
         let ch = parse_channel(t.text).ok_or_else(|| {
-            Error::parse(
-                file,
-                t.line,
-                format!(
-                    "expected a channel name such as Xposition or Zrotation ({count} declared at line {}), found {}",
-                    at.line,
-                    quote(t.text)
-                ),
-            )
+            err(format!(
+                "expected a channel name such as Xposition or Zrotation, found {}",
+                quote(t.text)
+            ))
         })?;
         if out.contains(&ch) {
-            return Err(Error::parse(
-                file,
-                t.line,
-                format!("channel {} listed twice", t.text),
-            ));
+            return Err(err(format!("channel {} listed twice", t.text)));
         }
         out.push(ch);
     }
@@ -732,7 +714,7 @@ pub fn write_bvh(w: &mut impl Write, skel: &Skeleton, clip: &Clip) -> std::io::R
             Step::Open(i, depth) => {
                 let j = &skel.joints[i];
                 order.push(i);
-                let pad = "\t".repeat(depth);
+                let pad = indent(depth);
                 let kw = if depth == 0 { "ROOT" } else { "JOINT" };
                 out.push_str(&format!("{pad}{kw} {}\n{pad}{{\n", j.name));
                 out.push_str(&format!(
@@ -764,7 +746,7 @@ pub fn write_bvh(w: &mut impl Write, skel: &Skeleton, clip: &Clip) -> std::io::R
                 }
             }
             Step::Close(depth) => {
-                out.push_str(&"\t".repeat(depth));
+                out.push_str(&indent(depth));
                 out.push_str("}\n");
             }
         }
@@ -800,6 +782,12 @@ pub fn write_bvh(w: &mut impl Write, skel: &Skeleton, clip: &Clip) -> std::io::R
         w.write_all(line.as_bytes())?;
     }
     Ok(())
+}
+
+/// Tabs for one nesting depth, capped so that a chain of thousands of joints does not make the
+/// text grow with the square of its depth.
+fn indent(depth: usize) -> String {
+    "\t".repeat(depth.min(32))
 }
 
 /// [`write_bvh`] to a file; invalid input is refused before the file is created.
