@@ -122,10 +122,10 @@ fn forward_kinematics_matches_blender() {
         );
         let height = rest_height(&skel);
         let mut worst: f64 = 0.0;
-        for f in 0..clip.frames {
+        for (f, row) in heads.iter().take(clip.frames).enumerate() {
             let pose = pose_from_frame(&skel, clip.frame(f)).unwrap();
             let ours = joint_origins(&skel, &pose).unwrap();
-            let row = heads[f].as_array().unwrap();
+            let row = row.as_array().unwrap();
             for (j, &c) in column.iter().enumerate() {
                 let h: Vec<f64> = row[c]
                     .as_array()
