@@ -16,7 +16,8 @@
 //! is preceded by those of its ancestors not yet placed.
 //!
 //! Lengths stay in file units, with `metres_per_unit = 0.0254 / length` from `:units length`
-//! (CMU's convention: the inch base is not written in the file). Bone translation (`tx`, `ty`,
+//! (CMU's convention: the inch base is not written in the file; a file without it is taken as
+//! inches). Angles are degrees unless `:units angle rad`. Bone translation (`tx`, `ty`,
 //! `tz`) and length (`l`) degrees of freedom are rejected as unsupported; CMU has none.
 
 use crate::io::{self, numbers, quote};

@@ -358,22 +358,18 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
             "unexpected end of file: expected `Frames: N`".into(),
         ));
     };
-    let frames_tok = match toks.as_slice() {
-        [k, n] if k.eq_ignore_ascii_case("Frames:") => *n,
-        [k, c, n] if k.eq_ignore_ascii_case("Frames") && *c == ":" => *n,
-        _ => {
-            return Err(err(
-                ln,
-                format!("expected `Frames: N`, found {}", quote(&toks.join(" "))),
-            ))
-        }
-    };
+    let frames_tok = header_value(&toks, "Frames").ok_or_else(|| {
+        err(
+            ln,
+            format!("expected `Frames: N`, found {}", quote(&toks.join(" "))),
+        )
+    })?;
     let declared: usize = frames_tok.parse().map_err(|_| {
         err(
             ln,
             format!(
                 "expected a whole number of frames, found {}",
-                quote(frames_tok)
+                quote(&frames_tok)
             ),
         )
     })?;
@@ -383,28 +379,20 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
             "unexpected end of file: expected `Frame Time: t`".into(),
         ));
     };
-    let time_tok = match toks.as_slice() {
-        [f, t, v] if f.eq_ignore_ascii_case("Frame") && t.eq_ignore_ascii_case("Time:") => *v,
-        [f, t, c, v]
-            if f.eq_ignore_ascii_case("Frame") && t.eq_ignore_ascii_case("Time") && *c == ":" =>
-        {
-            *v
-        }
-        _ => {
-            return Err(err(
-                ln,
-                format!("expected `Frame Time: t`, found {}", quote(&toks.join(" "))),
-            ))
-        }
-    };
-    let frame_time = number(time_tok, file, ln, "the frame time in seconds")?;
+    let time_tok = header_value(&toks, "Frame Time").ok_or_else(|| {
+        err(
+            ln,
+            format!("expected `Frame Time: t`, found {}", quote(&toks.join(" "))),
+        )
+    })?;
+    let frame_time = number(&time_tok, file, ln, "the frame time in seconds")?;
     if frame_time <= 0.0 {
         return Err(err(
             ln,
             format!("frame time must be positive, not {frame_time}"),
         ));
     }
-    let fps = fps_from_frame_time(time_tok, frame_time);
+    let fps = fps_from_frame_time(&time_tok, frame_time);
     if channels == 0 && declared > 0 {
         return Err(err(ln, "frames declared but no joint has CHANNELS".into()));
     }
@@ -447,6 +435,19 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
         ));
     }
     Ok((skel, clip))
+}
+
+/// The one word after `key:` on a MOTION header line, however the colon is spaced
+/// (`Frames: 3`, `Frames:3`, `Frame Time : 0.01`); `key` in any case.
+fn header_value(toks: &[&str], key: &str) -> Option<String> {
+    let line = toks.join(" ");
+    let (k, v) = line.split_once(':')?;
+    let k = k.split_ascii_whitespace().collect::<Vec<_>>().join(" ");
+    let mut v = v.split_ascii_whitespace();
+    match (v.next(), v.next()) {
+        (Some(value), None) if k.eq_ignore_ascii_case(key) => Some(value.to_string()),
+        _ => None,
+    }
 }
 
 /// `OFFSET x y z`, all on the keyword's line (as every BVH writer puts them), so that a
@@ -941,6 +942,25 @@ mod tests {
             &[1.0, 2.0, 3.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0]
         );
         assert_eq!(s.name, "tiny");
+    }
+
+    #[test]
+    fn motion_header_spacing() {
+        fn t(s: &str) -> Vec<&str> {
+            s.split_ascii_whitespace().collect()
+        }
+        assert_eq!(
+            header_value(&t("Frames: 3"), "Frames").as_deref(),
+            Some("3")
+        );
+        assert_eq!(header_value(&t("frames:3"), "Frames").as_deref(), Some("3"));
+        assert_eq!(
+            header_value(&t("Frame  Time : 0.01"), "Frame Time").as_deref(),
+            Some("0.01")
+        );
+        assert_eq!(header_value(&t("Frame Time: 0.01 2"), "Frame Time"), None);
+        assert_eq!(header_value(&t("Frames 3"), "Frames"), None);
+        assert_eq!(header_value(&t("Frame Rate: 3"), "Frame Time"), None);
     }
 
     #[test]
