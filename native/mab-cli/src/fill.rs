@@ -2,18 +2,19 @@
 
 use crate::npy;
 use clap::Args;
-use mab_motion::fill::{self as filler, FillOptions, Method};
+use mab_motion::fill::{self as filler, FillOptions, Filled, Method};
 use mab_motion::{Mask, Positions};
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
 pub struct FillArgs {
-    /// Positions, float32 or float64, shape (T, J, 3), metres, y up.
+    /// Positions, float32 or float64, shape (T, J, 3), metres, y up; or a .c3d marker file,
+    /// whose own gaps (residual < 0, NaN, exactly 0,0,0) are the mask.
     #[arg(long)]
     input: PathBuf,
-    /// Observation mask, uint8 or bool, shape (T, J), 1 = observed.
+    /// Observation mask, uint8 or bool, shape (T, J), 1 = observed (not with a .c3d input).
     #[arg(long)]
-    mask: PathBuf,
+    mask: Option<PathBuf>,
     /// Where to write the filled positions (float32, (T, J, 3)).
     #[arg(long)]
     output: PathBuf,
@@ -53,7 +54,20 @@ pub fn run(args: &FillArgs) -> Result<(), String> {
     if !(args.fps.is_finite() && args.fps > 0.0) {
         return Err(format!("--fps must be a positive number, not {}", args.fps));
     }
-    let (positions, mask) = read_inputs(&args.input, &args.mask)?;
+    let is_c3d = args
+        .input
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("c3d"));
+    let (positions, mask) = match (&args.mask, is_c3d) {
+        (None, true) => {
+            let c = mab_motion::c3d::read_c3d(&args.input).map_err(|e| e.to_string())?;
+            (c.positions, c.mask)
+        }
+        (Some(_), true) => return Err("a .c3d input carries its own mask; leave out --mask".into()),
+        (Some(mask), false) => read_inputs(&args.input, mask)?,
+        (None, false) => return Err("--mask is required for a .npy input".into()),
+    };
     let parents = match &args.skeleton {
         Some(path) => Some(skeleton_parents(path, positions.points)?),
         None => None,
@@ -62,14 +76,75 @@ pub fn run(args: &FillArgs) -> Result<(), String> {
         max_gap: args.max_gap,
         parents,
     };
-    let filled = filler::fill(method, &positions, &mask, &opts).map_err(|e| e.to_string())?;
+    let filled = if is_c3d {
+        fill_markers(method, &positions, &mask, &opts)?
+    } else {
+        filler::fill(method, &positions, &mask, &opts).map_err(|e| e.to_string())?
+    };
     let out: Vec<f32> = filled.positions.data.iter().map(|v| *v as f32).collect();
     npy::write_f32(&args.output, &[positions.frames, positions.points, 3], &out)?;
     if let Some(path) = &args.filled {
         let m: Vec<u8> = filled.filled.data.iter().map(|b| *b as u8).collect();
         npy::write_u8(path, &[positions.frames, positions.points], &m)?;
     }
+    if is_c3d {
+        let open = filled.positions.data.iter().filter(|v| v.is_nan()).count() / 3;
+        let never = (0..positions.points)
+            .filter(|j| (0..positions.frames).all(|f| !mask.observed(f, *j)))
+            .count();
+        println!(
+            "{}: filled {} of {} missing samples ({} markers x {} frames) with {}{}; wrote {}",
+            args.input.display(),
+            filled.filled.data.iter().filter(|b| **b).count(),
+            mask.missing_count(),
+            positions.points,
+            positions.frames,
+            method,
+            if open > 0 {
+                format!(", {open} left open ({never} markers never seen)")
+            } else {
+                String::new()
+            },
+            args.output.display()
+        );
+    }
     Ok(())
+}
+
+/// Markers have no skeleton: one never seen in any frame cannot be placed, so it stays NaN
+/// (and unmarked in the filled mask) while the others are filled without it.
+fn fill_markers(
+    method: Method,
+    positions: &Positions,
+    mask: &Mask,
+    opts: &FillOptions,
+) -> Result<Filled, String> {
+    let seen: Vec<usize> = (0..positions.points)
+        .filter(|j| (0..positions.frames).any(|f| mask.observed(f, *j)))
+        .collect();
+    let (frames, points) = (positions.frames, positions.points);
+    let mut sub = Positions::zeros(frames, seen.len());
+    let mut sub_mask = Mask::all_observed(frames, seen.len());
+    for f in 0..frames {
+        for (k, j) in seen.iter().enumerate() {
+            sub.set(f, k, positions.get(f, *j));
+            sub_mask.set(f, k, mask.observed(f, *j));
+        }
+    }
+    let done = filler::fill(method, &sub, &sub_mask, opts).map_err(|e| e.to_string())?;
+    let mut out = Filled {
+        positions: Positions::from_vec(frames, points, vec![f64::NAN; frames * points * 3])
+            .map_err(|e| e.to_string())?,
+        filled: Mask::from_vec(frames, points, vec![false; frames * points])
+            .map_err(|e| e.to_string())?,
+    };
+    for f in 0..frames {
+        for (k, j) in seen.iter().enumerate() {
+            out.positions.set(f, *j, done.positions.get(f, k));
+            out.filled.set(f, *j, done.filled.observed(f, k));
+        }
+    }
+    Ok(out)
 }
 
 /// Reads X (T, J, 3) and M (T, J), checking dtypes, shapes and observed values.

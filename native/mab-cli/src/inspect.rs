@@ -74,7 +74,7 @@ fn inspect_c3d(file: &Path, joints: bool) -> Result<(), String> {
     let units = match &c.units {
         C3dUnits::Millimetres => "mm".to_string(),
         C3dUnits::Metres => "m".to_string(),
-        C3dUnits::Other(s) => format!("{s:?} (read as mm)"),
+        C3dUnits::Other(s) => format!("{s} ({} m each)", c.units.metres_per_unit()),
     };
     let frames = c.frames();
     println!("file:       {}", file.display());

@@ -261,3 +261,50 @@ fn inspect_describes_each_file_kind() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/file.bvh"));
 }
+
+/// The real gaps of kinematics_tennis_serve_nan.c3d, whose complete original is in the same
+/// folder: every method fills them, and spline/pca land within a few centimetres.
+#[test]
+fn fill_real_c3d_gaps_against_their_truth() {
+    let d = data().join("c3d");
+    let dir = scratch("c3d");
+    let truth = mab_motion::c3d::read_c3d(&d.join("kinematics_tennis_serve.c3d")).unwrap();
+    let gappy = mab_motion::c3d::read_c3d(&d.join("kinematics_tennis_serve_nan.c3d")).unwrap();
+    for method in ["linear", "spline", "pca"] {
+        let out = dir.join(format!("{method}.npy"));
+        let run = mab()
+            .args(["fill", "--method", method, "--input"])
+            .arg(d.join("kinematics_tennis_serve_nan.c3d"))
+            .arg("--output")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let text = String::from_utf8_lossy(&run.stdout);
+        assert!(text.contains("filled 145 of 145"), "{text}");
+        let npy::NpyData::F32(y) = npy::read(&out).unwrap().data else {
+            panic!("float32 expected")
+        };
+        let (mut sq, mut n) = (0.0, 0);
+        for f in 0..truth.frames() {
+            for j in 0..truth.points() {
+                if !gappy.mask.observed(f, j) {
+                    let t = truth.positions.get(f, j);
+                    let i = (f * truth.points() + j) * 3;
+                    sq += (y[i] as f64 - t.x).powi(2)
+                        + (y[i + 1] as f64 - t.y).powi(2)
+                        + (y[i + 2] as f64 - t.z).powi(2);
+                    n += 3;
+                }
+            }
+        }
+        let rmse_mm = 1000.0 * (sq / n as f64).sqrt();
+        println!("tennis serve real gaps, {method}: RMSE {rmse_mm:.1} mm");
+        assert!(rmse_mm < 100.0, "{method}: {rmse_mm} mm");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
