@@ -660,7 +660,8 @@ pub fn known_joints(skel: &Skeleton, observed: &Mask) -> Result<Mask> {
 /// `filled` positions, with the twist inside each gap taken from the `original` poses around
 /// it. `observed` is `(frames, points)`. A joint whose pose survives (see [`known_joints`]) in a
 /// frame where all its ancestors' poses survive too keeps its original pose exactly; everything
-/// else is solved.
+/// else is solved, within each joint's channels (as [`inverse_within_dofs`]), so the result
+/// writes back to the file's channels as it is.
 pub fn repair_poses(
     skel: &Skeleton,
     filled: &Positions,
@@ -671,21 +672,379 @@ pub fn repair_poses(
     let known = known_joints(skel, observed)?;
     let reference = interpolate_reference(original, &known)?;
     let mut solved = inverse(skel, filled, &reference)?;
-    let mut untouched = vec![false; skel.joints.len()];
-    for (f, pose) in solved.iter_mut().enumerate() {
+    let n = skel.joints.len();
+    let mut untouched = vec![vec![false; n]; solved.len()];
+    for (f, keep) in untouched.iter_mut().enumerate() {
         for (j, joint) in skel.joints.iter().enumerate() {
-            let parent_ok = joint.parent.is_none_or(|p| untouched[p]);
-            untouched[j] = parent_ok && known.observed(f, j);
-            if untouched[j] {
-                pose.rotations[j] = original[f].rotations[j];
-                pose.offsets[j] = original[f].offsets[j];
-                if j == 0 {
-                    pose.root_translation = original[f].root_translation;
-                }
+            let parent_ok = joint.parent.is_none_or(|p| keep[p]);
+            keep[j] = parent_ok && known.observed(f, j);
+        }
+    }
+    let restore = |pose: &mut Pose, keep: &[bool], original: &Pose| {
+        for (j, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
+            pose.rotations[j] = original.rotations[j];
+            pose.offsets[j] = original.offsets[j];
+            if j == 0 {
+                pose.root_translation = original.root_translation;
             }
+        }
+    };
+    for ((pose, keep), orig) in solved.iter_mut().zip(&untouched).zip(original) {
+        restore(pose, keep, orig);
+    }
+    // Joints with fewer than three rotation axes: fit the repaired joints within their
+    // channels, the untouched ones held (see `inverse_within_dofs`).
+    let rig = Rig::new(skel)?;
+    let fit = ChannelFit::new(&rig);
+    if !fit.exact {
+        let inv_m = 1.0 / skel.metres_per_unit;
+        let mut target = Vec::with_capacity(rig.points.len());
+        for (f, pose) in solved.iter_mut().enumerate() {
+            let keep = &untouched[f];
+            if keep.iter().all(|k| *k) {
+                continue;
+            }
+            let near = pose_to_frame(skel, &original[f])?;
+            let start = pose_to_frame_near(skel, pose, Some(&near))?;
+            target.clear();
+            target.extend(
+                filled
+                    .frame(f)
+                    .chunks_exact(3)
+                    .map(|c| DVec3::new(c[0], c[1], c[2]) * inv_m),
+            );
+            let active: Vec<bool> = keep.iter().map(|k| !k).collect();
+            let values = fit.refine(start, &target, Some(&active))?;
+            *pose = pose_from_frame(skel, &values)?;
+            restore(pose, keep, &original[f]);
         }
     }
     Ok(solved)
+}
+
+/// Like [`inverse`], but every joint keeps to its own channels, so that the poses write back
+/// to the file's channels exactly (an AMC `ltibia` turns about its `rx` only).
+///
+/// [`inverse`] turns each joint freely and leaves the twist about a bone to the reference; a
+/// joint with one or two rotation channels then often cannot take the rotation it is given,
+/// and the nearest one it can take moves the points below it (centimetres for a CMU knee
+/// whose thigh twist came from other frames). Here that solution, written as channel values,
+/// starts a damped Gauss–Newton fit (Levenberg–Marquardt) of all rotation channels and the
+/// root's translation channels to the targets, which settles the twist of the three-axis
+/// joints so that the hinges below them can reach their points. Skeletons whose rotating
+/// joints all have three distinct axes (every BVH here) need no fit and get [`inverse`]'s
+/// answer. Per-frame offsets (non-root translation channels) stay the reference's.
+pub fn inverse_within_dofs(
+    skel: &Skeleton,
+    targets: &Positions,
+    reference: &[Pose],
+) -> Result<Vec<Pose>> {
+    let free = inverse(skel, targets, reference)?;
+    let rig = Rig::new(skel)?;
+    let fit = ChannelFit::new(&rig);
+    if fit.exact {
+        return Ok(free);
+    }
+    let inv_m = 1.0 / skel.metres_per_unit;
+    let mut out = Vec::with_capacity(free.len());
+    let mut target = Vec::with_capacity(rig.points.len());
+    for (f, (solved, refpose)) in free.iter().zip(reference).enumerate() {
+        let near = pose_to_frame(skel, refpose)?;
+        let start = pose_to_frame_near(skel, solved, Some(&near))?;
+        target.clear();
+        target.extend(
+            targets
+                .frame(f)
+                .chunks_exact(3)
+                .map(|c| DVec3::new(c[0], c[1], c[2]) * inv_m),
+        );
+        let values = fit.refine(start, &target, None)?;
+        out.push(pose_from_frame(skel, &values)?);
+    }
+    Ok(out)
+}
+
+/// Least-squares fit of one frame's channel values to target points.
+struct ChannelFit<'a> {
+    rig: &'a Rig<'a>,
+    /// Per joint, the frame indices of its fitted channels: its rotation channels (and the
+    /// root's translations).
+    params: Vec<Vec<usize>>,
+    /// Per joint, its rotation channels outermost first, as (frame index, axis).
+    factors: Vec<Vec<(usize, Axis)>>,
+    /// Per joint, the points its rotation moves (its end and everything below it).
+    moved: Vec<Vec<usize>>,
+    /// Every rotating joint has three distinct axes: channels express any rotation.
+    exact: bool,
+}
+
+impl<'a> ChannelFit<'a> {
+    fn new(rig: &'a Rig<'a>) -> ChannelFit<'a> {
+        let skel = rig.skel;
+        let n = skel.joints.len();
+        let outer_first = skel.rotation_listed_outer_first();
+        let mut params = Vec::with_capacity(n);
+        let mut factors = Vec::with_capacity(n);
+        let mut at = 0;
+        let mut exact = true;
+        for (i, joint) in skel.joints.iter().enumerate() {
+            let mut mine = Vec::new();
+            let mut fitted = Vec::new();
+            for (k, c) in joint.channels.iter().enumerate() {
+                match c {
+                    Channel::Rotation(a) => {
+                        mine.push((at + k, *a));
+                        fitted.push(at + k);
+                    }
+                    Channel::Translation(_) if i == 0 => fitted.push(at + k),
+                    Channel::Translation(_) => {}
+                }
+            }
+            params.push(fitted);
+            if !outer_first {
+                mine.reverse();
+            }
+            exact &= match mine.as_slice() {
+                [] => true,
+                [(_, a), (_, b), (_, c)] => a != b && b != c && a != c,
+                _ => false,
+            };
+            factors.push(mine);
+            at += joint.channels.len();
+        }
+        // Joint `d` is below `j` when `j` is on its parent chain (parents come first).
+        let mut below = vec![vec![false; n]; n];
+        for (d, joint) in skel.joints.iter().enumerate() {
+            let mut p = joint.parent;
+            while let Some(j) = p {
+                below[j][d] = true;
+                p = skel.joints[j].parent;
+            }
+        }
+        let moved = (0..n)
+            .map(|j| {
+                rig.points
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &(pj, kind))| below[j][pj] || (pj == j && kind == PointKind::End))
+                    .map(|(k, _)| k)
+                    .collect()
+            })
+            .collect();
+        ChannelFit {
+            rig,
+            params,
+            factors,
+            moved,
+            exact,
+        }
+    }
+
+    /// Points (file units) of one frame's channel values; joint origins and world rotations
+    /// are left in `origins`/`worlds`.
+    fn points(
+        &self,
+        values: &[f64],
+        origins: &mut Vec<DVec3>,
+        worlds: &mut Vec<DQuat>,
+        out: &mut Vec<DVec3>,
+    ) -> Result<()> {
+        let pose = pose_from_frame(self.rig.skel, values)?;
+        self.rig.world(&pose, origins, worlds);
+        out.clear();
+        for &(j, kind) in &self.rig.points {
+            out.push(match kind {
+                PointKind::Origin => origins[j],
+                PointKind::End => {
+                    origins[j] + worlds[j] * self.rig.skel.joints[j].end.unwrap_or(DVec3::ZERO)
+                }
+            });
+        }
+        Ok(())
+    }
+
+    /// Fits the channels of the joints that are `active` (all when `None`), starting from
+    /// `values`.
+    fn refine(
+        &self,
+        mut values: Vec<f64>,
+        target: &[DVec3],
+        active: Option<&[bool]>,
+    ) -> Result<Vec<f64>> {
+        let skel = self.rig.skel;
+        let scale = angle_scale(skel);
+        let params: Vec<usize> = self
+            .params
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| active.is_none_or(|a| a.get(*j).copied().unwrap_or(true)))
+            .flat_map(|(_, p)| p.iter().copied())
+            .collect();
+        let m = params.len();
+        if m == 0 {
+            return Ok(values);
+        }
+        let rows = 3 * target.len();
+        let (mut origins, mut worlds, mut pts) = (Vec::new(), Vec::new(), Vec::new());
+        let cost_of = |pts: &[DVec3]| -> f64 {
+            pts.iter()
+                .zip(target)
+                .map(|(p, t)| p.distance_squared(*t))
+                .sum()
+        };
+        self.points(&values, &mut origins, &mut worlds, &mut pts)?;
+        let mut cost = cost_of(&pts);
+        // Column of each fitted channel in the Jacobian.
+        let mut column = vec![usize::MAX; values.len()];
+        for (c, &i) in params.iter().enumerate() {
+            column[i] = c;
+        }
+        let mut jac = vec![0.0; rows * m];
+        let mut axis_world = vec![DVec3::ZERO; values.len()];
+        let mut mu = 1e-6;
+        let floor = self.rig.tiny * self.rig.tiny * target.len() as f64;
+        for _iteration in 0..100 {
+            if cost <= floor {
+                break;
+            }
+            // World axis of every rotation factor, outermost first.
+            for (j, joint) in skel.joints.iter().enumerate() {
+                let parent = joint.parent.map_or(DQuat::IDENTITY, |p| worlds[p]);
+                let mut acc = parent * joint.axis;
+                for &(i, a) in &self.factors[j] {
+                    axis_world[i] = acc * a.unit();
+                    acc *= DQuat::from_axis_angle(a.unit(), values[i] * scale);
+                }
+            }
+            jac.iter_mut().for_each(|v| *v = 0.0);
+            for (j, fs) in self.factors.iter().enumerate() {
+                for &(i, _) in fs {
+                    let c = column[i];
+                    if c == usize::MAX {
+                        continue;
+                    }
+                    for &p in &self.moved[j] {
+                        let d = axis_world[i].cross(pts[p] - origins[j]) * scale;
+                        jac[(3 * p) * m + c] = d.x;
+                        jac[(3 * p + 1) * m + c] = d.y;
+                        jac[(3 * p + 2) * m + c] = d.z;
+                    }
+                }
+            }
+            let root_channels = &skel.joints[0].channels;
+            for (k, ch) in root_channels.iter().enumerate() {
+                if let Channel::Translation(a) = ch {
+                    let c = column[k];
+                    if c == usize::MAX {
+                        continue;
+                    }
+                    let row = match a {
+                        Axis::X => 0,
+                        Axis::Y => 1,
+                        Axis::Z => 2,
+                    };
+                    for p in 0..target.len() {
+                        jac[(3 * p + row) * m + c] = 1.0;
+                    }
+                }
+            }
+            // Normal equations.
+            let mut a = vec![0.0; m * m];
+            let mut g = vec![0.0; m];
+            for p in 0..target.len() {
+                let r = pts[p] - target[p];
+                for (axis, rv) in [r.x, r.y, r.z].into_iter().enumerate() {
+                    let row = &jac[(3 * p + axis) * m..(3 * p + axis + 1) * m];
+                    for (c1, &v1) in row.iter().enumerate() {
+                        if v1 == 0.0 {
+                            continue;
+                        }
+                        g[c1] += v1 * rv;
+                        for (c2, &v2) in row.iter().enumerate().skip(c1) {
+                            a[c1 * m + c2] += v1 * v2;
+                        }
+                    }
+                }
+            }
+            let biggest = (0..m).map(|c| a[c * m + c]).fold(0.0, f64::max);
+            if biggest == 0.0 {
+                break;
+            }
+            let mut accepted = false;
+            for _try in 0..30 {
+                let mut damped = a.clone();
+                for c in 0..m {
+                    damped[c * m + c] += mu * (a[c * m + c] + 1e-9 * biggest);
+                }
+                let Some(step) = solve_symmetric(&mut damped, &g, m) else {
+                    mu *= 10.0;
+                    continue;
+                };
+                let mut trial = values.clone();
+                for (c, &i) in params.iter().enumerate() {
+                    trial[i] -= step[c];
+                }
+                self.points(&trial, &mut origins, &mut worlds, &mut pts)?;
+                let trial_cost = cost_of(&pts);
+                if trial_cost < cost {
+                    let gain = cost - trial_cost;
+                    values = trial;
+                    accepted = true;
+                    mu = (mu / 3.0).max(1e-12);
+                    let done = gain <= 1e-12 * cost;
+                    cost = trial_cost;
+                    if done {
+                        return Ok(values);
+                    }
+                    break;
+                }
+                mu *= 4.0;
+            }
+            if !accepted {
+                break;
+            }
+        }
+        // The last trial may have been rejected: leave the joints of the accepted values.
+        Ok(values)
+    }
+}
+
+/// Solves `A x = b` for a symmetric positive definite `A` (upper triangle given; `n × n`,
+/// overwritten) by Cholesky; `None` when `A` is not positive definite.
+fn solve_symmetric(a: &mut [f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
+    // Lower factor L stored in the lower triangle, read from the upper one.
+    for i in 0..n {
+        for j in 0..=i {
+            let mut sum = a[j * n + i];
+            for k in 0..j {
+                sum -= a[i * n + k] * a[j * n + k];
+            }
+            if i == j {
+                if sum <= 0.0 || !sum.is_finite() {
+                    return None;
+                }
+                a[i * n + i] = sum.sqrt();
+            } else {
+                a[i * n + j] = sum / a[j * n + j];
+            }
+        }
+    }
+    let mut y = vec![0.0; n];
+    for i in 0..n {
+        let mut sum = b[i];
+        for k in 0..i {
+            sum -= a[i * n + k] * y[k];
+        }
+        y[i] = sum / a[i * n + i];
+    }
+    for i in (0..n).rev() {
+        let mut sum = y[i];
+        for k in i + 1..n {
+            sum -= a[k * n + i] * y[k];
+        }
+        y[i] = sum / a[i * n + i];
+    }
+    Some(y)
 }
 
 // ---------------------------------------------------------------------------------------------

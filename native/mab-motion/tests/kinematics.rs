@@ -3,8 +3,8 @@
 use glam::{DQuat, DVec3};
 use mab_motion::kinematics::{
     clip_from_poses, forward, forward_pose, forward_poses, interpolate_reference, inverse,
-    joint_origins, known_joints, pose_from_frame, pose_to_frame, poses_from_clip, repair_poses,
-    rest_point_lengths, Pose,
+    inverse_within_dofs, joint_origins, known_joints, pose_from_frame, pose_to_frame,
+    poses_from_clip, repair_poses, rest_point_lengths, Pose,
 };
 use mab_motion::rotation::compose_inner_first;
 use mab_motion::{Axis, Channel, Clip, Joint, Mask, Positions, Skeleton, SourceFormat};
@@ -739,6 +739,9 @@ struct RoundTrip {
     true_reference: f64,
     interpolated: f64,
     interpolated_channels: f64,
+    within_dofs: f64,
+    within_dofs_channels: f64,
+    seconds: f64,
 }
 
 /// FK → IK → FK with (a) the true poses as reference and (b) a reference slerped across a
@@ -766,44 +769,145 @@ fn ik_round_trip(skel: &Skeleton, clip: &Clip, what: &str) -> RoundTrip {
     let solved = inverse(skel, &range, &reference[first..=last]).unwrap();
     let b = max_distance(&range, &forward_poses(skel, &solved).unwrap());
     // Written back as channel values: exact for 3-axis joints, nearest for the others.
-    let clip = clip_from_poses(skel, &solved, clip.fps).unwrap();
-    let c = max_distance(&range, &forward(skel, &clip).unwrap());
+    let written = clip_from_poses(skel, &solved, clip.fps).unwrap();
+    let c = max_distance(&range, &forward(skel, &written).unwrap());
+    // Solved within each joint's channels instead: those write back exactly.
+    let t = std::time::Instant::now();
+    let solved = inverse_within_dofs(skel, &range, &reference[first..=last]).unwrap();
+    let seconds = t.elapsed().as_secs_f64();
+    let d = max_distance(&range, &forward_poses(skel, &solved).unwrap());
+    let written = clip_from_poses(skel, &solved, clip.fps).unwrap();
+    let e = max_distance(&range, &forward(skel, &written).unwrap());
     RoundTrip {
         true_reference: a,
         interpolated: b,
         interpolated_channels: c,
+        within_dofs: d,
+        within_dofs_channels: e,
+        seconds,
     }
 }
 
 #[test]
 fn inverse_kinematics_round_trips_real_clips() {
     let Some(dir) = data_dir() else { return };
-    let mut worst = (0.0f64, 0.0f64);
-    for name in ["02_01", "13_29", "14_04", "86_01", "135_02"] {
-        let (skel, clip) = cmu_clip(&dir, name);
-        let r = ik_round_trip(&skel, &clip, name);
-        eprintln!(
-            "{name}: true reference {:.2e} m, interpolated {:.2e} m, via channels {:.2e} m",
-            r.true_reference, r.interpolated, r.interpolated_channels
-        );
-        assert!(r.true_reference < 1e-3 && r.interpolated < 1e-3, "{name}");
-        worst = (worst.0.max(r.true_reference), worst.1.max(r.interpolated));
-    }
+    let mut worst = [0.0f64; 4];
+    let mut clips: Vec<(String, Skeleton, Clip)> = ["02_01", "13_29", "14_04", "86_01", "135_02"]
+        .iter()
+        .map(|n| {
+            let (s, c) = cmu_clip(&dir, n);
+            (n.to_string(), s, c)
+        })
+        .collect();
     for name in ["08_01_1", "131_01", "39_05_2"] {
-        let (skel, clip) = bvh::read_bvh(&dir.join("cmu/bvh").join(format!("{name}.bvh"))).unwrap();
-        let r = ik_round_trip(&skel, &clip, name);
+        let (s, c) = bvh::read_bvh(&dir.join("cmu/bvh").join(format!("{name}.bvh"))).unwrap();
+        clips.push((name.to_string(), s, c));
+    }
+    for (name, skel, clip) in &clips {
+        let r = ik_round_trip(skel, clip, name);
         eprintln!(
-            "{name}: true reference {:.2e} m, interpolated {:.2e} m, via channels {:.2e} m",
-            r.true_reference, r.interpolated, r.interpolated_channels
+            "{name}: true reference {:.1e} m; interpolated reference {:.1e} m, its channels \
+             {:.1e} m; within dofs {:.1e} m, its channels {:.1e} m ({:.2} s for 30 frames)",
+            r.true_reference,
+            r.interpolated,
+            r.interpolated_channels,
+            r.within_dofs,
+            r.within_dofs_channels,
+            r.seconds
         );
-        // Every cgspeed joint has three rotation channels, so channels lose nothing.
+        assert!(r.true_reference < 1e-3, "{name}");
+        assert!(r.interpolated < 1e-3, "{name}");
+        // Solving within the channels must meet the targets and survive writing them.
         assert!(
-            r.true_reference < 1e-3 && r.interpolated < 1e-3 && r.interpolated_channels < 1e-3,
+            r.within_dofs < 1e-3 && r.within_dofs_channels < 1e-3,
             "{name}"
         );
+        if skel.source == mab_motion::SourceFormat::Bvh {
+            // Every cgspeed joint has three rotation channels, so channels lose nothing.
+            assert!(r.interpolated_channels < 1e-3, "{name}");
+        }
+        for (w, v) in worst.iter_mut().zip([
+            r.true_reference,
+            r.interpolated,
+            r.within_dofs,
+            r.within_dofs_channels,
+        ]) {
+            *w = w.max(v);
+        }
     }
     eprintln!(
-        "IK round trip, worst: true reference {:.2e} m, interpolated {:.2e} m",
-        worst.0, worst.1
+        "IK round trip, worst: true reference {:.1e} m, interpolated {:.1e} m, within dofs \
+         {:.1e} m ({:.1e} m as channels)",
+        worst[0], worst[1], worst[2], worst[3]
     );
+}
+
+#[test]
+fn repair_poses_restores_a_hidden_arm_on_real_clips() {
+    let Some(dir) = data_dir() else { return };
+    let mut cases: Vec<(String, Skeleton, Clip, Vec<usize>)> = Vec::new();
+    for name in ["02_01", "135_02"] {
+        let (s, c) = cmu_clip(&dir, name);
+        // PROTOCOL.md's "limb" case: the left arm from the elbow to the fingertips.
+        cases.push((name.to_string(), s, c, (18..=23).collect()));
+    }
+    let (s, c) = bvh::read_bvh(&dir.join("cmu/bvh/08_01_1.bvh")).unwrap();
+    let arm: Vec<usize> = s
+        .points()
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| {
+            [
+                "LeftForeArm",
+                "LeftHand",
+                "LeftFingerBase",
+                "LeftHandIndex1",
+                "LThumb",
+            ]
+            .iter()
+            .any(|n| p.name.starts_with(n))
+        })
+        .map(|(i, _)| i)
+        .collect();
+    assert!(arm.len() >= 5, "{arm:?}");
+    cases.push(("08_01_1".into(), s, c, arm));
+    for (name, skel, clip, hidden) in &cases {
+        let truth = poses_from_clip(skel, clip).unwrap();
+        let positions = forward_poses(skel, &truth).unwrap();
+        let (first, last) = (clip.frames / 2 - 30, clip.frames / 2 + 29);
+        let mut observed = Mask::all_observed(clip.frames, positions.points);
+        for f in first..=last {
+            for &p in hidden {
+                observed.set(f, p, false);
+            }
+        }
+        // The take's own rotations inside the gap are garbage (what an occlusion leaves).
+        let known = known_joints(skel, &observed).unwrap();
+        let mut original = truth.clone();
+        for (f, pose) in original.iter_mut().enumerate() {
+            for j in 0..skel.joints.len() {
+                if !known.observed(f, j) {
+                    pose.rotations[j] = DQuat::from_rotation_x(1.0 + j as f64);
+                }
+            }
+        }
+        let repaired = repair_poses(skel, &positions, &original, &observed).unwrap();
+        let got = forward_poses(skel, &repaired).unwrap();
+        let err = max_distance(&positions, &got);
+        let written = clip_from_poses(skel, &repaired, clip.fps).unwrap();
+        let err_written = max_distance(&positions, &forward(skel, &written).unwrap());
+        eprintln!(
+            "{name}: repaired arm, worst point error {err:.1e} m ({err_written:.1e} m as channels)"
+        );
+        assert!(
+            err < 1e-3 && err_written < 1e-3,
+            "{name}: {err} {err_written}"
+        );
+        for f in (0..first).chain(last + 1..clip.frames) {
+            assert_eq!(
+                repaired[f], original[f],
+                "{name}: frame {f} outside the gap changed"
+            );
+        }
+    }
 }
