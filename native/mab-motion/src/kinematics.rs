@@ -17,10 +17,13 @@
 //! that positions cannot tell) and turns by the smallest rotation that points its bone(s) at
 //! the target points. [`interpolate_reference`] builds that reference inside gaps from the
 //! frames around them, and [`repair_poses`] is the whole repair step of DESIGN.md ("filled
-//! positions + original poses outside the gap → repaired poses inside it").
+//! positions + original poses outside the gap → repaired poses inside it"). Rotations from
+//! [`inverse`] are free; [`inverse_within_dofs`] keeps each joint to its own channels (an ASF
+//! knee has one), so that the result writes back to the file exactly; [`pose_to_frame`] and
+//! [`clip_from_poses`] do the writing.
 //!
 //! Translation channels replace the matching component of the joint's offset (the reading of
-//! [`Joint::local_origin`](crate::skeleton::Joint), of Blender's BVH importer, and of BVH files
+//! [`Joint::local_origin`](crate::skeleton::Joint::local_origin), of Blender's BVH importer, and of BVH files
 //! that give every joint six channels: their position values are the offsets). For the root a
 //! pose keeps the displacement from the rest offset in [`Pose::root_translation`] (with CMU's
 //! zero root offsets that is the channel values themselves); for other joints it keeps the
@@ -223,14 +226,6 @@ fn angle_scale(skel: &Skeleton) -> f64 {
     }
 }
 
-fn component_mut(v: &mut DVec3, axis: Axis) -> &mut f64 {
-    match axis {
-        Axis::X => &mut v.x,
-        Axis::Y => &mut v.y,
-        Axis::Z => &mut v.z,
-    }
-}
-
 fn component(v: DVec3, axis: Axis) -> f64 {
     match axis {
         Axis::X => v.x,
@@ -256,20 +251,22 @@ pub fn pose_from_frame(skel: &Skeleton, values: &[f64]) -> Result<Pose> {
     let scale = angle_scale(skel);
     let outer_first = skel.rotation_listed_outer_first();
     let mut pose = Pose::rest(skel);
-    let mut values = values.iter();
+    let mut rest = values;
     for (i, joint) in skel.joints.iter().enumerate() {
+        // The length check above makes every joint's slice exist.
+        let (mine, after) = rest.split_at(joint.channels.len().min(rest.len()));
+        rest = after;
+        let origin = joint.local_origin(mine);
+        if i == 0 {
+            pose.root_translation = origin - joint.offset;
+        } else {
+            pose.offsets[i] = origin;
+        }
         let mut r = DQuat::IDENTITY;
-        for (channel, v) in joint.channels.iter().zip(values.by_ref()) {
-            match *channel {
-                Channel::Rotation(axis) => {
-                    let f = DQuat::from_axis_angle(axis.unit(), v * scale);
-                    r = if outer_first { r * f } else { f * r };
-                }
-                Channel::Translation(axis) if i == 0 => {
-                    *component_mut(&mut pose.root_translation, axis) =
-                        v - component(joint.offset, axis)
-                }
-                Channel::Translation(axis) => *component_mut(&mut pose.offsets[i], axis) = *v,
+        for (channel, v) in joint.channels.iter().zip(mine) {
+            if let Channel::Rotation(axis) = *channel {
+                let f = DQuat::from_axis_angle(axis.unit(), v * scale);
+                r = if outer_first { r * f } else { f * r };
             }
         }
         pose.rotations[i] = (joint.axis * r * joint.axis.inverse()).normalize();

@@ -517,7 +517,12 @@ fn max_distance(a: &Positions, b: &Positions) -> f64 {
     assert_eq!((a.frames, a.points), (b.frames, b.points));
     (0..a.frames)
         .flat_map(|f| (0..a.points).map(move |p| (f, p)))
-        .map(|(f, p)| a.get(f, p).distance(b.get(f, p)))
+        .map(|(f, p)| {
+            let d = a.get(f, p).distance(b.get(f, p));
+            // `f64::max` would pass over a NaN.
+            assert!(d.is_finite(), "frame {f} point {p}: {:?} vs {:?}", a.get(f, p), b.get(f, p));
+            d
+        })
         .fold(0.0, f64::max)
 }
 
@@ -598,6 +603,7 @@ fn worst_length_drift(skel: &Skeleton, positions: &Positions) -> (f64, String) {
         }
         for f in 0..positions.frames {
             let d = (positions.get(f, i).distance(positions.get(f, parent)) - rest[i]).abs();
+            assert!(d.is_finite(), "point {:?} frame {f} is not finite", p.name);
             if d > worst.0 {
                 worst = (d, format!("point {:?} frame {f}", p.name));
             }
