@@ -59,6 +59,46 @@ impl Pose {
         }
     }
 
+    /// A pose from each joint's rotation in its own rest frame (`R(channels)`, what a Blender
+    /// pose bone and the C ABI hold) and the root's displacement from its rest offset.
+    pub fn from_rest_frame_rotations(
+        skel: &Skeleton,
+        root_translation: DVec3,
+        rotations: &[DQuat],
+    ) -> Result<Pose> {
+        let mut pose = Pose::rest(skel);
+        if rotations.len() != skel.joints.len() {
+            return Err(Error::Shape(format!(
+                "{} rotations for skeleton {:?} of {} joints",
+                rotations.len(),
+                skel.name,
+                skel.joints.len()
+            )));
+        }
+        for (j, (joint, q)) in skel.joints.iter().zip(rotations).enumerate() {
+            if !(q.is_finite() && q.length_squared() > 0.0) {
+                return Err(Error::Invalid(format!(
+                    "rotation of joint {:?} is not a rotation: {q:?}",
+                    joint.name
+                )));
+            }
+            pose.rotations[j] = (joint.axis * q.normalize() * joint.axis.inverse()).normalize();
+        }
+        pose.root_translation = root_translation;
+        Ok(pose)
+    }
+
+    /// Each joint's rotation in its own rest frame, `axis⁻¹ * local * axis` (= `R(channels)`).
+    pub fn rest_frame_rotations(&self, skel: &Skeleton) -> Result<Vec<DQuat>> {
+        self.check(skel)?;
+        Ok(skel
+            .joints
+            .iter()
+            .zip(&self.rotations)
+            .map(|(j, q)| (j.axis.inverse() * *q * j.axis).normalize())
+            .collect())
+    }
+
     fn check(&self, skel: &Skeleton) -> Result<()> {
         let n = skel.joints.len();
         if self.rotations.len() != n || self.offsets.len() != n {

@@ -520,7 +520,12 @@ fn max_distance(a: &Positions, b: &Positions) -> f64 {
         .map(|(f, p)| {
             let d = a.get(f, p).distance(b.get(f, p));
             // `f64::max` would pass over a NaN.
-            assert!(d.is_finite(), "frame {f} point {p}: {:?} vs {:?}", a.get(f, p), b.get(f, p));
+            assert!(
+                d.is_finite(),
+                "frame {f} point {p}: {:?} vs {:?}",
+                a.get(f, p),
+                b.get(f, p)
+            );
             d
         })
         .fold(0.0, f64::max)
@@ -916,4 +921,130 @@ fn repair_poses_restores_a_hidden_arm_on_real_clips() {
             );
         }
     }
+}
+
+#[test]
+fn cmu_points_follow_the_protocol_order() {
+    let Some(dir) = data_dir() else { return };
+    let protocol = [
+        "root",
+        "lhipjoint",
+        "lfemur",
+        "ltibia",
+        "lfoot",
+        "ltoes",
+        "rhipjoint",
+        "rfemur",
+        "rtibia",
+        "rfoot",
+        "rtoes",
+        "lowerback",
+        "upperback",
+        "thorax",
+        "lowerneck",
+        "upperneck",
+        "head",
+        "lclavicle",
+        "lhumerus",
+        "lradius",
+        "lwrist",
+        "lhand",
+        "lfingers",
+        "lthumb",
+        "rclavicle",
+        "rhumerus",
+        "rradius",
+        "rwrist",
+        "rhand",
+        "rfingers",
+        "rthumb",
+    ];
+    for asf_path in files_with(&dir.join("cmu/subjects"), "asf") {
+        let skel = asf::read_asf(&asf_path).unwrap();
+        let names: Vec<String> = skel.points().into_iter().map(|p| p.name).collect();
+        assert_eq!(names, protocol, "{}", asf_path.display());
+        // A point's position is the root's or a bone's end: the femur's end is the knee, a
+        // thigh's length below the hip.
+        let lengths = rest_point_lengths(&skel).unwrap();
+        let femur = &skel.joints[2];
+        let want = femur.end.unwrap().length() * skel.metres_per_unit;
+        assert!((lengths[2] - want).abs() < 1e-12 && (0.3..0.6).contains(&want));
+    }
+}
+
+/// Deterministic noise in [-1, 1].
+fn noise(i: usize) -> f64 {
+    let x = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    let x = (x ^ (x >> 31)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    ((x >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+}
+
+#[test]
+fn inverse_of_noisy_targets_keeps_lengths_and_stays_near() {
+    let Some(dir) = data_dir() else { return };
+    for name in ["02_01", "86_01"] {
+        let (skel, clip) = cmu_clip(&dir, name);
+        let clip = Clip {
+            frames: 120,
+            data: clip.data[..120 * clip.channels].to_vec(),
+            ..clip
+        };
+        let truth = poses_from_clip(&skel, &clip).unwrap();
+        let positions = forward_poses(&skel, &truth).unwrap();
+        // ±5 mm on every coordinate, like a filler that does not know the bone lengths.
+        let mut noisy = positions.clone();
+        for (i, v) in noisy.data.iter_mut().enumerate() {
+            *v += 0.005 * noise(i);
+        }
+        for (what, solved) in [
+            ("free", inverse(&skel, &noisy, &truth).unwrap()),
+            (
+                "within dofs",
+                inverse_within_dofs(&skel, &noisy, &truth).unwrap(),
+            ),
+        ] {
+            let got = forward_poses(&skel, &solved).unwrap();
+            let (drift, at) = worst_length_drift(&skel, &got);
+            assert!(drift < 1e-9, "{name} {what}: {drift} at {at}");
+            let to_truth = max_distance(&positions, &got);
+            let rms = (got
+                .data
+                .iter()
+                .zip(&positions.data)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>()
+                / got.data.len() as f64)
+                .sqrt();
+            eprintln!(
+                "{name} {what}: ±5 mm noise → worst {to_truth:.4} m, rms {rms:.4} m from the truth"
+            );
+            // Errors accumulate down the chains but stay of the noise's order.
+            assert!(
+                to_truth < 0.03 && rms < 0.005,
+                "{name} {what}: {to_truth} {rms}"
+            );
+        }
+    }
+}
+
+#[test]
+fn rest_frame_rotations_round_trip() {
+    let skel = asf_chain();
+    let frame = [0.3, 0.1, -0.2, 10.0, 20.0, 30.0, 45.0, -30.0, 60.0];
+    let pose = pose_from_frame(&skel, &frame).unwrap();
+    let in_rest = pose.rest_frame_rotations(&skel).unwrap();
+    // Joint b: R(channels) = Rx(45°) in its own frame, whatever its axis.
+    let want = DQuat::from_rotation_x(45f64.to_radians());
+    assert!(in_rest[1].dot(want).abs() > 1.0 - 1e-12);
+    let back = Pose::from_rest_frame_rotations(&skel, pose.root_translation, &in_rest).unwrap();
+    for (a, b) in back.rotations.iter().zip(&pose.rotations) {
+        assert!(a.dot(*b).abs() > 1.0 - 1e-12);
+    }
+    let bad = [
+        DQuat::IDENTITY,
+        DQuat::from_xyzw(0.0, 0.0, 0.0, 0.0),
+        DQuat::IDENTITY,
+    ];
+    let err = Pose::from_rest_frame_rotations(&skel, DVec3::ZERO, &bad).unwrap_err();
+    assert!(err.to_string().contains("\"b\""), "{err}");
 }
