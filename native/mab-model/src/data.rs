@@ -1,1 +1,362 @@
-//! (being written)
+//! The CMU training data: every AMC clip of the shared data folder as world positions, split
+//! into training and validation clips (the suggested test clips of PROTOCOL.md are never
+//! loaded), and the windows the network trains on.
+//!
+//! Windows are cut the way inference sees a clip: a whole clip is masked, its per-clip
+//! preprocessing (height scale, facing frames from the observed root and shoulders) is
+//! computed from that mask, and then windows are cut from it. The mask mixes protocols A, B
+//! and C: each clip is cut into chunks of [`MASK_CHUNK`] frames and every chunk draws one
+//! of the ten benchmark settings (A: 0.1/0.3/0.5, B: 40/80/120, C: limb/root/edges/dense) at
+//! random, with a seed of its own.
+
+use std::path::{Path, PathBuf};
+
+use mab_motion::masks::{self, HardCase, Rng};
+use mab_motion::{amc, asf, cmu, kinematics, Mask, Positions};
+
+use crate::error::{Error, Result};
+use crate::preprocess::{bone_lengths, clip_transform, encode_frame, Layout, Normalisation};
+
+/// Validation clips: whole clips, about 10% of the non-test clips, spread over the subjects
+/// and motion types (playground, walking/running/jumping, uneven terrain, modern dance,
+/// running, obstacle courses and martial arts, everyday tasks, basketball signals, dance and
+/// gymnastics). Subjects with a single clip are left to training. Every choice (settings,
+/// checkpoints, fallback rules) is made on these, never on the test clips.
+pub const VALIDATION_CLIPS: [&str; 16] = [
+    "01_02", "02_05", "03_03", "05_06", "09_05", "127_07", "127_20", "127_33", "13_30", "135_04",
+    "14_06", "16_11", "16_35", "29_03", "49_05", "93_05",
+];
+
+/// Frames per chunk of one mask setting in training masks (two protocol-B segments).
+pub const MASK_CHUNK: usize = 240;
+
+/// One clip's world positions at the model's frame rate.
+#[derive(Clone, Debug)]
+pub struct ClipData {
+    pub name: String,
+    pub positions: Positions,
+}
+
+/// Training and validation clips.
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub train: Vec<ClipData>,
+    pub validation: Vec<ClipData>,
+}
+
+/// The data folder of the options, else `$MAB_DATA`, else `<repo>/../shared/data`.
+pub fn data_dir(explicit: Option<&Path>) -> PathBuf {
+    explicit
+        .map(Path::to_path_buf)
+        .unwrap_or_else(cmu::data_dir)
+}
+
+/// Reads one CMU clip (`NN_MM`) as positions at `fps`: ASF + AMC, blank frames dropped,
+/// forward kinematics, then a linear resample when `fps` is not CMU's 120.
+pub fn load_clip(data: &Path, name: &str, fps: f64) -> Result<Positions> {
+    if cmu::is_test_clip(name) {
+        return Err(Error::Invalid(format!(
+            "{name} is a suggested test clip of PROTOCOL.md and never used for training"
+        )));
+    }
+    let (asf_path, amc_path) = cmu::clip_paths(data, name);
+    let skel = asf::read_asf(&asf_path)?;
+    let clip = amc::read_amc(&amc_path, &skel)?.without_blank_frames();
+    let positions = kinematics::forward(&skel, &clip)?;
+    Ok(resample(&positions, cmu::CMU_FPS, fps))
+}
+
+/// Loads the clips of a data folder: every clip that is not a test clip, `validation` ones
+/// apart. `only` restricts training to the named clips (tests, fine-tuning).
+pub fn load_dataset(
+    data: &Path,
+    fps: f64,
+    validation: &[&str],
+    only: Option<&[String]>,
+) -> Result<Dataset> {
+    let names = cmu::all_clips(data).map_err(|e| Error::io(data.join("cmu/subjects"), e))?;
+    if names.is_empty() {
+        return Err(Error::Invalid(format!(
+            "no AMC clips under {}",
+            data.join("cmu/subjects").display()
+        )));
+    }
+    let mut train = Vec::new();
+    let mut val = Vec::new();
+    for name in names {
+        if cmu::is_test_clip(&name) {
+            continue;
+        }
+        let is_val = validation.contains(&name.as_str());
+        if !is_val && only.is_some_and(|o| !o.contains(&name)) {
+            continue;
+        }
+        let positions = load_clip(data, &name, fps)?;
+        if positions.frames == 0 {
+            continue;
+        }
+        let c = ClipData { name, positions };
+        if is_val {
+            val.push(c);
+        } else {
+            train.push(c);
+        }
+    }
+    if train.is_empty() {
+        return Err(Error::Invalid("no training clips were found".into()));
+    }
+    Ok(Dataset {
+        train,
+        validation: val,
+    })
+}
+
+/// Linear resampling from `from` to `to` frames per second over the same time span (frame 0
+/// stays at time 0; the last output frame is the last one inside the clip).
+pub fn resample(positions: &Positions, from: f64, to: f64) -> Positions {
+    if from == to || positions.frames <= 1 {
+        return positions.clone();
+    }
+    let duration = (positions.frames - 1) as f64 / from;
+    let frames = (duration * to + 1e-9).floor() as usize + 1;
+    let n = positions.points * 3;
+    let mut out = Positions::zeros(frames, positions.points);
+    for f in 0..frames {
+        let t = f as f64 * from / to;
+        let i = (t.floor() as usize).min(positions.frames - 1);
+        let j = (i + 1).min(positions.frames - 1);
+        let w = t - i as f64;
+        let (a, b) = (positions.frame(i), positions.frame(j));
+        let dst = &mut out.data[f * n..(f + 1) * n];
+        for k in 0..n {
+            dst[k] = a[k] + (b[k] - a[k]) * w;
+        }
+    }
+    out
+}
+
+/// One of the ten benchmark settings, drawn uniformly.
+fn draw_chunk_mask(frames: usize, points: usize, rng: &mut Rng) -> Mask {
+    let seed = rng.next_u64();
+    match rng.below(10) {
+        0 => masks::protocol_a(frames, points, 0.1, seed),
+        1 => masks::protocol_a(frames, points, 0.3, seed),
+        2 => masks::protocol_a(frames, points, 0.5, seed),
+        3 => masks::protocol_b(frames, points, 40, seed),
+        4 => masks::protocol_b(frames, points, 80, seed),
+        5 => masks::protocol_b(frames, points, 120, seed),
+        k if points == masks::CMU_JOINTS.len() => {
+            masks::protocol_c(frames, HardCase::ALL[(k - 6).min(3)], seed)
+        }
+        _ => masks::protocol_a(frames, points, 0.3, seed),
+    }
+}
+
+/// A training mask of a whole clip: chunks of [`MASK_CHUNK`] frames, each with a setting of
+/// its own.
+pub fn mixed_mask(frames: usize, points: usize, rng: &mut Rng) -> Mask {
+    let mut mask = Mask::all_observed(frames, points);
+    for start in (0..frames).step_by(MASK_CHUNK) {
+        let len = MASK_CHUNK.min(frames - start);
+        let chunk = draw_chunk_mask(len, points, rng);
+        let n = len * points;
+        mask.data[start * points..start * points + n].copy_from_slice(&chunk.data);
+    }
+    mask
+}
+
+/// Windows ready for the network, row-major `(count, window, points × 3)`.
+#[derive(Clone, Debug, Default)]
+pub struct Windows {
+    pub window: usize,
+    pub channels: usize,
+    pub points: usize,
+    /// Normalised inputs, 0 where missing.
+    pub x: Vec<f32>,
+    /// 1 = observed, per coordinate.
+    pub mask: Vec<f32>,
+    /// The ground truth, normalised in the same (observation-derived) frame as `x`.
+    pub target: Vec<f32>,
+    /// Per window and point: the clip's bone length to that point (0 for the root), in the
+    /// local (height-scaled) units of the window.
+    pub bones: Vec<f32>,
+    /// Per window: metres per local unit (1 / the clip's height scale), for reporting errors
+    /// in millimetres.
+    pub metres_per_unit: Vec<f32>,
+    /// Per window: the clip it came from.
+    pub clip: Vec<usize>,
+}
+
+impl Windows {
+    pub fn len(&self) -> usize {
+        self.metres_per_unit.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn new(window: usize, points: usize) -> Windows {
+        Windows {
+            window,
+            channels: points * 3,
+            points,
+            ..Windows::default()
+        }
+    }
+
+    /// Cuts a masked clip into windows starting at `starts` (each must fit in the clip),
+    /// keeping only windows where something is missing (nothing else trains).
+    #[allow(clippy::too_many_arguments)]
+    fn push_clip(
+        &mut self,
+        layout: &Layout,
+        norm: &Normalisation,
+        clip_index: usize,
+        positions: &Positions,
+        mask: &Mask,
+        starts: impl Iterator<Item = usize>,
+    ) -> Result<()> {
+        let tf = clip_transform(layout, norm, positions, mask)?;
+        let full = Mask::all_observed(positions.frames, positions.points);
+        let lengths = bone_lengths(layout, positions, &full);
+        let bones: Vec<f32> = lengths
+            .iter()
+            .map(|l| (l.unwrap_or(0.0) * tf.scale) as f32)
+            .collect();
+        let c = self.channels;
+        let mut x = vec![0f32; c];
+        let mut m = vec![0f32; c];
+        let mut t = vec![0f32; c];
+        let mut t_mask = vec![0f32; c];
+        for start in starts {
+            if mask.data[start * mask.points..(start + self.window) * mask.points]
+                .iter()
+                .all(|o| *o)
+            {
+                continue;
+            }
+            for f in start..start + self.window {
+                encode_frame(norm, &tf, positions, mask, f, &mut x, &mut m);
+                encode_frame(norm, &tf, positions, &full, f, &mut t, &mut t_mask);
+                self.x.extend_from_slice(&x);
+                self.mask.extend_from_slice(&m);
+                self.target.extend_from_slice(&t);
+            }
+            self.bones.extend_from_slice(&bones);
+            self.metres_per_unit.push((1.0 / tf.scale) as f32);
+            self.clip.push(clip_index);
+        }
+        Ok(())
+    }
+
+    /// Copies windows `indices` into batch buffers `(x, mask, target, bones)`.
+    pub fn gather(&self, indices: &[usize]) -> Batch {
+        let per = self.window * self.channels;
+        let mut b = Batch {
+            size: indices.len(),
+            window: self.window,
+            channels: self.channels,
+            points: self.points,
+            x: Vec::with_capacity(indices.len() * per),
+            mask: Vec::with_capacity(indices.len() * per),
+            target: Vec::with_capacity(indices.len() * per),
+            bones: Vec::with_capacity(indices.len() * self.points),
+            metres_per_unit: Vec::with_capacity(indices.len()),
+        };
+        for &i in indices {
+            b.x.extend_from_slice(&self.x[i * per..(i + 1) * per]);
+            b.mask.extend_from_slice(&self.mask[i * per..(i + 1) * per]);
+            b.target
+                .extend_from_slice(&self.target[i * per..(i + 1) * per]);
+            b.bones
+                .extend_from_slice(&self.bones[i * self.points..(i + 1) * self.points]);
+            b.metres_per_unit.push(self.metres_per_unit[i]);
+        }
+        b
+    }
+}
+
+/// One batch of windows (see [`Windows`] for the fields).
+#[derive(Clone, Debug)]
+pub struct Batch {
+    pub size: usize,
+    pub window: usize,
+    pub channels: usize,
+    pub points: usize,
+    pub x: Vec<f32>,
+    pub mask: Vec<f32>,
+    pub target: Vec<f32>,
+    pub bones: Vec<f32>,
+    pub metres_per_unit: Vec<f32>,
+}
+
+/// splitmix-style mixing of a seed with a stream number, so each epoch (and each purpose)
+/// draws from a generator of its own that depends on nothing else.
+pub fn stream_seed(seed: u64, purpose: u64, index: u64) -> u64 {
+    let mut z = seed
+        ^ purpose.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ index.wrapping_mul(0xd1b5_4a32_d192_ed69);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The training windows of one epoch: each clip masked anew, then cut into non-overlapping
+/// windows from a random phase. Depends only on `(seed, epoch)` and the clips.
+pub fn epoch_windows(
+    clips: &[ClipData],
+    layout: &Layout,
+    norm: &Normalisation,
+    window: usize,
+    seed: u64,
+    epoch: usize,
+) -> Result<Windows> {
+    let mut rng = Rng::new(stream_seed(seed, 1, epoch as u64));
+    let mut out = Windows::new(window, layout.points());
+    for (k, c) in clips.iter().enumerate() {
+        let p = &c.positions;
+        let mask = mixed_mask(p.frames, p.points, &mut rng);
+        if p.frames < window {
+            continue;
+        }
+        let phase = rng.below(window.min(p.frames - window + 1));
+        let starts = (phase..=p.frames - window).step_by(window);
+        out.push_clip(layout, norm, k, p, &mask, starts)
+            .map_err(|e| Error::Invalid(format!("training clip {}: {e}", c.name)))?;
+    }
+    Ok(out)
+}
+
+/// The validation windows: fixed masks (seeded by the clip's name alone, not by the training
+/// seed), non-overlapping windows from frame 0, so every run and epoch is scored alike.
+pub fn validation_windows(
+    clips: &[ClipData],
+    layout: &Layout,
+    norm: &Normalisation,
+    window: usize,
+) -> Result<Windows> {
+    let mut out = Windows::new(window, layout.points());
+    for (k, c) in clips.iter().enumerate() {
+        let p = &c.positions;
+        let mut rng = Rng::new(masks::mask_seed(&c.name, "validation", "mixed"));
+        let mask = mixed_mask(p.frames, p.points, &mut rng);
+        if p.frames < window {
+            continue;
+        }
+        let starts = (0..=p.frames - window).step_by(window);
+        out.push_clip(layout, norm, k, p, &mask, starts)
+            .map_err(|e| Error::Invalid(format!("validation clip {}: {e}", c.name)))?;
+    }
+    Ok(out)
+}
+
+/// A random order of `0..n` (Fisher–Yates).
+pub fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
+    let mut v: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        let j = rng.below(i + 1);
+        v.swap(i, j);
+    }
+    v
+}

@@ -1,1 +1,399 @@
-//! (being written)
+//! Filling a clip of any length (1 to millions of frames) with a trained network.
+//!
+//! 1. Checks: the point count is the model's, observed entries are finite, something is
+//!    observed. Values under the mask are never read.
+//! 2. When the clip's rate differs from the model's, positions and mask are resampled
+//!    linearly to the model's rate (an in-between sample is observed only when both of its
+//!    neighbours are), filled there, and the result is resampled back.
+//! 3. The clip's preprocessing (height scale, facing frames from the observed entries: see
+//!    [`crate::preprocess`]) is computed once for the whole clip.
+//! 4. Windows of `window` frames start every `hop` frames (default ¾ of a window), the last
+//!    one flush with the clip's end; a clip shorter than a window is padded by repeating its
+//!    last frame (values and mask), and the padding's output is dropped. Windows go through
+//!    the network in batches of at most `max_batch` windows, so the working memory is that of
+//!    one batch whatever the clip's length: beyond the output itself, the clip costs only its
+//!    per-frame transform and one weight per frame.
+//! 5. Each window's output is mapped back to world positions and accumulated with a raised-
+//!    cosine cross-fade over the overlaps (weights normalised per frame, so a frame covered by
+//!    one window takes that window's value).
+//! 6. Observed entries are copied from the input, bit for bit.
+
+use candle_core::{Device, Tensor};
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::modelfile::{self, ModelFile};
+use crate::network::Mab;
+use crate::preprocess::{clip_transform, decode_point, encode_frame, Layout, Normalisation};
+use mab_motion::{Mask, Positions};
+
+/// A network with everything inference needs.
+pub struct LoadedModel {
+    pub config: Config,
+    pub joints: Vec<String>,
+    pub parents: Vec<Option<usize>>,
+    pub normalisation: Normalisation,
+    pub layout: Layout,
+    pub mab: Mab,
+}
+
+impl LoadedModel {
+    /// Checks that the parts fit: joints, parents, normalisation and config agree.
+    pub fn new(
+        config: Config,
+        joints: Vec<String>,
+        parents: Vec<Option<usize>>,
+        normalisation: &serde_json::Value,
+        mab: Mab,
+    ) -> Result<LoadedModel> {
+        config.validate()?;
+        if joints.len() != config.points || parents.len() != config.points {
+            return Err(Error::ModelFile(format!(
+                "{} joint names and {} parents for a model of {} points",
+                joints.len(),
+                parents.len(),
+                config.points
+            )));
+        }
+        if config.coords != 3 {
+            return Err(Error::ModelFile(format!(
+                "the model has {} coordinates per point; positions have 3",
+                config.coords
+            )));
+        }
+        let normalisation =
+            Normalisation::from_json(normalisation).map_err(|e| Error::ModelFile(e.to_string()))?;
+        let layout = normalisation
+            .layout(&joints, &parents)
+            .map_err(|e| Error::ModelFile(e.to_string()))?;
+        Ok(LoadedModel {
+            config,
+            joints,
+            parents,
+            normalisation,
+            layout,
+            mab,
+        })
+    }
+}
+
+impl LoadedModel {
+    /// From a model file's parts (as [`crate::modelfile::load`] returns them).
+    pub fn from_parts(file: ModelFile, mab: Mab) -> Result<LoadedModel> {
+        LoadedModel::new(
+            file.config,
+            file.joints,
+            file.parents,
+            &file.normalisation,
+            mab,
+        )
+    }
+
+    /// Reads a model file.
+    pub fn load(path: impl AsRef<std::path::Path>) -> Result<LoadedModel> {
+        let (file, mab, _) = modelfile::load(path)?;
+        LoadedModel::from_parts(file, mab)
+    }
+
+    /// Reads a model from bytes (an embedded model, a buffer from a caller).
+    pub fn from_bytes(bytes: &[u8]) -> Result<LoadedModel> {
+        let (file, mab, _) = modelfile::load_bytes(bytes)?;
+        LoadedModel::from_parts(file, mab)
+    }
+}
+
+/// How windows are cut and batched.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InferOptions {
+    /// Frames between window starts (default: ¾ of the window, at least 1).
+    pub hop: Option<usize>,
+    /// Windows per network call.
+    pub max_batch: usize,
+}
+
+impl Default for InferOptions {
+    fn default() -> Self {
+        InferOptions {
+            hop: None,
+            max_batch: 64,
+        }
+    }
+}
+
+/// What a fill did (for tests and reports).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct InferStats {
+    pub windows: usize,
+    pub batches: usize,
+    /// The most windows in one network call.
+    pub largest_batch: usize,
+    /// Frames at the model's rate.
+    pub model_frames: usize,
+    /// Frames whose root / heading was interpolated for the facing frame.
+    pub root_filled: usize,
+    pub heading_filled: usize,
+}
+
+/// Fills the missing entries of `positions` (metres, y up, captured at `fps`); see the module
+/// docs. Observed entries are returned unchanged.
+pub fn fill(
+    model: &LoadedModel,
+    positions: &Positions,
+    mask: &Mask,
+    fps: f64,
+) -> Result<Positions> {
+    Ok(fill_with(model, positions, mask, fps, &InferOptions::default())?.0)
+}
+
+/// [`fill`] with explicit windowing, also saying what it did.
+pub fn fill_with(
+    model: &LoadedModel,
+    positions: &Positions,
+    mask: &Mask,
+    fps: f64,
+    opts: &InferOptions,
+) -> Result<(Positions, InferStats)> {
+    check_input(model, positions, mask)?;
+    if !(fps.is_finite() && fps > 0.0) {
+        return Err(Error::Invalid(format!("frame rate {fps} must be positive")));
+    }
+    if positions.frames == 0 {
+        return Ok((positions.clone(), InferStats::default()));
+    }
+    let model_fps = model.config.fps as f64;
+    let same_rate = (fps - model_fps).abs() <= 1e-9 * model_fps || positions.frames == 1;
+    let (mut out, stats) = if same_rate {
+        fill_native(model, positions, mask, opts)?
+    } else {
+        let (p, m) = resample_masked(positions, mask, fps, model_fps);
+        let (filled, stats) = fill_native(model, &p, &m, opts)?;
+        (
+            resample_to(&filled, model_fps, fps, positions.frames),
+            stats,
+        )
+    };
+    for f in 0..positions.frames {
+        for j in 0..positions.points {
+            if mask.observed(f, j) {
+                let i = (f * positions.points + j) * 3;
+                out.data[i..i + 3].copy_from_slice(&positions.data[i..i + 3]);
+            }
+        }
+    }
+    Ok((out, stats))
+}
+
+fn check_input(model: &LoadedModel, positions: &Positions, mask: &Mask) -> Result<()> {
+    let points = model.config.points;
+    if positions.points != points {
+        return Err(Error::Shape(format!(
+            "the model takes {points} points per frame, the clip has {}",
+            positions.points
+        )));
+    }
+    mask.check_shape(positions)?;
+    if positions.data.len() != positions.frames * points * 3 {
+        return Err(Error::Shape(format!(
+            "{} values for {} frames × {points} points × 3",
+            positions.data.len(),
+            positions.frames
+        )));
+    }
+    for f in 0..positions.frames {
+        for j in 0..points {
+            if !mask.observed(f, j) {
+                continue;
+            }
+            let i = (f * points + j) * 3;
+            if let Some(v) = positions.data[i..i + 3].iter().find(|v| !v.is_finite()) {
+                return Err(Error::Invalid(format!(
+                    "observed point {j} ({}) in frame {f} holds {v}",
+                    model.joints.get(j).map(String::as_str).unwrap_or("?")
+                )));
+            }
+        }
+    }
+    if positions.frames > 0 && mask.data.iter().all(|o| !o) {
+        return Err(Error::Invalid(
+            "nothing is observed: the mask is all missing".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// Window starts for a clip of `frames` frames.
+pub fn window_starts(frames: usize, window: usize, hop: usize) -> Vec<usize> {
+    if frames <= window {
+        return vec![0];
+    }
+    let hop = hop.max(1);
+    let mut starts: Vec<usize> = (0..frames - window).step_by(hop).collect();
+    starts.push(frames - window);
+    starts.dedup();
+    starts
+}
+
+/// The cross-fade weight of slot `k` of a window: a raised-cosine ramp over the first and
+/// last `overlap` slots, 1 in between; never 0.
+fn fade(k: usize, window: usize, overlap: usize) -> f64 {
+    if overlap == 0 {
+        return 1.0;
+    }
+    let from_edge = (k.min(window - 1 - k) as f64 + 0.5) / overlap as f64;
+    if from_edge >= 1.0 {
+        1.0
+    } else {
+        0.5 - 0.5 * (std::f64::consts::PI * from_edge).cos()
+    }
+}
+
+fn fill_native(
+    model: &LoadedModel,
+    positions: &Positions,
+    mask: &Mask,
+    opts: &InferOptions,
+) -> Result<(Positions, InferStats)> {
+    let cfg = &model.config;
+    let norm = &model.normalisation;
+    let (frames, points) = (positions.frames, positions.points);
+    let c = cfg.channels();
+    let window = cfg.window;
+    let hop = opts.hop.unwrap_or((window * 3 / 4).max(1)).clamp(1, window);
+    let overlap = window - hop;
+    let tf = clip_transform(&model.layout, norm, positions, mask)?;
+    let starts = window_starts(frames, window, hop);
+    let weights: Vec<f64> = (0..window).map(|k| fade(k, window, overlap)).collect();
+    let mut out = Positions::zeros(frames, points);
+    let mut total = vec![0.0f64; frames];
+    let mut stats = InferStats {
+        windows: starts.len(),
+        model_frames: frames,
+        root_filled: tf.root_filled,
+        heading_filled: tf.heading_filled,
+        ..InferStats::default()
+    };
+    let max_batch = opts.max_batch.max(1);
+    let device = Device::Cpu;
+    let mut x = Vec::new();
+    let mut m = Vec::new();
+    for batch in starts.chunks(max_batch) {
+        let n = batch.len();
+        x.clear();
+        m.clear();
+        x.resize(n * window * c, 0f32);
+        m.resize(n * window * c, 0f32);
+        for (b, &start) in batch.iter().enumerate() {
+            for k in 0..window {
+                let f = (start + k).min(frames - 1);
+                let at = (b * window + k) * c;
+                encode_frame(
+                    norm,
+                    &tf,
+                    positions,
+                    mask,
+                    f,
+                    &mut x[at..at + c],
+                    &mut m[at..at + c],
+                );
+            }
+        }
+        let xt = Tensor::from_slice(&x, (n, window, c), &device)?;
+        let mt = Tensor::from_slice(&m, (n, window, c), &device)?;
+        let y = model
+            .mab
+            .forward(&xt, &mt, None)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        stats.batches += 1;
+        stats.largest_batch = stats.largest_batch.max(n);
+        for (b, &start) in batch.iter().enumerate() {
+            for (k, w) in weights.iter().enumerate() {
+                let f = start + k;
+                if f >= frames {
+                    break;
+                }
+                total[f] += w;
+                let at = (b * window + k) * c;
+                for j in 0..points {
+                    if mask.observed(f, j) {
+                        continue;
+                    }
+                    let v = &y[at + j * 3..at + j * 3 + 3];
+                    let p = decode_point(norm, &tf, f, j, [v[0] as f64, v[1] as f64, v[2] as f64]);
+                    let i = (f * points + j) * 3;
+                    for (o, pa) in out.data[i..i + 3].iter_mut().zip(p) {
+                        *o += w * pa;
+                    }
+                }
+            }
+        }
+    }
+    for (f, t) in total.iter().enumerate() {
+        if *t <= 0.0 {
+            return Err(Error::Invalid(format!("frame {f} was in no window")));
+        }
+        for v in out.frame_mut(f) {
+            *v /= t;
+        }
+    }
+    Ok((out, stats))
+}
+
+/// Resamples a masked clip from `from` to `to` frames per second: linear between neighbours,
+/// observed only where both contributing neighbours are (missing values count as 0 and are
+/// never read as data).
+pub fn resample_masked(
+    positions: &Positions,
+    mask: &Mask,
+    from: f64,
+    to: f64,
+) -> (Positions, Mask) {
+    let points = positions.points;
+    let duration = (positions.frames.saturating_sub(1)) as f64 / from;
+    let frames = (duration * to + 1e-9).floor() as usize + 1;
+    let mut out = Positions::zeros(frames, points);
+    let mut m = Mask::all_observed(frames, points);
+    for f in 0..frames {
+        let t = f as f64 * from / to;
+        let i = (t.floor() as usize).min(positions.frames - 1);
+        let j = (i + 1).min(positions.frames - 1);
+        let w = t - i as f64;
+        for p in 0..points {
+            let (oi, oj) = (mask.observed(i, p), mask.observed(j, p));
+            let exact = w < 1e-9;
+            let observed = if exact { oi } else { oi && oj };
+            m.set(f, p, observed);
+            if observed {
+                let (a, b) = (positions.xyz(i, p), positions.xyz(j, p));
+                let k = (f * points + p) * 3;
+                for d in 0..3 {
+                    out.data[k + d] = if exact {
+                        a[d]
+                    } else {
+                        a[d] + (b[d] - a[d]) * w
+                    };
+                }
+            }
+        }
+    }
+    (out, m)
+}
+
+/// Samples a complete clip at `from` fps onto `frames` frames at `to` fps (linear, held at
+/// the end).
+fn resample_to(positions: &Positions, from: f64, to: f64, frames: usize) -> Positions {
+    let n = positions.points * 3;
+    let mut out = Positions::zeros(frames, positions.points);
+    for f in 0..frames {
+        let t = f as f64 * from / to;
+        let i = (t.floor() as usize).min(positions.frames - 1);
+        let j = (i + 1).min(positions.frames - 1);
+        let w = (t - i as f64).clamp(0.0, 1.0);
+        let (a, b) = (positions.frame(i), positions.frame(j));
+        let dst = &mut out.data[f * n..(f + 1) * n];
+        for k in 0..n {
+            dst[k] = a[k] + (b[k] - a[k]) * w;
+        }
+    }
+    out
+}

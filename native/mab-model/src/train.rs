@@ -1,1 +1,860 @@
-//! (being written)
+//! Training on the CMU clips: `λ·Loss_p + (1 − λ)·Loss_b` (the paper's equations 4–6), Adam,
+//! seeded initialisation, data and dropout, a validation loss per epoch, a CSV log,
+//! checkpoints after every epoch and resume.
+//!
+//! The loss, our reading of the paper:
+//! - Both terms are computed in the preprocessing's local space (root-centred facing frame,
+//!   scaled to the reference height, units ≈ metres of the reference actor): the network's
+//!   normalised output is mapped back through the per-coordinate scale and centre (a
+//!   differentiable affine map). In that space distances are isotropic, so `Loss_p` follows
+//!   the benchmark's RMSE and `Loss_b` its bone-length error (both up to the clip's scale).
+//! - `Loss_p` is the mean squared coordinate error over the **missing** entries of the batch.
+//!   Observed entries are copied through by the network, so their error is zero; averaging
+//!   over all entries would only scale the loss by a missing fraction that changes from batch
+//!   to batch.
+//! - `Loss_b` is the mean absolute difference between each bone's length in the output and
+//!   the clip's bone length (from the ground truth, scaled like the clip), over the (frame,
+//!   bone) pairs with at least one missing end, using the model's parents (the CMU hierarchy).
+//!
+//! Adam: `candle_nn::AdamW` with `weight_decay: 0.0` is exactly plain Adam, but its moments
+//! are private and cannot be checkpointed. [`Adam`] performs the same update with the same
+//! operations (a test checks it against `AdamW` bit for bit) and exposes its state.
+//!
+//! Reproducibility: the weights come from [`init_varmap`] (seeded); epoch `e` masks and cuts
+//! its windows with a generator seeded by `(seed, e)`, shuffles with another, and draws its
+//! dropout masks from a [`DropoutRng`] seeded by `(seed, e)`. So the whole random state at an
+//! epoch boundary is `(seed, epoch)`, which the checkpoint holds with the weights and Adam's
+//! moments; a resumed run continues exactly as an uninterrupted one.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarMap;
+use mab_motion::masks::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::data::{self, stream_seed, Batch, ClipData, Windows};
+use crate::error::{Error, Result};
+use crate::modelfile::{self, ModelFile};
+use crate::network::{init_varmap, DropoutRng, Mab};
+use crate::preprocess::{Layout, Normalisation};
+
+/// Where the starting weights come from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Init {
+    /// The model embedded in the library.
+    Default,
+    /// A model file.
+    File(PathBuf),
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    /// The shared data folder (holding `cmu/subjects`).
+    pub data: PathBuf,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub lambda: f64,
+    pub seed: u64,
+    /// The model file written at the end (the best validation epoch's weights).
+    pub out: PathBuf,
+    /// Start from a trained model (fine-tuning) rather than from seeded weights; its config
+    /// and normalisation are kept.
+    pub init: Option<Init>,
+    /// Continue from the checkpoint in `checkpoint_dir` when there is one.
+    pub resume: bool,
+    pub checkpoint_dir: PathBuf,
+    /// The network to train (ignored with `init` or when resuming: theirs is kept).
+    pub config: Config,
+    /// Train on these clips only (default: every clip that is neither test nor validation).
+    pub clips: Option<Vec<String>>,
+    /// Validation clips (default: [`data::VALIDATION_CLIPS`]).
+    pub validation: Vec<String>,
+    /// At most this many steps per epoch (default: one pass over the epoch's windows).
+    pub max_steps_per_epoch: Option<usize>,
+}
+
+impl TrainOptions {
+    /// The paper's settings: batch 96, learning rate 1e-3, λ = 0.95; the default network.
+    pub fn new(data: PathBuf, out: PathBuf, checkpoint_dir: PathBuf) -> TrainOptions {
+        TrainOptions {
+            data,
+            epochs: 10,
+            batch: 96,
+            lr: 1e-3,
+            lambda: 0.95,
+            seed: 0,
+            out,
+            init: None,
+            resume: false,
+            checkpoint_dir,
+            config: Config::default(),
+            clips: None,
+            validation: data::VALIDATION_CLIPS
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            max_steps_per_epoch: None,
+        }
+    }
+}
+
+/// What the callback is told.
+#[derive(Clone, Debug)]
+pub struct Progress {
+    /// 0-based epoch.
+    pub epoch: usize,
+    pub epochs: usize,
+    /// Steps done in this epoch.
+    pub step: usize,
+    pub steps: usize,
+    /// The last step's training loss.
+    pub loss: f64,
+    /// Set once the epoch's validation is done.
+    pub validation_loss: Option<f64>,
+    pub step_seconds: f64,
+    pub elapsed_seconds: f64,
+}
+
+/// One epoch of the log.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    /// 1-based: the number of epochs done after it.
+    pub epoch: usize,
+    pub steps: usize,
+    pub train_loss: f64,
+    pub train_loss_p: f64,
+    pub train_loss_b: f64,
+    pub val_loss: f64,
+    pub val_loss_p: f64,
+    pub val_loss_b: f64,
+    /// RMSE over the validation windows' missing coordinates, millimetres.
+    pub val_rmse_mm: f64,
+    pub seconds: f64,
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainReport {
+    pub history: Vec<EpochRecord>,
+    /// 1-based epoch whose weights went into the model file.
+    pub best_epoch: Option<usize>,
+    pub cancelled: bool,
+    /// The model file, when one was written.
+    pub out: Option<PathBuf>,
+    /// Seconds spent in this call.
+    pub wall_seconds: f64,
+    pub mean_step_seconds: f64,
+    pub train_clips: usize,
+    pub validation_clips: usize,
+    pub validation_windows: usize,
+    /// The validation loss of the starting weights (NaN without validation clips).
+    pub initial_val_loss: f64,
+}
+
+/// Plain Adam (β = 0.9, 0.999, ε = 1e-8), the update of `candle_nn::AdamW` with weight decay
+/// 0, with its moments in the open so a checkpoint can hold them.
+pub struct Adam {
+    pub names: Vec<String>,
+    pub vars: Vec<Var>,
+    pub m: Vec<Tensor>,
+    pub v: Vec<Tensor>,
+    /// Steps taken.
+    pub t: usize,
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Adam {
+    /// Over every variable of `vm`, in name order.
+    pub fn new(vm: &VarMap, lr: f64) -> Result<Adam> {
+        let data = vm
+            .data()
+            .lock()
+            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        let mut names: Vec<String> = data.keys().cloned().collect();
+        names.sort();
+        let mut vars = Vec::new();
+        let mut m = Vec::new();
+        let mut v = Vec::new();
+        for n in &names {
+            let var = data[n].clone();
+            m.push(var.zeros_like()?);
+            v.push(var.zeros_like()?);
+            vars.push(var);
+        }
+        Ok(Adam {
+            names,
+            vars,
+            m,
+            v,
+            t: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        })
+    }
+
+    pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
+        self.t += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let scale_m = 1f64 / (1f64 - b1.powi(self.t as i32));
+        let scale_v = 1f64 / (1f64 - b2.powi(self.t as i32));
+        for i in 0..self.vars.len() {
+            let theta = &self.vars[i];
+            let Some(g) = grads.get(theta) else { continue };
+            // The same operations, in the same order, as candle_nn::AdamW::step.
+            let next_m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
+            let next_v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let m_hat = (&next_m * scale_m)?;
+            let v_hat = (&next_v * scale_v)?;
+            let next_theta = (theta.as_tensor() * 1f64)?;
+            let adjusted = (m_hat / (v_hat.sqrt()? + self.eps)?)?;
+            let next_theta = (next_theta - (adjusted * self.lr)?)?;
+            self.m[i] = next_m;
+            self.v[i] = next_v;
+            theta.set(&next_theta)?;
+        }
+        Ok(())
+    }
+}
+
+/// Constants of the loss: the de-normalisation and the bones.
+pub struct LossSpace {
+    scale: Tensor,
+    centre: Tensor,
+    children: Tensor,
+    parents: Tensor,
+    child_list: Vec<usize>,
+    parent_list: Vec<usize>,
+    points: usize,
+}
+
+impl LossSpace {
+    pub fn new(layout: &Layout, norm: &Normalisation, device: &Device) -> Result<LossSpace> {
+        let c = layout.points() * 3;
+        let f = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
+        let (child_list, parent_list): (Vec<usize>, Vec<usize>) = layout
+            .parents
+            .iter()
+            .enumerate()
+            .filter_map(|(j, p)| p.map(|p| (j, p)))
+            .unzip();
+        let idx = |v: &[usize]| v.iter().map(|i| *i as u32).collect::<Vec<u32>>();
+        Ok(LossSpace {
+            scale: Tensor::from_vec(f(&norm.scale), (1, 1, c), device)?,
+            centre: Tensor::from_vec(f(&norm.centre), (1, 1, c), device)?,
+            children: Tensor::new(idx(&child_list), device)?,
+            parents: Tensor::new(idx(&parent_list), device)?,
+            child_list,
+            parent_list,
+            points: layout.points(),
+        })
+    }
+}
+
+/// A batch on the device, with what the loss needs.
+pub struct BatchTensors {
+    pub x: Tensor,
+    pub mask: Tensor,
+    target: Tensor,
+    /// `(B, 1, bones)` clip bone lengths.
+    bones: Tensor,
+    /// `(B, T, bones)` 1 where a bone has a missing end.
+    bone_weight: Tensor,
+    /// `(B, 1, 1)` metres per local unit.
+    metres: Tensor,
+    missing: f64,
+    weighted_bones: f64,
+}
+
+impl BatchTensors {
+    pub fn new(b: &Batch, space: &LossSpace, device: &Device) -> Result<BatchTensors> {
+        let (n, t, c) = (b.size, b.window, b.channels);
+        let nb = space.child_list.len();
+        let missing = b.mask.iter().filter(|m| **m == 0.0).count() as f64;
+        let mut bone_weight = vec![0f32; n * t * nb];
+        for (row, w) in bone_weight.chunks_exact_mut(nb).enumerate() {
+            let m = &b.mask[row * c..(row + 1) * c];
+            for (k, (cj, pj)) in space.child_list.iter().zip(&space.parent_list).enumerate() {
+                if m[cj * 3] == 0.0 || m[pj * 3] == 0.0 {
+                    w[k] = 1.0;
+                }
+            }
+        }
+        let weighted_bones = bone_weight.iter().map(|w| *w as f64).sum();
+        let bones: Vec<f32> = (0..n)
+            .flat_map(|i| {
+                space
+                    .child_list
+                    .iter()
+                    .map(move |j| b.bones[i * space.points + j])
+            })
+            .collect();
+        Ok(BatchTensors {
+            x: Tensor::from_slice(&b.x, (n, t, c), device)?,
+            mask: Tensor::from_slice(&b.mask, (n, t, c), device)?,
+            target: Tensor::from_slice(&b.target, (n, t, c), device)?,
+            bones: Tensor::from_vec(bones, (n, 1, nb), device)?,
+            bone_weight: Tensor::from_vec(bone_weight, (n, t, nb), device)?,
+            metres: Tensor::from_slice(&b.metres_per_unit, (n, 1, 1), device)?,
+            missing,
+            weighted_bones,
+        })
+    }
+}
+
+/// The loss of one batch's output: `(total, Loss_p, Loss_b)` as scalar tensors, plus the sum
+/// of squared errors in metres² over the missing coordinates.
+pub fn loss(
+    out: &Tensor,
+    batch: &BatchTensors,
+    space: &LossSpace,
+    lambda: f64,
+) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
+    let (n, t, c) = out.dims3()?;
+    let local = |v: &Tensor| -> Result<Tensor> {
+        Ok(v.broadcast_mul(&space.scale)?
+            .broadcast_add(&space.centre)?)
+    };
+    let q = local(out)?;
+    let qt = local(&batch.target)?;
+    let miss = batch.mask.affine(-1.0, 1.0)?;
+    let diff = ((&q - &qt)? * miss)?;
+    let sq = diff.sqr()?;
+    let loss_p = (sq.sum_all()? / batch.missing.max(1.0))?;
+    let sq_m = diff.broadcast_mul(&batch.metres)?.sqr()?.sum_all()?;
+    let q4 = q.reshape((n, t, c / 3, 3))?;
+    let d = (q4.index_select(&space.children, 2)? - q4.index_select(&space.parents, 2)?)?;
+    let len = (d.sqr()?.sum(3)? + 1e-12)?.sqrt()?;
+    let err = len.broadcast_sub(&batch.bones)?.abs()?;
+    let loss_b = ((err * &batch.bone_weight)?.sum_all()? / batch.weighted_bones.max(1.0))?;
+    let total = ((&loss_p * lambda)? + (&loss_b * (1.0 - lambda))?)?;
+    Ok((total, loss_p, loss_b, sq_m))
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+}
+
+/// Validation over fixed windows, no dropout: `(loss, Loss_p, Loss_b, RMSE mm)`, each the mean
+/// over every missing entry / weighted bone of the set.
+pub fn validate(
+    mab: &Mab,
+    windows: &Windows,
+    space: &LossSpace,
+    lambda: f64,
+    batch: usize,
+) -> Result<(f64, f64, f64, f64)> {
+    let device = Device::Cpu;
+    let (mut sp, mut sb, mut sm, mut np, mut nb) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let idx: Vec<usize> = (0..windows.len()).collect();
+    for chunk in idx.chunks(batch.max(1)) {
+        let b = windows.gather(chunk);
+        let bt = BatchTensors::new(&b, space, &device)?;
+        let out = mab.forward(&bt.x, &bt.mask, None)?;
+        let (_, lp, lb, sq) = loss(&out, &bt, space, lambda)?;
+        sp += scalar(&lp)? * bt.missing.max(1.0);
+        sb += scalar(&lb)? * bt.weighted_bones.max(1.0);
+        sm += scalar(&sq)?;
+        np += bt.missing;
+        nb += bt.weighted_bones;
+    }
+    let lp = sp / np.max(1.0);
+    let lb = sb / nb.max(1.0);
+    Ok((
+        lambda * lp + (1.0 - lambda) * lb,
+        lp,
+        lb,
+        (sm / np.max(1.0)).sqrt() * 1000.0,
+    ))
+}
+
+/// Checkpoint metadata (JSON, inside the safetensors header).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    pub version: u32,
+    /// Epochs completed.
+    pub epoch: usize,
+    pub adam_t: usize,
+    pub seed: u64,
+    pub lr: f64,
+    pub lambda: f64,
+    pub batch: usize,
+    pub config: Config,
+    pub normalisation: serde_json::Value,
+    pub history: Vec<EpochRecord>,
+    pub best_epoch: Option<usize>,
+    pub best_val_loss: Option<f64>,
+    /// The dropout generator's state after the last epoch (the next epoch reseeds from
+    /// `(seed, epoch)`; kept for the record).
+    pub dropout_state: [u64; 4],
+    pub train_clips: Vec<String>,
+    pub validation_clips: Vec<String>,
+}
+
+const CHECKPOINT: &str = "last.safetensors";
+const BEST: &str = "best.safetensors";
+const LOG: &str = "train_log.csv";
+const META_KEY: &str = "mab_checkpoint";
+
+/// The path of the checkpoint a resume reads.
+pub fn checkpoint_path(dir: &Path) -> PathBuf {
+    dir.join(CHECKPOINT)
+}
+
+fn var_tensors(vm: &VarMap) -> Result<Vec<(String, Tensor)>> {
+    let data = vm
+        .data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let mut v = Vec::with_capacity(data.len());
+    for (k, var) in data.iter() {
+        v.push((k.clone(), var.as_tensor().copy()?));
+    }
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(v)
+}
+
+/// Writes `tensors` with `meta` to `path` atomically (a temporary file, then a rename).
+fn write_safetensors(
+    path: &Path,
+    tensors: &[(String, Tensor)],
+    meta: Option<String>,
+) -> Result<()> {
+    let info = meta.map(|m| HashMap::from([(META_KEY.to_string(), m)]));
+    let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), info)
+        .map_err(|e| Error::Invalid(format!("serialising {}: {e}", path.display())))?;
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, &bytes).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
+    Ok(())
+}
+
+fn save_checkpoint(dir: &Path, vm: &VarMap, adam: &Adam, meta: &CheckpointMeta) -> Result<()> {
+    let mut tensors = Vec::new();
+    for (k, t) in var_tensors(vm)? {
+        tensors.push((format!("model/{k}"), t));
+    }
+    for (i, n) in adam.names.iter().enumerate() {
+        tensors.push((format!("adam_m/{n}"), adam.m[i].clone()));
+        tensors.push((format!("adam_v/{n}"), adam.v[i].clone()));
+    }
+    let meta = serde_json::to_string(meta).map_err(|e| Error::Invalid(e.to_string()))?;
+    write_safetensors(&dir.join(CHECKPOINT), &tensors, Some(meta))
+}
+
+/// Reads a checkpoint: its metadata and tensors by name.
+pub fn read_checkpoint(path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bad = |m: String| Error::Invalid(format!("checkpoint {}: {m}", path.display()));
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+    let text = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_KEY))
+        .ok_or_else(|| bad("no training metadata".into()))?;
+    let meta: CheckpointMeta = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .map_err(|e| bad(e.to_string()))?;
+    Ok((meta, tensors))
+}
+
+fn set_vars(vm: &VarMap, tensors: &HashMap<String, Tensor>, prefix: &str) -> Result<()> {
+    let data = vm
+        .data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    for (name, var) in data.iter() {
+        let t = tensors
+            .get(&format!("{prefix}{name}"))
+            .ok_or_else(|| Error::Invalid(format!("checkpoint lacks {prefix}{name}")))?;
+        if t.dims() != var.dims() {
+            return Err(Error::Shape(format!(
+                "{name}: checkpoint {:?}, network {:?}",
+                t.dims(),
+                var.dims()
+            )));
+        }
+        var.set(&t.to_dtype(DType::F32)?)?;
+    }
+    Ok(())
+}
+
+fn write_log(dir: &Path, history: &[EpochRecord]) -> Result<()> {
+    let path = dir.join(LOG);
+    let mut text = String::from(
+        "epoch,steps,train_loss,train_loss_p,train_loss_b,val_loss,val_loss_p,val_loss_b,val_rmse_mm,seconds\n",
+    );
+    for r in history {
+        text.push_str(&format!(
+            "{},{},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.4},{:.2}\n",
+            r.epoch,
+            r.steps,
+            r.train_loss,
+            r.train_loss_p,
+            r.train_loss_b,
+            r.val_loss,
+            r.val_loss_p,
+            r.val_loss_b,
+            r.val_rmse_mm,
+            r.seconds
+        ));
+    }
+    let tmp = path.with_extension("tmp");
+    let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    f.write_all(text.as_bytes())
+        .map_err(|e| Error::io(&tmp, e))?;
+    drop(f);
+    std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))
+}
+
+/// Where training starts from.
+struct Start {
+    cfg: Config,
+    norm: Normalisation,
+    vm: VarMap,
+    mab: Mab,
+    adam: Option<(usize, HashMap<String, Tensor>)>,
+    meta: Option<CheckpointMeta>,
+    init_record: String,
+}
+
+fn model_start(
+    opts: &TrainOptions,
+    layout: &Layout,
+    joints: &[String],
+    train: &[ClipData],
+) -> Result<Start> {
+    let ckpt = checkpoint_path(&opts.checkpoint_dir);
+    if opts.resume && ckpt.exists() {
+        let (meta, tensors) = read_checkpoint(&ckpt)?;
+        if meta.seed != opts.seed {
+            return Err(Error::Invalid(format!(
+                "the checkpoint in {} was trained with seed {}, not {}; resume with its seed",
+                opts.checkpoint_dir.display(),
+                meta.seed,
+                opts.seed
+            )));
+        }
+        let cfg = meta.config.clone();
+        let norm = Normalisation::from_json(&meta.normalisation)?;
+        let (vm, mab) = init_varmap(&cfg, opts.seed)?;
+        set_vars(&vm, &tensors, "model/")?;
+        return Ok(Start {
+            cfg,
+            norm,
+            vm,
+            mab,
+            adam: Some((meta.adam_t, tensors)),
+            init_record: "resumed".into(),
+            meta: Some(meta),
+        });
+    }
+    match &opts.init {
+        Some(init) => {
+            let (file, mab, vm) = load_init(init)?;
+            let norm = Normalisation::from_json(&file.normalisation)?;
+            let record = match init {
+                Init::Default => "the embedded default model".to_string(),
+                Init::File(p) => p.display().to_string(),
+            };
+            Ok(Start {
+                cfg: file.config.clone(),
+                norm,
+                vm,
+                mab,
+                adam: None,
+                meta: None,
+                init_record: record,
+            })
+        }
+        None => {
+            let clips: Vec<&mab_motion::Positions> = train.iter().map(|c| &c.positions).collect();
+            let norm = Normalisation::from_training(layout, joints, &clips)?;
+            let (vm, mab) = init_varmap(&opts.config, opts.seed)?;
+            Ok(Start {
+                cfg: opts.config.clone(),
+                norm,
+                vm,
+                mab,
+                adam: None,
+                meta: None,
+                init_record: format!("seeded ({})", opts.seed),
+            })
+        }
+    }
+}
+
+/// Trains a model (see the module docs). `progress` is called after every step and after each
+/// epoch's validation; returning `false` cancels (the last checkpoint stays, no model file is
+/// written).
+pub fn train(
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(Progress) -> bool,
+) -> Result<TrainReport> {
+    let started = Instant::now();
+    if opts.batch == 0 {
+        return Err(Error::Invalid("batch must be at least 1".into()));
+    }
+    if !(0.0..=1.0).contains(&opts.lambda) {
+        return Err(Error::Invalid(format!(
+            "lambda {} is not in [0, 1]",
+            opts.lambda
+        )));
+    }
+    std::fs::create_dir_all(&opts.checkpoint_dir)
+        .map_err(|e| Error::io(&opts.checkpoint_dir, e))?;
+    let layout = Layout::cmu();
+    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    // The frame rate comes from the configuration being trained; with --init or --resume it is
+    // the stored one, which needs the file first, so read the rate from there.
+    let fps = start_fps(opts)?;
+    let val_names: Vec<&str> = opts.validation.iter().map(String::as_str).collect();
+    let dataset = data::load_dataset(&opts.data, fps, &val_names, opts.clips.as_deref())?;
+    let start = model_start(opts, &layout, &joints, &dataset.train)?;
+    let Start {
+        cfg,
+        norm,
+        vm,
+        mab,
+        adam: adam_state,
+        meta,
+        init_record,
+    } = start;
+    if cfg.points != layout.points() {
+        return Err(Error::Config(format!(
+            "training reads the 31 CMU points; the model has {}",
+            cfg.points
+        )));
+    }
+    let device = Device::Cpu;
+    let space = LossSpace::new(&layout, &norm, &device)?;
+    let mut adam = Adam::new(&vm, opts.lr)?;
+    let mut history = Vec::new();
+    let mut best: Option<(usize, f64)> = None;
+    let mut first_epoch = 0;
+    if let (Some((t, tensors)), Some(meta)) = (adam_state, &meta) {
+        adam.t = t;
+        for (i, n) in adam.names.iter().enumerate() {
+            let get = |p: &str| -> Result<Tensor> {
+                tensors
+                    .get(&format!("{p}/{n}"))
+                    .cloned()
+                    .ok_or_else(|| Error::Invalid(format!("checkpoint lacks {p}/{n}")))
+            };
+            adam.m[i] = get("adam_m")?;
+            adam.v[i] = get("adam_v")?;
+        }
+        history = meta.history.clone();
+        best = meta.best_epoch.zip(meta.best_val_loss);
+        first_epoch = meta.epoch;
+    }
+    let val = data::validation_windows(&dataset.validation, &layout, &norm, cfg.window)?;
+    let initial_val_loss = if val.is_empty() {
+        f64::NAN
+    } else {
+        validate(&mab, &val, &space, opts.lambda, opts.batch)?.0
+    };
+    let mut report = TrainReport {
+        history: Vec::new(),
+        best_epoch: None,
+        cancelled: false,
+        out: None,
+        wall_seconds: 0.0,
+        mean_step_seconds: 0.0,
+        train_clips: dataset.train.len(),
+        validation_clips: dataset.validation.len(),
+        validation_windows: val.len(),
+        initial_val_loss,
+    };
+    let (mut step_time, mut step_count) = (0.0, 0usize);
+    let mut dropout = DropoutRng::new(stream_seed(opts.seed, 2, first_epoch as u64));
+    for epoch in first_epoch..opts.epochs {
+        let epoch_start = Instant::now();
+        let windows =
+            data::epoch_windows(&dataset.train, &layout, &norm, cfg.window, opts.seed, epoch)?;
+        if windows.is_empty() {
+            return Err(Error::Invalid(format!(
+                "no training windows of {} frames",
+                cfg.window
+            )));
+        }
+        let mut rng = Rng::new(stream_seed(opts.seed, 3, epoch as u64));
+        let order = data::shuffled(windows.len(), &mut rng);
+        let mut steps = order.len().div_ceil(opts.batch);
+        if let Some(cap) = opts.max_steps_per_epoch {
+            steps = steps.min(cap.max(1));
+        }
+        dropout = DropoutRng::new(stream_seed(opts.seed, 2, epoch as u64));
+        let (mut sum_l, mut sum_p, mut sum_b) = (0.0, 0.0, 0.0);
+        for (s, chunk) in order.chunks(opts.batch).take(steps).enumerate() {
+            let t0 = Instant::now();
+            let b = windows.gather(chunk);
+            let bt = BatchTensors::new(&b, &space, &device)?;
+            let out = mab.forward(&bt.x, &bt.mask, Some(&mut dropout))?;
+            let (total, lp, lb, _) = loss(&out, &bt, &space, opts.lambda)?;
+            let grads = total.backward()?;
+            adam.step(&grads)?;
+            let l = scalar(&total)?;
+            if !l.is_finite() {
+                return Err(Error::Invalid(format!(
+                    "the training loss became {l} at epoch {}, step {}",
+                    epoch + 1,
+                    s + 1
+                )));
+            }
+            sum_l += l;
+            sum_p += scalar(&lp)?;
+            sum_b += scalar(&lb)?;
+            let dt = t0.elapsed().as_secs_f64();
+            step_time += dt;
+            step_count += 1;
+            let go_on = progress(Progress {
+                epoch,
+                epochs: opts.epochs,
+                step: s + 1,
+                steps,
+                loss: l,
+                validation_loss: None,
+                step_seconds: dt,
+                elapsed_seconds: started.elapsed().as_secs_f64(),
+            });
+            if !go_on {
+                report.cancelled = true;
+                report.history = history;
+                report.best_epoch = best.map(|b| b.0);
+                report.wall_seconds = started.elapsed().as_secs_f64();
+                report.mean_step_seconds = step_time / step_count.max(1) as f64;
+                return Ok(report);
+            }
+        }
+        let (vl, vp, vb, rmse) = if val.is_empty() {
+            (f64::NAN, f64::NAN, f64::NAN, f64::NAN)
+        } else {
+            validate(&mab, &val, &space, opts.lambda, opts.batch)?
+        };
+        let n = steps as f64;
+        let record = EpochRecord {
+            epoch: epoch + 1,
+            steps,
+            train_loss: sum_l / n,
+            train_loss_p: sum_p / n,
+            train_loss_b: sum_b / n,
+            val_loss: vl,
+            val_loss_p: vp,
+            val_loss_b: vb,
+            val_rmse_mm: rmse,
+            seconds: epoch_start.elapsed().as_secs_f64(),
+        };
+        history.push(record);
+        // The weights to ship are the best validation epoch's (the last one without
+        // validation clips).
+        if best.is_none_or(|(_, b)| vl < b || vl.is_nan()) {
+            best = Some((epoch + 1, vl));
+            write_safetensors(&opts.checkpoint_dir.join(BEST), &var_tensors(&vm)?, None)?;
+        }
+        let meta = CheckpointMeta {
+            version: 1,
+            epoch: epoch + 1,
+            adam_t: adam.t,
+            seed: opts.seed,
+            lr: opts.lr,
+            lambda: opts.lambda,
+            batch: opts.batch,
+            config: cfg.clone(),
+            normalisation: norm.to_json(),
+            history: history.clone(),
+            best_epoch: best.map(|b| b.0),
+            best_val_loss: best.map(|b| b.1),
+            dropout_state: dropout.state(),
+            train_clips: dataset.train.iter().map(|c| c.name.clone()).collect(),
+            validation_clips: dataset.validation.iter().map(|c| c.name.clone()).collect(),
+        };
+        save_checkpoint(&opts.checkpoint_dir, &vm, &adam, &meta)?;
+        write_log(&opts.checkpoint_dir, &history)?;
+        let go_on = progress(Progress {
+            epoch,
+            epochs: opts.epochs,
+            step: steps,
+            steps,
+            loss: sum_l / n,
+            validation_loss: Some(vl),
+            step_seconds: 0.0,
+            elapsed_seconds: started.elapsed().as_secs_f64(),
+        });
+        if !go_on {
+            report.cancelled = true;
+            report.history = history;
+            report.best_epoch = best.map(|b| b.0);
+            report.wall_seconds = started.elapsed().as_secs_f64();
+            report.mean_step_seconds = step_time / step_count.max(1) as f64;
+            return Ok(report);
+        }
+    }
+    let _ = dropout;
+    // The model file: the best validation epoch's weights, with the training record.
+    let best_path = opts.checkpoint_dir.join(BEST);
+    if best_path.exists() {
+        let tensors = candle_core::safetensors::load(&best_path, &Device::Cpu)?;
+        set_vars(&vm, &tensors, "")?;
+    }
+    let record = serde_json::json!({
+        "data": opts.data.display().to_string(),
+        "init": init_record,
+        "epochs": history.len(),
+        "batch": opts.batch,
+        "lr": opts.lr,
+        "lambda": opts.lambda,
+        "seed": opts.seed,
+        "best_epoch": best.map(|b| b.0),
+        "history": history,
+        "train_clips": dataset.train.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        "validation_clips": dataset.validation.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        "loss": "lambda * Loss_p + (1 - lambda) * Loss_b; Loss_p: mean squared error over missing coordinates, Loss_b: mean absolute bone-length error over bones with a missing end; both in the height-scaled facing frame",
+        "optimizer": "Adam (beta 0.9, 0.999, eps 1e-8, no weight decay)",
+    });
+    let mut file = ModelFile::new(cfg.clone(), joints.clone(), layout.parents.clone());
+    file.normalisation = norm.to_json();
+    file.training = record;
+    modelfile::save(&opts.out, &file, &vm)?;
+    report.history = history;
+    report.best_epoch = best.map(|b| b.0);
+    report.out = Some(opts.out.clone());
+    report.wall_seconds = started.elapsed().as_secs_f64();
+    report.mean_step_seconds = step_time / step_count.max(1) as f64;
+    Ok(report)
+}
+
+/// The model a fine-tuning run starts from.
+fn load_init(init: &Init) -> Result<(ModelFile, Mab, VarMap)> {
+    match init {
+        Init::File(path) => modelfile::load(path),
+        Init::Default => Err(Error::Invalid(
+            "no default model is embedded in this build; pass a model file".into(),
+        )),
+    }
+}
+
+/// The frame rate of the network that will be trained.
+fn start_fps(opts: &TrainOptions) -> Result<f64> {
+    let ckpt = checkpoint_path(&opts.checkpoint_dir);
+    if opts.resume && ckpt.exists() {
+        return Ok(read_checkpoint(&ckpt)?.0.config.fps as f64);
+    }
+    if let Some(init) = &opts.init {
+        return Ok(load_init(init)?.0.config.fps as f64);
+    }
+    Ok(opts.config.fps as f64)
+}

@@ -1,0 +1,211 @@
+//! Short training runs on real CMU clips with a small network: the validation loss falls,
+//! an interrupted run resumes to the same result, cancelling keeps the checkpoint, and our
+//! Adam is candle's AdamW without weight decay.
+
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
+use mab_model::config::Config;
+use mab_model::infer::{fill, LoadedModel};
+use mab_model::train::{read_checkpoint, train, Adam, TrainOptions};
+use mab_motion::cmu;
+
+fn tiny_config() -> Config {
+    Config {
+        encoder_hidden: vec![64, 64],
+        attention_heads: 2,
+        head_dim: 32,
+        lstm_hidden: 32,
+        decoder_hidden: vec![64],
+        window: 32,
+        ..Config::default()
+    }
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mab-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn options(dir: &std::path::Path, epochs: usize) -> TrainOptions {
+    let mut o = TrainOptions::new(
+        cmu::data_dir(),
+        dir.join("model.safetensors"),
+        dir.join("ckpt"),
+    );
+    o.config = tiny_config();
+    o.epochs = epochs;
+    o.batch = 16;
+    o.lr = 2e-3;
+    o.seed = 42;
+    o.clips = Some(
+        [
+            "02_04", "09_01", "16_01", "05_02", "16_30", "127_02", "49_02", "14_05",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect(),
+    );
+    o.validation = vec!["02_05".into(), "16_11".into()];
+    o.max_steps_per_epoch = Some(12);
+    o
+}
+
+#[test]
+fn validation_loss_falls_and_the_model_file_works() {
+    let dir = scratch("falls");
+    let mut opts = options(&dir, 4);
+    opts.max_steps_per_epoch = Some(40);
+    let mut calls = 0;
+    let report = train(&opts, &mut |_| {
+        calls += 1;
+        true
+    })
+    .unwrap();
+    assert_eq!(report.history.len(), 4);
+    let steps: usize = report.history.iter().map(|r| r.steps).sum();
+    assert!(steps >= 4 * 4, "{steps} steps");
+    assert_eq!(calls, steps + 4);
+    let first = report.initial_val_loss;
+    let last = report.history.last().unwrap().val_loss;
+    eprintln!(
+        "validation loss {first} -> {:?}",
+        report
+            .history
+            .iter()
+            .map(|r| r.val_loss)
+            .collect::<Vec<_>>()
+    );
+    let best = report
+        .history
+        .iter()
+        .map(|r| r.val_loss)
+        .fold(f64::INFINITY, f64::min);
+    assert!(best < 0.7 * first, "validation loss {first} -> best {best}");
+    assert!(last < 0.8 * first, "validation loss {first} -> {last}");
+    assert!(report
+        .history
+        .iter()
+        .all(|r| r.val_rmse_mm.is_finite() && r.val_rmse_mm > 0.0));
+    let log = std::fs::read_to_string(dir.join("ckpt/train_log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 5);
+    // The model file holds the best epoch and fills a clip.
+    let model = LoadedModel::load(report.out.as_ref().unwrap()).unwrap();
+    let x = mab_model::data::load_clip(&cmu::data_dir(), "16_11", 120.0).unwrap();
+    let x = x.slice_frames(0, 100);
+    let mask = mab_motion::masks::protocol_b(100, 31, 40, 1);
+    let y = fill(&model, &x, &mask, 120.0).unwrap();
+    assert!(y.data.iter().all(|v| v.is_finite()));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn resume_continues_exactly_and_cancel_keeps_the_checkpoint() {
+    let whole = scratch("whole");
+    let a = train(&options(&whole, 2), &mut |_| true).unwrap();
+
+    let parts = scratch("parts");
+    // First run: cancelled in the middle of epoch 2, after epoch 1's checkpoint.
+    let mut steps = 0;
+    let cut = train(&options(&parts, 2), &mut |p| {
+        steps += 1;
+        !(p.epoch == 1 && p.step == 2)
+    })
+    .unwrap();
+    assert!(cut.cancelled);
+    assert!(cut.out.is_none());
+    assert_eq!(cut.history.len(), 1);
+    let (meta, _) = read_checkpoint(&parts.join("ckpt/last.safetensors")).unwrap();
+    assert_eq!(meta.epoch, 1);
+
+    let mut opts = options(&parts, 2);
+    opts.resume = true;
+    let b = train(&opts, &mut |_| true).unwrap();
+    assert_eq!(b.history.len(), 2);
+    assert_eq!(
+        a.history[0].val_loss.to_bits(),
+        b.history[0].val_loss.to_bits()
+    );
+    assert_eq!(
+        a.history[1].val_loss.to_bits(),
+        b.history[1].val_loss.to_bits()
+    );
+    let (_, ta) = read_checkpoint(&whole.join("ckpt/last.safetensors")).unwrap();
+    let (_, tb) = read_checkpoint(&parts.join("ckpt/last.safetensors")).unwrap();
+    assert_eq!(ta.len(), tb.len());
+    for (k, t) in &ta {
+        let x: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = tb[k].flatten_all().unwrap().to_vec1().unwrap();
+        assert!(
+            x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()),
+            "{k} differs"
+        );
+    }
+    // A resume with another seed is refused.
+    let mut other = options(&parts, 3);
+    other.resume = true;
+    other.seed = 1;
+    assert!(train(&other, &mut |_| true).is_err());
+    std::fs::remove_dir_all(&whole).ok();
+    std::fs::remove_dir_all(&parts).ok();
+}
+
+#[test]
+fn adam_is_adamw_without_weight_decay() {
+    let dev = Device::Cpu;
+    let target = Tensor::new(&[[0.5f32, -1.0, 2.0], [0.1, 0.2, 0.3]], &dev).unwrap();
+    let start = Tensor::new(&[[1.0f32, 0.0, -1.0], [0.3, -0.2, 0.9]], &dev).unwrap();
+    let vm = VarMap::new();
+    vm.get(
+        (2, 3),
+        "w",
+        candle_nn::Init::Const(0.0),
+        candle_core::DType::F32,
+        &dev,
+    )
+    .unwrap();
+    let ours_var = {
+        let data = vm.data().lock().unwrap();
+        data["w"].clone()
+    };
+    ours_var.set(&start).unwrap();
+    let theirs = Var::from_tensor(&start).unwrap();
+    let mut ours = Adam::new(&vm, 0.01).unwrap();
+    let mut reference = AdamW::new(
+        vec![theirs.clone()],
+        ParamsAdamW {
+            lr: 0.01,
+            weight_decay: 0.0,
+            ..ParamsAdamW::default()
+        },
+    )
+    .unwrap();
+    for _ in 0..5 {
+        let l1 = (ours_var.as_tensor() - &target)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        ours.step(&l1.backward().unwrap()).unwrap();
+        let l2 = (theirs.as_tensor() - &target)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        reference.backward_step(&l2).unwrap();
+    }
+    let a: Vec<f32> = ours_var
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let b: Vec<f32> = theirs.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(a, b);
+    assert_ne!(a, start.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+}
