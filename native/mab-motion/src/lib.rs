@@ -16,6 +16,7 @@ pub mod asf;
 pub mod bvh;
 pub mod c3d;
 pub mod cmu;
+pub mod detect;
 pub mod error;
 pub mod fill;
 pub mod io;
@@ -23,6 +24,7 @@ pub mod kinematics;
 pub mod masks;
 pub mod metrics;
 pub mod positions;
+pub mod repair;
 pub mod rotation;
 pub mod skeleton;
 

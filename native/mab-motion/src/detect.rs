@@ -1,0 +1,492 @@
+//! Occlusion detectors on world positions: ranges of frames where a point looks wrong.
+//!
+//! Three kinds, each judged against the take itself rather than fixed physical limits (a
+//! boxing take and a walk have very different accelerations):
+//! - [`Kind::Spike`]: the point's acceleration (second difference) is far above its own
+//!   distribution in the take, measured as a robust z-score `(a − median) / (1.4826 · MAD)`.
+//!   The spread is floored at a tenth of the whole take's, so a point that barely moves (MAD
+//!   near 0) does not turn its sensor noise into spikes.
+//! - [`Kind::Frozen`]: the point stands still (speed under `frozen_speed`) for at least
+//!   `frozen_min_frames` frames while every skeleton neighbour (parent and children) moves
+//!   faster than `neighbour_speed`: a marker that a tracker kept at its last position. Requiring
+//!   all neighbours to move keeps a planted foot (whose toes stand still too) from counting.
+//! - [`Kind::BoneLength`]: the distance to the parent point departs from its median over the
+//!   take by more than both `bone_relative` (a fraction) and `bone_absolute` (metres).
+//!
+//! Missing entries (mask 0) are never read and never flagged. Ranges are `(point, first, last)`
+//! with frames 0-based and inclusive (DESIGN.md's range form); consecutive flagged frames of
+//! one point and kind merge, and a range's score is the largest score inside it (z-score for
+//! spikes, the neighbours' mean speed over the point's for frozen points, the relative
+//! deviation for bone lengths).
+
+use crate::{Error, Mask, Positions, Result};
+use std::fmt;
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
+pub enum Kind {
+    Spike,
+    Frozen,
+    BoneLength,
+}
+
+impl Kind {
+    /// The name used in DESIGN.md's JSON range form.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Spike => "spike",
+            Kind::Frozen => "frozen",
+            Kind::BoneLength => "bone_length",
+        }
+    }
+}
+
+impl fmt::Display for Kind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Thresholds; the defaults are what the tests on CMU takes were tuned against.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DetectOptions {
+    pub spikes: bool,
+    /// Robust z-score of the acceleration above which a frame is a spike.
+    pub spike_threshold: f64,
+    pub frozen: bool,
+    /// Metres per second under which a point counts as still.
+    pub frozen_speed: f64,
+    /// Metres per second every neighbour must exceed for a still point to count as frozen.
+    pub neighbour_speed: f64,
+    /// Shortest run of still frames that counts.
+    pub frozen_min_frames: usize,
+    pub bone_lengths: bool,
+    /// Fraction of the median length a bone may depart from.
+    pub bone_relative: f64,
+    /// Metres a bone may depart from its median length.
+    pub bone_absolute: f64,
+}
+
+impl Default for DetectOptions {
+    fn default() -> Self {
+        DetectOptions {
+            spikes: true,
+            spike_threshold: 12.0,
+            frozen: true,
+            frozen_speed: 0.01,
+            neighbour_speed: 0.3,
+            frozen_min_frames: 8,
+            bone_lengths: true,
+            bone_relative: 0.1,
+            bone_absolute: 0.01,
+        }
+    }
+}
+
+impl DetectOptions {
+    pub fn validate(&self) -> Result<()> {
+        let checks = [
+            ("spike_threshold", self.spike_threshold),
+            ("frozen_speed", self.frozen_speed),
+            ("neighbour_speed", self.neighbour_speed),
+            ("bone_relative", self.bone_relative),
+            ("bone_absolute", self.bone_absolute),
+        ];
+        for (name, v) in checks {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::Invalid(format!(
+                    "detect option {name} must be finite and not negative, not {v}"
+                )));
+            }
+        }
+        if self.frozen_min_frames < 2 {
+            return Err(Error::Invalid(format!(
+                "detect option frozen_min_frames must be at least 2, not {}",
+                self.frozen_min_frames
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One suspicious range: `point` in frames `first..=last`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Range {
+    pub point: usize,
+    pub first: usize,
+    pub last: usize,
+    pub kind: Kind,
+    pub score: f64,
+}
+
+/// Runs the enabled detectors (see the module docs). `parents` has one entry per point;
+/// `mask` (`None` = all observed) has the shape of `positions`; `fps` converts per-frame
+/// motion into metres per second. Ranges come sorted by point, then first frame, then kind.
+pub fn detect(
+    positions: &Positions,
+    mask: Option<&Mask>,
+    parents: &[Option<usize>],
+    fps: f64,
+    opts: &DetectOptions,
+) -> Result<Vec<Range>> {
+    opts.validate()?;
+    let (frames, points) = (positions.frames, positions.points);
+    if positions.data.len() != frames * points * 3 {
+        return Err(Error::Shape(format!(
+            "{} position values for {frames} frames x {points} points x 3",
+            positions.data.len()
+        )));
+    }
+    if parents.len() != points {
+        return Err(Error::Shape(format!(
+            "{} parents for {points} points",
+            parents.len()
+        )));
+    }
+    for (i, p) in parents.iter().enumerate() {
+        if let Some(p) = *p {
+            if p >= points || p == i {
+                return Err(Error::Invalid(format!(
+                    "point {i} has parent {p}, out of range or itself"
+                )));
+            }
+        }
+    }
+    if !(fps.is_finite() && fps > 0.0) {
+        return Err(Error::Invalid(format!("frame rate {fps} must be positive")));
+    }
+    let all = Mask::all_observed(frames, points);
+    let mask = mask.unwrap_or(&all);
+    mask.check_shape(positions)?;
+    for f in 0..frames {
+        for p in 0..points {
+            if mask.observed(f, p) {
+                if let Some(v) = positions.xyz(f, p).iter().find(|v| !v.is_finite()) {
+                    return Err(Error::Invalid(format!(
+                        "observed point {p} in frame {f} holds {v}"
+                    )));
+                }
+            }
+        }
+    }
+    let mut out = Vec::new();
+    if opts.spikes {
+        spikes(positions, mask, opts, &mut out);
+    }
+    if opts.frozen {
+        frozen(positions, mask, parents, fps, opts, &mut out);
+    }
+    if opts.bone_lengths {
+        bone_lengths(positions, mask, parents, opts, &mut out);
+    }
+    out.sort_by(|a, b| {
+        (a.point, a.first, a.kind as u8)
+            .cmp(&(b.point, b.first, b.kind as u8))
+            .then(a.last.cmp(&b.last))
+    });
+    Ok(out)
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+/// Median and median absolute deviation.
+fn median_mad(values: &[f64]) -> (f64, f64) {
+    let mut v = values.to_vec();
+    let m = median(&mut v);
+    let mut dev: Vec<f64> = values.iter().map(|x| (x - m).abs()).collect();
+    (m, median(&mut dev))
+}
+
+/// Turns per-frame scores (`None` = not flagged) into ranges of consecutive flagged frames.
+fn push_runs(
+    point: usize,
+    kind: Kind,
+    scores: &[Option<f64>],
+    min_len: usize,
+    out: &mut Vec<Range>,
+) {
+    let mut run: Option<(usize, f64)> = None;
+    for (f, s) in scores.iter().enumerate() {
+        match (s, run) {
+            (Some(s), None) => run = Some((f, *s)),
+            (Some(s), Some((start, best))) => run = Some((start, best.max(*s))),
+            (None, Some((start, best))) => {
+                if f - start >= min_len {
+                    out.push(Range {
+                        point,
+                        first: start,
+                        last: f - 1,
+                        kind,
+                        score: best,
+                    });
+                }
+                run = None;
+            }
+            (None, None) => {}
+        }
+    }
+    if let Some((start, best)) = run {
+        if scores.len() - start >= min_len {
+            out.push(Range {
+                point,
+                first: start,
+                last: scores.len() - 1,
+                kind,
+                score: best,
+            });
+        }
+    }
+}
+
+fn spikes(positions: &Positions, mask: &Mask, opts: &DetectOptions, out: &mut Vec<Range>) {
+    let (frames, points) = (positions.frames, positions.points);
+    if frames < 3 {
+        return;
+    }
+    // Acceleration per point and frame (frames 1..frames-1), where all three frames are seen.
+    let mut accel: Vec<Vec<Option<f64>>> = vec![vec![None; frames]; points];
+    let mut everything = Vec::new();
+    for (p, track) in accel.iter_mut().enumerate() {
+        for (f, slot) in track.iter_mut().enumerate().take(frames - 1).skip(1) {
+            if mask.observed(f - 1, p) && mask.observed(f, p) && mask.observed(f + 1, p) {
+                let a =
+                    positions.get(f + 1, p) - 2.0 * positions.get(f, p) + positions.get(f - 1, p);
+                *slot = Some(a.length());
+                everything.push(a.length());
+            }
+        }
+    }
+    let (_, global_mad) = median_mad(&everything);
+    let floor = (0.1 * global_mad).max(1e-9);
+    for (p, track) in accel.iter().enumerate() {
+        let values: Vec<f64> = track.iter().flatten().copied().collect();
+        if values.len() < 10 {
+            continue;
+        }
+        let (m, mad) = median_mad(&values);
+        let spread = 1.4826 * mad.max(floor);
+        let scores: Vec<Option<f64>> = track
+            .iter()
+            .map(|a| {
+                a.map(|a| (a - m) / spread)
+                    .filter(|z| *z > opts.spike_threshold)
+            })
+            .collect();
+        push_runs(p, Kind::Spike, &scores, 1, out);
+    }
+}
+
+fn frozen(
+    positions: &Positions,
+    mask: &Mask,
+    parents: &[Option<usize>],
+    fps: f64,
+    opts: &DetectOptions,
+    out: &mut Vec<Range>,
+) {
+    let (frames, points) = (positions.frames, positions.points);
+    if frames < 2 {
+        return;
+    }
+    let mut neighbours: Vec<Vec<usize>> = vec![Vec::new(); points];
+    for (i, p) in parents.iter().enumerate() {
+        if let Some(p) = *p {
+            neighbours[i].push(p);
+            neighbours[p].push(i);
+        }
+    }
+    // Speed at frame f from the step f-1 → f (frame 0 takes the first step's).
+    let speed = |f: usize, p: usize| -> Option<f64> {
+        let (a, b) = if f == 0 { (0, 1) } else { (f - 1, f) };
+        (mask.observed(a, p) && mask.observed(b, p))
+            .then(|| (positions.get(b, p) - positions.get(a, p)).length() * fps)
+    };
+    for (p, around) in neighbours.iter().enumerate() {
+        if around.is_empty() {
+            continue;
+        }
+        let scores: Vec<Option<f64>> = (0..frames)
+            .map(|f| {
+                let own = speed(f, p)?;
+                if own >= opts.frozen_speed {
+                    return None;
+                }
+                let mut sum = 0.0;
+                for &n in around {
+                    let s = speed(f, n)?;
+                    if s <= opts.neighbour_speed {
+                        return None;
+                    }
+                    sum += s;
+                }
+                Some(sum / around.len() as f64 / own.max(1e-4))
+            })
+            .collect();
+        push_runs(p, Kind::Frozen, &scores, opts.frozen_min_frames, out);
+    }
+}
+
+fn bone_lengths(
+    positions: &Positions,
+    mask: &Mask,
+    parents: &[Option<usize>],
+    opts: &DetectOptions,
+    out: &mut Vec<Range>,
+) {
+    let frames = positions.frames;
+    for (p, parent) in parents.iter().enumerate() {
+        let Some(q) = *parent else { continue };
+        let lengths: Vec<Option<f64>> = (0..frames)
+            .map(|f| {
+                (mask.observed(f, p) && mask.observed(f, q))
+                    .then(|| positions.get(f, p).distance(positions.get(f, q)))
+            })
+            .collect();
+        let mut seen: Vec<f64> = lengths.iter().flatten().copied().collect();
+        if seen.is_empty() {
+            continue;
+        }
+        let m = median(&mut seen);
+        // A bone of no length (two points on one spot) has no length to keep.
+        if m <= 1e-6 {
+            continue;
+        }
+        let limit = (opts.bone_relative * m).max(opts.bone_absolute);
+        let scores: Vec<Option<f64>> = lengths
+            .iter()
+            .map(|l| {
+                l.map(|l| (l - m).abs())
+                    .filter(|d| *d > limit)
+                    .map(|d| d / m)
+            })
+            .collect();
+        push_runs(p, Kind::BoneLength, &scores, 1, out);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DVec3;
+
+    /// Three points in a chain walking along x at 1 m/s with a small sway, 120 fps.
+    fn walk(frames: usize) -> Positions {
+        let mut p = Positions::zeros(frames, 3);
+        for f in 0..frames {
+            let t = f as f64 / 120.0;
+            let sway = 0.05 * (6.0 * t).sin();
+            p.set(f, 0, DVec3::new(t, 1.0, sway));
+            p.set(f, 1, DVec3::new(t + 0.1 * (3.0 * t).cos(), 0.6, sway));
+            p.set(f, 2, DVec3::new(t + 0.2 * (3.0 * t).cos(), 0.2, 0.5 * sway));
+        }
+        p
+    }
+
+    const PARENTS: [Option<usize>; 3] = [None, Some(0), Some(1)];
+
+    #[test]
+    fn clean_motion_has_no_ranges() {
+        let p = walk(600);
+        let r = detect(&p, None, &PARENTS, 120.0, &DetectOptions::default()).unwrap();
+        assert!(r.is_empty(), "{r:?}");
+    }
+
+    #[test]
+    fn each_kind_is_found_where_it_was_put() {
+        let mut p = walk(600);
+        // A spike on point 2 at frame 100.
+        let v = p.get(100, 2);
+        p.set(100, 2, v + DVec3::new(0.0, 0.08, 0.0));
+        // Point 1 held still for frames 300..=339 (its neighbours keep walking).
+        let held = p.get(300, 1);
+        for f in 300..340 {
+            p.set(f, 1, held);
+        }
+        let r = detect(&p, None, &PARENTS, 120.0, &DetectOptions::default()).unwrap();
+        let spike = r
+            .iter()
+            .find(|r| r.kind == Kind::Spike && r.point == 2)
+            .expect("spike");
+        assert!((99..=101).contains(&spike.first) && (99..=101).contains(&spike.last));
+        let frozen = r.iter().find(|r| r.kind == Kind::Frozen).expect("frozen");
+        assert_eq!(frozen.point, 1);
+        assert!(frozen.first <= 302 && frozen.last >= 337, "{frozen:?}");
+        // The held point also stretches its bones.
+        assert!(r.iter().any(|r| r.kind == Kind::BoneLength && r.point == 1));
+    }
+
+    #[test]
+    fn missing_entries_are_not_read() {
+        let mut p = walk(200);
+        let mut m = Mask::all_observed(200, 3);
+        for f in 50..60 {
+            p.set(f, 2, DVec3::splat(f64::NAN));
+            m.set(f, 2, false);
+        }
+        let r = detect(&p, Some(&m), &PARENTS, 120.0, &DetectOptions::default()).unwrap();
+        assert!(r.is_empty(), "{r:?}");
+        m.set(55, 2, true);
+        let e = detect(&p, Some(&m), &PARENTS, 120.0, &DetectOptions::default()).unwrap_err();
+        assert!(e.to_string().contains("frame 55"), "{e}");
+    }
+
+    #[test]
+    fn bad_options_and_shapes_are_errors() {
+        let p = walk(20);
+        let opts = DetectOptions {
+            spike_threshold: f64::NAN,
+            ..DetectOptions::default()
+        };
+        assert!(detect(&p, None, &PARENTS, 120.0, &opts).is_err());
+        assert!(detect(&p, None, &PARENTS[..2], 120.0, &DetectOptions::default()).is_err());
+        assert!(detect(
+            &p,
+            None,
+            &[None, Some(1), Some(1)],
+            120.0,
+            &DetectOptions::default()
+        )
+        .is_err());
+        assert!(detect(&p, None, &PARENTS, 0.0, &DetectOptions::default()).is_err());
+    }
+
+    /// A real walk: rigid bones never trip the bone-length detector, and a 5 cm jump of one
+    /// joint for one frame is found at that frame.
+    #[test]
+    fn real_take_with_an_injected_spike() {
+        let path = crate::cmu::data_dir().join("cmu/subjects/02/02_01.amc");
+        let (skel, clip) = crate::io::read_motion(&path, None).unwrap();
+        let mut p = crate::kinematics::forward(&skel, &clip).unwrap();
+        let parents: Vec<Option<usize>> = skel.points().iter().map(|q| q.parent).collect();
+        let clean = detect(&p, None, &parents, 120.0, &DetectOptions::default()).unwrap();
+        assert!(
+            clean.iter().all(|r| r.kind != Kind::BoneLength),
+            "{clean:?}"
+        );
+        let wrist = skel
+            .points()
+            .iter()
+            .position(|q| q.name == "lwrist")
+            .unwrap();
+        let v = p.get(200, wrist);
+        p.set(200, wrist, v + DVec3::new(0.05, 0.0, 0.0));
+        let r = detect(&p, None, &parents, 120.0, &DetectOptions::default()).unwrap();
+        assert!(
+            r.iter().any(|r| r.kind == Kind::Spike
+                && r.point == wrist
+                && r.first <= 200
+                && r.last >= 200),
+            "{r:?}"
+        );
+    }
+}
