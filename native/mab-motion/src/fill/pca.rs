@@ -1,0 +1,653 @@
+//! Low-rank reconstruction of missing points from the rest of the body, in the manner of
+//! Gløersen & Federolf, "Predicting Missing Marker Trajectories in Human Motion Data Using
+//! Marker Intercorrelations", PLoS ONE 11(3): e0152616 (2016).
+//!
+//! As in the paper, every frame is one vector of all point coordinates, a principal component
+//! analysis of those vectors captures how the points move together, and a frame's missing
+//! coordinates are read off the components that its observed coordinates determine. Several
+//! points may be missing in the same frame. Where we depart from the paper:
+//! - Posture, not position: the PCA is of centroid-relative frames, and each frame's solve has
+//!   its own free translation, so the root may be missing like any other point and a clip
+//!   that travels across the room does not spend components on the path.
+//! - The components come from every frame, gaps included, by iterating (an EM-style
+//!   imputation): start from linear interpolation, fit the PCA, re-estimate the missing
+//!   coordinates, refit, until nothing moves by more than [`PcaOptions::tolerance`]. The paper
+//!   fits on complete frames only, which protocol A's 50% setting leaves almost none of.
+//! - A frame's component scores are a regularised least-squares fit to its observed
+//!   coordinates: each kept component `i` with variance `λ_i` gets the ridge `σ²/λ_i`, `σ²` the
+//!   mean variance of the discarded components (the conditional mean of probabilistic PCA).
+//!   With few points observed, as in protocol C's dense case, this keeps the fit from
+//!   amplifying small components.
+//! - The number of components is the smallest that explains [`PcaOptions::variance`] of the
+//!   posture variance (the paper keeps a fixed fraction too).
+//! - [`PcaOptions::blend_boundaries`]: the reconstruction of each gap is shifted by the model's
+//!   error on the observed frame either side of it, interpolated linearly across the gap, so
+//!   that the filled track meets the observed one (the model's error varies slowly in time).
+//!   The paper has no such step.
+//!
+//! The defaults were chosen on validation clips only (see the crate's tests and the report in
+//! the commit history), never on the test clips of PROTOCOL.md.
+
+use crate::masks::Rng;
+use crate::{Mask, Positions};
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PcaOptions {
+    /// Fraction of the posture variance that the kept components explain.
+    pub variance: f64,
+    /// Most refits of the components.
+    pub max_iterations: usize,
+    /// Stop once no missing coordinate moves by more than this (metres) in one refit.
+    pub tolerance: f64,
+    /// Shift each gap's reconstruction to meet the observed samples either side of it.
+    pub blend_boundaries: bool,
+    /// Each refit moves the missing coordinates this multiple of the way to the new
+    /// reconstruction (over-relaxation: EM-style imputation creeps when much is missing).
+    pub relaxation: f64,
+    /// Multiplies the ridge `σ²/λ_i` on the component scores.
+    pub ridge_scale: f64,
+    /// At most this many components, whatever `variance` asks for (the cost of a refit grows
+    /// with their square; real postures rarely need more than 20).
+    pub max_components: usize,
+}
+
+impl Default for PcaOptions {
+    fn default() -> Self {
+        PcaOptions {
+            variance: 0.99,
+            max_iterations: 50,
+            tolerance: 1e-5,
+            blend_boundaries: true,
+            relaxation: 1.0,
+            ridge_scale: 10.0,
+            max_components: 30,
+        }
+    }
+}
+
+/// One frame that has something to reconstruct: which coordinates are missing.
+struct GapFrame {
+    frame: usize,
+    missing: Vec<usize>,
+}
+
+/// The fitted model: `x_c = t_axis(c) + mean_c + Σ_i basis[c][i] z_i` per frame.
+struct Model {
+    dim: usize,
+    k: usize,
+    mean: Vec<f64>,
+    /// `dim × k`, row-major.
+    basis: Vec<f64>,
+    /// `σ² / λ_i` per kept component.
+    ridge: Vec<f64>,
+    /// `Σ_points basis[(point, axis)][i]`, `3 × k`: the components' net translation (zero in
+    /// exact arithmetic, kept so the normal equations are exact).
+    drift: Vec<f64>,
+}
+
+/// Replaces the missing entries of `work` (which must be finite everywhere: the caller
+/// initialises the gaps) by their low-rank reconstruction. Observed entries are not written.
+pub fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
+    let (frames, points) = (work.frames, work.points);
+    let dim = 3 * points;
+    if frames < 2 || points < 2 || work.data.iter().any(|v| !v.is_finite()) {
+        return;
+    }
+    let rows: Vec<GapFrame> = (0..frames)
+        .filter_map(|f| {
+            let observed = (0..points).filter(|p| mask.observed(f, *p)).count();
+            // A frame with nothing observed has nothing to fit; it keeps its interpolation.
+            if observed == points || observed == 0 {
+                return None;
+            }
+            let missing = (0..dim).filter(|c| !mask.observed(f, c / 3)).collect();
+            Some(GapFrame { frame: f, missing })
+        })
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    let mut subspace = Subspace::new(dim);
+    let mut model = None;
+    for _ in 0..opts.max_iterations.max(1) {
+        let m = fit(work, &mut subspace, opts);
+        let mut change = 0.0f64;
+        let mut cached: Option<(&[usize], Option<Factor>)> = None;
+        for row in &rows {
+            if cached
+                .as_ref()
+                .is_none_or(|(missing, _)| *missing != row.missing.as_slice())
+            {
+                cached = Some((&row.missing, factor(&m, &row.missing)));
+            }
+            let Some((_, Some(fac))) = &cached else {
+                continue;
+            };
+            let values = solve(&m, fac, work.frame(row.frame), &row.missing);
+            let frame = work.frame_mut(row.frame);
+            for (c, v) in row.missing.iter().zip(values) {
+                let step = opts.relaxation * (v - frame[*c]);
+                change = change.max(step.abs());
+                frame[*c] += step;
+            }
+        }
+        model = Some(m);
+        if change < opts.tolerance {
+            break;
+        }
+    }
+    if let (true, Some(m)) = (opts.blend_boundaries, model) {
+        blend_boundaries(work, mask, &m);
+    }
+}
+
+fn identity(n: usize) -> Vec<f64> {
+    let mut v = vec![0.0; n * n];
+    for i in 0..n {
+        v[i * n + i] = 1.0;
+    }
+    v
+}
+
+/// An orthonormal basis (`dim × width`, row-major) of the leading eigenvectors' span, kept
+/// from one refit to the next so that each refit needs only a couple of power steps.
+struct Subspace {
+    dim: usize,
+    width: usize,
+    q: Vec<f64>,
+    rng: Rng,
+    /// Power steps to take at the next fit: many for a fresh basis, few once it has settled.
+    steps: usize,
+}
+
+impl Subspace {
+    /// Columns to start with: mocap postures need 5 to 20 components for 99% of the variance.
+    const START_WIDTH: usize = 24;
+    const FRESH_STEPS: usize = 12;
+    const WARM_STEPS: usize = 2;
+
+    fn new(dim: usize) -> Self {
+        // A fixed seed: the fill must be deterministic.
+        let mut s = Subspace {
+            dim,
+            width: 0,
+            q: Vec::new(),
+            rng: Rng::new(0x6d61_625f_7063_6131),
+            steps: Self::FRESH_STEPS,
+        };
+        s.widen(Self::START_WIDTH.min(dim));
+        s
+    }
+
+    /// Adds random columns up to `width` and re-orthonormalises.
+    fn widen(&mut self, width: usize) {
+        let (dim, old) = (self.dim, self.width);
+        let mut q = vec![0.0; dim * width];
+        for r in 0..dim {
+            for c in 0..width {
+                q[r * width + c] = if c < old {
+                    self.q[r * old + c]
+                } else {
+                    self.rng.next_f64() - 0.5
+                };
+            }
+        }
+        self.q = q;
+        self.width = width;
+        self.orthonormalise();
+        self.steps = Self::FRESH_STEPS;
+    }
+
+    /// Modified Gram–Schmidt on the columns; a column that collapses is replaced by a random
+    /// one (the span it lost carried no variance).
+    fn orthonormalise(&mut self) {
+        let (dim, w) = (self.dim, self.width);
+        for c in 0..w {
+            for attempt in 0..4 {
+                for prev in 0..c {
+                    let dot: f64 = (0..dim)
+                        .map(|r| self.q[r * w + c] * self.q[r * w + prev])
+                        .sum();
+                    for r in 0..dim {
+                        self.q[r * w + c] -= dot * self.q[r * w + prev];
+                    }
+                }
+                let norm = (0..dim)
+                    .map(|r| self.q[r * w + c].powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                if norm > 1e-10 || attempt == 3 {
+                    let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
+                    for r in 0..dim {
+                        self.q[r * w + c] *= inv;
+                    }
+                    break;
+                }
+                for r in 0..dim {
+                    self.q[r * w + c] = self.rng.next_f64() - 0.5;
+                }
+            }
+        }
+    }
+
+    /// `C Q` for the symmetric `dim × dim` matrix `c`.
+    fn times(&self, c: &[f64]) -> Vec<f64> {
+        let (dim, w) = (self.dim, self.width);
+        let mut out = vec![0.0; dim * w];
+        for i in 0..dim {
+            let o = &mut out[i * w..(i + 1) * w];
+            for l in 0..dim {
+                let cil = c[i * dim + l];
+                if cil == 0.0 {
+                    continue;
+                }
+                for (x, ql) in o.iter_mut().zip(&self.q[l * w..(l + 1) * w]) {
+                    *x += cil * ql;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Fits the model to the current `work`: the leading principal components of its
+/// centroid-relative frames, by subspace iteration on their covariance with a Rayleigh–Ritz
+/// step (Jacobi on the small projected matrix).
+fn fit(work: &Positions, subspace: &mut Subspace, opts: &PcaOptions) -> Model {
+    let (variance, ridge_scale) = (opts.variance, opts.ridge_scale);
+    let max_components = opts.max_components.max(1);
+    let (frames, points) = (work.frames, work.points);
+    let dim = 3 * points;
+    let mut centred = vec![0.0; frames * dim];
+    for f in 0..frames {
+        let x = work.frame(f);
+        let mut c = [0.0; 3];
+        for p in 0..points {
+            for a in 0..3 {
+                c[a] += x[3 * p + a];
+            }
+        }
+        for v in c.iter_mut() {
+            *v /= points as f64;
+        }
+        let row = &mut centred[f * dim..(f + 1) * dim];
+        for (i, v) in row.iter_mut().enumerate() {
+            *v = x[i] - c[i % 3];
+        }
+    }
+    let mut mean = vec![0.0; dim];
+    for row in centred.chunks_exact(dim) {
+        for (m, v) in mean.iter_mut().zip(row) {
+            *m += v;
+        }
+    }
+    for m in mean.iter_mut() {
+        *m /= frames as f64;
+    }
+    for row in centred.chunks_exact_mut(dim) {
+        for (v, m) in row.iter_mut().zip(&mean) {
+            *v -= m;
+        }
+    }
+    let mut cov = vec![0.0; dim * dim];
+    for row in centred.chunks_exact(dim) {
+        for i in 0..dim {
+            let ri = row[i];
+            if ri == 0.0 {
+                continue;
+            }
+            let out = &mut cov[i * dim + i..(i + 1) * dim];
+            for (o, rj) in out.iter_mut().zip(&row[i..]) {
+                *o += ri * rj;
+            }
+        }
+    }
+    for i in 0..dim {
+        for j in i..dim {
+            let v = cov[i * dim + j] / frames as f64;
+            cov[i * dim + j] = v;
+            cov[j * dim + i] = v;
+        }
+    }
+    let total: f64 = (0..dim).map(|i| cov[i * dim + i]).sum();
+
+    loop {
+        for _ in 0..subspace.steps {
+            subspace.q = subspace.times(&cov);
+            subspace.orthonormalise();
+        }
+        subspace.steps = Subspace::WARM_STEPS;
+        // Rayleigh–Ritz: diagonalise Qᵀ C Q and rotate Q with it.
+        let w = subspace.width;
+        let cq = subspace.times(&cov);
+        let mut small = vec![0.0; w * w];
+        for r in 0..dim {
+            for i in 0..w {
+                let qi = subspace.q[r * w + i];
+                for j in 0..w {
+                    small[i * w + j] += qi * cq[r * w + j];
+                }
+            }
+        }
+        let mut rot = identity(w);
+        jacobi(&mut small, &mut rot, w);
+        let mut order: Vec<usize> = (0..w).collect();
+        let eigen = |i: usize| small[i * w + i].max(0.0);
+        order.sort_by(|a, b| eigen(*b).total_cmp(&eigen(*a)));
+        let mut q = vec![0.0; dim * w];
+        for r in 0..dim {
+            for (c, col) in order.iter().enumerate() {
+                q[r * w + c] = (0..w)
+                    .map(|l| subspace.q[r * w + l] * rot[l * w + col])
+                    .sum();
+            }
+        }
+        subspace.q = q;
+        let values: Vec<f64> = order.iter().map(|i| eigen(*i)).collect();
+
+        let mut k = 0;
+        let mut explained = 0.0;
+        while k < w.min(max_components) && (explained < variance * total || k == 0) {
+            explained += values[k];
+            k += 1;
+        }
+        // Too narrow to hold the variance asked for, or to keep a margin of columns beyond
+        // the last one kept (power steps converge slowly at the edge): widen, iterate again.
+        let short = explained < variance * total && k < max_components;
+        if (short || k + 4 > w) && w < dim {
+            subspace.widen((2 * w).min(dim));
+            continue;
+        }
+        // Centring removes three directions (the translations), whose eigenvalues are zero;
+        // they are not noise and stay out of σ².
+        let discarded = dim.saturating_sub(3 + k).max(1);
+        let sigma2 = ((total - explained).max(0.0) / discarded as f64).max(1e-12);
+        let kept: Vec<usize> = (0..k).filter(|i| values[*i] > 1e-15).collect();
+        let k = kept.len();
+        let mut basis = vec![0.0; dim * k];
+        for r in 0..dim {
+            for (i, col) in kept.iter().enumerate() {
+                basis[r * k + i] = subspace.q[r * w + col];
+            }
+        }
+        let ridge = kept
+            .iter()
+            .map(|i| ridge_scale * sigma2 / values[*i])
+            .collect();
+        let mut drift = vec![0.0; 3 * k];
+        for c in 0..dim {
+            for i in 0..k {
+                drift[(c % 3) * k + i] += basis[c * k + i];
+            }
+        }
+        return Model {
+            dim,
+            k,
+            mean,
+            basis,
+            ridge,
+            drift,
+        };
+    }
+}
+
+/// Cyclic Jacobi eigenvalue iteration on the symmetric `n × n` matrix `a` (row-major): on
+/// return `a` is diagonal up to rounding (its diagonal the eigenvalues) and every rotation has
+/// been applied to the columns of `v` too, so `v_out = v_in · J` holds the eigenvectors of
+/// `v_in · a_in · v_inᵀ`.
+pub(crate) fn jacobi(a: &mut [f64], v: &mut [f64], n: usize) {
+    const MAX_SWEEPS: usize = 60;
+    let scale: f64 = (0..n).map(|i| a[i * n + i].abs()).sum::<f64>() / n.max(1) as f64;
+    // Off-diagonal entries below this are rounding noise of the covariance; rotating them
+    // would only churn the near-null space (centring alone leaves three zero eigenvalues).
+    let negligible = 1e-15 * scale;
+    for _ in 0..MAX_SWEEPS {
+        let mut rotated = false;
+        for p in 0..n {
+            for q in p + 1..n {
+                let apq = a[p * n + q];
+                if apq.abs() <= negligible {
+                    continue;
+                }
+                rotated = true;
+                let app = a[p * n + p];
+                let aqq = a[q * n + q];
+                let theta = (aqq - app) / (2.0 * apq);
+                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for k in 0..n {
+                    let akp = a[k * n + p];
+                    let akq = a[k * n + q];
+                    a[k * n + p] = c * akp - s * akq;
+                    a[k * n + q] = s * akp + c * akq;
+                }
+                for k in 0..n {
+                    let apk = a[p * n + k];
+                    let aqk = a[q * n + k];
+                    a[p * n + k] = c * apk - s * aqk;
+                    a[q * n + k] = s * apk + c * aqk;
+                }
+                a[p * n + q] = 0.0;
+                a[q * n + p] = 0.0;
+                for k in 0..n {
+                    let vkp = v[k * n + p];
+                    let vkq = v[k * n + q];
+                    v[k * n + p] = c * vkp - s * vkq;
+                    v[k * n + q] = s * vkp + c * vkq;
+                }
+            }
+        }
+        if !rotated {
+            return;
+        }
+    }
+}
+
+/// The Cholesky factor of one missing pattern's normal equations (frames that share a pattern,
+/// as the frames of a protocol A block or of a long gap do, share it).
+struct Factor {
+    n: usize,
+    lower: Vec<f64>,
+    is_missing: Vec<bool>,
+}
+
+/// Factors the normal equations of the fit of `[t; z]` to a frame's coordinates other than
+/// `missing`. `None` when they are singular (nothing observed).
+fn factor(model: &Model, missing: &[usize]) -> Option<Factor> {
+    let (k, dim) = (model.k, model.dim);
+    let n = 3 + k;
+    // Normal equations over every coordinate, then the missing ones taken out.
+    let mut a = vec![0.0; n * n];
+    let points = (dim / 3) as f64;
+    for axis in 0..3 {
+        a[axis * n + axis] = points;
+        for i in 0..k {
+            let d = model.drift[axis * k + i];
+            a[axis * n + 3 + i] = d;
+            a[(3 + i) * n + axis] = d;
+        }
+    }
+    for i in 0..k {
+        a[(3 + i) * n + 3 + i] = 1.0 + model.ridge[i];
+    }
+    let mut is_missing = vec![false; dim];
+    for c in missing {
+        is_missing[*c] = true;
+        let axis = c % 3;
+        let row = &model.basis[c * k..(c + 1) * k];
+        a[axis * n + axis] -= 1.0;
+        for i in 0..k {
+            a[axis * n + 3 + i] -= row[i];
+            a[(3 + i) * n + axis] -= row[i];
+            let out = &mut a[(3 + i) * n + 3..(3 + i) * n + 3 + k];
+            for (o, r) in out.iter_mut().zip(row) {
+                *o -= row[i] * r;
+            }
+        }
+    }
+    cholesky(&mut a, n)?;
+    Some(Factor {
+        n,
+        lower: a,
+        is_missing,
+    })
+}
+
+/// The model's values for the coordinates `missing` of one frame, fitted to the frame's other
+/// coordinates (`frame` holds all of them; only the others are read).
+fn solve(model: &Model, factor: &Factor, frame: &[f64], missing: &[usize]) -> Vec<f64> {
+    let k = model.k;
+    let basis = |c: usize| &model.basis[c * k..(c + 1) * k];
+    let mut b = vec![0.0; factor.n];
+    for (c, x) in frame.iter().enumerate() {
+        if factor.is_missing[c] {
+            continue;
+        }
+        let y = x - model.mean[c];
+        b[c % 3] += y;
+        for (bi, r) in b[3..].iter_mut().zip(basis(c)) {
+            *bi += r * y;
+        }
+    }
+    cholesky_solve(&factor.lower, &mut b, factor.n);
+    missing
+        .iter()
+        .map(|c| {
+            let z: f64 = basis(*c).iter().zip(&b[3..]).map(|(r, z)| r * z).sum();
+            model.mean[*c] + b[c % 3] + z
+        })
+        .collect()
+}
+
+/// [`factor`] and [`solve`] for one frame.
+fn reconstruct(model: &Model, frame: &[f64], missing: &[usize]) -> Option<Vec<f64>> {
+    let f = factor(model, missing)?;
+    Some(solve(model, &f, frame, missing))
+}
+
+/// Overwrites the symmetric positive definite `a` (`n × n`) with its lower Cholesky factor;
+/// `None` if it is not positive definite.
+fn cholesky(a: &mut [f64], n: usize) -> Option<()> {
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for l in 0..j {
+            d -= a[j * n + l] * a[j * n + l];
+        }
+        if d.is_nan() || d <= 1e-12 {
+            return None;
+        }
+        let d = d.sqrt();
+        a[j * n + j] = d;
+        for i in j + 1..n {
+            let mut s = a[i * n + j];
+            for l in 0..j {
+                s -= a[i * n + l] * a[j * n + l];
+            }
+            a[i * n + j] = s / d;
+        }
+    }
+    Some(())
+}
+
+/// Solves `L Lᵀ x = b` in place, `lower` from [`cholesky`].
+fn cholesky_solve(lower: &[f64], b: &mut [f64], n: usize) {
+    for i in 0..n {
+        let mut s = b[i];
+        for l in 0..i {
+            s -= lower[i * n + l] * b[l];
+        }
+        b[i] = s / lower[i * n + i];
+    }
+    for i in (0..n).rev() {
+        let mut s = b[i];
+        for l in i + 1..n {
+            s -= lower[l * n + i] * b[l];
+        }
+        b[i] = s / lower[i * n + i];
+    }
+}
+
+/// See [`PcaOptions::blend_boundaries`]. The model's error is measured on the observed frame
+/// beside the gap with the missing pattern of the gap's own first (or last) frame, since how
+/// well the model does depends mostly on what it is missing.
+fn blend_boundaries(work: &mut Positions, mask: &Mask, model: &Model) {
+    let (frames, points) = (work.frames, work.points);
+    for p in 0..points {
+        for (first, last) in mask.gaps(p) {
+            // The model's error on point `p` at the observed frame `at`, predicted with what is
+            // missing at `at` and at `like` (which includes `p`) treated as missing.
+            let error_at = |at: usize, like: usize| -> Option<[f64; 3]> {
+                let missing: Vec<usize> = (0..3 * points)
+                    .filter(|c| !mask.observed(like, c / 3) || !mask.observed(at, c / 3))
+                    .collect();
+                let predicted = reconstruct(model, work.frame(at), &missing)?;
+                let mut e = [0.0; 3];
+                for (c, v) in missing.iter().zip(predicted) {
+                    if c / 3 == p {
+                        e[c % 3] = work.frame(at)[*c] - v;
+                    }
+                }
+                Some(e)
+            };
+            let before = first.checked_sub(1).and_then(|at| error_at(at, first));
+            let after = (last + 1 < frames)
+                .then(|| error_at(last + 1, last))
+                .flatten();
+            let (lo, hi) = match (before, after) {
+                (Some(b), Some(a)) => (b, a),
+                (Some(b), None) => (b, b),
+                (None, Some(a)) => (a, a),
+                (None, None) => continue,
+            };
+            let span = (last + 2 - first) as f64;
+            for f in first..=last {
+                let t = (f + 1 - first) as f64 / span;
+                let frame = work.frame_mut(f);
+                for axis in 0..3 {
+                    frame[3 * p + axis] += lo[axis] + (hi[axis] - lo[axis]) * t;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jacobi_diagonalises_a_symmetric_matrix() {
+        let n = 4;
+        let m = [
+            4.0, 1.0, -2.0, 0.5, //
+            1.0, 3.0, 0.0, 1.5, //
+            -2.0, 0.0, 5.0, -1.0, //
+            0.5, 1.5, -1.0, 2.0,
+        ];
+        let mut a = m.to_vec();
+        let mut v = identity(n);
+        jacobi(&mut a, &mut v, n);
+        for col in 0..n {
+            let lambda = a[col * n + col];
+            for i in 0..n {
+                let mv: f64 = (0..n).map(|j| m[i * n + j] * v[j * n + col]).sum();
+                assert!((mv - lambda * v[i * n + col]).abs() < 1e-12);
+            }
+        }
+        let trace: f64 = (0..n).map(|i| a[i * n + i]).sum();
+        assert!((trace - 14.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn cholesky_solves_spd_and_refuses_indefinite() {
+        let mut a = vec![4.0, 2.0, 2.0, 3.0];
+        assert!(cholesky(&mut a, 2).is_some());
+        let mut x = vec![2.0, 1.0];
+        cholesky_solve(&a, &mut x, 2);
+        assert!((4.0 * x[0] + 2.0 * x[1] - 2.0).abs() < 1e-14);
+        assert!((2.0 * x[0] + 3.0 * x[1] - 1.0).abs() < 1e-14);
+        let mut a = vec![1.0, 2.0, 2.0, 1.0];
+        assert!(cholesky(&mut a, 2).is_none());
+    }
+}
