@@ -1048,3 +1048,126 @@ fn rest_frame_rotations_round_trip() {
     let err = Pose::from_rest_frame_rotations(&skel, DVec3::ZERO, &bad).unwrap_err();
     assert!(err.to_string().contains("\"b\""), "{err}");
 }
+
+/// Per pair, the mean and standard deviation (metres) of `fk − marker` over the take, after
+/// turning the z-up markers to y up and fitting the yaw and shift between the two worlds.
+fn marker_offsets(
+    fk: &Positions,
+    markers: &Positions,
+    pairs: &[(usize, Vec<usize>)],
+) -> (f64, Vec<(f64, f64)>) {
+    let frames = fk.frames.min(markers.frames);
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for f in 0..frames {
+        for (p, ms) in pairs {
+            let m = ms
+                .iter()
+                .map(|&k| markers.get(f, k))
+                .fold(DVec3::ZERO, |x, y| x + y)
+                / ms.len() as f64;
+            a.push(fk.get(f, *p));
+            b.push(DVec3::new(m.x, m.z, -m.y));
+        }
+    }
+    let mean = |v: &[DVec3]| v.iter().fold(DVec3::ZERO, |x, y| x + *y) / v.len() as f64;
+    let (ca, cb) = (mean(&a), mean(&b));
+    // Both worlds are upright: only a turn about y (2-D Procrustes) and a shift remain.
+    let (mut dot, mut cross) = (0.0, 0.0);
+    for (x, y) in a.iter().zip(&b) {
+        let (x, y) = (*x - ca, *y - cb);
+        dot += x.x * y.x + x.z * y.z;
+        cross += y.z * x.x - y.x * x.z;
+    }
+    let yaw = cross.atan2(dot);
+    let turn = DQuat::from_rotation_y(yaw);
+    let mut per_pair = vec![Vec::new(); pairs.len()];
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        per_pair[i % pairs.len()].push(*x - (turn * (*y - cb) + ca));
+    }
+    let stats = per_pair
+        .iter()
+        .map(|d| {
+            let m = mean(d);
+            let var = d.iter().map(|v| (*v - m).length_squared()).sum::<f64>() / d.len() as f64;
+            (m.length(), var.sqrt())
+        })
+        .collect();
+    (yaw, stats)
+}
+
+/// ASF conventions checked against something that shares none of our code: CMU's own marker
+/// file of the take 02_01 (skin markers, z up, the same 343 frames). A joint centre sits a few
+/// centimetres from the markers placed over it, and stays there while the body moves; the
+/// same clip with the bones' rest orientations left out, or with the dof order read the other
+/// way, does not.
+#[test]
+fn asf_forward_kinematics_follows_the_markers_of_the_same_take() {
+    let Some(dir) = data_dir() else { return };
+    let c = mab_motion::c3d::read_c3d(&dir.join("c3d/02_01.c3d")).unwrap();
+    let (skel, clip) = cmu_clip(&dir, "02_01");
+    assert_eq!(c.frames(), clip.frames);
+    assert_eq!(c.mask.missing_count(), 0);
+    let marker = |n: &str| {
+        c.labels
+            .iter()
+            .position(|l| l.rsplit(':').next() == Some(n))
+            .unwrap_or_else(|| panic!("no marker {n} in 02_01.c3d"))
+    };
+    let markers = |names: &[&str]| names.iter().map(|n| marker(n)).collect::<Vec<_>>();
+    // PROTOCOL.md points: 0 root, 2/7 knees (femur ends), 3/8 ankles (tibia ends),
+    // 18/25 elbows (humerus ends), 20/27 the `lwrist`/`rwrist` ends (which the wrist markers
+    // follow to about a centimetre; the radius ends sit ~7 cm back and swing with the
+    // forearm's roll), 16 head.
+    let pairs = vec![
+        (0, markers(&["LFWT", "RFWT", "LBWT", "RBWT"])),
+        (2, markers(&["LKNE"])),
+        (7, markers(&["RKNE"])),
+        (3, markers(&["LANK"])),
+        (8, markers(&["RANK"])),
+        (18, markers(&["LELB"])),
+        (25, markers(&["RELB"])),
+        (20, markers(&["LWRA", "LWRB"])),
+        (27, markers(&["RWRA", "RWRB"])),
+        (16, markers(&["LFHD", "RFHD", "LBHD", "RBHD"])),
+    ];
+    let (yaw, ours) = marker_offsets(&forward(&skel, &clip).unwrap(), &c.positions, &pairs);
+    for ((p, _), (offset, sd)) in pairs.iter().zip(&ours) {
+        eprintln!(
+            "02_01 point {p}: {offset:.3} m from its markers (sd {sd:.3} m); yaw {:.1}°",
+            yaw.to_degrees()
+        );
+        assert!(
+            *offset < 0.1 && *sd < 0.03,
+            "point {p}: {offset} m, sd {sd} m"
+        );
+    }
+    // The wrong readings, for contrast.
+    let mut no_axis = skel.clone();
+    for j in &mut no_axis.joints {
+        j.axis = DQuat::IDENTITY;
+    }
+    let (mut reversed, mut reversed_clip) = (skel.clone(), clip.clone());
+    let starts = skel.channel_offsets();
+    for (j, joint) in reversed.joints.iter_mut().enumerate() {
+        let rot: Vec<usize> = (0..joint.channels.len())
+            .filter(|&k| matches!(joint.channels[k], Channel::Rotation(_)))
+            .collect();
+        let mut channels = joint.channels.clone();
+        for (a, b) in rot.iter().zip(rot.iter().rev()) {
+            channels[*a] = joint.channels[*b];
+            for f in 0..clip.frames {
+                reversed_clip.frame_mut(f)[starts[j] + a] = clip.frame(f)[starts[j] + b];
+            }
+        }
+        joint.channels = channels;
+    }
+    for (what, s, cl) in [
+        ("no rest orientations", &no_axis, &clip),
+        ("dofs applied in the other order", &reversed, &reversed_clip),
+    ] {
+        let (_, wrong) = marker_offsets(&forward(s, cl).unwrap(), &c.positions, &pairs);
+        let worst = wrong.iter().map(|(o, sd)| o.max(*sd)).fold(0.0, f64::max);
+        eprintln!("02_01 with {what}: worst offset or sd {worst:.3} m");
+        assert!(worst > 0.1, "{what} should not match the markers: {worst}");
+    }
+}
