@@ -1,0 +1,369 @@
+"""What the operators and the batch entry do, as plain functions (no operator needed).
+
+Each takes the scene and the armature object and a `report(level, message)` callable; errors the
+user can act on are raised as `RepairError` with a message (operators turn them into
+`{'CANCELLED'}` + report, the batch entry into a failed take), never left as tracebacks.
+"""
+
+import time
+
+import numpy as np
+
+import bpy
+
+from . import compat, keyio, native, rig, rotations
+from .properties import resolve_method
+
+# Blender's armature space is z up; the library works y up (DESIGN.md): x stays, y_up = z,
+# z_up... = -y. As a rotation: +90 degrees about x.
+Z_UP_TO_Y_UP = rotations.from_axis(0, np.pi / 2)
+
+
+class RepairError(Exception):
+    """A repair or detection that cannot go ahead, with the reason for the user."""
+
+
+def _report_default(level, message):
+    print(f"mab: {level}: {message}")
+
+
+def armature_and_action(obj):
+    if obj is None:
+        raise RepairError("no active object: select an armature")
+    if obj.type != "ARMATURE":
+        raise RepairError(f"{obj.name!r} is not an armature")
+    anim = obj.animation_data
+    if anim is None or anim.action is None:
+        raise RepairError(f"armature {obj.name!r} has no action")
+    return obj, anim.action
+
+
+def read_take(obj):
+    obj, action = armature_and_action(obj)
+    try:
+        return keyio.Take(obj, action)
+    except keyio.TakeError as exc:
+        raise RepairError(str(exc)) from None
+
+
+def ensure_units(scene, obj, skel=None, force=False):
+    """Fill metres-per-unit and capture rate on first use (or on request); keep user edits."""
+    s = obj.mab
+    if s.units_found and not force:
+        return
+    if skel is None:
+        names, parents = keyio.bone_order(obj.data)
+        skel = rig.Skeleton(obj, names, parents)
+    cmu_like = mapping_scheme(skel) not in ("", "point-names")
+    mpu, how = rig.detect_metres_per_unit(scene, obj, skel, cmu_like)
+    fps, fps_how = rig.detect_fps(scene, obj)
+    if abs(fps - round(fps)) < 0.01:
+        # Blender stores 120 Hz from a BVH frame time of 0.0083333 s as 120 / 0.99996.
+        fps = float(round(fps))
+    s.metres_per_unit = mpu
+    s.units_source = how
+    s.fps = fps
+    s.fps_source = fps_how
+    s.units_found = True
+
+
+def mapping_scheme(skel):
+    if not native.available():
+        return ""
+    try:
+        return native.map_skeleton(abi_skeleton(skel, 1.0)).scheme
+    except native.MabError:
+        return ""
+
+
+def abi_skeleton(skel, metres_per_unit):
+    """The skeleton as the ABI takes it: metres, y up, one joint per bone (its head)."""
+    offsets = skel.offsets * metres_per_unit
+    orientations = skel.orientations.copy()
+    # Only the root sits in armature space; turning it turns the whole rig to y up.
+    orientations[0] = rotations.multiply(Z_UP_TO_Y_UP, orientations[0])
+    offsets[0] = rotations.rotate(Z_UP_TO_Y_UP, offsets[0])
+    return native.SkeletonData(
+        names=list(skel.names),
+        parents=list(skel.parents),
+        offsets=offsets,
+        orientations=orientations,
+    )
+
+
+def root_translation_to_abi(skel, locations, metres_per_unit):
+    """Root location channels -> the root's displacement from rest, metres, y up."""
+    d = rotations.rotate(skel.orientations[0], locations[:, 0])
+    return rotations.rotate(Z_UP_TO_Y_UP, d) * metres_per_unit
+
+
+def root_translation_from_abi(skel, translation, metres_per_unit):
+    d = rotations.rotate(rotations.conjugate(Z_UP_TO_Y_UP), translation / metres_per_unit)
+    return rotations.rotate(rotations.conjugate(skel.orientations[0]), d)
+
+
+def _bone_index(take):
+    return {n: j for j, n in enumerate(take.names)}
+
+
+def ranges_to_mask(obj, take, skel, ranges, use_descendants):
+    """(T, J) uint8 mask, 1 = observed, from stored ranges; ranges outside the take are clipped."""
+    T, J = take.frames, len(take.names)
+    mask = np.ones((T, J), dtype=np.uint8)
+    index = _bone_index(take)
+    unknown = []
+    for r in ranges:
+        j = index.get(r.bone)
+        if j is None:
+            unknown.append(r.bone)
+            continue
+        a = max(r.frame_start - take.frame_start, 0)
+        b = min(r.frame_end - take.frame_start, T - 1)
+        if a > b:
+            continue
+        mask[a:b + 1, j] = 0
+        if use_descendants:
+            for k in skel.descendants(j):
+                mask[a:b + 1, k] = 0
+    return mask, unknown
+
+
+def add_range(obj, bone, frame_start, frame_end, source="manual", score=0.0):
+    s = obj.mab
+    for r in s.ranges:
+        if r.bone == bone and r.frame_start == frame_start and r.frame_end == frame_end:
+            return r
+    r = s.ranges.add()
+    r.bone = bone
+    r.frame_start = int(min(frame_start, frame_end))
+    r.frame_end = int(max(frame_start, frame_end))
+    r.source = source
+    r.score = float(score)
+    s.active_range = len(s.ranges) - 1
+    return r
+
+
+def ranges_json(obj, take=None, only=None):
+    """The stored ranges in DESIGN.md's JSON form (0-based take frames + scene frames)."""
+    first = take.frame_start if take is not None else None
+    out = []
+    for r in (only if only is not None else obj.mab.ranges):
+        start = first if first is not None else r.frame_start
+        out.append({
+            "bone": r.bone,
+            "frame_start": int(r.frame_start - start),
+            "frame_end": int(r.frame_end - start),
+            "kind": r.source,
+            "score": float(r.score),
+            "scene_frame_start": int(r.frame_start),
+            "scene_frame_end": int(r.frame_end),
+        })
+    return {"ranges": out}
+
+
+def detect(scene, obj, *, use_missing=True, use_spikes=True, use_frozen=True,
+           use_bone_length=True, report=_report_default, replace=True):
+    """Propose ranges: missing keys from the F-curves; spikes, frozen joints and bone-length
+    jumps through libmab. Adds them to obj.mab.ranges and returns the list of dicts."""
+    take = read_take(obj)
+    s = obj.mab
+    found = []
+    if use_missing:
+        for j, a, b in take.missing_ranges():
+            found.append((take.names[j], a, b, "missing", 1.0))
+    if use_spikes or use_frozen or use_bone_length:
+        skel = rig.Skeleton(obj, take.names, take.parents)
+        ensure_units(scene, obj, skel)
+        lib_found = native.detect(
+            abi_skeleton(skel, s.metres_per_unit),
+            take.rotations,
+            root_translation_to_abi(skel, take.locations, s.metres_per_unit),
+            observed=take.keyed.astype(np.uint8),
+            fps=s.fps,
+            options=native.DetectOptions(
+                spikes=use_spikes, spike_threshold=s.spike_threshold,
+                frozen=use_frozen, frozen_min_frames=s.frozen_frames,
+                frozen_speed=s.frozen_tolerance_mm * 1e-3 * s.fps,
+                bone_lengths=use_bone_length, bone_relative=s.bone_length_threshold,
+            ),
+        )
+        for bone, a, b, kind, score in lib_found:
+            found.append((bone, a, b, kind, score))
+    if replace:
+        # Earlier proposals are replaced; manual marks stay.
+        keep = [(r.bone, r.frame_start, r.frame_end, r.source, r.score)
+                for r in s.ranges if r.source == "manual"]
+        s.ranges.clear()
+        for bone, a, b, kind, score in keep:
+            add_range(obj, bone, a, b, kind, score)
+    for bone, a, b, kind, score in found:
+        add_range(obj, bone, take.scene_frame(a), take.scene_frame(b), kind, score)
+    counts = {}
+    for f in found:
+        counts[f[3]] = counts.get(f[3], 0) + 1
+    summary = ", ".join(f"{n} {k}" for k, n in sorted(counts.items())) or "nothing"
+    report("INFO", f"{obj.name}: detected {summary}")
+    return [
+        {"bone": bone, "frame_start": a, "frame_end": b, "kind": kind, "score": score,
+         "scene_frame_start": take.scene_frame(a), "scene_frame_end": take.scene_frame(b)}
+        for bone, a, b, kind, score in found
+    ]
+
+
+class Result:
+    def __init__(self):
+        self.frames_filled = 0
+        self.keys_written = 0
+        self.bones = []
+        self.unmapped = []
+        self.timings = {}
+        self.ranges = []
+        self.original_action = None
+        self.method = ""
+        self.scheme = ""
+
+    def as_dict(self):
+        return {
+            "frames_filled": self.frames_filled,
+            "keys_written": self.keys_written,
+            "bone_lengths": self.bones,
+            "unmapped": self.unmapped,
+            "timings_s": self.timings,
+            "method": self.method,
+            "mapping": self.scheme,
+            "original_action": self.original_action,
+            **self.ranges_dict(),
+        }
+
+    def ranges_dict(self):
+        return {"ranges": self.ranges}
+
+
+def repair(scene, obj, *, selected_only=None, method=None, model_path=None, max_gap=None,
+           keep_original=None, progress=None, report=_report_default):
+    """Fill every stored range (or the ticked ones) and write the repaired keys.
+
+    Settings left as None come from obj.mab. `progress(fraction)` is called as work advances.
+    Returns a Result; raises RepairError when nothing can be done.
+    """
+    progress = progress or (lambda f: None)
+    s = obj.mab
+    timings = {}
+    t0 = time.perf_counter()
+    take = read_take(obj)
+    skel = rig.Skeleton(obj, take.names, take.parents)
+    timings["read_keys"] = time.perf_counter() - t0
+    progress(0.1)
+
+    ensure_units(scene, obj, skel)
+    selected_only = s.use_selected_only if selected_only is None else selected_only
+    ranges = [r for r in s.ranges if r.select or not selected_only]
+    if not ranges:
+        raise RepairError(
+            f"{obj.name}: no occluded ranges{' ticked' if selected_only else ''}: "
+            "mark or detect some first"
+        )
+    mask, unknown = ranges_to_mask(obj, take, skel, ranges, s.use_descendants)
+    for bone in unknown:
+        report("WARNING", f"{obj.name}: range on bone {bone!r}, which the armature lacks, skipped")
+    if mask.all():
+        raise RepairError(f"{obj.name}: the ranges lie outside the action's frames")
+
+    method = resolve_method(method or s.method)
+    model_path = s.model_path if model_path is None else model_path
+    max_gap = s.max_gap if max_gap is None else max_gap
+    keep_original = s.use_keep_original if keep_original is None else keep_original
+
+    t1 = time.perf_counter()
+    mpu = s.metres_per_unit
+    out = native.repair(
+        abi_skeleton(skel, mpu),
+        take.rotations,
+        root_translation_to_abi(skel, take.locations, mpu),
+        mask,
+        fps=s.fps,
+        method=method,
+        model_path=bpy.path.abspath(model_path) if model_path else None,
+        max_gap=max_gap,
+        mask_descendants=s.use_descendants,
+        joint_map=user_joint_map(obj, take),
+    )
+    timings["library"] = time.perf_counter() - t1
+    progress(0.7)
+
+    result = Result()
+    result.method = method
+    result.scheme = out.scheme
+    result.unmapped = list(out.unmapped)
+    for bone in out.unmapped:
+        report("WARNING", f"{obj.name}: bone {bone!r} maps to no model joint: left untouched")
+
+    t2 = time.perf_counter()
+    if keep_original:
+        copy = take.action.copy()
+        copy.name = f"{take.action.name}.orig"
+        copy.use_fake_user = True
+        result.original_action = copy.name
+    write = out.changed.astype(bool)
+    new_locations = take.locations.copy()
+    if take.has_location[0]:
+        new_locations[:, 0] = root_translation_from_abi(skel, out.root_translations, mpu)
+    result.keys_written = keyio.write_bones(take, out.rotations, new_locations, write)
+    timings["write_keys"] = time.perf_counter() - t2
+    timings["total"] = time.perf_counter() - t0
+    progress(1.0)
+
+    result.frames_filled = int(write.any(axis=1).sum())
+    result.bones = [dict(b) for b in out.bones]
+    result.timings = timings
+    result.ranges = ranges_json(obj, take, ranges)["ranges"]
+    store_report(obj, result)
+    report("INFO", summary_line(obj, result))
+    for b in result.bones:
+        report("INFO", f"  {b['bone']}: bone length off by {b['mean_mm']:.1f} mm mean, "
+                       f"{b['max_mm']:.1f} mm max ({b['mean_percent']:.1f}% / {b['max_percent']:.1f}%)")
+    return result
+
+
+def summary_line(obj, result):
+    worst = max(result.bones, key=lambda b: b["max_mm"], default=None)
+    tail = f"; worst bone length {worst['bone']} {worst['max_mm']:.1f} mm" if worst else ""
+    return (f"{obj.name}: {result.method} filled {result.frames_filled} frames, "
+            f"{result.keys_written} keys written{tail}")
+
+
+def store_report(obj, result):
+    s = obj.mab
+    s.report.clear()
+    for b in result.bones:
+        item = s.report.add()
+        item.bone = b["bone"]
+        item.mean_mm = b["mean_mm"]
+        item.max_mm = b["max_mm"]
+        item.mean_pct = b["mean_percent"]
+        item.max_pct = b["max_percent"]
+    s.frames_filled = result.frames_filled
+    s.last_message = summary_line(obj, result)
+
+
+def user_joint_map(obj, take):
+    """The mapping edited in the panel ({bone: model joint}), or None for the built-in maps."""
+    entries = {m.bone: m.joint for m in obj.mab.bone_map if m.joint}
+    if not obj.mab.bone_map or obj.mab.mapping_source != "caller":
+        return None
+    return {b: j for b, j in entries.items() if b in set(take.names)}
+
+
+def refresh_mapping(obj):
+    """Fill the panel's bone map from the library's built-in maps."""
+    names, parents = keyio.bone_order(obj.data)
+    skel = rig.Skeleton(obj, names, parents)
+    m = native.map_skeleton(abi_skeleton(skel, 1.0))
+    s = obj.mab
+    s.bone_map.clear()
+    for bone, joint in m.bone_to_joint.items():
+        item = s.bone_map.add()
+        item.bone = bone
+        item.joint = joint or ""
+    s.mapping_source = m.scheme
+    return m

@@ -1,0 +1,353 @@
+"""Reading an armature's action into arrays and writing repaired keys back.
+
+Everything moves through `foreach_get` / `foreach_set` with float32 buffers (Blender stores keys
+as float32, so a value read and written back keeps its bits); no key is touched one at a time
+except where Blender offers no bulk path.
+
+A *take* is one armature object with its action. Its frames are the integer scene frames from
+the first to the last key of the bones' rotation and location curves.
+"""
+
+import numpy as np
+
+import bpy
+
+from . import compat
+from . import rotations
+
+ROTATION_PATHS = {
+    "QUATERNION": ("rotation_quaternion", 4),
+    "AXIS_ANGLE": ("rotation_axis_angle", 4),
+}
+# A curve counts as mocap (one key per frame) when it keys at least this share of the take's
+# frames; only such curves report frames without keys as missing.
+DENSE_SHARE = 0.5
+
+
+class TakeError(Exception):
+    """A take that cannot be read or written, with a message for the user."""
+
+
+def rotation_path(mode):
+    if mode in ROTATION_PATHS:
+        return ROTATION_PATHS[mode]
+    if mode in rotations.EULER_ORDERS:
+        return ("rotation_euler", 3)
+    raise TakeError(f"rotation mode {mode!r} is not supported")
+
+
+def bone_order(armature):
+    """Bone names with every parent before its children, and each bone's parent index."""
+    bones = list(armature.bones)
+    index = {}
+    names = []
+    parents = []
+    pending = list(bones)
+    # Armature bones are normally listed parents first; sort anyway, a rig edited by hand may not.
+    while pending:
+        rest = []
+        for b in pending:
+            if b.parent is None or b.parent.name in index:
+                index[b.name] = len(names)
+                names.append(b.name)
+                parents.append(-1 if b.parent is None else index[b.parent.name])
+            else:
+                rest.append(b)
+        if len(rest) == len(pending):
+            raise TakeError("the armature's bone hierarchy has a cycle")
+        pending = rest
+    return names, parents
+
+
+class Curves:
+    """The F-curves of one bone that the repair reads and writes."""
+
+    __slots__ = ("rotation", "location", "mode")
+
+    def __init__(self, mode, rotation, location):
+        self.mode = mode
+        self.rotation = rotation
+        self.location = location
+
+
+def _curve_table(obj, action):
+    table = {}
+    for fc in compat.fcurves(obj, action):
+        table[(fc.data_path, fc.array_index)] = fc
+    return table
+
+
+def bone_curves(obj, action, names):
+    table = _curve_table(obj, action)
+    out = []
+    for name in names:
+        pb = obj.pose.bones[name]
+        path, count = rotation_path(pb.rotation_mode)
+        base = f'pose.bones["{bpy.utils.escape_identifier(name)}"].'
+        rot = [table.get((base + path, i)) for i in range(count)]
+        loc = [table.get((base + "location", i)) for i in range(3)]
+        out.append(Curves(pb.rotation_mode, rot, loc))
+    return out
+
+
+def read_keys(fc):
+    """(frames, values) of a curve's keys as float32 arrays."""
+    n = len(fc.keyframe_points)
+    co = np.empty(2 * n, dtype=np.float32)
+    fc.keyframe_points.foreach_get("co", co)
+    return co[0::2], co[1::2]
+
+
+class Take:
+    """One armature's action as arrays, frame index 0 = scene frame `frame_start`.
+
+    rotations: (T, J, 4) local quaternions (w, x, y, z), relative to each bone's rest pose,
+      exactly what Blender's pose uses (the bone's matrix_basis rotation).
+    locations: (T, J, 3) each bone's location channels (matrix_basis translation).
+    keyed: (T, J) bool, True where every rotation curve of the bone (and, for a bone with
+      location curves, every one of them) has a key on that frame, or the bone is not animated.
+    dense: (J,) bool, True for a bone whose curves are mocap-like (a key on most frames).
+    """
+
+    def __init__(self, obj, action):
+        if obj is None or obj.type != "ARMATURE":
+            raise TakeError("the active object is not an armature")
+        if action is None:
+            raise TakeError(f"armature {obj.name!r} has no action")
+        self.obj = obj
+        self.action = action
+        self.names, self.parents = bone_order(obj.data)
+        self.curves = bone_curves(obj, action, self.names)
+        self._read()
+
+    @property
+    def frames(self):
+        return self.frame_end - self.frame_start + 1
+
+    def _all_curves(self):
+        for c in self.curves:
+            for fc in c.rotation + c.location:
+                if fc is not None:
+                    yield fc
+
+    def _read(self):
+        keys = {}
+        lo, hi = None, None
+        for fc in self._all_curves():
+            f, v = read_keys(fc)
+            keys[id(fc)] = (f, v)
+            if len(f):
+                fmin, fmax = float(f.min()), float(f.max())
+                lo = fmin if lo is None else min(lo, fmin)
+                hi = fmax if hi is None else max(hi, fmax)
+        if lo is None:
+            raise TakeError(f"action {self.action.name!r} has no keys on the bones of {self.obj.name!r}")
+        self.frame_start = int(np.floor(lo + 1e-3))
+        self.frame_end = int(np.ceil(hi - 1e-3))
+        T, J = self.frames, len(self.names)
+        frame_numbers = np.arange(self.frame_start, self.frame_end + 1, dtype=np.float64)
+
+        self.keyed = np.ones((T, J), dtype=bool)
+        self.dense = np.zeros(J, dtype=bool)
+        self.has_location = np.zeros(J, dtype=bool)
+        self.rotations = np.zeros((T, J, 4))
+        self.locations = np.zeros((T, J, 3))
+        # Each bone's rotation channels as stored (Euler angles, quaternion or axis-angle).
+        self.channels = []
+
+        def sample(fc, default):
+            """Values on every take frame, and which frames carry a key."""
+            if fc is None:
+                return np.full(T, default, dtype=np.float64), np.ones(T, dtype=bool), False
+            f, v = keys[id(fc)]
+            idx = np.rint(f).astype(np.int64) - self.frame_start
+            on_frame = (np.abs(f - np.rint(f)) < 1e-3) & (idx >= 0) & (idx < T)
+            values = np.empty(T, dtype=np.float64)
+            has = np.zeros(T, dtype=bool)
+            values[idx[on_frame]] = v[on_frame]
+            has[idx[on_frame]] = True
+            # Frames between keys hold what Blender plays there: only sparse curves pay for this.
+            for t in np.flatnonzero(~has):
+                values[t] = fc.evaluate(frame_numbers[t])
+            dense = has.sum() >= DENSE_SHARE * T
+            return values, has, dense
+
+        for j, (name, c) in enumerate(zip(self.names, self.curves)):
+            pb = self.obj.pose.bones[name]
+            path, count = rotation_path(c.mode)
+            current = list(getattr(pb, path))
+            chans = []
+            for i in range(count):
+                values, has, dense = sample(c.rotation[i], current[i])
+                chans.append(values)
+                if c.rotation[i] is not None:
+                    self.keyed[:, j] &= has
+                    self.dense[j] |= dense
+            chans = np.stack(chans, axis=-1)
+            self.channels.append(chans)
+            if c.mode == "QUATERNION":
+                self.rotations[:, j] = rotations.normalize(chans)
+            elif c.mode == "AXIS_ANGLE":
+                self.rotations[:, j] = rotations.from_axis_angle(chans)
+            else:
+                self.rotations[:, j] = rotations.from_euler(chans, c.mode)
+            loc_current = list(pb.location)
+            for i in range(3):
+                values, has, dense = sample(c.location[i], loc_current[i])
+                self.locations[:, j, i] = values
+                if c.location[i] is not None:
+                    self.has_location[j] = True
+                    self.keyed[:, j] &= has
+                    self.dense[j] |= dense
+
+    def scene_frame(self, index):
+        return self.frame_start + int(index)
+
+    def missing_ranges(self):
+        """(bone index, first, last) take-frame runs where a mocap-like bone lacks keys."""
+        out = []
+        for j in np.flatnonzero(self.dense):
+            missing = ~self.keyed[:, j]
+            for first, last in runs(missing):
+                out.append((int(j), first, last))
+        return out
+
+
+def runs(flags):
+    """Inclusive (first, last) index pairs of the True runs of a 1-D bool array."""
+    flags = np.asarray(flags, dtype=bool)
+    if not flags.any():
+        return []
+    padded = np.concatenate(([False], flags, [False]))
+    edges = np.flatnonzero(padded[1:] != padded[:-1])
+    return [(int(a), int(b) - 1) for a, b in zip(edges[0::2], edges[1::2])]
+
+
+def _merge_keys(fc, frames, values, key_type_value):
+    """Put keys (frames[i], values[i]) on `fc`: existing keys on those frames take the new
+    value, missing ones are added; every other key keeps its exact value, type and handles."""
+    kp = fc.keyframe_points
+    n = len(kp)
+    frames = np.asarray(frames, dtype=np.float32)
+    values = np.asarray(values, dtype=np.float32)
+    co = np.empty(2 * n, dtype=np.float32)
+    hl = np.empty(2 * n, dtype=np.float32)
+    hr = np.empty(2 * n, dtype=np.float32)
+    ktype = np.empty(n, dtype=np.int32)
+    interp = np.empty(n, dtype=np.int32)
+    if n:
+        kp.foreach_get("co", co)
+        kp.foreach_get("handle_left", hl)
+        kp.foreach_get("handle_right", hr)
+        kp.foreach_get("type", ktype)
+        kp.foreach_get("interpolation", interp)
+    old_f = co[0::2]
+    # Keys are sorted after every fcurve.update(); match new frames to existing keys by value.
+    order = np.argsort(old_f, kind="stable")
+    sorted_f = old_f[order]
+    if n:
+        pos = np.clip(np.searchsorted(sorted_f, frames), 0, n - 1)
+        # searchsorted finds the first key at or after the frame; the one before may be nearer.
+        prev = np.clip(pos - 1, 0, n - 1)
+        pos = np.where(np.abs(sorted_f[prev] - frames) < np.abs(sorted_f[pos] - frames), prev, pos)
+        hit = np.abs(sorted_f[pos] - frames) < 1e-3
+        hit_idx = order[pos[hit]]
+    else:
+        hit = np.zeros(len(frames), dtype=bool)
+        hit_idx = np.zeros(0, dtype=np.int64)
+
+    # Replaced keys move with their handles, so a Bezier key keeps its shape.
+    dy = values[hit] - co[2 * hit_idx + 1]
+    co[2 * hit_idx + 1] = values[hit]
+    hl[2 * hit_idx + 1] += dy
+    hr[2 * hit_idx + 1] += dy
+    ktype[hit_idx] = key_type_value
+
+    new_f = frames[~hit]
+    new_v = values[~hit]
+    m = len(new_f)
+    if m:
+        # New keys take the interpolation of the key before them (mocap is usually LINEAR).
+        if n:
+            before = np.clip(np.searchsorted(sorted_f, new_f) - 1, 0, n - 1)
+            new_interp = interp[order[before]]
+        else:
+            new_interp = np.full(m, compat.LINEAR_VALUE, dtype=np.int32)
+        kp.add(m)
+        third = np.float32(1.0 / 3.0)
+        co = np.concatenate((co, np.stack((new_f, new_v), axis=-1).ravel()))
+        hl = np.concatenate((hl, np.stack((new_f - third, new_v), axis=-1).ravel()))
+        hr = np.concatenate((hr, np.stack((new_f + third, new_v), axis=-1).ravel()))
+        ktype = np.concatenate((ktype, np.full(m, key_type_value, dtype=np.int32)))
+        interp = np.concatenate((interp, new_interp.astype(np.int32)))
+    kp.foreach_set("co", co)
+    kp.foreach_set("handle_left", hl)
+    kp.foreach_set("handle_right", hr)
+    kp.foreach_set("type", ktype)
+    kp.foreach_set("interpolation", interp)
+    fc.update()
+    return int(hit.sum()), m
+
+
+def _ensure_curve(take, j, kind, i):
+    c = take.curves[j]
+    fc = (c.rotation if kind == "rotation" else c.location)[i]
+    if fc is not None:
+        return fc
+    name = take.names[j]
+    path = rotation_path(c.mode)[0] if kind == "rotation" else "location"
+    data_path = f'pose.bones["{bpy.utils.escape_identifier(name)}"].{path}'
+    fc = compat.new_fcurve(take.obj, take.action, data_path, i, name)
+    (c.rotation if kind == "rotation" else c.location)[i] = fc
+    return fc
+
+
+def _neighbour_reference(values, write):
+    """Per-frame values a repaired run should stay near: the linear interpolation, over each
+    written run, between the values on the frames just outside it."""
+    T = values.shape[0]
+    ref = values.copy()
+    for first, last in runs(write):
+        lo = first - 1 if first > 0 else None
+        hi = last + 1 if last + 1 < T else None
+        a = values[lo] if lo is not None else (values[hi] if hi is not None else values[first])
+        b = values[hi] if hi is not None else a
+        n = last - first + 1
+        w = (np.arange(1, n + 1) / (n + 1))[:, None]
+        ref[first:last + 1] = a * (1 - w) + b * w
+    return ref
+
+
+def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
+    """Write repaired channels back on the frames where `write` (T, J) is True.
+
+    new_rotations (T, J, 4) local quaternions, new_locations (T, J, 3) location channels;
+    only bones with a True in `write` are touched, and of those only the marked frames; the
+    location channels only of bones that have location curves. Returns keys written.
+    """
+    if key_type_value is None:
+        key_type_value = compat.GENERATED_KEY_VALUE
+    frames_all = np.arange(take.frame_start, take.frame_end + 1, dtype=np.float32)
+    written = 0
+    for j in np.flatnonzero(write.any(axis=0)):
+        c = take.curves[j]
+        w = write[:, j]
+        frames = frames_all[w]
+        q = new_rotations[:, j]
+        # Express the repair in the bone's own channels, continuous with the keys around it.
+        if c.mode == "QUATERNION":
+            ref = _neighbour_reference(take.rotations[:, j], w)
+            chans = rotations.align_signs(rotations.normalize(q), ref)
+        elif c.mode == "AXIS_ANGLE":
+            chans = rotations.to_axis_angle(q)
+        else:
+            ref = _neighbour_reference(rotations.unwrap_along(take.channels[j], axis=0), w)
+            chans = rotations.to_euler_near(q, c.mode, ref)
+        for i in range(chans.shape[-1]):
+            fc = _ensure_curve(take, j, "rotation", i)
+            written += sum(_merge_keys(fc, frames, chans[w, i], key_type_value))
+        if take.has_location[j]:
+            for i in range(3):
+                fc = _ensure_curve(take, j, "location", i)
+                written += sum(_merge_keys(fc, frames, new_locations[w, j, i], key_type_value))
+    return written

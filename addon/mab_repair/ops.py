@@ -1,0 +1,311 @@
+"""Operators: thin wrappers that collect settings, call core, and report."""
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty
+
+from . import core, native
+
+
+def _armature(context):
+    obj = context.active_object
+    return obj if obj is not None and obj.type == "ARMATURE" else None
+
+
+def _poll_armature(cls, context, need_action=True):
+    obj = _armature(context)
+    if obj is None:
+        cls.poll_message_set("Select an armature")
+        return False
+    if need_action and (obj.animation_data is None or obj.animation_data.action is None):
+        cls.poll_message_set(f"{obj.name} has no action")
+        return False
+    return True
+
+
+def _reporter(op):
+    def report(level, message):
+        op.report({level}, message)
+    return report
+
+
+class MAB_OT_range_add(bpy.types.Operator):
+    """Mark the selected bones occluded over the preview range (or the scene range)"""
+
+    bl_idname = "mab.range_add"
+    bl_label = "Add Range"
+    bl_options = {"REGISTER", "UNDO"}
+
+    use_preview: BoolProperty(
+        name="Use preview range", description="Use the preview range when it is on", default=True,
+    )
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_armature(cls, context, need_action=False)
+
+    def execute(self, context):
+        obj = _armature(context)
+        scene = context.scene
+        if self.use_preview and scene.use_preview_range:
+            start, end = scene.frame_preview_start, scene.frame_preview_end
+        else:
+            start, end = scene.frame_start, scene.frame_end
+        bones = [b.name for b in obj.data.bones if b.select]
+        if context.selected_pose_bones:
+            bones = [pb.name for pb in context.selected_pose_bones if pb.id_data == obj]
+        if not bones:
+            self.report({"WARNING"}, "Select the occluded bones first (Pose Mode)")
+            return {"CANCELLED"}
+        for name in bones:
+            core.add_range(obj, name, start, end, "manual")
+        self.report({"INFO"}, f"Marked {len(bones)} bone(s), frames {start}-{end}")
+        return {"FINISHED"}
+
+
+class MAB_OT_range_remove(bpy.types.Operator):
+    """Remove the active occluded range"""
+
+    bl_idname = "mab.range_remove"
+    bl_label = "Remove Range"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = _armature(context)
+        if obj is None or not len(obj.mab.ranges):
+            cls.poll_message_set("No range to remove")
+            return False
+        return True
+
+    def execute(self, context):
+        s = _armature(context).mab
+        i = s.active_range
+        if 0 <= i < len(s.ranges):
+            s.ranges.remove(i)
+            s.active_range = min(i, len(s.ranges) - 1)
+        return {"FINISHED"}
+
+
+class MAB_OT_range_clear(bpy.types.Operator):
+    """Remove every occluded range of this armature"""
+
+    bl_idname = "mab.range_clear"
+    bl_label = "Clear Ranges"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = _armature(context)
+        if obj is None or not len(obj.mab.ranges):
+            cls.poll_message_set("No ranges")
+            return False
+        return True
+
+    def execute(self, context):
+        _armature(context).mab.ranges.clear()
+        return {"FINISHED"}
+
+
+class MAB_OT_range_view(bpy.types.Operator):
+    """Select the range's bone and set the preview range to it"""
+
+    bl_idname = "mab.range_view"
+    bl_label = "Show Range"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = _armature(context)
+        return obj is not None and 0 <= obj.mab.active_range < len(obj.mab.ranges)
+
+    def execute(self, context):
+        obj = _armature(context)
+        r = obj.mab.ranges[obj.mab.active_range]
+        scene = context.scene
+        scene.use_preview_range = True
+        scene.frame_preview_start = r.frame_start
+        scene.frame_preview_end = max(r.frame_end, r.frame_start + 1)
+        scene.frame_set(r.frame_start)
+        for b in obj.data.bones:
+            b.select = b.name == r.bone
+        if r.bone in obj.data.bones:
+            obj.data.bones.active = obj.data.bones[r.bone]
+        return {"FINISHED"}
+
+
+class MAB_OT_units_detect(bpy.types.Operator):
+    """Find metres per unit and the capture rate again (overwrites your corrections)"""
+
+    bl_idname = "mab.units_detect"
+    bl_label = "Detect Units"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_armature(cls, context, need_action=False)
+
+    def execute(self, context):
+        obj = _armature(context)
+        core.ensure_units(context.scene, obj, force=True)
+        s = obj.mab
+        self.report({"INFO"}, f"{s.metres_per_unit:.5f} m/unit ({s.units_source}), "
+                              f"{s.fps:g} fps ({s.fps_source})")
+        return {"FINISHED"}
+
+
+class MAB_OT_detect(bpy.types.Operator):
+    """Propose occluded ranges: missing keys, spikes, frozen joints, bone-length jumps"""
+
+    bl_idname = "mab.detect"
+    bl_label = "Detect"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_armature(cls, context)
+
+    def execute(self, context):
+        obj = _armature(context)
+        s = obj.mab
+        needs_lib = s.use_detect_spikes or s.use_detect_frozen or s.use_detect_bone_length
+        if needs_lib and not native.available():
+            self.report({"ERROR"}, native.load_error())
+            return {"CANCELLED"}
+        try:
+            core.detect(
+                context.scene, obj,
+                use_missing=s.use_detect_missing, use_spikes=s.use_detect_spikes,
+                use_frozen=s.use_detect_frozen, use_bone_length=s.use_detect_bone_length,
+                report=_reporter(self),
+            )
+        except (core.RepairError, native.MabError, native.LibraryError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class MAB_OT_repair(bpy.types.Operator):
+    """Fill the occluded ranges and write the repaired keys (one undo step)"""
+
+    bl_idname = "mab.repair"
+    bl_label = "Repair"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        if not _poll_armature(cls, context):
+            return False
+        if not len(_armature(context).mab.ranges):
+            cls.poll_message_set("Mark or detect occluded ranges first")
+            return False
+        return True
+
+    def execute(self, context):
+        obj = _armature(context)
+        if not native.available():
+            self.report({"ERROR"}, native.load_error())
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        try:
+            core.repair(
+                context.scene, obj,
+                progress=lambda f: wm.progress_update(int(100 * f)),
+                report=_reporter(self),
+            )
+        except (core.RepairError, native.MabError, native.LibraryError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        finally:
+            wm.progress_end()
+        return {"FINISHED"}
+
+
+class MAB_OT_mapping_refresh(bpy.types.Operator):
+    """Map the bones onto the model's joints with the library's built-in rules"""
+
+    bl_idname = "mab.mapping_refresh"
+    bl_label = "Map Bones"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_armature(cls, context, need_action=False)
+
+    def execute(self, context):
+        if not native.available():
+            self.report({"ERROR"}, native.load_error())
+            return {"CANCELLED"}
+        try:
+            m = core.refresh_mapping(_armature(context))
+        except (core.RepairError, native.MabError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        unmapped = [b for b, j in m.bone_to_joint.items() if not j]
+        self.report({"INFO"}, f"{m.scheme}: {len(m.bone_to_joint) - len(unmapped)} bones mapped, "
+                              f"{len(unmapped)} unmapped")
+        return {"FINISHED"}
+
+
+class MAB_OT_mapping_edit(bpy.types.Operator):
+    """Use the mapping as edited in the list (instead of the built-in rules)"""
+
+    bl_idname = "mab.mapping_use_edited"
+    bl_label = "Use Edited Mapping"
+    bl_options = {"REGISTER", "UNDO"}
+
+    use_edited: BoolProperty(default=True)
+
+    @classmethod
+    def poll(cls, context):
+        obj = _armature(context)
+        return obj is not None and len(obj.mab.bone_map) > 0
+
+    def execute(self, context):
+        obj = _armature(context)
+        obj.mab.mapping_source = "caller" if self.use_edited else ""
+        return {"FINISHED"}
+
+
+class MAB_OT_range_select_all(bpy.types.Operator):
+    """Tick or untick every range"""
+
+    bl_idname = "mab.range_select_all"
+    bl_label = "Select All Ranges"
+    bl_options = {"REGISTER", "UNDO"}
+
+    action: EnumProperty(items=(("SELECT", "Select", ""), ("DESELECT", "Deselect", "")))
+
+    @classmethod
+    def poll(cls, context):
+        obj = _armature(context)
+        return obj is not None and len(obj.mab.ranges) > 0
+
+    def execute(self, context):
+        for r in _armature(context).mab.ranges:
+            r.select = self.action == "SELECT"
+        return {"FINISHED"}
+
+
+classes = (
+    MAB_OT_range_add,
+    MAB_OT_range_remove,
+    MAB_OT_range_clear,
+    MAB_OT_range_view,
+    MAB_OT_range_select_all,
+    MAB_OT_units_detect,
+    MAB_OT_detect,
+    MAB_OT_repair,
+    MAB_OT_mapping_refresh,
+    MAB_OT_mapping_edit,
+)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,146 @@
+"""Settings and results stored on the armature object (`object.mab`), so they are saved with the
+.blend and survive reopening it."""
+
+import bpy
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
+
+RANGE_KINDS = (
+    ("manual", "Manual", "Marked by hand"),
+    ("missing", "Missing keys", "Frames where the bone's curves have no keys"),
+    ("spike", "Spike", "A sudden jump of the joint that returns"),
+    ("frozen", "Frozen", "The joint holds still while the body moves"),
+    ("bone_length", "Bone length", "The bone's length jumps away from its rest length"),
+)
+
+METHODS = (
+    ("default", "Default", "MAB when the library has a trained default model, Spline until then"),
+    ("mab", "MAB", "The learned filler (the library's default model, or the model file below)"),
+    ("spline", "Spline", "Cubic spline through the frames around each gap"),
+    ("linear", "Linear", "Straight lines between the frames around each gap"),
+)
+
+
+def resolve_method(method):
+    """The method 'default' stands for now: MAB only once the library ships a trained model."""
+    if method != "default":
+        return method
+    from . import native
+
+    return "mab" if native.default_model_available() else "spline"
+
+
+class MAB_PG_range(bpy.types.PropertyGroup):
+    bone: StringProperty(name="Bone", description="Bone whose frames are occluded")
+    frame_start: IntProperty(name="Start", description="First occluded scene frame")
+    frame_end: IntProperty(name="End", description="Last occluded scene frame (inclusive)")
+    source: EnumProperty(name="Source", items=RANGE_KINDS, default="manual")
+    score: FloatProperty(name="Score", description="Detector's confidence, 0 for manual marks")
+    select: BoolProperty(name="Select", description="Repair this range with 'Selected only'")
+
+
+class MAB_PG_bone_report(bpy.types.PropertyGroup):
+    bone: StringProperty(name="Bone")
+    mean_mm: FloatProperty(name="Mean (mm)")
+    max_mm: FloatProperty(name="Max (mm)")
+    mean_pct: FloatProperty(name="Mean (%)")
+    max_pct: FloatProperty(name="Max (%)")
+
+
+class MAB_PG_bone_map(bpy.types.PropertyGroup):
+    bone: StringProperty(name="Bone", description="Bone of this armature")
+    joint: StringProperty(
+        name="Model joint",
+        description="CMU joint this bone drives (empty: unmapped, left untouched)",
+    )
+
+
+class MAB_PG_settings(bpy.types.PropertyGroup):
+    ranges: CollectionProperty(type=MAB_PG_range)
+    active_range: IntProperty(name="Active range", default=0)
+    use_descendants: BoolProperty(
+        name="Mask descendants",
+        description="A marked bone also masks every bone below it (a wrong forearm moves the hand)",
+        default=True,
+    )
+
+    units_found: BoolProperty(default=False, options={"HIDDEN"})
+    metres_per_unit: FloatProperty(
+        name="Metres per unit",
+        description="Metres per armature unit (found from the scene scale or the skeleton's height)",
+        default=1.0, min=1e-6, precision=5,
+    )
+    units_source: StringProperty(name="Found from")
+    fps: FloatProperty(
+        name="Capture rate", description="Frames per second of the capture", default=120.0,
+        min=1.0, max=10000.0, precision=3,
+    )
+    fps_source: StringProperty(name="Found from")
+
+    method: EnumProperty(name="Method", items=METHODS, default="default")
+    model_path: StringProperty(
+        name="Model", description="Model file (empty: the library's embedded default)",
+        subtype="FILE_PATH",
+    )
+    max_gap: IntProperty(
+        name="Maximum gap", description="Gaps longer than this many frames are left alone (0: no limit)",
+        default=0, min=0,
+    )
+    use_keep_original: BoolProperty(
+        name="Keep original", description="Save a copy of the action before repairing", default=True,
+    )
+    use_selected_only: BoolProperty(
+        name="Selected only", description="Repair only the ranges ticked in the list", default=False,
+    )
+
+    use_detect_missing: BoolProperty(name="Missing keys", default=True)
+    use_detect_spikes: BoolProperty(name="Spikes", default=True)
+    use_detect_frozen: BoolProperty(name="Frozen joints", default=True)
+    use_detect_bone_length: BoolProperty(name="Bone-length jumps", default=True)
+    spike_threshold: FloatProperty(
+        name="Spike threshold", description="Robust z-score of a joint's acceleration that counts as a spike",
+        default=8.0, min=0.0,
+    )
+    frozen_frames: IntProperty(
+        name="Frozen frames", description="Frames a joint must hold still to count as frozen",
+        default=10, min=2,
+    )
+    frozen_tolerance_mm: FloatProperty(
+        name="Frozen tolerance (mm)", description="Movement below this counts as holding still",
+        default=0.5, min=0.0,
+    )
+    bone_length_threshold: FloatProperty(
+        name="Bone-length jump", description="Relative change of a bone's length that counts as a jump",
+        default=0.1, min=0.0, subtype="FACTOR",
+    )
+
+    bone_map: CollectionProperty(type=MAB_PG_bone_map)
+    active_map: IntProperty(default=0)
+    mapping_source: StringProperty(name="Mapping")
+
+    report: CollectionProperty(type=MAB_PG_bone_report)
+    active_report: IntProperty(default=0)
+    frames_filled: IntProperty(name="Frames filled")
+    last_message: StringProperty(name="Last result")
+
+
+classes = (MAB_PG_range, MAB_PG_bone_report, MAB_PG_bone_map, MAB_PG_settings)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.types.Object.mab = PointerProperty(type=MAB_PG_settings)
+
+
+def unregister():
+    del bpy.types.Object.mab
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,116 @@
+"""An armature's rest skeleton, forward kinematics on take arrays, and unit/rate detection.
+
+Blender's pose is, for a bone j with parent p,
+    pose_j = pose_p @ rest_p^-1 @ rest_j @ basis_j,  basis_j = T(location_j) @ R(rotation_j)
+with rest_j the bone's `matrix_local` in armature space. The skeleton handed to the library is
+that chain split per bone: a rest offset (translation of rest_p^-1 @ rest_j, in the parent's
+rest frame) and a rest orientation (its rotation); the local rotation is the pose rotation.
+"""
+
+import numpy as np
+
+from . import rotations
+
+# CMU's length unit (ASF `units length 0.45`; cgspeed's BVH files keep it): metres per unit.
+CMU_METRES_PER_UNIT = 0.0254 / 0.45
+# A standing adult, for takes whose units cannot be told otherwise.
+TYPICAL_HEIGHT_M = 1.7
+PLAUSIBLE_HEIGHT_M = (1.0, 2.3)
+
+
+class Skeleton:
+    """Rest data of an armature in armature space (Blender units, z up)."""
+
+    def __init__(self, obj, names, parents):
+        bones = obj.data.bones
+        self.names = list(names)
+        self.parents = list(parents)
+        J = len(names)
+        self.rest = np.stack([np.array(bones[n].matrix_local, dtype=np.float64) for n in names])
+        self.lengths = np.array([bones[n].length for n in names], dtype=np.float64)
+        rel = np.empty((J, 4, 4))
+        for j, p in enumerate(self.parents):
+            rel[j] = self.rest[j] if p < 0 else np.linalg.inv(self.rest[p]) @ self.rest[j]
+        self.rel = rel
+        self.offsets = rel[:, :3, 3].copy()
+        self.orientations = rotations.from_matrix(rel[:, :3, :3])
+        self.heads = self.rest[:, :3, 3].copy()
+        self.tails = np.stack([np.array(bones[n].tail_local, dtype=np.float64) for n in names])
+
+    def children(self, j):
+        return [k for k, p in enumerate(self.parents) if p == j]
+
+    def descendants(self, j):
+        out = []
+        stack = self.children(j)
+        while stack:
+            k = stack.pop()
+            out.append(k)
+            stack.extend(self.children(k))
+        return out
+
+    def height_units(self):
+        """Standing height of the rest pose along armature z, in Blender units."""
+        pts = np.concatenate((self.heads, self.tails))
+        return float(pts[:, 2].max() - pts[:, 2].min())
+
+
+def forward(skel, local_rotations, locations):
+    """World (armature-space) rotations (T, J, 4) and head positions (T, J, 3)."""
+    T, J = local_rotations.shape[:2]
+    world_q = np.empty((T, J, 4))
+    heads = np.empty((T, J, 3))
+    for j, p in enumerate(skel.parents):
+        rel_q = skel.orientations[j]
+        # The head moves by the bone's location channels, taken in its own rest frame.
+        offset = skel.offsets[j] + rotations.rotate(rel_q, locations[:, j])
+        if p < 0:
+            heads[:, j] = offset
+            world_q[:, j] = rotations.multiply(rel_q, local_rotations[:, j])
+        else:
+            heads[:, j] = heads[:, p] + rotations.rotate(world_q[:, p], offset)
+            world_q[:, j] = rotations.multiply(
+                world_q[:, p], rotations.multiply(rel_q, local_rotations[:, j])
+            )
+    return world_q, heads
+
+
+def tails(skel, world_q, heads):
+    """Tail positions (T, J, 3): the bone's y axis scaled by its length."""
+    y = np.zeros(world_q.shape[:-1] + (3,))
+    y[..., 1] = skel.lengths
+    return heads + rotations.rotate(world_q, y)
+
+
+def scene_metres_per_unit(scene, obj):
+    scale = float(scene.unit_settings.scale_length) if scene.unit_settings.system != "NONE" else 1.0
+    obj_scale = float(np.mean(np.abs(np.array(obj.matrix_world.to_scale()))))
+    return scale * obj_scale
+
+
+def detect_metres_per_unit(scene, obj, skel, cmu_like):
+    """(metres per armature unit, how it was found).
+
+    The scene's unit scale when it makes the rest skeleton a plausible human height; otherwise
+    CMU's unit for a CMU-named rig (cgspeed BVH keeps ASF units, about 24 units tall);
+    otherwise the scale that makes the skeleton a typical standing height.
+    """
+    height = skel.height_units()
+    if height <= 0:
+        return scene_metres_per_unit(scene, obj), "scene unit scale (skeleton has no height)"
+    via_scene = scene_metres_per_unit(scene, obj)
+    if PLAUSIBLE_HEIGHT_M[0] <= height * via_scene <= PLAUSIBLE_HEIGHT_M[1]:
+        return via_scene, "scene unit scale"
+    obj_scale = float(np.mean(np.abs(np.array(obj.matrix_world.to_scale()))))
+    cmu = CMU_METRES_PER_UNIT * obj_scale
+    if cmu_like and PLAUSIBLE_HEIGHT_M[0] <= height * cmu <= PLAUSIBLE_HEIGHT_M[1]:
+        return cmu, "CMU units (0.0254/0.45 m)"
+    return TYPICAL_HEIGHT_M / height, f"skeleton height taken as {TYPICAL_HEIGHT_M} m"
+
+
+def detect_fps(scene, obj):
+    """(capture rate, how it was found): the rate recorded at import, else the scene's."""
+    stored = obj.get("mab_source_fps") if hasattr(obj, "get") else None
+    if stored:
+        return float(stored), "recorded at import"
+    return float(scene.render.fps) / float(scene.render.fps_base), "scene frame rate"

@@ -1,0 +1,218 @@
+"""Panels in the 3D View sidebar and the Graph Editor sidebar (tab "MAB")."""
+
+import bpy
+
+from . import native
+from .properties import resolve_method
+
+
+class MAB_UL_ranges(bpy.types.UIList):
+    bl_idname = "MAB_UL_ranges"
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "select", text="")
+        row.label(text=item.bone, icon="BONE_DATA")
+        row.label(text=f"{item.frame_start}-{item.frame_end}")
+        label = dict((k, n) for k, n, _ in _kinds())[item.source]
+        row.label(text=label if not item.score or item.source == "manual"
+                  else f"{label} {item.score:.2g}")
+
+
+def _kinds():
+    from .properties import RANGE_KINDS
+
+    return RANGE_KINDS
+
+
+class MAB_UL_report(bpy.types.UIList):
+    bl_idname = "MAB_UL_report"
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row()
+        row.label(text=item.bone)
+        row.label(text=f"{item.mean_mm:.1f} / {item.max_mm:.1f} mm")
+        row.label(text=f"{item.mean_pct:.1f} / {item.max_pct:.1f} %")
+
+
+class MAB_UL_bone_map(bpy.types.UIList):
+    bl_idname = "MAB_UL_bone_map"
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row()
+        row.label(text=item.bone, icon="BONE_DATA")
+        row.prop(item, "joint", text="", emboss=True)
+
+
+def _armature(context):
+    obj = context.active_object
+    return obj if obj is not None and obj.type == "ARMATURE" else None
+
+
+class _Base:
+    bl_region_type = "UI"
+    bl_category = "MAB"
+
+    @classmethod
+    def poll(cls, context):
+        return _armature(context) is not None
+
+
+class _Main(_Base):
+    bl_label = "Mocap Repair"
+
+    def draw(self, context):
+        layout = self.layout
+        obj = _armature(context)
+        action = obj.animation_data.action if obj.animation_data else None
+        layout.label(text=f"{obj.name}: {action.name if action else 'no action'}", icon="ARMATURE_DATA")
+        if not native.available():
+            box = layout.box()
+            box.alert = True
+            box.label(text="libmab not loaded:", icon="ERROR")
+            for line in native.load_error().splitlines()[:6]:
+                box.label(text=line.strip())
+
+
+class _Ranges(_Base):
+    bl_label = "Occluded Ranges"
+
+    def draw(self, context):
+        layout = self.layout
+        s = _armature(context).mab
+        row = layout.row()
+        row.template_list("MAB_UL_ranges", "", s, "ranges", s, "active_range", rows=4)
+        col = row.column(align=True)
+        col.operator("mab.range_add", icon="ADD", text="")
+        col.operator("mab.range_remove", icon="REMOVE", text="")
+        col.separator()
+        col.operator("mab.range_view", icon="HIDE_OFF", text="")
+        col.operator("mab.range_clear", icon="X", text="")
+        row = layout.row(align=True)
+        row.operator("mab.range_select_all", text="Tick All").action = "SELECT"
+        row.operator("mab.range_select_all", text="Untick All").action = "DESELECT"
+        layout.prop(s, "use_descendants")
+        if 0 <= s.active_range < len(s.ranges):
+            r = s.ranges[s.active_range]
+            col = layout.column(align=True)
+            col.prop_search(r, "bone", _armature(context).data, "bones")
+            sub = col.row(align=True)
+            sub.prop(r, "frame_start")
+            sub.prop(r, "frame_end")
+            col.prop(r, "source")
+
+
+class _Units(_Base):
+    bl_label = "Units and Rate"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        s = _armature(context).mab
+        col = layout.column()
+        col.prop(s, "metres_per_unit")
+        if s.units_source:
+            col.label(text=f"found from: {s.units_source}")
+        col.prop(s, "fps")
+        if s.fps_source:
+            col.label(text=f"found from: {s.fps_source}")
+        if not s.units_found:
+            col.label(text="not detected yet", icon="INFO")
+        col.operator("mab.units_detect")
+
+
+class _Detect(_Base):
+    bl_label = "Detect"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        s = _armature(context).mab
+        col = layout.column()
+        col.prop(s, "use_detect_missing")
+        row = col.row()
+        row.prop(s, "use_detect_spikes")
+        row.prop(s, "spike_threshold", text="")
+        row = col.row()
+        row.prop(s, "use_detect_frozen")
+        sub = row.column(align=True)
+        sub.prop(s, "frozen_frames", text="Frames")
+        sub.prop(s, "frozen_tolerance_mm", text="mm")
+        row = col.row()
+        row.prop(s, "use_detect_bone_length")
+        row.prop(s, "bone_length_threshold", text="")
+        layout.operator("mab.detect", icon="VIEWZOOM")
+
+
+class _Repair(_Base):
+    bl_label = "Repair"
+
+    def draw(self, context):
+        layout = self.layout
+        s = _armature(context).mab
+        col = layout.column()
+        col.prop(s, "method")
+        if s.method == "default":
+            col.label(text=f"uses {resolve_method('default')} now")
+        if resolve_method(s.method) == "mab":
+            col.prop(s, "model_path")
+        col.prop(s, "max_gap")
+        col.prop(s, "use_keep_original")
+        col.prop(s, "use_selected_only")
+        layout.operator("mab.repair", icon="MODIFIER")
+        if s.last_message:
+            layout.label(text=s.last_message, icon="INFO")
+        if len(s.report):
+            layout.label(text="Bone-length deviation (mean / max):")
+            layout.template_list("MAB_UL_report", "", s, "report", s, "active_report", rows=3)
+
+
+class _Mapping(_Base):
+    bl_label = "Bone Mapping"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        s = _armature(context).mab
+        layout.operator("mab.mapping_refresh")
+        if s.mapping_source:
+            layout.label(text=f"mapping: {s.mapping_source}")
+        if len(s.bone_map):
+            layout.template_list("MAB_UL_bone_map", "", s, "bone_map", s, "active_map", rows=5)
+            row = layout.row(align=True)
+            row.operator("mab.mapping_use_edited", text="Use Edited").use_edited = True
+            row.operator("mab.mapping_use_edited", text="Use Built-in").use_edited = False
+
+
+def _panels():
+    """The same panels for both editors: one class per (editor, panel)."""
+    out = []
+    for space, prefix in (("VIEW_3D", "VIEW3D"), ("GRAPH_EDITOR", "GRAPH")):
+        parent_id = f"MAB_PT_{prefix}_main"
+        for base, suffix in ((_Main, "main"), (_Ranges, "ranges"), (_Units, "units"),
+                             (_Detect, "detect"), (_Repair, "repair"), (_Mapping, "mapping")):
+            attrs = {"bl_space_type": space, "bl_idname": f"MAB_PT_{prefix}_{suffix}"}
+            if suffix != "main":
+                attrs["bl_parent_id"] = parent_id
+            out.append(type(f"MAB_PT_{prefix}_{suffix}", (base, bpy.types.Panel), attrs))
+    return out
+
+
+classes = [MAB_UL_ranges, MAB_UL_report, MAB_UL_bone_map]
+panels = []
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    panels[:] = _panels()
+    for cls in panels:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(panels):
+        bpy.utils.unregister_class(cls)
+    panels.clear()
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
