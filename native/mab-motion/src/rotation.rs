@@ -51,7 +51,9 @@ mod tests {
     #[test]
     fn outer_first_matches_matrix_product() {
         let q = compose_outer_first(&[Axis::Z, Axis::X, Axis::Y], &[0.3, -0.7, 1.1]);
-        let m = DQuat::from_rotation_z(0.3) * DQuat::from_rotation_x(-0.7) * DQuat::from_rotation_y(1.1);
+        let m = DQuat::from_rotation_z(0.3)
+            * DQuat::from_rotation_x(-0.7)
+            * DQuat::from_rotation_y(1.1);
         assert!(q.abs_diff_eq(m, 1e-12));
         let inner = compose_inner_first(&[Axis::Y, Axis::X, Axis::Z], &[1.1, -0.7, 0.3]);
         assert!(inner.abs_diff_eq(m, 1e-12));
@@ -60,7 +62,14 @@ mod tests {
     #[test]
     fn decompose_round_trips_every_order() {
         use Axis::*;
-        let orders = [[X, Y, Z], [X, Z, Y], [Y, X, Z], [Y, Z, X], [Z, X, Y], [Z, Y, X]];
+        let orders = [
+            [X, Y, Z],
+            [X, Z, Y],
+            [Y, X, Z],
+            [Y, Z, X],
+            [Z, X, Y],
+            [Z, Y, X],
+        ];
         for axes in orders {
             let angles = [0.4, -0.9, 2.0];
             let q = compose_outer_first(&axes, &angles);

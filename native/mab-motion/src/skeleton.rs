@@ -217,7 +217,10 @@ impl Skeleton {
     /// root, known channel counts.
     pub fn validate(&self) -> Result<()> {
         if self.joints.is_empty() {
-            return Err(Error::Invalid(format!("skeleton {:?} has no joints", self.name)));
+            return Err(Error::Invalid(format!(
+                "skeleton {:?} has no joints",
+                self.name
+            )));
         }
         for (i, j) in self.joints.iter().enumerate() {
             match j.parent {
