@@ -30,7 +30,9 @@ LINEAR_VALUE = _INTERPOLATION["LINEAR"]
 
 def _slot_for(obj, action):
     anim = obj.animation_data
-    slot = getattr(anim, "action_slot", None) if anim is not None else None
+    slot = None
+    if anim is not None and anim.action == action:
+        slot = anim.action_slot
     if slot is None and len(action.slots):
         # An action that is not assigned (a copy, a take in a file) is read through its
         # first OBJECT slot, which is where Blender puts pose-bone curves.

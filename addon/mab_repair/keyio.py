@@ -213,6 +213,26 @@ class Take:
         return out
 
 
+    def frozen_ranges(self, min_frames):
+        """(bone index, first, last) runs of at least `min_frames` frames over which every
+        rotation channel of a mocap-like bone repeats its value exactly.
+
+        Captured motion never repeats a float to the bit for long (noise alone moves it), so
+        such a run is a solver holding its last good value. A bone that holds still for most
+        of the take is unanimated rather than frozen and is left out.
+        """
+        out = []
+        for j in np.flatnonzero(self.dense):
+            ch = self.channels[j].astype(np.float32)
+            same = np.all(ch[1:] == ch[:-1], axis=1) & self.keyed[1:, j] & self.keyed[:-1, j]
+            if same.sum() >= 0.9 * max(len(same), 1):
+                continue
+            for first, last in runs(same):
+                if last + 1 - first + 1 >= min_frames:
+                    out.append((int(j), first, last + 1))
+        return out
+
+
 def runs(flags):
     """Inclusive (first, last) index pairs of the True runs of a 1-D bool array."""
     flags = np.asarray(flags, dtype=bool)
