@@ -7,7 +7,7 @@ use mab_motion::masks::{
     CMU_JOINTS, CMU_PARENTS,
 };
 use mab_motion::metrics::{evaluate, median_bone_lengths, ErrorSums};
-use mab_motion::{Mask, Positions};
+use mab_motion::{amc, asf, cmu, kinematics, Mask, Positions, Skeleton};
 
 // ---------------------------------------------------------------------------------------------
 // Helpers
@@ -701,29 +701,40 @@ fn pca_recovers_a_low_rank_signal() {
 
 #[test]
 fn pca_is_fast_enough_for_the_bench() {
-    let (frames, points) = (2000, 31);
-    // Real postures: a few strong components and a little of everything else.
-    let mut p = low_rank(frames, points, 12);
-    for (v, n) in p.data.iter_mut().zip(&smooth(frames, points).data) {
-        *v += 0.01 * n;
-    }
-    for (name, mask) in [
-        ("A 50%", protocol_a(frames, points, 0.5, 11)),
-        ("B 120", protocol_b(frames, points, 120, 11)),
-    ] {
+    let frames = 2000;
+    // A real take where the data is there (86_01, a validation clip, has 4579 frames), else
+    // a synthetic one with a few strong components and a little of everything else.
+    let p = match load_cmu("86_01") {
+        Some((_, p, _)) => p.slice_frames(0, frames),
+        None => {
+            let mut p = low_rank(frames, 31, 12);
+            for (v, n) in p.data.iter_mut().zip(&smooth(frames, 31).data) {
+                *v += 0.01 * n;
+            }
+            p
+        }
+    };
+    for setting in [Setting::Random { rate: 0.5 }, Setting::LongGap { gap: 120 }] {
+        let mask = setting
+            .mask("86_01", frames, 31)
+            .unwrap_or_else(|e| panic!("{e}"));
         let start = std::time::Instant::now();
         let out = run(Method::Pca, &p, &mask);
         let took = start.elapsed().as_secs_f64();
-        eprintln!("pca, 2000 frames x 31 points, {name}: {took:.3} s");
+        eprintln!(
+            "pca, 2000 frames x 31 points, {}: {took:.3} s",
+            setting.name()
+        );
         assert!(out.data.iter().all(|v| v.is_finite()));
-        assert!(took < 1.0, "{name}: {took} s");
+        // About 0.3 s on an idle core; the bound leaves room for a busy machine.
+        assert!(took < 1.5, "{}: {took} s", setting.name());
     }
-    // Full-rank noise is the worst case (every component capped in): bounded, if slower.
+    // Full-rank synthetic data is the worst case (the component cap binds): bounded, if slower.
     let start = std::time::Instant::now();
     let out = run(
         Method::Pca,
-        &smooth(frames, points),
-        &protocol_a(frames, points, 0.5, 11),
+        &smooth(frames, 31),
+        &protocol_a(frames, 31, 0.5, 11),
     );
     eprintln!(
         "pca on full-rank synthetic data: {:.3} s",
@@ -737,4 +748,91 @@ fn pca_is_fast_enough_for_the_bench() {
 
 fn data_dir() -> std::path::PathBuf {
     mab_motion::cmu::data_dir()
+}
+
+/// A CMU clip's skeleton, world positions (blank frames dropped) and rest bone lengths; `None`
+/// (with a note) when the shared data is not there.
+fn load_cmu(clip: &str) -> Option<(Skeleton, Positions, Vec<f64>)> {
+    let (asf_path, amc_path) = cmu::clip_paths(&data_dir(), clip);
+    if !amc_path.exists() {
+        eprintln!("skipped: {} not found", amc_path.display());
+        return None;
+    }
+    let skel = asf::read_asf(&asf_path).unwrap_or_else(|e| panic!("{e}"));
+    let motion = amc::read_amc(&amc_path, &skel)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .without_blank_frames();
+    let positions = kinematics::forward(&skel, &motion).unwrap_or_else(|e| panic!("{e}"));
+    let lengths = kinematics::rest_point_lengths(&skel).unwrap_or_else(|e| panic!("{e}"));
+    Some((skel, positions, lengths))
+}
+
+#[test]
+fn real_clip_layout_and_metrics_agree_with_the_skeleton() {
+    // 05_02 is a validation clip (not in PROTOCOL.md's test split).
+    assert!(!cmu::is_test_clip("05_02"));
+    let Some((skel, truth, lengths)) = load_cmu("05_02") else {
+        return;
+    };
+    let points = skel.points();
+    let names: Vec<&str> = points.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(names, CMU_JOINTS);
+    let parents: Vec<Option<usize>> = points.iter().map(|p| p.parent).collect();
+    assert_eq!(parents, CMU_PARENTS);
+    let mask = Setting::LongGap { gap: 80 }
+        .mask("05_02", truth.frames, truth.points)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let s =
+        evaluate(&truth, &truth, &mask, &CMU_PARENTS, &lengths).unwrap_or_else(|e| panic!("{e}"));
+    assert!(s.points > 0);
+    assert_eq!(s.rmse_mm(), 0.0);
+    // Forward kinematics keeps bones rigid, so the truth has no bone-length error.
+    assert!(s.ble_mm() < 1e-6, "{}", s.ble_mm());
+    let medians =
+        median_bone_lengths(&truth, &mask, &CMU_PARENTS).unwrap_or_else(|e| panic!("{e}"));
+    for (j, (m, l)) in medians.iter().zip(&lengths).enumerate() {
+        assert!((m - l).abs() < 1e-9, "point {j}: median {m} vs rest {l}");
+    }
+}
+
+#[test]
+fn pca_beats_the_interpolators_on_real_long_gaps() {
+    // Validation clips only: walking-like, dance, and a long everyday take.
+    let clips = ["05_02", "16_01", "49_02"];
+    let mut sums = [
+        ErrorSums::default(),
+        ErrorSums::default(),
+        ErrorSums::default(),
+    ];
+    for clip in clips {
+        assert!(!cmu::is_test_clip(clip));
+        let Some((_, truth, lengths)) = load_cmu(clip) else {
+            return;
+        };
+        for setting in [Setting::LongGap { gap: 80 }, Setting::Hard(HardCase::Edges)] {
+            let mask = setting
+                .mask(clip, truth.frames, truth.points)
+                .unwrap_or_else(|e| panic!("{e}"));
+            for (i, method) in Method::ALL.into_iter().enumerate() {
+                let out = run(method, &with_garbage(&truth, &mask, f64::NAN), &mask);
+                let e = evaluate(&truth, &out, &mask, &CMU_PARENTS, &lengths)
+                    .unwrap_or_else(|e| panic!("{e}"));
+                sums[i].add(&e);
+            }
+        }
+    }
+    let rmse: Vec<f64> = sums.iter().map(|s| s.rmse_mm()).collect();
+    eprintln!("B 80 + C edges on {clips:?}: linear / spline / pca RMSE {rmse:.1?} mm");
+    assert!(
+        rmse[2] < 0.6 * rmse[0],
+        "pca {} vs linear {}",
+        rmse[2],
+        rmse[0]
+    );
+    assert!(
+        rmse[2] < 0.6 * rmse[1],
+        "pca {} vs spline {}",
+        rmse[2],
+        rmse[1]
+    );
 }

@@ -41,6 +41,12 @@ pub struct PcaOptions {
     pub tolerance: f64,
     /// Shift each gap's reconstruction to meet the observed samples either side of it.
     pub blend_boundaries: bool,
+    /// Observed frames each side of a gap whose model error is interpolated (by the cubic
+    /// spline) across it; 1 interpolates linearly between the two neighbours.
+    pub blend_context: usize,
+    /// Gaps longer than this blend linearly whatever `blend_context` says: over a long gap a
+    /// spline through the error carries its slope too far.
+    pub blend_context_max_gap: usize,
     /// Each refit moves the missing coordinates this multiple of the way to the new
     /// reconstruction (over-relaxation: EM-style imputation creeps when much is missing).
     pub relaxation: f64,
@@ -52,14 +58,19 @@ pub struct PcaOptions {
 }
 
 impl Default for PcaOptions {
+    /// Chosen on 12 validation clips (01_01, 02_04, 05_02, 09_01, 13_30, 14_05, 16_01, 29_01,
+    /// 49_02, 86_01, 127_05, 135_02; none of PROTOCOL.md's test clips) by the sum of RMSE
+    /// over every protocol setting.
     fn default() -> Self {
         PcaOptions {
-            variance: 0.99,
+            variance: 0.995,
             max_iterations: 50,
             tolerance: 1e-5,
             blend_boundaries: true,
+            blend_context: 3,
+            blend_context_max_gap: 40,
             relaxation: 1.0,
-            ridge_scale: 10.0,
+            ridge_scale: 30.0,
             max_components: 30,
         }
     }
@@ -137,7 +148,7 @@ pub fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
         }
     }
     if let (true, Some(m)) = (opts.blend_boundaries, model) {
-        blend_boundaries(work, mask, &m);
+        blend_boundaries(work, mask, &m, opts);
     }
 }
 
@@ -520,12 +531,6 @@ fn solve(model: &Model, factor: &Factor, frame: &[f64], missing: &[usize]) -> Ve
         .collect()
 }
 
-/// [`factor`] and [`solve`] for one frame.
-fn reconstruct(model: &Model, frame: &[f64], missing: &[usize]) -> Option<Vec<f64>> {
-    let f = factor(model, missing)?;
-    Some(solve(model, &f, frame, missing))
-}
-
 /// Overwrites the symmetric positive definite `a` (`n × n`) with its lower Cholesky factor;
 /// `None` if it is not positive definite.
 fn cholesky(a: &mut [f64], n: usize) -> Option<()> {
@@ -568,44 +573,55 @@ fn cholesky_solve(lower: &[f64], b: &mut [f64], n: usize) {
     }
 }
 
-/// See [`PcaOptions::blend_boundaries`]. The model's error is measured on the observed frame
+/// See [`PcaOptions::blend_boundaries`]. The model's error is measured on the observed frames
 /// beside the gap with the missing pattern of the gap's own first (or last) frame, since how
 /// well the model does depends mostly on what it is missing.
-fn blend_boundaries(work: &mut Positions, mask: &Mask, model: &Model) {
+fn blend_boundaries(work: &mut Positions, mask: &Mask, model: &Model, opts: &PcaOptions) {
     let (frames, points) = (work.frames, work.points);
+    let mut residual = vec![vec![0.0; 0]; 3];
+    let mut known = Vec::new();
     for p in 0..points {
         for (first, last) in mask.gaps(p) {
-            // The model's error on point `p` at the observed frame `at`, predicted with what is
-            // missing at `at` and at `like` (which includes `p`) treated as missing.
-            let error_at = |at: usize, like: usize| -> Option<[f64; 3]> {
+            let context = if last + 1 - first <= opts.blend_context_max_gap {
+                opts.blend_context.max(1)
+            } else {
+                1
+            };
+            let lo = first.saturating_sub(context);
+            let hi = (last + context).min(frames - 1);
+            known.clear();
+            known.extend((lo..=hi).map(|f| mask.observed(f, p)));
+            if !known.iter().any(|k| *k) {
+                continue;
+            }
+            for r in residual.iter_mut() {
+                r.clear();
+                r.resize(hi + 1 - lo, 0.0);
+            }
+            let mut cached: Option<(Vec<usize>, Option<Factor>)> = None;
+            for f in (lo..=hi).filter(|f| mask.observed(*f, p)) {
+                let like = if f < first { first } else { last };
                 let missing: Vec<usize> = (0..3 * points)
-                    .filter(|c| !mask.observed(like, c / 3) || !mask.observed(at, c / 3))
+                    .filter(|c| !mask.observed(like, c / 3) || !mask.observed(f, c / 3))
                     .collect();
-                let predicted = reconstruct(model, work.frame(at), &missing)?;
-                let mut e = [0.0; 3];
+                if cached.as_ref().is_none_or(|(m, _)| *m != missing) {
+                    let fac = factor(model, &missing);
+                    cached = Some((missing, fac));
+                }
+                let Some((missing, Some(fac))) = &cached else {
+                    continue;
+                };
+                let predicted = solve(model, fac, work.frame(f), missing);
                 for (c, v) in missing.iter().zip(predicted) {
                     if c / 3 == p {
-                        e[c % 3] = work.frame(at)[*c] - v;
+                        residual[c % 3][f - lo] = work.frame(f)[*c] - v;
                     }
                 }
-                Some(e)
-            };
-            let before = first.checked_sub(1).and_then(|at| error_at(at, first));
-            let after = (last + 1 < frames)
-                .then(|| error_at(last + 1, last))
-                .flatten();
-            let (lo, hi) = match (before, after) {
-                (Some(b), Some(a)) => (b, a),
-                (Some(b), None) => (b, b),
-                (None, Some(a)) => (a, a),
-                (None, None) => continue,
-            };
-            let span = (last + 2 - first) as f64;
-            for f in first..=last {
-                let t = (f + 1 - first) as f64 / span;
-                let frame = work.frame_mut(f);
-                for axis in 0..3 {
-                    frame[3 * p + axis] += lo[axis] + (hi[axis] - lo[axis]) * t;
+            }
+            for (axis, r) in residual.iter_mut().enumerate() {
+                super::spline::fill_track(r, &known);
+                for f in first..=last {
+                    work.frame_mut(f)[3 * p + axis] += r[f - lo];
                 }
             }
         }
