@@ -93,6 +93,23 @@ def assign_action(obj, action):
         obj.animation_data.action_slot = slot
 
 
+# Bone selection lives on the pose bone from 5.0 on, on the armature's bone before.
+_POSE_BONE_SELECT = "select" in bpy.types.PoseBone.bl_rna.properties
+
+
+def bone_selected(obj, name):
+    if _POSE_BONE_SELECT:
+        return obj.pose.bones[name].select
+    return obj.data.bones[name].select
+
+
+def select_bone(obj, name, state):
+    if _POSE_BONE_SELECT:
+        obj.pose.bones[name].select = state
+    else:
+        obj.data.bones[name].select = state
+
+
 def user_data_dir():
     """A folder for the user's own models: never inside the add-on (it may be read-only)."""
     package = __package__ or "mab_repair"

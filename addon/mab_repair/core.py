@@ -11,7 +11,8 @@ import numpy as np
 
 import bpy
 
-from . import compat, keyio, native, rig, rotations
+from . import keyio, native, rig, rotations
+from .cmu import CMU_JOINTS
 from .properties import resolve_method
 
 # Blender's armature space is z up; the library works y up (DESIGN.md): x stays, y_up = z,
@@ -54,8 +55,7 @@ def ensure_units(scene, obj, skel=None, force=False):
     if skel is None:
         names, parents = keyio.bone_order(obj.data)
         skel = rig.Skeleton(obj, names, parents)
-    cmu_like = mapping_scheme(skel) not in ("", "point-names")
-    mpu, how = rig.detect_metres_per_unit(scene, obj, skel, cmu_like)
+    mpu, how = rig.detect_metres_per_unit(scene, obj, skel, cmu_like(skel))
     fps, fps_how = rig.detect_fps(scene, obj)
     if abs(fps - round(fps)) < 0.01:
         # Blender stores 120 Hz from a BVH frame time of 0.0083333 s as 120 / 0.99996.
@@ -67,27 +67,48 @@ def ensure_units(scene, obj, skel=None, force=False):
     s.units_found = True
 
 
-def mapping_scheme(skel):
-    if not native.available():
-        return ""
-    try:
-        return native.map_skeleton(abi_skeleton(skel, 1.0)).scheme
-    except native.MabError:
-        return ""
+# Bone names of CMU-derived rigs (ASF bones, both cgspeed BVH schemes). Only the unit guess
+# reads them: a rig named like this is in CMU's units unless its scene says otherwise. Which
+# bone stands for which model joint is the library's business (its built-in maps).
+_CMU_NAMES = frozenset(CMU_JOINTS) | frozenset((
+    "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "RHipJoint",
+    "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase", "LowerBack", "Spine", "Spine1", "Neck",
+    "Neck1", "Head", "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftFingerBase",
+    "LeftHandIndex1", "LThumb", "RightShoulder", "RightArm", "RightForeArm", "RightHand",
+    "RightFingerBase", "RightHandIndex1", "RThumb", "LeftHip", "LeftKnee", "LeftAnkle",
+    "LeftToe", "RightHip", "RightKnee", "RightAnkle", "RightToe", "lowerback", "Chest",
+    "Chest2", "lowerneck", "LeftCollar", "LeftElbow", "LeftWrist", "lhand", "LFingers",
+    "RightCollar", "RightElbow", "RightWrist", "rhand", "RFingers",
+))
+
+
+def cmu_like(skel):
+    return sum(n in _CMU_NAMES for n in skel.names) >= 0.8 * len(skel.names)
 
 
 def abi_skeleton(skel, metres_per_unit):
-    """The skeleton as the ABI takes it: metres, y up, one joint per bone (its head)."""
-    offsets = skel.offsets * metres_per_unit
-    orientations = skel.orientations.copy()
-    # Only the root sits in armature space; turning it turns the whole rig to y up.
-    orientations[0] = rotations.multiply(Z_UP_TO_Y_UP, orientations[0])
-    offsets[0] = rotations.rotate(Z_UP_TO_Y_UP, offsets[0])
+    """The skeleton as the ABI takes it (mab_skeleton_new): metres, y up, armature rest space.
+
+    Offsets are head - parent head (the root's: its head), orientations each bone's
+    matrix_local rotation, ends tail - head for leaf bones (a measured end point). Everything
+    turns by the same z-up -> y-up rotation; local rotations are unaffected by it.
+    """
+    J = len(skel.names)
+    heads = skel.heads
+    offsets = np.empty((J, 3))
+    for j, p in enumerate(skel.parents):
+        offsets[j] = heads[j] if p < 0 else heads[j] - heads[p]
+    ends = np.zeros((J, 3))
+    for j in range(J):
+        if not skel.children(j) and not skel.made_up_tail(j):
+            ends[j] = skel.tails[j] - heads[j]
+    orientations = rotations.from_matrix(skel.rest[:, :3, :3])
     return native.SkeletonData(
         names=list(skel.names),
         parents=list(skel.parents),
-        offsets=offsets,
-        orientations=orientations,
+        offsets=rotations.rotate(Z_UP_TO_Y_UP, offsets) * metres_per_unit,
+        orientations=rotations.multiply(Z_UP_TO_Y_UP, orientations),
+        ends=rotations.rotate(Z_UP_TO_Y_UP, ends) * metres_per_unit,
     )
 
 
@@ -161,34 +182,128 @@ def ranges_json(obj, take=None, only=None):
     return {"ranges": out}
 
 
+def point_positions(skel, take, skeleton_handle, metres_per_unit):
+    """World positions (T, P, 3), metres, y up, of the library skeleton's points (each joint's
+    origin, then its end if it has one), and for each point the bone whose rotation moves it."""
+    world_q, heads = rig.forward(skel, take.rotations, take.locations)
+    tails = rig.tails(skel, world_q, heads)
+    index = {n: j for j, n in enumerate(skel.names)}
+    cols = []
+    point_bone = []
+    for name in skeleton_handle.point_names:
+        if name in index:
+            j = index[name]
+            cols.append(heads[:, j])
+            p = skel.parents[j]
+            point_bone.append(j if p < 0 else p)
+        elif name.endswith("_end") and name[:-4] in index:
+            j = index[name[:-4]]
+            cols.append(tails[:, j])
+            point_bone.append(j)
+        else:
+            raise RepairError(f"libmab names a point {name!r} this armature does not have")
+    pos = np.stack(cols, axis=1)
+    pos = rotations.rotate(Z_UP_TO_Y_UP, pos) * metres_per_unit
+    return pos, point_bone
+
+
+def _depths(parents):
+    d = []
+    for p in parents:
+        d.append(0 if p < 0 else d[p] + 1)
+    return d
+
+
+def _ancestors(parents, j):
+    out = []
+    p = parents[j]
+    while p >= 0:
+        out.append(p)
+        p = parents[p]
+    return out
+
+
+def library_detect(scene, obj, take, skel, *, use_spikes, use_frozen, use_bone_length):
+    """Spikes, frozen joints and bone-length jumps through libmab, as (bone, first, last,
+    kind, score) with take-frame indices. A point is read only where the keys that move it are
+    all there; a range is reported on the bone whose rotation moves the point, and dropped when
+    an ancestor bone has the same kind of range over the same frames (one wrong forearm moves
+    every point of the hand)."""
+    s = obj.mab
+    ensure_units(scene, obj, skel)
+    mpu = s.metres_per_unit
+    data = abi_skeleton(skel, mpu)
+    with native.Skeleton(data) as handle:
+        pos, point_bone = point_positions(skel, take, handle, mpu)
+        parents = handle.point_parents
+    T, P = pos.shape[:2]
+    # Unkeyed anywhere up the chain: the point's position is Blender's interpolation, not data.
+    unkeyed = ~take.keyed
+    chain = unkeyed.copy()
+    for j, p in enumerate(skel.parents):
+        if p >= 0:
+            chain[:, j] |= chain[:, p]
+    mask = np.ones((T, P), dtype=np.uint8)
+    for k in range(P):
+        mask[:, k] = ~chain[:, point_bone[k]]
+        if parents[k] >= 0:
+            rest_gap = np.linalg.norm(pos[:, k] - pos[:, parents[k]], axis=-1)
+            # A point that sits on its parent (cgspeed's zeroed offsets) is no measurement.
+            if np.median(rest_gap) < 1e-6:
+                mask[:, k] = 0
+    found = native.detect_positions(
+        pos, mask, parents, s.fps,
+        native.DetectOptions(
+            spikes=use_spikes, spike_threshold=s.spike_threshold,
+            frozen=use_frozen, frozen_min_frames=s.frozen_frames, frozen_speed=s.frozen_speed,
+            bone_lengths=use_bone_length, bone_relative=s.bone_length_threshold,
+        ),
+    )
+    by_bone = [(point_bone[k], a, b, kind, score) for k, a, b, kind, score in found]
+    return _suppress_descendants(skel.parents, by_bone)
+
+
+def _suppress_descendants(parents, ranges):
+    depth = _depths(parents)
+    ranges = sorted(ranges, key=lambda r: (depth[r[0]], r[1]))
+    kept = []
+    for r in ranges:
+        j, a, b, kind, score = r
+        anc = set(_ancestors(parents, j)) | {j}
+        shadow = False
+        for k in kept:
+            if k[3] == kind and k[0] in anc and k[1] <= b and a <= k[2]:
+                shadow = True
+                break
+        if not shadow:
+            kept.append(r)
+    return kept
+
+
+def _overlaps(a, b):
+    return a[0] == b[0] and a[1] <= b[2] and b[1] <= a[2]
+
+
 def detect(scene, obj, *, use_missing=True, use_spikes=True, use_frozen=True,
            use_bone_length=True, report=_report_default, replace=True):
-    """Propose ranges: missing keys from the F-curves; spikes, frozen joints and bone-length
-    jumps through libmab. Adds them to obj.mab.ranges and returns the list of dicts."""
+    """Propose ranges: missing and frozen keys from the F-curves; spikes, frozen joints and
+    bone-length jumps through libmab. Adds them to obj.mab.ranges; returns them as dicts."""
     take = read_take(obj)
     s = obj.mab
     found = []
     if use_missing:
         for j, a, b in take.missing_ranges():
-            found.append((take.names[j], a, b, "missing", 1.0))
+            found.append((j, a, b, "missing", 1.0))
+    if use_frozen:
+        for j, a, b in take.frozen_ranges(s.frozen_frames):
+            found.append((j, a, b, "frozen", float(b - a + 1)))
     if use_spikes or use_frozen or use_bone_length:
         skel = rig.Skeleton(obj, take.names, take.parents)
-        ensure_units(scene, obj, skel)
-        lib_found = native.detect(
-            abi_skeleton(skel, s.metres_per_unit),
-            take.rotations,
-            root_translation_to_abi(skel, take.locations, s.metres_per_unit),
-            observed=take.keyed.astype(np.uint8),
-            fps=s.fps,
-            options=native.DetectOptions(
-                spikes=use_spikes, spike_threshold=s.spike_threshold,
-                frozen=use_frozen, frozen_min_frames=s.frozen_frames,
-                frozen_speed=s.frozen_tolerance_mm * 1e-3 * s.fps,
-                bone_lengths=use_bone_length, bone_relative=s.bone_length_threshold,
-            ),
-        )
-        for bone, a, b, kind, score in lib_found:
-            found.append((bone, a, b, kind, score))
+        for r in library_detect(scene, obj, take, skel, use_spikes=use_spikes,
+                                use_frozen=use_frozen, use_bone_length=use_bone_length):
+            # What the keys already show (a hole, a held value) is not reported twice.
+            if not any(_overlaps(r, f) for f in found):
+                found.append(r)
     if replace:
         # Earlier proposals are replaced; manual marks stay.
         keep = [(r.bone, r.frame_start, r.frame_end, r.source, r.score)
@@ -196,18 +311,19 @@ def detect(scene, obj, *, use_missing=True, use_spikes=True, use_frozen=True,
         s.ranges.clear()
         for bone, a, b, kind, score in keep:
             add_range(obj, bone, a, b, kind, score)
-    for bone, a, b, kind, score in found:
+    out = []
+    for j, a, b, kind, score in found:
+        bone = take.names[j]
         add_range(obj, bone, take.scene_frame(a), take.scene_frame(b), kind, score)
+        out.append({"bone": bone, "frame_start": a, "frame_end": b, "kind": kind,
+                    "score": score, "scene_frame_start": take.scene_frame(a),
+                    "scene_frame_end": take.scene_frame(b)})
     counts = {}
-    for f in found:
-        counts[f[3]] = counts.get(f[3], 0) + 1
+    for r in out:
+        counts[r["kind"]] = counts.get(r["kind"], 0) + 1
     summary = ", ".join(f"{n} {k}" for k, n in sorted(counts.items())) or "nothing"
     report("INFO", f"{obj.name}: detected {summary}")
-    return [
-        {"bone": bone, "frame_start": a, "frame_end": b, "kind": kind, "score": score,
-         "scene_frame_start": take.scene_frame(a), "scene_frame_end": take.scene_frame(b)}
-        for bone, a, b, kind, score in found
-    ]
+    return out
 
 
 class Result:
@@ -343,27 +459,29 @@ def store_report(obj, result):
         item.mean_pct = b["mean_percent"]
         item.max_pct = b["max_percent"]
     s.frames_filled = result.frames_filled
+    s.mapping_scheme = result.scheme
+    s.unmapped = ", ".join(result.unmapped)
     s.last_message = summary_line(obj, result)
 
 
 def user_joint_map(obj, take):
-    """The mapping edited in the panel ({bone: model joint}), or None for the built-in maps."""
-    entries = {m.bone: m.joint for m in obj.mab.bone_map if m.joint}
-    if not obj.mab.bone_map or obj.mab.mapping_source != "caller":
+    """The mapping edited in the panel ({bone: CMU joint}) when the user chose it, else None
+    (the library's built-in rules)."""
+    s = obj.mab
+    if not s.use_edited_map:
         return None
-    return {b: j for b, j in entries.items() if b in set(take.names)}
+    names = set(take.names)
+    return {m.bone: m.joint for m in s.bone_map if m.joint and m.bone in names}
 
 
 def refresh_mapping(obj):
-    """Fill the panel's bone map from the library's built-in maps."""
-    names, parents = keyio.bone_order(obj.data)
-    skel = rig.Skeleton(obj, names, parents)
-    m = native.map_skeleton(abi_skeleton(skel, 1.0))
+    """List every bone for the panel's editable map, keeping joints already typed in."""
     s = obj.mab
+    typed = {m.bone: m.joint for m in s.bone_map}
+    names, _ = keyio.bone_order(obj.data)
     s.bone_map.clear()
-    for bone, joint in m.bone_to_joint.items():
+    for bone in names:
         item = s.bone_map.add()
         item.bone = bone
-        item.joint = joint or ""
-    s.mapping_source = m.scheme
-    return m
+        item.joint = typed.get(bone, "")
+    return names

@@ -10,8 +10,11 @@ Where the library is looked for, in order:
 """
 
 import ctypes
+import json
 import os
 import sys
+
+import numpy as np
 
 LIBRARY_NAMES = {"linux": "libmab.so", "darwin": "libmab.dylib", "win32": "mab.dll"}
 # The ABI version this module was written against (cbindings/mab.h).
@@ -79,7 +82,11 @@ def _load():
                 f"{path} ({origin}: ABI version {version}, this add-on needs {EXPECTED_ABI_VERSION})"
             )
             continue
-        _bind(lib)
+        try:
+            _bind(lib)
+        except LibraryError as exc:
+            tried.append(f"{path} ({origin}: {exc})")
+            continue
         return lib, path, tried
     raise LibraryError(
         "libmab could not be loaded; tried:\n  " + "\n  ".join(tried)
@@ -123,10 +130,404 @@ def library_path():
     return _state["path"]
 
 
+# ---------------------------------------------------------------------------------------------
+# The ABI (cbindings/mab.h). Structs mirror the header field for field.
+
+c_size = ctypes.c_size_t
+c_f32p = ctypes.POINTER(ctypes.c_float)
+c_u8p = ctypes.POINTER(ctypes.c_uint8)
+c_i32p = ctypes.POINTER(ctypes.c_int32)
+c_charp = ctypes.c_char_p
+
+METHOD = {"spline": 0, "linear": 1, "pca": 2, "mab": 3}
+EDGE_FILL = 0
+RANGE_KIND = {0: "spike", 1: "frozen", 2: "bone_length"}
+STATUS_NO_DEFAULT_MODEL = 9
+STATUS_BUFFER_TOO_SMALL = 10
+STATUS_CANCELLED = 11
+ERR_LEN = 4096
+
+
+class FillOptions(ctypes.Structure):
+    _fields_ = [
+        ("method", ctypes.c_uint32),
+        ("edge", ctypes.c_uint32),
+        ("max_gap", c_size),
+        ("confidence_passes", ctypes.c_uint32),
+        ("fps", ctypes.c_double),
+    ]
+
+
+class RepairOptions(ctypes.Structure):
+    _fields_ = [("fill", FillOptions), ("mask_descendants", ctypes.c_uint8)]
+
+
+class BoneReport(ctypes.Structure):
+    _fields_ = [
+        ("joint", c_size),
+        ("frames_filled", c_size),
+        ("reference_mm", ctypes.c_double),
+        ("mean_mm", ctypes.c_double),
+        ("max_mm", ctypes.c_double),
+        ("mean_percent", ctypes.c_double),
+        ("max_percent", ctypes.c_double),
+    ]
+
+
+class RepairCounts(ctypes.Structure):
+    _fields_ = [
+        ("frames", c_size),
+        ("joints", c_size),
+        ("bones", c_size),
+        ("unmapped", c_size),
+        ("changed", c_size),
+        ("filled", c_size),
+    ]
+
+
+class DetectOptionsC(ctypes.Structure):
+    _fields_ = [
+        ("spikes", ctypes.c_uint8),
+        ("frozen", ctypes.c_uint8),
+        ("bone_lengths", ctypes.c_uint8),
+        ("spike_threshold", ctypes.c_double),
+        ("frozen_speed", ctypes.c_double),
+        ("neighbour_speed", ctypes.c_double),
+        ("frozen_min_frames", c_size),
+        ("bone_relative", ctypes.c_double),
+        ("bone_absolute", ctypes.c_double),
+    ]
+
+
+class Range(ctypes.Structure):
+    _fields_ = [
+        ("point", c_size),
+        ("first_frame", c_size),
+        ("last_frame", c_size),
+        ("kind", ctypes.c_uint32),
+        ("score", ctypes.c_double),
+    ]
+
+
+class ModelInfo(ctypes.Structure):
+    _fields_ = [
+        ("joints", c_size),
+        ("window", c_size),
+        ("fps", ctypes.c_double),
+        ("parameters", c_size),
+    ]
+
+
+_ERR = (ctypes.c_char_p, c_size)  # every fallible call ends with (char *err, size_t err_len)
+_VP = ctypes.c_void_p
+_VPP = ctypes.POINTER(ctypes.c_void_p)
+
+_SIGNATURES = {
+    "mab_version": ([], ctypes.c_char_p),
+    "mab_status_name": ([ctypes.c_uint32], ctypes.c_char_p),
+    "mab_skeleton_new": (
+        [ctypes.POINTER(ctypes.c_char_p), c_size, c_i32p, c_size, c_f32p, c_size, c_f32p, c_size,
+         c_f32p, c_size, _VPP, *_ERR], ctypes.c_uint32),
+    "mab_skeleton_free": ([_VP], None),
+    "mab_skeleton_counts": ([_VP, ctypes.POINTER(c_size), ctypes.POINTER(c_size), *_ERR],
+                            ctypes.c_uint32),
+    "mab_skeleton_point_name": ([_VP, c_size, ctypes.c_char_p, c_size, ctypes.POINTER(c_size),
+                                 *_ERR], ctypes.c_uint32),
+    "mab_skeleton_parents": ([_VP, c_i32p, c_size, c_i32p, c_size, *_ERR], ctypes.c_uint32),
+    "mab_repair_options_default": ([ctypes.POINTER(RepairOptions)], ctypes.c_uint32),
+    "mab_repair": (
+        [_VP, _VP, c_f32p, c_size, c_f32p, c_size, c_u8p, c_size, c_size, c_i32p, c_size,
+         ctypes.POINTER(RepairOptions), _VPP, *_ERR], ctypes.c_uint32),
+    "mab_repair_result_free": ([_VP], None),
+    "mab_repair_result_counts": ([_VP, ctypes.POINTER(RepairCounts), *_ERR], ctypes.c_uint32),
+    "mab_repair_result_pose_arrays": (
+        [_VP, c_f32p, c_size, c_f32p, c_size, c_u8p, c_size, *_ERR], ctypes.c_uint32),
+    "mab_repair_result_bone": ([_VP, c_size, ctypes.POINTER(BoneReport), *_ERR], ctypes.c_uint32),
+    "mab_repair_result_bone_name": (
+        [_VP, c_size, ctypes.c_char_p, c_size, ctypes.POINTER(c_size), *_ERR], ctypes.c_uint32),
+    "mab_repair_result_unmapped_name": (
+        [_VP, c_size, ctypes.c_char_p, c_size, ctypes.POINTER(c_size), *_ERR], ctypes.c_uint32),
+    "mab_repair_result_report_json": (
+        [_VP, ctypes.c_char_p, c_size, ctypes.POINTER(c_size), *_ERR], ctypes.c_uint32),
+    "mab_detect_options_default": ([ctypes.POINTER(DetectOptionsC)], ctypes.c_uint32),
+    "mab_detect": (
+        [c_f32p, c_size, c_u8p, c_size, c_size, c_size, c_i32p, c_size, ctypes.c_double,
+         ctypes.POINTER(DetectOptionsC), _VPP, *_ERR], ctypes.c_uint32),
+    "mab_ranges_count": ([_VP, ctypes.POINTER(c_size), *_ERR], ctypes.c_uint32),
+    "mab_ranges_get": ([_VP, c_size, ctypes.POINTER(Range), *_ERR], ctypes.c_uint32),
+    "mab_ranges_free": ([_VP], None),
+    "mab_model_load_default": ([_VPP, *_ERR], ctypes.c_uint32),
+    "mab_model_load_file": ([ctypes.c_char_p, _VPP, *_ERR], ctypes.c_uint32),
+    "mab_model_free": ([_VP], None),
+    "mab_model_get_info": ([_VP, ctypes.POINTER(ModelInfo), *_ERR], ctypes.c_uint32),
+}
+
+
 def _bind(lib):
-    """Declare argument and result types of every call the add-on uses."""
-    del lib
+    """Declare argument and result types of every call the add-on uses; a library that lacks
+    one of them is refused at load time (with the name), not at the first repair."""
+    missing = []
+    for name, (args, res) in _SIGNATURES.items():
+        try:
+            fn = getattr(lib, name)
+        except AttributeError:
+            missing.append(name)
+            continue
+        fn.argtypes = args
+        fn.restype = res
+    if missing:
+        raise LibraryError("libmab lacks " + ", ".join(missing))
+
+
+def _status_name(lib, status):
+    name = lib.mab_status_name(status)
+    return name.decode() if name else f"status {status}"
+
+
+def _call(name, *args):
+    """Call a fallible function; raise MabError with the library's message on failure."""
+    lib = library()
+    err = ctypes.create_string_buffer(ERR_LEN)
+    status = getattr(lib, name)(*args, err, ERR_LEN)
+    if status != 0:
+        message = err.value.decode("utf-8", "replace") or _status_name(lib, status)
+        raise MabError(status, _status_name(lib, status), f"{name}: {message}")
+
+
+def _string(name, *args):
+    """A string output by the ABI's convention: ask for the length, then fetch."""
+    n = c_size(0)
+    _call(name, *args, None, 0, ctypes.byref(n))
+    buf = ctypes.create_string_buffer(n.value + 1)
+    _call(name, *args, buf, n.value + 1, ctypes.byref(n))
+    return buf.value.decode("utf-8", "replace")
+
+
+def _f32(a):
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    return a, a.ctypes.data_as(c_f32p), a.size
+
+
+def _u8(a):
+    a = np.ascontiguousarray(a, dtype=np.uint8)
+    return a, a.ctypes.data_as(c_u8p), a.size
+
+
+def _i32(a):
+    a = np.ascontiguousarray(a, dtype=np.int32)
+    return a, a.ctypes.data_as(c_i32p), a.size
+
+
+class SkeletonData:
+    """A rig in the ABI's terms (see core.abi_skeleton)."""
+
+    def __init__(self, names, parents, offsets, orientations, ends=None):
+        self.names = list(names)
+        self.parents = list(parents)
+        self.offsets = np.asarray(offsets, dtype=np.float64)
+        self.orientations = np.asarray(orientations, dtype=np.float64)
+        self.ends = None if ends is None else np.asarray(ends, dtype=np.float64)
+
+
+class Skeleton:
+    """An owned mab_skeleton handle."""
+
+    def __init__(self, data):
+        lib = library()
+        J = len(data.names)
+        names = (ctypes.c_char_p * J)(*[n.encode("utf-8") for n in data.names])
+        keep = []
+        parents = _i32(data.parents)
+        offsets = _f32(data.offsets)
+        orient = _f32(data.orientations)
+        ends = _f32(data.ends) if data.ends is not None else (None, None, 0)
+        keep.extend((parents, offsets, orient, ends))
+        handle = ctypes.c_void_p()
+        _call("mab_skeleton_new", names, J, parents[1], parents[2], offsets[1], offsets[2],
+              orient[1], orient[2], ends[1], ends[2], ctypes.byref(handle))
+        self._lib = lib
+        self.handle = handle
+        self.joints = J
+        joints, points = c_size(), c_size()
+        _call("mab_skeleton_counts", handle, ctypes.byref(joints), ctypes.byref(points))
+        self.points = points.value
+        self.point_names = [_string("mab_skeleton_point_name", handle, i)
+                            for i in range(self.points)]
+        pp = np.empty(self.points, dtype=np.int32)
+        _call("mab_skeleton_parents", handle, None, 0, pp.ctypes.data_as(c_i32p), pp.size)
+        self.point_parents = pp
+
+    def close(self):
+        if self.handle:
+            self._lib.mab_skeleton_free(self.handle)
+            self.handle = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+class RepairOutput:
+    def __init__(self):
+        self.rotations = None
+        self.root_translations = None
+        self.changed = None
+        self.bones = []
+        self.unmapped = []
+        self.scheme = ""
+        self.report = {}
+        self.filled = 0
+
+
+_models = {}
+
+
+def model(path=None):
+    """A loaded model handle (cached per path; None = the embedded default)."""
+    key = path or ""
+    if key in _models:
+        return _models[key]
+    handle = ctypes.c_void_p()
+    if path:
+        _call("mab_model_load_file", path.encode("utf-8"), ctypes.byref(handle))
+    else:
+        _call("mab_model_load_default", ctypes.byref(handle))
+    _models[key] = handle
+    return handle
 
 
 def default_model_available():
-    return False
+    """True when the library embeds a trained default model (then MAB is the default)."""
+    if not available():
+        return False
+    try:
+        model(None)
+        return True
+    except MabError as exc:
+        if exc.status == STATUS_NO_DEFAULT_MODEL:
+            return False
+        raise
+
+
+def repair(skeleton, rotations, root_translations, mask, *, fps, method="spline",
+           model_path=None, max_gap=0, mask_descendants=True, joint_map=None):
+    """mab_repair on numpy arrays. rotations (T, J, 4), root_translations (T, 3) metres,
+    mask (T, J) 1 = trusted. joint_map: {bone name: CMU joint name} or None."""
+    T = rotations.shape[0]
+    if method not in METHOD:
+        raise MabError(3, "MAB_STATUS_INVALID_VALUE", f"unknown method {method!r}")
+    opts = RepairOptions()
+    library().mab_repair_options_default(ctypes.byref(opts))
+    opts.fill.method = METHOD[method]
+    opts.fill.edge = EDGE_FILL
+    opts.fill.max_gap = int(max_gap)
+    opts.fill.fps = float(fps)
+    opts.mask_descendants = 1 if mask_descendants else 0
+    mdl = model(model_path) if method == "mab" else None
+    with Skeleton(skeleton) as skel:
+        rot = _f32(rotations)
+        tr = _f32(root_translations)
+        mk = _u8(mask)
+        jm = (None, None, 0)
+        if joint_map is not None:
+            jm = _i32(_joint_map_indices(skel, joint_map))
+        result = ctypes.c_void_p()
+        _call("mab_repair", mdl, skel.handle, rot[1], rot[2], tr[1], tr[2], mk[1], mk[2], T,
+              jm[1], jm[2], ctypes.byref(opts), ctypes.byref(result))
+        try:
+            return _repair_output(result, T, skel.joints)
+        finally:
+            library().mab_repair_result_free(result)
+
+
+def _joint_map_indices(skel, joint_map):
+    """{bone: CMU joint} -> int32[31], rig point per CMU joint (the bone's end point: the
+    origin of its first child or its own end point)."""
+    from .cmu import CMU_JOINTS
+
+    index = {n: i for i, n in enumerate(skel.point_names)}
+    out = np.full(len(CMU_JOINTS), -1, dtype=np.int32)
+    for bone, joint in joint_map.items():
+        if joint not in CMU_JOINTS:
+            raise MabError(5, "MAB_STATUS_UNKNOWN_JOINT",
+                           f"bone {bone!r} is mapped to {joint!r}, which is not a CMU joint")
+        point = index.get(bone)
+        if point is not None:
+            out[CMU_JOINTS.index(joint)] = point
+    return out
+
+
+def _repair_output(result, T, J):
+    counts = RepairCounts()
+    _call("mab_repair_result_counts", result, ctypes.byref(counts))
+    out = RepairOutput()
+    rot = np.empty((T, J, 4), dtype=np.float32)
+    tr = np.empty((T, 3), dtype=np.float32)
+    changed = np.empty((T, J), dtype=np.uint8)
+    _call("mab_repair_result_pose_arrays", result, rot.ctypes.data_as(c_f32p), rot.size,
+          tr.ctypes.data_as(c_f32p), tr.size, changed.ctypes.data_as(c_u8p), changed.size)
+    out.rotations = rot.astype(np.float64)
+    out.root_translations = tr.astype(np.float64)
+    out.changed = changed
+    for i in range(counts.bones):
+        b = BoneReport()
+        _call("mab_repair_result_bone", result, i, ctypes.byref(b))
+        out.bones.append({
+            "bone": _string("mab_repair_result_bone_name", result, i),
+            "frames_filled": int(b.frames_filled),
+            "reference_mm": b.reference_mm,
+            "mean_mm": b.mean_mm, "max_mm": b.max_mm,
+            "mean_percent": b.mean_percent, "max_percent": b.max_percent,
+        })
+    out.unmapped = [_string("mab_repair_result_unmapped_name", result, i)
+                    for i in range(counts.unmapped)]
+    out.report = json.loads(_string("mab_repair_result_report_json", result))
+    out.scheme = out.report.get("joint_map", "")
+    out.filled = int(counts.filled)
+    return out
+
+
+class DetectOptions:
+    def __init__(self, **kw):
+        self.values = kw
+
+
+def detect_positions(positions, mask, parents, fps, options):
+    """mab_detect: positions (T, P, 3) metres, mask (T, P) 1 = observed, parents (P,)."""
+    T, P = positions.shape[:2]
+    opts = DetectOptionsC()
+    library().mab_detect_options_default(ctypes.byref(opts))
+    for k, v in options.values.items():
+        if isinstance(getattr(opts, k), int) and k in ("spikes", "frozen", "bone_lengths"):
+            v = 1 if v else 0
+        setattr(opts, k, v)
+    pos = _f32(positions)
+    mk = _u8(mask)
+    par = _i32(parents)
+    handle = ctypes.c_void_p()
+    _call("mab_detect", pos[1], pos[2], mk[1], mk[2], T, P, par[1], par[2], float(fps),
+          ctypes.byref(opts), ctypes.byref(handle))
+    try:
+        n = c_size()
+        _call("mab_ranges_count", handle, ctypes.byref(n))
+        out = []
+        for i in range(n.value):
+            r = Range()
+            _call("mab_ranges_get", handle, i, ctypes.byref(r))
+            out.append((int(r.point), int(r.first_frame), int(r.last_frame),
+                        RANGE_KIND.get(r.kind, str(r.kind)), float(r.score)))
+        return out
+    finally:
+        library().mab_ranges_free(handle)
+
+
+def version():
+    return library().mab_version().decode()

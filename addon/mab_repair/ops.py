@@ -3,7 +3,7 @@
 import bpy
 from bpy.props import BoolProperty, EnumProperty
 
-from . import core, native
+from . import compat, core, native
 
 
 def _armature(context):
@@ -50,7 +50,7 @@ class MAB_OT_range_add(bpy.types.Operator):
             start, end = scene.frame_preview_start, scene.frame_preview_end
         else:
             start, end = scene.frame_start, scene.frame_end
-        bones = [b.name for b in obj.data.bones if b.select]
+        bones = [b.name for b in obj.data.bones if compat.bone_selected(obj, b.name)]
         if context.selected_pose_bones:
             bones = [pb.name for pb in context.selected_pose_bones if pb.id_data == obj]
         if not bones:
@@ -127,7 +127,7 @@ class MAB_OT_range_view(bpy.types.Operator):
         scene.frame_preview_end = max(r.frame_end, r.frame_start + 1)
         scene.frame_set(r.frame_start)
         for b in obj.data.bones:
-            b.select = b.name == r.bone
+            compat.select_bone(obj, b.name, b.name == r.bone)
         if r.bone in obj.data.bones:
             obj.data.bones.active = obj.data.bones[r.bone]
         return {"FINISHED"}
@@ -222,10 +222,10 @@ class MAB_OT_repair(bpy.types.Operator):
 
 
 class MAB_OT_mapping_refresh(bpy.types.Operator):
-    """Map the bones onto the model's joints with the library's built-in rules"""
+    """List the armature's bones to type a CMU joint for any the built-in rules miss"""
 
     bl_idname = "mab.mapping_refresh"
-    bl_label = "Map Bones"
+    bl_label = "List Bones"
     bl_options = {"REGISTER", "UNDO"}
 
     @classmethod
@@ -233,37 +233,8 @@ class MAB_OT_mapping_refresh(bpy.types.Operator):
         return _poll_armature(cls, context, need_action=False)
 
     def execute(self, context):
-        if not native.available():
-            self.report({"ERROR"}, native.load_error())
-            return {"CANCELLED"}
-        try:
-            m = core.refresh_mapping(_armature(context))
-        except (core.RepairError, native.MabError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        unmapped = [b for b, j in m.bone_to_joint.items() if not j]
-        self.report({"INFO"}, f"{m.scheme}: {len(m.bone_to_joint) - len(unmapped)} bones mapped, "
-                              f"{len(unmapped)} unmapped")
-        return {"FINISHED"}
-
-
-class MAB_OT_mapping_edit(bpy.types.Operator):
-    """Use the mapping as edited in the list (instead of the built-in rules)"""
-
-    bl_idname = "mab.mapping_use_edited"
-    bl_label = "Use Edited Mapping"
-    bl_options = {"REGISTER", "UNDO"}
-
-    use_edited: BoolProperty(default=True)
-
-    @classmethod
-    def poll(cls, context):
-        obj = _armature(context)
-        return obj is not None and len(obj.mab.bone_map) > 0
-
-    def execute(self, context):
-        obj = _armature(context)
-        obj.mab.mapping_source = "caller" if self.use_edited else ""
+        names = core.refresh_mapping(_armature(context))
+        self.report({"INFO"}, f"{len(names)} bones listed")
         return {"FINISHED"}
 
 
@@ -297,7 +268,6 @@ classes = (
     MAB_OT_detect,
     MAB_OT_repair,
     MAB_OT_mapping_refresh,
-    MAB_OT_mapping_edit,
 )
 
 

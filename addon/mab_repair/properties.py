@@ -104,17 +104,20 @@ class MAB_PG_settings(bpy.types.PropertyGroup):
     use_detect_spikes: BoolProperty(name="Spikes", default=True)
     use_detect_frozen: BoolProperty(name="Frozen joints", default=True)
     use_detect_bone_length: BoolProperty(name="Bone-length jumps", default=True)
+    # Defaults are libmab's (mab_detect_options_default), tuned on CMU takes.
     spike_threshold: FloatProperty(
-        name="Spike threshold", description="Robust z-score of a joint's acceleration that counts as a spike",
-        default=8.0, min=0.0,
+        name="Spike threshold",
+        description="Robust z-score of a point's acceleration above which a frame is a spike",
+        default=12.0, min=0.0,
     )
     frozen_frames: IntProperty(
         name="Frozen frames", description="Frames a joint must hold still to count as frozen",
-        default=10, min=2,
+        default=8, min=2,
     )
-    frozen_tolerance_mm: FloatProperty(
-        name="Frozen tolerance (mm)", description="Movement below this counts as holding still",
-        default=0.5, min=0.0,
+    frozen_speed: FloatProperty(
+        name="Still below (m/s)",
+        description="A point moving slower than this while its neighbours move counts as frozen",
+        default=0.01, min=0.0, precision=3,
     )
     bone_length_threshold: FloatProperty(
         name="Bone-length jump", description="Relative change of a bone's length that counts as a jump",
@@ -123,7 +126,13 @@ class MAB_PG_settings(bpy.types.PropertyGroup):
 
     bone_map: CollectionProperty(type=MAB_PG_bone_map)
     active_map: IntProperty(default=0)
-    mapping_source: StringProperty(name="Mapping")
+    use_edited_map: BoolProperty(
+        name="Use edited mapping",
+        description="Map bones as typed in the list instead of the library's built-in rules",
+        default=False,
+    )
+    mapping_scheme: StringProperty(name="Mapping", description="The rule the last repair mapped with")
+    unmapped: StringProperty(name="Unmapped", description="Marked bones the last repair left untouched")
 
     report: CollectionProperty(type=MAB_PG_bone_report)
     active_report: IntProperty(default=0)

@@ -37,6 +37,13 @@ class Skeleton:
         self.heads = self.rest[:, :3, 3].copy()
         self.tails = np.stack([np.array(bones[n].tail_local, dtype=np.float64) for n in names])
 
+    def made_up_tail(self, j):
+        """True for a bone whose tail Blender's BVH importer invented: a zero-length joint gets
+        its tail 0.1 units up the file's y axis (z here), which is no measured point."""
+        d = self.tails[j] - self.heads[j]
+        n = np.linalg.norm(d)
+        return abs(n - 0.1) < 1e-4 and np.max(np.abs(d)) > 0.1 - 1e-4
+
     def children(self, j):
         return [k for k, p in enumerate(self.parents) if p == j]
 

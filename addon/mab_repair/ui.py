@@ -137,7 +137,7 @@ class _Detect(_Base):
         row.prop(s, "use_detect_frozen")
         sub = row.column(align=True)
         sub.prop(s, "frozen_frames", text="Frames")
-        sub.prop(s, "frozen_tolerance_mm", text="mm")
+        sub.prop(s, "frozen_speed", text="m/s")
         row = col.row()
         row.prop(s, "use_detect_bone_length")
         row.prop(s, "bone_length_threshold", text="")
@@ -174,14 +174,19 @@ class _Mapping(_Base):
     def draw(self, context):
         layout = self.layout
         s = _armature(context).mab
-        layout.operator("mab.mapping_refresh")
-        if s.mapping_source:
-            layout.label(text=f"mapping: {s.mapping_source}")
-        if len(s.bone_map):
-            layout.template_list("MAB_UL_bone_map", "", s, "bone_map", s, "active_map", rows=5)
-            row = layout.row(align=True)
-            row.operator("mab.mapping_use_edited", text="Use Edited").use_edited = True
-            row.operator("mab.mapping_use_edited", text="Use Built-in").use_edited = False
+        col = layout.column()
+        col.label(text="Built in: CMU ASF, cgspeed BVH (both namings)")
+        if s.mapping_scheme:
+            col.label(text=f"last repair mapped by: {s.mapping_scheme}")
+        if s.unmapped:
+            box = col.box()
+            box.label(text="Unmapped (left untouched):", icon="ERROR")
+            box.label(text=s.unmapped)
+        col.prop(s, "use_edited_map")
+        if s.use_edited_map:
+            col.operator("mab.mapping_refresh")
+            if len(s.bone_map):
+                col.template_list("MAB_UL_bone_map", "", s, "bone_map", s, "active_map", rows=5)
 
 
 def _panels():
