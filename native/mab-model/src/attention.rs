@@ -27,7 +27,9 @@ impl SelfAttention {
     pub fn new(heads: usize, head_dim: usize, vb: VarBuilder) -> Result<Self> {
         let dim = heads * head_dim;
         if dim == 0 {
-            return Err(Error::Config("attention needs heads and head_dim > 0".into()));
+            return Err(Error::Config(
+                "attention needs heads and head_dim > 0".into(),
+            ));
         }
         Ok(SelfAttention {
             q_proj: Dense::new(dim, dim, vb.pp("q_proj"))?,
@@ -37,6 +39,18 @@ impl SelfAttention {
             heads,
             head_dim,
         })
+    }
+
+    /// The same layer cut from the autograd graph (shares storage).
+    pub fn detached(&self) -> SelfAttention {
+        SelfAttention {
+            q_proj: self.q_proj.detached(),
+            k_proj: self.k_proj.detached(),
+            v_proj: self.v_proj.detached(),
+            out_proj: self.out_proj.detached(),
+            heads: self.heads,
+            head_dim: self.head_dim,
+        }
     }
 
     /// `x: (B, T, heads·head_dim) -> (B, T, heads·head_dim)`.
@@ -51,7 +65,11 @@ impl SelfAttention {
         }
         let x2 = x.reshape((b * t, dim))?;
         let w = Tensor::cat(
-            &[&self.q_proj.weight, &self.k_proj.weight, &self.v_proj.weight],
+            &[
+                &self.q_proj.weight,
+                &self.k_proj.weight,
+                &self.v_proj.weight,
+            ],
             0,
         )?;
         let bias = Tensor::cat(
@@ -64,9 +82,7 @@ impl SelfAttention {
             .reshape((b, t, 3, nh, hd))?
             .permute((2, 0, 3, 1, 4))?
             .contiguous()?;
-        let split = |i: usize| -> Result<Tensor> {
-            Ok(qkv.get(i)?.reshape((b * nh, t, hd))?)
-        };
+        let split = |i: usize| -> Result<Tensor> { Ok(qkv.get(i)?.reshape((b * nh, t, hd))?) };
         let (q, k, v) = (split(0)?, split(1)?, split(2)?);
         let scale = 1.0 / (hd as f64).sqrt();
         let scores = (q.matmul(&k.t()?)? * scale)?;

@@ -67,6 +67,22 @@ impl BiLstm {
         })
     }
 
+    /// The same layer cut from the autograd graph (shares storage).
+    pub fn detached(&self) -> BiLstm {
+        let d = |x: &LstmDirection| LstmDirection {
+            w_ih: x.w_ih.detach(),
+            w_hh: x.w_hh.detach(),
+            b_ih: x.b_ih.detach(),
+            b_hh: x.b_hh.detach(),
+        };
+        BiLstm {
+            fwd: d(&self.fwd),
+            bwd: d(&self.bwd),
+            input: self.input,
+            hidden: self.hidden,
+        }
+    }
+
     pub fn input_size(&self) -> usize {
         self.input
     }

@@ -136,7 +136,7 @@ impl Config {
                 self.model_dim()
             ));
         }
-        if self.position == PositionEncoding::Sinusoidal && self.model_dim() % 2 != 0 {
+        if self.position == PositionEncoding::Sinusoidal && !self.model_dim().is_multiple_of(2) {
             return bad(format!(
                 "sinusoidal positions need an even width, not {}",
                 self.model_dim()
@@ -170,8 +170,8 @@ impl Config {
 
     /// Parses and validates a configuration stored as JSON.
     pub fn from_json(text: &str) -> Result<Self> {
-        let cfg: Config = serde_json::from_str(text)
-            .map_err(|e| Error::Config(format!("config JSON: {e}")))?;
+        let cfg: Config =
+            serde_json::from_str(text).map_err(|e| Error::Config(format!("config JSON: {e}")))?;
         cfg.validate()?;
         Ok(cfg)
     }

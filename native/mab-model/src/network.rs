@@ -41,6 +41,14 @@ impl Dense {
         })
     }
 
+    /// The same layer cut from the autograd graph (shares storage).
+    pub fn detached(&self) -> Dense {
+        Dense {
+            weight: self.weight.detach(),
+            bias: self.bias.detach(),
+        }
+    }
+
     /// `x: (N, in) -> (N, out)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         Ok(x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?)
@@ -173,8 +181,7 @@ impl Mab {
             encoder.push(Dense::new(width, h, venc.pp(format!("fc{i}")))?);
             width = h;
         }
-        let attention =
-            SelfAttention::new(cfg.attention_heads, cfg.head_dim, vb.pp("attention"))?;
+        let attention = SelfAttention::new(cfg.attention_heads, cfg.head_dim, vb.pp("attention"))?;
         let bilstm = BiLstm::new(width, cfg.lstm_hidden, vb.pp("bilstm"))?;
         width = cfg.lstm_output();
         let vdec = vb.pp("decoder");
@@ -200,6 +207,19 @@ impl Mab {
 
     pub fn config(&self) -> &Config {
         &self.cfg
+    }
+
+    /// A copy whose weights are cut from the autograd graph, for inference: ops on it record
+    /// no backward graph, so intermediates are freed as soon as they are used and the BiLSTM
+    /// keeps no gates. The weights share storage with `self`.
+    pub fn detached(&self) -> Mab {
+        Mab {
+            cfg: self.cfg.clone(),
+            encoder: self.encoder.iter().map(Dense::detached).collect(),
+            attention: self.attention.detached(),
+            bilstm: self.bilstm.detached(),
+            decoder: self.decoder.iter().map(Dense::detached).collect(),
+        }
     }
 
     /// `x: (B, T, C)` normalised positions with missing entries zeroed, `mask: (B, T, C)` f32,
@@ -374,9 +394,13 @@ pub fn initial_tensor(
             "no initialisation rule for {name} {shape:?}"
         )));
     };
-    let v: Vec<f32> = (0..n)
-        .map(|_| (2.0 * rng.next_f32() - 1.0) * bound)
-        .collect();
+    let v: Vec<f32> = if bound == 0.0 {
+        vec![0.0; n]
+    } else {
+        (0..n)
+            .map(|_| (2.0 * rng.next_f32() - 1.0) * bound)
+            .collect()
+    };
     Ok(Tensor::from_vec(v, shape, device)?)
 }
 
@@ -440,9 +464,9 @@ pub fn reinit_io_layers(
             if io.iter().any(|p| name.starts_with(p.as_str())) {
                 continue;
             }
-            let from = src.get(name).ok_or_else(|| {
-                Error::Shape(format!("the old model has no tensor {name}"))
-            })?;
+            let from = src
+                .get(name)
+                .ok_or_else(|| Error::Shape(format!("the old model has no tensor {name}")))?;
             if from.dims() != var.dims() {
                 return Err(Error::Shape(format!(
                     "{name}: old shape {:?}, new {:?}",
