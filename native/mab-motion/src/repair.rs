@@ -68,7 +68,7 @@ pub struct JointMap {
     /// no position of its own.
     pub degenerate: Vec<bool>,
     /// Which rule made the map: `asf`, `cgspeed-motionbuilder`, `cgspeed-3dsmax`,
-    /// `cmu-bone-names`, `point-names` or `caller`.
+    /// `cmu-bone-names`, `point-names`, `rig-points` or `caller`.
     pub scheme: String,
 }
 
@@ -227,6 +227,16 @@ pub fn map_joints(
     }
     let (best, scheme) = best;
     finish_map(skel, best, model, parents, scheme)
+}
+
+/// The rig's own points as the joints (for fillers that work on any point set): every point
+/// stands for itself, with the skeleton's point parents.
+pub fn map_identity(skel: &Skeleton) -> Result<JointMap> {
+    let points = skel.points();
+    let names: Vec<String> = points.iter().map(|p| p.name.clone()).collect();
+    let parents: Vec<Option<usize>> = points.iter().map(|p| p.parent).collect();
+    let indices: Vec<Option<usize>> = (0..points.len()).map(Some).collect();
+    finish_map(skel, indices, &names, &parents, "rig-points")
 }
 
 /// A map given by the caller: `indices[m]` is the rig point of model joint `m`, or `None`.

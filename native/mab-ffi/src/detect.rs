@@ -1,0 +1,243 @@
+//! Detecting suspicious ranges in world positions (mab-motion's detectors).
+
+use crate::fill::parents_arg;
+use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Slot, Value};
+use ::mab_motion::detect::{self, DetectOptions, Kind};
+use ::mab_motion::{Mask, Positions};
+use std::ffi::c_char;
+
+/// Kinds of detected range (`mab_range.kind`).
+#[repr(u32)]
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum mab_range_kind {
+    /// Acceleration far above the take's own distribution for that point.
+    Spike = 0,
+    /// The point stands still while all its skeleton neighbours move.
+    Frozen = 1,
+    /// The distance to the parent point departs from its median over the take.
+    BoneLength = 2,
+}
+
+/// Thresholds of `mab_detect`; get the defaults from `mab_detect_options_default`.
+#[repr(C)]
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct mab_detect_options {
+    /// 1 = run this detector, 0 = skip it.
+    pub spikes: u8,
+    pub frozen: u8,
+    pub bone_lengths: u8,
+    /// Robust z-score, `(a − median) / (1.4826 · MAD)` of the point's acceleration, above
+    /// which a frame is a spike. Default 12.
+    pub spike_threshold: f64,
+    /// Metres per second under which a point is still. Default 0.01.
+    pub frozen_speed: f64,
+    /// Metres per second every neighbour must exceed. Default 0.3.
+    pub neighbour_speed: f64,
+    /// Shortest still run that counts, frames (at least 2). Default 8.
+    pub frozen_min_frames: usize,
+    /// A bone is flagged where its length departs from its median by more than this
+    /// fraction of it (default 0.1) and by more than `bone_absolute` metres (default 0.01).
+    pub bone_relative: f64,
+    pub bone_absolute: f64,
+}
+
+impl Default for mab_detect_options {
+    fn default() -> Self {
+        let d = DetectOptions::default();
+        mab_detect_options {
+            spikes: 1,
+            frozen: 1,
+            bone_lengths: 1,
+            spike_threshold: d.spike_threshold,
+            frozen_speed: d.frozen_speed,
+            neighbour_speed: d.neighbour_speed,
+            frozen_min_frames: d.frozen_min_frames,
+            bone_relative: d.bone_relative,
+            bone_absolute: d.bone_absolute,
+        }
+    }
+}
+
+/// One detected range: `point` in frames `first_frame..=last_frame` (0-based, inclusive).
+#[repr(C)]
+#[derive(Copy, Clone, Debug, Default, PartialEq)]
+pub struct mab_range {
+    pub point: usize,
+    pub first_frame: usize,
+    pub last_frame: usize,
+    /// A `mab_range_kind` value.
+    pub kind: u32,
+    /// The largest score in the range: the z-score for spikes, the neighbours' mean speed over
+    /// the point's for frozen points, the relative length deviation for bones.
+    pub score: f64,
+}
+
+/// The ranges `mab_detect` found, immutable.
+pub struct mab_ranges {
+    ranges: Vec<mab_range>,
+}
+
+/// The default thresholds (every detector on).
+#[no_mangle]
+pub unsafe extern "C" fn mab_detect_options_default(out: *mut mab_detect_options) -> mab_status {
+    guard(std::ptr::null_mut(), 0, || {
+        unsafe { Value::new(out, "out") }?.put(mab_detect_options::default());
+        Ok(())
+    })
+}
+
+/// Finds suspicious ranges in world positions.
+///
+/// `positions`: `float[frames][points][3]` metres; `mask`: `uint8_t[frames][points]` (1 =
+/// observed; missing entries are not read nor flagged), NULL = all observed; `parents`:
+/// `int32_t[points]` (-1 for a root), NULL = the CMU hierarchy when `points` is 31 (otherwise
+/// `MAB_STATUS_NULL_ARGUMENT`); `fps` > 0; `options` NULL = defaults. On success `*out`
+/// receives the ranges, sorted by point then first frame, which the caller frees with
+/// `mab_ranges_free`. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_detect(
+    positions: *const f32,
+    positions_len: usize,
+    mask: *const u8,
+    mask_len: usize,
+    frames: usize,
+    points: usize,
+    parents: *const i32,
+    parents_len: usize,
+    fps: f64,
+    options: *const mab_detect_options,
+    out: *mut *mut mab_ranges,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let slot = unsafe { Slot::new(out, "out") }?;
+        if frames == 0 || points == 0 {
+            return Err(Fail::new(
+                mab_status::BadShape,
+                format!("frames ({frames}) and points ({points}) must both be at least 1"),
+            ));
+        }
+        let n3 = product(&[frames, points, 3], "positions")?;
+        let n = product(&[frames, points], "mask")?;
+        let o = if options.is_null() {
+            mab_detect_options::default()
+        } else {
+            *unsafe { handle(options, "options") }?
+        };
+        let p = unsafe { input(positions, positions_len, n3, "positions") }?;
+        let m = unsafe { optional_input(mask, mask_len, n, "mask") }?;
+        let mut pos = Positions::from_vec(frames, points, p.iter().map(|v| *v as f64).collect())?;
+        let mask = match m {
+            None => None,
+            Some(m) => {
+                let mut mk = Mask::all_observed(frames, points);
+                for (k, v) in m.iter().enumerate() {
+                    match v {
+                        0 => {
+                            mk.data[k] = false;
+                            pos.data[3 * k..3 * k + 3].fill(0.0);
+                        }
+                        1 => {}
+                        v => {
+                            return Err(Fail::new(
+                                mab_status::InvalidValue,
+                                format!(
+                                    "mask of point {} in frame {} is {v}; it must be 0 or 1",
+                                    k % points,
+                                    k / points
+                                ),
+                            ))
+                        }
+                    }
+                }
+                Some(mk)
+            }
+        };
+        let parents = unsafe { optional_input(parents, parents_len, points, "parents") }?;
+        let parents = match parents_arg(parents, points)? {
+            Some(p) => p,
+            None if points == 31 => ::mab_motion::masks::CMU_PARENTS.to_vec(),
+            None => {
+                return Err(Fail::new(
+                    mab_status::NullArgument,
+                    format!(
+                        "parents is NULL and {points} points are not the CMU 31; pass the parents"
+                    ),
+                ))
+            }
+        };
+        let opts = DetectOptions {
+            spikes: o.spikes != 0,
+            spike_threshold: o.spike_threshold,
+            frozen: o.frozen != 0,
+            frozen_speed: o.frozen_speed,
+            neighbour_speed: o.neighbour_speed,
+            frozen_min_frames: o.frozen_min_frames,
+            bone_lengths: o.bone_lengths != 0,
+            bone_relative: o.bone_relative,
+            bone_absolute: o.bone_absolute,
+        };
+        let found = detect::detect(&pos, mask.as_ref(), &parents, fps, &opts)?;
+        let ranges = found
+            .iter()
+            .map(|r| mab_range {
+                point: r.point,
+                first_frame: r.first,
+                last_frame: r.last,
+                kind: match r.kind {
+                    Kind::Spike => mab_range_kind::Spike,
+                    Kind::Frozen => mab_range_kind::Frozen,
+                    Kind::BoneLength => mab_range_kind::BoneLength,
+                } as u32,
+                score: r.score,
+            })
+            .collect();
+        slot.put(mab_ranges { ranges });
+        Ok(())
+    })
+}
+
+/// How many ranges were found.
+#[no_mangle]
+pub unsafe extern "C" fn mab_ranges_count(
+    ranges: *const mab_ranges,
+    out: *mut usize,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let r = unsafe { handle(ranges, "ranges") }?;
+        unsafe { Value::new(out, "out") }?.put(r.ranges.len());
+        Ok(())
+    })
+}
+
+/// Range `index` (0 ≤ index < count); past the end: `MAB_STATUS_BAD_SHAPE`.
+#[no_mangle]
+pub unsafe extern "C" fn mab_ranges_get(
+    ranges: *const mab_ranges,
+    index: usize,
+    out: *mut mab_range,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let r = unsafe { handle(ranges, "ranges") }?;
+        let o = unsafe { Value::new(out, "out") }?;
+        let v = r.ranges.get(index).ok_or_else(|| {
+            Fail::new(
+                mab_status::BadShape,
+                format!("range {index} does not exist; there are {}", r.ranges.len()),
+            )
+        })?;
+        o.put(*v);
+        Ok(())
+    })
+}
+
+/// Frees detected ranges. NULL is ignored.
+#[no_mangle]
+pub unsafe extern "C" fn mab_ranges_free(ranges: *mut mab_ranges) {
+    unsafe { crate::free_handle(ranges) }
+}

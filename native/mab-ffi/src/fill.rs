@@ -1,0 +1,416 @@
+//! Filling positions: the classical fillers of mab-motion and the network, with the maximum
+//! gap, the edge policy and an optional confidence per sample.
+
+use crate::model::mab_model;
+use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Out, Res, Value};
+use ::mab_motion::fill::{self, FillOptions, Filled, Method};
+use ::mab_motion::repair::{open_gaps, EdgePolicy};
+use ::mab_motion::{Mask, Positions};
+use std::ffi::c_char;
+
+/// Fill methods (values of `mab_fill_options.method`).
+#[repr(u32)]
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum mab_method {
+    /// Cubic spline per coordinate track.
+    Spline = 0,
+    /// Linear interpolation per track.
+    Linear = 1,
+    /// Low-rank reconstruction from the other points (Gløersen & Federolf 2016).
+    Pca = 2,
+    /// The MAB network; needs a model.
+    Mab = 3,
+}
+
+/// What happens to a gap that touches the first or last frame (`mab_fill_options.edge`).
+#[repr(u32)]
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum mab_edge {
+    /// The method's own rule: the classical fillers hold the nearest observed value, the
+    /// network fills from the frames it has.
+    Fill = 0,
+    /// Left unfilled and unmarked, like a gap longer than `max_gap`.
+    Leave = 1,
+}
+
+/// A confidence of `exp(-spread / MAB_CONFIDENCE_SCALE_M)`: a spread of 2 cm gives 1/e.
+pub const MAB_CONFIDENCE_SCALE_M: f64 = 0.02;
+
+/// Options of `mab_fill` and `mab_repair`; get the defaults from `mab_fill_options_default`
+/// and change what you need.
+#[repr(C)]
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct mab_fill_options {
+    /// A `mab_method` value. Default `MAB_METHOD_SPLINE`.
+    pub method: u32,
+    /// A `mab_edge` value. Default `MAB_EDGE_FILL`.
+    pub edge: u32,
+    /// Gaps longer than this many frames stay unfilled and unmarked; 0 = no limit (default).
+    pub max_gap: usize,
+    /// Fills averaged into the confidence output with `MAB_METHOD_MAB` (at least 2; default
+    /// 4). The classical methods always compare their three fills.
+    pub confidence_passes: u32,
+    /// Frames per second of the data (the network resamples to its own rate). Default 120.
+    pub fps: f64,
+}
+
+impl Default for mab_fill_options {
+    fn default() -> Self {
+        mab_fill_options {
+            method: mab_method::Spline as u32,
+            edge: mab_edge::Fill as u32,
+            max_gap: 0,
+            confidence_passes: 4,
+            fps: 120.0,
+        }
+    }
+}
+
+/// The options' checked form.
+pub(crate) struct Settings {
+    pub method: mab_method,
+    pub edge: EdgePolicy,
+    pub max_gap: usize,
+    pub passes: usize,
+    pub fps: f64,
+}
+
+pub(crate) fn settings(o: &mab_fill_options) -> Res<Settings> {
+    let methods = [
+        mab_method::Spline,
+        mab_method::Linear,
+        mab_method::Pca,
+        mab_method::Mab,
+    ];
+    let method = methods
+        .into_iter()
+        .find(|m| *m as u32 == o.method)
+        .ok_or_else(|| {
+            Fail::new(
+                mab_status::InvalidValue,
+                format!(
+                    "unknown fill method {} (0 spline, 1 linear, 2 pca, 3 mab)",
+                    o.method
+                ),
+            )
+        })?;
+    let edge = match [mab_edge::Fill, mab_edge::Leave]
+        .into_iter()
+        .find(|e| *e as u32 == o.edge)
+    {
+        Some(mab_edge::Fill) => EdgePolicy::Fill,
+        Some(mab_edge::Leave) => EdgePolicy::Leave,
+        None => {
+            return Err(Fail::new(
+                mab_status::InvalidValue,
+                format!("unknown edge policy {} (0 fill, 1 leave)", o.edge),
+            ))
+        }
+    };
+    if !(o.fps.is_finite() && o.fps > 0.0) {
+        return Err(Fail::new(
+            mab_status::InvalidValue,
+            format!("fps must be positive, not {}", o.fps),
+        ));
+    }
+    if method == mab_method::Mab && o.confidence_passes < 2 {
+        return Err(Fail::new(
+            mab_status::InvalidValue,
+            format!(
+                "confidence_passes must be at least 2, not {}",
+                o.confidence_passes
+            ),
+        ));
+    }
+    Ok(Settings {
+        method,
+        edge,
+        max_gap: o.max_gap,
+        passes: o.confidence_passes as usize,
+        fps: o.fps,
+    })
+}
+
+/// Positions and mask from ABI arrays: mask values must be 0 or 1, observed values finite,
+/// something observed. Values under the mask are not read.
+pub(crate) fn observed_arrays(
+    positions: &[f32],
+    mask: &[u8],
+    frames: usize,
+    points: usize,
+) -> Res<(Positions, Mask)> {
+    let mut p = Positions::zeros(frames, points);
+    let mut m = Mask::all_observed(frames, points);
+    for f in 0..frames {
+        for j in 0..points {
+            let k = f * points + j;
+            match mask[k] {
+                0 => {
+                    m.data[k] = false;
+                    p.data[3 * k..3 * k + 3].fill(f64::NAN);
+                }
+                1 => {
+                    let v = &positions[3 * k..3 * k + 3];
+                    if let Some(x) = v.iter().find(|x| !x.is_finite()) {
+                        return Err(Fail::new(
+                            mab_status::InvalidValue,
+                            format!("observed point {j} in frame {f} holds {x}; mark missing entries 0 in the mask"),
+                        ));
+                    }
+                    for a in 0..3 {
+                        p.data[3 * k + a] = v[a] as f64;
+                    }
+                }
+                v => {
+                    return Err(Fail::new(
+                        mab_status::InvalidValue,
+                        format!("mask of point {j} in frame {f} is {v}; it must be 0 (missing) or 1 (observed)"),
+                    ))
+                }
+            }
+        }
+    }
+    if m.data.iter().all(|o| !o) {
+        return Err(Fail::new(
+            mab_status::NothingObserved,
+            "nothing is observed: the mask is all missing",
+        ));
+    }
+    Ok((p, m))
+}
+
+fn classical(method: mab_method) -> Method {
+    match method {
+        mab_method::Linear => Method::Linear,
+        mab_method::Pca => Method::Pca,
+        _ => Method::Spline,
+    }
+}
+
+/// One fill by `method`, with gaps reopened per the settings.
+pub(crate) fn fill_once(
+    model: Option<&mab_model>,
+    s: &Settings,
+    method: mab_method,
+    hop: Option<usize>,
+    positions: &Positions,
+    mask: &Mask,
+    parents: Option<&[Option<usize>]>,
+) -> Res<Filled> {
+    let mut filled = if method == mab_method::Mab {
+        let model = model.ok_or_else(|| {
+            Fail::new(
+                mab_status::ModelRequired,
+                "method MAB_METHOD_MAB needs a model; pass one",
+            )
+        })?;
+        let opts = ::mab_model::infer::InferOptions {
+            hop,
+            ..Default::default()
+        };
+        let (out, _) = ::mab_model::infer::fill_with(&model.loaded, positions, mask, s.fps, &opts)?;
+        let filled = Mask::from_vec(
+            mask.frames,
+            mask.points,
+            mask.data.iter().map(|o| !o).collect(),
+        )?;
+        Filled {
+            positions: out,
+            filled,
+        }
+    } else {
+        let opts = FillOptions {
+            max_gap: 0,
+            parents: parents.map(|p| p.to_vec()),
+        };
+        fill::fill(classical(method), positions, mask, &opts)?
+    };
+    open_gaps(&mut filled, mask, s.max_gap, s.edge);
+    Ok(filled)
+}
+
+/// The fill of `s.method`, and when asked the spread of an ensemble per sample (metres):
+/// window placements for the network, the three classical methods otherwise.
+pub(crate) fn fill_with_spread(
+    model: Option<&mab_model>,
+    s: &Settings,
+    positions: &Positions,
+    mask: &Mask,
+    parents: Option<&[Option<usize>]>,
+    want_spread: bool,
+) -> Res<(Filled, Option<Vec<f64>>)> {
+    let main = fill_once(model, s, s.method, None, positions, mask, parents)?;
+    if !want_spread {
+        return Ok((main, None));
+    }
+    let mut others = Vec::new();
+    if s.method == mab_method::Mab {
+        let window = model.map_or(64, |m| m.loaded.config.window);
+        // Window starts every w/2, w/3, ...: the same frames seen from other contexts.
+        for k in 1..s.passes {
+            let hop = (window / (k + 1)).max(1);
+            others.push(fill_once(
+                model,
+                s,
+                mab_method::Mab,
+                Some(hop),
+                positions,
+                mask,
+                parents,
+            )?);
+        }
+    } else {
+        for m in [mab_method::Spline, mab_method::Linear, mab_method::Pca] {
+            if m != s.method {
+                others.push(fill_once(model, s, m, None, positions, mask, parents)?);
+            }
+        }
+    }
+    let (frames, points) = (mask.frames, mask.points);
+    let mut spread = vec![0.0; frames * points];
+    for f in 0..frames {
+        for j in 0..points {
+            if !main.filled.observed(f, j) {
+                continue;
+            }
+            let all: Vec<glam::DVec3> = std::iter::once(&main)
+                .chain(others.iter())
+                .map(|x| x.positions.get(f, j))
+                .collect();
+            let mean = all.iter().copied().sum::<glam::DVec3>() / all.len() as f64;
+            let var = all.iter().map(|p| p.distance_squared(mean)).sum::<f64>() / all.len() as f64;
+            spread[f * points + j] = var.sqrt();
+        }
+    }
+    Ok((main, Some(spread)))
+}
+
+pub(crate) fn parents_arg(
+    parents: Option<&[i32]>,
+    points: usize,
+) -> Res<Option<Vec<Option<usize>>>> {
+    let Some(parents) = parents else {
+        return Ok(None);
+    };
+    let mut out = Vec::with_capacity(points);
+    for (i, p) in parents.iter().enumerate() {
+        out.push(match *p {
+            -1 => None,
+            p if p >= 0 && (p as usize) < points && p as usize != i => Some(p as usize),
+            p => {
+                return Err(Fail::new(
+                    mab_status::InvalidValue,
+                    format!(
+                    "parents[{i}] is {p}; it must be -1 or another point's index below {points}"
+                ),
+                ))
+            }
+        });
+    }
+    Ok(Some(out))
+}
+
+/// The default options: spline, edge fill, no gap limit, 4 confidence passes, 120 fps.
+/// NULL `out`: `MAB_STATUS_NULL_ARGUMENT`. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_fill_options_default(out: *mut mab_fill_options) -> mab_status {
+    guard(std::ptr::null_mut(), 0, || {
+        unsafe { Value::new(out, "out") }?.put(mab_fill_options::default());
+        Ok(())
+    })
+}
+
+/// Fills the missing entries of a position array.
+///
+/// - `model`: needed for `MAB_METHOD_MAB` (`MAB_STATUS_MODEL_REQUIRED` without), ignored
+///   otherwise (may be NULL). With a model, `points` must be the model's joint count.
+/// - `positions`: `float[frames][points][3]`, metres, y up; values under the mask are not
+///   read (NaN allowed there). `mask`: `uint8_t[frames][points]`, 1 = observed, 0 = missing;
+///   any other value is `MAB_STATUS_INVALID_VALUE`.
+/// - `parents`: `int32_t[points]` (-1 for a root), used by the classical methods for points
+///   missing in every frame (they take their parent's track); NULL = the CMU hierarchy when
+///   `points` is 31, otherwise none (such a point is then an error).
+/// - `options`: NULL = the defaults of `mab_fill_options_default`.
+/// - `out_positions`: `float[frames][points][3]`: observed entries copied bit for bit, filled
+///   entries written, gaps left open (longer than `max_gap`, or at an edge under
+///   `MAB_EDGE_LEAVE`) NaN. `out_filled`: `uint8_t[frames][points]`, 1 where a value was
+///   filled. `out_confidence` (may be NULL): `float[frames][points]`, 1 for observed entries,
+///   0 for gaps left open, and for filled entries `exp(-spread / MAB_CONFIDENCE_SCALE_M)`,
+///   where the spread (metres) is the RMS distance of several fills from their mean: for the
+///   network, `confidence_passes` fills whose windows start at different places (hop w·3/4,
+///   w/2, w/3, ...; more context differences, less confidence); for the classical methods,
+///   the spline, linear and pca fills.
+///
+/// NaN/Inf in an observed entry: `MAB_STATUS_INVALID_VALUE` naming frame and point; a mask with
+/// nothing observed: `MAB_STATUS_NOTHING_OBSERVED`; `frames` or `points` 0 or a length that
+/// does not match: `MAB_STATUS_BAD_SHAPE`. Outputs are written only on success. Thread-safe:
+/// one model may serve many threads at once, and the result does not depend on the thread.
+#[no_mangle]
+pub unsafe extern "C" fn mab_fill(
+    model: *const mab_model,
+    positions: *const f32,
+    positions_len: usize,
+    mask: *const u8,
+    mask_len: usize,
+    frames: usize,
+    points: usize,
+    parents: *const i32,
+    parents_len: usize,
+    options: *const mab_fill_options,
+    out_positions: *mut f32,
+    out_positions_len: usize,
+    out_filled: *mut u8,
+    out_filled_len: usize,
+    out_confidence: *mut f32,
+    out_confidence_len: usize,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        if frames == 0 || points == 0 {
+            return Err(Fail::new(
+                mab_status::BadShape,
+                format!("frames ({frames}) and points ({points}) must both be at least 1"),
+            ));
+        }
+        let n3 = product(&[frames, points, 3], "positions")?;
+        let n = product(&[frames, points], "mask")?;
+        let model = if model.is_null() {
+            None
+        } else {
+            Some(unsafe { handle(model, "model") }?)
+        };
+        let opts = if options.is_null() {
+            mab_fill_options::default()
+        } else {
+            *unsafe { handle(options, "options") }?
+        };
+        let s = settings(&opts)?;
+        let op = unsafe { Out::new(out_positions, out_positions_len, n3, "out_positions") }?;
+        let of = unsafe { Out::new(out_filled, out_filled_len, n, "out_filled") }?;
+        let oc = unsafe { Out::optional(out_confidence, out_confidence_len, n, "out_confidence") }?;
+        let (p, m) = {
+            let positions = unsafe { input(positions, positions_len, n3, "positions") }?;
+            let mask = unsafe { input(mask, mask_len, n, "mask") }?;
+            observed_arrays(positions, mask, frames, points)?
+        };
+        let parents = unsafe { optional_input(parents, parents_len, points, "parents") }?;
+        let parents = parents_arg(parents, points)?;
+        let (filled, spread) =
+            fill_with_spread(model, &s, &p, &m, parents.as_deref(), oc.is_some())?;
+        op.write(filled.positions.data.iter().map(|v| *v as f32));
+        of.write(filled.filled.data.iter().map(|f| *f as u8));
+        if let (Some(oc), Some(spread)) = (oc, spread) {
+            oc.write((0..n).map(|k| {
+                if m.data[k] {
+                    1.0
+                } else if filled.filled.data[k] {
+                    (-spread[k] / MAB_CONFIDENCE_SCALE_M).exp() as f32
+                } else {
+                    0.0
+                }
+            }));
+        }
+        Ok(())
+    })
+}

@@ -1,0 +1,456 @@
+//! Repairing a motion: skeleton + rotations + mask → repaired rotations and a bone-length
+//! report, through mab-motion's repair (the code `mab repair` runs too).
+
+use crate::fill::{fill_once, mab_fill_options, mab_method, settings};
+use crate::model::mab_model;
+use crate::motion::{arrays_from_poses, mab_skeleton, poses_from_arrays};
+use crate::{
+    guard, handle, input, mab_status, optional_input, product, put_string, Fail, Out, Res, Slot,
+    Value,
+};
+use ::mab_motion::repair::{self, JointMap, RepairOptions, RepairOutcome};
+use ::mab_motion::Mask;
+use std::ffi::c_char;
+
+/// Options of `mab_repair`; get the defaults from `mab_repair_options_default`.
+#[repr(C)]
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct mab_repair_options {
+    /// How the positions are filled (method, maximum gap, edge policy, frame rate);
+    /// `confidence_passes` is not used here.
+    pub fill: mab_fill_options,
+    /// 1 (default): a masked joint hides every point below it (a wrong forearm rotation moves
+    /// the hand too); 0: only the points at the masked bone's end.
+    pub mask_descendants: u8,
+}
+
+impl Default for mab_repair_options {
+    fn default() -> Self {
+        mab_repair_options {
+            fill: mab_fill_options::default(),
+            mask_descendants: 1,
+        }
+    }
+}
+
+/// One bone of the report: how far the filled positions' bone length departs from the clip's
+/// own length of that bone, over the frames where one of its ends was filled.
+#[repr(C)]
+#[derive(Copy, Clone, Debug, Default, PartialEq)]
+pub struct mab_bone_report {
+    /// The filler's joint at the bone's end (a model joint with `MAB_METHOD_MAB`, else a point
+    /// of the rig); its name via `mab_repair_result_bone_name`.
+    pub joint: usize,
+    pub frames_filled: usize,
+    /// The bone's length in this clip (median over frames with both ends observed; the rest
+    /// length if there are none), millimetres.
+    pub reference_mm: f64,
+    pub mean_mm: f64,
+    pub max_mm: f64,
+    pub mean_percent: f64,
+    pub max_percent: f64,
+}
+
+/// Counts of a repair result.
+#[repr(C)]
+#[derive(Copy, Clone, Debug, Default, PartialEq)]
+pub struct mab_repair_counts {
+    pub frames: usize,
+    pub joints: usize,
+    /// Entries of the bone report.
+    pub bones: usize,
+    /// Rig joints that were masked but that no mapped point pins: left as they were.
+    pub unmapped: usize,
+    /// (frame, joint) rotations that the repair rewrote.
+    pub changed: usize,
+    /// Model-space samples that were filled.
+    pub filled: usize,
+}
+
+/// The outcome of `mab_repair`, immutable: read it from any number of threads.
+pub struct mab_repair_result {
+    outcome: RepairOutcome,
+    rotations: Vec<f32>,
+    translations: Vec<f32>,
+    joints: usize,
+}
+
+/// The default options: spline fill, no gap limit, edges filled, 120 fps, descendants masked.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair_options_default(out: *mut mab_repair_options) -> mab_status {
+    guard(std::ptr::null_mut(), 0, || {
+        unsafe { Value::new(out, "out") }?.put(mab_repair_options::default());
+        Ok(())
+    })
+}
+
+fn resolve_map(
+    skel: &::mab_motion::Skeleton,
+    model: Option<&mab_model>,
+    method: mab_method,
+    map: Option<&[i32]>,
+) -> Res<JointMap> {
+    let (names, parents) = match (method, model) {
+        (mab_method::Mab, Some(m)) => (m.file.joints.clone(), m.file.parents.clone()),
+        (mab_method::Mab, None) => {
+            return Err(Fail::new(
+                mab_status::ModelRequired,
+                "method MAB_METHOD_MAB needs a model; pass one",
+            ))
+        }
+        _ if map.is_some() => repair::cmu_model_joints(),
+        _ => return Ok(repair::map_identity(skel)?),
+    };
+    let points = skel.points().len();
+    match map {
+        None => {
+            let m = repair::map_joints(skel, &names, &parents)?;
+            if m.mapped() == 0 {
+                return Err(Fail::new(
+                    mab_status::UnknownJoint,
+                    format!(
+                        "none of the model's {} joints maps onto this rig's points by the built-in \
+                         rules (CMU ASF names, cgspeed BVH names, point names); pass a joint map",
+                        names.len()
+                    ),
+                ));
+            }
+            Ok(m)
+        }
+        Some(map) => {
+            if map.len() != names.len() {
+                return Err(Fail::new(
+                    mab_status::BadShape,
+                    format!(
+                        "joint_map has {} entries; the model has {} joints",
+                        map.len(),
+                        names.len()
+                    ),
+                ));
+            }
+            let mut indices = Vec::with_capacity(map.len());
+            for (m, p) in map.iter().enumerate() {
+                indices.push(match *p {
+                    -1 => None,
+                    p if p >= 0 && (p as usize) < points => Some(p as usize),
+                    p => {
+                        return Err(Fail::new(
+                            mab_status::UnknownJoint,
+                            format!("joint_map[{m}] ({}) is {p}; the rig has points 0..{points} (-1 = none)", names[m]),
+                        ))
+                    }
+                });
+            }
+            Ok(repair::map_from_indices(skel, &indices, &names, &parents)?)
+        }
+    }
+}
+
+/// Repairs the masked ranges of a motion.
+///
+/// - `model`: needed for `MAB_METHOD_MAB` (its joints are the filler's), ignored otherwise.
+/// - `skeleton`: the rig (from `mab_skeleton_new` or `mab_motion_skeleton`).
+/// - `rotations`: `float[frames][joints][4]` `(w, x, y, z)` local to each joint's rest
+///   orientation; `translations`: `float[frames][3]` metres, the root's displacement from its
+///   rest offset. `mask`: `uint8_t[frames][joints]`, 1 = trust this joint's rotation in this
+///   frame, 0 = occluded (repair it); values under the mask are still read as the starting
+///   point but may be anything finite.
+/// - `joint_map`: `int32_t[model joints]`, for each of the filler's joints the rig point
+///   (`mab_skeleton_point_name` order) that is that joint, or -1; NULL = the built-in rules:
+///   with `MAB_METHOD_MAB`, CMU ASF names, both cgspeed BVH naming schemes, CMU bone names on a
+///   BVH-style rig, or equal point names; with a classical method the rig's own points (a map,
+///   if given, is then read against CMU's 31 joints).
+/// - `options`: NULL = `mab_repair_options_default`.
+///
+/// Points that sit on their parent's point at rest (the zeroed offsets of cgspeed files) are
+/// treated as never observed and never written back. Unmapped rig joints keep their rotations
+/// and are listed in the result. On success `*out` receives a result the caller frees with
+/// `mab_repair_result_free`. Everything masked: `MAB_STATUS_NOTHING_OBSERVED`; a map that maps
+/// nothing or an out-of-range entry: `MAB_STATUS_UNKNOWN_JOINT`. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair(
+    model: *const mab_model,
+    skeleton: *const mab_skeleton,
+    rotations: *const f32,
+    rotations_len: usize,
+    translations: *const f32,
+    translations_len: usize,
+    mask: *const u8,
+    mask_len: usize,
+    frames: usize,
+    joint_map: *const i32,
+    joint_map_len: usize,
+    options: *const mab_repair_options,
+    out: *mut *mut mab_repair_result,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let slot = unsafe { Slot::new(out, "out") }?;
+        let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
+        let model = if model.is_null() {
+            None
+        } else {
+            Some(unsafe { handle(model, "model") }?)
+        };
+        let opts = if options.is_null() {
+            mab_repair_options::default()
+        } else {
+            *unsafe { handle(options, "options") }?
+        };
+        let s = settings(&opts.fill)?;
+        let joints = skel.joints.len();
+        if frames == 0 {
+            return Err(Fail::new(mab_status::BadShape, "frames must be at least 1"));
+        }
+        let rotations = unsafe {
+            input(
+                rotations,
+                rotations_len,
+                product(&[frames, joints, 4], "rotations")?,
+                "rotations",
+            )
+        }?;
+        let translations = unsafe {
+            input(
+                translations,
+                translations_len,
+                product(&[frames, 3], "translations")?,
+                "translations",
+            )
+        }?;
+        let mask = unsafe { input(mask, mask_len, product(&[frames, joints], "mask")?, "mask") }?;
+        let mut trusted = Mask::all_observed(frames, joints);
+        for (k, v) in mask.iter().enumerate() {
+            match v {
+                0 => trusted.data[k] = false,
+                1 => {}
+                v => {
+                    return Err(Fail::new(
+                        mab_status::InvalidValue,
+                        format!(
+                            "mask of joint {} in frame {} is {v}; it must be 0 or 1",
+                            k % joints,
+                            k / joints
+                        ),
+                    ))
+                }
+            }
+        }
+        let poses = poses_from_arrays(skel, rotations, translations, frames)?;
+        let map = unsafe { optional_input(joint_map, joint_map_len, joint_map_len, "joint_map") }?;
+        let map = resolve_map(skel, model, s.method, map)?;
+        let parents = map.parents.clone();
+        let ropts = RepairOptions {
+            mask_descendants: opts.mask_descendants != 0,
+            max_gap: s.max_gap,
+            edge: s.edge,
+        };
+        // The filler's own failure (with its status) wins over the repair's wrapping of it.
+        let mut filler_fail: Option<Fail> = None;
+        let mut filler = |p: &::mab_motion::Positions, m: &Mask| {
+            fill_once(model, &s, s.method, None, p, m, Some(&parents)).map_err(|f| {
+                let e = ::mab_motion::Error::Invalid(f.message.clone());
+                filler_fail = Some(f);
+                e
+            })
+        };
+        let result = repair::repair(skel, &poses, &trusted, &map, &ropts, &mut filler);
+        let outcome = match (result, filler_fail) {
+            (Ok(o), _) => o,
+            (Err(_), Some(f)) => return Err(f),
+            (Err(e), None) => return Err(Fail::from(e)),
+        };
+        let (rotations, translations) = arrays_from_poses(skel, &outcome.poses);
+        slot.put(mab_repair_result {
+            outcome,
+            rotations,
+            translations,
+            joints,
+        });
+        Ok(())
+    })
+}
+
+/// Frees a repair result. NULL is ignored.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair_result_free(result: *mut mab_repair_result) {
+    unsafe { crate::free_handle(result) }
+}
+
+/// Frames, joints, report entries, unmapped joints, changed rotations and filled samples.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair_result_counts(
+    result: *const mab_repair_result,
+    out: *mut mab_repair_counts,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let r = unsafe { handle(result, "result") }?;
+        let o = unsafe { Value::new(out, "out") }?;
+        let o_ = &r.outcome;
+        o.put(mab_repair_counts {
+            frames: o_.poses.len(),
+            joints: r.joints,
+            bones: o_.bones.len(),
+            unmapped: o_.unmapped.len(),
+            changed: o_.changed.data.iter().filter(|c| **c).count(),
+            filled: o_.filled.filled.data.iter().filter(|c| **c).count(),
+        });
+        Ok(())
+    })
+}
+
+/// The repaired motion in `mab_repair`'s input form: `rotations` `float[frames][joints][4]`,
+/// `translations` `float[frames][3]`; either may be NULL. Outside the masked ranges the values
+/// are the input's (up to the quaternion's sign, which is made `w >= 0`). `changed`
+/// (`uint8_t[frames][joints]`, may be NULL): 1 where the rotation (or, for the root, the
+/// translation) was rewritten. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair_result_pose_arrays(
+    result: *const mab_repair_result,
+    rotations: *mut f32,
+    rotations_len: usize,
+    translations: *mut f32,
+    translations_len: usize,
+    changed: *mut u8,
+    changed_len: usize,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let r = unsafe { handle(result, "result") }?;
+        let ro =
+            unsafe { Out::optional(rotations, rotations_len, r.rotations.len(), "rotations") }?;
+        let to = unsafe {
+            Out::optional(
+                translations,
+                translations_len,
+                r.translations.len(),
+                "translations",
+            )
+        }?;
+        let co = unsafe {
+            Out::optional(
+                changed,
+                changed_len,
+                r.outcome.changed.data.len(),
+                "changed",
+            )
+        }?;
+        if let Some(o) = ro {
+            o.write(r.rotations.iter().copied());
+        }
+        if let Some(o) = to {
+            o.write(r.translations.iter().copied());
+        }
+        if let Some(o) = co {
+            o.write(r.outcome.changed.data.iter().map(|c| *c as u8));
+        }
+        Ok(())
+    })
+}
+
+fn bone(r: &mab_repair_result, index: usize) -> Res<&repair::BoneReport> {
+    r.outcome.bones.get(index).ok_or_else(|| {
+        Fail::new(
+            mab_status::UnknownJoint,
+            format!(
+                "report entry {index} does not exist; there are {}",
+                r.outcome.bones.len()
+            ),
+        )
+    })
+}
+
+/// Report entry `index` (0 ≤ index < `bones` of `mab_repair_result_counts`). Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair_result_bone(
+    result: *const mab_repair_result,
+    index: usize,
+    out: *mut mab_bone_report,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let r = unsafe { handle(result, "result") }?;
+        let o = unsafe { Value::new(out, "out") }?;
+        let b = bone(r, index)?;
+        o.put(mab_bone_report {
+            joint: b.joint,
+            frames_filled: b.frames_filled,
+            reference_mm: b.reference_m * 1000.0,
+            mean_mm: b.mean_mm,
+            max_mm: b.max_mm,
+            mean_percent: b.mean_percent,
+            max_percent: b.max_percent,
+        });
+        Ok(())
+    })
+}
+
+/// The name of report entry `index`'s bone (its end joint), by the string convention of
+/// `mab_skeleton_joint_name`. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair_result_bone_name(
+    result: *const mab_repair_result,
+    index: usize,
+    buf: *mut c_char,
+    buf_len: usize,
+    out_len: *mut usize,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let r = unsafe { handle(result, "result") }?;
+        let b = bone(r, index)?;
+        unsafe { put_string(&b.name, buf, buf_len, out_len, "the bone name") }
+    })
+}
+
+/// The name of unmapped rig joint `index` (0 ≤ index < `unmapped`), by the string convention
+/// of `mab_skeleton_joint_name`. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair_result_unmapped_name(
+    result: *const mab_repair_result,
+    index: usize,
+    buf: *mut c_char,
+    buf_len: usize,
+    out_len: *mut usize,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let r = unsafe { handle(result, "result") }?;
+        let name = r.outcome.unmapped.get(index).ok_or_else(|| {
+            Fail::new(
+                mab_status::UnknownJoint,
+                format!(
+                    "unmapped entry {index} does not exist; there are {}",
+                    r.outcome.unmapped.len()
+                ),
+            )
+        })?;
+        unsafe { put_string(name, buf, buf_len, out_len, "the joint name") }
+    })
+}
+
+/// The whole report as JSON (`bones` with `bone`, `frames_filled`, `reference_mm`,
+/// `mean_mm`, `max_mm`, `mean_percent`, `max_percent`; `unmapped`; `joint_map`, the rule that
+/// mapped the rig), by the string convention of `mab_skeleton_joint_name`. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_repair_result_report_json(
+    result: *const mab_repair_result,
+    buf: *mut c_char,
+    buf_len: usize,
+    out_len: *mut usize,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let r = unsafe { handle(result, "result") }?;
+        let text = repair::report_json(&r.outcome).to_string();
+        unsafe { put_string(&text, buf, buf_len, out_len, "the report") }
+    })
+}
