@@ -15,7 +15,7 @@ use mab_motion::masks::{self, HardCase, Rng};
 use mab_motion::{amc, asf, cmu, kinematics, Mask, Positions};
 
 use crate::error::{Error, Result};
-use crate::preprocess::{bone_lengths, clip_transform, encode_frame, Layout, Normalisation};
+use crate::preprocess::{bone_lengths, clip_transform, Encoder, Layout, Normalisation};
 
 /// Validation clips: whole clips, about 10% of the non-test clips, spread over the subjects
 /// and motion types (playground, walking/running/jumping, uneven terrain, modern dance,
@@ -229,6 +229,8 @@ impl Windows {
         let mut m = vec![0f32; c];
         let mut t = vec![0f32; c];
         let mut t_mask = vec![0f32; c];
+        let input = Encoder::new(norm, &tf, positions, mask);
+        let truth = Encoder::new(norm, &tf, positions, &full);
         for start in starts {
             if mask.data[start * mask.points..(start + self.window) * mask.points]
                 .iter()
@@ -237,8 +239,8 @@ impl Windows {
                 continue;
             }
             for f in start..start + self.window {
-                encode_frame(norm, &tf, positions, mask, f, &mut x, &mut m);
-                encode_frame(norm, &tf, positions, &full, f, &mut t, &mut t_mask);
+                input.encode_frame(f, &mut x, &mut m);
+                truth.encode_frame(f, &mut t, &mut t_mask);
                 self.x.extend_from_slice(&x);
                 self.mask.extend_from_slice(&m);
                 self.target.extend_from_slice(&t);

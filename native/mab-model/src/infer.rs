@@ -24,7 +24,7 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
 use crate::network::Mab;
-use crate::preprocess::{clip_transform, decode_point, encode_frame, Layout, Normalisation};
+use crate::preprocess::{clip_transform, decode_point, Encoder, Layout, Normalisation};
 use mab_motion::{Mask, Positions};
 
 /// A network with everything inference needs.
@@ -261,6 +261,7 @@ fn fill_native(
     let hop = opts.hop.unwrap_or((window * 3 / 4).max(1)).clamp(1, window);
     let overlap = window - hop;
     let tf = clip_transform(&model.layout, norm, positions, mask)?;
+    let encoder = Encoder::new(norm, &tf, positions, mask);
     let starts = window_starts(frames, window, hop);
     let weights: Vec<f64> = (0..window).map(|k| fade(k, window, overlap)).collect();
     let mut out = Positions::zeros(frames, points);
@@ -286,15 +287,7 @@ fn fill_native(
             for k in 0..window {
                 let f = (start + k).min(frames - 1);
                 let at = (b * window + k) * c;
-                encode_frame(
-                    norm,
-                    &tf,
-                    positions,
-                    mask,
-                    f,
-                    &mut x[at..at + c],
-                    &mut m[at..at + c],
-                );
+                encoder.encode_frame(f, &mut x[at..at + c], &mut m[at..at + c]);
             }
         }
         let xt = Tensor::from_slice(&x, (n, window, c), &device)?;
@@ -318,8 +311,15 @@ fn fill_native(
                     if mask.observed(f, j) {
                         continue;
                     }
+                    // The output for a missing entry adds to what the input held (the prior).
                     let v = &y[at + j * 3..at + j * 3 + 3];
-                    let p = decode_point(norm, &tf, f, j, [v[0] as f64, v[1] as f64, v[2] as f64]);
+                    let u = &x[at + j * 3..at + j * 3 + 3];
+                    let n = [
+                        v[0] as f64 + u[0] as f64,
+                        v[1] as f64 + u[1] as f64,
+                        v[2] as f64 + u[2] as f64,
+                    ];
+                    let p = decode_point(norm, &tf, f, j, n);
                     let i = (f * points + j) * 3;
                     for (o, pa) in out.data[i..i + 3].iter_mut().zip(p) {
                         *o += w * pa;

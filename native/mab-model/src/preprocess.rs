@@ -160,6 +160,9 @@ pub struct Normalisation {
     pub shoulders: [String; 2],
     pub height_top: String,
     pub height_feet: Vec<String>,
+    /// What missing entries hold at the network's input; its output for them is added to it.
+    #[serde(default)]
+    pub prior: Prior,
 }
 
 impl Normalisation {
@@ -300,6 +303,7 @@ impl Normalisation {
             shoulders: [String::new(), String::new()],
             height_top: String::new(),
             height_feet: Vec::new(),
+            prior: Prior::Zero,
         }
         .with_names(layout, joints))
     }
@@ -617,28 +621,95 @@ pub fn clip_transform(
     ClipTransform::from_observed(layout, positions, mask, norm.reference_height / height)
 }
 
-/// Steps 1–3 for frame `f`: writes the normalised coordinates of `points × 3` values into `x`
-/// (0 where missing) and the mask, repeated per coordinate, into `m` (1 = observed).
-pub fn encode_frame(
-    norm: &Normalisation,
-    tf: &ClipTransform,
-    positions: &Positions,
-    mask: &Mask,
-    f: usize,
-    x: &mut [f32],
-    m: &mut [f32],
-) {
-    for j in 0..positions.points {
-        let observed = mask.observed(f, j);
-        let q = tf.to_local(f, xyz(positions, f, j));
-        for (a, qa) in q.iter().enumerate() {
-            let c = j * 3 + a;
-            if observed {
-                x[c] = norm.encode(c, *qa) as f32;
-                m[c] = 1.0;
+/// What the network sees in a missing entry.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prior {
+    /// Zero, as in the paper: the network predicts the value.
+    #[default]
+    Zero,
+    /// The linear interpolation, in normalised local coordinates, of the point's observed
+    /// values just before and after the gap (held at the clip's ends; 0 for a point never
+    /// observed). The network's output is then a correction added to it: it starts from the
+    /// classical linear fill and learns what interpolation misses.
+    Linear,
+}
+
+/// Steps 1–3 for a whole clip under a mask, frame by frame: the network's input (normalised
+/// coordinates, the prior where missing) and mask channels.
+pub struct Encoder<'a> {
+    norm: &'a Normalisation,
+    tf: &'a ClipTransform,
+    positions: &'a Positions,
+    mask: &'a Mask,
+    /// Per point, its runs of missing frames (only for [`Prior::Linear`]).
+    gaps: Vec<Vec<(usize, usize)>>,
+}
+
+impl<'a> Encoder<'a> {
+    pub fn new(
+        norm: &'a Normalisation,
+        tf: &'a ClipTransform,
+        positions: &'a Positions,
+        mask: &'a Mask,
+    ) -> Encoder<'a> {
+        let gaps = match norm.prior {
+            Prior::Zero => Vec::new(),
+            Prior::Linear => (0..mask.points).map(|j| mask.gaps(j)).collect(),
+        };
+        Encoder {
+            norm,
+            tf,
+            positions,
+            mask,
+            gaps,
+        }
+    }
+
+    fn local(&self, f: usize, j: usize) -> [f64; 3] {
+        self.tf.to_local(f, xyz(self.positions, f, j))
+    }
+
+    /// The prior of missing point `j` in frame `f`, local coordinates (`None`: never
+    /// observed).
+    fn prior(&self, f: usize, j: usize) -> Option<[f64; 3]> {
+        let gaps = self.gaps.get(j)?;
+        let k = gaps.partition_point(|g| g.1 < f);
+        let (first, last) = *gaps.get(k)?;
+        let before = first.checked_sub(1);
+        let after = (last + 1 < self.positions.frames).then_some(last + 1);
+        match (before, after) {
+            (Some(a), Some(b)) => {
+                let (pa, pb) = (self.local(a, j), self.local(b, j));
+                let w = (f - a) as f64 / (b - a) as f64;
+                Some([
+                    pa[0] + (pb[0] - pa[0]) * w,
+                    pa[1] + (pb[1] - pa[1]) * w,
+                    pa[2] + (pb[2] - pa[2]) * w,
+                ])
+            }
+            (Some(a), None) => Some(self.local(a, j)),
+            (None, Some(b)) => Some(self.local(b, j)),
+            (None, None) => None,
+        }
+    }
+
+    /// Writes frame `f`'s `points × 3` inputs into `x` and its mask, repeated per coordinate,
+    /// into `m` (1 = observed).
+    pub fn encode_frame(&self, f: usize, x: &mut [f32], m: &mut [f32]) {
+        for j in 0..self.positions.points {
+            let observed = self.mask.observed(f, j);
+            let q = if observed {
+                Some(self.local(f, j))
+            } else if self.norm.prior == Prior::Linear {
+                self.prior(f, j)
             } else {
-                x[c] = 0.0;
-                m[c] = 0.0;
+                None
+            };
+            for a in 0..3 {
+                let c = j * 3 + a;
+                x[c] = q.map_or(0.0, |q| self.norm.encode(c, q[a]) as f32);
+                m[c] = if observed { 1.0 } else { 0.0 };
             }
         }
     }

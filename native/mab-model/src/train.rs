@@ -20,6 +20,10 @@
 //! are private and cannot be checkpointed. [`Adam`] performs the same update with the same
 //! operations (a test checks it against `AdamW` bit for bit) and exposes its state.
 //!
+//! The network's output for a missing entry is added to what its input held there: zero
+//! (the paper) or, by default, the linear fill across the gap ([`Prior`]); a fresh network
+//! over the linear prior starts with its last layer zeroed, i.e. as the linear fill itself.
+//!
 //! Reproducibility: the weights come from [`init_varmap`] (seeded); epoch `e` masks and cuts
 //! its windows with a generator seeded by `(seed, e)`, shuffles with another, and draws its
 //! dropout masks from a [`DropoutRng`] seeded by `(seed, e)`. So the whole random state at an
@@ -40,8 +44,8 @@ use crate::config::Config;
 use crate::data::{self, stream_seed, Batch, ClipData, Windows};
 use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
-use crate::network::{init_varmap, DropoutRng, Mab};
-use crate::preprocess::{Layout, Normalisation};
+use crate::network::{init_varmap, io_layer_prefixes, DropoutRng, Mab};
+use crate::preprocess::{Layout, Normalisation, Prior};
 
 /// Where the starting weights come from.
 #[derive(Clone, Debug, PartialEq)]
@@ -77,6 +81,9 @@ pub struct TrainOptions {
     pub validation: Vec<String>,
     /// At most this many steps per epoch (default: one pass over the epoch's windows).
     pub max_steps_per_epoch: Option<usize>,
+    /// What missing entries hold at the network's input (a fresh model's choice; a model
+    /// started from a file or checkpoint keeps its own).
+    pub prior: Prior,
 }
 
 impl TrainOptions {
@@ -100,6 +107,7 @@ impl TrainOptions {
                 .map(|s| s.to_string())
                 .collect(),
             max_steps_per_epoch: None,
+            prior: Prior::Linear,
         }
     }
 }
@@ -324,9 +332,11 @@ pub fn loss(
         Ok(v.broadcast_mul(&space.scale)?
             .broadcast_add(&space.centre)?)
     };
-    let q = local(out)?;
-    let qt = local(&batch.target)?;
     let miss = batch.mask.affine(-1.0, 1.0)?;
+    // A missing entry's output adds to the prior its input held (zero or the linear fill).
+    let filled = (out + (&miss * &batch.x)?)?;
+    let q = local(&filled)?;
+    let qt = local(&batch.target)?;
     let diff = ((&q - &qt)? * miss)?;
     let sq = diff.sqr()?;
     let loss_p = (sq.sum_all()? / batch.missing.max(1.0))?;
@@ -579,8 +589,12 @@ fn model_start(
         }
         None => {
             let clips: Vec<&mab_motion::Positions> = train.iter().map(|c| &c.positions).collect();
-            let norm = Normalisation::from_training(layout, joints, &clips)?;
+            let mut norm = Normalisation::from_training(layout, joints, &clips)?;
+            norm.prior = opts.prior;
             let (vm, mab) = init_varmap(&opts.config, opts.seed)?;
+            if opts.prior == Prior::Linear {
+                zero_output_layer(&vm, &opts.config)?;
+            }
             Ok(Start {
                 cfg: opts.config.clone(),
                 norm,
@@ -835,6 +849,23 @@ pub fn train(
     report.wall_seconds = started.elapsed().as_secs_f64();
     report.mean_step_seconds = step_time / step_count.max(1) as f64;
     Ok(report)
+}
+
+/// Zeroes the decoder's last layer, so that a fresh network over the linear prior starts as
+/// exactly the linear fill (its correction is 0) instead of adding random noise to it; the
+/// layer's gradient is not zero, so it learns from the first step.
+fn zero_output_layer(vm: &VarMap, cfg: &Config) -> Result<()> {
+    let [_, last] = io_layer_prefixes(cfg);
+    let data = vm
+        .data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    for (name, var) in data.iter() {
+        if name.starts_with(&last) {
+            var.set(&var.zeros_like()?)?;
+        }
+    }
+    Ok(())
 }
 
 /// The model a fine-tuning run starts from.

@@ -2,8 +2,8 @@
 //! clips whose true frames are known.
 
 use mab_model::preprocess::{
-    bone_lengths, chain_height, clip_transform, forward, inverse, ClipTransform, Layout,
-    Normalisation,
+    bone_lengths, chain_height, clip_transform, forward, inverse, ClipTransform, Encoder, Layout,
+    Normalisation, Prior,
 };
 use mab_motion::masks::{CMU_JOINTS, CMU_PARENTS};
 use mab_motion::{Mask, Positions};
@@ -239,4 +239,44 @@ fn nothing_observed_is_an_error() {
     let none = Mask::from_vec(5, 31, vec![false; 5 * 31]).unwrap();
     assert!(clip_transform(&layout, &norm, &x, &none).is_err());
     assert!(ClipTransform::from_observed(&layout, &x, &none, 1.0).is_err());
+}
+
+#[test]
+fn encoder_zeroes_or_interpolates_missing_entries() {
+    let (layout, mut norm) = training_norm();
+    let x = clip(40, 1.0, |t| 0.02 * t, |t| [0.01 * t, 1.0, 0.0]);
+    let mut mask = Mask::all_observed(40, 31);
+    for f in 10..20 {
+        mask.set(f, 21, false); // a gap inside the clip
+    }
+    for f in 30..40 {
+        mask.set(f, 5, false); // a gap to the end: held
+    }
+    let tf = clip_transform(&layout, &norm, &x, &mask).unwrap();
+    let n = forward(&norm, &tf, &x);
+    let (mut xs, mut ms) = (vec![0f32; 93], vec![0f32; 93]);
+    Encoder::new(&norm, &tf, &x, &mask).encode_frame(15, &mut xs, &mut ms);
+    assert_eq!(&xs[63..66], &[0.0, 0.0, 0.0]);
+    assert_eq!(&ms[63..66], &[0.0, 0.0, 0.0]);
+    assert_eq!(ms[0], 1.0);
+    assert_eq!(xs[0], n.data[15 * 93] as f32);
+
+    norm.prior = Prior::Linear;
+    let enc = Encoder::new(&norm, &tf, &x, &mask);
+    enc.encode_frame(15, &mut xs, &mut ms);
+    // Frames 9 and 20 bound the gap; 15 is 6/11 of the way.
+    for a in 0..3 {
+        let (p, q) = (n.data[9 * 93 + 63 + a], n.data[20 * 93 + 63 + a]);
+        let want = p + (q - p) * 6.0 / 11.0;
+        assert!(
+            (xs[63 + a] as f64 - want).abs() < 1e-6,
+            "{} vs {want}",
+            xs[63 + a]
+        );
+        assert_eq!(ms[63 + a], 0.0);
+    }
+    enc.encode_frame(35, &mut xs, &mut ms);
+    for a in 0..3 {
+        assert!((xs[15 + a] as f64 - n.data[29 * 93 + 15 + a]).abs() < 1e-6);
+    }
 }

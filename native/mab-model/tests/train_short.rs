@@ -59,6 +59,8 @@ fn validation_loss_falls_and_the_model_file_works() {
     let dir = scratch("falls");
     let mut opts = options(&dir, 4);
     opts.max_steps_per_epoch = Some(40);
+    // The paper's zeroed input, where an untrained network is far from the answer.
+    opts.prior = mab_model::preprocess::Prior::Zero;
     let mut calls = 0;
     let report = train(&opts, &mut |_| {
         calls += 1;
