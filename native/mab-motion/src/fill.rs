@@ -7,7 +7,9 @@
 //!   observed value is an error naming its frame and point;
 //! - observed entries are copied through bit for bit;
 //! - edges: the interpolators hold the nearest observed value of the track over a gap that
-//!   touches the first or last frame (`pca` starts from that and then uses the body);
+//!   touches the first or last frame; `pca` starts from the same policy applied to each
+//!   point's offset from the root (so the point travels with the body) and then fits the
+//!   gap from the rest of the body;
 //! - a point missing in every frame takes its parent's filled track (the nearest ancestor that
 //!   is observed somewhere). Parents come from [`FillOptions::parents`], else from
 //!   [`CMU_PARENTS`] when there are 31 points; otherwise such a point is an error saying that a
@@ -99,12 +101,11 @@ pub fn fill_with(
 ) -> Result<Filled> {
     let mut work = observed_only(positions, mask)?;
     let parents = resolve_parents(positions.points, opts)?;
-    let track_filler = match method {
-        Method::Spline => spline::fill_track,
-        // pca starts from linear interpolation.
-        Method::Linear | Method::Pca => linear::fill_track,
-    };
-    interpolate(&mut work, mask, track_filler);
+    match method {
+        Method::Linear => interpolate(&mut work, mask, linear::fill_track),
+        Method::Spline => interpolate(&mut work, mask, spline::fill_track),
+        Method::Pca => interpolate_root_relative(&mut work, mask),
+    }
     fill_never_observed(&mut work, mask, parents.as_deref())?;
     if method == Method::Pca {
         pca::refine(&mut work, mask, pca_opts);
@@ -172,11 +173,42 @@ fn resolve_parents(points: usize, opts: &FillOptions) -> Result<Option<Vec<Optio
 
 /// Runs `fill_track` over every coordinate track of every point observed at least once.
 /// `fill_track(track, observed)` writes the entries of `track` where `observed` is false.
-fn interpolate(work: &mut Positions, mask: &Mask, fill_track: fn(&mut [f64], &[bool])) {
+fn interpolate(work: &mut Positions, mask: &Mask, fill_track: TrackFiller) {
+    interpolate_tracks(work, mask, fill_track, 0..work.points, None);
+}
+
+type TrackFiller = fn(&mut [f64], &[bool]);
+
+/// `pca`'s starting point: the root's track interpolated linearly, then every other point's
+/// offset from the root, so that a point missing while the body travels moves with it instead
+/// of staying where it was last seen (a gap at the start of a running take would otherwise
+/// begin metres off and take the refits long to undo).
+fn interpolate_root_relative(work: &mut Positions, mask: &Mask) {
     let (frames, points) = (work.frames, work.points);
+    if points == 0 || (0..frames).all(|f| !mask.observed(f, 0)) {
+        interpolate(work, mask, linear::fill_track);
+        return;
+    }
+    interpolate_tracks(work, mask, linear::fill_track, 0..1, None);
+    let root: Vec<f64> = (0..frames)
+        .flat_map(|f| work.get(f, 0).to_array())
+        .collect();
+    interpolate_tracks(work, mask, linear::fill_track, 1..points, Some(&root));
+}
+
+/// [`interpolate`] over `points` only, of each coordinate minus `reference` (`frames × 3`)
+/// when given. Only missing entries are written, so observed ones stay bit for bit.
+fn interpolate_tracks(
+    work: &mut Positions,
+    mask: &Mask,
+    fill_track: TrackFiller,
+    points: std::ops::Range<usize>,
+    reference: Option<&[f64]>,
+) {
+    let (frames, stride) = (work.frames, work.points);
     let mut observed = vec![false; frames];
     let mut track = vec![0.0; frames];
-    for p in 0..points {
+    for p in points {
         for (f, o) in observed.iter_mut().enumerate() {
             *o = mask.observed(f, p);
         }
@@ -184,12 +216,15 @@ fn interpolate(work: &mut Positions, mask: &Mask, fill_track: fn(&mut [f64], &[b
             continue;
         }
         for axis in 0..3 {
+            let shift = |f: usize| reference.map_or(0.0, |r| r[f * 3 + axis]);
             for (f, v) in track.iter_mut().enumerate() {
-                *v = work.data[(f * points + p) * 3 + axis];
+                *v = work.data[(f * stride + p) * 3 + axis] - shift(f);
             }
             fill_track(&mut track, &observed);
             for (f, v) in track.iter().enumerate() {
-                work.data[(f * points + p) * 3 + axis] = *v;
+                if !observed[f] {
+                    work.data[(f * stride + p) * 3 + axis] = *v + shift(f);
+                }
             }
         }
     }

@@ -10,23 +10,32 @@
 //!   its own free translation, so the root may be missing like any other point and a clip
 //!   that travels across the room does not spend components on the path.
 //! - The components come from every frame, gaps included, by iterating (an EM-style
-//!   imputation): start from linear interpolation, fit the PCA, re-estimate the missing
-//!   coordinates, refit, until nothing moves by more than [`PcaOptions::tolerance`]. The paper
-//!   fits on complete frames only, which protocol A's 50% setting leaves almost none of.
+//!   imputation): start from an interpolation (the root's track linearly, every other point's
+//!   offset from the root linearly, edges held; see `fill.rs`), fit the PCA, re-estimate the
+//!   missing coordinates, refit, until nothing moves by more than [`PcaOptions::tolerance`]
+//!   or [`PcaOptions::max_iterations`] refits are done. The paper fits on complete frames
+//!   only, of which protocol A's 50% setting leaves almost none.
+//! - The components are the leading eigenvectors of the covariance, found by subspace
+//!   iteration warm-started from the previous refit with a Rayleigh–Ritz step (a small Jacobi
+//!   eigen-solve), rather than a full eigen-decomposition per refit.
 //! - A frame's component scores are a regularised least-squares fit to its observed
-//!   coordinates: each kept component `i` with variance `λ_i` gets the ridge `σ²/λ_i`, `σ²` the
-//!   mean variance of the discarded components (the conditional mean of probabilistic PCA).
-//!   With few points observed, as in protocol C's dense case, this keeps the fit from
-//!   amplifying small components.
+//!   coordinates: each kept component `i` with variance `λ_i` gets the ridge `s·σ²/λ_i`, `σ²`
+//!   the mean variance of the discarded components (with `s` = 1 this is the conditional mean
+//!   of probabilistic PCA; [`PcaOptions::ridge_scale`] strengthens it). With few points
+//!   observed, as in protocol C's dense case, or few frames to learn from, this keeps the fit
+//!   from amplifying small components.
 //! - The number of components is the smallest that explains [`PcaOptions::variance`] of the
-//!   posture variance (the paper keeps a fixed fraction too).
+//!   posture variance (the paper also keeps a fixed fraction), at most
+//!   [`PcaOptions::max_components`].
 //! - [`PcaOptions::blend_boundaries`]: the reconstruction of each gap is shifted by the model's
-//!   error on the observed frame either side of it, interpolated linearly across the gap, so
-//!   that the filled track meets the observed one (the model's error varies slowly in time).
-//!   The paper has no such step.
+//!   error on the observed frames beside it (measured with the gap's own missing pattern),
+//!   interpolated across the gap, so that the filled track meets the observed one. The paper
+//!   has no such step.
+//! - No distance weighting of the markers (the paper weights markers near the missing one
+//!   more); what was validated is the unweighted, regularised fit above.
 //!
-//! The defaults were chosen on validation clips only (see the crate's tests and the report in
-//! the commit history), never on the test clips of PROTOCOL.md.
+//! The defaults were chosen on validation clips only (listed at [`PcaOptions::default`]),
+//! never on the test clips of PROTOCOL.md.
 
 use crate::masks::Rng;
 use crate::{Mask, Positions};
@@ -47,9 +56,6 @@ pub struct PcaOptions {
     /// Gaps longer than this blend linearly whatever `blend_context` says: over a long gap a
     /// spline through the error carries its slope too far.
     pub blend_context_max_gap: usize,
-    /// Each refit moves the missing coordinates this multiple of the way to the new
-    /// reconstruction (over-relaxation: EM-style imputation creeps when much is missing).
-    pub relaxation: f64,
     /// Multiplies the ridge `σ²/λ_i` on the component scores.
     pub ridge_scale: f64,
     /// At most this many components, whatever `variance` asks for (the cost of a refit grows
@@ -63,13 +69,12 @@ impl Default for PcaOptions {
     /// over every protocol setting.
     fn default() -> Self {
         PcaOptions {
-            variance: 0.995,
+            variance: 0.998,
             max_iterations: 50,
             tolerance: 1e-5,
             blend_boundaries: true,
             blend_context: 3,
             blend_context_max_gap: 40,
-            relaxation: 1.0,
             ridge_scale: 30.0,
             max_components: 30,
         }
@@ -137,9 +142,8 @@ pub fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
             let values = solve(&m, fac, work.frame(row.frame), &row.missing);
             let frame = work.frame_mut(row.frame);
             for (c, v) in row.missing.iter().zip(values) {
-                let step = opts.relaxation * (v - frame[*c]);
-                change = change.max(step.abs());
-                frame[*c] += step;
+                change = change.max((v - frame[*c]).abs());
+                frame[*c] = v;
             }
         }
         model = Some(m);
@@ -301,12 +305,25 @@ fn fit(work: &Positions, subspace: &mut Subspace, opts: &PcaOptions) -> Model {
         }
     }
     let mut cov = vec![0.0; dim * dim];
-    for row in centred.chunks_exact(dim) {
+    // Four frames per pass over the upper triangle: a quarter of the memory traffic on `cov`,
+    // which dominates a refit's cost.
+    let mut quads = centred.chunks_exact(4 * dim);
+    for quad in quads.by_ref() {
+        let (r0, rest) = quad.split_at(dim);
+        let (r1, rest) = rest.split_at(dim);
+        let (r2, r3) = rest.split_at(dim);
+        for i in 0..dim {
+            let (a, b, c, d) = (r0[i], r1[i], r2[i], r3[i]);
+            let out = &mut cov[i * dim + i..(i + 1) * dim];
+            for (j, o) in out.iter_mut().enumerate() {
+                let j = i + j;
+                *o += a * r0[j] + b * r1[j] + c * r2[j] + d * r3[j];
+            }
+        }
+    }
+    for row in quads.remainder().chunks_exact(dim) {
         for i in 0..dim {
             let ri = row[i];
-            if ri == 0.0 {
-                continue;
-            }
             let out = &mut cov[i * dim + i..(i + 1) * dim];
             for (o, rj) in out.iter_mut().zip(&row[i..]) {
                 *o += ri * rj;
