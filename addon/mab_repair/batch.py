@@ -222,6 +222,7 @@ def run(args, log=print):
                     entry.update(d)
                 else:
                     take = core.read_take(obj)
+                    core.ensure_units(bpy.context.scene, obj)
                     entry.update({"ranges": [], "frames_filled": 0, "keys_written": 0,
                                   "bone_lengths": [], "frames": take.frames})
                 entry["metres_per_unit"] = obj.mab.metres_per_unit
@@ -287,5 +288,18 @@ def main(argv=None):
         return EXIT_FAILED
 
 
+def _exit(code):
+    """Exit with `code`. Under the bpy wheel, skip the interpreter's teardown: bpy 4.2 can
+    crash there (status 139) after a file was opened and the scene reset, which would turn a
+    finished batch, its outputs and its report already written, into a failure."""
+    bpy = sys.modules.get("bpy")
+    binary = getattr(getattr(bpy, "app", None), "binary_path", "") or ""
+    if bpy is not None and not os.path.basename(binary).startswith("blender"):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _exit(main())

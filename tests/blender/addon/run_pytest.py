@@ -1,11 +1,28 @@
-"""pytest inside a Blender binary (Debian's 3.4 runs on the system Python, with python3-pytest):
+"""pytest inside Blender, for both kinds:
 
     blender -b --factory-startup --python-exit-code 1 --python run_pytest.py -- [pytest args]
+    .venv-bpy42/bin/python run_pytest.py [pytest args]
+
+Debian's Blender 3.4 runs on the system Python (pytest from python3-pytest). Under the bpy
+wheels the interpreter's teardown is skipped once pytest has reported: bpy 4.2 can crash there
+(status 139) after the tests opened files and reset the scene, which would turn a passing run
+into a failing one. The exit status is pytest's own either way.
 """
 
+import os
 import sys
 
 import pytest
 
-args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
-sys.exit(pytest.main(args))
+if "--" in sys.argv:
+    args = sys.argv[sys.argv.index("--") + 1:]
+else:
+    args = sys.argv[1:]
+code = int(pytest.main(args))
+bpy = sys.modules.get("bpy")
+binary = getattr(getattr(bpy, "app", None), "binary_path", "") or ""
+if bpy is not None and not os.path.basename(binary).startswith("blender"):
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+sys.exit(code)

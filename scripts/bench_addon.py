@@ -1,0 +1,138 @@
+"""End-to-end repair benchmark of the Blender add-on: one 31-bone x 10,000-frame action.
+
+    .venv-bpy50/bin/python scripts/bench_addon.py [--frames 10000] [--method spline]
+        [--repeat 3] [--json OUT.json]
+
+The action is real CMU motion: the cgspeed BVH clips that share one skeleton (the
+MotionBuilder-named ones), imported with Blender's importer and laid end to end until the
+action has --frames frames. Occlusions follow PROTOCOL.md's long-gap shape: in every
+120-frame segment, 3 bones (and their descendants) masked for 40 frames. The repair runs
+through the add-on's own code path (core.repair: read keys, libmab, write keys) and prints
+the split; the target is under 2 s in all with key I/O under a third of it.
+"""
+
+import argparse
+import glob
+import json
+import os
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="mab-bench-"))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "addon"))
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+
+import mab_repair  # noqa: E402
+from mab_repair import compat, core, native  # noqa: E402
+
+
+def data_dir():
+    return os.environ.get("MAB_DATA") or os.path.join(os.path.dirname(ROOT), "shared", "data")
+
+
+def build_action(frames):
+    """Import the first clip, then append the others' keys (same skeleton) up to `frames`."""
+    clips = sorted(p for p in glob.glob(os.path.join(data_dir(), "cmu", "bvh", "*.bvh"))
+                   if not os.path.basename(p).startswith("131_"))
+    if not clips:
+        sys.exit(f"bench_addon.py: no cgspeed BVH clips under {data_dir()}/cmu/bvh")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    mab_repair.register()
+    compat.import_bvh(clips[0], update_scene_fps=True)
+    obj = bpy.context.active_object
+    action = obj.animation_data.action
+    target = {(fc.data_path, fc.array_index): [] for fc in compat.fcurves(obj, action)}
+    total = 0
+    k = 0
+    while total < frames:
+        clip = clips[k % len(clips)]
+        k += 1
+        bpy.ops.object.select_all(action="DESELECT")
+        compat.import_bvh(clip)
+        other = bpy.context.active_object
+        n = None
+        for fc in compat.fcurves(other, other.animation_data.action):
+            key = (fc.data_path, fc.array_index)
+            co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+            fc.keyframe_points.foreach_get("co", co)
+            if key in target:
+                target[key].append(co[1::2])
+                n = len(co) // 2
+        total += n or 0
+        bpy.data.objects.remove(other)
+    frame_numbers = np.arange(1, frames + 1, dtype=np.float32)
+    for fc in compat.fcurves(obj, action):
+        values = np.concatenate(target[(fc.data_path, fc.array_index)])[:frames]
+        kp = fc.keyframe_points
+        kp.clear()
+        kp.add(frames)
+        kp.foreach_set("co", np.stack((frame_numbers, values), -1).ravel())
+        interp = np.full(frames, compat.LINEAR_VALUE, dtype=np.int32)
+        kp.foreach_set("interpolation", interp)
+        fc.update()
+    bpy.context.scene.frame_end = frames
+    return obj
+
+
+def mark(obj, frames, seed=1):
+    rng = np.random.default_rng(seed)
+    bones = [b.name for b in obj.data.bones if b.parent is not None]
+    obj.mab.ranges.clear()
+    for seg in range(0, frames, 120):
+        for bone in rng.choice(bones, size=3, replace=False):
+            start = seg + int(rng.integers(0, max(1, min(120, frames - seg) - 40)))
+            core.add_range(obj, str(bone), start + 1, min(start + 40, frames))
+
+
+def main(argv):
+    p = argparse.ArgumentParser(prog="bench_addon.py")
+    p.add_argument("--frames", type=int, default=10000)
+    p.add_argument("--method", default="spline", choices=("spline", "linear", "mab"))
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--json")
+    args = p.parse_args(argv)
+    if not native.available():
+        sys.exit(native.load_error())
+    t = time.perf_counter()
+    obj = build_action(args.frames)
+    print(f"built a {len(obj.data.bones)}-bone x {args.frames}-frame action in "
+          f"{time.perf_counter() - t:.1f} s", flush=True)
+    runs = []
+    original = obj.animation_data.action
+    for i in range(args.repeat):
+        # Each run repairs a fresh copy of the corrupted action, so every run writes keys.
+        work = original.copy()
+        compat.assign_action(obj, work)
+        mark(obj, args.frames)
+        res = core.repair(bpy.context.scene, obj, method=args.method, keep_original=False,
+                          selected_only=False, report=lambda lvl, msg: None)
+        tm = res.timings
+        io = tm["read_keys"] + tm["write_keys"]
+        runs.append({**tm, "key_io": io, "frames_filled": res.frames_filled,
+                     "keys_written": res.keys_written})
+        print(f"run {i + 1}: read keys {tm['read_keys'] * 1e3:.0f} ms, library "
+              f"{tm['library'] * 1e3:.0f} ms, write keys {tm['write_keys'] * 1e3:.0f} ms, "
+              f"total {tm['total'] * 1e3:.0f} ms (key I/O {100 * io / tm['total']:.0f}%), "
+              f"{res.keys_written} keys written", flush=True)
+        compat.assign_action(obj, original)
+        bpy.data.actions.remove(work)
+    best = min(runs, key=lambda r: r["total"])
+    summary = {
+        "blender": bpy.app.version_string, "bones": len(obj.data.bones), "frames": args.frames,
+        "ranges": len(obj.mab.ranges), "method": args.method, "library": native.library_path(),
+        "best": best, "runs": runs,
+        "target_met": best["total"] < 2.0 and best["key_io"] < best["total"] / 3,
+    }
+    print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=1))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
