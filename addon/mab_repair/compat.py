@@ -26,6 +26,7 @@ _INTERPOLATION = {
     e.identifier: e.value for e in bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items
 }
 LINEAR_VALUE = _INTERPOLATION["LINEAR"]
+BEZIER_VALUE = _INTERPOLATION["BEZIER"]
 
 
 def _slot_for(obj, action):

@@ -142,63 +142,86 @@ class Take:
                 hi = fmax if hi is None else max(hi, fmax)
         if lo is None:
             raise TakeError(f"action {self.action.name!r} has no keys on the bones of {self.obj.name!r}")
+        # The keys as read, so a write that follows needs not read them again.
+        self._keys = keys
         self.frame_start = int(np.floor(lo + 1e-3))
         self.frame_end = int(np.ceil(hi - 1e-3))
         T, J = self.frames, len(self.names)
-        frame_numbers = np.arange(self.frame_start, self.frame_end + 1, dtype=np.float64)
+        frame_numbers = np.arange(self.frame_start, self.frame_end + 1, dtype=np.float32)
 
-        self.keyed = np.ones((T, J), dtype=bool)
+        # Bone-major while reading (each bone's row contiguous), transposed once at the end.
+        keyed = np.ones((J, T), dtype=bool)
         self.dense = np.zeros(J, dtype=bool)
         self.has_location = np.zeros(J, dtype=bool)
-        self.rotations = np.zeros((T, J, 4))
-        self.locations = np.zeros((T, J, 3))
-        # Each bone's rotation channels as stored (Euler angles, quaternion or axis-angle).
-        self.channels = []
+        locations = np.zeros((3, J, T), dtype=np.float32)
+        modes = {}
+        for j, c in enumerate(self.curves):
+            modes.setdefault(c.mode, []).append(j)
+        # Rotation channels as stored (Euler angles, quaternion, axis-angle), float32 like the
+        # keys themselves: one (channels, bones, T) block per rotation mode.
+        blocks = {m: np.zeros((rotation_path(m)[1], len(idx), T), dtype=np.float32)
+                  for m, idx in modes.items()}
+        slot = {j: (m, n) for m, idx in modes.items() for n, j in enumerate(idx)}
 
-        def sample(fc, default):
-            """Values on every take frame, and which frames carry a key."""
+        def sample(fc, out, default):
+            """Fill `out` (T,) with the curve's value on every take frame; returns (which frames
+            carry a key, whether the curve is mocap-like) or None for a missing curve."""
             if fc is None:
-                return np.full(T, default, dtype=np.float64), np.ones(T, dtype=bool), False
+                out[:] = default
+                return None
             f, v = keys[id(fc)]
+            if len(f) == T and f[0] == frame_numbers[0] and f[-1] == frame_numbers[-1] \
+                    and np.array_equal(f, frame_numbers):
+                # One key on every frame, the common case of captured motion.
+                out[:] = v
+                return True, True
             idx = np.rint(f).astype(np.int64) - self.frame_start
             on_frame = (np.abs(f - np.rint(f)) < 1e-3) & (idx >= 0) & (idx < T)
-            values = np.empty(T, dtype=np.float64)
             has = np.zeros(T, dtype=bool)
-            values[idx[on_frame]] = v[on_frame]
+            out[idx[on_frame]] = v[on_frame]
             has[idx[on_frame]] = True
             # Frames between keys hold what Blender plays there: only sparse curves pay for this.
             for t in np.flatnonzero(~has):
-                values[t] = fc.evaluate(frame_numbers[t])
-            dense = has.sum() >= DENSE_SHARE * T
-            return values, has, dense
+                out[t] = fc.evaluate(float(frame_numbers[t]))
+            return has, bool(has.sum() >= DENSE_SHARE * T)
 
         for j, (name, c) in enumerate(zip(self.names, self.curves)):
             pb = self.obj.pose.bones[name]
-            path, count = rotation_path(c.mode)
-            current = list(getattr(pb, path))
-            chans = []
-            for i in range(count):
-                values, has, dense = sample(c.rotation[i], current[i])
-                chans.append(values)
-                if c.rotation[i] is not None:
-                    self.keyed[:, j] &= has
-                    self.dense[j] |= dense
-            chans = np.stack(chans, axis=-1)
-            self.channels.append(chans)
-            if c.mode == "QUATERNION":
-                self.rotations[:, j] = rotations.normalize(chans)
-            elif c.mode == "AXIS_ANGLE":
-                self.rotations[:, j] = rotations.from_axis_angle(chans)
-            else:
-                self.rotations[:, j] = rotations.from_euler(chans, c.mode)
+            mode, n = slot[j]
+            block = blocks[mode]
+            current = list(getattr(pb, rotation_path(mode)[0]))
+            for i in range(block.shape[0]):
+                got = sample(c.rotation[i], block[i, n], current[i])
+                if got is not None:
+                    if got[0] is not True:
+                        keyed[j] &= got[0]
+                    self.dense[j] |= got[1]
             loc_current = list(pb.location)
             for i in range(3):
-                values, has, dense = sample(c.location[i], loc_current[i])
-                self.locations[:, j, i] = values
-                if c.location[i] is not None:
+                got = sample(c.location[i], locations[i, j], loc_current[i])
+                if got is not None:
                     self.has_location[j] = True
-                    self.keyed[:, j] &= has
-                    self.dense[j] |= dense
+                    if got[0] is not True:
+                        keyed[j] &= got[0]
+                    self.dense[j] |= got[1]
+        self.keyed = np.ascontiguousarray(keyed.T)
+        self.locations = np.ascontiguousarray(np.transpose(locations, (2, 1, 0)), dtype=np.float64)
+        self.rotations = np.empty((T, J, 4))
+        self.channels = [None] * J
+        for mode, idx in modes.items():
+            chans = np.transpose(blocks[mode], (2, 1, 0))  # (T, bones, channels)
+            for n, j in enumerate(idx):
+                self.channels[j] = chans[:, n]
+            if mode == "QUATERNION":
+                self.rotations[:, idx] = rotations.normalize(chans)
+            elif mode == "AXIS_ANGLE":
+                self.rotations[:, idx] = rotations.from_axis_angle(chans)
+            else:
+                self.rotations[:, idx] = rotations.from_euler(chans, mode)
+
+    def cached_keys(self, fc):
+        """The (frames, values) read for `fc` (used once: a written curve is read afresh)."""
+        return self._keys.pop(id(fc), None)
 
     def scene_frame(self, index):
         return self.frame_start + int(index)
@@ -243,69 +266,86 @@ def runs(flags):
     return [(int(a), int(b) - 1) for a, b in zip(edges[0::2], edges[1::2])]
 
 
-def _merge_keys(fc, frames, values, key_type_value):
+def _merge_keys(fc, frames, values, key_type_value, known=None):
     """Put keys (frames[i], values[i]) on `fc`: existing keys on those frames take the new
-    value, missing ones are added; every other key keeps its exact value, type and handles."""
+    value, missing ones are added; every other key keeps its exact value, type and handles.
+
+    `known`: the curve's (frames, values) as last read, when nothing has changed it since.
+    Keyframe types and interpolation move as uint8 (their storage: Blender's fast path, ten
+    times quicker than int32 buffers). Handles are carried only where a Bezier key could use
+    them; a curve that gains no key and has no Bezier key needs no fcurve.update().
+    """
     kp = fc.keyframe_points
     n = len(kp)
     frames = np.asarray(frames, dtype=np.float32)
     values = np.asarray(values, dtype=np.float32)
     co = np.empty(2 * n, dtype=np.float32)
-    hl = np.empty(2 * n, dtype=np.float32)
-    hr = np.empty(2 * n, dtype=np.float32)
-    ktype = np.empty(n, dtype=np.int32)
-    interp = np.empty(n, dtype=np.int32)
-    if n:
+    ktype = np.empty(n, dtype=np.uint8)
+    interp = np.empty(n, dtype=np.uint8)
+    if known is not None and len(known[0]) == n:
+        co[0::2], co[1::2] = known
+    elif n:
         kp.foreach_get("co", co)
-        kp.foreach_get("handle_left", hl)
-        kp.foreach_get("handle_right", hr)
+    if n:
         kp.foreach_get("type", ktype)
         kp.foreach_get("interpolation", interp)
     old_f = co[0::2]
-    # Keys are sorted after every fcurve.update(); match new frames to existing keys by value.
-    order = np.argsort(old_f, kind="stable")
-    sorted_f = old_f[order]
+    # Keys are sorted after every fcurve.update(); find each frame's key by value.
+    if n and np.all(old_f[1:] >= old_f[:-1]):
+        order = None
+        sorted_f = old_f
+    else:
+        order = np.argsort(old_f, kind="stable")
+        sorted_f = old_f[order]
     if n:
         pos = np.clip(np.searchsorted(sorted_f, frames), 0, n - 1)
         # searchsorted finds the first key at or after the frame; the one before may be nearer.
         prev = np.clip(pos - 1, 0, n - 1)
         pos = np.where(np.abs(sorted_f[prev] - frames) < np.abs(sorted_f[pos] - frames), prev, pos)
         hit = np.abs(sorted_f[pos] - frames) < 1e-3
-        hit_idx = order[pos[hit]]
+        hit_idx = pos[hit] if order is None else order[pos[hit]]
     else:
         hit = np.zeros(len(frames), dtype=bool)
         hit_idx = np.zeros(0, dtype=np.int64)
 
-    # Replaced keys move with their handles, so a Bezier key keeps its shape.
+    bezier = bool(n) and bool(np.any(interp == compat.BEZIER_VALUE))
     dy = values[hit] - co[2 * hit_idx + 1]
     co[2 * hit_idx + 1] = values[hit]
-    hl[2 * hit_idx + 1] += dy
-    hr[2 * hit_idx + 1] += dy
     ktype[hit_idx] = key_type_value
-
     new_f = frames[~hit]
     new_v = values[~hit]
     m = len(new_f)
+    if bezier or m:
+        hl = np.empty(2 * n, dtype=np.float32)
+        hr = np.empty(2 * n, dtype=np.float32)
+        if n:
+            kp.foreach_get("handle_left", hl)
+            kp.foreach_get("handle_right", hr)
+        # Replaced keys move with their handles, so a Bezier key keeps its shape.
+        hl[2 * hit_idx + 1] += dy
+        hr[2 * hit_idx + 1] += dy
     if m:
         # New keys take the interpolation of the key before them (mocap is usually LINEAR).
         if n:
             before = np.clip(np.searchsorted(sorted_f, new_f) - 1, 0, n - 1)
-            new_interp = interp[order[before]]
+            new_interp = interp[before if order is None else order[before]]
         else:
-            new_interp = np.full(m, compat.LINEAR_VALUE, dtype=np.int32)
+            new_interp = np.full(m, compat.LINEAR_VALUE, dtype=np.uint8)
         kp.add(m)
         third = np.float32(1.0 / 3.0)
         co = np.concatenate((co, np.stack((new_f, new_v), axis=-1).ravel()))
         hl = np.concatenate((hl, np.stack((new_f - third, new_v), axis=-1).ravel()))
         hr = np.concatenate((hr, np.stack((new_f + third, new_v), axis=-1).ravel()))
-        ktype = np.concatenate((ktype, np.full(m, key_type_value, dtype=np.int32)))
-        interp = np.concatenate((interp, new_interp.astype(np.int32)))
+        ktype = np.concatenate((ktype, np.full(m, key_type_value, dtype=np.uint8)))
+        interp = np.concatenate((interp, new_interp.astype(np.uint8)))
+        kp.foreach_set("interpolation", interp)
     kp.foreach_set("co", co)
-    kp.foreach_set("handle_left", hl)
-    kp.foreach_set("handle_right", hr)
     kp.foreach_set("type", ktype)
-    kp.foreach_set("interpolation", interp)
-    fc.update()
+    if bezier or m:
+        kp.foreach_set("handle_left", hl)
+        kp.foreach_set("handle_right", hr)
+        # Sorts the added keys into place and recomputes automatic handles.
+        fc.update()
     return int(hit.sum()), m
 
 
@@ -353,21 +393,23 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
         c = take.curves[j]
         w = write[:, j]
         frames = frames_all[w]
-        q = new_rotations[:, j]
+        q = new_rotations[w, j]
         # Express the repair in the bone's own channels, continuous with the keys around it.
         if c.mode == "QUATERNION":
-            ref = _neighbour_reference(take.rotations[:, j], w)
+            ref = _neighbour_reference(take.rotations[:, j], w)[w]
             chans = rotations.align_signs(rotations.normalize(q), ref)
         elif c.mode == "AXIS_ANGLE":
             chans = rotations.to_axis_angle(q)
         else:
-            ref = _neighbour_reference(rotations.unwrap_along(take.channels[j], axis=0), w)
+            ref = _neighbour_reference(rotations.unwrap_along(take.channels[j], axis=0), w)[w]
             chans = rotations.to_euler_near(q, c.mode, ref)
         for i in range(chans.shape[-1]):
             fc = _ensure_curve(take, j, "rotation", i)
-            written += sum(_merge_keys(fc, frames, chans[w, i], key_type_value))
+            written += sum(_merge_keys(fc, frames, chans[:, i], key_type_value,
+                                       take.cached_keys(fc)))
         if take.has_location[j]:
             for i in range(3):
                 fc = _ensure_curve(take, j, "location", i)
-                written += sum(_merge_keys(fc, frames, new_locations[w, j, i], key_type_value))
+                written += sum(_merge_keys(fc, frames, new_locations[w, j, i], key_type_value,
+                                           take.cached_keys(fc)))
     return written
