@@ -34,9 +34,10 @@ if ".".join(legacy.groups()) != version:
 
 files = []
 for dirpath, dirnames, filenames in os.walk(src):
-    dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+    # doc/ holds the README's screenshot: not part of the installed add-on.
+    dirnames[:] = sorted(d for d in dirnames if d not in ("__pycache__", "doc"))
     for name in sorted(filenames):
-        if name.endswith(".pyc") or name == ".gitignore":
+        if name.endswith(".pyc") or name in (".gitignore", "README.md"):
             continue
         path = os.path.join(dirpath, name)
         files.append((path, os.path.relpath(path, src)))

@@ -161,6 +161,8 @@ def add_range(obj, bone, frame_start, frame_end, source="manual", score=0.0):
     r.source = source
     r.score = float(score)
     s.active_range = len(s.ranges) - 1
+    # Tag the object so the next undo step records the new range.
+    obj.update_tag()
     return r
 
 

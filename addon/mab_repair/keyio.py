@@ -412,4 +412,7 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
                 fc = _ensure_curve(take, j, "location", i)
                 written += sum(_merge_keys(fc, frames, new_locations[w, j, i], key_type_value,
                                            take.cached_keys(fc)))
+    # Bulk writes do not tag the action as changed; undo, which keeps untagged data-blocks
+    # as they are in memory, would then not restore it.
+    take.action.update_tag()
     return written

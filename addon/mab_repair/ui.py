@@ -10,13 +10,15 @@ class MAB_UL_ranges(bpy.types.UIList):
     bl_idname = "MAB_UL_ranges"
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        # The sidebar is narrow: bone and frames here, the kind and score below the list.
         row = layout.row(align=True)
         row.prop(item, "select", text="")
-        row.label(text=item.bone, icon="BONE_DATA")
-        row.label(text=f"{item.frame_start}-{item.frame_end}")
-        label = dict((k, n) for k, n, _ in _kinds())[item.source]
-        row.label(text=label if not item.score or item.source == "manual"
-                  else f"{label} {item.score:.2g}")
+        row.label(text=f"{item.bone} {item.frame_start}-{item.frame_end}",
+                  icon=_KIND_ICONS.get(item.source, "BONE_DATA"))
+
+
+_KIND_ICONS = {"manual": "BONE_DATA", "missing": "KEYFRAME", "spike": "IPO_ELASTIC",
+               "frozen": "FREEZE", "bone_length": "DRIVER_DISTANCE"}
 
 
 def _kinds():
@@ -29,10 +31,9 @@ class MAB_UL_report(bpy.types.UIList):
     bl_idname = "MAB_UL_report"
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
-        row = layout.row()
-        row.label(text=item.bone)
-        row.label(text=f"{item.mean_mm:.1f} / {item.max_mm:.1f} mm")
-        row.label(text=f"{item.mean_pct:.1f} / {item.max_pct:.1f} %")
+        split = layout.split(factor=0.6)
+        split.label(text=item.bone)
+        split.label(text=f"{item.max_mm:.1f} mm")
 
 
 class MAB_UL_bone_map(bpy.types.UIList):
@@ -100,6 +101,8 @@ class _Ranges(_Base):
             sub.prop(r, "frame_start")
             sub.prop(r, "frame_end")
             col.prop(r, "source")
+            if r.source != "manual":
+                col.label(text=f"score {r.score:.3g}")
 
 
 class _Units(_Base):
@@ -161,10 +164,19 @@ class _Repair(_Base):
         col.prop(s, "use_selected_only")
         layout.operator("mab.repair", icon="MODIFIER")
         if s.last_message:
-            layout.label(text=s.last_message, icon="INFO")
+            box = layout.box()
+            col = box.column(align=True)
+            # The summary line reads "<take>: <method> filled N frames, K keys written; worst..."
+            for part in s.last_message.split(": ", 1)[-1].replace("; ", ", ").split(", "):
+                col.label(text=part)
         if len(s.report):
-            layout.label(text="Bone-length deviation (mean / max):")
+            layout.label(text="Bone-length deviation, max:")
             layout.template_list("MAB_UL_report", "", s, "report", s, "active_report", rows=3)
+            if 0 <= s.active_report < len(s.report):
+                b = s.report[s.active_report]
+                col = layout.column(align=True)
+                col.label(text=f"{b.bone}: mean {b.mean_mm:.1f} mm ({b.mean_pct:.1f}%)")
+                col.label(text=f"max {b.max_mm:.1f} mm ({b.max_pct:.1f}%)")
 
 
 class _Mapping(_Base):

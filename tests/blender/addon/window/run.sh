@@ -40,6 +40,9 @@ failed = 0
 for name, ok in checks:
     print(("ok   " if ok else "FAIL ") + name)
     failed += not ok
+for k in ("curves_differing_after_undo", "curves_differing_repaired", "action_after_undo", "actions_after_undo"):
+    if k in r:
+        print(f"     {k}: {r[k]}")
 if r.get("error"):
     print("error:", r["error"])
 print(f"{len(checks) - failed} passed, {failed} failed")

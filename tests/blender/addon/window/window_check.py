@@ -62,17 +62,26 @@ def step_repair():
                 core.add_range(obj, r["bone"], r["scene_frame_start"], r["scene_frame_end"])
             bpy.ops.ed.undo_push(message="Mark ranges")
             before = snapshot()
-            result["repair"] = sorted(bpy.ops.mab.repair())
+            # As the button does: a call from Python pushes an undo step only when asked to.
+            result["repair"] = sorted(bpy.ops.mab.repair("EXEC_DEFAULT", True))
             repaired = snapshot()
             result["changed_by_repair"] = repaired != before
             bpy.ops.ed.undo()
         with bpy.context.temp_override(window=win, area=area, region=region):
-            result["restored_by_undo"] = snapshot() == before
+            undone = snapshot()
+            result["restored_by_undo"] = undone == before
+            result["curves_differing_after_undo"] = sum(undone.get(k) != v for k, v in before.items())
+            result["curves_differing_repaired"] = sum(repaired.get(k) != v for k, v in before.items())
+            result["action_after_undo"] = bpy.data.objects[NAME].animation_data.action.name
+            result["actions_after_undo"] = sorted(a.name for a in bpy.data.actions)
             result["ranges_after_undo"] = len(bpy.data.objects[NAME].mab.ranges)
             bpy.ops.ed.redo()
         result["repaired_after_redo"] = snapshot() == repaired
         # The animator's view: sidebar open, the repaired bone's range in the preview.
         area.spaces[0].show_region_ui = True
+        s = bpy.data.objects[NAME].mab
+        if len(s.report):
+            s.active_report = max(range(len(s.report)), key=lambda i: s.report[i].max_mm)
         scene = bpy.context.scene
         scene.frame_set(60)
         return None
@@ -81,21 +90,39 @@ def step_repair():
         return None
 
 
-def step_tab(n=[0]):
-    """Ctrl+Tab over the sidebar steps through its tabs (3.4 has no Python access to the
-    active tab); MAB is the last one."""
+def step_widen():
+    """Drag the sidebar's edge to the left, as one would to read its lists."""
     try:
         win, area, _ = view3d()
         ui = next(r for r in area.regions if r.type == "UI")
-        x, y = ui.x + ui.width // 2, ui.y + ui.height // 2
+        x, y = ui.x + int(os.environ.get("MAB_EDGE_OFFSET", "0")), ui.y + ui.height // 3
         win.event_simulate(type="MOUSEMOVE", value="NOTHING", x=x, y=y)
-        win.event_simulate(type="TAB", value="PRESS", x=x, y=y, ctrl=True)
-        win.event_simulate(type="TAB", value="RELEASE", x=x, y=y, ctrl=True)
-        n[0] += 1
-        return 0.3 if n[0] < int(os.environ.get("MAB_TAB_PRESSES", "3")) else None
+        win.event_simulate(type="LEFTMOUSE", value="PRESS", x=x, y=y)
+        for dx in range(10, 181, 10):
+            win.event_simulate(type="MOUSEMOVE", value="NOTHING", x=x - dx, y=y)
+        win.event_simulate(type="LEFTMOUSE", value="RELEASE", x=x - 180, y=y)
     except Exception:
         finish(traceback.format_exc())
-        return None
+    return None
+
+
+def step_tab():
+    """Open the MAB tab of the sidebar by clicking it (3.4 has no Python access to the active
+    tab): the tabs run down the sidebar's right edge, MAB after Item, Tool and View."""
+    try:
+        win, area, region = view3d()
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            bpy.ops.view3d.view_selected()
+        ui = next(r for r in area.regions if r.type == "UI")
+        result["sidebar"] = [ui.x, ui.y, ui.width, ui.height]
+        x = ui.x + ui.width - 11
+        y = ui.y + ui.height - int(os.environ.get("MAB_TAB_OFFSET", "160"))
+        win.event_simulate(type="MOUSEMOVE", value="NOTHING", x=x, y=y)
+        win.event_simulate(type="LEFTMOUSE", value="PRESS", x=x, y=y)
+        win.event_simulate(type="LEFTMOUSE", value="RELEASE", x=x, y=y)
+    except Exception:
+        finish(traceback.format_exc())
+    return None
 
 
 def step_shot():
@@ -112,5 +139,6 @@ def step_shot():
 
 
 bpy.app.timers.register(step_repair, first_interval=1.0)
-bpy.app.timers.register(step_tab, first_interval=3.0)
-bpy.app.timers.register(step_shot, first_interval=5.0)
+bpy.app.timers.register(step_widen, first_interval=2.5)
+bpy.app.timers.register(step_tab, first_interval=4.0)
+bpy.app.timers.register(step_shot, first_interval=6.0)
