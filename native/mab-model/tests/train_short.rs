@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use mab_model::config::Config;
 use mab_model::infer::{fill, LoadedModel};
-use mab_model::train::{read_checkpoint, train, Adam, TrainOptions};
+use mab_model::train::{read_checkpoint, train, Adam, Init, TrainOptions};
 use mab_motion::cmu;
 
 fn tiny_config() -> Config {
@@ -101,6 +101,21 @@ fn validation_loss_falls_and_the_model_file_works() {
     let mask = mab_motion::masks::protocol_b(100, 31, 40, 1);
     let y = fill(&model, &x, &mask, 120.0).unwrap();
     assert!(y.data.iter().all(|v| v.is_finite()));
+
+    // Fine-tuning from the model file starts where the best epoch was: the same validation
+    // loss, bit for bit (weights and normalisation survive the file).
+    let mut tune = options(&dir, 1);
+    tune.checkpoint_dir = dir.join("tune");
+    tune.out = dir.join("tuned.safetensors");
+    tune.init = Some(Init::File(report.out.clone().unwrap()));
+    tune.max_steps_per_epoch = Some(2);
+    let tuned = train(&tune, &mut |_| true).unwrap();
+    let best_epoch = report.best_epoch.unwrap();
+    assert_eq!(
+        tuned.initial_val_loss.to_bits(),
+        report.history[best_epoch - 1].val_loss.to_bits()
+    );
+    assert!(tune.out.exists());
     std::fs::remove_dir_all(&dir).ok();
 }
 
