@@ -3060,3 +3060,138 @@ fn measure_throughput() {
         );
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// The other two distances: the Python ctypes suite and the C example, against the same library.
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// tests/abi/test_ctypes.py with this library.
+#[test]
+fn ctypes_suite_passes() {
+    let out = std::process::Command::new("python3")
+        .arg(repo().join("tests/abi/test_ctypes.py"))
+        .env("MAB_LIB", library_path())
+        .env("MAB_DATA", data())
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "ctypes suite failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// cbindings/example.c built with `-Wall -Wextra -Werror` against the committed header, run on
+/// a real take, then under valgrind (no errors, no leaks), as `make -C cbindings check` does.
+/// The header alone must compile as C11 and as C++17.
+#[test]
+fn c_example_and_header() {
+    let root = repo();
+    let dir = std::env::temp_dir().join(format!("mab-c-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let lib = library_path();
+    let libdir = lib.parent().unwrap();
+    let run = |cmd: &mut std::process::Command| {
+        let out = cmd.output().expect("spawn");
+        assert!(
+            out.status.success(),
+            "{cmd:?} failed:\n{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let c_probe = dir.join("probe.c");
+    std::fs::write(
+        &c_probe,
+        "#include \"mab.h\"\nint main(void) { return (int)mab_abi_version() - MAB_ABI_VERSION; }\n",
+    )
+    .unwrap();
+    run(std::process::Command::new("cc")
+        .args([
+            "-std=c11",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-pedantic",
+            "-fsyntax-only",
+            "-I",
+        ])
+        .arg(root.join("cbindings"))
+        .arg(&c_probe));
+    let cpp_probe = dir.join("probe.cpp");
+    std::fs::write(&cpp_probe, "#include \"mab.h\"\nint main() { mab_status s = MAB_STATUS_OK; return static_cast<int>(s); }\n").unwrap();
+    run(std::process::Command::new("c++")
+        .args([
+            "-std=c++17",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-pedantic",
+            "-fsyntax-only",
+            "-I",
+        ])
+        .arg(root.join("cbindings"))
+        .arg(&cpp_probe));
+    let exe = dir.join("example");
+    run(std::process::Command::new("cc")
+        .args([
+            "-std=c11",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            "-pedantic",
+            "-O1",
+            "-g",
+            "-I",
+        ])
+        .arg(root.join("cbindings"))
+        .arg(root.join("cbindings/example.c"))
+        .arg("-o")
+        .arg(&exe)
+        .arg(format!("-L{}", libdir.display()))
+        .arg("-lmab")
+        .arg(format!("-Wl,-rpath,{}", libdir.display())));
+    let take = data().join("cmu/subjects/02/02_01.amc");
+    let text = run(std::process::Command::new(&exe)
+        .arg(&take)
+        .env_remove("MAB_MODEL"));
+    assert!(
+        text.contains("masked lhumerus over frames 100..159"),
+        "{text}"
+    );
+    assert!(
+        text.contains("lradius") && text.contains("mean mm"),
+        "{text}"
+    );
+    if std::env::var_os("MAB_SKIP_VALGRIND").is_some() {
+        eprintln!("MAB_SKIP_VALGRIND is set: the valgrind run is skipped");
+        return;
+    }
+    // With the tiny model too, so the network's code runs under valgrind.
+    for model in [None, Some(tiny_model_file())] {
+        let mut cmd = std::process::Command::new("valgrind");
+        cmd.args([
+            "--quiet",
+            "--error-exitcode=1",
+            "--leak-check=full",
+            "--show-leak-kinds=definite,indirect,possible",
+            "--errors-for-leak-kinds=definite,indirect,possible",
+        ])
+        .arg(format!(
+            "--suppressions={}",
+            root.join("cbindings/valgrind.supp").display()
+        ))
+        .arg(&exe)
+        .arg(&take);
+        match model {
+            Some(m) => cmd.env("MAB_MODEL", m),
+            None => cmd.env_remove("MAB_MODEL"),
+        };
+        run(&mut cmd);
+    }
+}
