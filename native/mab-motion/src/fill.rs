@@ -18,9 +18,9 @@
 //! - [`FillOptions::max_gap`] > 0 leaves every gap longer than that many frames unfilled: NaN in
 //!   the positions and `false` in [`Filled::filled`].
 
-pub mod linear;
+mod linear;
 pub mod pca;
-pub mod spline;
+mod spline;
 
 use crate::masks::CMU_PARENTS;
 use crate::{Error, Mask, Positions, Result};
@@ -119,6 +119,7 @@ pub fn fill_with(
 /// read what the caller left there; errors on non-finite observed values.
 fn observed_only(positions: &Positions, mask: &Mask) -> Result<Positions> {
     mask.check_shape(positions)?;
+    check_buffers(positions, mask)?;
     let mut out = positions.clone();
     for f in 0..positions.frames {
         for p in 0..positions.points {
@@ -135,6 +136,19 @@ fn observed_only(positions: &Positions, mask: &Mask) -> Result<Positions> {
         }
     }
     Ok(out)
+}
+
+/// The buffers hold what the shapes say (the fields are public, so a caller can break that).
+pub(crate) fn check_buffers(positions: &Positions, mask: &Mask) -> Result<()> {
+    let (frames, points) = (positions.frames, positions.points);
+    if positions.data.len() != frames * points * 3 || mask.data.len() != frames * points {
+        return Err(Error::Shape(format!(
+            "{} values and {} mask entries for {frames} frames x {points} points",
+            positions.data.len(),
+            mask.data.len()
+        )));
+    }
+    Ok(())
 }
 
 /// The parents to use for never-observed points: the caller's (checked) or the CMU ones.

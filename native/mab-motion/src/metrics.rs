@@ -100,6 +100,8 @@ pub fn evaluate(
 ) -> Result<ErrorSums> {
     mask.check_shape(truth)?;
     mask.check_shape(estimate)?;
+    crate::fill::check_buffers(truth, mask)?;
+    crate::fill::check_buffers(estimate, mask)?;
     let (frames, points) = (truth.frames, truth.points);
     check_parents(parents, points)?;
     if bone_lengths.len() != points {
@@ -203,6 +205,7 @@ pub fn median_bone_lengths(
     parents: &[Option<usize>],
 ) -> Result<Vec<f64>> {
     mask.check_shape(positions)?;
+    crate::fill::check_buffers(positions, mask)?;
     check_parents(parents, positions.points)?;
     let mut out = Vec::with_capacity(positions.points);
     let mut lengths = Vec::with_capacity(positions.frames);

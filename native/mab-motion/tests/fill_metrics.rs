@@ -641,6 +641,12 @@ fn non_finite_observed_values_are_errors() {
         &FillOptions::default(),
     );
     assert!(e.is_err());
+    // Public fields can disagree with the buffer; that is an error, not a panic.
+    let mut short = smooth(20, 3);
+    short.data.pop();
+    let all = Mask::all_observed(20, 3);
+    assert!(fill(Method::Pca, &short, &all, &FillOptions::default()).is_err());
+    assert!(evaluate(&short, &short, &all, &[None; 3], &[0.0; 3]).is_err());
 }
 
 #[test]

@@ -6,7 +6,7 @@ use super::hold_edges;
 /// Writes the entries of `track` where `observed` is false; the others are left untouched.
 /// Gaps at the ends hold the nearest observed value; a track with nothing observed is left
 /// as it is.
-pub fn fill_track(track: &mut [f64], observed: &[bool]) {
+pub(crate) fn fill_track(track: &mut [f64], observed: &[bool]) {
     let Some((first, last)) = hold_edges(track, observed) else {
         return;
     };

@@ -73,8 +73,8 @@ impl Default for PcaOptions {
             max_iterations: 50,
             tolerance: 1e-5,
             blend_boundaries: true,
-            blend_context: 3,
-            blend_context_max_gap: 40,
+            blend_context: 2,
+            blend_context_max_gap: 60,
             ridge_scale: 30.0,
             max_components: 30,
         }
@@ -103,7 +103,7 @@ struct Model {
 
 /// Replaces the missing entries of `work` (which must be finite everywhere: the caller
 /// initialises the gaps) by their low-rank reconstruction. Observed entries are not written.
-pub fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
+pub(crate) fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
     let (frames, points) = (work.frames, work.points);
     let dim = 3 * points;
     if frames < 2 || points < 2 || work.data.iter().any(|v| !v.is_finite()) {

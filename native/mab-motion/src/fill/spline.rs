@@ -12,7 +12,7 @@ use super::hold_edges;
 
 /// Writes the entries of `track` where `observed` is false (see the module docs); the others
 /// are left untouched. Gaps at the ends hold the nearest observed value.
-pub fn fill_track(track: &mut [f64], observed: &[bool]) {
+pub(crate) fn fill_track(track: &mut [f64], observed: &[bool]) {
     if hold_edges(track, observed).is_none() {
         return;
     }
