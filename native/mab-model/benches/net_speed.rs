@@ -36,24 +36,38 @@ fn main() {
     let mut rng = DropoutRng::new(1);
     let only = std::env::args().nth(1).unwrap_or_default();
 
-    if only.is_empty() || only == "infer" {
+    if only.is_empty() || only == "infer" || only == "infer-ab" {
         let shape = [16, 64, c];
         let m = mask(&mut rng, &shape);
         let x = (random(&mut rng, &shape) * &m).unwrap();
         let net = mab.detached();
-        let mut times = Vec::new();
+        let (mut fused, mut reference) = (Vec::new(), Vec::new());
         for i in 0..12 {
             let t0 = Instant::now();
             let y = net.forward(&x, &m, None).unwrap();
             let _ = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             if i >= 2 {
-                times.push(t0.elapsed().as_secs_f64());
+                fused.push(t0.elapsed().as_secs_f64());
+            }
+            if only == "infer-ab" {
+                let t0 = Instant::now();
+                let y = net.forward_reference(&x, &m, None).unwrap();
+                let _ = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                if i >= 2 {
+                    reference.push(t0.elapsed().as_secs_f64());
+                }
             }
         }
         println!(
             "inference 16 x 64 frames: median {:.1} ms",
-            1e3 * median(times)
+            1e3 * median(fused)
         );
+        if !reference.is_empty() {
+            println!(
+                "inference 16 x 64 frames, candle-ops reference: median {:.1} ms",
+                1e3 * median(reference)
+            );
+        }
     }
 
     if only.is_empty() || only == "train" {

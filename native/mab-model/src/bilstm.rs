@@ -183,28 +183,35 @@ fn reference_direction(x: &Tensor, d: &LstmDirection, reverse: bool) -> Result<T
     Ok(Tensor::stack(&outs, 1)?)
 }
 
-/// What the forward pass keeps for the backward pass, all `[direction][step][batch][..]` with
+/// What the forward pass keeps for the backward pass, per direction, `[step][batch][..]` with
 /// steps in processing order (step `s` of the backward direction is frame `T − 1 − s`).
-struct Saved {
+pub(crate) struct LstmTape {
     /// Activated gates i, f, g, o: `4H` per row.
-    gates: Vec<f32>,
+    gates: [Vec<f32>; 2],
     /// Cell states: `H` per row.
-    cells: Vec<f32>,
+    cells: [Vec<f32>; 2],
     /// `tanh` of the cell states.
-    tanh_c: Vec<f32>,
+    tanh_c: [Vec<f32>; 2],
     /// Hidden states.
-    hidden: Vec<f32>,
+    hidden: [Vec<f32>; 2],
 }
 
-/// The recurrence of both directions. Inputs: `gx (B, T, 8H)` the input projection without
-/// bias (forward direction's gates in the first `4H`), `w_hh (2, 4H, H)`, `bias (8H)` the sum of
-/// both biases per direction. Output `(B, T, 2H)`.
-struct BiLstmOp {
-    batch: usize,
-    time: usize,
-    hidden: usize,
-    record: bool,
-    saved: Mutex<Option<Saved>>,
+/// Shapes of one recurrence.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Dims {
+    pub batch: usize,
+    pub time: usize,
+    pub hidden: usize,
+}
+
+/// Where one direction's input projection lives: row `b·T + t` starts at
+/// `b·T·stride + t·stride + offset` of `data` (the projection of both directions may share one
+/// buffer, or each have its own).
+#[derive(Clone, Copy)]
+pub(crate) struct Projection<'a> {
+    pub data: &'a [f32],
+    pub stride: usize,
+    pub offset: usize,
 }
 
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
@@ -227,7 +234,7 @@ fn frame_of(dir: usize, s: usize, t: usize) -> usize {
     }
 }
 
-/// Per-direction views of the saved buffers, for one thread.
+/// One direction's buffers, for one thread.
 struct DirBufs<'a> {
     gates: &'a mut [f32],
     cells: &'a mut [f32],
@@ -235,20 +242,12 @@ struct DirBufs<'a> {
     hidden: &'a mut [f32],
 }
 
-/// Shapes shared by the forward and backward steps.
-#[derive(Clone, Copy)]
-struct Dims {
-    batch: usize,
-    time: usize,
-    hidden: usize,
-}
-
 /// One forward step of one direction: gates from `gx + bias + rec`, then the cell update.
 fn forward_step(
     d: Dims,
     dir: usize,
     s: usize,
-    gx: &[f32],
+    gx: Projection<'_>,
     bias: &[f32],
     rec: Option<&[f32]>,
     buf: DirBufs<'_>,
@@ -262,7 +261,8 @@ fn forward_step(
     let ti = frame_of(dir, s, time);
     let (cells_before, cells_now) = buf.cells.split_at_mut(s * batch * h);
     for b in 0..batch {
-        let gx_row = &gx[(b * time + ti) * 8 * h + dir * g4..][..g4];
+        let start = (b * time + ti) * gx.stride + gx.offset;
+        let gx_row = &gx.data[start..start + g4];
         let row = (s * batch + b) * g4;
         let g = &mut buf.gates[row..row + g4];
         for j in 0..g4 {
@@ -353,6 +353,193 @@ fn batched_matmul(lhs: &[f32], rows: usize, rhs: &Tensor) -> candle_core::Result
     lhs.matmul(rhs)?.flatten_all()?.to_vec1::<f32>()
 }
 
+/// The recurrence of both directions over precomputed input projections. `bias[dir]` is the
+/// sum of both biases (`4H`), `whh_t (2, H, 4H)` the transposed recurrent weights. Returns the
+/// output `(B·T, 2H)` (row `b·T + t`) and, when `record`, what the backward pass needs.
+pub(crate) fn lstm_forward(
+    d: Dims,
+    gx: [Projection<'_>; 2],
+    bias: [&[f32]; 2],
+    whh_t: &Tensor,
+    record: bool,
+) -> candle_core::Result<(Vec<f32>, Option<LstmTape>)> {
+    let (bsz, t, h) = (d.batch, d.time, d.hidden);
+    let g4 = 4 * h;
+    for (dir, p) in gx.iter().enumerate() {
+        let need = (bsz * t - 1) * p.stride + p.offset + g4;
+        if p.data.len() < need || bias[dir].len() != g4 {
+            return Err(candle_core::Error::Msg(format!(
+                "bilstm: direction {dir}: input projection of {} values or bias of {} do not fit \
+                 B={bsz} T={t} H={h}",
+                p.data.len(),
+                bias[dir].len()
+            )));
+        }
+    }
+    let alloc = |w: usize| [vec![0f32; t * bsz * w], vec![0f32; t * bsz * w]];
+    let mut gates = alloc(g4);
+    let mut cells = alloc(h);
+    let mut tanh_c = alloc(h);
+    let mut hidden = alloc(h);
+    let mut hprev = vec![0f32; 2 * bsz * h];
+    for s in 0..t {
+        let rec = if s == 0 {
+            None
+        } else {
+            for dir in 0..2 {
+                let src = (s - 1) * bsz * h;
+                hprev[dir * bsz * h..(dir + 1) * bsz * h]
+                    .copy_from_slice(&hidden[dir][src..src + bsz * h]);
+            }
+            Some(batched_matmul(&hprev, bsz, whh_t)?)
+        };
+        let (r0, r1) = match &rec {
+            Some(r) => {
+                let (a, b) = r.split_at(bsz * g4);
+                (Some(a), Some(b))
+            }
+            None => (None, None),
+        };
+        let [g0, g1] = &mut gates;
+        let [c0, c1] = &mut cells;
+        let [t0, t1] = &mut tanh_c;
+        let [h0, h1] = &mut hidden;
+        let buf0 = DirBufs {
+            gates: g0,
+            cells: c0,
+            tanh_c: t0,
+            hidden: h0,
+        };
+        let buf1 = DirBufs {
+            gates: g1,
+            cells: c1,
+            tanh_c: t1,
+            hidden: h1,
+        };
+        rayon::join(
+            || forward_step(d, 0, s, gx[0], bias[0], r0, buf0),
+            || forward_step(d, 1, s, gx[1], bias[1], r1, buf1),
+        );
+    }
+    let mut out = vec![0f32; bsz * t * 2 * h];
+    for (dir, hs) in hidden.iter().enumerate() {
+        for s in 0..t {
+            let ti = frame_of(dir, s, t);
+            for b in 0..bsz {
+                let src = (s * bsz + b) * h;
+                let dst = (b * t + ti) * 2 * h + dir * h;
+                out[dst..dst + h].copy_from_slice(&hs[src..src + h]);
+            }
+        }
+    }
+    let tape = record.then_some(LstmTape {
+        gates,
+        cells,
+        tanh_c,
+        hidden,
+    });
+    Ok((out, tape))
+}
+
+/// Per direction: gradient of the input projection and of the bias; then of `w_hh (2, 4H, H)`.
+pub(crate) type LstmGrads = ([Vec<f32>; 2], [Vec<f32>; 2], Tensor);
+
+/// Backpropagation through time. `grad_out (B·T, 2H)`, `whh (2, 4H, H)`. Returns the gradient
+/// of each direction's input projection (`(B·T, 4H)`, row `b·T + t`), of its bias (`4H`), and
+/// of the recurrent weights `(2, 4H, H)`.
+pub(crate) fn lstm_backward(
+    d: Dims,
+    tape: &LstmTape,
+    grad_out: &[f32],
+    whh: &Tensor,
+) -> candle_core::Result<LstmGrads> {
+    let (bsz, t, h) = (d.batch, d.time, d.hidden);
+    let g4 = 4 * h;
+    if grad_out.len() != bsz * t * 2 * h {
+        return Err(candle_core::Error::Msg(format!(
+            "bilstm: output gradient of {} values for B={bsz} T={t} H={h}",
+            grad_out.len()
+        )));
+    }
+    let mut dgates = [vec![0f32; t * bsz * g4], vec![0f32; t * bsz * g4]];
+    let mut dh_rec = vec![0f32; 2 * bsz * h];
+    let mut dc = vec![0f32; 2 * bsz * h];
+    let mut dg_step = vec![0f32; 2 * bsz * g4];
+    for s in (0..t).rev() {
+        let [dg0, dg1] = &mut dgates;
+        let (dc0, dc1) = dc.split_at_mut(bsz * h);
+        let (dh0, dh1) = dh_rec.split_at(bsz * h);
+        let sv = |dir: usize| {
+            (
+                &tape.gates[dir][..],
+                &tape.cells[dir][..],
+                &tape.tanh_c[dir][..],
+            )
+        };
+        rayon::join(
+            || backward_step(d, 0, s, grad_out, dh0, dc0, sv(0), dg0),
+            || backward_step(d, 1, s, grad_out, dh1, dc1, sv(1), dg1),
+        );
+        if s > 0 {
+            for (dir, dg) in dgates.iter().enumerate() {
+                let src = s * bsz * g4;
+                dg_step[dir * bsz * g4..(dir + 1) * bsz * g4]
+                    .copy_from_slice(&dg[src..src + bsz * g4]);
+            }
+            dh_rec = batched_matmul(&dg_step, bsz, whh)?;
+        }
+    }
+    let mut dgx = [vec![0f32; bsz * t * g4], vec![0f32; bsz * t * g4]];
+    let mut dbias = [vec![0f32; g4], vec![0f32; g4]];
+    for dir in 0..2 {
+        let db = &mut dbias[dir];
+        for s in 0..t {
+            let ti = frame_of(dir, s, t);
+            for b in 0..bsz {
+                let src = (s * bsz + b) * g4;
+                let row = &dgates[dir][src..src + g4];
+                let dst = (b * t + ti) * g4;
+                dgx[dir][dst..dst + g4].copy_from_slice(row);
+                for (a, v) in db.iter_mut().zip(row) {
+                    *a += v;
+                }
+            }
+        }
+    }
+    // The recurrent weight's gradient is one large product per direction:
+    // sum over steps of dgates_sᵀ h_{s−1}.
+    let mut dwhh = Vec::with_capacity(2);
+    for (dir, dg) in dgates.into_iter().enumerate() {
+        let mut hprev = vec![0f32; t * bsz * h];
+        hprev[bsz * h..].copy_from_slice(&tape.hidden[dir][..(t - 1) * bsz * h]);
+        let dg_t = Tensor::from_vec(dg, (t * bsz, g4), &Device::Cpu)?;
+        let hp = Tensor::from_vec(hprev, (t * bsz, h), &Device::Cpu)?;
+        dwhh.push(dg_t.t()?.matmul(&hp)?);
+    }
+    Ok((dgx, dbias, Tensor::stack(&dwhh, 0)?))
+}
+
+/// The recurrence as a candle op. Inputs: `gx (B, T, 8H)` the input projection without bias
+/// (forward direction's gates in the first `4H`), `w_hh (2, 4H, H)`, `bias (8H)` the sum of both
+/// biases per direction. Output `(B, T, 2H)`.
+struct BiLstmOp {
+    batch: usize,
+    time: usize,
+    hidden: usize,
+    record: bool,
+    saved: Mutex<Option<LstmTape>>,
+}
+
+impl BiLstmOp {
+    fn dims(&self) -> Dims {
+        Dims {
+            batch: self.batch,
+            time: self.time,
+            hidden: self.hidden,
+        }
+    }
+}
+
 impl CustomOp3 for BiLstmOp {
     fn name(&self) -> &'static str {
         "mab-bilstm"
@@ -367,11 +554,7 @@ impl CustomOp3 for BiLstmOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let d = Dims {
-            batch: self.batch,
-            time: self.time,
-            hidden: self.hidden,
-        };
+        let d = self.dims();
         let (bsz, t, h) = (d.batch, d.time, d.hidden);
         let g4 = 4 * h;
         let gx = contiguous(s1, l1, "gx")?;
@@ -388,72 +571,16 @@ impl CustomOp3 for BiLstmOp {
         let whh_t = Tensor::from_slice(whh, (2, g4, h), &Device::Cpu)?
             .transpose(1, 2)?
             .contiguous()?;
-        let mut gates = vec![0f32; 2 * t * bsz * g4];
-        let mut cells = vec![0f32; 2 * t * bsz * h];
-        let mut tanh_c = vec![0f32; 2 * t * bsz * h];
-        let mut hidden = vec![0f32; 2 * t * bsz * h];
-        let mut hprev = vec![0f32; 2 * bsz * h];
-        let (gs, hsz) = (t * bsz * g4, t * bsz * h);
-        for s in 0..t {
-            let rec = if s == 0 {
-                None
-            } else {
-                for dir in 0..2 {
-                    let src = dir * hsz + (s - 1) * bsz * h;
-                    hprev[dir * bsz * h..(dir + 1) * bsz * h]
-                        .copy_from_slice(&hidden[src..src + bsz * h]);
-                }
-                Some(batched_matmul(&hprev, bsz, &whh_t)?)
-            };
-            let (g0, g1) = gates.split_at_mut(gs);
-            let (c0, c1) = cells.split_at_mut(hsz);
-            let (t0, t1) = tanh_c.split_at_mut(hsz);
-            let (h0, h1) = hidden.split_at_mut(hsz);
-            let (r0, r1) = match &rec {
-                Some(r) => {
-                    let (a, b) = r.split_at(bsz * g4);
-                    (Some(a), Some(b))
-                }
-                None => (None, None),
-            };
-            let (b0, b1) = bias.split_at(g4);
-            let buf0 = DirBufs {
-                gates: g0,
-                cells: c0,
-                tanh_c: t0,
-                hidden: h0,
-            };
-            let buf1 = DirBufs {
-                gates: g1,
-                cells: c1,
-                tanh_c: t1,
-                hidden: h1,
-            };
-            rayon::join(
-                || forward_step(d, 0, s, gx, b0, r0, buf0),
-                || forward_step(d, 1, s, gx, b1, r1, buf1),
-            );
-        }
-        let mut out = vec![0f32; bsz * t * 2 * h];
-        for dir in 0..2 {
-            for s in 0..t {
-                let ti = frame_of(dir, s, t);
-                for b in 0..bsz {
-                    let src = dir * hsz + (s * bsz + b) * h;
-                    let dst = (b * t + ti) * 2 * h + dir * h;
-                    out[dst..dst + h].copy_from_slice(&hidden[src..src + h]);
-                }
-            }
-        }
-        if self.record {
-            let saved = Saved {
-                gates,
-                cells,
-                tanh_c,
-                hidden,
-            };
+        let proj = |offset| Projection {
+            data: gx,
+            stride: 2 * g4,
+            offset,
+        };
+        let (b0, b1) = bias.split_at(g4);
+        let (out, tape) = lstm_forward(d, [proj(0), proj(g4)], [b0, b1], &whh_t, self.record)?;
+        if let Some(tape) = tape {
             if let Ok(mut slot) = self.saved.lock() {
-                *slot = Some(saved);
+                *slot = Some(tape);
             }
         }
         Ok((CpuStorage::F32(out), Shape::from((bsz, t, 2 * h))))
@@ -467,18 +594,14 @@ impl CustomOp3 for BiLstmOp {
         _res: &Tensor,
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let d = Dims {
-            batch: self.batch,
-            time: self.time,
-            hidden: self.hidden,
-        };
+        let d = self.dims();
         let (bsz, t, h) = (d.batch, d.time, d.hidden);
         let g4 = 4 * h;
         let slot = self
             .saved
             .lock()
             .map_err(|_| candle_core::Error::Msg("bilstm: saved state poisoned".into()))?;
-        let saved = slot.as_ref().ok_or_else(|| {
+        let tape = slot.as_ref().ok_or_else(|| {
             candle_core::Error::Msg("bilstm: backward without a recorded forward".into())
         })?;
         let grad_out = grad_res
@@ -486,70 +609,20 @@ impl CustomOp3 for BiLstmOp {
             .flatten_all()?
             .to_vec1::<f32>()?;
         let whh = w_hh.detach().to_device(&Device::Cpu)?.contiguous()?;
-        let (gs, hsz) = (t * bsz * g4, t * bsz * h);
-        let mut dgates = vec![0f32; 2 * gs];
-        let mut dh_rec = vec![0f32; 2 * bsz * h];
-        let mut dc = vec![0f32; 2 * bsz * h];
-        let mut dg_step = vec![0f32; 2 * bsz * g4];
-        for s in (0..t).rev() {
-            let (dg0, dg1) = dgates.split_at_mut(gs);
-            let (dc0, dc1) = dc.split_at_mut(bsz * h);
-            let (dh0, dh1) = dh_rec.split_at(bsz * h);
-            let sv0 = (
-                &saved.gates[..gs],
-                &saved.cells[..hsz],
-                &saved.tanh_c[..hsz],
-            );
-            let sv1 = (
-                &saved.gates[gs..],
-                &saved.cells[hsz..],
-                &saved.tanh_c[hsz..],
-            );
-            let go = &grad_out[..];
-            rayon::join(
-                || backward_step(d, 0, s, go, dh0, dc0, sv0, dg0),
-                || backward_step(d, 1, s, go, dh1, dc1, sv1, dg1),
-            );
-            if s > 0 {
-                for dir in 0..2 {
-                    let src = dir * gs + s * bsz * g4;
-                    dg_step[dir * bsz * g4..(dir + 1) * bsz * g4]
-                        .copy_from_slice(&dgates[src..src + bsz * g4]);
-                }
-                dh_rec = batched_matmul(&dg_step, bsz, &whh)?;
-            }
-        }
-        let mut dgx = vec![0f32; bsz * t * 2 * g4];
-        let mut dbias = vec![0f32; 2 * g4];
-        for dir in 0..2 {
-            let db = &mut dbias[dir * g4..(dir + 1) * g4];
-            for s in 0..t {
-                let ti = frame_of(dir, s, t);
-                for b in 0..bsz {
-                    let src = dir * gs + (s * bsz + b) * g4;
-                    let row = &dgates[src..src + g4];
-                    let dst = (b * t + ti) * 2 * g4 + dir * g4;
-                    dgx[dst..dst + g4].copy_from_slice(row);
-                    for (a, v) in db.iter_mut().zip(row) {
-                        *a += v;
-                    }
-                }
-            }
-        }
-        // The recurrent weight's gradient is one large product per direction:
-        // sum over steps of dgates_s^T h_{s-1}.
-        let mut hprev = vec![0f32; 2 * hsz];
-        for dir in 0..2 {
-            let n = (t - 1) * bsz * h;
-            hprev[dir * hsz + bsz * h..(dir + 1) * hsz]
-                .copy_from_slice(&saved.hidden[dir * hsz..dir * hsz + n]);
+        let (dgx, dbias, dwhh) = lstm_backward(d, tape, &grad_out, &whh)?;
+        // Interleave the directions back into the op's input layout.
+        let mut both = vec![0f32; bsz * t * 2 * g4];
+        for (r, row) in both.chunks_exact_mut(2 * g4).enumerate() {
+            row[..g4].copy_from_slice(&dgx[0][r * g4..(r + 1) * g4]);
+            row[g4..].copy_from_slice(&dgx[1][r * g4..(r + 1) * g4]);
         }
         let dev = w_hh.device();
-        let dg_t = Tensor::from_vec(dgates, (2, t * bsz, g4), &Device::Cpu)?;
-        let hp = Tensor::from_vec(hprev, (2, t * bsz, h), &Device::Cpu)?;
-        let dwhh = dg_t.transpose(1, 2)?.matmul(&hp)?.to_device(dev)?;
-        let dgx = Tensor::from_vec(dgx, (bsz, t, 2 * g4), dev)?;
-        let dbias = Tensor::from_vec(dbias, 2 * g4, dev)?;
-        Ok((Some(dgx), Some(dwhh), Some(dbias)))
+        let [db0, db1] = dbias;
+        let dbias: Vec<f32> = db0.into_iter().chain(db1).collect();
+        Ok((
+            Some(Tensor::from_vec(both, (bsz, t, 2 * g4), dev)?),
+            Some(dwhh.to_device(dev)?),
+            Some(Tensor::from_vec(dbias, 2 * g4, dev)?),
+        ))
     }
 }

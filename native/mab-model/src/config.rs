@@ -149,8 +149,10 @@ impl Config {
             return bad(format!("dropout {} is not in [0, 1)", self.dropout));
         }
         if let Activation::LeakyRelu { slope } = self.activation {
-            if !slope.is_finite() {
-                return bad(format!("leaky ReLU slope {slope} is not finite"));
+            // The backward pass reads the derivative off the output's sign, which needs a
+            // slope in [0, 1].
+            if !(0.0..=1.0).contains(&slope) {
+                return bad(format!("leaky ReLU slope {slope} is not in [0, 1]"));
             }
         }
         if self.window == 0 {

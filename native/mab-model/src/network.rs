@@ -15,12 +15,17 @@
 //! Initialisation and dropout draw from [`DropoutRng`], a seeded generator of our own, because
 //! candle's CPU generator cannot be seeded and training must be reproducible.
 
-use candle_core::{DType, Device, Tensor};
+use std::sync::Mutex;
+
+use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Shape, Storage, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::attention::SelfAttention;
-use crate::bilstm::BiLstm;
+use crate::bilstm::{
+    lstm_backward, lstm_forward, BiLstm, Dims, LstmDirection, LstmTape, Projection,
+};
 use crate::config::{Activation, Config, PositionEncoding};
 use crate::error::{Error, Result};
 
@@ -69,6 +74,14 @@ fn activate(x: &Tensor, act: Activation) -> Result<Tensor> {
 /// Sinusoidal position encodings `(T, D)`: `sin(t / 10000^(2i/D))` in channel `2i`, `cos` in
 /// `2i + 1`.
 pub fn sinusoidal_positions(t: usize, dim: usize, device: &Device) -> Result<Tensor> {
+    Ok(Tensor::from_vec(
+        sinusoidal_values(t, dim),
+        (t, dim),
+        device,
+    )?)
+}
+
+fn sinusoidal_values(t: usize, dim: usize) -> Vec<f32> {
     let mut pe = vec![0f32; t * dim];
     for (ti, row) in pe.chunks_exact_mut(dim).enumerate() {
         for i in 0..dim / 2 {
@@ -78,7 +91,7 @@ pub fn sinusoidal_positions(t: usize, dim: usize, device: &Device) -> Result<Ten
             row[2 * i + 1] = a.cos() as f32;
         }
     }
-    Ok(Tensor::from_vec(pe, (t, dim), device)?)
+    pe
 }
 
 /// A small, fast, seedable generator (xoshiro256**, seeded through SplitMix64) for
@@ -143,6 +156,11 @@ impl DropoutRng {
     /// An inverted-dropout mask: each entry `1 / (1 − p)` with probability `1 − p`, else 0.
     pub fn dropout_mask(&mut self, shape: &[usize], p: f32, device: &Device) -> Result<Tensor> {
         let n: usize = shape.iter().product();
+        Ok(Tensor::from_vec(self.dropout_values(n, p), shape, device)?)
+    }
+
+    /// The values of [`DropoutRng::dropout_mask`], flat.
+    pub fn dropout_values(&mut self, n: usize, p: f32) -> Vec<f32> {
         let keep = 1.0 / (1.0 - p);
         // Two draws per u64: 32 bits each are plenty for a Bernoulli trial.
         let threshold = (p as f64 * 4_294_967_296.0) as u64;
@@ -155,7 +173,7 @@ impl DropoutRng {
                 }
             }
         }
-        Ok(Tensor::from_vec(v, shape, device)?)
+        v
     }
 }
 
@@ -226,6 +244,10 @@ impl Mab {
     /// 1 = observed; `C = points × coords`. Returns `(B, T, C)` with observed entries copied
     /// from `x`. Dropout is applied when a generator is given (training).
     ///
+    /// On the CPU the whole network runs as one candle op with a hand-written backward pass;
+    /// gradients reach every weight (and `x` and `mask`) through candle's autograd as usual.
+    /// Elsewhere it falls back to [`Mab::forward_reference`].
+    ///
     /// This entry point trusts its input: values under the mask must be finite (0 × NaN is
     /// NaN). [`Mab::forward_checked`] validates and sanitises for untrusted data.
     pub fn forward(
@@ -234,6 +256,42 @@ impl Mab {
         mask: &Tensor,
         dropout: Option<&mut DropoutRng>,
     ) -> Result<Tensor> {
+        let (b, t) = self.check_input(x, mask)?;
+        if !x.device().is_cpu() {
+            return self.forward_reference(x, mask, dropout);
+        }
+        let drop = match dropout {
+            Some(rng) if self.cfg.dropout > 0.0 => {
+                Some(rng.dropout_values(b * t * self.cfg.lstm_output(), self.cfg.dropout))
+            }
+            _ => None,
+        };
+        let params = self.params();
+        let record = x.track_op() || mask.track_op() || params.iter().any(|p| p.track_op());
+        let x = x.to_dtype(DType::F32)?.contiguous()?;
+        let mask = mask.to_dtype(DType::F32)?.contiguous()?;
+        let op = NetOp {
+            net: self.clone(),
+            batch: b,
+            time: t,
+            drop,
+            record,
+            saved: Mutex::new(None),
+        };
+        if record {
+            let flat: Vec<Tensor> = params
+                .iter()
+                .map(|p| p.flatten_all())
+                .collect::<candle_core::Result<_>>()?;
+            let flat = Tensor::cat(&flat, 0)?;
+            Ok(x.apply_op3(&mask, &flat, op)?)
+        } else {
+            let none = Tensor::zeros(1, DType::F32, &Device::Cpu)?;
+            Ok(x.apply_op3_no_bwd(&mask, &none, &op)?)
+        }
+    }
+
+    fn check_input(&self, x: &Tensor, mask: &Tensor) -> Result<(usize, usize)> {
         let (b, t, c) = x.dims3()?;
         if c != self.cfg.channels() {
             return Err(Error::Shape(format!(
@@ -255,6 +313,20 @@ impl Mab {
                 "empty input ({b} windows of {t} frames)"
             )));
         }
+        Ok((b, t))
+    }
+
+    /// The same function as [`Mab::forward`] built from candle ops (with the step-loop-free
+    /// custom BiLSTM op), differentiated by candle's autograd: the reference the fused network
+    /// is tested against, and the path on devices other than the CPU.
+    pub fn forward_reference(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        dropout: Option<&mut DropoutRng>,
+    ) -> Result<Tensor> {
+        self.check_input(x, mask)?;
+        let (b, t, c) = x.dims3()?;
         let act = self.cfg.activation;
         let mut h = Tensor::cat(&[x, mask], 2)?.reshape((b * t, 2 * c))?;
         for layer in &self.encoder {
@@ -478,4 +550,702 @@ pub fn reinit_io_layers(
         }
     }
     Ok((cfg, vm, mab))
+}
+
+// ---------------------------------------------------------------------------------------------
+// The whole network as one candle op.
+//
+// candle's autograd pays, per node, for a zero-filled gradient buffer and an add, and the
+// network as plain ops is several dozen nodes over (B·T, 512) tensors; most of a training step
+// went there and to page faults. So `Mab::forward` runs the network as a single custom op whose
+// forward and backward are written out here: matmuls go through candle (the AVX-512 gemm),
+// everything between them (bias, activation, positions, head split, softmax, residual, LSTM
+// gates, dropout, copy-through) is one fused pass over the rows. `Mab::forward_reference`
+// is the same function in candle ops; tests hold the two together.
+// ---------------------------------------------------------------------------------------------
+
+fn cpu_tensor(v: Vec<f32>, shape: impl Into<Shape>) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(v, shape, &Device::Cpu)
+}
+
+/// Runs `f` on a contiguous f32 CPU tensor's values without copying them.
+fn read<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
+    let (st, layout) = t.storage_and_layout();
+    match &*st {
+        Storage::Cpu(cpu) => {
+            let s = cpu.as_slice::<f32>()?;
+            let v = layout
+                .contiguous_offsets()
+                .and_then(|(a, b)| s.get(a..b))
+                .ok_or_else(|| candle_core::Error::Msg("mab: buffer not contiguous".into()))?;
+            Ok(f(v))
+        }
+        _ => Err(candle_core::Error::Msg(
+            "mab: the fused network runs on the CPU".into(),
+        )),
+    }
+}
+
+fn values(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1::<f32>()
+}
+
+/// Something added row-wise after the activation: row `r` of the output gets row
+/// `r % rows` of `data`.
+#[derive(Clone, Copy)]
+struct RowAdd<'a> {
+    data: &'a [f32],
+    rows: usize,
+}
+
+/// `act(pre + bias) (+ add)` over rows of width `bias.len()`.
+fn bias_act(
+    pre: &Tensor,
+    bias: &[f32],
+    act: Option<Activation>,
+    add: Option<RowAdd<'_>>,
+) -> candle_core::Result<Tensor> {
+    let w = bias.len();
+    let shape = pre.shape().clone();
+    let out = read(pre, |p| {
+        let mut out = vec![0f32; p.len()];
+        out.par_chunks_mut(w)
+            .zip(p.par_chunks(w))
+            .enumerate()
+            .with_min_len(32)
+            .for_each(|(r, (o, x))| {
+                for j in 0..w {
+                    let v = x[j] + bias[j];
+                    o[j] = match act {
+                        None => v,
+                        Some(Activation::Relu) => v.max(0.0),
+                        Some(Activation::LeakyRelu { slope }) => {
+                            if v > 0.0 {
+                                v
+                            } else {
+                                v * slope
+                            }
+                        }
+                        Some(Activation::Tanh) => v.tanh(),
+                    };
+                }
+                if let Some(a) = add {
+                    let src = &a.data[(r % a.rows) * w..(r % a.rows + 1) * w];
+                    for (o, s) in o.iter_mut().zip(src) {
+                        *o += s;
+                    }
+                }
+            });
+        out
+    })?;
+    cpu_tensor(out, shape)
+}
+
+/// The gradient through an activation, read off its output `y`.
+fn act_grad(g: &Tensor, y: &Tensor, act: Activation) -> candle_core::Result<Tensor> {
+    let shape = g.shape().clone();
+    let out = read(g, |g| {
+        read(y, |y| {
+            let mut out = vec![0f32; g.len()];
+            out.par_chunks_mut(4096)
+                .zip(g.par_chunks(4096).zip(y.par_chunks(4096)))
+                .for_each(|(o, (g, y))| {
+                    for i in 0..o.len() {
+                        o[i] = match act {
+                            Activation::Relu => {
+                                if y[i] > 0.0 {
+                                    g[i]
+                                } else {
+                                    0.0
+                                }
+                            }
+                            Activation::LeakyRelu { slope } => {
+                                if y[i] > 0.0 {
+                                    g[i]
+                                } else {
+                                    g[i] * slope
+                                }
+                            }
+                            Activation::Tanh => g[i] * (1.0 - y[i] * y[i]),
+                        };
+                    }
+                });
+            out
+        })
+    })??;
+    cpu_tensor(out, shape)
+}
+
+/// Sum over rows of an `(N, w)` buffer (a bias gradient).
+fn col_sum(t: &Tensor, w: usize) -> candle_core::Result<Vec<f32>> {
+    read(t, |v| {
+        v.par_chunks(w * 256)
+            .map(|block| {
+                let mut acc = vec![0f32; w];
+                for row in block.chunks_exact(w) {
+                    for (a, x) in acc.iter_mut().zip(row) {
+                        *a += x;
+                    }
+                }
+                acc
+            })
+            .reduce(
+                || vec![0f32; w],
+                |mut a, b| {
+                    for (x, y) in a.iter_mut().zip(&b) {
+                        *x += y;
+                    }
+                    a
+                },
+            )
+    })
+}
+
+/// Elementwise product with a saved buffer (dropout).
+fn times(t: &Tensor, m: &[f32]) -> candle_core::Result<Tensor> {
+    let shape = t.shape().clone();
+    let v = read(t, |v| {
+        v.iter().zip(m).map(|(a, b)| a * b).collect::<Vec<f32>>()
+    })?;
+    cpu_tensor(v, shape)
+}
+
+/// The weights, as the fused passes want them.
+struct HostWeights {
+    enc: Vec<(Tensor, Vec<f32>)>,
+    qkv_w: Tensor,
+    qkv_b: Vec<f32>,
+    out_w: Tensor,
+    out_b: Vec<f32>,
+    w_ih: [Tensor; 2],
+    whh: Tensor,
+    whh_t: Tensor,
+    lstm_bias: [Vec<f32>; 2],
+    dec: Vec<(Tensor, Vec<f32>)>,
+}
+
+/// What the forward pass keeps for the backward pass.
+struct NetTape {
+    inp: Tensor,
+    enc: Vec<Tensor>,
+    a0: Tensor,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    p: Tensor,
+    om: Tensor,
+    a1: Tensor,
+    lstm: LstmTape,
+    drop: Option<Vec<f32>>,
+    hd: Tensor,
+    dec: Vec<Tensor>,
+}
+
+struct NetOp {
+    net: Mab,
+    batch: usize,
+    time: usize,
+    drop: Option<Vec<f32>>,
+    record: bool,
+    saved: Mutex<Option<NetTape>>,
+}
+
+impl Mab {
+    /// Every trainable tensor in a fixed order (the order of the fused op's flat weight input).
+    fn params(&self) -> Vec<&Tensor> {
+        let mut v = Vec::new();
+        for l in &self.encoder {
+            v.push(&l.weight);
+            v.push(&l.bias);
+        }
+        let a = &self.attention;
+        for l in [&a.q_proj, &a.k_proj, &a.v_proj, &a.out_proj] {
+            v.push(&l.weight);
+            v.push(&l.bias);
+        }
+        for d in [&self.bilstm.fwd, &self.bilstm.bwd] {
+            v.extend([&d.w_ih, &d.w_hh, &d.b_ih, &d.b_hh]);
+        }
+        for l in &self.decoder {
+            v.push(&l.weight);
+            v.push(&l.bias);
+        }
+        v
+    }
+
+    fn host_weights(&self) -> candle_core::Result<HostWeights> {
+        let dense = |l: &Dense| -> candle_core::Result<(Tensor, Vec<f32>)> {
+            Ok((l.weight.detach().contiguous()?, values(&l.bias)?))
+        };
+        let a = &self.attention;
+        let qkv_w = Tensor::cat(
+            &[
+                a.q_proj.weight.detach(),
+                a.k_proj.weight.detach(),
+                a.v_proj.weight.detach(),
+            ],
+            0,
+        )?;
+        let qkv_b: Vec<f32> = [&a.q_proj.bias, &a.k_proj.bias, &a.v_proj.bias]
+            .iter()
+            .map(|b| values(b))
+            .collect::<candle_core::Result<Vec<_>>>()?
+            .concat();
+        let (f, b) = (&self.bilstm.fwd, &self.bilstm.bwd);
+        let whh = Tensor::stack(&[f.w_hh.detach(), b.w_hh.detach()], 0)?;
+        let whh_t = whh.transpose(1, 2)?.contiguous()?;
+        let lb = |d: &LstmDirection| values(&(&d.b_ih.detach() + &d.b_hh.detach())?);
+        Ok(HostWeights {
+            enc: self
+                .encoder
+                .iter()
+                .map(dense)
+                .collect::<candle_core::Result<_>>()?,
+            qkv_w,
+            qkv_b,
+            out_w: a.out_proj.weight.detach().contiguous()?,
+            out_b: values(&a.out_proj.bias)?,
+            w_ih: [f.w_ih.detach().contiguous()?, b.w_ih.detach().contiguous()?],
+            whh,
+            whh_t,
+            lstm_bias: [lb(f)?, lb(b)?],
+            dec: self
+                .decoder
+                .iter()
+                .map(dense)
+                .collect::<candle_core::Result<_>>()?,
+        })
+    }
+}
+
+impl NetOp {
+    fn forward(&self, x: &[f32], m: &[f32]) -> candle_core::Result<(Vec<f32>, Option<NetTape>)> {
+        let cfg = &self.net.cfg;
+        let (b, t) = (self.batch, self.time);
+        let n = b * t;
+        let c = cfg.channels();
+        let act = cfg.activation;
+        let hw = self.net.host_weights()?;
+        let record = self.record;
+
+        let mut inp = vec![0f32; n * 2 * c];
+        for (r, row) in inp.chunks_exact_mut(2 * c).enumerate() {
+            row[..c].copy_from_slice(&x[r * c..(r + 1) * c]);
+            row[c..].copy_from_slice(&m[r * c..(r + 1) * c]);
+        }
+        let inp = cpu_tensor(inp, (n, 2 * c))?;
+        let dim = cfg.model_dim();
+        let pe = match cfg.position {
+            PositionEncoding::Sinusoidal => Some(sinusoidal_values(t, dim)),
+            PositionEncoding::None => None,
+        };
+        let mut h = inp.clone();
+        let mut enc = Vec::new();
+        for (w, bias) in &hw.enc {
+            h = bias_act(&h.matmul(&w.t()?)?, bias, Some(act), None)?;
+            enc.push(h.clone());
+        }
+        let a0 = match &pe {
+            Some(pe) => {
+                let rows = RowAdd { data: pe, rows: t };
+                let v = read(&h, |hv| {
+                    let mut out = hv.to_vec();
+                    out.par_chunks_mut(dim).enumerate().for_each(|(r, o)| {
+                        let src = &rows.data[(r % t) * dim..(r % t + 1) * dim];
+                        for (o, s) in o.iter_mut().zip(src) {
+                            *o += s;
+                        }
+                    });
+                    out
+                })?;
+                cpu_tensor(v, (n, dim))?
+            }
+            None => h.clone(),
+        };
+
+        // Attention: q, k, v for all heads at once, heads folded into the batch.
+        let (nh, hd) = (cfg.attention_heads, cfg.head_dim);
+        let scale = 1.0 / (hd as f32).sqrt();
+        let qkv = a0.matmul(&hw.qkv_w.t()?)?;
+        let (q, k, v) = read(&qkv, |s| {
+            let mut q = vec![0f32; n * dim];
+            let mut k = vec![0f32; n * dim];
+            let mut v = vec![0f32; n * dim];
+            let bq = &hw.qkv_b;
+            for r in 0..n {
+                let (bi, ti) = (r / t, r % t);
+                let row = &s[r * 3 * dim..(r + 1) * 3 * dim];
+                for hh in 0..nh {
+                    let dst = ((bi * nh + hh) * t + ti) * hd;
+                    for e in 0..hd {
+                        let j = hh * hd + e;
+                        q[dst + e] = (row[j] + bq[j]) * scale;
+                        k[dst + e] = row[dim + j] + bq[dim + j];
+                        v[dst + e] = row[2 * dim + j] + bq[2 * dim + j];
+                    }
+                }
+            }
+            (q, k, v)
+        })?;
+        let q = cpu_tensor(q, (b * nh, t, hd))?;
+        let k = cpu_tensor(k, (b * nh, t, hd))?;
+        let v = cpu_tensor(v, (b * nh, t, hd))?;
+        let scores = q.matmul(&k.t()?)?;
+        let p = read(&scores, |s| {
+            let mut p = s.to_vec();
+            p.par_chunks_mut(t).with_min_len(64).for_each(|row| {
+                let mx = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                let mut sum = 0.0;
+                for e in row.iter_mut() {
+                    *e = (*e - mx).exp();
+                    sum += *e;
+                }
+                let inv = 1.0 / sum;
+                for e in row.iter_mut() {
+                    *e *= inv;
+                }
+            });
+            p
+        })?;
+        let p = cpu_tensor(p, (b * nh, t, t))?;
+        let o = p.matmul(&v)?;
+        let om = read(&o, |o| {
+            let mut om = vec![0f32; n * dim];
+            for (r, row) in om.chunks_exact_mut(dim).enumerate() {
+                let (bi, ti) = (r / t, r % t);
+                for hh in 0..nh {
+                    let src = ((bi * nh + hh) * t + ti) * hd;
+                    row[hh * hd..(hh + 1) * hd].copy_from_slice(&o[src..src + hd]);
+                }
+            }
+            om
+        })?;
+        let om = cpu_tensor(om, (n, dim))?;
+        let a1 = read(&a0, |a0v| -> candle_core::Result<Tensor> {
+            bias_act(
+                &om.matmul(&hw.out_w.t()?)?,
+                &hw.out_b,
+                None,
+                Some(RowAdd { data: a0v, rows: n }),
+            )
+        })??;
+
+        // BiLSTM: one input projection per direction, then the recurrence.
+        let hdim = cfg.lstm_hidden;
+        let gx0 = a1.matmul(&hw.w_ih[0].t()?)?;
+        let gx1 = a1.matmul(&hw.w_ih[1].t()?)?;
+        let d = Dims {
+            batch: b,
+            time: t,
+            hidden: hdim,
+        };
+        let (hl, lstm) = read(&gx0, |g0| {
+            read(&gx1, |g1| {
+                let proj = |data| Projection {
+                    data,
+                    stride: 4 * hdim,
+                    offset: 0,
+                };
+                lstm_forward(
+                    d,
+                    [proj(g0), proj(g1)],
+                    [&hw.lstm_bias[0], &hw.lstm_bias[1]],
+                    &hw.whh_t,
+                    record,
+                )
+            })
+        })???;
+        drop((gx0, gx1));
+        let hl = match &self.drop {
+            Some(mask) => hl.iter().zip(mask).map(|(a, b)| a * b).collect(),
+            None => hl,
+        };
+        let hd_t = cpu_tensor(hl, (n, 2 * hdim))?;
+
+        let mut h = hd_t.clone();
+        let mut dec = Vec::new();
+        let nd = hw.dec.len();
+        for (i, (w, bias)) in hw.dec.iter().enumerate() {
+            let a = (i + 1 < nd).then_some(act);
+            h = bias_act(&h.matmul(&w.t()?)?, bias, a, None)?;
+            dec.push(h.clone());
+        }
+        let out = read(&h, |pred| {
+            (0..n * c)
+                .map(|i| m[i] * x[i] + (1.0 - m[i]) * pred[i])
+                .collect::<Vec<f32>>()
+        })?;
+        let tape = match (record, lstm) {
+            (true, Some(lstm)) => Some(NetTape {
+                inp,
+                enc,
+                a0,
+                q,
+                k,
+                v,
+                p,
+                om,
+                a1,
+                lstm,
+                drop: self.drop.clone(),
+                hd: hd_t,
+                dec,
+            }),
+            _ => None,
+        };
+        Ok((out, tape))
+    }
+
+    /// Gradients of `x`, `mask` and the flat weights from the output's gradient.
+    fn backward(
+        &self,
+        tape: &NetTape,
+        x: &[f32],
+        m: &[f32],
+        dout: &[f32],
+    ) -> candle_core::Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        let cfg = &self.net.cfg;
+        let (b, t) = (self.batch, self.time);
+        let n = b * t;
+        let c = cfg.channels();
+        let dim = cfg.model_dim();
+        let act = cfg.activation;
+        let hw = self.net.host_weights()?;
+        // Gradients in `params()` order, filled from the back.
+        let mut grads: Vec<Vec<f32>> = Vec::new();
+
+        // Decoder (last layer linear).
+        let pred = tape
+            .dec
+            .last()
+            .ok_or_else(|| candle_core::Error::Msg("mab: decoder has no layers".into()))?;
+        let pred_v = values(pred)?;
+        let dpred: Vec<f32> = (0..n * c).map(|i| (1.0 - m[i]) * dout[i]).collect();
+        let mut g = cpu_tensor(dpred, (n, c))?;
+        let nd = hw.dec.len();
+        let mut dec_grads = Vec::new();
+        for i in (0..nd).rev() {
+            let (w, bias) = &hw.dec[i];
+            let dpre = if i + 1 == nd {
+                g
+            } else {
+                act_grad(&g, &tape.dec[i], act)?
+            };
+            let input = if i == 0 { &tape.hd } else { &tape.dec[i - 1] };
+            let db = col_sum(&dpre, bias.len())?;
+            let dw = dpre.t()?.matmul(input)?;
+            g = dpre.matmul(w)?;
+            dec_grads.push((values(&dw)?, db));
+        }
+
+        // Dropout, then the BiLSTM.
+        if let Some(mask) = &tape.drop {
+            g = times(&g, mask)?;
+        }
+        let hdim = cfg.lstm_hidden;
+        let d = Dims {
+            batch: b,
+            time: t,
+            hidden: hdim,
+        };
+        let (dgx, dbias, dwhh) = read(&g, |gv| lstm_backward(d, &tape.lstm, gv, &hw.whh))??;
+        let [dgx0, dgx1] = dgx;
+        let dgx0 = cpu_tensor(dgx0, (n, 4 * hdim))?;
+        let dgx1 = cpu_tensor(dgx1, (n, 4 * hdim))?;
+        let dwih0 = dgx0.t()?.matmul(&tape.a1)?;
+        let dwih1 = dgx1.t()?.matmul(&tape.a1)?;
+        let da1 = (dgx0.matmul(&hw.w_ih[0])? + dgx1.matmul(&hw.w_ih[1])?)?;
+        drop((dgx0, dgx1));
+
+        // Attention output projection and residual.
+        let dwo = da1.t()?.matmul(&tape.om)?;
+        let dbo = col_sum(&da1, dim)?;
+        let dom = da1.matmul(&hw.out_w)?;
+        let (nh, hd) = (cfg.attention_heads, cfg.head_dim);
+        let scale = 1.0 / (hd as f32).sqrt();
+        let d_o = read(&dom, |s| {
+            let mut o = vec![0f32; n * dim];
+            for r in 0..n {
+                let (bi, ti) = (r / t, r % t);
+                for hh in 0..nh {
+                    let dst = ((bi * nh + hh) * t + ti) * hd;
+                    o[dst..dst + hd]
+                        .copy_from_slice(&s[r * dim + hh * hd..r * dim + (hh + 1) * hd]);
+                }
+            }
+            o
+        })?;
+        let d_o = cpu_tensor(d_o, (b * nh, t, hd))?;
+        let dp = d_o.matmul(&tape.v.t()?)?;
+        let dv = tape.p.t()?.matmul(&d_o)?;
+        let ds = read(&dp, |dp| {
+            read(&tape.p, |p| {
+                let mut ds = vec![0f32; dp.len()];
+                ds.par_chunks_mut(t)
+                    .zip(dp.par_chunks(t).zip(p.par_chunks(t)))
+                    .with_min_len(64)
+                    .for_each(|(o, (g, y))| {
+                        let dot: f32 = g.iter().zip(y).map(|(a, b)| a * b).sum();
+                        for i in 0..o.len() {
+                            o[i] = y[i] * (g[i] - dot);
+                        }
+                    });
+                ds
+            })
+        })??;
+        let ds = cpu_tensor(ds, (b * nh, t, t))?;
+        let dq = ds.matmul(&tape.k)?;
+        let dk = ds.t()?.matmul(&tape.q)?;
+        let dqkv = read(&dq, |dq| {
+            read(&dk, |dk| {
+                read(&dv, |dv| {
+                    let mut out = vec![0f32; n * 3 * dim];
+                    for (r, row) in out.chunks_exact_mut(3 * dim).enumerate() {
+                        let (bi, ti) = (r / t, r % t);
+                        for hh in 0..nh {
+                            let src = ((bi * nh + hh) * t + ti) * hd;
+                            for e in 0..hd {
+                                let j = hh * hd + e;
+                                row[j] = dq[src + e] * scale;
+                                row[dim + j] = dk[src + e];
+                                row[2 * dim + j] = dv[src + e];
+                            }
+                        }
+                    }
+                    out
+                })
+            })
+        })???;
+        let dqkv = cpu_tensor(dqkv, (n, 3 * dim))?;
+        let dbqkv = col_sum(&dqkv, 3 * dim)?;
+        let dwqkv = values(&dqkv.t()?.matmul(&tape.a0)?)?;
+        let da0 = (&da1 + dqkv.matmul(&hw.qkv_w)?)?;
+        drop(da1);
+
+        // Encoder; positions are constants.
+        let mut g = da0;
+        let ne = hw.enc.len();
+        let mut enc_grads = Vec::new();
+        for i in (0..ne).rev() {
+            let (w, bias) = &hw.enc[i];
+            let dpre = act_grad(&g, &tape.enc[i], act)?;
+            let input = if i == 0 { &tape.inp } else { &tape.enc[i - 1] };
+            let db = col_sum(&dpre, bias.len())?;
+            let dw = dpre.t()?.matmul(input)?;
+            g = dpre.matmul(w)?;
+            enc_grads.push((values(&dw)?, db));
+        }
+        let dinp = values(&g)?;
+        let mut dx = vec![0f32; n * c];
+        let mut dm = vec![0f32; n * c];
+        for r in 0..n {
+            for j in 0..c {
+                let i = r * c + j;
+                dx[i] = dinp[r * 2 * c + j] + m[i] * dout[i];
+                dm[i] = dinp[r * 2 * c + c + j] + dout[i] * (x[i] - pred_v[i]);
+            }
+        }
+
+        // Flatten in `params()` order.
+        for (dw, db) in enc_grads.into_iter().rev() {
+            grads.push(dw);
+            grads.push(db);
+        }
+        let dd = dim * dim;
+        for part in 0..3 {
+            grads.push(dwqkv[part * dd..(part + 1) * dd].to_vec());
+            grads.push(dbqkv[part * dim..(part + 1) * dim].to_vec());
+        }
+        grads.push(values(&dwo)?);
+        grads.push(dbo);
+        let [db0, db1] = dbias;
+        for (dir, (dwih, db)) in [(dwih0, db0), (dwih1, db1)].into_iter().enumerate() {
+            grads.push(values(&dwih)?);
+            grads.push(values(&dwhh.get(dir)?)?);
+            grads.push(db.clone());
+            grads.push(db);
+        }
+        for (dw, db) in dec_grads.into_iter().rev() {
+            grads.push(dw);
+            grads.push(db);
+        }
+        Ok((dx, dm, grads.concat()))
+    }
+}
+
+impl CustomOp3 for NetOp {
+    fn name(&self) -> &'static str {
+        "mab-network"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        _s3: &CpuStorage,
+        _l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let slice = |s: &'_ CpuStorage, l: &Layout| -> candle_core::Result<Vec<f32>> {
+            let data = s.as_slice::<f32>()?;
+            l.contiguous_offsets()
+                .and_then(|(a, b)| data.get(a..b))
+                .map(|v| v.to_vec())
+                .ok_or_else(|| candle_core::Error::Msg("mab: input not contiguous".into()))
+        };
+        let x = slice(s1, l1)?;
+        let m = slice(s2, l2)?;
+        let c = self.net.cfg.channels();
+        if x.len() != self.batch * self.time * c || m.len() != x.len() {
+            return Err(candle_core::Error::Msg(format!(
+                "mab: {} positions and {} mask values for {} windows × {} frames × {c}",
+                x.len(),
+                m.len(),
+                self.batch,
+                self.time
+            )));
+        }
+        let (out, tape) = self.forward(&x, &m)?;
+        if let Some(tape) = tape {
+            if let Ok(mut slot) = self.saved.lock() {
+                *slot = Some(tape);
+            }
+        }
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((self.batch, self.time, c)),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        flat: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let slot = self
+            .saved
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("mab: saved state poisoned".into()))?;
+        let tape = slot.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg("mab: backward without a recorded forward".into())
+        })?;
+        let (dx, dm, dw) = self.backward(tape, &values(x)?, &values(mask)?, &values(grad_res)?)?;
+        if dw.len() != flat.elem_count() {
+            return Err(candle_core::Error::Msg(format!(
+                "mab: {} weight gradients for {} weights",
+                dw.len(),
+                flat.elem_count()
+            )));
+        }
+        let shape = x.shape().clone();
+        Ok((
+            Some(cpu_tensor(dx, shape.clone())?),
+            Some(cpu_tensor(dm, shape)?),
+            Some(cpu_tensor(dw, flat.elem_count())?),
+        ))
+    }
 }

@@ -108,6 +108,11 @@ fn forward_matches_independent_numbers() {
     let (x, m) = input(&g);
     compare("forward", &net.forward(&x, &m, None).unwrap(), &g);
     compare(
+        "forward_reference",
+        &net.forward_reference(&x, &m, None).unwrap(),
+        &g,
+    );
+    compare(
         "forward (detached)",
         &net.detached().forward(&x, &m, None).unwrap(),
         &g,

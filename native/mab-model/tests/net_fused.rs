@@ -1,0 +1,171 @@
+//! The fused network op (`Mab::forward`, hand-written backward) against the same network in
+//! candle ops (`Mab::forward_reference`, candle's autograd): outputs to 1e-5, the gradient of
+//! every weight, of the positions and of the mask to 1e-4 relative, with and without dropout.
+
+use candle_core::{Device, Tensor, Var};
+use mab_model::config::{Activation, Config};
+use mab_model::network::{init_varmap, DropoutRng};
+
+fn random(rng: &mut DropoutRng, shape: &[usize], scale: f32) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n)
+        .map(|_| (2.0 * rng.next_f32() - 1.0) * scale)
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+fn check(cfg: &Config, b: usize, t: usize, seed: u64, dropout: bool) {
+    let (vm, net) = init_varmap(cfg, seed).unwrap();
+    let mut rng = DropoutRng::new(seed + 100);
+    // Biases start at zero; give them values so their gradients are exercised on both paths.
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        if name.ends_with("bias") {
+            var.set(&random(&mut rng, var.dims(), 0.2)).unwrap();
+        }
+    }
+    let c = cfg.channels();
+    let shape = [b, t, c];
+    let mvals: Vec<f32> = (0..b * t * c)
+        .map(|_| (rng.next_f32() < 0.6) as u8 as f32)
+        .collect();
+    let mask =
+        Var::from_tensor(&Tensor::from_vec(mvals, &shape[..], &Device::Cpu).unwrap()).unwrap();
+    let x0 = (random(&mut rng, &shape, 1.0) * mask.as_tensor()).unwrap();
+    let x = Var::from_tensor(&x0).unwrap();
+    let probe = random(&mut rng, &shape, 1.0);
+
+    let mut d1 = DropoutRng::new(seed + 7);
+    let mut d2 = DropoutRng::new(seed + 7);
+    let (o1, o2) = if dropout {
+        (
+            net.forward(x.as_tensor(), mask.as_tensor(), Some(&mut d1))
+                .unwrap(),
+            net.forward_reference(x.as_tensor(), mask.as_tensor(), Some(&mut d2))
+                .unwrap(),
+        )
+    } else {
+        (
+            net.forward(x.as_tensor(), mask.as_tensor(), None).unwrap(),
+            net.forward_reference(x.as_tensor(), mask.as_tensor(), None)
+                .unwrap(),
+        )
+    };
+    let diff = max_abs(&(&o1 - &o2).unwrap());
+    assert!(diff < 1e-5, "outputs differ by {diff}");
+    assert!(max_abs(&o2) > 0.05);
+
+    let g1 = (&o1 * &probe)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let g2 = (&o2 * &probe)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let mut vars: Vec<(String, Tensor)> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars.push(("x".into(), x.as_tensor().clone()));
+    vars.push(("mask".into(), mask.as_tensor().clone()));
+    for (name, var) in &vars {
+        let a = g1
+            .get(var)
+            .unwrap_or_else(|| panic!("no fused gradient for {name}"));
+        let r = g2
+            .get(var)
+            .unwrap_or_else(|| panic!("no reference gradient for {name}"));
+        assert_eq!(a.dims(), var.dims(), "{name}");
+        let scale = max_abs(r);
+        // Softmax ignores a constant added to every key, so the key bias gets no gradient;
+        // with one frame the recurrent weights only meet the zero initial state and the
+        // attention has a single key (queries and keys get no gradient).
+        let one_frame_zero = name.ends_with("w_hh")
+            || name.starts_with("attention.q_proj")
+            || name.starts_with("attention.k_proj");
+        if name == "attention.k_proj.bias" || (t == 1 && one_frame_zero) {
+            assert!(max_abs(a) < 1e-6, "{name}: {}", max_abs(a));
+            continue;
+        }
+        assert!(scale > 1e-4, "{name}: reference gradient is ~0 ({scale})");
+        let err = max_abs(&(a - r).unwrap()) / scale;
+        assert!(err < 1e-4, "{name}: relative gradient error {err}");
+    }
+}
+
+fn small() -> Config {
+    Config {
+        points: 3,
+        encoder_hidden: vec![10, 8],
+        attention_heads: 2,
+        head_dim: 4,
+        lstm_hidden: 5,
+        decoder_hidden: vec![9, 7],
+        window: 6,
+        ..Config::default()
+    }
+}
+
+#[test]
+fn fused_matches_reference() {
+    check(&small(), 3, 6, 1, false);
+}
+
+#[test]
+fn fused_matches_reference_with_dropout() {
+    check(&small(), 2, 9, 2, true);
+}
+
+#[test]
+fn fused_matches_reference_other_activations() {
+    for act in [Activation::Relu, Activation::Tanh] {
+        check(
+            &Config {
+                activation: act,
+                ..small()
+            },
+            2,
+            5,
+            3,
+            false,
+        );
+    }
+}
+
+#[test]
+fn fused_matches_reference_one_frame() {
+    check(&small(), 2, 1, 4, false);
+}
+
+#[test]
+fn fused_matches_reference_wider() {
+    let cfg = Config {
+        points: 5,
+        encoder_hidden: vec![32, 48],
+        attention_heads: 4,
+        head_dim: 12,
+        lstm_hidden: 24,
+        decoder_hidden: vec![40, 20],
+        ..Config::default()
+    };
+    check(&cfg, 4, 20, 5, true);
+}
