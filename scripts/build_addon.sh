@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Builds the Blender add-on for distribution:
-#   1. compiles libmab (cargo build --release -p mab-ffi) and places it in addon/mab_repair/lib/;
+#   1. compiles libmab (cargo build --release -p mab-ffi; MAB_CARGO_PROFILE picks another
+#      profile) and places it, without debug info, in addon/mab_repair/lib/;
 #   2. writes two zips of the same tree to target/addon/ (or $1):
 #      mab_repair-<version>-extension.zip  Blender 4.2+ (Get Extensions > Install from Disk):
 #                                          files at the zip's root, read via blender_manifest.toml
@@ -13,9 +14,14 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 out="${1:-$root/target/addon}"
 cd "$root"
 
-cargo build --release -p mab-ffi
+profile="${MAB_CARGO_PROFILE:-release}"
+cargo build --profile "$profile" -p mab-ffi
 mkdir -p addon/mab_repair/lib
-cp target/release/libmab.so addon/mab_repair/lib/libmab.so
+cp "target/$profile/libmab.so" addon/mab_repair/lib/libmab.so
+# The release profile keeps debug info for profiling; the shipped copy goes without it.
+if command -v strip >/dev/null 2>&1; then
+    strip --strip-debug addon/mab_repair/lib/libmab.so
+fi
 mkdir -p "$out"
 
 python3 - "$root/addon/mab_repair" "$out" <<'PY'

@@ -22,7 +22,10 @@ if [ -z "${MAB_LIBRARY:-}" ]; then
     cargo build --profile "$profile" -p mab-ffi
     export MAB_LIBRARY="$root/target/$profile/libmab.so"
 fi
-export MAB_REQUIRE_LIBRARY=1
+# The zips as a user installs them (test_package.py installs them in each Blender).
+export MAB_ADDON_DIST="$root/target/addon-test"
+MAB_CARGO_PROFILE="$profile" "$root/scripts/build_addon.sh" "$MAB_ADDON_DIST"
+export MAB_REQUIRE_LIBRARY=1 MAB_REQUIRE_PACKAGE=1 MAB_REQUIRE_DATA=1
 export MAB_DATA="${MAB_DATA:-$root/../shared/data}"
 versions="${MAB_BLENDER_VERSIONS:-50 42 34 window}"
 suite="$root/tests/blender/addon"
