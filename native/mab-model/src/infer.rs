@@ -262,6 +262,7 @@ fn fill_native(
     let overlap = window - hop;
     let tf = clip_transform(&model.layout, norm, positions, mask)?;
     let encoder = Encoder::new(norm, &tf, positions, mask);
+    let residual = norm.prior.residual();
     let starts = window_starts(frames, window, hop);
     let weights: Vec<f64> = (0..window).map(|k| fade(k, window, overlap)).collect();
     let mut out = Positions::zeros(frames, points);
@@ -311,14 +312,18 @@ fn fill_native(
                     if mask.observed(f, j) {
                         continue;
                     }
-                    // The output for a missing entry adds to what the input held (the prior).
+                    // With a residual prior the output adds to what the input held.
                     let v = &y[at + j * 3..at + j * 3 + 3];
                     let u = &x[at + j * 3..at + j * 3 + 3];
-                    let n = [
-                        v[0] as f64 + u[0] as f64,
-                        v[1] as f64 + u[1] as f64,
-                        v[2] as f64 + u[2] as f64,
-                    ];
+                    let n = if residual {
+                        [
+                            v[0] as f64 + u[0] as f64,
+                            v[1] as f64 + u[1] as f64,
+                            v[2] as f64 + u[2] as f64,
+                        ]
+                    } else {
+                        [v[0] as f64, v[1] as f64, v[2] as f64]
+                    };
                     let p = decode_point(norm, &tf, f, j, n);
                     let i = (f * points + j) * 3;
                     for (o, pa) in out.data[i..i + 3].iter_mut().zip(p) {

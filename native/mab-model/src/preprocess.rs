@@ -621,7 +621,7 @@ pub fn clip_transform(
     ClipTransform::from_observed(layout, positions, mask, norm.reference_height / height)
 }
 
-/// What the network sees in a missing entry.
+/// What the network sees in a missing entry, and what its output there means.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Prior {
@@ -630,9 +630,23 @@ pub enum Prior {
     Zero,
     /// The linear interpolation, in normalised local coordinates, of the point's observed
     /// values just before and after the gap (held at the clip's ends; 0 for a point never
-    /// observed). The network's output is then a correction added to it: it starts from the
-    /// classical linear fill and learns what interpolation misses.
+    /// observed); the network still predicts the value itself.
     Linear,
+    /// The same linear interpolation, and the network's output is a correction added to it
+    /// (it starts from the classical linear fill and learns what interpolation misses).
+    LinearResidual,
+}
+
+impl Prior {
+    /// Whether missing entries hold the linear fill at the network's input.
+    pub fn interpolates(self) -> bool {
+        matches!(self, Prior::Linear | Prior::LinearResidual)
+    }
+
+    /// Whether the network's output for a missing entry is added to its input there.
+    pub fn residual(self) -> bool {
+        self == Prior::LinearResidual
+    }
 }
 
 /// Steps 1–3 for a whole clip under a mask, frame by frame: the network's input (normalised
@@ -642,7 +656,7 @@ pub struct Encoder<'a> {
     tf: &'a ClipTransform,
     positions: &'a Positions,
     mask: &'a Mask,
-    /// Per point, its runs of missing frames (only for [`Prior::Linear`]).
+    /// Per point, its runs of missing frames (only for the interpolating priors).
     gaps: Vec<Vec<(usize, usize)>>,
 }
 
@@ -653,9 +667,10 @@ impl<'a> Encoder<'a> {
         positions: &'a Positions,
         mask: &'a Mask,
     ) -> Encoder<'a> {
-        let gaps = match norm.prior {
-            Prior::Zero => Vec::new(),
-            Prior::Linear => (0..mask.points).map(|j| mask.gaps(j)).collect(),
+        let gaps = if norm.prior.interpolates() {
+            (0..mask.points).map(|j| mask.gaps(j)).collect()
+        } else {
+            Vec::new()
         };
         Encoder {
             norm,
@@ -701,7 +716,7 @@ impl<'a> Encoder<'a> {
             let observed = self.mask.observed(f, j);
             let q = if observed {
                 Some(self.local(f, j))
-            } else if self.norm.prior == Prior::Linear {
+            } else if self.norm.prior.interpolates() {
                 self.prior(f, j)
             } else {
                 None

@@ -20,9 +20,9 @@
 //! are private and cannot be checkpointed. [`Adam`] performs the same update with the same
 //! operations (a test checks it against `AdamW` bit for bit) and exposes its state.
 //!
-//! The network's output for a missing entry is added to what its input held there: zero
-//! (the paper) or, by default, the linear fill across the gap ([`Prior`]); a fresh network
-//! over the linear prior starts with its last layer zeroed, i.e. as the linear fill itself.
+//! Missing entries hold zero at the network's input (the paper) or the linear fill across the
+//! gap ([`Prior`]). With [`Prior::LinearResidual`] the output is a correction added to that
+//! fill, and a fresh network starts with its last layer zeroed, i.e. as the linear fill.
 //!
 //! Reproducibility: the weights come from [`init_varmap`] (seeded); epoch `e` masks and cuts
 //! its windows with a generator seeded by `(seed, e)`, shuffles with another, and draws its
@@ -243,6 +243,7 @@ pub struct LossSpace {
     child_list: Vec<usize>,
     parent_list: Vec<usize>,
     points: usize,
+    residual: bool,
 }
 
 impl LossSpace {
@@ -264,6 +265,7 @@ impl LossSpace {
             child_list,
             parent_list,
             points: layout.points(),
+            residual: norm.prior.residual(),
         })
     }
 }
@@ -333,8 +335,12 @@ pub fn loss(
             .broadcast_add(&space.centre)?)
     };
     let miss = batch.mask.affine(-1.0, 1.0)?;
-    // A missing entry's output adds to the prior its input held (zero or the linear fill).
-    let filled = (out + (&miss * &batch.x)?)?;
+    // With a residual prior a missing entry's output adds to what its input held.
+    let filled = if space.residual {
+        (out + (&miss * &batch.x)?)?
+    } else {
+        out.clone()
+    };
     let q = local(&filled)?;
     let qt = local(&batch.target)?;
     let diff = ((&q - &qt)? * miss)?;
@@ -592,7 +598,7 @@ fn model_start(
             let mut norm = Normalisation::from_training(layout, joints, &clips)?;
             norm.prior = opts.prior;
             let (vm, mab) = init_varmap(&opts.config, opts.seed)?;
-            if opts.prior == Prior::Linear {
+            if opts.prior.residual() {
                 zero_output_layer(&vm, &opts.config)?;
             }
             Ok(Start {

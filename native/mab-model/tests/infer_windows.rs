@@ -213,3 +213,26 @@ fn bad_input_is_an_error_not_a_panic() {
         0
     );
 }
+
+#[test]
+fn every_prior_fills_and_keeps_observed_entries() {
+    use mab_model::preprocess::Prior;
+    let (_, mut file, vm) = model();
+    let x = clip("16_11").slice_frames(0, 130);
+    let mask = protocol_b(130, 31, 40, 21);
+    let mut outputs = Vec::new();
+    for prior in [Prior::Zero, Prior::Linear, Prior::LinearResidual] {
+        let mut norm = Normalisation::from_json(&file.normalisation).unwrap();
+        norm.prior = prior;
+        file.normalisation = norm.to_json();
+        let (_, mab) = init_varmap(&tiny_config(), 7).unwrap();
+        let _ = &vm;
+        let model = LoadedModel::from_parts(file.clone(), mab).unwrap();
+        let y = fill(&model, &x, &mask, 120.0).unwrap();
+        assert_observed_exact(&x, &mask, &y);
+        outputs.push(y);
+    }
+    // The prior changes what the network sees, so the fills differ.
+    assert_ne!(outputs[0], outputs[1]);
+    assert_ne!(outputs[1], outputs[2]);
+}

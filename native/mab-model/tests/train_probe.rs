@@ -39,7 +39,7 @@ fn probe_learning_rate_with_linear_prior() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(6);
     for lr in [1e-3, 3e-4, 1e-4] {
-        let (init, rmse) = run(Prior::Linear, lr, epochs, 14);
+        let (init, rmse) = run(Prior::LinearResidual, lr, epochs, 14);
         eprintln!(
             "linear prior, lr {lr}: initial val loss {init:.6}, val RMSE mm per epoch {rmse:.2?}"
         );
@@ -51,7 +51,18 @@ fn probe_learning_rate_with_linear_prior() {
 fn probe_fit_one_clip() {
     let dir = std::env::temp_dir().join(format!("mab-probe-fit-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    for prior in [Prior::Linear, Prior::Zero] {
+    let priors: Vec<Prior> = match std::env::var("PROBE_PRIORS") {
+        Ok(v) => v
+            .split(',')
+            .map(|p| match p {
+                "zero" => Prior::Zero,
+                "linear" => Prior::Linear,
+                _ => Prior::LinearResidual,
+            })
+            .collect(),
+        Err(_) => vec![Prior::LinearResidual, Prior::Linear, Prior::Zero],
+    };
+    for prior in priors {
         let mut o = TrainOptions::new(
             cmu::data_dir(),
             dir.join("m.safetensors"),
@@ -65,14 +76,27 @@ fn probe_fit_one_clip() {
             decoder_hidden: vec![128],
             ..Config::default()
         };
-        o.epochs = 60;
+        o.epochs = std::env::var("PROBE_EPOCHS")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(60);
         o.batch = 16;
         o.prior = prior;
         o.clips = Some(vec!["16_11".into(), "16_12".into()]);
         o.validation = vec!["16_13".into()];
         let r = train(&o, &mut |_| true).unwrap();
-        let tr: Vec<f64> = r.history.iter().step_by(6).map(|h| h.train_loss).collect();
-        let va: Vec<f64> = r.history.iter().step_by(6).map(|h| h.val_rmse_mm).collect();
+        let tr: Vec<f64> = r
+            .history
+            .iter()
+            .step_by(o.epochs / 10)
+            .map(|h| h.train_loss)
+            .collect();
+        let va: Vec<f64> = r
+            .history
+            .iter()
+            .step_by(o.epochs / 10)
+            .map(|h| h.val_rmse_mm)
+            .collect();
         eprintln!(
             "{prior:?}: steps/epoch {} initial {:.6} train {tr:.6?} val mm {va:.2?}",
             r.history[0].steps, r.initial_val_loss
