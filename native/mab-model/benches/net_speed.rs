@@ -24,9 +24,61 @@ fn mask(rng: &mut DropoutRng, shape: &[usize]) -> Tensor {
     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
+/// CPU seconds (user + system) this process has used, from /proc (Linux; 0 elsewhere). On a
+/// shared machine wall time swings with other load; CPU time much less.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the command name (which is in parentheses and may hold spaces).
+    let Some(rest) = stat.rsplit(')').next() else {
+        return 0.0;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// Large-matmul throughput in the same run, as the ceiling to hold the network against.
+fn matmul_ceiling() -> f64 {
+    let mut rng = DropoutRng::new(9);
+    let n = 2048;
+    let a = random(&mut rng, &[n, n]);
+    let b = random(&mut rng, &[n, n]);
+    let mut best = f64::MAX;
+    for _ in 0..5 {
+        let t0 = Instant::now();
+        let c = a.matmul(&b).unwrap();
+        let _ = c.sum_all().unwrap().to_scalar::<f32>().unwrap();
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    2.0 * (n * n * n) as f64 / best / 1e9
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
+}
+
+/// Multiply-adds × 2 per frame of the forward pass (matmuls only).
+fn forward_flop(cfg: &Config) -> f64 {
+    let mut macs = 0usize;
+    let mut w = cfg.input_dim();
+    for &h in &cfg.encoder_hidden {
+        macs += w * h;
+        w = h;
+    }
+    let d = cfg.model_dim();
+    macs += 4 * d * d + 2 * cfg.window * d;
+    let h = cfg.lstm_hidden;
+    macs += 2 * (4 * h * d + 4 * h * h);
+    w = 2 * h;
+    for &o in cfg.decoder_hidden.iter().chain([cfg.output_dim()].iter()) {
+        macs += w * o;
+        w = o;
+    }
+    2.0 * macs as f64
 }
 
 fn main() {
@@ -35,6 +87,8 @@ fn main() {
     let (vm, mab) = init_varmap(&cfg, 7).unwrap();
     let mut rng = DropoutRng::new(1);
     let only = std::env::args().nth(1).unwrap_or_default();
+    let ceiling = matmul_ceiling();
+    println!("matmul ceiling (2048^3, best of 5): {ceiling:.0} GFLOP/s");
 
     if only.is_empty() || only == "infer" || only == "infer-ab" {
         let shape = [16, 64, c];
@@ -42,12 +96,15 @@ fn main() {
         let x = (random(&mut rng, &shape) * &m).unwrap();
         let net = mab.detached();
         let (mut fused, mut reference) = (Vec::new(), Vec::new());
+        let mut cpu = 0.0;
         for i in 0..12 {
+            let c0 = cpu_seconds();
             let t0 = Instant::now();
             let y = net.forward(&x, &m, None).unwrap();
             let _ = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             if i >= 2 {
                 fused.push(t0.elapsed().as_secs_f64());
+                cpu += cpu_seconds() - c0;
             }
             if only == "infer-ab" {
                 let t0 = Instant::now();
@@ -58,9 +115,15 @@ fn main() {
                 }
             }
         }
+        let t = median(fused);
+        let flop = forward_flop(&cfg) * 1024.0;
         println!(
-            "inference 16 x 64 frames: median {:.1} ms",
-            1e3 * median(fused)
+            "inference 16 x 64 frames: median {:.1} ms; {:.0} CPU-ms per call; {:.0} GFLOP/s = \
+             {:.0}% of the ceiling",
+            1e3 * t,
+            1e3 * cpu / 10.0,
+            flop / t / 1e9,
+            100.0 * flop / t / 1e9 / ceiling
         );
         if !reference.is_empty() {
             println!(
@@ -87,7 +150,9 @@ fn main() {
         let mut drop = DropoutRng::new(3);
         let mut times = Vec::new();
         let mut parts = (0.0, 0.0, 0.0);
+        let mut cpu = 0.0;
         for i in 0..6 {
+            let c0 = cpu_seconds();
             let t0 = Instant::now();
             let y = mab.forward(&x, &m, Some(&mut drop)).unwrap();
             let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
@@ -98,6 +163,7 @@ fn main() {
             opt.step(&grads).unwrap();
             let t3 = Instant::now();
             if i >= 1 {
+                cpu += cpu_seconds() - c0;
                 times.push((t3 - t0).as_secs_f64());
                 parts.0 += (t1 - t0).as_secs_f64();
                 parts.1 += (t2 - t1).as_secs_f64();
@@ -105,12 +171,20 @@ fn main() {
             }
         }
         let n = times.len() as f64;
+        let step = median(times);
+        // About 130 GFLOP per step for the shipped configuration (3 × the forward's 7 MFLOP
+        // per frame × 6144 frames, plus the recurrent weight gradient).
+        let flop = 3.0 * forward_flop(&cfg) * 6144.0;
         println!(
-            "training step 96 x 64: median {:.0} ms (mean forward {:.0}, backward {:.0}, adam {:.0})",
-            1e3 * median(times),
+            "training step 96 x 64: median {:.0} ms (mean forward {:.0}, backward {:.0}, adam {:.0}); \
+             {:.2} CPU-s per step; {:.0} GFLOP/s = {:.0}% of the ceiling",
+            1e3 * step,
             1e3 * parts.0 / n,
             1e3 * parts.1 / n,
-            1e3 * parts.2 / n
+            1e3 * parts.2 / n,
+            cpu / n,
+            flop / step / 1e9,
+            100.0 * flop / step / 1e9 / ceiling
         );
     }
 }

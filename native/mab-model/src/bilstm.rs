@@ -221,8 +221,31 @@ fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Res
         .ok_or_else(|| candle_core::Error::Msg(format!("bilstm: {what} is not contiguous")))
 }
 
+/// `e^x` to about 2e-7 relative, in plain arithmetic so the gate loops vectorise (a libm call
+/// per element does not); the gates are most of the recurrence's non-matmul time.
+#[inline(always)]
+fn fast_exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Round x·log2(e) to the nearest integer with the 1.5·2^23 trick (no SSE4.1 round here).
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    // ln 2 split in two so r = x − n·ln 2 keeps its low bits.
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (0.166_666_67
+                    + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
+    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + fast_exp(-x))
+}
+
+#[inline(always)]
+fn tanh(x: f32) -> f32 {
+    1.0 - 2.0 / (fast_exp(2.0 * x) + 1.0)
 }
 
 /// Frame index of processing step `s` for direction `dir`.
@@ -277,7 +300,7 @@ fn forward_step(
             *v = sigmoid(*v);
         }
         for v in &mut g[2 * h..3 * h] {
-            *v = v.tanh();
+            *v = tanh(*v);
         }
         for v in &mut g[3 * h..] {
             *v = sigmoid(*v);
@@ -294,7 +317,7 @@ fn forward_step(
             };
             let c = g[h + k] * c_prev + g[k] * g[2 * h + k];
             c_now[k] = c;
-            tc[k] = c.tanh();
+            tc[k] = tanh(c);
             hs[k] = g[3 * h + k] * tc[k];
         }
     }

@@ -615,20 +615,9 @@ fn bias_act(
             .with_min_len(32)
             .for_each(|(r, (o, x))| {
                 for j in 0..w {
-                    let v = x[j] + bias[j];
-                    o[j] = match act {
-                        None => v,
-                        Some(Activation::Relu) => v.max(0.0),
-                        Some(Activation::LeakyRelu { slope }) => {
-                            if v > 0.0 {
-                                v
-                            } else {
-                                v * slope
-                            }
-                        }
-                        Some(Activation::Tanh) => v.tanh(),
-                    };
+                    o[j] = x[j] + bias[j];
                 }
+                activate_in_place(o, act);
                 if let Some(a) = add {
                     let src = &a.data[(r % a.rows) * w..(r % a.rows + 1) * w];
                     for (o, s) in o.iter_mut().zip(src) {
@@ -641,6 +630,18 @@ fn bias_act(
     cpu_tensor(out, shape)
 }
 
+/// The activation over a row, with the variant chosen outside the loop so each loop vectorises.
+fn activate_in_place(o: &mut [f32], act: Option<Activation>) {
+    match act {
+        None => {}
+        Some(Activation::Relu) => o.iter_mut().for_each(|v| *v = v.max(0.0)),
+        Some(Activation::LeakyRelu { slope }) => o
+            .iter_mut()
+            .for_each(|v| *v = if *v > 0.0 { *v } else { *v * slope }),
+        Some(Activation::Tanh) => o.iter_mut().for_each(|v| *v = v.tanh()),
+    }
+}
+
 /// The gradient through an activation, read off its output `y`.
 fn act_grad(g: &Tensor, y: &Tensor, act: Activation) -> candle_core::Result<Tensor> {
     let shape = g.shape().clone();
@@ -650,24 +651,15 @@ fn act_grad(g: &Tensor, y: &Tensor, act: Activation) -> candle_core::Result<Tens
             out.par_chunks_mut(4096)
                 .zip(g.par_chunks(4096).zip(y.par_chunks(4096)))
                 .for_each(|(o, (g, y))| {
-                    for i in 0..o.len() {
-                        o[i] = match act {
-                            Activation::Relu => {
-                                if y[i] > 0.0 {
-                                    g[i]
-                                } else {
-                                    0.0
-                                }
-                            }
-                            Activation::LeakyRelu { slope } => {
-                                if y[i] > 0.0 {
-                                    g[i]
-                                } else {
-                                    g[i] * slope
-                                }
-                            }
-                            Activation::Tanh => g[i] * (1.0 - y[i] * y[i]),
-                        };
+                    let it = o.iter_mut().zip(g.iter().zip(y));
+                    match act {
+                        Activation::Relu => {
+                            it.for_each(|(o, (g, y))| *o = if *y > 0.0 { *g } else { 0.0 })
+                        }
+                        Activation::LeakyRelu { slope } => {
+                            it.for_each(|(o, (g, y))| *o = if *y > 0.0 { *g } else { *g * slope })
+                        }
+                        Activation::Tanh => it.for_each(|(o, (g, y))| *o = *g * (1.0 - y * y)),
                     }
                 });
             out
