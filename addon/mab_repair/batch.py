@@ -5,7 +5,8 @@
         [--format blend|bvh] [--overwrite] --report report.json
     python addon/mab_repair/batch.py --input ...        (a Python with the bpy wheel)
 
-PATHs are .bvh, .fbx or .blend files, or folders searched (recursively) for them. A take is
+PATHs are .bvh, .fbx, .blend or .amc files (an AMC take reads the NN.asf beside it, through
+libmab), or folders searched (recursively) for them. A take is
 each armature with an action; each is repaired (its stored ranges, plus detected ones with
 --detect) and written to DIR under its own name, never over an input and over an existing file
 only with --overwrite. One progress line per take; exit status 0 when every take succeeded, 1
@@ -24,7 +25,7 @@ if __package__ in (None, ""):
     # package, so import the add-on by name from the folder above it.
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-INPUT_SUFFIXES = (".bvh", ".fbx", ".blend")
+INPUT_SUFFIXES = (".bvh", ".fbx", ".blend", ".amc")
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 
@@ -71,12 +72,12 @@ def collect_inputs(paths):
                         files.append(os.path.join(root, n))
         elif os.path.isfile(path):
             if not path.lower().endswith(INPUT_SUFFIXES):
-                raise Usage(f"{path}: not a .bvh, .fbx or .blend file")
+                raise Usage(f"{path}: not a .bvh, .fbx, .blend or .amc file")
             files.append(path)
         else:
             raise Usage(f"{path}: no such file or folder")
     if not files:
-        raise Usage("no .bvh, .fbx or .blend files in the inputs")
+        raise Usage("no .bvh, .fbx, .blend or .amc files in the inputs")
     return files
 
 
@@ -109,7 +110,12 @@ def load(path):
     else:
         bpy.ops.wm.read_factory_settings(use_empty=True)
         before = set(bpy.data.objects)
-        if lower.endswith(".bvh"):
+        if lower.endswith(".amc"):
+            from mab_repair import acclaim
+
+            acclaim.import_acclaim(path)
+            result = {"FINISHED"}
+        elif lower.endswith(".bvh"):
             result = compat.import_bvh(path, update_scene_fps=True, update_scene_duration=True)
         else:
             result = compat.import_fbx(path)

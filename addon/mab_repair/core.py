@@ -15,9 +15,9 @@ from . import keyio, native, rig, rotations
 from .cmu import CMU_JOINTS
 from .properties import resolve_method
 
-# Blender's armature space is z up; the library works y up (DESIGN.md): x stays, y_up = z,
-# z_up... = -y. As a rotation: +90 degrees about x.
-Z_UP_TO_Y_UP = rotations.from_axis(0, np.pi / 2)
+# Blender's armature space is z up; the library works y up (DESIGN.md): (x, y, z) -> (x, z, -y),
+# which is -90 degrees about x.
+Z_UP_TO_Y_UP = rotations.from_axis(0, -np.pi / 2)
 
 
 class RepairError(Exception):

@@ -218,6 +218,15 @@ class ModelInfo(ctypes.Structure):
     ]
 
 
+class MotionInfo(ctypes.Structure):
+    _fields_ = [
+        ("frames", c_size),
+        ("joints", c_size),
+        ("points", c_size),
+        ("fps", ctypes.c_double),
+    ]
+
+
 _ERR = (ctypes.c_char_p, c_size)  # every fallible call ends with (char *err, size_t err_len)
 _VP = ctypes.c_void_p
 _VPP = ctypes.POINTER(ctypes.c_void_p)
@@ -256,6 +265,16 @@ _SIGNATURES = {
     "mab_ranges_count": ([_VP, ctypes.POINTER(c_size), *_ERR], ctypes.c_uint32),
     "mab_ranges_get": ([_VP, c_size, ctypes.POINTER(Range), *_ERR], ctypes.c_uint32),
     "mab_ranges_free": ([_VP], None),
+    "mab_skeleton_joint_name": ([_VP, c_size, ctypes.c_char_p, c_size, ctypes.POINTER(c_size),
+                                 *_ERR], ctypes.c_uint32),
+    "mab_skeleton_rest": ([_VP, c_f32p, c_size, c_f32p, c_size, c_f32p, c_size, *_ERR],
+                          ctypes.c_uint32),
+    "mab_motion_read": ([ctypes.c_char_p, ctypes.c_char_p, _VPP, *_ERR], ctypes.c_uint32),
+    "mab_motion_free": ([_VP], None),
+    "mab_motion_get_info": ([_VP, ctypes.POINTER(MotionInfo), *_ERR], ctypes.c_uint32),
+    "mab_motion_skeleton": ([_VP, _VPP, *_ERR], ctypes.c_uint32),
+    "mab_motion_pose_arrays": ([_VP, c_f32p, c_size, c_f32p, c_size, *_ERR], ctypes.c_uint32),
+    "mab_motion_positions": ([_VP, c_f32p, c_size, *_ERR], ctypes.c_uint32),
     "mab_model_load_default": ([_VPP, *_ERR], ctypes.c_uint32),
     "mab_model_load_file": ([ctypes.c_char_p, _VPP, *_ERR], ctypes.c_uint32),
     "mab_model_free": ([_VP], None),
@@ -527,6 +546,47 @@ def detect_positions(positions, mask, parents, fps, options):
         return out
     finally:
         library().mab_ranges_free(handle)
+
+
+class Motion:
+    """A take read by libmab (BVH, or ASF + AMC): skeleton and poses in the ABI's terms."""
+
+    def __init__(self, path, asf_path=None):
+        handle = ctypes.c_void_p()
+        _call("mab_motion_read", path.encode("utf-8"),
+              asf_path.encode("utf-8") if asf_path else None, ctypes.byref(handle))
+        try:
+            info = MotionInfo()
+            _call("mab_motion_get_info", handle, ctypes.byref(info))
+            T, J = int(info.frames), int(info.joints)
+            self.fps = float(info.fps)
+            rot = np.empty((T, J, 4), dtype=np.float32)
+            tr = np.empty((T, 3), dtype=np.float32)
+            _call("mab_motion_pose_arrays", handle, rot.ctypes.data_as(c_f32p), rot.size,
+                  tr.ctypes.data_as(c_f32p), tr.size)
+            self.rotations, self.translations = rot, tr
+            pos = np.empty((T, int(info.points), 3), dtype=np.float32)
+            _call("mab_motion_positions", handle, pos.ctypes.data_as(c_f32p), pos.size)
+            # World positions of the skeleton's points (metres, y up), for checking imports.
+            self.positions = pos
+            sk = ctypes.c_void_p()
+            _call("mab_motion_skeleton", handle, ctypes.byref(sk))
+            try:
+                self.names = [_string("mab_skeleton_joint_name", sk, i) for i in range(J)]
+                parents = np.empty(J, dtype=np.int32)
+                _call("mab_skeleton_parents", sk, parents.ctypes.data_as(c_i32p), J, None, 0)
+                self.parents = [int(p) for p in parents]
+                off = np.empty((J, 3), dtype=np.float32)
+                orient = np.empty((J, 4), dtype=np.float32)
+                ends = np.empty((J, 3), dtype=np.float32)
+                _call("mab_skeleton_rest", sk, off.ctypes.data_as(c_f32p), off.size,
+                      orient.ctypes.data_as(c_f32p), orient.size,
+                      ends.ctypes.data_as(c_f32p), ends.size)
+                self.offsets, self.orientations, self.ends = off, orient, ends
+            finally:
+                library().mab_skeleton_free(sk)
+        finally:
+            library().mab_motion_free(handle)
 
 
 def version():

@@ -18,6 +18,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(HERE)))
 ADDON_PARENT = os.path.join(REPO, "addon")
 FIXTURES = os.path.join(REPO, "blend_fixtures")
+# The committed fixtures: cgspeed BVH in both namings (Euler curves), and CMU ASF/AMC
+# (quaternion curves).
+FIXTURE_NAMES = ["walk_08_01", "max_131_01", "acclaim_16_11"]
 if ADDON_PARENT not in sys.path:
     sys.path.insert(0, ADDON_PARENT)
 

@@ -10,7 +10,7 @@ not caused by the injection, and an animator would be shown it either way.
 import bpy
 import pytest
 
-from conftest import import_clip, open_fixture, require_data
+from conftest import FIXTURE_NAMES, import_clip, open_fixture, require_data
 from mab_repair import compat, core
 
 
@@ -18,7 +18,7 @@ def _overlap(a, b):
     return a["bone"] == b["bone"] and a["frame_start"] <= b["frame_end"] and b["frame_start"] <= a["frame_end"]
 
 
-@pytest.mark.parametrize("name", ["walk_08_01", "max_131_01"])
+@pytest.mark.parametrize("name", FIXTURE_NAMES)
 def test_detection_precision_and_recall(name, tmp_path, lib):
     obj, record = open_fixture(name, tmp_path)
     corrupted = obj.animation_data.action

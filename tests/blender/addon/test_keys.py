@@ -5,11 +5,11 @@ import bpy
 import numpy as np
 import pytest
 
-from conftest import curve_arrays, import_clip, open_fixture, positions, require_data
+from conftest import FIXTURE_NAMES, curve_arrays, import_clip, open_fixture, positions, require_data
 from mab_repair import compat, keyio, rig, rotations
 
 
-@pytest.mark.parametrize("name", ["walk_08_01", "max_131_01"])
+@pytest.mark.parametrize("name", FIXTURE_NAMES)
 def test_take_forward_kinematics_matches_blender(name, tmp_path):
     obj, record = open_fixture(name, tmp_path)
     heads, take, skel = positions(obj, obj.animation_data.action)
@@ -22,7 +22,7 @@ def test_take_forward_kinematics_matches_blender(name, tmp_path):
         assert np.abs(blender - heads[f - take.frame_start]).max() < 1e-4, f
 
 
-@pytest.mark.parametrize("name", ["walk_08_01", "max_131_01"])
+@pytest.mark.parametrize("name", FIXTURE_NAMES)
 def test_missing_and_frozen_keys_are_found_exactly(name, tmp_path):
     obj, record = open_fixture(name, tmp_path)
     take = keyio.Take(obj, obj.animation_data.action)

@@ -5,7 +5,7 @@ import bpy
 import numpy as np
 import pytest
 
-from conftest import curve_arrays, mark_truth_ranges, open_fixture, positions
+from conftest import FIXTURE_NAMES, curve_arrays, mark_truth_ranges, open_fixture, positions
 from mab_repair import compat, core, keyio, rig
 
 
@@ -33,7 +33,7 @@ def _linear_positions(truth_heads, record, take, skel):
     return lin
 
 
-@pytest.mark.parametrize("name", ["walk_08_01", "max_131_01"])
+@pytest.mark.parametrize("name", FIXTURE_NAMES)
 @pytest.mark.parametrize("method", ["spline"])
 def test_repair_beats_the_corruption_and_linear_interpolation(name, method, tmp_path, lib):
     obj, record = open_fixture(name, tmp_path)
