@@ -24,7 +24,9 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
 use crate::network::Mab;
-use crate::preprocess::{clip_transform, decode_point, Encoder, Layout, Normalisation};
+use crate::preprocess::{
+    check_arrays, clip_transform, decode_point, Encoder, Layout, Normalisation,
+};
 use mab_motion::{Mask, Positions};
 
 /// A network with everything inference needs.
@@ -191,14 +193,7 @@ fn check_input(model: &LoadedModel, positions: &Positions, mask: &Mask) -> Resul
             positions.points
         )));
     }
-    mask.check_shape(positions)?;
-    if positions.data.len() != positions.frames * points * 3 {
-        return Err(Error::Shape(format!(
-            "{} values for {} frames × {points} points × 3",
-            positions.data.len(),
-            positions.frames
-        )));
-    }
+    check_arrays(positions, mask)?;
     for f in 0..positions.frames {
         for j in 0..points {
             if !mask.observed(f, j) {

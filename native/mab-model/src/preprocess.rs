@@ -331,6 +331,29 @@ impl Normalisation {
     }
 }
 
+/// The buffers hold what their shapes say, and agree with each other (the fields are public,
+/// so this is not a given).
+pub fn check_arrays(positions: &Positions, mask: &Mask) -> Result<()> {
+    mask.check_shape(positions)?;
+    if positions.data.len() != positions.frames * positions.points * 3 {
+        return Err(Error::Shape(format!(
+            "{} position values for {} frames x {} points x 3",
+            positions.data.len(),
+            positions.frames,
+            positions.points
+        )));
+    }
+    if mask.data.len() != mask.frames * mask.points {
+        return Err(Error::Shape(format!(
+            "{} mask values for {} frames x {} points",
+            mask.data.len(),
+            mask.frames,
+            mask.points
+        )));
+    }
+    Ok(())
+}
+
 /// `v` rounded to 12 significant digits. The statistics go through JSON text in the model
 /// file, and serde_json's default parser is not correctly rounded for every 17-digit number;
 /// for numbers of at most 15 digits it is exact, so rounding them here makes save → load
@@ -486,7 +509,7 @@ impl ClipTransform {
         mask: &Mask,
         scale: f64,
     ) -> Result<ClipTransform> {
-        mask.check_shape(positions)?;
+        check_arrays(positions, mask)?;
         if positions.points != layout.points() {
             return Err(Error::Shape(format!(
                 "{} points, the layout has {}",

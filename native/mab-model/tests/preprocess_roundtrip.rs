@@ -148,8 +148,8 @@ fn facing_frame_recovers_the_body_frame() {
     assert!((h * s - norm.reference_height).abs() < 1e-12);
     for f in 0..100 {
         let r = root(f as f64);
-        for a in 0..3 {
-            assert!((tf.root[f][a] - r[a]).abs() < 1e-9, "root frame {f}");
+        for (got, want) in tf.root[f].iter().zip(r) {
+            assert!((got - want).abs() < 1e-9, "root frame {f}");
         }
         for (j, q) in pose.iter().enumerate() {
             let i = (f * 31 + j) * 3;
