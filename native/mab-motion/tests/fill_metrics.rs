@@ -1,7 +1,7 @@
 //! Masks, metrics and the classical fillers, on hand-made cases, synthetic signals and (when
 //! the shared data is there) real CMU validation clips.
 
-use mab_motion::fill::{fill, FillOptions, Method};
+use mab_motion::fill::{fill, fill_with, pca::PcaOptions, FillOptions, Method};
 use mab_motion::masks::{
     mask_for, mask_seed, protocol_a, protocol_b, protocol_c, HardCase, Protocol, Setting,
     CMU_JOINTS, CMU_PARENTS,
@@ -701,8 +701,36 @@ fn pca_recovers_a_low_rank_signal() {
     let out = run(Method::Pca, &with_garbage(&truth, &m, f64::NAN), &m);
     let pca = max_error_under_mask(&truth, &out, &m);
     let lin = max_error_under_mask(&truth, &run(Method::Linear, &truth, &m), &m);
-    assert!(pca < 1e-4, "pca max error {pca} m (linear {lin} m)");
-    assert!(lin > 100.0 * pca);
+    // The defaults stop refitting once nothing moves by 0.1 mm.
+    assert!(pca < 1e-3, "pca max error {pca} m (linear {lin} m)");
+    assert!(lin > 50.0 * pca);
+    // Refitting to convergence recovers the signal to rounding.
+    let tight = PcaOptions {
+        tolerance: 1e-10,
+        max_iterations: 2000,
+        ..PcaOptions::default()
+    };
+    let out = fill_with(Method::Pca, &truth, &m, &FillOptions::default(), &tight)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let pca = max_error_under_mask(&truth, &out.positions, &m);
+    assert!(pca < 1e-6, "converged pca max error {pca} m");
+}
+
+/// Seconds this thread has run on a CPU (Linux's schedstat), so that a busy machine does not
+/// fail the speed check; wall-clock seconds elsewhere.
+fn thread_seconds() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .map(|ns| ns * 1e-9)
+        .unwrap_or_else(|| {
+            use std::sync::OnceLock;
+            static START: OnceLock<std::time::Instant> = OnceLock::new();
+            START
+                .get_or_init(std::time::Instant::now)
+                .elapsed()
+                .as_secs_f64()
+        })
 }
 
 #[test]
@@ -724,19 +752,18 @@ fn pca_is_fast_enough_for_the_bench() {
         let mask = setting
             .mask("86_01", frames, 31)
             .unwrap_or_else(|e| panic!("{e}"));
-        let start = std::time::Instant::now();
+        let start = thread_seconds();
         let out = run(Method::Pca, &p, &mask);
-        let took = start.elapsed().as_secs_f64();
+        let took = thread_seconds() - start;
         eprintln!(
             "pca, 2000 frames x 31 points, {}: {took:.3} s",
             setting.name()
         );
         assert!(out.data.iter().all(|v| v.is_finite()));
-        // About 0.3 s on an idle core; the bound leaves room for a busy machine.
-        assert!(took < 1.5, "{}: {took} s", setting.name());
+        assert!(took < 0.8, "{}: {took} s", setting.name());
     }
     // Full-rank synthetic data is the worst case (the component cap binds): bounded, if slower.
-    let start = std::time::Instant::now();
+    let start = thread_seconds();
     let out = run(
         Method::Pca,
         &smooth(frames, 31),
@@ -744,7 +771,7 @@ fn pca_is_fast_enough_for_the_bench() {
     );
     eprintln!(
         "pca on full-rank synthetic data: {:.3} s",
-        start.elapsed().as_secs_f64()
+        thread_seconds() - start
     );
     assert!(out.data.iter().all(|v| v.is_finite()));
 }
@@ -841,4 +868,45 @@ fn pca_beats_the_interpolators_on_real_long_gaps() {
         rmse[2],
         rmse[1]
     );
+}
+
+#[test]
+fn degenerate_inputs_give_finite_fills_or_clear_errors() {
+    // A body that never moves: every method must give it back exactly.
+    let mut still = Positions::zeros(50, 4);
+    for (i, v) in still.data.iter_mut().enumerate() {
+        *v = (i % 12) as f64 * 0.1;
+    }
+    let mut m = Mask::all_observed(50, 4);
+    for f in 10..30 {
+        for j in 0..4 {
+            m.set(f, j, j == 3 && f < 20); // frames 20..30 have nothing observed at all
+        }
+    }
+    for method in Method::ALL {
+        let out = run(method, &with_garbage(&still, &m, f64::NAN), &m);
+        assert!(max_error_under_mask(&still, &out, &m) < 1e-12, "{method}");
+    }
+    // Tiny shapes: one frame, one point, no frames.
+    for (frames, points) in [(1usize, 5usize), (6, 1), (0, 31), (3, 0)] {
+        let p = smooth(frames, points);
+        let mut m = Mask::all_observed(frames, points);
+        if frames > 1 && points > 0 {
+            m.set(frames / 2, 0, false);
+        }
+        for method in Method::ALL {
+            let out = run(method, &p, &m);
+            assert!(
+                out.data.iter().all(|v| v.is_finite()),
+                "{method} {frames}x{points}"
+            );
+        }
+    }
+    // Many points (a marker set, not a skeleton): pca still fills, far better than linear
+    // (not exactly: a component under 0.2% of the variance is left out by design).
+    let p = low_rank(300, 60, 6);
+    let m = protocol_b(300, 60, 80, 4);
+    let pca = max_error_under_mask(&p, &run(Method::Pca, &p, &m), &m);
+    let lin = max_error_under_mask(&p, &run(Method::Linear, &p, &m), &m);
+    assert!(pca < 0.25 * lin, "pca {pca} m, linear {lin} m");
 }

@@ -71,7 +71,7 @@ impl Default for PcaOptions {
         PcaOptions {
             variance: 0.998,
             max_iterations: 50,
-            tolerance: 1e-5,
+            tolerance: 1e-4,
             blend_boundaries: true,
             blend_context: 2,
             blend_context_max_gap: 60,
