@@ -94,7 +94,7 @@ struct Model {
     mean: Vec<f64>,
     /// `dim × k`, row-major.
     basis: Vec<f64>,
-    /// `σ² / λ_i` per kept component.
+    /// The ridge `s·σ²/λ_i` per kept component.
     ridge: Vec<f64>,
     /// `Σ_points basis[(point, axis)][i]`, `3 × k`: the components' net translation (zero in
     /// exact arithmetic, kept so the normal equations are exact).
