@@ -8,7 +8,10 @@ MotionBuilder-named ones), imported with Blender's importer and laid end to end 
 action has --frames frames. Occlusions follow PROTOCOL.md's long-gap shape: in every
 120-frame segment, 3 bones (and their descendants) masked for 40 frames. The repair runs
 through the add-on's own code path (core.repair: read keys, libmab, write keys) and prints
-the split; the target is under 2 s in all with key I/O under a third of it.
+the split, with the part of each key phase spent inside Blender's own calls (foreach_get,
+foreach_set, fcurve.update) in brackets; the target is under 2 s in all with key I/O under a
+third of it. Timings are wall-clock on whatever else the machine is doing: compare runs made
+on the same machine at the same time.
 """
 
 import argparse
@@ -27,7 +30,7 @@ import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
 import mab_repair  # noqa: E402
-from mab_repair import compat, core, native  # noqa: E402
+from mab_repair import compat, core, keyio, native  # noqa: E402
 
 
 def data_dir():
@@ -108,14 +111,17 @@ def main(argv):
         work = original.copy()
         compat.assign_action(obj, work)
         mark(obj, args.frames)
+        keyio.blender_seconds.update(read=0.0, write=0.0)
         res = core.repair(bpy.context.scene, obj, method=args.method, keep_original=False,
                           selected_only=False, report=lambda lvl, msg: None)
         tm = res.timings
         io = tm["read_keys"] + tm["write_keys"]
-        runs.append({**tm, "key_io": io, "frames_filled": res.frames_filled,
-                     "keys_written": res.keys_written})
-        print(f"run {i + 1}: read keys {tm['read_keys'] * 1e3:.0f} ms, library "
-              f"{tm['library'] * 1e3:.0f} ms, write keys {tm['write_keys'] * 1e3:.0f} ms, "
+        inside = dict(keyio.blender_seconds)
+        runs.append({**tm, "key_io": io, "blender_key_calls": inside,
+                     "frames_filled": res.frames_filled, "keys_written": res.keys_written})
+        print(f"run {i + 1}: read keys {tm['read_keys'] * 1e3:.0f} ms "
+              f"(Blender {inside['read'] * 1e3:.0f}), library {tm['library'] * 1e3:.0f} ms, "
+              f"write keys {tm['write_keys'] * 1e3:.0f} ms (Blender {inside['write'] * 1e3:.0f}), "
               f"total {tm['total'] * 1e3:.0f} ms (key I/O {100 * io / tm['total']:.0f}%), "
               f"{res.keys_written} keys written", flush=True)
         compat.assign_action(obj, original)

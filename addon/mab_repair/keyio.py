@@ -8,6 +8,8 @@ A *take* is one armature object with its action. Its frames are the integer scen
 the first to the last key of the bones' rotation and location curves.
 """
 
+import time
+
 import numpy as np
 
 import bpy
@@ -22,6 +24,17 @@ ROTATION_PATHS = {
 # A curve counts as mocap (one key per frame) when it keys at least this share of the take's
 # frames; only such curves report frames without keys as missing.
 DENSE_SHARE = 0.5
+
+
+# Seconds spent inside Blender's own key calls (foreach_get/foreach_set/fcurve.update), as
+# opposed to the add-on's conversions around them; the benchmark reports the split.
+blender_seconds = {"read": 0.0, "write": 0.0}
+
+
+def _timed(kind, fn, *args):
+    t = time.perf_counter()
+    fn(*args)
+    blender_seconds[kind] += time.perf_counter() - t
 
 
 class TakeError(Exception):
@@ -94,7 +107,7 @@ def read_keys(fc):
     """(frames, values) of a curve's keys as float32 arrays."""
     n = len(fc.keyframe_points)
     co = np.empty(2 * n, dtype=np.float32)
-    fc.keyframe_points.foreach_get("co", co)
+    _timed("read", fc.keyframe_points.foreach_get, "co", co)
     return co[0::2], co[1::2]
 
 
@@ -285,10 +298,10 @@ def _merge_keys(fc, frames, values, key_type_value, known=None):
     if known is not None and len(known[0]) == n:
         co[0::2], co[1::2] = known
     elif n:
-        kp.foreach_get("co", co)
+        _timed("write", kp.foreach_get, "co", co)
     if n:
-        kp.foreach_get("type", ktype)
-        kp.foreach_get("interpolation", interp)
+        _timed("write", kp.foreach_get, "type", ktype)
+        _timed("write", kp.foreach_get, "interpolation", interp)
     old_f = co[0::2]
     # Keys are sorted after every fcurve.update(); find each frame's key by value.
     if n and np.all(old_f[1:] >= old_f[:-1]):
@@ -319,8 +332,8 @@ def _merge_keys(fc, frames, values, key_type_value, known=None):
         hl = np.empty(2 * n, dtype=np.float32)
         hr = np.empty(2 * n, dtype=np.float32)
         if n:
-            kp.foreach_get("handle_left", hl)
-            kp.foreach_get("handle_right", hr)
+            _timed("write", kp.foreach_get, "handle_left", hl)
+            _timed("write", kp.foreach_get, "handle_right", hr)
         # Replaced keys move with their handles, so a Bezier key keeps its shape.
         hl[2 * hit_idx + 1] += dy
         hr[2 * hit_idx + 1] += dy
@@ -331,21 +344,21 @@ def _merge_keys(fc, frames, values, key_type_value, known=None):
             new_interp = interp[before if order is None else order[before]]
         else:
             new_interp = np.full(m, compat.LINEAR_VALUE, dtype=np.uint8)
-        kp.add(m)
+        _timed("write", kp.add, m)
         third = np.float32(1.0 / 3.0)
         co = np.concatenate((co, np.stack((new_f, new_v), axis=-1).ravel()))
         hl = np.concatenate((hl, np.stack((new_f - third, new_v), axis=-1).ravel()))
         hr = np.concatenate((hr, np.stack((new_f + third, new_v), axis=-1).ravel()))
         ktype = np.concatenate((ktype, np.full(m, key_type_value, dtype=np.uint8)))
         interp = np.concatenate((interp, new_interp.astype(np.uint8)))
-        kp.foreach_set("interpolation", interp)
-    kp.foreach_set("co", co)
-    kp.foreach_set("type", ktype)
+        _timed("write", kp.foreach_set, "interpolation", interp)
+    _timed("write", kp.foreach_set, "co", co)
+    _timed("write", kp.foreach_set, "type", ktype)
     if bezier or m:
-        kp.foreach_set("handle_left", hl)
-        kp.foreach_set("handle_right", hr)
+        _timed("write", kp.foreach_set, "handle_left", hl)
+        _timed("write", kp.foreach_set, "handle_right", hr)
         # Sorts the added keys into place and recomputes automatic handles.
-        fc.update()
+        _timed("write", fc.update)
     return int(hit.sum()), m
 
 
@@ -362,20 +375,24 @@ def _ensure_curve(take, j, kind, i):
     return fc
 
 
-def _neighbour_reference(values, write):
-    """Per-frame values a repaired run should stay near: the linear interpolation, over each
-    written run, between the values on the frames just outside it."""
+def _neighbour_reference(values, write, periodic=False):
+    """What a repaired run should stay near, on the frames where `write` is True (in order):
+    over each run, the straight line between the values on the frames just outside it. With
+    `periodic` (Euler angles) the far end is taken within pi of the near one, so the line
+    does not sweep through a full turn where the stored curve wrapped."""
     T = values.shape[0]
-    ref = values.copy()
+    parts = []
     for first, last in runs(write):
         lo = first - 1 if first > 0 else None
         hi = last + 1 if last + 1 < T else None
         a = values[lo] if lo is not None else (values[hi] if hi is not None else values[first])
         b = values[hi] if hi is not None else a
+        if periodic:
+            b = rotations.wrap_near(b, a)
         n = last - first + 1
         w = (np.arange(1, n + 1) / (n + 1))[:, None]
-        ref[first:last + 1] = a * (1 - w) + b * w
-    return ref
+        parts.append(a * (1 - w) + b * w)
+    return np.concatenate(parts) if parts else np.zeros((0,) + values.shape[1:])
 
 
 def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
@@ -396,12 +413,12 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
         q = new_rotations[w, j]
         # Express the repair in the bone's own channels, continuous with the keys around it.
         if c.mode == "QUATERNION":
-            ref = _neighbour_reference(take.rotations[:, j], w)[w]
+            ref = _neighbour_reference(take.rotations[:, j], w)
             chans = rotations.align_signs(rotations.normalize(q), ref)
         elif c.mode == "AXIS_ANGLE":
             chans = rotations.to_axis_angle(q)
         else:
-            ref = _neighbour_reference(rotations.unwrap_along(take.channels[j], axis=0), w)[w]
+            ref = _neighbour_reference(take.channels[j].astype(np.float64), w, periodic=True)
             chans = rotations.to_euler_near(q, c.mode, ref)
         for i in range(chans.shape[-1]):
             fc = _ensure_curve(take, j, "rotation", i)
