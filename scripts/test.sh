@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
-# Runs every test of the project: the Rust workspace (in release: the numeric code is ~30x
-# slower in debug) and the cross-checks against real Blender (bpy 5.0.1 venv, made by
-# scripts/setup_bpy.sh when missing). Reads real data from ../shared/data (or $MAB_DATA).
+# Runs every test of the project:
+#   1. the Rust workspace in release (the numeric code is ~30x slower in debug): readers,
+#      kinematics (incl. the cross-check against Blender's BVH importer in bpy 5.0.1), fillers,
+#      the network, the CLI, and the ABI tests (libloading, ctypes, the C example under valgrind);
+#   2. the Blender add-on's tests on bpy 5.0.1, bpy 4.2 LTS and Debian's Blender 3.4.
+# Installs what is missing first (the bpy venvs, Debian's Blender). Reads real data from
+# ../shared/data (or $MAB_DATA). Extra arguments go to `cargo test`.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -9,3 +13,4 @@ cd "$root"
 export MAB_BPY_PYTHON="${MAB_BPY_PYTHON:-$root/.venv-bpy50/bin/python}"
 export MAB_REQUIRE_BPY=1
 cargo test --workspace --profile test-release "$@"
+"$root/scripts/test_blender.sh"
