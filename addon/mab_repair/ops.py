@@ -1,5 +1,7 @@
 """Operators: thin wrappers that collect settings, call core, and report."""
 
+import traceback
+
 import bpy
 from bpy.props import BoolProperty, EnumProperty
 
@@ -20,6 +22,13 @@ def _poll_armature(cls, context, need_action=True):
         cls.poll_message_set(f"{obj.name} has no action")
         return False
     return True
+
+
+def _unexpected(op, exc):
+    """A bug, not a user error: the message in the status bar, the traceback in the console."""
+    traceback.print_exc()
+    op.report({"ERROR"}, f"mab: unexpected {type(exc).__name__}: {exc} (details in the console)")
+    return {"CANCELLED"}
 
 
 def _reporter(op):
@@ -181,6 +190,8 @@ class MAB_OT_detect(bpy.types.Operator):
         except (core.RepairError, native.MabError, native.LibraryError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        except Exception as exc:
+            return _unexpected(self, exc)
         return {"FINISHED"}
 
 
@@ -216,6 +227,8 @@ class MAB_OT_repair(bpy.types.Operator):
         except (core.RepairError, native.MabError, native.LibraryError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        except Exception as exc:
+            return _unexpected(self, exc)
         finally:
             wm.progress_end()
         return {"FINISHED"}
