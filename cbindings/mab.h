@@ -168,7 +168,7 @@ enum mab_range_kind
 #endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
  {
     /**
-     * Acceleration far above the take's own distribution for that point.
+     * A jump off the point's smooth path, far beyond the take's own jitter.
      */
     MAB_RANGE_KIND_SPIKE = 0,
     /**
@@ -231,8 +231,9 @@ typedef struct {
     uint8_t frozen;
     uint8_t bone_lengths;
     /**
-     * Robust z-score, `(a − median) / (1.4826 · MAD)` of the point's acceleration, above
-     * which a frame is a spike. Default 12.
+     * Robust z-score, `(r − median) / (1.4826 · MAD)` of the point's distance `r` from the
+     * cubic through the two frames on each side, above which a frame is a spike (when `r` is
+     * also above `spike_min_jump`). Default 12.
      */
     double spike_threshold;
     /**
@@ -253,6 +254,11 @@ typedef struct {
      */
     double bone_relative;
     double bone_absolute;
+    /**
+     * A spike must also put the point at least this many metres off its smooth path.
+     * Default 0.02.
+     */
+    double spike_min_jump;
 } mab_detect_options;
 
 /**

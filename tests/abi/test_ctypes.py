@@ -65,7 +65,8 @@ class DetectOptions(C.Structure):
     _fields_ = [("spikes", C.c_uint8), ("frozen", C.c_uint8), ("bone_lengths", C.c_uint8),
                 ("spike_threshold", C.c_double), ("frozen_speed", C.c_double),
                 ("neighbour_speed", C.c_double), ("frozen_min_frames", C.c_size_t),
-                ("bone_relative", C.c_double), ("bone_absolute", C.c_double)]
+                ("bone_relative", C.c_double), ("bone_absolute", C.c_double),
+                ("spike_min_jump", C.c_double)]
 
 
 class Range(C.Structure):

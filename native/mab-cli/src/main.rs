@@ -4,6 +4,7 @@ mod bench;
 mod fill;
 mod inspect;
 mod npy;
+mod repair;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -32,6 +33,8 @@ enum Command {
     Fill(fill::FillArgs),
     /// Run the accuracy protocols of PROTOCOL.md on the suggested test split.
     Bench(bench::BenchArgs),
+    /// Repair marked or detected ranges of a BVH or ASF/AMC take; writes BVH and a report.
+    Repair(repair::RepairArgs),
 }
 
 fn main() -> ExitCode {
@@ -40,6 +43,7 @@ fn main() -> ExitCode {
         Command::Inspect { file, asf, joints } => inspect::run(&file, asf.as_deref(), joints),
         Command::Fill(args) => fill::run(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::Repair(args) => repair::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

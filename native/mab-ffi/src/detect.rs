@@ -10,7 +10,7 @@ use std::ffi::c_char;
 #[repr(u32)]
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub enum mab_range_kind {
-    /// Acceleration far above the take's own distribution for that point.
+    /// A jump off the point's smooth path, far beyond the take's own jitter.
     Spike = 0,
     /// The point stands still while all its skeleton neighbours move.
     Frozen = 1,
@@ -26,8 +26,9 @@ pub struct mab_detect_options {
     pub spikes: u8,
     pub frozen: u8,
     pub bone_lengths: u8,
-    /// Robust z-score, `(a − median) / (1.4826 · MAD)` of the point's acceleration, above
-    /// which a frame is a spike. Default 12.
+    /// Robust z-score, `(r − median) / (1.4826 · MAD)` of the point's distance `r` from the
+    /// cubic through the two frames on each side, above which a frame is a spike (when `r` is
+    /// also above `spike_min_jump`). Default 12.
     pub spike_threshold: f64,
     /// Metres per second under which a point is still. Default 0.01.
     pub frozen_speed: f64,
@@ -39,6 +40,9 @@ pub struct mab_detect_options {
     /// fraction of it (default 0.1) and by more than `bone_absolute` metres (default 0.01).
     pub bone_relative: f64,
     pub bone_absolute: f64,
+    /// A spike must also put the point at least this many metres off its smooth path.
+    /// Default 0.02.
+    pub spike_min_jump: f64,
 }
 
 impl Default for mab_detect_options {
@@ -54,6 +58,7 @@ impl Default for mab_detect_options {
             frozen_min_frames: d.frozen_min_frames,
             bone_relative: d.bone_relative,
             bone_absolute: d.bone_absolute,
+            spike_min_jump: d.spike_min_jump,
         }
     }
 }
@@ -177,6 +182,7 @@ pub unsafe extern "C" fn mab_detect(
             bone_lengths: o.bone_lengths != 0,
             bone_relative: o.bone_relative,
             bone_absolute: o.bone_absolute,
+            spike_min_jump: o.spike_min_jump,
         };
         let found = detect::detect(&pos, mask.as_ref(), &parents, fps, &opts)?;
         let ranges = found

@@ -157,8 +157,8 @@ pub(crate) fn observed_arrays(
                             format!("observed point {j} in frame {f} holds {x}; mark missing entries 0 in the mask"),
                         ));
                     }
-                    for a in 0..3 {
-                        p.data[3 * k + a] = v[a] as f64;
+                    for (a, x) in v.iter().enumerate() {
+                        p.data[3 * k + a] = *x as f64;
                     }
                 }
                 v => {

@@ -212,7 +212,7 @@ fn check_pointer<T>(p: *const T, len: usize, expected: usize, name: &str) -> Res
             format!("{name} is NULL"),
         ));
     }
-    if (p as usize) % std::mem::align_of::<T>() != 0 {
+    if !p.is_aligned() {
         return Err(Fail::new(
             mab_status::InvalidValue,
             format!("{name} is not aligned for its element type"),
@@ -344,7 +344,7 @@ impl<T> Value<T> {
                 format!("{name} is NULL"),
             ));
         }
-        if (p as usize) % std::mem::align_of::<T>() != 0 {
+        if !p.is_aligned() {
             return Err(Fail::new(
                 mab_status::InvalidValue,
                 format!("{name} is not aligned for its type"),

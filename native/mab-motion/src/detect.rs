@@ -2,8 +2,12 @@
 //!
 //! Three kinds, each judged against the take itself rather than fixed physical limits (a
 //! boxing take and a walk have very different accelerations):
-//! - [`Kind::Spike`]: the point's acceleration (second difference) is far above its own
-//!   distribution in the take, measured as a robust z-score `(a − median) / (1.4826 · MAD)`.
+//! - [`Kind::Spike`]: the point jumps off its own smooth path: its distance from the cubic
+//!   through the two frames on either side is far above its distribution in the take, as a
+//!   robust z-score `(r − median) / (1.4826 · MAD)`, and the distance is at least
+//!   `spike_min_jump` metres. (A plain acceleration threshold flags
+//!   every heel strike of a walk; this residual is a fourth difference, near zero for any
+//!   smooth motion and about the jump's size for a glitch.)
 //!   The spread is floored at a tenth of the whole take's, so a point that barely moves (MAD
 //!   near 0) does not turn its sensor noise into spikes.
 //! - [`Kind::Frozen`]: the point stands still (speed under `frozen_speed`) for at least
@@ -50,8 +54,11 @@ impl fmt::Display for Kind {
 #[derive(Clone, Debug, PartialEq)]
 pub struct DetectOptions {
     pub spikes: bool,
-    /// Robust z-score of the acceleration above which a frame is a spike.
+    /// Robust z-score of the off-path distance above which a frame is a spike...
     pub spike_threshold: f64,
+    /// ...when the point is also this many metres off its smooth path (sensor jitter is far
+    /// below; a glitch worth repairing is not).
+    pub spike_min_jump: f64,
     pub frozen: bool,
     /// Metres per second under which a point counts as still.
     pub frozen_speed: f64,
@@ -71,6 +78,7 @@ impl Default for DetectOptions {
         DetectOptions {
             spikes: true,
             spike_threshold: 12.0,
+            spike_min_jump: 0.02,
             frozen: true,
             frozen_speed: 0.01,
             neighbour_speed: 0.3,
@@ -86,6 +94,7 @@ impl DetectOptions {
     pub fn validate(&self) -> Result<()> {
         let checks = [
             ("spike_threshold", self.spike_threshold),
+            ("spike_min_jump", self.spike_min_jump),
             ("frozen_speed", self.frozen_speed),
             ("neighbour_speed", self.neighbour_speed),
             ("bone_relative", self.bone_relative),
@@ -253,16 +262,22 @@ fn spikes(positions: &Positions, mask: &Mask, opts: &DetectOptions, out: &mut Ve
     if frames < 3 {
         return;
     }
-    // Acceleration per point and frame (frames 1..frames-1), where all three frames are seen.
+    // Per point and frame, how far the point sits from the cubic through its two neighbours on
+    // each side: smooth motion of any speed or acceleration leaves almost nothing (a fourth
+    // difference), a one- or two-frame jump leaves about its own size.
     let mut accel: Vec<Vec<Option<f64>>> = vec![vec![None; frames]; points];
     let mut everything = Vec::new();
+    if frames < 5 {
+        return;
+    }
     for (p, track) in accel.iter_mut().enumerate() {
-        for (f, slot) in track.iter_mut().enumerate().take(frames - 1).skip(1) {
-            if mask.observed(f - 1, p) && mask.observed(f, p) && mask.observed(f + 1, p) {
-                let a =
-                    positions.get(f + 1, p) - 2.0 * positions.get(f, p) + positions.get(f - 1, p);
-                *slot = Some(a.length());
-                everything.push(a.length());
+        for (f, slot) in track.iter_mut().enumerate().take(frames - 2).skip(2) {
+            if (f - 2..=f + 2).all(|k| mask.observed(k, p)) {
+                let g = |k: usize| positions.get(k, p);
+                let smooth = (4.0 * (g(f - 1) + g(f + 1)) - g(f - 2) - g(f + 2)) / 6.0;
+                let r = (g(f) - smooth).length();
+                *slot = Some(r);
+                everything.push(r);
             }
         }
     }
@@ -278,7 +293,8 @@ fn spikes(positions: &Positions, mask: &Mask, opts: &DetectOptions, out: &mut Ve
         let scores: Vec<Option<f64>> = track
             .iter()
             .map(|a| {
-                a.map(|a| (a - m) / spread)
+                a.filter(|a| *a > opts.spike_min_jump)
+                    .map(|a| (a - m) / spread)
                     .filter(|z| *z > opts.spike_threshold)
             })
             .collect();
@@ -460,7 +476,7 @@ mod tests {
         assert!(detect(&p, None, &PARENTS, 0.0, &DetectOptions::default()).is_err());
     }
 
-    /// A real walk: rigid bones never trip the bone-length detector, and a 5 cm jump of one
+    /// A real walk: nothing is flagged on the clean take, and a 5 cm jump of one
     /// joint for one frame is found at that frame.
     #[test]
     fn real_take_with_an_injected_spike() {
@@ -470,8 +486,8 @@ mod tests {
         let parents: Vec<Option<usize>> = skel.points().iter().map(|q| q.parent).collect();
         let clean = detect(&p, None, &parents, 120.0, &DetectOptions::default()).unwrap();
         assert!(
-            clean.iter().all(|r| r.kind != Kind::BoneLength),
-            "{clean:?}"
+            clean.is_empty(),
+            "a clean take has nothing suspicious: {clean:?}"
         );
         let wrist = skel
             .points()

@@ -100,6 +100,7 @@ struct DetectOptions {
     frozen_min_frames: usize,
     bone_relative: f64,
     bone_absolute: f64,
+    spike_min_jump: f64,
 }
 
 #[repr(C)]
@@ -296,7 +297,7 @@ fn skeletons_from_arrays_and_their_misuse() {
     let parents = [-1i32, 0, 1];
     let offsets = [0.0f32, 1.0, 0.0, 0.1, 0.0, 0.0, 0.0, -0.4, 0.0];
     let rots = [
-        1.0f32, 0.0, 0.0, 0.0, 0.7071, 0.0, 0.0, 0.7071, 1.0, 0.0, 0.0, 0.0,
+        1.0f32, 0.0, 0.0, 0.0, 0.6, 0.0, 0.0, 0.6, 1.0, 0.0, 0.0, 0.0,
     ];
     let ends = [0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -0.4, 0.0];
     let mut e = Err::new();
@@ -420,7 +421,8 @@ fn skeletons_from_arrays_and_their_misuse() {
         );
         assert_eq!(o, offsets);
         assert!(
-            (r[4] - 0.7071).abs() < 1e-3 && (r[7] - 0.7071).abs() < 1e-3,
+            (r[4] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6
+                && (r[7] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6,
             "normalised rest quaternion {r:?}"
         );
         assert_eq!(en, ends);
@@ -1232,7 +1234,7 @@ fn fill_misuse() {
         INVALID_VALUE
     );
     // Parents: wrong length, out of range.
-    let parents = vec![-1i32; 30];
+    let parents = [-1i32; 30];
     let s = unsafe {
         fill(
             null_mut(),
@@ -1256,7 +1258,7 @@ fn fill_misuse() {
         )
     };
     assert_eq!(s, BAD_SHAPE);
-    let mut parents = vec![0i32; 31];
+    let mut parents = [0i32; 31];
     parents[0] = -1;
     parents[4] = 99;
     let s = unsafe {
@@ -1800,7 +1802,7 @@ fn repair_misuse() {
         gap[f * info.joints + 19] = 0;
     }
     // A caller map against CMU's 31 joints: wrong length, out of range.
-    let short = vec![0i32; 30];
+    let short = [0i32; 30];
     assert_eq!(
         call(
             skel.0,
@@ -1943,10 +1945,7 @@ fn detect_through_the_abi() {
         );
         let mut r = Range::default();
         assert_eq!(get(h, n, &mut r, e.p(), e.len()), BAD_SHAPE);
-        assert_eq!(
-            get(h, 0, null_mut(), e.p(), e.len()),
-            if n > 0 { NULL_ARGUMENT } else { NULL_ARGUMENT }
-        );
+        assert_eq!(get(h, 0, null_mut(), e.p(), e.len()), NULL_ARGUMENT);
         assert_eq!(count(null_mut(), &mut n, e.p(), e.len()), NULL_ARGUMENT);
         free(h);
         free(null_mut());
@@ -2145,13 +2144,15 @@ fn tiny_model_file() -> &'static Path {
     static PATH: OnceLock<PathBuf> = OnceLock::new();
     PATH.get_or_init(|| {
         use mab_model::{config::Config, modelfile, network, preprocess};
-        let mut cfg = Config::default();
-        cfg.encoder_hidden = vec![32, 64];
-        cfg.attention_heads = 2;
-        cfg.head_dim = 32;
-        cfg.lstm_hidden = 32;
-        cfg.decoder_hidden = vec![64, 32];
-        cfg.window = 32;
+        let cfg = Config {
+            encoder_hidden: vec![32, 64],
+            attention_heads: 2,
+            head_dim: 32,
+            lstm_hidden: 32,
+            decoder_hidden: vec![64, 32],
+            window: 32,
+            ..Default::default()
+        };
         let (vm, _) = network::init_varmap(&cfg, 11).unwrap();
         let (skel, clip) =
             io::read_motion(&data().join("cmu/subjects/02/02_02.amc"), None).unwrap();

@@ -1,0 +1,415 @@
+//! `mab repair`: the repair of DESIGN.md on a take file, with no Blender: the masked bones'
+//! rotations over the given (or detected) ranges are rebuilt from filled positions, through
+//! the same library code as the C ABI's `mab_repair` (`mab_motion::repair`).
+
+use clap::Args;
+use mab_motion::detect::{self, DetectOptions};
+use mab_motion::fill::{self, FillOptions, Method};
+use mab_motion::kinematics::{self, Pose};
+use mab_motion::repair::{self as rep, EdgePolicy, RepairOptions};
+use mab_motion::skeleton::{Clip, PointKind, Skeleton, SourceFormat};
+use mab_motion::{bvh, io, Mask};
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+
+#[derive(Args)]
+pub struct RepairArgs {
+    /// The take: a .bvh file, or an .amc file with its skeleton.
+    input: PathBuf,
+    /// The ASF skeleton of an .amc take (default: NN.asf beside NN_MM.amc).
+    #[arg(long)]
+    asf: Option<PathBuf>,
+    /// Ranges to repair, DESIGN.md's JSON form: {"ranges": [{"bone", "frame_start",
+    /// "frame_end", ...}]}, frames 0-based and inclusive, bones named as in the take.
+    #[arg(long, conflicts_with = "detect", required_unless_present = "detect")]
+    ranges: Option<PathBuf>,
+    /// Find the ranges with the detectors (spikes, frozen joints, bone-length jumps).
+    #[arg(long)]
+    detect: bool,
+    /// The repaired take, BVH (an .amc take is written as the equivalent BVH).
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Write the report (ranges, per-bone length deviations, unmapped bones) as JSON here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// linear, spline or pca.
+    #[arg(long, default_value = "spline")]
+    method: String,
+    /// Leave gaps longer than N frames as they are; 0 repairs every range.
+    #[arg(long, default_value_t = 0)]
+    max_gap: usize,
+    /// fill (default) or leave: what to do with ranges that touch the first or last frame.
+    #[arg(long, default_value = "fill")]
+    edge: String,
+    /// Mask only the marked bones' own end points, not every point below them.
+    #[arg(long)]
+    no_descendants: bool,
+}
+
+/// One range in DESIGN.md's form.
+struct Marked {
+    bone: String,
+    first: usize,
+    last: usize,
+    kind: String,
+    score: f64,
+}
+
+fn read_ranges(path: &Path, skel: &Skeleton, frames: usize) -> Result<Vec<Marked>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let doc: Value =
+        serde_json::from_str(&text).map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+    let list = doc
+        .get("ranges")
+        .and_then(Value::as_array)
+        .ok_or_else(|| format!("{}: expected {{\"ranges\": [...]}}", path.display()))?;
+    let mut out = Vec::new();
+    for (i, r) in list.iter().enumerate() {
+        let at = || format!("{}: ranges[{i}]", path.display());
+        let bone = r
+            .get("bone")
+            .and_then(Value::as_str)
+            .ok_or_else(|| format!("{}: no \"bone\" name", at()))?;
+        if skel.joint_index(bone).is_none() {
+            let names: Vec<&str> = skel.joints.iter().map(|j| j.name.as_str()).collect();
+            return Err(format!(
+                "{}: unknown bone {bone:?}; the take's bones are {}",
+                at(),
+                names.join(", ")
+            ));
+        }
+        let frame = |key: &str| -> Result<usize, String> {
+            r.get(key)
+                .and_then(Value::as_u64)
+                .map(|v| v as usize)
+                .ok_or_else(|| format!("{}: \"{key}\" must be a frame index (0-based)", at()))
+        };
+        let (first, last) = (frame("frame_start")?, frame("frame_end")?);
+        if first > last || last >= frames {
+            return Err(format!(
+                "{}: frames {first}..={last} are not inside the take's 0..={}",
+                at(),
+                frames.saturating_sub(1)
+            ));
+        }
+        out.push(Marked {
+            bone: bone.to_string(),
+            first,
+            last,
+            kind: r
+                .get("kind")
+                .and_then(Value::as_str)
+                .unwrap_or("manual")
+                .to_string(),
+            score: r.get("score").and_then(Value::as_f64).unwrap_or(1.0),
+        });
+    }
+    Ok(out)
+}
+
+/// Detected ranges, each on the bone whose rotation moves the suspicious point directly (an
+/// end point's own joint; a joint origin's parent).
+fn detected(skel: &Skeleton, poses: &[Pose], fps: f64) -> Result<Vec<Marked>, String> {
+    let positions = kinematics::forward_poses(skel, poses).map_err(|e| e.to_string())?;
+    let points = skel.points();
+    let parents: Vec<Option<usize>> = points.iter().map(|p| p.parent).collect();
+    let found = detect::detect(&positions, None, &parents, fps, &DetectOptions::default())
+        .map_err(|e| e.to_string())?;
+    let mut out: Vec<Marked> = Vec::new();
+    for m in found.into_iter().filter_map(|r| {
+        let p = points.get(r.point)?;
+        let joint = match p.kind {
+            PointKind::End => p.joint,
+            PointKind::Origin => skel.joints[p.joint].parent.unwrap_or(p.joint),
+        };
+        Some(Marked {
+            bone: skel.joints[joint].name.clone(),
+            first: r.first,
+            last: r.last,
+            kind: r.kind.name().to_string(),
+            score: r.score,
+        })
+    }) {
+        // Two points moved by one bone (a joint origin and its End Site) give one range.
+        if !out
+            .iter()
+            .any(|o| o.bone == m.bone && o.first == m.first && o.last == m.last && o.kind == m.kind)
+        {
+            out.push(m);
+        }
+    }
+    Ok(out)
+}
+
+/// Channel values of the repaired poses: frames and joints the repair did not touch keep the
+/// input's values exactly; rewritten ones are chosen near the previous frame's angles.
+fn repaired_clip(
+    skel: &Skeleton,
+    original: &Clip,
+    poses: &[Pose],
+    changed: &Mask,
+) -> Result<Clip, String> {
+    let offsets = skel.channel_offsets();
+    let mut out = Clip::new(original.channels, original.fps);
+    let mut previous: Option<Vec<f64>> = None;
+    for (f, pose) in poses.iter().enumerate() {
+        let source = original.frame(f);
+        let any = (0..skel.joints.len()).any(|j| changed.observed(f, j));
+        let values = if any {
+            let mut v = kinematics::pose_to_frame_near(skel, pose, previous.as_deref())
+                .map_err(|e| format!("frame {f}: {e}"))?;
+            for (j, joint) in skel.joints.iter().enumerate() {
+                if !changed.observed(f, j) {
+                    let at = offsets[j];
+                    let n = joint.channels.len();
+                    v[at..at + n].copy_from_slice(&source[at..at + n]);
+                }
+            }
+            v
+        } else {
+            source.to_vec()
+        };
+        out.push_frame(&values);
+        previous = Some(values);
+    }
+    Ok(out)
+}
+
+pub fn run(args: &RepairArgs) -> Result<(), String> {
+    let method = match args.method.as_str() {
+        "mab" => {
+            return Err(
+                "method 'mab' is not available in the command line yet; use linear, \
+                        spline or pca (the network is reached through libmab's mab_repair)"
+                    .into(),
+            )
+        }
+        other => other.parse::<Method>().map_err(|e| e.to_string())?,
+    };
+    let edge = match args.edge.as_str() {
+        "fill" => EdgePolicy::Fill,
+        "leave" => EdgePolicy::Leave,
+        other => return Err(format!("--edge must be fill or leave, not {other:?}")),
+    };
+    let (skel, clip) =
+        io::read_motion(&args.input, args.asf.as_deref()).map_err(|e| e.to_string())?;
+    // An ASF/AMC take is repaired and written as its BVH equivalent (same joints and points).
+    let (skel, clip) = if skel.source == SourceFormat::Asf {
+        bvh::from_asf(&skel, &clip).map_err(|e| e.to_string())?
+    } else {
+        (skel, clip)
+    };
+    let poses = kinematics::poses_from_clip(&skel, &clip).map_err(|e| e.to_string())?;
+    let marked = match &args.ranges {
+        Some(path) => read_ranges(path, &skel, clip.frames)?,
+        None => detected(&skel, &poses, clip.fps)?,
+    };
+    let mut trusted = Mask::all_observed(clip.frames, skel.joints.len());
+    for m in &marked {
+        if let Some(j) = skel.joint_index(&m.bone) {
+            for f in m.first..=m.last {
+                trusted.set(f, j, false);
+            }
+        }
+    }
+    let map = rep::map_identity(&skel).map_err(|e| e.to_string())?;
+    let opts = RepairOptions {
+        mask_descendants: !args.no_descendants,
+        max_gap: args.max_gap,
+        edge,
+    };
+    let parents = map.parents.clone();
+    let mut filler = |p: &mab_motion::Positions, m: &Mask| {
+        fill::fill(
+            method,
+            p,
+            m,
+            &FillOptions {
+                max_gap: 0,
+                parents: Some(parents.clone()),
+            },
+        )
+    };
+    let outcome = rep::repair(&skel, &poses, &trusted, &map, &opts, &mut filler)
+        .map_err(|e| format!("{}: {e}", args.input.display()))?;
+    let out_clip = repaired_clip(&skel, &clip, &outcome.poses, &outcome.changed)?;
+    bvh::write_bvh_file(&args.output, &skel, &out_clip).map_err(|e| e.to_string())?;
+
+    let ranges: Vec<Value> = marked
+        .iter()
+        .map(|m| {
+            json!({"bone": m.bone, "frame_start": m.first, "frame_end": m.last, "kind": m.kind, "score": m.score})
+        })
+        .collect();
+    let changed = outcome.changed.data.iter().filter(|c| **c).count();
+    println!(
+        "{}: {} range(s), {} rotation(s) rewritten over {} frames; written to {}",
+        args.input.display(),
+        marked.len(),
+        changed,
+        (0..clip.frames)
+            .filter(|&f| (0..skel.joints.len()).any(|j| outcome.changed.observed(f, j)))
+            .count(),
+        args.output.display()
+    );
+    for b in &outcome.bones {
+        println!(
+            "  {:<20} {:>5} frames  mean {:>7.2} mm ({:.2}%)  max {:>7.2} mm ({:.2}%)",
+            b.name, b.frames_filled, b.mean_mm, b.mean_percent, b.max_mm, b.max_percent
+        );
+    }
+    if let Some(path) = &args.report {
+        let report = json!({
+            "input": args.input.display().to_string(),
+            "output": args.output.display().to_string(),
+            "method": method.name(),
+            "ranges": ranges,
+            "repair": rep::report_json(&outcome),
+        });
+        let text = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
+        std::fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(
+        input: PathBuf,
+        ranges: Option<PathBuf>,
+        output: PathBuf,
+        report: PathBuf,
+    ) -> RepairArgs {
+        RepairArgs {
+            input,
+            asf: None,
+            detect: ranges.is_none(),
+            ranges,
+            output,
+            report: Some(report),
+            method: "spline".into(),
+            max_gap: 0,
+            edge: "fill".into(),
+            no_descendants: false,
+        }
+    }
+
+    fn temp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("mab-cli-repair-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d.join(name)
+    }
+
+    #[test]
+    fn ranges_repair_only_their_frames_and_bones() {
+        let input = mab_motion::cmu::data_dir().join("cmu/bvh/08_01_1.bvh");
+        let ranges = temp("ranges.json");
+        std::fs::write(
+            &ranges,
+            r#"{"ranges": [{"bone": "LeftForeArm", "frame_start": 50, "frame_end": 89, "kind": "manual", "score": 1}]}"#,
+        )
+        .unwrap();
+        let (out, report) = (temp("out.bvh"), temp("report.json"));
+        run(&args(
+            input.clone(),
+            Some(ranges),
+            out.clone(),
+            report.clone(),
+        ))
+        .unwrap();
+        let (skel, before) = bvh::read_bvh(&input).unwrap();
+        let (_, after) = bvh::read_bvh(&out).unwrap();
+        assert_eq!(before.frames, after.frames);
+        let offsets = skel.channel_offsets();
+        let arm = skel.joint_index("LeftForeArm").unwrap();
+        let mut moved = false;
+        for f in 0..before.frames {
+            for (j, joint) in skel.joints.iter().enumerate() {
+                let r = offsets[j]..offsets[j] + joint.channels.len();
+                let same = before.frame(f)[r.clone()]
+                    .iter()
+                    .zip(&after.frame(f)[r])
+                    .all(|(a, b)| (a - b).abs() < 1e-4);
+                if !(50..90).contains(&f) {
+                    assert!(
+                        same,
+                        "frame {f} joint {} changed outside the range",
+                        joint.name
+                    );
+                } else if j == arm && !same {
+                    moved = true;
+                }
+            }
+        }
+        assert!(moved, "the masked forearm was rewritten");
+        let doc: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        assert_eq!(doc["ranges"][0]["bone"], "LeftForeArm");
+        assert!(doc["repair"]["bones"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|b| b["frames_filled"] == 40));
+    }
+
+    #[test]
+    fn detect_on_an_asf_take_writes_bvh() {
+        let input = mab_motion::cmu::data_dir().join("cmu/subjects/02/02_01.amc");
+        let (out, report) = (temp("det.bvh"), temp("det.json"));
+        run(&args(input, None, out.clone(), report.clone())).unwrap();
+        let (skel, clip) = bvh::read_bvh(&out).unwrap();
+        assert_eq!(skel.joints.len(), 31);
+        assert_eq!(clip.frames, 343);
+        let doc: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        assert!(doc["ranges"].is_array());
+    }
+
+    #[test]
+    fn bad_ranges_are_clear_errors() {
+        let input = mab_motion::cmu::data_dir().join("cmu/bvh/08_01_1.bvh");
+        let (out, report) = (temp("bad.bvh"), temp("bad.json"));
+        let ranges = temp("bad-ranges.json");
+        std::fs::write(
+            &ranges,
+            r#"{"ranges": [{"bone": "Tail", "frame_start": 1, "frame_end": 2}]}"#,
+        )
+        .unwrap();
+        let e = run(&args(
+            input.clone(),
+            Some(ranges.clone()),
+            out.clone(),
+            report.clone(),
+        ))
+        .unwrap_err();
+        assert!(
+            e.contains("unknown bone \"Tail\"") && e.contains("LeftForeArm"),
+            "{e}"
+        );
+        std::fs::write(
+            &ranges,
+            r#"{"ranges": [{"bone": "Head", "frame_start": 10, "frame_end": 9999}]}"#,
+        )
+        .unwrap();
+        let e = run(&args(
+            input.clone(),
+            Some(ranges.clone()),
+            out.clone(),
+            report.clone(),
+        ))
+        .unwrap_err();
+        assert!(e.contains("9999") && e.contains("ranges[0]"), "{e}");
+        std::fs::write(&ranges, "not json").unwrap();
+        let e = run(&args(
+            input.clone(),
+            Some(ranges.clone()),
+            out.clone(),
+            report.clone(),
+        ))
+        .unwrap_err();
+        assert!(e.contains("not JSON"), "{e}");
+        let mut a = args(input, Some(ranges), out, report);
+        a.method = "mab".into();
+        assert!(run(&a).unwrap_err().contains("mab"));
+    }
+}
