@@ -222,15 +222,20 @@ class Take:
         self.rotations = np.empty((T, J, 4))
         self.channels = [None] * J
         for mode, idx in modes.items():
-            chans = np.transpose(blocks[mode], (2, 1, 0))  # (T, bones, channels)
+            # (T, bones, channels), contiguous: the conversions run several times faster on it.
+            chans = np.ascontiguousarray(np.transpose(blocks[mode], (2, 1, 0)))
             for n, j in enumerate(idx):
                 self.channels[j] = chans[:, n]
             if mode == "QUATERNION":
-                self.rotations[:, idx] = rotations.normalize(chans)
+                q = rotations.normalize(chans)
             elif mode == "AXIS_ANGLE":
-                self.rotations[:, idx] = rotations.from_axis_angle(chans)
+                q = rotations.from_axis_angle(chans)
             else:
-                self.rotations[:, idx] = rotations.from_euler(chans, mode)
+                q = rotations.from_euler(chans, mode)
+            if len(idx) == J:
+                self.rotations[:] = q
+            else:
+                self.rotations[:, idx] = q
 
     def cached_keys(self, fc):
         """The (frames, values) read for `fc` (used once: a written curve is read afresh)."""
