@@ -405,7 +405,7 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
 
     new_rotations (T, J, 4) local quaternions, new_locations (T, J, 3) location channels;
     only bones with a True in `write` are touched, and of those only the marked frames; the
-    location channels only of bones that have location curves. Returns keys written.
+    location channels only of a root bone that has location curves. Returns keys written.
     """
     if key_type_value is None:
         key_type_value = compat.GENERATED_KEY_VALUE
@@ -429,7 +429,8 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
             fc = _ensure_curve(take, j, "rotation", i)
             written += sum(_merge_keys(fc, frames, chans[:, i], key_type_value,
                                        take.cached_keys(fc)))
-        if take.has_location[j]:
+        # Only the root's location is part of the repair (the ABI carries no other bone's).
+        if take.has_location[j] and take.parents[j] < 0:
             for i in range(3):
                 fc = _ensure_curve(take, j, "location", i)
                 written += sum(_merge_keys(fc, frames, new_locations[w, j, i], key_type_value,
