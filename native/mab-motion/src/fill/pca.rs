@@ -31,8 +31,11 @@
 //!   error on the observed frames beside it (measured with the gap's own missing pattern),
 //!   interpolated across the gap, so that the filled track meets the observed one. The paper
 //!   has no such step.
-//! - No distance weighting of the markers (the paper weights markers near the missing one
-//!   more); what was validated is the unweighted, regularised fit above.
+//! - Distance weighting ([`PcaOptions::distance_weighting`]): as the paper favours markers near
+//!   the missing one, each frame's fit weights its observed points by a Gaussian of their
+//!   distance (in the mean posture) to the nearest missing point, with a floor so that far
+//!   points still pin the translation. The paper weights the data before its PCA; we weight
+//!   the per-frame fit, which lets every missing pattern have its own weights.
 //!
 //! The defaults were chosen on validation clips only (listed at [`PcaOptions::default`]),
 //! never on the test clips of PROTOCOL.md.
@@ -61,6 +64,10 @@ pub struct PcaOptions {
     /// At most this many components, whatever `variance` asks for (the cost of a refit grows
     /// with their square; real postures rarely need more than 20).
     pub max_components: usize,
+    /// Length `ℓ` (metres) of the weighting of a frame's observed points by their distance `d`
+    /// to the nearest missing one in the mean posture, `max(exp(−(d/ℓ)²), 0.05)`, as the
+    /// paper weights markers near the missing one; 0 weighs every point alike.
+    pub distance_weighting: f64,
 }
 
 impl Default for PcaOptions {
@@ -77,6 +84,7 @@ impl Default for PcaOptions {
             blend_context_max_gap: 60,
             ridge_scale: 30.0,
             max_components: 30,
+            distance_weighting: 0.3,
         }
     }
 }
@@ -99,6 +107,8 @@ struct Model {
     /// `Σ_points basis[(point, axis)][i]`, `3 × k`: the components' net translation (zero in
     /// exact arithmetic, kept so the normal equations are exact).
     drift: Vec<f64>,
+    /// [`PcaOptions::distance_weighting`].
+    weight_length: f64,
 }
 
 /// Replaces the missing entries of `work` (which must be finite everywhere: the caller
@@ -415,6 +425,7 @@ fn fit(work: &Positions, subspace: &mut Subspace, opts: &PcaOptions) -> Model {
             basis,
             ridge,
             drift,
+            weight_length: opts.distance_weighting,
         };
     }
 }
@@ -478,6 +489,8 @@ struct Factor {
     n: usize,
     lower: Vec<f64>,
     is_missing: Vec<bool>,
+    /// Per coordinate, its weight in the fit (see [`PcaOptions::distance_weighting`]).
+    weight: Vec<f64>,
 }
 
 /// Factors the normal equations of the fit of `[t; z]` to a frame's coordinates other than
@@ -514,12 +527,58 @@ fn factor(model: &Model, missing: &[usize]) -> Option<Factor> {
             }
         }
     }
+    let mut weight = vec![1.0; dim];
+    if model.weight_length > 0.0 {
+        weigh_by_distance(model, &is_missing, &mut weight);
+        // The weights change every term, so the equations are summed over the observed
+        // coordinates afresh.
+        a.fill(0.0);
+        for i in 0..k {
+            a[(3 + i) * n + 3 + i] = model.ridge[i];
+        }
+        for c in (0..dim).filter(|c| !is_missing[*c]) {
+            let (w, axis) = (weight[c], c % 3);
+            let row = &model.basis[c * k..(c + 1) * k];
+            a[axis * n + axis] += w;
+            for i in 0..k {
+                a[axis * n + 3 + i] += w * row[i];
+                a[(3 + i) * n + axis] += w * row[i];
+                let out = &mut a[(3 + i) * n + 3..(3 + i) * n + 3 + k];
+                for (o, r) in out.iter_mut().zip(row) {
+                    *o += w * row[i] * r;
+                }
+            }
+        }
+    }
     cholesky(&mut a, n)?;
     Some(Factor {
         n,
         lower: a,
         is_missing,
+        weight,
     })
+}
+
+/// Sets each observed point's weight from its distance, in the model's mean posture, to the
+/// nearest missing point.
+fn weigh_by_distance(model: &Model, is_missing: &[bool], weight: &mut [f64]) {
+    let points = model.dim / 3;
+    let at = |p: usize| {
+        glam::DVec3::new(
+            model.mean[3 * p],
+            model.mean[3 * p + 1],
+            model.mean[3 * p + 2],
+        )
+    };
+    let missing: Vec<usize> = (0..points).filter(|p| is_missing[3 * p]).collect();
+    for p in 0..points {
+        let d = missing
+            .iter()
+            .map(|q| at(p).distance(at(*q)))
+            .fold(f64::INFINITY, f64::min);
+        let w = (-(d / model.weight_length).powi(2)).exp().max(0.05);
+        weight[3 * p..3 * p + 3].fill(w);
+    }
 }
 
 /// The model's values for the coordinates `missing` of one frame, fitted to the frame's other
@@ -532,7 +591,7 @@ fn solve(model: &Model, factor: &Factor, frame: &[f64], missing: &[usize]) -> Ve
         if factor.is_missing[c] {
             continue;
         }
-        let y = x - model.mean[c];
+        let y = (x - model.mean[c]) * factor.weight[c];
         b[c % 3] += y;
         for (bi, r) in b[3..].iter_mut().zip(basis(c)) {
             *bi += r * y;
