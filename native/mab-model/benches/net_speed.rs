@@ -6,9 +6,8 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use mab_model::config::Config;
-use mab_model::network::{init_varmap, DropoutRng};
+use mab_model::network::{init_varmap, Adam, DropoutRng};
 
 fn random(rng: &mut DropoutRng, shape: &[usize]) -> Tensor {
     let n: usize = shape.iter().product();
@@ -138,15 +137,7 @@ fn main() {
         let m = mask(&mut rng, &shape);
         let target = random(&mut rng, &shape);
         let x = (&target * &m).unwrap();
-        let mut opt = AdamW::new(
-            vm.all_vars(),
-            ParamsAdamW {
-                lr: 1e-3,
-                weight_decay: 0.0,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let mut opt = Adam::new(vm.all_vars(), 1e-3);
         let mut drop = DropoutRng::new(3);
         let mut times = Vec::new();
         let mut parts = (0.0, 0.0, 0.0);

@@ -177,6 +177,87 @@ impl DropoutRng {
     }
 }
 
+/// Adam (Kingma & Ba) with no weight decay, the same update as `candle_nn::AdamW` with
+/// `weight_decay: 0.0`, done in one pass per tensor instead of a dozen candle ops (which
+/// spent about a tenth of a training step). Moments are kept on the host.
+pub struct Adam {
+    vars: Vec<candle_core::Var>,
+    /// First and second moment per variable, in the order given to [`Adam::new`].
+    pub m: Vec<Vec<f32>>,
+    pub v: Vec<Vec<f32>>,
+    /// Steps taken (for the bias correction).
+    pub step: u64,
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Adam {
+    /// Betas 0.9 and 0.999, epsilon 1e-8 (candle's and PyTorch's defaults).
+    pub fn new(vars: Vec<candle_core::Var>, lr: f64) -> Self {
+        let m = vars.iter().map(|v| vec![0f32; v.elem_count()]).collect();
+        let v = vars.iter().map(|v| vec![0f32; v.elem_count()]).collect();
+        Adam {
+            vars,
+            m,
+            v,
+            step: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+
+    pub fn vars(&self) -> &[candle_core::Var] {
+        &self.vars
+    }
+
+    /// One update from the gradients of a backward pass; variables without a gradient are
+    /// left alone (their moments too).
+    pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
+        self.step += 1;
+        let t = self.step.min(i32::MAX as u64) as i32;
+        let scale_m = (1.0 / (1.0 - self.beta1.powi(t))) as f32;
+        let scale_v = (1.0 / (1.0 - self.beta2.powi(t))) as f32;
+        // Constants rounded from f64 once, as candle does.
+        let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
+        let (c1, c2) = ((1.0 - self.beta1) as f32, (1.0 - self.beta2) as f32);
+        let (lr, eps) = (self.lr as f32, self.eps as f32);
+        for ((var, m), v) in self.vars.iter().zip(&mut self.m).zip(&mut self.v) {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let g = values(&g.to_dtype(DType::F32)?)?;
+            let mut theta = values(&var.as_tensor().to_dtype(DType::F32)?)?;
+            if g.len() != theta.len() || m.len() != theta.len() {
+                return Err(Error::Shape(format!(
+                    "Adam: gradient of {} values for a variable of {}",
+                    g.len(),
+                    theta.len()
+                )));
+            }
+            theta
+                .par_chunks_mut(16384)
+                .zip(m.par_chunks_mut(16384))
+                .zip(v.par_chunks_mut(16384))
+                .zip(g.par_chunks(16384))
+                .for_each(|(((th, m), v), g)| {
+                    for i in 0..th.len() {
+                        m[i] = m[i] * b1 + g[i] * c1;
+                        v[i] = v[i] * b2 + g[i] * g[i] * c2;
+                        let adjusted = (m[i] * scale_m) / ((v[i] * scale_v).sqrt() + eps);
+                        th[i] -= adjusted * lr;
+                    }
+                });
+            let t = Tensor::from_vec(theta, var.shape(), var.device())?.to_dtype(var.dtype())?;
+            var.set(&t)?;
+        }
+        Ok(())
+    }
+}
+
 /// The network. Weights are named by the module tree: `encoder.fc{i}.{weight,bias}`,
 /// `attention.{q,k,v,out}_proj.{weight,bias}`, `bilstm.{fwd,bwd}.{w_ih,w_hh,b_ih,b_hh}`,
 /// `decoder.fc{i}.{weight,bias}`.
@@ -668,10 +749,13 @@ fn act_grad(g: &Tensor, y: &Tensor, act: Activation) -> candle_core::Result<Tens
     cpu_tensor(out, shape)
 }
 
-/// Sum over rows of an `(N, w)` buffer (a bias gradient).
+/// Sum over rows of an `(N, w)` buffer (a bias gradient). Blocks of rows are summed in
+/// parallel and the partial sums added in block order, so the result does not depend on how
+/// rayon happened to split the work (training runs must repeat bit for bit).
 fn col_sum(t: &Tensor, w: usize) -> candle_core::Result<Vec<f32>> {
     read(t, |v| {
-        v.par_chunks(w * 256)
+        let partial: Vec<Vec<f32>> = v
+            .par_chunks(w * 256)
             .map(|block| {
                 let mut acc = vec![0f32; w];
                 for row in block.chunks_exact(w) {
@@ -681,15 +765,14 @@ fn col_sum(t: &Tensor, w: usize) -> candle_core::Result<Vec<f32>> {
                 }
                 acc
             })
-            .reduce(
-                || vec![0f32; w],
-                |mut a, b| {
-                    for (x, y) in a.iter_mut().zip(&b) {
-                        *x += y;
-                    }
-                    a
-                },
-            )
+            .collect();
+        let mut total = vec![0f32; w];
+        for p in &partial {
+            for (a, x) in total.iter_mut().zip(p) {
+                *a += x;
+            }
+        }
+        total
     })
 }
 
@@ -835,7 +918,9 @@ impl NetOp {
         let mut enc = Vec::new();
         for (w, bias) in &hw.enc {
             h = bias_act(&h.matmul(&w.t()?)?, bias, Some(act), None)?;
-            enc.push(h.clone());
+            if record {
+                enc.push(h.clone());
+            }
         }
         let a0 = match &pe {
             Some(pe) => {
@@ -960,7 +1045,9 @@ impl NetOp {
         for (i, (w, bias)) in hw.dec.iter().enumerate() {
             let a = (i + 1 < nd).then_some(act);
             h = bias_act(&h.matmul(&w.t()?)?, bias, a, None)?;
-            dec.push(h.clone());
+            if record {
+                dec.push(h.clone());
+            }
         }
         let out = read(&h, |pred| {
             (0..n * c)

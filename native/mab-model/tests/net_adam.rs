@@ -1,0 +1,140 @@
+//! The fused Adam against candle_nn's AdamW with weight decay 0 on the same gradients.
+
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use mab_model::config::Config;
+use mab_model::network::{init_varmap, Adam, DropoutRng};
+
+#[test]
+fn adam_matches_candle_adamw() {
+    let cfg = Config {
+        points: 3,
+        encoder_hidden: vec![10, 8],
+        attention_heads: 2,
+        head_dim: 4,
+        lstm_hidden: 5,
+        decoder_hidden: vec![7],
+        window: 6,
+        ..Config::default()
+    };
+    let (vm1, net1) = init_varmap(&cfg, 1).unwrap();
+    let (vm2, net2) = init_varmap(&cfg, 1).unwrap();
+    let sorted = |vm: &candle_nn::VarMap| {
+        let d = vm.data().lock().unwrap();
+        let mut v: Vec<_> = d.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let vars1: Vec<_> = sorted(&vm1).into_iter().map(|(_, v)| v).collect();
+    let vars2: Vec<_> = sorted(&vm2).into_iter().map(|(_, v)| v).collect();
+    let mut ours = Adam::new(vars1.clone(), 1e-2);
+    let mut theirs = AdamW::new(
+        vars2.clone(),
+        ParamsAdamW {
+            lr: 1e-2,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut rng = DropoutRng::new(5);
+    let c = cfg.channels();
+    let n = 2 * 6 * c;
+    let x: Vec<f32> = (0..n).map(|_| 2.0 * rng.next_f32() - 1.0).collect();
+    let m: Vec<f32> = (0..n).map(|i| (i % 3 != 0) as u8 as f32).collect();
+    let target = Tensor::from_vec(x.clone(), (2, 6, c), &Device::Cpu).unwrap();
+    let mask = Tensor::from_vec(m, (2, 6, c), &Device::Cpu).unwrap();
+    let x = (&target * &mask).unwrap();
+    for _ in 0..4 {
+        let l1 = (net1.forward(&x, &mask, None).unwrap() - &target)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        let l2 = (net2.forward(&x, &mask, None).unwrap() - &target)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        ours.step(&l1.backward().unwrap()).unwrap();
+        theirs.step(&l2.backward().unwrap()).unwrap();
+    }
+    let names: Vec<String> = sorted(&vm1).into_iter().map(|(k, _)| k).collect();
+    for ((a, b), name) in vars1.iter().zip(&vars2).zip(&names) {
+        let d = (a.as_tensor() - b.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap();
+        let d = d.max(0).unwrap().to_scalar::<f32>().unwrap();
+        // The same arithmetic, fused; only rounding may differ.
+        assert!(d < 1e-6, "{name}: weights differ by {d}");
+    }
+    // The weights moved.
+    let (vm0, _) = init_varmap(&cfg, 1).unwrap();
+    let moved = sorted(&vm0).iter().zip(&vars1).any(|((_, a), b)| {
+        let d = (a.as_tensor() - b.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap();
+        d.max(0).unwrap().to_scalar::<f32>().unwrap() > 1e-3
+    });
+    assert!(moved);
+}
+
+/// A training step is reproducible bit for bit: same seed, same data, same dropout → same
+/// weights.
+#[test]
+fn training_steps_repeat_exactly() {
+    let cfg = Config {
+        points: 4,
+        encoder_hidden: vec![64, 32],
+        attention_heads: 2,
+        head_dim: 16,
+        lstm_hidden: 16,
+        decoder_hidden: vec![32],
+        window: 16,
+        ..Config::default()
+    };
+    let run = || {
+        let (vm, net) = init_varmap(&cfg, 3).unwrap();
+        let mut opt = Adam::new(vm.all_vars(), 1e-3);
+        let mut drop = DropoutRng::new(4);
+        let mut rng = DropoutRng::new(6);
+        let c = cfg.channels();
+        let n = 8 * 16 * c;
+        let target: Vec<f32> = (0..n).map(|_| 2.0 * rng.next_f32() - 1.0).collect();
+        let m: Vec<f32> = (0..n)
+            .map(|_| (rng.next_f32() < 0.7) as u8 as f32)
+            .collect();
+        let target = Tensor::from_vec(target, (8, 16, c), &Device::Cpu).unwrap();
+        let mask = Tensor::from_vec(m, (8, 16, c), &Device::Cpu).unwrap();
+        let x = (&target * &mask).unwrap();
+        for _ in 0..3 {
+            let y = net.forward(&x, &mask, Some(&mut drop)).unwrap();
+            let loss = (y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
+            opt.step(&loss.backward().unwrap()).unwrap();
+        }
+        let d = vm.data().lock().unwrap();
+        let mut v: Vec<(String, Vec<u32>)> = d
+            .iter()
+            .map(|(k, v)| {
+                let vals = v
+                    .as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                (k.clone(), vals.iter().map(|x| x.to_bits()).collect())
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    assert!(run() == run());
+}
