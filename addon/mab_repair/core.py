@@ -239,9 +239,8 @@ def library_detect(scene, obj, take, skel, *, use_spikes, use_frozen, use_bone_l
         pos, point_bone = point_positions(skel, take, handle, mpu)
         parents = handle.point_parents
     T, P = pos.shape[:2]
-    # Unkeyed anywhere up the chain: the point's position is Blender's interpolation, not data.
-    unkeyed = ~take.keyed
-    chain = unkeyed.copy()
+    # Missing anywhere up the chain: the point's position is Blender's interpolation, not data.
+    chain = take.missing_mask()
     for j, p in enumerate(skel.parents):
         if p >= 0:
             chain[:, j] |= chain[:, p]

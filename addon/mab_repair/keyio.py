@@ -244,6 +244,12 @@ class Take:
     def scene_frame(self, index):
         return self.frame_start + int(index)
 
+    def missing_mask(self):
+        """(T, J) bool: frames a mocap-like bone has no key on. A sparse curve (keyed by
+        hand, or thinned by an exporter) has no missing frames: Blender's interpolation
+        between its keys is the motion."""
+        return ~self.keyed & self.dense[None, :]
+
     def missing_ranges(self):
         """(bone index, first, last) take-frame runs where a mocap-like bone lacks keys."""
         out = []

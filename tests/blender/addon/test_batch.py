@@ -124,3 +124,26 @@ def test_batch_reports_a_failed_take_and_goes_on(tmp_path, lib):
 def test_batch_help(tmp_path):
     proc, _ = run_batch(["--help"], tmp_path)
     assert proc.returncode == 0 and "--input" in proc.stdout
+
+
+def test_batch_repairs_an_fbx_take(tmp_path, lib):
+    # An FBX of the corrupted walk: Blender's exporter bakes and thins the keys (the curves
+    # come back sparse, the deleted keys interpolated, the held values no longer exact
+    # repeats), but the spikes stay in the motion: detected from positions and repaired.
+    from conftest import compat, open_fixture
+
+    open_fixture("walk_08_01", tmp_path)
+    fbx = tmp_path / "in" / "walk.fbx"
+    fbx.parent.mkdir()
+    compat.ensure_addon("io_scene_fbx")
+    bpy.ops.export_scene.fbx(filepath=str(fbx), bake_anim=True, add_leaf_bones=False)
+    out = tmp_path / "out"
+    proc, lines = run_batch(["--input", str(fbx), "--output", str(out), "--detect",
+                             "--report", str(tmp_path / "r.json")], tmp_path)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    r = json.loads((tmp_path / "r.json").read_text())
+    take = r["takes"][0]
+    assert take["status"] == "ok" and take["frames_filled"] > 0
+    spikes = {x["bone"] for x in take["ranges"] if x["kind"] == "spike"}
+    assert {"RightForeArm", "LeftUpLeg"} <= spikes, take["ranges"]
+    assert abs(take["metres_per_unit"] - 0.0254 / 0.45) < 1e-6
