@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs the Blenders the add-on is tested on (BLENDER_NOTES.md):
 #   - Debian's Blender 3.4 (`blender` on PATH) with numpy and pytest for its system Python,
-#     and Xvfb for the checks that need a real window;
+#     and Xvfb with Mesa's software OpenGL for the checks that need a real window;
 #   - bpy 4.2 LTS from PyPI in <repo>/.venv-bpy42 (with pytest);
 #   - bpy 5.0.1 in <repo>/.venv-bpy50, made by scripts/setup_bpy.sh (pytest added here).
 #
@@ -35,7 +35,7 @@ if ! have_blender34; then
     $sudo apt-get update -qq
     # dpkg lists every one of Blender's ~200 dependencies: keep that out of CI's log.
     DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends \
-        blender python3-numpy python3-pytest xvfb xauth >"${TMPDIR:-/tmp}/mab-apt-blender.log" 2>&1 \
+        blender python3-numpy python3-pytest xvfb xauth libgl1-mesa-dri >"${TMPDIR:-/tmp}/mab-apt-blender.log" 2>&1 \
         || { cat "${TMPDIR:-/tmp}/mab-apt-blender.log" >&2; exit 1; }
 fi
 echo "setup_blender.sh: $(blender --version 2>/dev/null | head -n 1)"
