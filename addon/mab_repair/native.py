@@ -196,6 +196,7 @@ class DetectOptionsC(ctypes.Structure):
         ("frozen_min_frames", c_size),
         ("bone_relative", ctypes.c_double),
         ("bone_absolute", ctypes.c_double),
+        ("spike_min_jump", ctypes.c_double),
     ]
 
 
