@@ -17,8 +17,8 @@
 //!   bone) pairs with at least one missing end, using the model's parents (the CMU hierarchy).
 //!
 //! Adam: `candle_nn::AdamW` with `weight_decay: 0.0` is exactly plain Adam, but its moments
-//! are private and cannot be checkpointed. [`Adam`] performs the same update with the same
-//! operations (a test checks it against `AdamW` bit for bit) and exposes its state.
+//! are private and cannot be checkpointed; the network's [`Adam`] performs the same update
+//! (checked against `AdamW` in its tests) with its moments in the open.
 //!
 //! Missing entries hold zero at the network's input (the paper) or the linear fill across the
 //! gap ([`Prior`]). With [`Prior::LinearResidual`] the output is a correction added to that
@@ -35,7 +35,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use mab_motion::masks::Rng;
 use serde::{Deserialize, Serialize};
@@ -44,7 +44,7 @@ use crate::config::Config;
 use crate::data::{self, stream_seed, Batch, ClipData, Windows};
 use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
-use crate::network::{init_varmap, io_layer_prefixes, DropoutRng, Mab};
+use crate::network::{init_varmap, io_layer_prefixes, Adam, DropoutRng, Mab};
 use crate::preprocess::{Layout, Normalisation, Prior};
 
 /// Where the starting weights come from.
@@ -164,74 +164,17 @@ pub struct TrainReport {
     pub initial_val_loss: f64,
 }
 
-/// Plain Adam (β = 0.9, 0.999, ε = 1e-8), the update of `candle_nn::AdamW` with weight decay
-/// 0, with its moments in the open so a checkpoint can hold them.
-pub struct Adam {
-    pub names: Vec<String>,
-    pub vars: Vec<Var>,
-    pub m: Vec<Tensor>,
-    pub v: Vec<Tensor>,
-    /// Steps taken.
-    pub t: usize,
-    pub lr: f64,
-    pub beta1: f64,
-    pub beta2: f64,
-    pub eps: f64,
-}
-
-impl Adam {
-    /// Over every variable of `vm`, in name order.
-    pub fn new(vm: &VarMap, lr: f64) -> Result<Adam> {
-        let data = vm
-            .data()
-            .lock()
-            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
-        let mut names: Vec<String> = data.keys().cloned().collect();
-        names.sort();
-        let mut vars = Vec::new();
-        let mut m = Vec::new();
-        let mut v = Vec::new();
-        for n in &names {
-            let var = data[n].clone();
-            m.push(var.zeros_like()?);
-            v.push(var.zeros_like()?);
-            vars.push(var);
-        }
-        Ok(Adam {
-            names,
-            vars,
-            m,
-            v,
-            t: 0,
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-        })
-    }
-
-    pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
-        self.t += 1;
-        let (b1, b2) = (self.beta1, self.beta2);
-        let scale_m = 1f64 / (1f64 - b1.powi(self.t as i32));
-        let scale_v = 1f64 / (1f64 - b2.powi(self.t as i32));
-        for i in 0..self.vars.len() {
-            let theta = &self.vars[i];
-            let Some(g) = grads.get(theta) else { continue };
-            // The same operations, in the same order, as candle_nn::AdamW::step.
-            let next_m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
-            let next_v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let m_hat = (&next_m * scale_m)?;
-            let v_hat = (&next_v * scale_v)?;
-            let next_theta = (theta.as_tensor() * 1f64)?;
-            let adjusted = (m_hat / (v_hat.sqrt()? + self.eps)?)?;
-            let next_theta = (next_theta - (adjusted * self.lr)?)?;
-            self.m[i] = next_m;
-            self.v[i] = next_v;
-            theta.set(&next_theta)?;
-        }
-        Ok(())
-    }
+/// The network's [`Adam`] over every variable of `vm`, in name order, with the names (the
+/// checkpoint keys of its moments).
+fn adam_over(vm: &VarMap, lr: f64) -> Result<(Adam, Vec<String>)> {
+    let data = vm
+        .data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let mut names: Vec<String> = data.keys().cloned().collect();
+    names.sort();
+    let vars = names.iter().map(|n| data[n].clone()).collect();
+    Ok((Adam::new(vars, lr), names))
 }
 
 /// Constants of the loss: the de-normalisation and the bones.
@@ -454,14 +397,28 @@ fn write_safetensors(
     Ok(())
 }
 
-fn save_checkpoint(dir: &Path, vm: &VarMap, adam: &Adam, meta: &CheckpointMeta) -> Result<()> {
+fn save_checkpoint(
+    dir: &Path,
+    vm: &VarMap,
+    adam: &Adam,
+    names: &[String],
+    meta: &CheckpointMeta,
+) -> Result<()> {
     let mut tensors = Vec::new();
     for (k, t) in var_tensors(vm)? {
         tensors.push((format!("model/{k}"), t));
     }
-    for (i, n) in adam.names.iter().enumerate() {
-        tensors.push((format!("adam_m/{n}"), adam.m[i].clone()));
-        tensors.push((format!("adam_v/{n}"), adam.v[i].clone()));
+    for (i, n) in names.iter().enumerate() {
+        let shape = adam.vars()[i].shape().clone();
+        let dev = &Device::Cpu;
+        tensors.push((
+            format!("adam_m/{n}"),
+            Tensor::from_slice(&adam.m[i], &shape, dev)?,
+        ));
+        tensors.push((
+            format!("adam_v/{n}"),
+            Tensor::from_slice(&adam.v[i], &shape, dev)?,
+        ));
     }
     let meta = serde_json::to_string(meta).map_err(|e| Error::Invalid(e.to_string()))?;
     write_safetensors(&dir.join(CHECKPOINT), &tensors, Some(meta))
@@ -661,18 +618,26 @@ pub fn train(
     }
     let device = Device::Cpu;
     let space = LossSpace::new(&layout, &norm, &device)?;
-    let mut adam = Adam::new(&vm, opts.lr)?;
+    let (mut adam, adam_names) = adam_over(&vm, opts.lr)?;
     let mut history = Vec::new();
     let mut best: Option<(usize, f64)> = None;
     let mut first_epoch = 0;
     if let (Some((t, tensors)), Some(meta)) = (adam_state, &meta) {
-        adam.t = t;
-        for (i, n) in adam.names.iter().enumerate() {
-            let get = |p: &str| -> Result<Tensor> {
-                tensors
+        adam.step = t as u64;
+        for (i, n) in adam_names.iter().enumerate() {
+            let want = adam.m[i].len();
+            let get = |p: &str| -> Result<Vec<f32>> {
+                let t = tensors
                     .get(&format!("{p}/{n}"))
-                    .cloned()
-                    .ok_or_else(|| Error::Invalid(format!("checkpoint lacks {p}/{n}")))
+                    .ok_or_else(|| Error::Invalid(format!("checkpoint lacks {p}/{n}")))?;
+                let v = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+                if v.len() != want {
+                    return Err(Error::Shape(format!(
+                        "checkpoint {p}/{n} has {} values, the network {want}",
+                        v.len()
+                    )));
+                }
+                Ok(v)
             };
             adam.m[i] = get("adam_m")?;
             adam.v[i] = get("adam_v")?;
@@ -788,7 +753,7 @@ pub fn train(
         let meta = CheckpointMeta {
             version: 1,
             epoch: epoch + 1,
-            adam_t: adam.t,
+            adam_t: adam.step as usize,
             seed: opts.seed,
             lr: opts.lr,
             lambda: opts.lambda,
@@ -802,7 +767,7 @@ pub fn train(
             train_clips: dataset.train.iter().map(|c| c.name.clone()).collect(),
             validation_clips: dataset.validation.iter().map(|c| c.name.clone()).collect(),
         };
-        save_checkpoint(&opts.checkpoint_dir, &vm, &adam, &meta)?;
+        save_checkpoint(&opts.checkpoint_dir, &vm, &adam, &adam_names, &meta)?;
         write_log(&opts.checkpoint_dir, &history)?;
         let go_on = progress(Progress {
             epoch,

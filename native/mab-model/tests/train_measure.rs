@@ -18,9 +18,9 @@ use mab_model::config::Config;
 use mab_model::data::{epoch_windows, load_clip, load_dataset, VALIDATION_CLIPS};
 use mab_model::infer::{fill_with, InferOptions, LoadedModel};
 use mab_model::modelfile::ModelFile;
-use mab_model::network::{init_varmap, DropoutRng};
+use mab_model::network::{init_varmap, Adam, DropoutRng};
 use mab_model::preprocess::{Layout, Normalisation};
-use mab_model::train::{loss, train, Adam, BatchTensors, LossSpace, TrainOptions};
+use mab_model::train::{loss, train, BatchTensors, LossSpace, TrainOptions};
 use mab_motion::cmu;
 use mab_motion::masks::{protocol_b, CMU_JOINTS, CMU_PARENTS};
 
@@ -52,7 +52,13 @@ fn measure_step_and_inference() {
     );
     let (vm, mab) = init_varmap(&cfg, 1).unwrap();
     let space = LossSpace::new(&layout, &norm, &Device::Cpu).unwrap();
-    let mut adam = Adam::new(&vm, 1e-3).unwrap();
+    let vars = {
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        names.iter().map(|n| data[*n].clone()).collect()
+    };
+    let mut adam = Adam::new(vars, 1e-3);
     let mut rng = DropoutRng::new(3);
     let idx: Vec<usize> = (0..96).map(|i| i % windows.len()).collect();
     let b = windows.gather(&idx);

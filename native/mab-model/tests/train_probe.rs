@@ -74,6 +74,10 @@ fn probe_fit_one_clip() {
             head_dim: 64,
             lstm_hidden: 64,
             decoder_hidden: vec![128],
+            dropout: std::env::var("PROBE_DROPOUT")
+                .ok()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(0.4),
             ..Config::default()
         };
         o.epochs = std::env::var("PROBE_EPOCHS")

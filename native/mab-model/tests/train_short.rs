@@ -1,14 +1,12 @@
 //! Short training runs on real CMU clips with a small network: the validation loss falls,
-//! an interrupted run resumes to the same result, cancelling keeps the checkpoint, and our
-//! Adam is candle's AdamW without weight decay.
+//! an interrupted run resumes to the same result, cancelling keeps the checkpoint, and
+//! fine-tuning starts from a model file's weights.
 
 use std::path::PathBuf;
 
-use candle_core::{Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use mab_model::config::Config;
 use mab_model::infer::{fill, LoadedModel};
-use mab_model::train::{read_checkpoint, train, Adam, Init, TrainOptions};
+use mab_model::train::{read_checkpoint, train, Init, TrainOptions};
 use mab_motion::cmu;
 
 fn tiny_config() -> Config {
@@ -168,61 +166,4 @@ fn resume_continues_exactly_and_cancel_keeps_the_checkpoint() {
     assert!(train(&other, &mut |_| true).is_err());
     std::fs::remove_dir_all(&whole).ok();
     std::fs::remove_dir_all(&parts).ok();
-}
-
-#[test]
-fn adam_is_adamw_without_weight_decay() {
-    let dev = Device::Cpu;
-    let target = Tensor::new(&[[0.5f32, -1.0, 2.0], [0.1, 0.2, 0.3]], &dev).unwrap();
-    let start = Tensor::new(&[[1.0f32, 0.0, -1.0], [0.3, -0.2, 0.9]], &dev).unwrap();
-    let vm = VarMap::new();
-    vm.get(
-        (2, 3),
-        "w",
-        candle_nn::Init::Const(0.0),
-        candle_core::DType::F32,
-        &dev,
-    )
-    .unwrap();
-    let ours_var = {
-        let data = vm.data().lock().unwrap();
-        data["w"].clone()
-    };
-    ours_var.set(&start).unwrap();
-    let theirs = Var::from_tensor(&start).unwrap();
-    let mut ours = Adam::new(&vm, 0.01).unwrap();
-    let mut reference = AdamW::new(
-        vec![theirs.clone()],
-        ParamsAdamW {
-            lr: 0.01,
-            weight_decay: 0.0,
-            ..ParamsAdamW::default()
-        },
-    )
-    .unwrap();
-    for _ in 0..5 {
-        let l1 = (ours_var.as_tensor() - &target)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        ours.step(&l1.backward().unwrap()).unwrap();
-        let l2 = (theirs.as_tensor() - &target)
-            .unwrap()
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        reference.backward_step(&l2).unwrap();
-    }
-    let a: Vec<f32> = ours_var
-        .as_tensor()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let b: Vec<f32> = theirs.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
-    assert_eq!(a, b);
-    assert_ne!(a, start.flatten_all().unwrap().to_vec1::<f32>().unwrap());
 }
