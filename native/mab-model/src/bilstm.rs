@@ -265,11 +265,21 @@ struct DirBufs<'a> {
     hidden: &'a mut [f32],
 }
 
+/// Where a step's gates and cells are stored: all steps are kept for training; inference
+/// keeps two and alternates, which saves most of the memory (and its zero-filling).
+#[derive(Clone, Copy)]
+struct Slots {
+    now: usize,
+    prev: Option<usize>,
+}
+
 /// One forward step of one direction: gates from `gx + bias + rec`, then the cell update.
+#[allow(clippy::too_many_arguments)]
 fn forward_step(
     d: Dims,
     dir: usize,
     s: usize,
+    slots: Slots,
     gx: Projection<'_>,
     bias: &[f32],
     rec: Option<&[f32]>,
@@ -282,11 +292,11 @@ fn forward_step(
     } = d;
     let g4 = 4 * h;
     let ti = frame_of(dir, s, time);
-    let (cells_before, cells_now) = buf.cells.split_at_mut(s * batch * h);
+    let zeros = vec![0f32; h];
     for b in 0..batch {
         let start = (b * time + ti) * gx.stride + gx.offset;
         let gx_row = &gx.data[start..start + g4];
-        let row = (s * batch + b) * g4;
+        let row = (slots.now * batch + b) * g4;
         let g = &mut buf.gates[row..row + g4];
         for j in 0..g4 {
             g[j] = gx_row[j] + bias[j];
@@ -305,20 +315,31 @@ fn forward_step(
         for v in &mut g[3 * h..] {
             *v = sigmoid(*v);
         }
-        let c_now = &mut cells_now[b * h..(b + 1) * h];
+        let now = (slots.now * batch + b) * h;
+        let (c_prev, c_now): (&[f32], &mut [f32]) = match slots.prev {
+            None => (&zeros, &mut buf.cells[now..now + h]),
+            Some(p) => {
+                let prev = (p * batch + b) * h;
+                if prev < now {
+                    let (lo, hi) = buf.cells.split_at_mut(now);
+                    (&lo[prev..prev + h], &mut hi[..h])
+                } else {
+                    let (lo, hi) = buf.cells.split_at_mut(prev);
+                    (&hi[..h], &mut lo[now..now + h])
+                }
+            }
+        };
+        let tc = &mut buf.tanh_c[now..now + h];
         let hrow = (s * batch + b) * h;
-        let tc = &mut buf.tanh_c[hrow..hrow + h];
         let hs = &mut buf.hidden[hrow..hrow + h];
+        let (gi, rest) = g.split_at(h);
+        let (gf, rest) = rest.split_at(h);
+        let (gg, go) = rest.split_at(h);
         for k in 0..h {
-            let c_prev = if s == 0 {
-                0.0
-            } else {
-                cells_before[((s - 1) * batch + b) * h + k]
-            };
-            let c = g[h + k] * c_prev + g[k] * g[2 * h + k];
+            let c = gf[k] * c_prev[k] + gi[k] * gg[k];
             c_now[k] = c;
             tc[k] = tanh(c);
-            hs[k] = g[3 * h + k] * tc[k];
+            hs[k] = go[k] * tc[k];
         }
     }
 }
@@ -399,11 +420,12 @@ pub(crate) fn lstm_forward(
             )));
         }
     }
-    let alloc = |w: usize| [vec![0f32; t * bsz * w], vec![0f32; t * bsz * w]];
-    let mut gates = alloc(g4);
-    let mut cells = alloc(h);
-    let mut tanh_c = alloc(h);
-    let mut hidden = alloc(h);
+    let kept = if record { t } else { t.min(2) };
+    let alloc = |steps: usize, w: usize| [vec![0f32; steps * bsz * w], vec![0f32; steps * bsz * w]];
+    let mut gates = alloc(kept, g4);
+    let mut cells = alloc(kept, h);
+    let mut tanh_c = alloc(kept, h);
+    let mut hidden = alloc(t, h);
     let mut hprev = vec![0f32; 2 * bsz * h];
     for s in 0..t {
         let rec = if s == 0 {
@@ -439,9 +461,20 @@ pub(crate) fn lstm_forward(
             tanh_c: t1,
             hidden: h1,
         };
+        let slots = if record {
+            Slots {
+                now: s,
+                prev: s.checked_sub(1),
+            }
+        } else {
+            Slots {
+                now: s % 2,
+                prev: (s > 0).then_some((s + 1) % 2),
+            }
+        };
         rayon::join(
-            || forward_step(d, 0, s, gx[0], bias[0], r0, buf0),
-            || forward_step(d, 1, s, gx[1], bias[1], r1, buf1),
+            || forward_step(d, 0, s, slots, gx[0], bias[0], r0, buf0),
+            || forward_step(d, 1, s, slots, gx[1], bias[1], r1, buf1),
         );
     }
     let mut out = vec![0f32; bsz * t * 2 * h];
