@@ -13,9 +13,10 @@ use crate::model::{from_parts, mab_model, note_model_use};
 use crate::{guard, handle, handle_mut, input, mab_status, product, text, Fail, Res, Slot, Value};
 use ::mab_model::data::{self, stream_seed, ClipData};
 use ::mab_model::modelfile::ModelFile;
+use ::mab_model::network::Adam;
 use ::mab_model::network::{self, DropoutRng};
 use ::mab_model::preprocess::{Layout, Normalisation};
-use ::mab_model::train::{loss, Adam, BatchTensors, LossSpace};
+use ::mab_model::train::{loss, BatchTensors, LossSpace};
 use ::mab_motion::masks::Rng;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
@@ -416,7 +417,16 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
     };
     let device = Device::Cpu;
     let space = LossSpace::new(&t.layout, &norm, &device)?;
-    let mut adam = Adam::new(&vm, o.learning_rate)?;
+    let vars = {
+        let data = vm
+            .data()
+            .lock()
+            .map_err(|_| Fail::new(mab_status::Internal, "variable map lock poisoned"))?;
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        names.iter().map(|n| data[*n].clone()).collect()
+    };
+    let mut adam = Adam::new(vars, o.learning_rate);
     let mut history = Vec::new();
     for epoch in 0..o.epochs {
         let windows = data::epoch_windows(&t.clips, &t.layout, &norm, cfg.window, o.seed, epoch)?;

@@ -201,8 +201,11 @@ impl Err {
     }
 }
 
+/// `$MAB_DATA`, else `<repo>/../shared/data`.
 fn data() -> PathBuf {
-    cmu::data_dir()
+    std::env::var_os("MAB_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"))
 }
 
 fn c(s: &str) -> CString {
@@ -2998,35 +3001,75 @@ fn measure_throughput() {
     let frames = 1000;
     let p = take(frames);
     let mask = gap_mask(frames, 400..460);
+    let fill = fill_fn();
     for (name, method) in [("spline", 0u32), ("linear", 1), ("pca", 2)] {
         let o = FillOptions {
             method,
             ..fill_defaults()
         };
-        let _ = fill_ok(null_mut(), &p, &mask, frames, &o);
-        let n = 5;
-        let t0 = std::time::Instant::now();
-        for _ in 0..n {
-            let _ = fill_ok(null_mut(), &p, &mask, frames, &o);
+        for confidence in [false, true] {
+            let mut op = vec![0f32; p.len()];
+            let mut of = vec![0u8; mask.len()];
+            let mut oc = vec![0f32; mask.len()];
+            let (cp, cl) = if confidence {
+                (oc.as_mut_ptr(), oc.len())
+            } else {
+                (null_mut(), 0)
+            };
+            let n = 10;
+            let t0 = std::time::Instant::now();
+            for _ in 0..n {
+                let s = unsafe {
+                    fill(
+                        null_mut(),
+                        p.as_ptr(),
+                        p.len(),
+                        mask.as_ptr(),
+                        mask.len(),
+                        frames,
+                        31,
+                        null(),
+                        0,
+                        &o,
+                        op.as_mut_ptr(),
+                        op.len(),
+                        of.as_mut_ptr(),
+                        of.len(),
+                        cp,
+                        cl,
+                        null_mut(),
+                        0,
+                    )
+                };
+                assert_eq!(s, OK);
+            }
+            let dt = t0.elapsed().as_secs_f64() / n as f64;
+            println!("fill {name} (confidence {confidence}): {:.0} frames/s ({:.1} ms per 1000-frame clip)", frames as f64 / dt, dt * 1e3);
         }
-        let dt = t0.elapsed().as_secs_f64() / n as f64;
-        println!(
-            "fill {name}: {:.0} frames/s ({:.1} ms per 1000-frame clip, with confidence)",
-            frames as f64 / dt,
-            dt * 1e3
-        );
     }
-    if let Some(path) = std::env::var_os("MAB_MODEL") {
-        let m = load_model(Path::new(&path));
+    // The network: $MAB_MODEL, else a seeded model of the default configuration (untrained:
+    // the same arithmetic per frame as the trained one, so the same speed).
+    let path = match std::env::var_os("MAB_MODEL") {
+        Some(p) => PathBuf::from(p),
+        None => default_config_model_file(),
+    };
+    let m = load_model(&path);
+    for passes in [0u32, 4] {
         let o = FillOptions {
             method: 3,
+            confidence_passes: passes.max(2),
             ..fill_defaults()
         };
-        let fill = fill_fn();
         let mut op = vec![0f32; p.len()];
         let mut of = vec![0u8; mask.len()];
-        let t0 = std::time::Instant::now();
+        let mut oc = vec![0f32; mask.len()];
+        let (cp, cl) = if passes > 0 {
+            (oc.as_mut_ptr(), oc.len())
+        } else {
+            (null_mut(), 0)
+        };
         let n = 5;
+        let t0 = std::time::Instant::now();
         for _ in 0..n {
             let s = unsafe {
                 fill(
@@ -3044,8 +3087,8 @@ fn measure_throughput() {
                     op.len(),
                     of.as_mut_ptr(),
                     of.len(),
-                    null_mut(),
-                    0,
+                    cp,
+                    cl,
                     null_mut(),
                     0,
                 )
@@ -3054,12 +3097,123 @@ fn measure_throughput() {
         }
         let dt = t0.elapsed().as_secs_f64() / n as f64;
         println!(
-            "fill mab ({}): {:.0} frames/s ({:.1} ms per 1000-frame clip, no confidence)",
-            Path::new(&path).display(),
+            "fill mab ({}, confidence passes {passes}): {:.0} frames/s ({:.1} ms per 1000-frame clip)",
+            path.display(),
             frames as f64 / dt,
             dt * 1e3
         );
     }
+    // One fine-tune epoch over 36,000 frames (five minutes at 120 fps) of training clips.
+    let new: TrainerNew = f!(mab_trainer_new: fn(H, *const *const c_char, usize, *const i32, usize, *const LayoutNames, *const TrainOptions, *mut H, *mut c_char, usize) -> Status);
+    let add: AddClip = f!(mab_trainer_add_clip: fn(H, *const f32, usize, *const u8, usize, usize, f64, *mut c_char, usize) -> Status);
+    let run: Run = f!(mab_trainer_run: fn(H, Option<unsafe extern "C" fn(*mut c_void, usize, usize, f64) -> bool>, *mut c_void, *mut H, *mut c_char, usize) -> Status);
+    let o = TrainOptions {
+        epochs: 1,
+        batch: 96,
+        learning_rate: 1e-4,
+        lambda: 0.95,
+        seed: 0,
+        max_steps_per_epoch: 0,
+    };
+    let mut t: H = null_mut();
+    let mut e = Err::new();
+    let mut total = 0;
+    unsafe {
+        assert_eq!(
+            new(
+                m.0,
+                null(),
+                0,
+                null(),
+                0,
+                null(),
+                &o,
+                &mut t,
+                e.p(),
+                e.len()
+            ),
+            OK,
+            "{}",
+            e.text()
+        );
+        let clips = cmu::all_clips(&data()).unwrap();
+        for clip in clips.iter().filter(|c| !cmu::is_test_clip(c)) {
+            if total >= 36_000 {
+                break;
+            }
+            let (asf, amc) = cmu::clip_paths(&data(), clip.as_str());
+            let Ok(skel) = mab_motion::asf::read_asf(&asf) else {
+                continue;
+            };
+            let Ok(c) = mab_motion::amc::read_amc(&amc, &skel) else {
+                continue;
+            };
+            let pos = kinematics::forward(&skel, &c.without_blank_frames()).unwrap();
+            let n = pos.frames.min(36_000 - total);
+            let v: Vec<f32> = pos.data[..n * 93].iter().map(|x| *x as f32).collect();
+            let valid = vec![1u8; n * 31];
+            assert_eq!(
+                add(
+                    t,
+                    v.as_ptr(),
+                    v.len(),
+                    valid.as_ptr(),
+                    valid.len(),
+                    n,
+                    120.0,
+                    e.p(),
+                    e.len()
+                ),
+                OK,
+                "{}",
+                e.text()
+            );
+            total += n;
+        }
+        let mut steps: Vec<(usize, f64)> = Vec::new();
+        let mut out: H = null_mut();
+        let t0 = std::time::Instant::now();
+        let s = run(
+            t,
+            Some(count_steps),
+            &mut steps as *mut _ as *mut c_void,
+            &mut out,
+            e.p(),
+            e.len(),
+        );
+        assert_eq!(s, OK, "{}", e.text());
+        println!(
+            "fine-tune: one epoch over {total} frames, {} steps of batch 96: {:.1} s",
+            steps.len(),
+            t0.elapsed().as_secs_f64()
+        );
+        drop(Model(out));
+        f!(mab_trainer_free: fn(H))(t);
+    }
+}
+
+/// A seeded model of the default configuration (about 3.5 M parameters), for timings.
+fn default_config_model_file() -> PathBuf {
+    use mab_model::{config::Config, modelfile, network, preprocess};
+    let cfg = Config::default();
+    let (vm, _) = network::init_varmap(&cfg, 5).unwrap();
+    let (skel, clip) = io::read_motion(&data().join("cmu/subjects/02/02_02.amc"), None).unwrap();
+    let pos = kinematics::forward(&skel, &clip).unwrap();
+    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let norm =
+        preprocess::Normalisation::from_training(&preprocess::Layout::cmu(), &joints, &[&pos])
+            .unwrap();
+    let mut file = modelfile::ModelFile::new(cfg, joints, mab_motion::masks::CMU_PARENTS.to_vec());
+    file.normalisation = norm.to_json();
+    let path = std::env::temp_dir().join(format!(
+        "mab-abi-default-config-{}.safetensors",
+        std::process::id()
+    ));
+    modelfile::save(&path, &file, &vm).unwrap();
+    path
 }
 
 // ---------------------------------------------------------------------------------------------
