@@ -281,10 +281,6 @@ def _suppress_descendants(parents, ranges):
     return kept
 
 
-def _overlaps(a, b):
-    return a[0] == b[0] and a[1] <= b[2] and b[1] <= a[2]
-
-
 def detect(scene, obj, *, use_missing=True, use_spikes=True, use_frozen=True,
            use_bone_length=True, report=_report_default, replace=True):
     """Propose ranges: missing and frozen keys from the F-curves; spikes, frozen joints and
@@ -300,10 +296,13 @@ def detect(scene, obj, *, use_missing=True, use_spikes=True, use_frozen=True,
             found.append((j, a, b, "frozen", float(b - a + 1)))
     if use_spikes or use_frozen or use_bone_length:
         skel = rig.Skeleton(obj, take.names, take.parents)
+        from_keys = list(found)
         for r in library_detect(scene, obj, take, skel, use_spikes=use_spikes,
                                 use_frozen=use_frozen, use_bone_length=use_bone_length):
-            # What the keys already show (a hole, a held value) is not reported twice.
-            if not any(_overlaps(r, f) for f in found):
+            # What the keys already show (a hole, a held value) on this bone or one above it
+            # is not reported again: its edges jolt every point below.
+            chain = {r[0], *_ancestors(take.parents, r[0])}
+            if not any(f[0] in chain and f[1] <= r[2] and r[1] <= f[2] for f in from_keys):
                 found.append(r)
     if replace:
         # Earlier proposals are replaced; manual marks stay.

@@ -104,15 +104,14 @@ class MAB_PG_settings(bpy.types.PropertyGroup):
     use_detect_spikes: BoolProperty(name="Spikes", default=True)
     use_detect_frozen: BoolProperty(name="Frozen joints", default=True)
     use_detect_bone_length: BoolProperty(name="Bone-length jumps", default=True)
-    # libmab's default spike threshold (12) is tuned on CMU's ASF takes. On the keyframed
-    # cgspeed BVH conversions (the 45 clips other than the fixtures' two) it raises 33 alarms
-    # per 1000 clean frames, mostly ordinary sharp moments; at 100 about 2 remain, the large
-    # flips of hands and fingers. An animator reviews every proposal, so the panel starts at
-    # 100. The other thresholds are libmab's.
+    # Defaults are libmab's (mab_detect_options_default). On the 45 cgspeed BVH clips other
+    # than the fixtures' two, its spike detector raises 43 alarms in 12,669 clean frames, all
+    # of them on one thumb of 131_02 that really does flip.
     spike_threshold: FloatProperty(
         name="Spike threshold",
-        description="Robust z-score of a point's acceleration above which a frame is a spike",
-        default=100.0, min=0.0,
+        description="Robust z-score of a point's jump off its smooth path above which a frame "
+                    "is a spike",
+        default=12.0, min=0.0,
     )
     frozen_frames: IntProperty(
         name="Frozen frames", description="Frames a joint must hold still to count as frozen",

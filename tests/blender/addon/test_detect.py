@@ -1,10 +1,10 @@
 """Detection on the fixtures finds the injected ranges: precision and recall >= 0.8 (a range
 counts as found when it overlaps the injected one on the same bone).
 
-The source clips are real capture and have a few sharp moments of their own (08_01_1's root
-jolts at frames 180 and 182 with a z-score of 16-21 against the threshold of 12). What the
-detectors find on the clean source is listed and left out of the precision: it is in the data,
-not caused by the injection, and an animator would be shown it either way.
+The source clips are real capture and have a few sharp moments of their own (131_01's right
+thumb flips at frames 178 and 192). What the detectors find on the clean source is listed and
+left out of the precision: it is in the data, not caused by the injection, and an animator
+would be shown it either way.
 """
 
 import bpy
