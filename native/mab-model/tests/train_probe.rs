@@ -85,6 +85,10 @@ fn probe_fit_one_clip() {
             .and_then(|s| s.parse().ok())
             .unwrap_or(60);
         o.batch = 16;
+        o.lr = std::env::var("PROBE_LR")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(1e-3);
         o.prior = prior;
         o.clips = Some(vec!["16_11".into(), "16_12".into()]);
         o.validation = vec!["16_13".into()];
