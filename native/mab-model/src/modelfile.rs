@@ -25,7 +25,7 @@ use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::network::{zeroed_varmap, Mab};
+use crate::network::{expected_shapes, zeroed_varmap, Mab};
 
 const FORMAT: &str = "mab-model/1";
 
@@ -207,8 +207,7 @@ fn dtype_name(d: Dtype) -> &'static str {
 fn encode(mf: &ModelFile, vars: &VarMap, half: bool) -> Result<Vec<u8>> {
     let mut meta = metadata(mf)?;
     // The map must hold exactly what this configuration's network has.
-    let (expected, _) = zeroed_varmap(&mf.config, &Device::Cpu)?;
-    let expected = shapes(&expected)?;
+    let expected = expected_shapes(&mf.config);
     let data = vars
         .data()
         .lock()
@@ -258,17 +257,6 @@ fn encode(mf: &ModelFile, vars: &VarMap, half: bool) -> Result<Vec<u8>> {
     );
     meta.insert("checksum".to_string(), sum);
     container(&meta, &stored)
-}
-
-fn shapes(vm: &VarMap) -> Result<BTreeMap<String, Vec<usize>>> {
-    let data = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
-    Ok(data
-        .iter()
-        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
-        .collect())
 }
 
 /// The model file as bytes, weights in f32.
@@ -354,8 +342,9 @@ pub fn load_bytes_on(bytes: &[u8], device: &Device) -> Result<(ModelFile, Mab, V
         other => bad(other.to_string()),
     })?;
 
-    let (vm, mab) = zeroed_varmap(&mf.config, device)?;
-    let expected = shapes(&vm)?;
+    // Everything is checked against the file itself before the network is allocated, so a
+    // damaged size in the metadata cannot ask for more memory than the file holds.
+    let expected = expected_shapes(&mf.config);
     let mut names: Vec<&str> = st.names();
     names.sort_unstable();
     for name in &names {
@@ -396,6 +385,7 @@ pub fn load_bytes_on(bytes: &[u8], device: &Device) -> Result<(ModelFile, Mab, V
             "checksum mismatch (stored {want}, computed {got}): the file is damaged"
         )));
     }
+    let (vm, mab) = zeroed_varmap(&mf.config, device)?;
     let data = vm
         .data()
         .lock()

@@ -219,3 +219,34 @@ fn inconsistent_descriptions_are_refused_at_save() {
     .unwrap();
     assert!(modelfile::to_bytes(&description(&cfg), &other).is_err());
 }
+
+/// Sizes in the metadata are checked against the file's tensors before anything is allocated:
+/// a file claiming an enormous network fails fast instead of exhausting memory.
+#[test]
+fn huge_claimed_sizes_fail_before_allocating() {
+    let cfg = Config {
+        lstm_hidden: 1_000_000,
+        ..Config::default()
+    };
+    let joints: Vec<String> = (0..31).map(|i| format!("j{i}")).collect();
+    let parents: Vec<Option<usize>> = vec![None; 31];
+    let meta: std::collections::HashMap<String, String> = [
+        ("format", "mab-model/1".to_string()),
+        ("config", cfg.to_json()),
+        ("joints", serde_json::to_string(&joints).unwrap()),
+        ("parents", serde_json::to_string(&parents).unwrap()),
+        ("normalisation", "null".to_string()),
+        ("training", "null".to_string()),
+        ("checksum", "0000000000000000".to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let t = Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap();
+    let bytes = safetensors::serialize([("encoder.fc0.bias", &t)], Some(meta)).unwrap();
+    let msg = expect_corrupt(&bytes, "huge claimed network");
+    assert!(
+        msg.contains("encoder.fc0.bias") || msg.contains("missing"),
+        "{msg}"
+    );
+}

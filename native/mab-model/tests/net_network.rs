@@ -199,3 +199,18 @@ fn configs_are_checked_and_round_trip() {
     // Missing fields take the shipped values.
     assert_eq!(Config::from_json("{}").unwrap(), cfg);
 }
+
+#[test]
+fn expected_shapes_match_the_built_network() {
+    for cfg in [small(), Config::default()] {
+        let (vm, _) = mab_model::network::zeroed_varmap(&cfg, &Device::Cpu).unwrap();
+        let built: std::collections::BTreeMap<String, Vec<usize>> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+            .collect();
+        assert_eq!(built, mab_model::network::expected_shapes(&cfg));
+    }
+}
