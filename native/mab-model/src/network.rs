@@ -12,8 +12,22 @@
 //! mask as extra input channels, LeakyReLU, sinusoidal positions, a residual round the
 //! attention, dropout on the BiLSTM's output. Observed entries are copied through exactly.
 //!
+//! Two implementations of the same function: [`Mab::forward`] runs the whole network as one
+//! candle custom op with a hand-written backward pass (matmuls through candle's gemm, everything
+//! between them fused into single passes), because candle's autograd spends most of a training
+//! step on per-node zero-filled gradient buffers and page faults; [`Mab::forward_reference`]
+//! builds it from candle ops and lets candle differentiate it. Tests hold the two together
+//! (outputs to 1e-5, every gradient to 1e-4 relative) and the reference against numbers from an
+//! independent NumPy implementation.
+//!
+//! Who validates: [`Mab::forward`] trusts its input (shapes are checked, values are not);
+//! [`Mab::forward_checked`] rejects non-finite observed values and masks other than 0/1, and
+//! ignores whatever lies under the mask.
+//!
 //! Initialisation and dropout draw from [`DropoutRng`], a seeded generator of our own, because
-//! candle's CPU generator cannot be seeded and training must be reproducible.
+//! candle's CPU generator cannot be seeded and training must be reproducible; a training step
+//! repeats bit for bit (no reduction depends on how rayon splits work). [`Adam`] is plain Adam in
+//! one pass per tensor. For inference call [`Mab::detached`] once: its forward records no graph.
 
 use std::sync::Mutex;
 
