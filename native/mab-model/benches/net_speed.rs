@@ -132,6 +132,50 @@ fn main() {
         }
     }
 
+    if only == "train-ab" {
+        // Fused op against the candle-ops reference (custom BiLSTM op + candle autograd),
+        // alternating so both see the same load.
+        let shape = [96, 64, c];
+        let m = mask(&mut rng, &shape);
+        let target = random(&mut rng, &shape);
+        let x = (&target * &m).unwrap();
+        let mut drop = DropoutRng::new(3);
+        let (mut fused, mut reference) = (Vec::new(), Vec::new());
+        let (mut cf, mut cr) = (0.0, 0.0);
+        for i in 0..5 {
+            for which in 0..2 {
+                let c0 = cpu_seconds();
+                let t0 = Instant::now();
+                let y = if which == 0 {
+                    mab.forward(&x, &m, Some(&mut drop)).unwrap()
+                } else {
+                    mab.forward_reference(&x, &m, Some(&mut drop)).unwrap()
+                };
+                let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
+                let _ = loss.backward().unwrap();
+                if i >= 1 {
+                    let (t, c) = (t0.elapsed().as_secs_f64(), cpu_seconds() - c0);
+                    if which == 0 {
+                        fused.push(t);
+                        cf += c;
+                    } else {
+                        reference.push(t);
+                        cr += c;
+                    }
+                }
+            }
+        }
+        let n = fused.len() as f64;
+        println!(
+            "forward+backward 96 x 64: fused {:.0} ms ({:.2} CPU-s), candle-ops reference {:.0} ms \
+             ({:.2} CPU-s)",
+            1e3 * median(fused),
+            cf / n,
+            1e3 * median(reference),
+            cr / n
+        );
+    }
+
     if only.is_empty() || only == "train" {
         let shape = [96, 64, c];
         let m = mask(&mut rng, &shape);
