@@ -125,7 +125,7 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
             .iter()
             .flat_map(|(cat, _)| protocol.settings().into_iter().map(move |s| (*cat, s)))
             .collect();
-        let metric_list: [(&str, fn(&ErrorSums) -> f64); 4] = [
+        let metric_list: [(&str, Metric); 4] = [
             ("RMSE (mm)", ErrorSums::rmse_mm),
             ("BLE (mm)", ErrorSums::ble_mm),
             ("MPJPE (mm)", ErrorSums::mpjpe_mm),
@@ -180,6 +180,9 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
     }
     Ok(())
 }
+
+/// One figure drawn from pooled sums.
+type Metric = fn(&ErrorSums) -> f64;
 
 /// Settings are keyed by protocol and name (a setting holds an f64, so it is not `Ord`).
 fn key(s: &Setting) -> String {

@@ -241,7 +241,7 @@ mod tests {
         // The exact bytes numpy 1.26 writes for np.zeros((2,3), np.float64).
         let mut bytes = b"\x93NUMPY\x01\x00v\x00".to_vec();
         let mut h = "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 3), }".to_string();
-        while (10 + h.len() + 1) % 64 != 0 {
+        while !(10 + h.len() + 1).is_multiple_of(64) {
             h.push(' ');
         }
         h.push('\n');
