@@ -967,7 +967,8 @@ mab_status mab_repair_result_unmapped_name(const mab_repair_result *result,
 
 /**
  * The whole report as JSON (`bones` with `bone`, `frames_filled`, `reference_mm`,
- * `mean_mm`, `max_mm`, `mean_percent`, `max_percent`; `unmapped`; `joint_map`, the rule that
+ * `mean_mm`, `max_mm`, `mean_percent`, `max_percent` and `ranges`, the same per run of
+ * filled frames with `frame_start`, `frame_end`; `unmapped`; `joint_map`, the rule that
  * mapped the rig), by the string convention of `mab_skeleton_joint_name`. Thread-safe.
  */
 mab_status mab_repair_result_report_json(const mab_repair_result *result,

@@ -16,8 +16,8 @@
 //!    rig points no model joint stands for aim at where the rotations interpolated across the
 //!    gap put them, and rig joints that no mapped point pins are left as they were and
 //!    reported.
-//! 5. The report: per model bone with filled frames, how far the filled bone lengths depart from
-//!    the clip's own (the median over frames where both ends are observed; the rest length when
+//! 5. The report: per model bone with filled frames (and per run of filled frames), how far the
+//!    filled bone lengths depart from the clip's own (the median over frames where both ends are observed; the rest length when
 //!    there are none), in millimetres and per cent.
 
 use crate::fill::Filled;
@@ -336,6 +336,17 @@ pub struct BoneReport {
     pub max_mm: f64,
     pub mean_percent: f64,
     pub max_percent: f64,
+    /// The same per run of consecutive filled frames.
+    pub ranges: Vec<RangeDeviation>,
+}
+
+/// Bone-length deviation over one run of filled frames `first..=last`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RangeDeviation {
+    pub first: usize,
+    pub last: usize,
+    pub mean_mm: f64,
+    pub max_mm: f64,
 }
 
 #[derive(Clone, Debug)]
@@ -570,6 +581,20 @@ pub fn repair(
             continue;
         }
         let (mut n, mut sum, mut max) = (0usize, 0.0, 0.0f64);
+        let mut ranges: Vec<RangeDeviation> = Vec::new();
+        // Per range: (first, last, sum, count, max).
+        let mut run: Option<(usize, usize, f64, usize, f64)> = None;
+        let close = |run: &mut Option<(usize, usize, f64, usize, f64)>,
+                     out: &mut Vec<RangeDeviation>| {
+            if let Some((a, b, s, c, x)) = run.take() {
+                out.push(RangeDeviation {
+                    first: a,
+                    last: b,
+                    mean_mm: 1000.0 * s / c as f64,
+                    max_mm: 1000.0 * x,
+                });
+            }
+        };
         for f in 0..frames {
             let touched = filled.filled.observed(f, m) || filled.filled.observed(f, q);
             let known_now = (model_mask.observed(f, m) || filled.filled.observed(f, m))
@@ -584,8 +609,15 @@ pub fn repair(
                 n += 1;
                 sum += d;
                 max = max.max(d);
+                run = Some(match run {
+                    Some((a, _, s, c, x)) => (a, f, s + d, c + 1, x.max(d)),
+                    None => (f, f, d, 1, d),
+                });
+            } else {
+                close(&mut run, &mut ranges);
             }
         }
+        close(&mut run, &mut ranges);
         if n == 0 {
             continue;
         }
@@ -599,6 +631,7 @@ pub fn repair(
             max_mm: max * 1000.0,
             mean_percent: 100.0 * mean / reference_m,
             max_percent: 100.0 * max / reference_m,
+            ranges,
         });
     }
     Ok(RepairOutcome {
@@ -626,6 +659,12 @@ pub fn report_json(outcome: &RepairOutcome) -> serde_json::Value {
                 "max_mm": b.max_mm,
                 "mean_percent": b.mean_percent,
                 "max_percent": b.max_percent,
+                "ranges": b.ranges.iter().map(|r| serde_json::json!({
+                    "frame_start": r.first,
+                    "frame_end": r.last,
+                    "mean_mm": r.mean_mm,
+                    "max_mm": r.max_mm,
+                })).collect::<Vec<_>>(),
             })
         })
         .collect();
@@ -777,6 +816,9 @@ mod tests {
             .find(|b| b.name == "lradius")
             .expect("lradius bone");
         assert_eq!(bone.frames_filled, 30);
+        assert_eq!(bone.ranges.len(), 1);
+        assert_eq!((bone.ranges[0].first, bone.ranges[0].last), (100, 129));
+        assert!((bone.ranges[0].max_mm - bone.max_mm).abs() < 1e-9);
         assert!(bone.max_mm >= bone.mean_mm && bone.mean_mm >= 0.0);
         assert!(out.unmapped.is_empty());
         let json = report_json(&out);
