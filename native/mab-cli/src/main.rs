@@ -5,6 +5,7 @@ mod fill;
 mod inspect;
 mod npy;
 mod repair;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -35,6 +36,8 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Repair marked or detected ranges of a BVH or ASF/AMC take; writes BVH and a report.
     Repair(repair::RepairArgs),
+    /// Train (or fine-tune) the MAB network on CMU clips, with checkpoints and resume.
+    Train(train::TrainArgs),
 }
 
 fn main() -> ExitCode {
@@ -44,6 +47,7 @@ fn main() -> ExitCode {
         Command::Fill(args) => fill::run(&args),
         Command::Bench(args) => bench::run(&args),
         Command::Repair(args) => repair::run(&args),
+        Command::Train(args) => train::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,104 @@
+//! `mab train`: trains (or fine-tunes) the MAB network on CMU clips, with a progress bar,
+//! per-epoch checkpoints and resume. The work is `mab_model::train::train`.
+
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use mab_model::train::{self, Init, TrainOptions};
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// The data folder holding cmu/subjects (default: ../shared/data beside the repository).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    #[arg(long, default_value_t = 100)]
+    epochs: usize,
+    #[arg(long, default_value_t = 96)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Weight of the position loss against the bone-length loss (paper eq. 4).
+    #[arg(long, default_value_t = 0.95)]
+    lambda: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The model file written at the end (the best validation epoch).
+    #[arg(long)]
+    out: PathBuf,
+    /// Start from a model file, or `default` for the embedded model (fine-tuning).
+    #[arg(long)]
+    init: Option<String>,
+    /// Continue from the last checkpoint in the checkpoint folder.
+    #[arg(long)]
+    resume: bool,
+    /// Where checkpoints go (default: OUT's name + ".checkpoints" beside it).
+    #[arg(long)]
+    checkpoints: Option<PathBuf>,
+    /// At most this many steps per epoch (default: one pass over the epoch's windows).
+    #[arg(long)]
+    steps_per_epoch: Option<usize>,
+}
+
+pub fn run(args: &TrainArgs) -> Result<(), String> {
+    let data = args.data.clone().unwrap_or_else(mab_motion::cmu::data_dir);
+    let checkpoints = args.checkpoints.clone().unwrap_or_else(|| {
+        let mut name = args.out.file_name().unwrap_or_default().to_os_string();
+        name.push(".checkpoints");
+        args.out.with_file_name(name)
+    });
+    let mut opts = TrainOptions::new(data, args.out.clone(), checkpoints);
+    opts.epochs = args.epochs;
+    opts.batch = args.batch;
+    opts.lr = args.lr;
+    opts.lambda = args.lambda;
+    opts.seed = args.seed;
+    opts.resume = args.resume;
+    opts.max_steps_per_epoch = args.steps_per_epoch;
+    opts.init = args.init.as_deref().map(|s| match s {
+        "default" => Init::Default,
+        path => Init::File(PathBuf::from(path)),
+    });
+
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} epoch {prefix} [{bar:30}] {pos}/{len} steps {msg}",
+        )
+        .map_err(|e| e.to_string())?
+        .progress_chars("=> "),
+    );
+    let report = train::train(&opts, &mut |p| {
+        bar.set_prefix(format!("{}/{}", p.epoch + 1, p.epochs));
+        bar.set_length(p.steps as u64);
+        bar.set_position(p.step as u64);
+        bar.set_message(format!("loss {:.5} ({:.2} s/step)", p.loss, p.step_seconds));
+        if let Some(v) = p.validation_loss {
+            bar.println(format!(
+                "epoch {}/{}: validation loss {v:.6}",
+                p.epoch + 1,
+                p.epochs
+            ));
+        }
+        true
+    })
+    .map_err(|e| e.to_string())?;
+    bar.finish_and_clear();
+    println!(
+        "trained {} epochs in {:.0} s ({:.2} s/step) on {} clips, validated on {}; best epoch {}; model: {}",
+        report.history.len(),
+        report.wall_seconds,
+        report.mean_step_seconds,
+        report.train_clips,
+        report.validation_clips,
+        report
+            .best_epoch
+            .map(|e| e.to_string())
+            .unwrap_or_else(|| "-".into()),
+        report
+            .out
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_else(|| "none written".into())
+    );
+    Ok(())
+}
