@@ -33,6 +33,7 @@ use std::sync::Mutex;
 
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Shape, Storage, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
+use mab_motion::masks::Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -108,58 +109,54 @@ fn sinusoidal_values(t: usize, dim: usize) -> Vec<f32> {
     pe
 }
 
-/// A small, fast, seedable generator (xoshiro256**, seeded through SplitMix64) for
-/// initialisation and dropout masks. Its state can be saved and restored so an interrupted
+/// The seedable generator for initialisation and dropout masks: mab-motion's xoshiro256**
+/// (seeded through SplitMix64), whose state can be saved and restored so an interrupted
 /// training run resumes with the same masks.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Eq)]
+#[serde(from = "DropoutState", into = "DropoutState")]
 pub struct DropoutRng {
+    rng: Rng,
+}
+
+/// How a [`DropoutRng`] is written into checkpoints.
+#[derive(Serialize, Deserialize)]
+struct DropoutState {
     state: [u64; 4],
 }
 
-fn splitmix64(x: &mut u64) -> u64 {
-    *x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *x;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+impl From<DropoutState> for DropoutRng {
+    fn from(s: DropoutState) -> Self {
+        DropoutRng::from_state(s.state)
+    }
+}
+
+impl From<DropoutRng> for DropoutState {
+    fn from(r: DropoutRng) -> Self {
+        DropoutState { state: r.state() }
+    }
 }
 
 impl DropoutRng {
     pub fn new(seed: u64) -> Self {
-        let mut s = seed;
-        let state = [
-            splitmix64(&mut s),
-            splitmix64(&mut s),
-            splitmix64(&mut s),
-            splitmix64(&mut s),
-        ];
-        DropoutRng { state }
+        DropoutRng {
+            rng: Rng::new(seed),
+        }
     }
 
     /// The generator's full state (for checkpoints).
     pub fn state(&self) -> [u64; 4] {
-        self.state
+        self.rng.state()
     }
 
     pub fn from_state(state: [u64; 4]) -> Self {
-        // An all-zero state would only ever yield zeros.
-        if state == [0; 4] {
-            return DropoutRng::new(0);
+        DropoutRng {
+            rng: Rng::from_state(state),
         }
-        DropoutRng { state }
     }
 
+    #[inline]
     pub fn next_u64(&mut self) -> u64 {
-        let s = &mut self.state;
-        let result = s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9);
-        let t = s[1] << 17;
-        s[2] ^= s[0];
-        s[3] ^= s[1];
-        s[1] ^= s[2];
-        s[0] ^= s[3];
-        s[2] ^= t;
-        s[3] = s[3].rotate_left(45);
-        result
+        self.rng.next_u64()
     }
 
     /// Uniform in `[0, 1)` with 24 bits of resolution.

@@ -29,6 +29,7 @@
 //! zero root offsets that is the channel values themselves); for other joints it keeps the
 //! per-frame offsets in [`Pose::offsets`].
 
+use crate::linalg::{cholesky, cholesky_solve};
 use crate::rotation::decompose_outer_first;
 use crate::skeleton::{Axis, Channel, Clip, PointKind, Skeleton};
 use crate::{Error, Mask, Positions, Result};
@@ -1049,39 +1050,16 @@ impl<'a> ChannelFit<'a> {
 /// Solves `A x = b` for a symmetric positive definite `A` (upper triangle given; `n × n`,
 /// overwritten) by Cholesky; `None` when `A` is not positive definite.
 fn solve_symmetric(a: &mut [f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
-    // Lower factor L stored in the lower triangle, read from the upper one.
+    // The normal equations are accumulated in the upper triangle; the factor reads the lower.
     for i in 0..n {
-        for j in 0..=i {
-            let mut sum = a[j * n + i];
-            for k in 0..j {
-                sum -= a[i * n + k] * a[j * n + k];
-            }
-            if i == j {
-                if sum <= 0.0 || !sum.is_finite() {
-                    return None;
-                }
-                a[i * n + i] = sum.sqrt();
-            } else {
-                a[i * n + j] = sum / a[j * n + j];
-            }
+        for j in 0..i {
+            a[i * n + j] = a[j * n + i];
         }
     }
-    let mut y = vec![0.0; n];
-    for i in 0..n {
-        let mut sum = b[i];
-        for k in 0..i {
-            sum -= a[i * n + k] * y[k];
-        }
-        y[i] = sum / a[i * n + i];
-    }
-    for i in (0..n).rev() {
-        let mut sum = y[i];
-        for k in i + 1..n {
-            sum -= a[k * n + i] * y[k];
-        }
-        y[i] = sum / a[i * n + i];
-    }
-    Some(y)
+    cholesky(a, n, 0.0)?;
+    let mut x = b.to_vec();
+    cholesky_solve(a, &mut x, n);
+    Some(x)
 }
 
 // ---------------------------------------------------------------------------------------------

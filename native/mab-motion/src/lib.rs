@@ -21,6 +21,7 @@ pub mod error;
 pub mod fill;
 pub mod io;
 pub mod kinematics;
+mod linalg;
 pub mod masks;
 pub mod metrics;
 pub mod positions;

@@ -115,7 +115,7 @@ pub fn mask_seed(clip: &str, protocol: &str, setting: &str) -> u64 {
 ///
 /// Written out here rather than taken from a crate so that the masks, and with them the
 /// benchmark figures, can never move with a dependency's version.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Rng {
     s: [u64; 4],
 }
@@ -137,6 +137,20 @@ impl Rng {
             splitmix64(&mut sm),
             splitmix64(&mut sm),
         ];
+        Rng { s }
+    }
+
+    /// The full state, for checkpoints that must resume the same sequence.
+    pub fn state(&self) -> [u64; 4] {
+        self.s
+    }
+
+    /// A generator continuing from a saved [`Rng::state`]. The all-zero state (which would
+    /// only ever yield zeros) becomes `Rng::new(0)`.
+    pub fn from_state(s: [u64; 4]) -> Self {
+        if s == [0; 4] {
+            return Rng::new(0);
+        }
         Rng { s }
     }
 

@@ -40,8 +40,12 @@
 //! The defaults were chosen on validation clips only (listed at [`PcaOptions::default`]),
 //! never on the test clips of PROTOCOL.md.
 
+use crate::linalg::{cholesky, cholesky_solve};
 use crate::masks::Rng;
 use crate::{Mask, Positions};
+
+/// Pivots at or below this make a frame's normal equations count as singular.
+const PIVOT_FLOOR: f64 = 1e-12;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct PcaOptions {
@@ -550,7 +554,7 @@ fn factor(model: &Model, missing: &[usize]) -> Option<Factor> {
             }
         }
     }
-    cholesky(&mut a, n)?;
+    cholesky(&mut a, n, PIVOT_FLOOR)?;
     Some(Factor {
         n,
         lower: a,
@@ -605,48 +609,6 @@ fn solve(model: &Model, factor: &Factor, frame: &[f64], missing: &[usize]) -> Ve
             model.mean[*c] + b[c % 3] + z
         })
         .collect()
-}
-
-/// Overwrites the symmetric positive definite `a` (`n × n`) with its lower Cholesky factor;
-/// `None` if it is not positive definite.
-fn cholesky(a: &mut [f64], n: usize) -> Option<()> {
-    for j in 0..n {
-        let mut d = a[j * n + j];
-        for l in 0..j {
-            d -= a[j * n + l] * a[j * n + l];
-        }
-        if d.is_nan() || d <= 1e-12 {
-            return None;
-        }
-        let d = d.sqrt();
-        a[j * n + j] = d;
-        for i in j + 1..n {
-            let mut s = a[i * n + j];
-            for l in 0..j {
-                s -= a[i * n + l] * a[j * n + l];
-            }
-            a[i * n + j] = s / d;
-        }
-    }
-    Some(())
-}
-
-/// Solves `L Lᵀ x = b` in place, `lower` from [`cholesky`].
-fn cholesky_solve(lower: &[f64], b: &mut [f64], n: usize) {
-    for i in 0..n {
-        let mut s = b[i];
-        for l in 0..i {
-            s -= lower[i * n + l] * b[l];
-        }
-        b[i] = s / lower[i * n + i];
-    }
-    for i in (0..n).rev() {
-        let mut s = b[i];
-        for l in i + 1..n {
-            s -= lower[l * n + i] * b[l];
-        }
-        b[i] = s / lower[i * n + i];
-    }
 }
 
 /// See [`PcaOptions::blend_boundaries`]. The model's error is measured on the observed frames
@@ -729,17 +691,5 @@ mod tests {
         }
         let trace: f64 = (0..n).map(|i| a[i * n + i]).sum();
         assert!((trace - 14.0).abs() < 1e-12);
-    }
-
-    #[test]
-    fn cholesky_solves_spd_and_refuses_indefinite() {
-        let mut a = vec![4.0, 2.0, 2.0, 3.0];
-        assert!(cholesky(&mut a, 2).is_some());
-        let mut x = vec![2.0, 1.0];
-        cholesky_solve(&a, &mut x, 2);
-        assert!((4.0 * x[0] + 2.0 * x[1] - 2.0).abs() < 1e-14);
-        assert!((2.0 * x[0] + 3.0 * x[1] - 1.0).abs() < 1e-14);
-        let mut a = vec![1.0, 2.0, 2.0, 1.0];
-        assert!(cholesky(&mut a, 2).is_none());
     }
 }
