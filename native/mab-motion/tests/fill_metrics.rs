@@ -315,7 +315,7 @@ fn cmu_layout_matches_the_asf_hierarchy() {
     // Read the hierarchy from a real ASF file when it is there.
     let asf = data_dir().join("cmu/subjects/02/02.asf");
     let Ok(text) = std::fs::read_to_string(&asf) else {
-        eprintln!("skipped: {} not readable", asf.display());
+        no_data(&asf);
         return;
     };
     let mut inside = false;
@@ -783,12 +783,22 @@ fn data_dir() -> std::path::PathBuf {
     mab_motion::cmu::data_dir()
 }
 
+/// The shared data is missing: a failure, unless `MAB_ALLOW_NO_DATA=1` says to skip.
+fn no_data(path: &std::path::Path) {
+    assert!(
+        std::env::var("MAB_ALLOW_NO_DATA").as_deref() == Ok("1"),
+        "{} not found: set MAB_DATA to the shared data folder (or MAB_ALLOW_NO_DATA=1 to skip)",
+        path.display()
+    );
+    eprintln!("skipped: {} not found (MAB_ALLOW_NO_DATA=1)", path.display());
+}
+
 /// A CMU clip's skeleton, world positions (blank frames dropped) and rest bone lengths; `None`
 /// (with a note) when the shared data is not there.
 fn load_cmu(clip: &str) -> Option<(Skeleton, Positions, Vec<f64>)> {
     let (asf_path, amc_path) = cmu::clip_paths(&data_dir(), clip);
     if !amc_path.exists() {
-        eprintln!("skipped: {} not found", amc_path.display());
+        no_data(&amc_path);
         return None;
     }
     let skel = asf::read_asf(&asf_path).unwrap_or_else(|e| panic!("{e}"));
