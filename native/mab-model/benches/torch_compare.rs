@@ -1,0 +1,195 @@
+//! The candle half of bench/speed (which runs the PyTorch half, bench/speed/mab_torch.py, on the
+//! same shapes and prints the ratios). Prints `RESULT <key> <value>` lines for that script:
+//!
+//! - `matmul_gflops`: a 2048³ f32 product, best of 5 (the ceiling of this run).
+//! - `fill_ms`: a 1,000-frame clip cut as src/infer.rs cuts it (window 64, hop 48, windows
+//!   batched up to 64 per call, so 21 windows in one call), network forward, then the
+//!   raised-cosine cross-fade of the overlaps back into 1,000 frames. The clip's
+//!   preprocessing (height, facing frames, normalisation) is left out on both sides: it is not
+//!   the network.
+//! - `fill_nooverlap_ms`: the same with hop 64 (16 windows, one call), the shape
+//!   CANDLE_NOTES.md quotes a PyTorch figure for.
+//! - `train_ms`: one step at batch 96 × 64: forward with dropout, plain MSE, backward, Adam.
+//! - `train_gflops`: the step's matmul FLOP (3 × forward) over its median time.
+//!
+//! Medians over repetitions; `cargo bench -p mab-model --bench torch_compare -- [reps]`, with
+//! RAYON_NUM_THREADS set to the thread count the PyTorch side uses.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use mab_model::config::Config;
+use mab_model::infer::window_starts;
+use mab_model::network::{init_varmap, Adam, DropoutRng, Mab};
+
+const FRAMES: usize = 1000;
+const MAX_BATCH: usize = 64;
+
+fn uniform(rng: &mut DropoutRng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| 2.0 * rng.next_f32() - 1.0).collect()
+}
+
+fn observed(rng: &mut DropoutRng, n: usize) -> Vec<f32> {
+    (0..n)
+        .map(|_| if rng.next_f32() < 0.7 { 1.0 } else { 0.0 })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn matmul_ceiling() -> f64 {
+    let mut rng = DropoutRng::new(9);
+    let n = 2048;
+    let a = Tensor::from_vec(uniform(&mut rng, n * n), (n, n), &Device::Cpu).unwrap();
+    let b = Tensor::from_vec(uniform(&mut rng, n * n), (n, n), &Device::Cpu).unwrap();
+    let mut best = f64::MAX;
+    for _ in 0..5 {
+        let t0 = Instant::now();
+        let c = a.matmul(&b).unwrap();
+        let _ = c.sum_all().unwrap().to_scalar::<f32>().unwrap();
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    2.0 * (n * n * n) as f64 / best / 1e9
+}
+
+/// Matmul FLOP per frame of the forward pass (the same count as benches/net_speed.rs and the
+/// PyTorch side).
+fn forward_flop(cfg: &Config) -> f64 {
+    let mut macs = 0usize;
+    let mut w = cfg.input_dim();
+    for &h in &cfg.encoder_hidden {
+        macs += w * h;
+        w = h;
+    }
+    let d = cfg.model_dim();
+    macs += 4 * d * d + 2 * cfg.window * d;
+    let h = cfg.lstm_hidden;
+    macs += 2 * (4 * h * d + 4 * h * h);
+    w = 2 * h;
+    for &o in cfg.decoder_hidden.iter().chain([cfg.output_dim()].iter()) {
+        macs += w * o;
+        w = o;
+    }
+    2.0 * macs as f64
+}
+
+/// src/infer.rs's cross-fade weight (a raised-cosine ramp over the overlaps, never 0).
+fn fade(k: usize, window: usize, overlap: usize) -> f64 {
+    if overlap == 0 {
+        return 1.0;
+    }
+    let from_edge = (k.min(window - 1 - k) as f64 + 0.5) / overlap as f64;
+    if from_edge >= 1.0 {
+        1.0
+    } else {
+        0.5 - 0.5 * (std::f64::consts::PI * from_edge).cos()
+    }
+}
+
+/// Cuts the clip into windows, runs them through the network in batches and blends them
+/// back: the part of `infer::fill_with` that is the network's.
+fn fill(net: &Mab, x: &[f32], m: &[f32], c: usize, window: usize, hop: usize) -> Vec<f32> {
+    let starts = window_starts(FRAMES, window, hop);
+    let weights: Vec<f32> = (0..window)
+        .map(|k| fade(k, window, window - hop) as f32)
+        .collect();
+    let mut out = vec![0f32; FRAMES * c];
+    let mut total = vec![0f32; FRAMES];
+    for batch in starts.chunks(MAX_BATCH) {
+        let n = batch.len();
+        let mut bx = Vec::with_capacity(n * window * c);
+        let mut bm = Vec::with_capacity(n * window * c);
+        for &s in batch {
+            bx.extend_from_slice(&x[s * c..(s + window) * c]);
+            bm.extend_from_slice(&m[s * c..(s + window) * c]);
+        }
+        let xt = Tensor::from_vec(bx, (n, window, c), &Device::Cpu).unwrap();
+        let mt = Tensor::from_vec(bm, (n, window, c), &Device::Cpu).unwrap();
+        let y = net
+            .forward(&xt, &mt, None)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for (b, &s) in batch.iter().enumerate() {
+            for (k, &w) in weights.iter().enumerate() {
+                total[s + k] += w;
+                let src = &y[(b * window + k) * c..(b * window + k + 1) * c];
+                for (o, v) in out[(s + k) * c..(s + k + 1) * c].iter_mut().zip(src) {
+                    *o += w * v;
+                }
+            }
+        }
+    }
+    for (f, t) in total.iter().enumerate() {
+        for o in &mut out[f * c..(f + 1) * c] {
+            *o /= t;
+        }
+    }
+    out
+}
+
+fn main() {
+    // `cargo bench` passes `--bench`; the first number among the arguments is the repetitions.
+    let reps = std::env::args()
+        .skip(1)
+        .find_map(|a| a.parse::<usize>().ok())
+        .unwrap_or(10)
+        .max(1);
+    let cfg = Config::default();
+    let c = cfg.channels();
+    let w = cfg.window;
+    let (vm, mab) = init_varmap(&cfg, 7).unwrap();
+    let mut rng = DropoutRng::new(1);
+    let threads = rayon::current_num_threads();
+    println!("RESULT threads {threads}");
+    let ceiling = matmul_ceiling();
+    println!("RESULT matmul_gflops {ceiling:.1}");
+
+    let m = observed(&mut rng, FRAMES * c);
+    let x: Vec<f32> = uniform(&mut rng, FRAMES * c)
+        .iter()
+        .zip(&m)
+        .map(|(v, o)| v * o)
+        .collect();
+    let net = mab.detached();
+    for (key, hop) in [("fill_ms", w * 3 / 4), ("fill_nooverlap_ms", w)] {
+        let mut times = Vec::new();
+        for i in 0..reps + 2 {
+            let t0 = Instant::now();
+            let y = fill(&net, &x, &m, c, w, hop);
+            std::hint::black_box(&y);
+            if i >= 2 {
+                times.push(t0.elapsed().as_secs_f64());
+            }
+        }
+        println!("RESULT {key} {:.3}", 1e3 * median(times));
+    }
+
+    let n = 96 * w * c;
+    let mask = Tensor::from_vec(observed(&mut rng, n), (96, w, c), &Device::Cpu).unwrap();
+    let target = Tensor::from_vec(uniform(&mut rng, n), (96, w, c), &Device::Cpu).unwrap();
+    let xin = (&target * &mask).unwrap();
+    let mut opt = Adam::new(vm.all_vars(), 1e-3);
+    let mut drop = DropoutRng::new(3);
+    let steps = (reps / 2).max(3);
+    let mut times = Vec::new();
+    for i in 0..steps + 1 {
+        let t0 = Instant::now();
+        let y = mab.forward(&xin, &mask, Some(&mut drop)).unwrap();
+        let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
+        let grads = loss.backward().unwrap();
+        opt.step(&grads).unwrap();
+        if i >= 1 {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    let step = median(times);
+    println!("RESULT train_ms {:.1}", 1e3 * step);
+    let flop = 3.0 * forward_flop(&cfg) * (96 * w) as f64;
+    println!("RESULT train_gflops {:.1}", flop / step / 1e9);
+}
