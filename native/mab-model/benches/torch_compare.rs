@@ -11,6 +11,7 @@
 //!   CANDLE_NOTES.md quotes a PyTorch figure for.
 //! - `train_ms`: one step at batch 96 × 64: forward with dropout, plain MSE, backward, Adam.
 //! - `train_gflops`: the step's matmul FLOP (3 × forward) over its median time.
+//! - `<key>_cpu`: CPU milliseconds (all threads) per call, the mean over the timed calls.
 //!
 //! Medians over repetitions; `cargo bench -p mab-model --bench torch_compare -- [reps]`, with
 //! RAYON_NUM_THREADS set to the thread count the PyTorch side uses.
@@ -33,6 +34,22 @@ fn observed(rng: &mut DropoutRng, n: usize) -> Vec<f32> {
     (0..n)
         .map(|_| if rng.next_f32() < 0.7 { 1.0 } else { 0.0 })
         .collect()
+}
+
+/// CPU seconds (user + system, all threads) this process has used, from /proc (Linux; 0
+/// elsewhere): on a loaded machine wall time swings with the other load, CPU time much less.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // The fields after the command name, which is in parentheses and may hold spaces.
+    let Some(rest) = stat.rsplit(')').next() else {
+        return 0.0;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    // utime and stime, fields 14 and 15 of the line, are 12 and 13 after the name.
+    (ticks(11) + ticks(12)) / 100.0
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -159,15 +176,19 @@ fn main() {
     let net = mab.detached();
     for (key, hop) in [("fill_ms", w * 3 / 4), ("fill_nooverlap_ms", w)] {
         let mut times = Vec::new();
+        let mut cpu = 0.0;
         for i in 0..reps + 2 {
+            let c0 = cpu_seconds();
             let t0 = Instant::now();
             let y = fill(&net, &x, &m, c, w, hop);
             std::hint::black_box(&y);
             if i >= 2 {
                 times.push(t0.elapsed().as_secs_f64());
+                cpu += cpu_seconds() - c0;
             }
         }
         println!("RESULT {key} {:.3}", 1e3 * median(times));
+        println!("RESULT {key}_cpu {:.3}", 1e3 * cpu / reps as f64);
     }
 
     let n = 96 * w * c;
@@ -178,7 +199,9 @@ fn main() {
     let mut drop = DropoutRng::new(3);
     let steps = (reps / 2).max(3);
     let mut times = Vec::new();
+    let mut cpu = 0.0;
     for i in 0..steps + 1 {
+        let c0 = cpu_seconds();
         let t0 = Instant::now();
         let y = mab.forward(&xin, &mask, Some(&mut drop)).unwrap();
         let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
@@ -186,10 +209,12 @@ fn main() {
         opt.step(&grads).unwrap();
         if i >= 1 {
             times.push(t0.elapsed().as_secs_f64());
+            cpu += cpu_seconds() - c0;
         }
     }
     let step = median(times);
     println!("RESULT train_ms {:.1}", 1e3 * step);
+    println!("RESULT train_ms_cpu {:.1}", 1e3 * cpu / steps as f64);
     let flop = 3.0 * forward_flop(&cfg) * (96 * w) as f64;
     println!("RESULT train_gflops {:.1}", flop / step / 1e9);
 }
