@@ -790,7 +790,10 @@ fn no_data(path: &std::path::Path) {
         "{} not found: set MAB_DATA to the shared data folder (or MAB_ALLOW_NO_DATA=1 to skip)",
         path.display()
     );
-    eprintln!("skipped: {} not found (MAB_ALLOW_NO_DATA=1)", path.display());
+    eprintln!(
+        "skipped: {} not found (MAB_ALLOW_NO_DATA=1)",
+        path.display()
+    );
 }
 
 /// A CMU clip's skeleton, world positions (blank frames dropped) and rest bone lengths; `None`
