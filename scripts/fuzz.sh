@@ -45,7 +45,7 @@ seed() {
             [ -f "$f" ] || continue
             n="$(basename "$f" .asf)"
             head -n 60 "$f" >"$corpus/$t/head60_$n"
-            [ "$(stat -c %s "$f")" -le "${max_len[asf]}" ] && cp -f "$f" "$corpus/$t/whole_$n"
+            if [ "$(stat -c %s "$f")" -le "${max_len[asf]}" ]; then cp -f "$f" "$corpus/$t/whole_$n"; fi
         done
         ;;
     amc)
@@ -58,7 +58,8 @@ seed() {
         local i=0
         for f in "$data"/cmu/bvh/*.bvh; do
             [ -f "$f" ] || continue
-            i=$((i + 1)); [ $i -le 3 ] || break
+            i=$((i + 1))
+            if [ $i -gt 3 ]; then break; fi
             n="$(basename "$f" .bvh)"
             # The whole hierarchy and two frames: a file that parses.
             awk 'm==0{print; if ($1=="MOTION") m=1; next}
@@ -74,7 +75,7 @@ seed() {
             n="$(basename "$f" .c3d)"
             # The header block and the parameter blocks that follow it (blocks are 512 bytes).
             head -c 8192 "$f" >"$corpus/$t/blocks16_$n"
-            [ "$(stat -c %s "$f")" -le "${max_len[c3d]}" ] && cp -f "$f" "$corpus/$t/whole_$n"
+            if [ "$(stat -c %s "$f")" -le "${max_len[c3d]}" ]; then cp -f "$f" "$corpus/$t/whole_$n"; fi
         done
         ;;
     modelfile)
@@ -97,16 +98,17 @@ for t in "${targets[@]}"; do
     rc=$?
     set -e
     runs="$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -n1)"
-    eps="$(grep -o 'exec/s: [0-9]*' "$log" | tail -n1 | cut -d' ' -f2)"
-    cov="$(grep -o 'cov: [0-9]*' "$log" | tail -n1 | cut -d' ' -f2)"
-    summary+=("$t: rc=$rc runs=${runs:-?} exec/s=${eps:-?} cov=${cov:-?}")
+    eps="$(sed -n 's/^stat::average_exec_per_sec: *//p' "$log" | tail -n1)"
+    rss="$(sed -n 's/^stat::peak_rss_mb: *//p' "$log" | tail -n1)"
+    cov="$( (grep -o 'cov: [0-9]*' "$log" || true) | tail -n1 | cut -d' ' -f2)"
+    summary+=("$t: rc=$rc runs=${runs:-?} exec/s=${eps:-?} cov=${cov:-?} peak_rss_mb=${rss:-?}")
     if [ $rc -ne 0 ]; then
         failed+=("$t")
         echo "!! $t crashed (rc $rc); log $log"
-        grep -E 'panicked|ERROR|SUMMARY|Test unit written|out-of-memory|timeout' "$log" | head -n 20 || true
+        (grep -E 'panicked|ERROR|SUMMARY|Test unit written|out-of-memory|timeout' "$log" || true) | head -n 20
         for a in $(sed -n 's/.*Test unit written to \(.*\)$/\1/p' "$log"); do
             echo "-- crash input $a ($(stat -c %s "$a") bytes):"
-            od -A d -c "$a" | head -n 40
+            od -A d -c "$a" | head -n 40 || true
         done
     fi
 done

@@ -11,7 +11,7 @@ fn main() {
     let cfg = Config {
         points: 2,
         encoder_hidden: vec![4],
-        attention_heads: 1,
+        attention_heads: 2,
         head_dim: 2,
         lstm_hidden: 2,
         decoder_hidden: vec![4],
