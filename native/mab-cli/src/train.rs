@@ -37,6 +37,13 @@ pub struct TrainArgs {
     /// At most this many steps per epoch (default: one pass over the epoch's windows).
     #[arg(long)]
     steps_per_epoch: Option<usize>,
+    /// What a fresh network sees in a missing entry: zero, linear, linear-residual or blend
+    /// (the classical blend fill, which the network corrects).
+    #[arg(long, default_value = "blend")]
+    prior: String,
+    /// Start no epoch after this many minutes; the best epoch so far is written.
+    #[arg(long)]
+    max_minutes: Option<f64>,
 }
 
 pub fn run(args: &TrainArgs) -> Result<(), String> {
@@ -54,6 +61,14 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.seed = args.seed;
     opts.resume = args.resume;
     opts.max_steps_per_epoch = args.steps_per_epoch;
+    opts.max_seconds = args.max_minutes.map(|m| m * 60.0);
+    opts.prior = serde_json::from_value(serde_json::Value::String(args.prior.replace('-', "_")))
+        .map_err(|_| {
+            format!(
+                "unknown prior {:?} (zero, linear, linear-residual or blend)",
+                args.prior
+            )
+        })?;
     opts.init = args.init.as_deref().map(|s| match s {
         "default" => Init::Default,
         path => Init::File(PathBuf::from(path)),

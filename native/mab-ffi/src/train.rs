@@ -411,7 +411,10 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
     let (vm, mab) = vars_from(&cfg, &tensors, o.seed)?;
     let norm = if t.new_set {
         let refs: Vec<&::mab_motion::Positions> = t.clips.iter().map(|c| &c.positions).collect();
-        Normalisation::from_training(&t.layout, &t.joints, &refs)?
+        let mut fresh = Normalisation::from_training(&t.layout, &t.joints, &refs)?;
+        // The kept layers were trained on this prior's inputs.
+        fresh.prior = Normalisation::from_json(&t.file.normalisation)?.prior;
+        fresh
     } else {
         Normalisation::from_json(&t.file.normalisation)?
     };
@@ -428,8 +431,17 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
     };
     let mut adam = Adam::new(vars, o.learning_rate);
     let mut history = Vec::new();
+    let mut cache = data::MaskCache::default();
     for epoch in 0..o.epochs {
-        let windows = data::epoch_windows(&t.clips, &t.layout, &norm, cfg.window, o.seed, epoch)?;
+        let windows = data::epoch_windows(
+            &t.clips,
+            &mut cache,
+            &t.layout,
+            &norm,
+            cfg.window,
+            o.seed,
+            epoch,
+        )?;
         if windows.is_empty() {
             return Err(Fail::new(
                 mab_status::NothingObserved,

@@ -15,7 +15,7 @@ use mab_motion::masks::{self, HardCase, Rng};
 use mab_motion::{amc, asf, cmu, kinematics, Mask, Positions};
 
 use crate::error::{Error, Result};
-use crate::preprocess::{bone_lengths, clip_transform, Encoder, Layout, Normalisation};
+use crate::preprocess::{bone_lengths, clip_transform, prior_fill, Encoder, Layout, Normalisation};
 
 /// Validation clips: whole clips, about 10% of the non-test clips, spread over the subjects
 /// and motion types (playground, walking/running/jumping, uneven terrain, modern dance,
@@ -215,6 +215,7 @@ impl Windows {
         clip_index: usize,
         positions: &Positions,
         mask: &Mask,
+        fill: Option<&Positions>,
         starts: impl Iterator<Item = usize>,
     ) -> Result<()> {
         let tf = clip_transform(layout, norm, positions, mask)?;
@@ -229,7 +230,7 @@ impl Windows {
         let mut m = vec![0f32; c];
         let mut t = vec![0f32; c];
         let mut t_mask = vec![0f32; c];
-        let input = Encoder::new(norm, &tf, positions, mask);
+        let input = Encoder::new(norm, &tf, positions, mask).with_fill(fill);
         let truth = Encoder::new(norm, &tf, positions, &full);
         for start in starts {
             if mask.data[start * mask.points..(start + self.window) * mask.points]
@@ -304,27 +305,126 @@ pub fn stream_seed(seed: u64, purpose: u64, index: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The training windows of one epoch: each clip masked anew, then cut into non-overlapping
-/// windows from a random phase. Depends only on `(seed, epoch)` and the clips.
+/// Mask variants a whole-clip prior cycles through (its fill costs more than an epoch's
+/// training steps, so it is computed once per variant and kept).
+pub const PRIOR_VARIANTS: u64 = 8;
+
+/// One clip under one training mask, with the prior's whole-clip fill when it has one.
+#[derive(Clone, Debug)]
+pub struct MaskedClip {
+    pub mask: Mask,
+    pub fill: Option<Positions>,
+}
+
+/// The training masks (and prior fills) of each mask variant, made when first needed.
+/// Without a whole-clip prior every epoch is its own variant and nothing is kept.
+#[derive(Default)]
+pub struct MaskCache {
+    variants: std::collections::HashMap<u64, Vec<MaskedClip>>,
+}
+
+impl MaskCache {
+    /// The variant an epoch uses.
+    fn variant_of(norm: &Normalisation, epoch: usize) -> u64 {
+        if norm.prior.fill_method().is_some() {
+            epoch as u64 % PRIOR_VARIANTS
+        } else {
+            epoch as u64
+        }
+    }
+
+    fn masked(
+        &mut self,
+        clips: &[ClipData],
+        layout: &Layout,
+        norm: &Normalisation,
+        seed: u64,
+        variant: u64,
+    ) -> Result<&[MaskedClip]> {
+        if !self.variants.contains_key(&variant) {
+            let mut rng = Rng::new(stream_seed(seed, 4, variant));
+            let masks: Vec<Mask> = clips
+                .iter()
+                .map(|c| mixed_mask(c.positions.frames, c.positions.points, &mut rng))
+                .collect();
+            let fills = parallel_fills(clips, &masks, layout, norm)?;
+            let made = masks
+                .into_iter()
+                .zip(fills)
+                .map(|(mask, fill)| MaskedClip { mask, fill })
+                .collect();
+            if norm.prior.fill_method().is_none() {
+                self.variants.clear();
+            }
+            self.variants.insert(variant, made);
+        }
+        Ok(self.variants.get(&variant).map_or(&[], Vec::as_slice))
+    }
+}
+
+/// The prior fills of clips under their masks, spread over the machine's cores.
+fn parallel_fills(
+    clips: &[ClipData],
+    masks: &[Mask],
+    layout: &Layout,
+    norm: &Normalisation,
+) -> Result<Vec<Option<Positions>>> {
+    if norm.prior.fill_method().is_none() {
+        return Ok(vec![None; clips.len()]);
+    }
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Option<Result<Option<Positions>>>>> =
+        (0..clips.len()).map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..threads.min(clips.len()) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(c) = clips.get(i) else { break };
+                let r = prior_fill(norm, layout, &c.positions, &masks[i])
+                    .map_err(|e| Error::Invalid(format!("prior fill of clip {}: {e}", c.name)));
+                if let Ok(mut slot) = results[i].lock() {
+                    *slot = Some(r);
+                }
+            });
+        }
+    });
+    results
+        .into_iter()
+        .zip(clips)
+        .map(|(r, c)| {
+            r.into_inner()
+                .ok()
+                .flatten()
+                .unwrap_or_else(|| Err(Error::Invalid(format!("no prior fill for clip {}", c.name))))
+        })
+        .collect()
+}
+
+/// The training windows of one epoch: each clip under its mask of the epoch's variant (a new
+/// one every epoch, or one of [`PRIOR_VARIANTS`] with a whole-clip prior), cut into
+/// non-overlapping windows from a random phase. Depends only on `(seed, epoch)` and the clips.
 pub fn epoch_windows(
     clips: &[ClipData],
+    cache: &mut MaskCache,
     layout: &Layout,
     norm: &Normalisation,
     window: usize,
     seed: u64,
     epoch: usize,
 ) -> Result<Windows> {
+    let variant = MaskCache::variant_of(norm, epoch);
+    let masked = cache.masked(clips, layout, norm, seed, variant)?;
     let mut rng = Rng::new(stream_seed(seed, 1, epoch as u64));
     let mut out = Windows::new(window, layout.points());
-    for (k, c) in clips.iter().enumerate() {
+    for (k, (c, m)) in clips.iter().zip(masked).enumerate() {
         let p = &c.positions;
-        let mask = mixed_mask(p.frames, p.points, &mut rng);
         if p.frames < window {
             continue;
         }
         let phase = rng.below(window.min(p.frames - window + 1));
         let starts = (phase..=p.frames - window).step_by(window);
-        out.push_clip(layout, norm, k, p, &mask, starts)
+        out.push_clip(layout, norm, k, p, &m.mask, m.fill.as_ref(), starts)
             .map_err(|e| Error::Invalid(format!("training clip {}: {e}", c.name)))?;
     }
     Ok(out)
@@ -339,15 +439,21 @@ pub fn validation_windows(
     window: usize,
 ) -> Result<Windows> {
     let mut out = Windows::new(window, layout.points());
-    for (k, c) in clips.iter().enumerate() {
+    let masks: Vec<Mask> = clips
+        .iter()
+        .map(|c| {
+            let mut rng = Rng::new(masks::mask_seed(&c.name, "validation", "mixed"));
+            mixed_mask(c.positions.frames, c.positions.points, &mut rng)
+        })
+        .collect();
+    let fills = parallel_fills(clips, &masks, layout, norm)?;
+    for (k, ((c, mask), fill)) in clips.iter().zip(&masks).zip(&fills).enumerate() {
         let p = &c.positions;
-        let mut rng = Rng::new(masks::mask_seed(&c.name, "validation", "mixed"));
-        let mask = mixed_mask(p.frames, p.points, &mut rng);
         if p.frames < window {
             continue;
         }
         let starts = (0..=p.frames - window).step_by(window);
-        out.push_clip(layout, norm, k, p, &mask, starts)
+        out.push_clip(layout, norm, k, p, mask, fill.as_ref(), starts)
             .map_err(|e| Error::Invalid(format!("validation clip {}: {e}", c.name)))?;
     }
     Ok(out)

@@ -25,7 +25,7 @@ use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
 use crate::network::Mab;
 use crate::preprocess::{
-    check_arrays, clip_transform, decode_point, Encoder, Layout, Normalisation,
+    check_arrays, clip_transform, decode_point, prior_fill, Encoder, Layout, Normalisation,
 };
 use mab_motion::{Mask, Positions};
 
@@ -256,7 +256,8 @@ fn fill_native(
     let hop = opts.hop.unwrap_or((window * 3 / 4).max(1)).clamp(1, window);
     let overlap = window - hop;
     let tf = clip_transform(&model.layout, norm, positions, mask)?;
-    let encoder = Encoder::new(norm, &tf, positions, mask);
+    let prior = prior_fill(norm, &model.layout, positions, mask)?;
+    let encoder = Encoder::new(norm, &tf, positions, mask).with_fill(prior.as_ref());
     let residual = norm.prior.residual();
     let starts = window_starts(frames, window, hop);
     let weights: Vec<f64> = (0..window).map(|k| fade(k, window, overlap)).collect();

@@ -658,6 +658,11 @@ pub enum Prior {
     /// The same linear interpolation, and the network's output is a correction added to it
     /// (it starts from the classical linear fill and learns what interpolation misses).
     LinearResidual,
+    /// The classical `blend` fill of mab-motion (spline and PCA mixed with weights measured
+    /// on the clip itself), computed on the whole clip in world coordinates and then
+    /// preprocessed like the observed entries; the network's output is a correction added
+    /// to it.
+    Blend,
 }
 
 impl Prior {
@@ -668,8 +673,32 @@ impl Prior {
 
     /// Whether the network's output for a missing entry is added to its input there.
     pub fn residual(self) -> bool {
-        self == Prior::LinearResidual
+        matches!(self, Prior::LinearResidual | Prior::Blend)
     }
+
+    /// The whole-clip classical fill the prior is made from, if it is one.
+    pub fn fill_method(self) -> Option<mab_motion::fill::Method> {
+        (self == Prior::Blend).then_some(mab_motion::fill::Method::Blend)
+    }
+}
+
+/// The whole-clip fill a prior needs (`None` for the priors computed window by window).
+pub fn prior_fill(
+    norm: &Normalisation,
+    layout: &Layout,
+    positions: &Positions,
+    mask: &Mask,
+) -> Result<Option<Positions>> {
+    let Some(method) = norm.prior.fill_method() else {
+        return Ok(None);
+    };
+    let opts = mab_motion::fill::FillOptions {
+        max_gap: 0,
+        parents: Some(layout.parents.clone()),
+    };
+    Ok(Some(
+        mab_motion::fill::fill(method, positions, mask, &opts)?.positions,
+    ))
 }
 
 /// Steps 1–3 for a whole clip under a mask, frame by frame: the network's input (normalised
@@ -681,6 +710,8 @@ pub struct Encoder<'a> {
     mask: &'a Mask,
     /// Per point, its runs of missing frames (only for the interpolating priors).
     gaps: Vec<Vec<(usize, usize)>>,
+    /// The whole-clip fill of a [`Prior::fill_method`] prior, world coordinates.
+    fill: Option<&'a Positions>,
 }
 
 impl<'a> Encoder<'a> {
@@ -701,7 +732,15 @@ impl<'a> Encoder<'a> {
             positions,
             mask,
             gaps,
+            fill: None,
         }
+    }
+
+    /// Uses `fill` (world coordinates, the clip's shape; from [`prior_fill`]) for the
+    /// missing entries.
+    pub fn with_fill(mut self, fill: Option<&'a Positions>) -> Encoder<'a> {
+        self.fill = fill;
+        self
     }
 
     fn local(&self, f: usize, j: usize) -> [f64; 3] {
@@ -739,6 +778,11 @@ impl<'a> Encoder<'a> {
             let observed = self.mask.observed(f, j);
             let q = if observed {
                 Some(self.local(f, j))
+            } else if let Some(fill) = self.fill {
+                let p = xyz(fill, f, j);
+                p.iter()
+                    .all(|v| v.is_finite())
+                    .then(|| self.tf.to_local(f, p))
             } else if self.norm.prior.interpolates() {
                 self.prior(f, j)
             } else {

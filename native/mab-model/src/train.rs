@@ -84,6 +84,9 @@ pub struct TrainOptions {
     /// What missing entries hold at the network's input (a fresh model's choice; a model
     /// started from a file or checkpoint keeps its own).
     pub prior: Prior,
+    /// Start no epoch after this many seconds of this run (the model file is still written,
+    /// from the best epoch so far).
+    pub max_seconds: Option<f64>,
 }
 
 impl TrainOptions {
@@ -107,7 +110,8 @@ impl TrainOptions {
                 .map(|s| s.to_string())
                 .collect(),
             max_steps_per_epoch: None,
-            prior: Prior::Linear,
+            prior: Prior::Blend,
+            max_seconds: None,
         }
     }
 }
@@ -666,10 +670,24 @@ pub fn train(
     };
     let (mut step_time, mut step_count) = (0.0, 0usize);
     let mut dropout = DropoutRng::new(stream_seed(opts.seed, 2, first_epoch as u64));
+    let mut cache = data::MaskCache::default();
     for epoch in first_epoch..opts.epochs {
+        if opts
+            .max_seconds
+            .is_some_and(|m| started.elapsed().as_secs_f64() >= m)
+        {
+            break;
+        }
         let epoch_start = Instant::now();
-        let windows =
-            data::epoch_windows(&dataset.train, &layout, &norm, cfg.window, opts.seed, epoch)?;
+        let windows = data::epoch_windows(
+            &dataset.train,
+            &mut cache,
+            &layout,
+            &norm,
+            cfg.window,
+            opts.seed,
+            epoch,
+        )?;
         if windows.is_empty() {
             return Err(Error::Invalid(format!(
                 "no training windows of {} frames",

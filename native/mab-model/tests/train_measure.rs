@@ -44,7 +44,15 @@ fn measure_step_and_inference() {
     let ds = load_dataset(&data, 120.0, &[], Some(&only)).unwrap();
     let clips: Vec<_> = ds.train.iter().map(|c| &c.positions).collect();
     let norm = Normalisation::from_training(&layout, &names(), &clips).unwrap();
-    let windows = epoch_windows(&ds.train, &layout, &norm, cfg.window, 1, 0).unwrap();
+    let windows = epoch_windows(
+        &ds.train,
+        &mut Default::default(),
+        &layout,
+        &norm,
+        cfg.window,
+        1,
+        0,
+    ).unwrap();
     eprintln!(
         "data: {} windows in {:.2} s",
         windows.len(),

@@ -18,6 +18,7 @@
 //! - [`FillOptions::max_gap`] > 0 leaves every gap longer than that many frames unfilled: NaN in
 //!   the positions and `false` in [`Filled::filled`].
 
+pub mod blend;
 mod linear;
 pub mod pca;
 mod spline;
@@ -32,16 +33,20 @@ pub enum Method {
     Linear,
     Spline,
     Pca,
+    /// The spline and the PCA fill mixed with weights measured on the take itself
+    /// ([`blend`]).
+    Blend,
 }
 
 impl Method {
-    pub const ALL: [Method; 3] = [Method::Linear, Method::Spline, Method::Pca];
+    pub const ALL: [Method; 4] = [Method::Linear, Method::Spline, Method::Pca, Method::Blend];
 
     pub fn name(self) -> &'static str {
         match self {
             Method::Linear => "linear",
             Method::Spline => "spline",
             Method::Pca => "pca",
+            Method::Blend => "blend",
         }
     }
 }
@@ -59,7 +64,9 @@ impl FromStr for Method {
             .into_iter()
             .find(|m| m.name() == s)
             .ok_or_else(|| {
-                Error::Invalid(format!("unknown fill method {s:?} (linear, spline or pca)"))
+                Error::Invalid(format!(
+                    "unknown fill method {s:?} (linear, spline, pca or blend)"
+                ))
             })
     }
 }
@@ -99,12 +106,16 @@ pub fn fill_with(
     opts: &FillOptions,
     pca_opts: &pca::PcaOptions,
 ) -> Result<Filled> {
+    if method == Method::Blend {
+        return Ok(blend::fill(positions, mask, opts, pca_opts)?.0);
+    }
     let mut work = observed_only(positions, mask)?;
     let parents = resolve_parents(positions.points, opts)?;
     match method {
         Method::Linear => interpolate(&mut work, mask, linear::fill_track),
         Method::Spline => interpolate(&mut work, mask, spline::fill_track),
-        Method::Pca => interpolate_root_relative(&mut work, mask),
+        // Blend returned above.
+        Method::Pca | Method::Blend => interpolate_root_relative(&mut work, mask),
     }
     fill_never_observed(&mut work, mask, parents.as_deref())?;
     if method == Method::Pca {
