@@ -2,9 +2,10 @@
 //! the same masks, printed as the paper's Tables 1–3 are laid out (one column per category ×
 //! setting, one row per method).
 
+use crate::filler::Filler;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use mab_motion::fill::{self as filler, FillOptions, Method};
+use mab_motion::fill::FillOptions;
 use mab_motion::masks::{Protocol, Setting};
 use mab_motion::metrics::{self, ErrorSums};
 use mab_motion::{amc, asf, cmu, kinematics, Positions};
@@ -21,9 +22,12 @@ pub struct BenchArgs {
     /// Protocols to run: A, B, C, or a comma-separated list.
     #[arg(long, default_value = "A,B")]
     protocol: String,
-    /// Methods to compare, comma-separated.
-    #[arg(long, default_value = "linear,spline,pca")]
+    /// Methods to compare, comma-separated (linear, spline, pca, blend, mab).
+    #[arg(long, default_value = "linear,spline,pca,blend,mab")]
     methods: String,
+    /// A model file for mab (default: the embedded model).
+    #[arg(long)]
+    model: Option<PathBuf>,
     /// Also write every figure to this JSON file.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -62,12 +66,7 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
     let methods = args
         .methods
         .split(',')
-        .map(|m| match m.trim() {
-            "mab" => {
-                Err("method 'mab' is not available yet: the trained model has not landed".into())
-            }
-            other => other.parse::<Method>().map_err(|e| e.to_string()),
-        })
+        .map(|m| Filler::parse(m.trim(), args.model.as_deref()))
         .collect::<Result<Vec<_>, String>>()?;
     let clips = load_test_clips(&data)?;
 
@@ -79,7 +78,7 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
             .progress_chars("=> "),
     );
     // (setting name, category, method) → pooled sums and seconds spent filling.
-    let mut pooled: HashMap<(String, &str, Method), (ErrorSums, f64)> = HashMap::new();
+    let mut pooled: HashMap<(String, &str, &str), (ErrorSums, f64)> = HashMap::new();
     for clip in &clips {
         for setting in &settings {
             let mask = setting
@@ -90,10 +89,12 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
                 parents: Some(clip.parents.clone()),
             };
             for method in &methods {
-                bar.set_message(format!("{} {} {}", clip.name, setting, method));
+                let name = method.name();
+                bar.set_message(format!("{} {} {}", clip.name, setting, name));
                 let start = Instant::now();
-                let filled = filler::fill(*method, &clip.truth, &mask, &opts)
-                    .map_err(|e| format!("{} {setting} {method}: {e}", clip.name))?;
+                let filled = method
+                    .fill(&clip.truth, &mask, &opts, cmu::CMU_FPS)
+                    .map_err(|e| format!("{} {setting} {name}: {e}", clip.name))?;
                 let seconds = start.elapsed().as_secs_f64();
                 let sums = metrics::evaluate(
                     &clip.truth,
@@ -102,9 +103,9 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
                     &clip.parents,
                     &clip.bone_lengths,
                 )
-                .map_err(|e| format!("{} {setting} {method}: {e}", clip.name))?;
+                .map_err(|e| format!("{} {setting} {name}: {e}", clip.name))?;
                 let entry = pooled
-                    .entry((key(setting), clip.category, *method))
+                    .entry((key(setting), clip.category, name))
                     .or_default();
                 entry.0.add(&sums);
                 entry.1 += seconds;
@@ -139,10 +140,10 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
                 .collect();
             println!("| method | {} |", header.join(" | "));
             println!("| --- |{}", " --- |".repeat(columns.len()));
-            for method in &methods {
+            for method in methods.iter().map(Filler::name) {
                 let cells: Vec<String> = columns
                     .iter()
-                    .map(|(cat, s)| match pooled.get(&(key(s), *cat, *method)) {
+                    .map(|(cat, s)| match pooled.get(&(key(s), *cat, method)) {
                         Some((sums, _)) => format_figure(metric(sums), title),
                         None => "-".into(),
                     })
@@ -151,8 +152,8 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
             }
         }
         for (cat, s) in &columns {
-            for method in &methods {
-                if let Some((sums, seconds)) = pooled.get(&(key(s), *cat, *method)) {
+            for method in methods.iter().map(Filler::name) {
+                if let Some((sums, seconds)) = pooled.get(&(key(s), *cat, method)) {
                     rows.push(Row {
                         protocol: protocol.to_string(),
                         setting: s.name(),

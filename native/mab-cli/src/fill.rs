@@ -1,8 +1,9 @@
 //! `mab fill`: the one-clip interchange of PROTOCOL.md.
 
+use crate::filler::Filler;
 use crate::npy;
 use clap::Args;
-use mab_motion::fill::{self as filler, FillOptions, Filled, Method};
+use mab_motion::fill::{FillOptions, Filled};
 use mab_motion::{Mask, Positions};
 use std::path::{Path, PathBuf};
 
@@ -18,7 +19,7 @@ pub struct FillArgs {
     /// Where to write the filled positions (float32, (T, J, 3)).
     #[arg(long)]
     output: PathBuf,
-    /// linear, spline, pca or mab.
+    /// linear, spline, pca, blend or mab.
     #[arg(long, default_value = "spline")]
     method: String,
     /// A model file for --method mab (default: the embedded model).
@@ -39,18 +40,7 @@ pub struct FillArgs {
 }
 
 pub fn run(args: &FillArgs) -> Result<(), String> {
-    let method =
-        match args.method.as_str() {
-            "mab" => return Err(
-                "method 'mab' is not available yet: the trained MAB model has not landed in this \
-                 build; use linear, spline or pca"
-                    .into(),
-            ),
-            other => other.parse::<Method>().map_err(|e| e.to_string())?,
-        };
-    if args.model.is_some() {
-        return Err("--model only applies to --method mab".into());
-    }
+    let method = Filler::parse(&args.method, args.model.as_deref())?;
     if !(args.fps.is_finite() && args.fps > 0.0) {
         return Err(format!("--fps must be a positive number, not {}", args.fps));
     }
@@ -77,9 +67,9 @@ pub fn run(args: &FillArgs) -> Result<(), String> {
         parents,
     };
     let filled = if is_c3d {
-        fill_markers(method, &positions, &mask, &opts)?
+        fill_markers(&method, &positions, &mask, &opts, args.fps)?
     } else {
-        filler::fill(method, &positions, &mask, &opts).map_err(|e| e.to_string())?
+        method.fill(&positions, &mask, &opts, args.fps)?
     };
     let out: Vec<f32> = filled.positions.data.iter().map(|v| *v as f32).collect();
     npy::write_f32(&args.output, &[positions.frames, positions.points, 3], &out)?;
@@ -99,7 +89,7 @@ pub fn run(args: &FillArgs) -> Result<(), String> {
             mask.missing_count(),
             positions.points,
             positions.frames,
-            method,
+            method.name(),
             if open > 0 {
                 format!(", {open} left open ({never} markers never seen)")
             } else {
@@ -114,11 +104,19 @@ pub fn run(args: &FillArgs) -> Result<(), String> {
 /// Markers have no skeleton: one never seen in any frame cannot be placed, so it stays NaN
 /// (and unmarked in the filled mask) while the others are filled without it.
 fn fill_markers(
-    method: Method,
+    method: &Filler,
     positions: &Positions,
     mask: &Mask,
     opts: &FillOptions,
+    fps: f64,
 ) -> Result<Filled, String> {
+    if let Filler::Mab(_) = method {
+        return Err(
+            "--method mab fills the 31 CMU skeleton points; a .c3d's markers need a classical \
+             method (linear, spline, pca or blend)"
+                .into(),
+        );
+    }
     let seen: Vec<usize> = (0..positions.points)
         .filter(|j| (0..positions.frames).any(|f| mask.observed(f, *j)))
         .collect();
@@ -131,7 +129,7 @@ fn fill_markers(
             sub_mask.set(f, k, mask.observed(f, *j));
         }
     }
-    let done = filler::fill(method, &sub, &sub_mask, opts).map_err(|e| e.to_string())?;
+    let done = method.fill(&sub, &sub_mask, opts, fps)?;
     let mut out = Filled {
         positions: Positions::from_vec(frames, points, vec![f64::NAN; frames * points * 3])
             .map_err(|e| e.to_string())?,

@@ -2,6 +2,7 @@
 
 mod bench;
 mod fill;
+mod filler;
 mod inspect;
 mod npy;
 mod repair;

@@ -4,6 +4,7 @@
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mab_model::train::{self, Init, TrainOptions};
+use std::io::IsTerminal;
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -82,7 +83,19 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         .map_err(|e| e.to_string())?
         .progress_chars("=> "),
     );
+    // Without a terminal the bar is hidden: log every tenth step as a line instead.
+    let lines = !std::io::stderr().is_terminal();
     let report = train::train(&opts, &mut |p| {
+        if lines && p.validation_loss.is_none() && (p.step == 1 || p.step % 10 == 0) {
+            eprintln!(
+                "epoch {} step {}/{} loss {:.6} ({:.2} s/step)",
+                p.epoch + 1,
+                p.step,
+                p.steps,
+                p.loss,
+                p.step_seconds
+            );
+        }
         bar.set_prefix(format!("{}/{}", p.epoch + 1, p.epochs));
         bar.set_length(p.steps as u64);
         bar.set_position(p.step as u64);

@@ -80,11 +80,6 @@ pub(crate) fn from_parts(
     Ok(mab_model { file, vars, loaded })
 }
 
-#[cfg(mab_default_model)]
-static DEFAULT_MODEL: Option<&[u8]> = Some(include_bytes!(env!("MAB_DEFAULT_MODEL_PATH")));
-#[cfg(not(mab_default_model))]
-static DEFAULT_MODEL: Option<&[u8]> = None;
-
 /// Loads the model embedded in the library. This build may embed none: then the call returns
 /// `MAB_STATUS_NO_DEFAULT_MODEL` with a message and `*out` is untouched; load a model file
 /// with `mab_model_load_file` instead, or use a classical fill method. On success `*out`
@@ -97,7 +92,7 @@ pub unsafe extern "C" fn mab_model_load_default(
 ) -> mab_status {
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
-        let bytes = DEFAULT_MODEL.ok_or_else(|| {
+        let bytes = ::mab_model::default_model_bytes().ok_or_else(|| {
             Fail::new(
                 mab_status::NoDefaultModel,
                 "this build of libmab embeds no default model (it is built in when \

@@ -12,3 +12,15 @@ pub mod modelfile;
 pub mod network;
 pub mod preprocess;
 pub mod train;
+
+/// The default model's file, embedded at build time (see `build.rs`), if this build has one.
+pub fn default_model_bytes() -> Option<&'static [u8]> {
+    #[cfg(mab_default_model)]
+    {
+        Some(include_bytes!(env!("MAB_DEFAULT_MODEL_PATH")))
+    }
+    #[cfg(not(mab_default_model))]
+    {
+        None
+    }
+}

@@ -861,9 +861,12 @@ fn zero_output_layer(vm: &VarMap, cfg: &Config) -> Result<()> {
 fn load_init(init: &Init) -> Result<(ModelFile, Mab, VarMap)> {
     match init {
         Init::File(path) => modelfile::load(path),
-        Init::Default => Err(Error::Invalid(
-            "no default model is embedded in this build; pass a model file".into(),
-        )),
+        Init::Default => match crate::default_model_bytes() {
+            Some(bytes) => modelfile::load_bytes(bytes),
+            None => Err(Error::Invalid(
+                "no default model is embedded in this build; pass a model file".into(),
+            )),
+        },
     }
 }
 

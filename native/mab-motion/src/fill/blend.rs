@@ -141,8 +141,7 @@ pub fn weights(
             sums[b][2] += es.dot(ep);
         }
     }
-    for b in 0..2 {
-        let [ss, pp, sp] = sums[b];
+    for (b, &[ss, pp, sp]) in sums.iter().enumerate() {
         let denom = ss + pp - 2.0 * sp;
         if denom > 0.0 && denom.is_finite() {
             out.pca[b] = ((ss - sp) / denom).clamp(0.0, 1.0);

@@ -1,6 +1,7 @@
 //! Embeds the default model when there is one: `$MAB_DEFAULT_MODEL` (a model file) at build
-//! time, else `native/mab-model/weights/default.safetensors`. Without either the library is
-//! built without it and `mab_model_load_default` says so.
+//! time, else `weights/default.safetensors` of this crate. Without either the crate is built
+//! without it and `default_model_bytes` returns `None` (libmab's `mab_model_load_default`
+//! and `mab fill --method mab` then say so).
 
 use std::path::PathBuf;
 
@@ -8,11 +9,11 @@ fn main() {
     println!("cargo::rustc-check-cfg=cfg(mab_default_model)");
     println!("cargo::rerun-if-env-changed=MAB_DEFAULT_MODEL");
     let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap_or_default());
-    let shipped = manifest.join("../mab-model/weights/default.safetensors");
+    let shipped = manifest.join("weights/default.safetensors");
     // The folder, so that a model file appearing there is noticed.
     println!(
         "cargo::rerun-if-changed={}",
-        manifest.join("../mab-model").display()
+        manifest.join("weights").display()
     );
     let chosen = std::env::var_os("MAB_DEFAULT_MODEL")
         .map(PathBuf::from)
