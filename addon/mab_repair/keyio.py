@@ -104,7 +104,7 @@ def bone_curves(obj, action, names):
 
 
 def read_keys(fc):
-    """(frames, values) of a curve's keys as float32 arrays."""
+    """(frames, values) of a curve's keys as float32 arrays (views of one interleaved buffer)."""
     n = len(fc.keyframe_points)
     co = np.empty(2 * n, dtype=np.float32)
     _timed("read", fc.keyframe_points.foreach_get, "co", co)
@@ -144,94 +144,112 @@ class Take:
                     yield fc
 
     def _read(self):
+        # One float32 buffer per curve, filled by a single foreach_get; everything after works
+        # on all curves at once. Per-curve Python is limited to that call and a few slices.
+        rot_rows, loc_rows, sources = [], [], []
+        for c in self.curves:
+            rot_rows.append(list(range(len(sources), len(sources) + len(c.rotation))))
+            sources.extend(c.rotation)
+            loc_rows.append(list(range(len(sources), len(sources) + 3)))
+            sources.extend(c.location)
         keys = {}
         lo, hi = None, None
-        for fc in self._all_curves():
+        for fc in sources:
+            if fc is None:
+                continue
             f, v = read_keys(fc)
             keys[id(fc)] = (f, v)
             if len(f):
-                fmin, fmax = float(f.min()), float(f.max())
+                # Blender keeps keys sorted, so the ends bound the curve; a curve left unsorted
+                # by a script is caught by the check and measured in full.
+                fmin, fmax = float(f[0]), float(f[-1])
+                if fmin > fmax or (len(f) > 2 and not (f[0] <= f[len(f) // 2] <= f[-1])):
+                    fmin, fmax = float(f.min()), float(f.max())
                 lo = fmin if lo is None else min(lo, fmin)
                 hi = fmax if hi is None else max(hi, fmax)
         if lo is None:
             raise TakeError(f"action {self.action.name!r} has no keys on the bones of {self.obj.name!r}")
-        # The keys as read, so a write that follows needs not read them again.
+        # The keys as read, so a write that follows needs not read them again; `_exact`: the
+        # curves keyed on every take frame and nothing else.
         self._keys = keys
+        self._exact = set()
         self.frame_start = int(np.floor(lo + 1e-3))
         self.frame_end = int(np.ceil(hi - 1e-3))
         T, J = self.frames, len(self.names)
         frame_numbers = np.arange(self.frame_start, self.frame_end + 1, dtype=np.float32)
 
-        # Bone-major while reading (each bone's row contiguous), transposed once at the end.
-        keyed = np.ones((J, T), dtype=bool)
-        self.dense = np.zeros(J, dtype=bool)
-        self.has_location = np.zeros(J, dtype=bool)
-        locations = np.zeros((3, J, T), dtype=np.float32)
-        modes = {}
-        for j, c in enumerate(self.curves):
-            modes.setdefault(c.mode, []).append(j)
-        # Rotation channels as stored (Euler angles, quaternion, axis-angle), float32 like the
-        # keys themselves: one (channels, bones, T) block per rotation mode.
-        blocks = {m: np.zeros((rotation_path(m)[1], len(idx), T), dtype=np.float32)
-                  for m, idx in modes.items()}
-        slot = {j: (m, n) for m, idx in modes.items() for n, j in enumerate(idx)}
-
-        def sample(fc, out, default):
-            """Fill `out` (T,) with the curve's value on every take frame; returns (which frames
-            carry a key, whether the curve is mocap-like) or None for a missing curve."""
+        # Every channel of every bone as one row (rotation channels as stored, then location),
+        # float32 like the keys themselves.
+        values = np.empty((len(sources), T), dtype=np.float32)
+        present = np.zeros(len(sources), dtype=bool)
+        row_keyed = {}
+        row_dense = np.zeros(len(sources), dtype=bool)
+        for r, fc in enumerate(sources):
             if fc is None:
-                out[:] = default
-                return None
+                continue
+            present[r] = True
             f, v = keys[id(fc)]
             if len(f) == T and f[0] == frame_numbers[0] and f[-1] == frame_numbers[-1] \
                     and np.array_equal(f, frame_numbers):
                 # One key on every frame, the common case of captured motion.
-                out[:] = v
-                return True, True
+                values[r] = v
+                row_dense[r] = True
+                self._exact.add(id(fc))
+                continue
             idx = np.rint(f).astype(np.int64) - self.frame_start
             on_frame = (np.abs(f - np.rint(f)) < 1e-3) & (idx >= 0) & (idx < T)
             has = np.zeros(T, dtype=bool)
+            out = values[r]
             out[idx[on_frame]] = v[on_frame]
             has[idx[on_frame]] = True
             # Frames between keys hold what Blender plays there: only sparse curves pay for this.
             for t in np.flatnonzero(~has):
                 out[t] = fc.evaluate(float(frame_numbers[t]))
-            return has, bool(has.sum() >= DENSE_SHARE * T)
-
-        for j, (name, c) in enumerate(zip(self.names, self.curves)):
+            row_keyed[r] = has
+            row_dense[r] = bool(has.sum() >= DENSE_SHARE * T)
+        # Channels without a curve hold the pose's current value.
+        for j, name in enumerate(self.names):
             pb = self.obj.pose.bones[name]
-            mode, n = slot[j]
-            block = blocks[mode]
-            current = list(getattr(pb, rotation_path(mode)[0]))
-            for i in range(block.shape[0]):
-                got = sample(c.rotation[i], block[i, n], current[i])
-                if got is not None:
-                    if got[0] is not True:
-                        keyed[j] &= got[0]
-                    self.dense[j] |= got[1]
-            loc_current = list(pb.location)
-            for i in range(3):
-                got = sample(c.location[i], locations[i, j], loc_current[i])
-                if got is not None:
-                    self.has_location[j] = True
-                    if got[0] is not True:
-                        keyed[j] &= got[0]
-                    self.dense[j] |= got[1]
+            c = self.curves[j]
+            for rows, current in ((rot_rows[j], getattr(pb, rotation_path(c.mode)[0])),
+                                  (loc_rows[j], pb.location)):
+                for i, r in enumerate(rows):
+                    if not present[r]:
+                        values[r] = current[i]
+
+        keyed = np.ones((J, T), dtype=bool)
+        self.dense = np.zeros(J, dtype=bool)
+        self.has_location = np.array([bool(present[rows].any()) for rows in loc_rows], dtype=bool)
+        for j in range(J):
+            rows = rot_rows[j] + loc_rows[j]
+            self.dense[j] = bool(row_dense[rows].any())
+            for r in rows:
+                has = row_keyed.get(r)
+                if has is not None:
+                    keyed[j] &= has
         self.keyed = np.ascontiguousarray(keyed.T)
-        self.locations = np.ascontiguousarray(np.transpose(locations, (2, 1, 0)), dtype=np.float64)
-        self.rotations = np.empty((T, J, 4))
-        self.channels = [None] * J
+        self._values = values
+        # Views, no copies: (T, channels) per bone.
+        self.channels = [values[rows].T for rows in rot_rows]
+
+        self.locations = np.zeros((T, J, 3), dtype=np.float64)
+        for j in np.flatnonzero(self.has_location):
+            self.locations[:, j] = values[loc_rows[j]].T
+        # float32: what the keys hold and what the library takes.
+        self.rotations = np.empty((T, J, 4), dtype=np.float32)
+        modes = {}
+        for j, c in enumerate(self.curves):
+            modes.setdefault(c.mode, []).append(j)
         for mode, idx in modes.items():
-            # (T, bones, channels), contiguous: the conversions run several times faster on it.
-            chans = np.ascontiguousarray(np.transpose(blocks[mode], (2, 1, 0)))
-            for n, j in enumerate(idx):
-                self.channels[j] = chans[:, n]
+            # (bones, channels, T): each channel a contiguous row per bone.
+            block = values[np.array([rot_rows[j] for j in idx])]
             if mode == "QUATERNION":
-                q = rotations.normalize(chans)
+                q = rotations.normalize(np.transpose(block, (2, 0, 1)))
             elif mode == "AXIS_ANGLE":
-                q = rotations.from_axis_angle(chans)
+                q = rotations.from_axis_angle(np.transpose(block, (2, 0, 1)))
             else:
-                q = rotations.from_euler(chans, mode)
+                q = np.stack(rotations.from_euler_split(block[:, 0], block[:, 1], block[:, 2],
+                                                        mode), axis=-1).transpose(1, 0, 2)
             if len(idx) == J:
                 self.rotations[:] = q
             else:
@@ -240,6 +258,10 @@ class Take:
     def cached_keys(self, fc):
         """The (frames, values) read for `fc` (used once: a written curve is read afresh)."""
         return self._keys.pop(id(fc), None)
+
+    def exact_curve(self, fc):
+        """True when `fc` had, as read, one key on each take frame and no other key."""
+        return id(fc) in self._exact
 
     def scene_frame(self, index):
         return self.frame_start + int(index)
@@ -290,17 +312,35 @@ def runs(flags):
     return [(int(a), int(b) - 1) for a, b in zip(edges[0::2], edges[1::2])]
 
 
-def _merge_keys(fc, frames, values, key_type_value, known=None):
+def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None):
     """Put keys (frames[i], values[i]) on `fc`: existing keys on those frames take the new
     value, missing ones are added; every other key keeps its exact value, type and handles.
 
     `known`: the curve's (frames, values) as last read, when nothing has changed it since.
+    `exact_start`: the first frame, when `known` holds one key on every frame from it (captured
+    motion): each frame's key is then found by subtraction, and no key is added.
     Keyframe types and interpolation move as uint8 (their storage: Blender's fast path, ten
     times quicker than int32 buffers). Handles are carried only where a Bezier key could use
     them; a curve that gains no key and has no Bezier key needs no fcurve.update().
     """
     kp = fc.keyframe_points
     n = len(kp)
+    if exact_start is not None and known is not None and len(known[0]) == n and n:
+        frames = np.asarray(frames, dtype=np.float32)
+        idx = np.rint(frames - np.float32(exact_start)).astype(np.int64)
+        if len(idx) and idx.min() >= 0 and idx.max() < n:
+            interp = np.empty(n, dtype=np.uint8)
+            _timed("write", kp.foreach_get, "interpolation", interp)
+            if not np.any(interp == compat.BEZIER_VALUE):
+                co = np.empty(2 * n, dtype=np.float32)
+                co[0::2], co[1::2] = known
+                co[2 * idx + 1] = values
+                ktype = np.empty(n, dtype=np.uint8)
+                _timed("write", kp.foreach_get, "type", ktype)
+                ktype[idx] = key_type_value
+                _timed("write", kp.foreach_set, "co", co)
+                _timed("write", kp.foreach_set, "type", ktype)
+                return len(idx), 0
     frames = np.asarray(frames, dtype=np.float32)
     values = np.asarray(values, dtype=np.float32)
     co = np.empty(2 * n, dtype=np.float32)
@@ -392,18 +432,25 @@ def _neighbour_reference(values, write, periodic=False):
     `periodic` (Euler angles) the far end is taken within pi of the near one, so the line
     does not sweep through a full turn where the stored curve wrapped."""
     T = values.shape[0]
-    parts = []
-    for first, last in runs(write):
-        lo = first - 1 if first > 0 else None
-        hi = last + 1 if last + 1 < T else None
-        a = values[lo] if lo is not None else (values[hi] if hi is not None else values[first])
-        b = values[hi] if hi is not None else a
-        if periodic:
-            b = rotations.wrap_near(b, a)
-        n = last - first + 1
-        w = (np.arange(1, n + 1) / (n + 1))[:, None]
-        parts.append(a * (1 - w) + b * w)
-    return np.concatenate(parts) if parts else np.zeros((0,) + values.shape[1:])
+    idx = np.flatnonzero(write)
+    if not len(idx):
+        return np.zeros((0,) + values.shape[1:])
+    values = np.asarray(values, dtype=np.float64)
+    new_run = np.ones(len(idx), dtype=bool)
+    new_run[1:] = idx[1:] != idx[:-1] + 1
+    run = np.cumsum(new_run) - 1
+    first = idx[new_run]
+    last = idx[np.append(new_run[1:], True)]
+    lo, hi = first - 1, last + 1
+    has_lo, has_hi = lo >= 0, hi < T
+    # A run at the take's edge holds the value on its one inner side.
+    a_idx = np.where(has_lo, lo, np.where(has_hi, hi, first))
+    b_idx = np.where(has_hi, hi, a_idx)
+    a, b = values[a_idx], values[b_idx]
+    if periodic:
+        b = rotations.wrap_near(b, a)
+    w = ((idx - first[run] + 1) / (last - first + 2)[run])[:, None]
+    return a[run] * (1 - w) + b[run] * w
 
 
 def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
@@ -433,14 +480,16 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
             chans = rotations.to_euler_near(q, c.mode, ref)
         for i in range(chans.shape[-1]):
             fc = _ensure_curve(take, j, "rotation", i)
+            exact = take.frame_start if take.exact_curve(fc) else None
             written += sum(_merge_keys(fc, frames, chans[:, i], key_type_value,
-                                       take.cached_keys(fc)))
+                                       take.cached_keys(fc), exact))
         # Only the root's location is part of the repair (the ABI carries no other bone's).
         if take.has_location[j] and take.parents[j] < 0:
             for i in range(3):
                 fc = _ensure_curve(take, j, "location", i)
+                exact = take.frame_start if take.exact_curve(fc) else None
                 written += sum(_merge_keys(fc, frames, new_locations[w, j, i], key_type_value,
-                                           take.cached_keys(fc)))
+                                           take.cached_keys(fc), exact))
     # Bulk writes do not tag the action as changed; undo, which keeps untagged data-blocks
     # as they are in memory, would then not restore it.
     take.action.update_tag()

@@ -494,7 +494,8 @@ def _repair_output(result, T, J):
     changed = np.empty((T, J), dtype=np.uint8)
     _call("mab_repair_result_pose_arrays", result, rot.ctypes.data_as(c_f32p), rot.size,
           tr.ctypes.data_as(c_f32p), tr.size, changed.ctypes.data_as(c_u8p), changed.size)
-    out.rotations = rot.astype(np.float64)
+    # float32 as the keys store them; the writer widens only the frames it writes.
+    out.rotations = rot
     out.root_translations = tr.astype(np.float64)
     out.changed = changed
     for i in range(counts.bones):

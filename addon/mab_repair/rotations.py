@@ -63,29 +63,37 @@ def from_axis(axis, angle):
 
 
 def from_euler(angles, order):
-    """Euler angles (..., 3) in radians, indexed x, y, z, to quaternions.
-
-    The closed form of q_k * q_j * q_i (axes i, j, k in application order, P = +1 for an even
-    permutation of xyz): one pass over the arrays, which matters for a 10,000-frame take.
-    """
+    """Euler angles (..., 3) in radians, indexed x, y, z, to quaternions."""
     angles = np.asarray(angles)
     if angles.dtype != np.float32:
         angles = angles.astype(np.float64)
+    return np.stack(from_euler_split(angles[..., 0], angles[..., 1], angles[..., 2], order),
+                    axis=-1)
+
+
+def from_euler_split(x, y, z, order):
+    """(w, x, y, z) quaternion components from x, y, z angle arrays of one shape.
+
+    The closed form of q_k * q_j * q_i (axes i, j, k in application order, P = +1 for an even
+    permutation of xyz): one pass over the arrays, which matters for a 10,000-frame take. Taking
+    the angles as separate (contiguous) arrays spares strided access; float32 angles (keys as
+    Blender stores them) are computed in float32, as exact as the keys and twice as fast.
+    """
+    dtype = np.float32 if all(np.asarray(a).dtype == np.float32 for a in (x, y, z)) \
+        else np.float64
+    ang = [np.asarray(a, dtype=dtype) for a in (x, y, z)]
     i, j, k = (_AXIS[c] for c in order)
-    p = _parity(order)
-    # float32 angles (keys as Blender stores them) are computed in float32: twice as fast, and
-    # as exact as the keys; the result is widened for the solvers.
-    half = angles * angles.dtype.type(0.5)
-    c = np.cos(half)
-    s = np.sin(half)
-    ci, cj, ck = c[..., i], c[..., j], c[..., k]
-    si, sj, sk = s[..., i], s[..., j], s[..., k]
-    q = np.empty(angles.shape[:-1] + (4,), dtype=angles.dtype)
-    q[..., 0] = ck * cj * ci + p * sk * sj * si
-    q[..., 1 + i] = ck * cj * si - p * sk * ci * sj
-    q[..., 1 + j] = ck * ci * sj + p * sk * cj * si
-    q[..., 1 + k] = sk * cj * ci - p * ck * sj * si
-    return q
+    p = dtype(_parity(order))
+    half = dtype(0.5)
+    ci, cj, ck = (np.cos(ang[a] * half) for a in (i, j, k))
+    si, sj, sk = (np.sin(ang[a] * half) for a in (i, j, k))
+    ckcj, skcj, cksj, sksj = ck * cj, sk * cj, ck * sj, sk * sj
+    out = [None] * 4
+    out[0] = ckcj * ci + p * sksj * si
+    out[1 + i] = ckcj * si - p * sksj * ci
+    out[1 + j] = cksj * ci + p * skcj * si
+    out[1 + k] = skcj * ci - p * cksj * si
+    return tuple(out)
 
 
 def to_matrix(q):
