@@ -23,7 +23,7 @@ use candle_core::{Device, Tensor};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
-use crate::network::Mab;
+use crate::network::{DropoutRng, Mab};
 use crate::preprocess::{
     check_arrays, clip_transform, decode_point, prior_fill, Encoder, Layout, Normalisation,
 };
@@ -155,6 +155,80 @@ pub fn fill_with(
     fps: f64,
     opts: &InferOptions,
 ) -> Result<(Positions, InferStats)> {
+    fill_seeded(model, positions, mask, fps, opts, None)
+}
+
+/// [`fill_with`], plus the network's own uncertainty about each filled sample (Monte Carlo
+/// dropout): `passes` more fills with the network's training dropout switched on, pass `i`
+/// drawing its masks from `DropoutRng::new(seed + i)`, and per `(frame, point)` the RMS
+/// distance (metres) of those fills from their mean, `sqrt(mean_i |p_i - p̄|²)`: the standard
+/// deviation of the 3-D point. Observed entries get 0. The positions returned are the deterministic fill (no dropout),
+/// the same as [`fill_with`]'s, so asking for the spread never changes the fill.
+///
+/// Deterministic: the same inputs, options and seed give the same spread bit for bit, on any
+/// number of threads. Costs `1 + passes` fills. A model whose config has no dropout cannot
+/// tell its confidence this way and is an error, as is `passes < 2`.
+pub fn fill_with_spread(
+    model: &LoadedModel,
+    positions: &Positions,
+    mask: &Mask,
+    fps: f64,
+    opts: &InferOptions,
+    passes: usize,
+    seed: u64,
+) -> Result<(Positions, Vec<f64>)> {
+    if passes < 2 {
+        return Err(Error::Invalid(format!(
+            "the spread needs at least 2 dropout passes, not {passes}"
+        )));
+    }
+    if model.config.dropout <= 0.0 {
+        return Err(Error::Invalid(
+            "the model has no dropout (config dropout 0), so dropout passes cannot measure its \
+             confidence"
+                .into(),
+        ));
+    }
+    let (main, _) = fill_with(model, positions, mask, fps, opts)?;
+    let n = positions.frames * positions.points;
+    // Welford's running mean and squared deviations: Σp and Σ|p|² would cancel badly for
+    // points metres from the origin with millimetre spreads.
+    let mut mean = vec![0.0f64; 3 * n];
+    let mut m2 = vec![0.0f64; n];
+    for i in 0..passes {
+        let mut rng = DropoutRng::new(seed.wrapping_add(i as u64));
+        let (pass, _) = fill_seeded(model, positions, mask, fps, opts, Some(&mut rng))?;
+        let k = (i + 1) as f64;
+        for s in 0..n {
+            if mask.data.get(s).copied().unwrap_or(true) {
+                continue;
+            }
+            let mut dot = 0.0;
+            for a in 0..3 {
+                let x = pass.data[3 * s + a];
+                let d = x - mean[3 * s + a];
+                mean[3 * s + a] += d / k;
+                dot += d * (x - mean[3 * s + a]);
+            }
+            m2[s] += dot;
+        }
+    }
+    let spread = m2
+        .iter()
+        .map(|v| (v / passes as f64).max(0.0).sqrt())
+        .collect();
+    Ok((main, spread))
+}
+
+/// [`fill_with`] with the network's dropout drawn from `dropout` when given.
+fn fill_seeded(
+    model: &LoadedModel,
+    positions: &Positions,
+    mask: &Mask,
+    fps: f64,
+    opts: &InferOptions,
+    dropout: Option<&mut DropoutRng>,
+) -> Result<(Positions, InferStats)> {
     check_input(model, positions, mask)?;
     if !(fps.is_finite() && fps > 0.0) {
         return Err(Error::Invalid(format!("frame rate {fps} must be positive")));
@@ -165,10 +239,10 @@ pub fn fill_with(
     let model_fps = model.config.fps as f64;
     let same_rate = (fps - model_fps).abs() <= 1e-9 * model_fps || positions.frames == 1;
     let (mut out, stats) = if same_rate {
-        fill_native(model, positions, mask, opts)?
+        fill_native(model, positions, mask, opts, dropout)?
     } else {
         let (p, m) = resample_masked(positions, mask, fps, model_fps);
-        let (filled, stats) = fill_native(model, &p, &m, opts)?;
+        let (filled, stats) = fill_native(model, &p, &m, opts, dropout)?;
         (
             resample_to(&filled, model_fps, fps, positions.frames),
             stats,
@@ -247,6 +321,7 @@ fn fill_native(
     positions: &Positions,
     mask: &Mask,
     opts: &InferOptions,
+    mut dropout: Option<&mut DropoutRng>,
 ) -> Result<(Positions, InferStats)> {
     let cfg = &model.config;
     let norm = &model.normalisation;
@@ -291,7 +366,7 @@ fn fill_native(
         let mt = Tensor::from_slice(&m, (n, window, c), &device)?;
         let y = model
             .mab
-            .forward(&xt, &mt, None)?
+            .forward(&xt, &mt, dropout.as_deref_mut())?
             .flatten_all()?
             .to_vec1::<f32>()?;
         stats.batches += 1;

@@ -1,0 +1,87 @@
+//! The dropout spread of `fill_with_spread` on a real CMU clip with a small seeded network:
+//! the fill is `fill_with`'s, the spread is deterministic, zero where observed, positive in
+//! the gap and moved by the seed.
+
+use mab_model::config::Config;
+use mab_model::data::load_clip;
+use mab_model::infer::{fill_with, fill_with_spread, InferOptions, LoadedModel};
+use mab_model::modelfile::ModelFile;
+use mab_model::network::init_varmap;
+use mab_model::preprocess::{Layout, Normalisation};
+use mab_motion::masks::{CMU_JOINTS, CMU_PARENTS};
+use mab_motion::{cmu, Mask, Positions};
+
+fn model(dropout: f32) -> LoadedModel {
+    let cfg = Config {
+        encoder_hidden: vec![48, 32],
+        attention_heads: 2,
+        head_dim: 16,
+        lstm_hidden: 16,
+        decoder_hidden: vec![32],
+        window: 32,
+        dropout,
+        ..Config::default()
+    };
+    let names: Vec<String> = CMU_JOINTS.iter().map(|s| s.to_string()).collect();
+    let train = clip("02_04");
+    let norm = Normalisation::from_training(&Layout::cmu(), &names, &[&train]).unwrap();
+    let (_, mab) = init_varmap(&cfg, 7).unwrap();
+    let mut file = ModelFile::new(cfg, names, CMU_PARENTS.to_vec());
+    file.normalisation = norm.to_json();
+    LoadedModel::from_parts(file, mab).unwrap()
+}
+
+fn clip(name: &str) -> Positions {
+    load_clip(&cmu::data_dir(), name, 120.0).expect("the shared CMU data")
+}
+
+#[test]
+fn dropout_spread_is_seeded_and_only_in_gaps() {
+    let m = model(0.4);
+    let x = clip("16_11").slice_frames(0, 200);
+    let mut mask = Mask::all_observed(x.frames, 31);
+    // The left forearm and hand (19, 20) for 60 frames.
+    for f in 70..130 {
+        for j in [19, 20] {
+            mask.set(f, j, false);
+        }
+    }
+    let opts = InferOptions::default();
+    let (plain, _) = fill_with(&m, &x, &mask, 120.0, &opts).unwrap();
+    let (filled, spread) = fill_with_spread(&m, &x, &mask, 120.0, &opts, 4, 99).unwrap();
+    assert_eq!(spread.len(), x.frames * 31);
+    let bits = |p: &Positions| p.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&filled), bits(&plain), "the spread changed the fill");
+    for f in 0..x.frames {
+        for j in 0..31 {
+            let s = spread[f * 31 + j];
+            if mask.observed(f, j) {
+                assert_eq!(s, 0.0, "frame {f} point {j}");
+            } else {
+                assert!(s.is_finite() && s > 0.0, "frame {f} point {j}: {s}");
+            }
+        }
+    }
+    let (_, again) = fill_with_spread(&m, &x, &mask, 120.0, &opts, 4, 99).unwrap();
+    assert_eq!(
+        spread.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        again.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
+    let (_, other) = fill_with_spread(&m, &x, &mask, 120.0, &opts, 4, 100).unwrap();
+    assert_ne!(spread, other, "the seed did not change the dropout masks");
+    // A different rate goes through resampling with the same dropout.
+    let (_, resampled) = fill_with_spread(&m, &x, &mask, 100.0, &opts, 3, 99).unwrap();
+    assert!((70..130).all(|f| resampled[f * 31 + 19] > 0.0));
+}
+
+#[test]
+fn too_few_passes_and_no_dropout_are_errors() {
+    let x = clip("16_11").slice_frames(0, 64);
+    let mut mask = Mask::all_observed(x.frames, 31);
+    mask.set(10, 5, false);
+    let opts = InferOptions::default();
+    let e = fill_with_spread(&model(0.4), &x, &mask, 120.0, &opts, 1, 0).unwrap_err();
+    assert!(e.to_string().contains("at least 2"), "{e}");
+    let e = fill_with_spread(&model(0.0), &x, &mask, 120.0, &opts, 8, 0).unwrap_err();
+    assert!(e.to_string().contains("no dropout"), "{e}");
+}
