@@ -167,8 +167,16 @@ def run(args, log=print):
 
     from mab_repair import core, native
 
+    from mab_repair.properties import resolve_method
+
     inputs = collect_inputs(args.input)
     os.makedirs(args.output, exist_ok=True)
+    method_used = args.method
+    if args.method == "default" and native.available():
+        method_used = resolve_method("default")
+        if method_used != "mab":
+            log(f"method: {method_used} (this libmab has no trained default model yet; "
+                f"--method mab --model FILE uses a model file)")
     input_real = {os.path.realpath(p) for p in inputs}
     entries = []
     planned = set()
@@ -253,6 +261,7 @@ def run(args, log=print):
         "library": native.library_path(),
         "library_error": native.load_error() or None,
         "method": args.method,
+        "method_used": method_used,
         "takes": entries,
         "ok": sum(1 for e in entries if e["status"] == "ok"),
         "failed": sum(1 for e in entries if e["status"] != "ok"),

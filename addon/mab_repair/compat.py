@@ -82,6 +82,15 @@ def new_fcurve(obj, action, data_path, index, group):
     return action.fcurves.new(data_path, index=index, action_group=group)
 
 
+def remove_fcurve(obj, action, fc):
+    if LAYERED_ACTIONS:
+        bag = channelbag(obj, action)
+        if bag is not None:
+            bag.fcurves.remove(fc)
+        return
+    action.fcurves.remove(fc)
+
+
 def assign_action(obj, action):
     """Make `action` obj's action, with a slot where the version has slots."""
     if obj.animation_data is None:

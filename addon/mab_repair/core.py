@@ -39,6 +39,20 @@ def armature_and_action(obj):
     return obj, anim.action
 
 
+def check_editable(obj, action):
+    """Refuse data that lives in another file: changes to a linked (library) action or
+    armature are not saved with this file and are lost when it reopens."""
+    for what, idb in (("armature", obj), ("action", action)):
+        lib = getattr(idb, "library", None)
+        if lib is not None:
+            raise RepairError(
+                f"{what} {idb.name!r} is linked from {lib.filepath}: its keys cannot be "
+                f"changed here (make it local first: Object > Relations > Make Local)")
+        if getattr(idb, "override_library", None) is not None:
+            raise RepairError(
+                f"{what} {idb.name!r} is a library override: make it local before repairing")
+
+
 def read_take(obj):
     obj, action = armature_and_action(obj)
     try:
@@ -363,6 +377,7 @@ def repair(scene, obj, *, selected_only=None, method=None, model_path=None, max_
     Returns a Result; raises RepairError when nothing can be done.
     """
     progress = progress or (lambda f: None)
+    check_editable(*armature_and_action(obj))
     s = obj.mab
     timings = {}
     t0 = time.perf_counter()
@@ -385,11 +400,19 @@ def repair(scene, obj, *, selected_only=None, method=None, model_path=None, max_
     if mask.all():
         raise RepairError(f"{obj.name}: the ranges lie outside the action's frames")
 
-    method = resolve_method(method or s.method)
-    model_path = s.model_path if model_path is None else model_path
+    requested = method or s.method
+    method = resolve_method(requested)
+    if requested == "default" and method != "mab":
+        report("INFO", f"{obj.name}: the library has no trained default model yet: "
+                       f"repairing with {method}")
+    model_path = model_file(obj) if model_path is None else model_path
     max_gap = s.max_gap if max_gap is None else max_gap
     keep_original = s.use_keep_original if keep_original is None else keep_original
 
+    joint_map = user_joint_map(obj, take)
+    if joint_map is not None and not any(joint_map.values()):
+        raise RepairError(f"{obj.name}: the bone map places no model joint on this rig: use "
+                          "Map Automatically, or fill in the rig points (Bone Mapping)")
     t1 = time.perf_counter()
     mpu = s.metres_per_unit
     out = native.repair(
@@ -402,7 +425,7 @@ def repair(scene, obj, *, selected_only=None, method=None, model_path=None, max_
         model_path=bpy.path.abspath(model_path) if model_path else None,
         max_gap=max_gap,
         mask_descendants=s.use_descendants,
-        joint_map=user_joint_map(obj, take),
+        joint_map=joint_map,
     )
     timings["library"] = time.perf_counter() - t1
     progress(0.7)
@@ -464,24 +487,67 @@ def store_report(obj, result):
     s.last_message = summary_line(obj, result)
 
 
-def user_joint_map(obj, take):
-    """The mapping edited in the panel ({bone: CMU joint}) when the user chose it, else None
-    (the library's built-in rules)."""
+def user_joint_map(obj, take=None):
+    """The mapping shown and edited in the panel ({model joint: rig point}) when the user chose
+    to use it, else None (the library's built-in rules, the same map unedited)."""
     s = obj.mab
-    if not s.use_edited_map:
+    if not s.use_edited_map or not len(s.bone_map):
         return None
-    names = set(take.names)
-    return {m.bone: m.joint for m in s.bone_map if m.joint and m.bone in names}
+    return {m.joint: m.point for m in s.bone_map}
 
 
-def refresh_mapping(obj):
-    """List every bone for the panel's editable map, keeping joints already typed in."""
+def _map_model(obj):
+    """The model whose joints the map is for: the one a MAB repair would use, else None (the
+    classical fills read a map against CMU's 31 joints)."""
     s = obj.mab
-    typed = {m.bone: m.joint for m in s.bone_map}
-    names, _ = keyio.bone_order(obj.data)
+    if resolve_method(s.method) != "mab":
+        return None
+    path = model_file(obj)
+    return native.model(bpy.path.abspath(path) if path else None)
+
+
+def model_file(obj):
+    """The model file chosen in the panel ('' = the library's embedded default)."""
+    from . import models
+
+    return models.chosen_path(obj.mab)
+
+
+def refresh_mapping(obj, scene=None, model_handle=False):
+    """Fill the panel's map from mab_skeleton_map (the library's built-in rules), keeping every
+    entry the user changed. Returns (mapped joints, rig bones no joint maps to)."""
+    s = obj.mab
+    scene = scene or bpy.context.scene
+    names, parents = keyio.bone_order(obj.data)
+    skel = rig.Skeleton(obj, names, parents)
+    ensure_units(scene, obj, skel)
+    if model_handle is False:
+        model_handle = _map_model(obj)
+    edited = {m.joint: m.point for m in s.bone_map if m.point != m.auto_point}
+    with native.Skeleton(abi_skeleton(skel, s.metres_per_unit)) as handle:
+        auto = native.skeleton_map(handle, model_handle)
+        points = list(handle.point_names)
+    joints = native.model_joints(model_handle)
+    s.rig_points.clear()
+    for p in points:
+        s.rig_points.add().name = p
     s.bone_map.clear()
-    for bone in names:
+    for joint, k in zip(joints, auto):
         item = s.bone_map.add()
-        item.bone = bone
-        item.joint = typed.get(bone, "")
-    return names
+        item.joint = joint
+        item.auto_point = points[k] if 0 <= k < len(points) else ""
+        item.point = edited.get(joint, item.auto_point)
+    return mapping_summary(obj, names)
+
+
+def mapping_summary(obj, names=None):
+    """(mapped joint count, bones of the rig that no mapped point belongs to)."""
+    s = obj.mab
+    if names is None:
+        names, _ = keyio.bone_order(obj.data)
+    used = {m.point for m in s.bone_map if m.point}
+    # A point is a bone's origin (its name) or its end ('<name>_end').
+    used_bones = {p[:-4] if p.endswith("_end") and p[:-4] in names else p for p in used}
+    unmapped = [n for n in names if n not in used_bones]
+    s.unmapped_bones = ", ".join(unmapped)
+    return len(used), unmapped

@@ -312,7 +312,46 @@ def runs(flags):
     return [(int(a), int(b) - 1) for a, b in zip(edges[0::2], edges[1::2])]
 
 
-def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None):
+class Journal:
+    """What a write changed, so that a write failing halfway can put every curve back.
+
+    Each curve is recorded before its first change: its keys (co, type, interpolation and,
+    where the write moves them, handles) and how many there were; curves the write created are
+    removed again. Costs nothing extra on the common path: the arrays are the ones the write
+    reads anyway.
+    """
+
+    def __init__(self, action, obj):
+        self.action = action
+        self.obj = obj
+        self.entries = []
+        self.created = []
+
+    def record(self, fc, n, **arrays):
+        self.entries.append((fc, n, {k: np.array(v, copy=True) for k, v in arrays.items()}))
+
+    def roll_back(self):
+        for fc, n, arrays in reversed(self.entries):
+            kp = fc.keyframe_points
+            if len(kp) > n:
+                # The added keys: every frame not among the recorded ones.
+                old = set(np.round(arrays["co"][0::2], 3).tolist())
+                co = np.empty(2 * len(kp), dtype=np.float32)
+                kp.foreach_get("co", co)
+                extra = [i for i, f in enumerate(np.round(co[0::2], 3).tolist()) if f not in old]
+                for i in reversed(extra):
+                    kp.remove(kp[i], fast=True)
+            for name, a in arrays.items():
+                if len(kp) * (2 if name in ("co", "handle_left", "handle_right") else 1) == a.size:
+                    kp.foreach_set(name, a)
+            fc.update()
+        for fc in reversed(self.created):
+            compat.remove_fcurve(self.obj, self.action, fc)
+        self.action.update_tag()
+
+
+def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None,
+                journal=None):
     """Put keys (frames[i], values[i]) on `fc`: existing keys on those frames take the new
     value, missing ones are added; every other key keeps its exact value, type and handles.
 
@@ -334,9 +373,11 @@ def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None
             if not np.any(interp == compat.BEZIER_VALUE):
                 co = np.empty(2 * n, dtype=np.float32)
                 co[0::2], co[1::2] = known
-                co[2 * idx + 1] = values
                 ktype = np.empty(n, dtype=np.uint8)
                 _timed("write", kp.foreach_get, "type", ktype)
+                if journal is not None:
+                    journal.record(fc, n, co=co, type=ktype)
+                co[2 * idx + 1] = values
                 ktype[idx] = key_type_value
                 _timed("write", kp.foreach_set, "co", co)
                 _timed("write", kp.foreach_set, "type", ktype)
@@ -373,6 +414,8 @@ def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None
         hit_idx = np.zeros(0, dtype=np.int64)
 
     bezier = bool(n) and bool(np.any(interp == compat.BEZIER_VALUE))
+    if journal is not None:
+        journal.record(fc, n, co=co, type=ktype, interpolation=interp)
     dy = values[hit] - co[2 * hit_idx + 1]
     co[2 * hit_idx + 1] = values[hit]
     ktype[hit_idx] = key_type_value
@@ -385,6 +428,8 @@ def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None
         if n:
             _timed("write", kp.foreach_get, "handle_left", hl)
             _timed("write", kp.foreach_get, "handle_right", hr)
+            if journal is not None:
+                journal.entries[-1][2].update(handle_left=hl.copy(), handle_right=hr.copy())
         # Replaced keys move with their handles, so a Bezier key keeps its shape.
         hl[2 * hit_idx + 1] += dy
         hr[2 * hit_idx + 1] += dy
@@ -413,7 +458,7 @@ def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None
     return int(hit.sum()), m
 
 
-def _ensure_curve(take, j, kind, i):
+def _ensure_curve(take, j, kind, i, journal=None):
     c = take.curves[j]
     fc = (c.rotation if kind == "rotation" else c.location)[i]
     if fc is not None:
@@ -422,6 +467,8 @@ def _ensure_curve(take, j, kind, i):
     path = rotation_path(c.mode)[0] if kind == "rotation" else "location"
     data_path = f'pose.bones["{bpy.utils.escape_identifier(name)}"].{path}'
     fc = compat.new_fcurve(take.obj, take.action, data_path, i, name)
+    if journal is not None:
+        journal.created.append(fc)
     (c.rotation if kind == "rotation" else c.location)[i] = fc
     return fc
 
@@ -462,6 +509,21 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
     """
     if key_type_value is None:
         key_type_value = compat.GENERATED_KEY_VALUE
+    journal = Journal(take.action, take.obj)
+    try:
+        written = _write_bones(take, new_rotations, new_locations, write, key_type_value, journal)
+    except BaseException:
+        # Halfway is never left behind: the curves go back to what they were, and the error
+        # goes on to the caller (which reports it; no undo step is made for a failed repair).
+        journal.roll_back()
+        raise
+    # Bulk writes do not tag the action as changed; undo, which keeps untagged data-blocks
+    # as they are in memory, would then not restore it.
+    take.action.update_tag()
+    return written
+
+
+def _write_bones(take, new_rotations, new_locations, write, key_type_value, journal):
     frames_all = np.arange(take.frame_start, take.frame_end + 1, dtype=np.float32)
     written = 0
     for j in np.flatnonzero(write.any(axis=0)):
@@ -479,18 +541,15 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
             ref = _neighbour_reference(take.channels[j].astype(np.float64), w, periodic=True)
             chans = rotations.to_euler_near(q, c.mode, ref)
         for i in range(chans.shape[-1]):
-            fc = _ensure_curve(take, j, "rotation", i)
+            fc = _ensure_curve(take, j, "rotation", i, journal)
             exact = take.frame_start if take.exact_curve(fc) else None
             written += sum(_merge_keys(fc, frames, chans[:, i], key_type_value,
-                                       take.cached_keys(fc), exact))
+                                       take.cached_keys(fc), exact, journal))
         # Only the root's location is part of the repair (the ABI carries no other bone's).
         if take.has_location[j] and take.parents[j] < 0:
             for i in range(3):
-                fc = _ensure_curve(take, j, "location", i)
+                fc = _ensure_curve(take, j, "location", i, journal)
                 exact = take.frame_start if take.exact_curve(fc) else None
                 written += sum(_merge_keys(fc, frames, new_locations[w, j, i], key_type_value,
-                                           take.cached_keys(fc), exact))
-    # Bulk writes do not tag the action as changed; undo, which keeps untagged data-blocks
-    # as they are in memory, would then not restore it.
-    take.action.update_tag()
+                                           take.cached_keys(fc), exact, journal))
     return written

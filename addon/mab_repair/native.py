@@ -17,8 +17,9 @@ import sys
 import numpy as np
 
 LIBRARY_NAMES = {"linux": "libmab.so", "darwin": "libmab.dylib", "win32": "mab.dll"}
-# The ABI version this module was written against (cbindings/mab.h).
-EXPECTED_ABI_VERSION = 1
+# The ABI version this module was written against (cbindings/mab.h): 2 adds
+# mab_skeleton_map, the automatic bone mapping the panel shows.
+EXPECTED_ABI_VERSION = 2
 
 _state = {"lib": None, "error": None, "path": None, "tried": None}
 
@@ -228,6 +229,41 @@ class MotionInfo(ctypes.Structure):
     ]
 
 
+class TrainOptions(ctypes.Structure):
+    _fields_ = [
+        ("epochs", c_size),
+        ("batch", c_size),
+        ("learning_rate", ctypes.c_double),
+        ("lambda", ctypes.c_double),
+        ("seed", ctypes.c_uint64),
+        ("max_steps_per_epoch", c_size),
+    ]
+
+
+class LayoutNames(ctypes.Structure):
+    _fields_ = [
+        ("root", ctypes.c_char_p),
+        ("left_shoulder", ctypes.c_char_p),
+        ("right_shoulder", ctypes.c_char_p),
+        ("head", ctypes.c_char_p),
+        ("left_foot", ctypes.c_char_p),
+        ("right_foot", ctypes.c_char_p),
+    ]
+
+
+class TrainerInfo(ctypes.Structure):
+    _fields_ = [
+        ("clips", c_size),
+        ("frames_given", c_size),
+        ("frames_used", c_size),
+        ("joints", c_size),
+        ("new_joint_set", ctypes.c_uint8),
+    ]
+
+
+# bool (*)(void *user, size_t epoch, size_t step, double loss): false cancels the run.
+PROGRESS_FN = ctypes.CFUNCTYPE(ctypes.c_bool, ctypes.c_void_p, c_size, c_size, ctypes.c_double)
+
 _ERR = (ctypes.c_char_p, c_size)  # every fallible call ends with (char *err, size_t err_len)
 _VP = ctypes.c_void_p
 _VPP = ctypes.POINTER(ctypes.c_void_p)
@@ -280,6 +316,20 @@ _SIGNATURES = {
     "mab_model_load_file": ([ctypes.c_char_p, _VPP, *_ERR], ctypes.c_uint32),
     "mab_model_free": ([_VP], None),
     "mab_model_get_info": ([_VP, ctypes.POINTER(ModelInfo), *_ERR], ctypes.c_uint32),
+    "mab_model_joint_name": ([_VP, c_size, ctypes.c_char_p, c_size, ctypes.POINTER(c_size),
+                              *_ERR], ctypes.c_uint32),
+    "mab_model_save": ([_VP, ctypes.c_char_p, *_ERR], ctypes.c_uint32),
+    "mab_skeleton_map": ([_VP, _VP, c_i32p, c_size, *_ERR], ctypes.c_uint32),
+    "mab_train_options_default": ([ctypes.POINTER(TrainOptions)], ctypes.c_uint32),
+    "mab_trainer_new": (
+        [_VP, ctypes.POINTER(ctypes.c_char_p), c_size, c_i32p, c_size,
+         ctypes.POINTER(LayoutNames), ctypes.POINTER(TrainOptions), _VPP, *_ERR],
+        ctypes.c_uint32),
+    "mab_trainer_free": ([_VP], None),
+    "mab_trainer_add_clip": ([_VP, c_f32p, c_size, c_u8p, c_size, c_size, ctypes.c_double,
+                              *_ERR], ctypes.c_uint32),
+    "mab_trainer_get_info": ([_VP, ctypes.POINTER(TrainerInfo), *_ERR], ctypes.c_uint32),
+    "mab_trainer_run": ([_VP, PROGRESS_FN, ctypes.c_void_p, _VPP, *_ERR], ctypes.c_uint32),
 }
 
 
@@ -410,9 +460,20 @@ class RepairOutput:
 _models = {}
 
 
+def _model_key(path):
+    if not path:
+        return ("", None)
+    try:
+        st = os.stat(path)
+        # A file rewritten in place (a fine-tune saved under the same name) loads afresh.
+        return (path, (st.st_mtime_ns, st.st_size))
+    except OSError:
+        return (path, None)
+
+
 def model(path=None):
-    """A loaded model handle (cached per path; None = the embedded default)."""
-    key = path or ""
+    """A loaded model handle (cached per path and file version; None = the embedded default)."""
+    key = _model_key(path)
     if key in _models:
         return _models[key]
     handle = ctypes.c_void_p()
@@ -420,8 +481,135 @@ def model(path=None):
         _call("mab_model_load_file", path.encode("utf-8"), ctypes.byref(handle))
     else:
         _call("mab_model_load_default", ctypes.byref(handle))
+    for old in [k for k in _models if k[0] == key[0]]:
+        # Another version of the same file: nothing else holds its handle (calls take the
+        # handle from here each time), so it can go.
+        library().mab_model_free(_models.pop(old))
     _models[key] = handle
     return handle
+
+
+def model_info(handle):
+    info = ModelInfo()
+    _call("mab_model_get_info", handle, ctypes.byref(info))
+    return {"joints": int(info.joints), "window": int(info.window), "fps": float(info.fps),
+            "parameters": int(info.parameters)}
+
+
+def model_joints(handle):
+    """The model's joint names, in its order (None: CMU's 31, what a NULL model stands for)."""
+    if handle is None:
+        from .cmu import CMU_JOINTS
+
+        return list(CMU_JOINTS)
+    n = model_info(handle)["joints"]
+    return [_string("mab_model_joint_name", handle, i) for i in range(n)]
+
+
+def save_model(handle, path):
+    _call("mab_model_save", handle, path.encode("utf-8"))
+
+
+def free_model(handle):
+    if handle:
+        library().mab_model_free(handle)
+
+
+def skeleton_map(skel, model_handle=None):
+    """mab_skeleton_map: for each of the filler's joints (the model's; None = CMU's 31) the rig
+    point (skel.point_names order) the built-in rules give it, or -1."""
+    joints = len(model_joints(model_handle))
+    out = np.full(joints, -1, dtype=np.int32)
+    _call("mab_skeleton_map", model_handle, skel.handle, out.ctypes.data_as(c_i32p), out.size)
+    return out
+
+
+class Trainer:
+    """A fine-tuning run (mab_trainer_*) on the model's own joint set.
+
+    Built and fed clips on Blender's thread; `run` blocks and is meant for a worker thread:
+    ctypes lets go of Python's lock for the call, and the progress callback takes it back
+    only for the moment it runs.
+    """
+
+    def __init__(self, model_handle, *, epochs=1, batch=0, learning_rate=0.0, seed=0,
+                 max_steps_per_epoch=0, joint_names=None, parents=None, layout=None):
+        """joint_names/parents: the clips' joint set when it is not the model's (its first
+        and last layers are then made anew), with `layout` {root, left_shoulder,
+        right_shoulder, head, left_foot, right_foot} naming the preprocessing's points."""
+        lib = library()
+        opts = TrainOptions()
+        lib.mab_train_options_default(ctypes.byref(opts))
+        opts.epochs = int(epochs)
+        if batch:
+            opts.batch = int(batch)
+        if learning_rate:
+            opts.learning_rate = float(learning_rate)
+        opts.seed = int(seed)
+        opts.max_steps_per_epoch = int(max_steps_per_epoch)
+        self.options = opts
+        handle = ctypes.c_void_p()
+        if joint_names is None:
+            _call("mab_trainer_new", model_handle, None, 0, None, 0, None, ctypes.byref(opts),
+                  ctypes.byref(handle))
+        else:
+            J = len(joint_names)
+            names = (ctypes.c_char_p * J)(*[n.encode("utf-8") for n in joint_names])
+            par = _i32(parents)
+            lay = LayoutNames(**{k: v.encode("utf-8") for k, v in layout.items()})
+            _call("mab_trainer_new", model_handle, names, J, par[1], par[2], ctypes.byref(lay),
+                  ctypes.byref(opts), ctypes.byref(handle))
+        self._lib = lib
+        self.handle = handle
+
+    def add_clip(self, positions, mask, fps):
+        """positions (T, joints, 3) metres y up, mask (T, joints) 1 = valid ground truth."""
+        pos = _f32(positions)
+        mk = _u8(mask)
+        _call("mab_trainer_add_clip", self.handle, pos[1], pos[2], mk[1], mk[2],
+              int(positions.shape[0]), float(fps))
+
+    def info(self):
+        i = TrainerInfo()
+        _call("mab_trainer_get_info", self.handle, ctypes.byref(i))
+        return {"clips": int(i.clips), "frames_given": int(i.frames_given),
+                "frames_used": int(i.frames_used), "joints": int(i.joints),
+                "new_joint_set": bool(i.new_joint_set)}
+
+    def run(self, progress=None):
+        """Train; returns the new model handle (the caller frees it). `progress(epoch, step,
+        loss)` returning False cancels: MabError with status MAB_STATUS_CANCELLED."""
+        failure = []
+
+        def trampoline(user, epoch, step, loss):
+            if progress is None:
+                return True
+            try:
+                return bool(progress(int(epoch), int(step), float(loss)))
+            except BaseException as exc:  # an exception cannot cross into the library
+                failure.append(exc)
+                return False
+
+        callback = PROGRESS_FN(trampoline)
+        out = ctypes.c_void_p()
+        try:
+            _call("mab_trainer_run", self.handle, callback, None, ctypes.byref(out))
+        except MabError:
+            if failure:
+                raise failure[0] from None
+            raise
+        return out
+
+    def close(self):
+        if self.handle:
+            self._lib.mab_trainer_free(self.handle)
+            self.handle = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
 
 
 def default_model_available():
@@ -440,7 +628,8 @@ def default_model_available():
 def repair(skeleton, rotations, root_translations, mask, *, fps, method="spline",
            model_path=None, max_gap=0, mask_descendants=True, joint_map=None):
     """mab_repair on numpy arrays. rotations (T, J, 4), root_translations (T, 3) metres,
-    mask (T, J) 1 = trusted. joint_map: {bone name: CMU joint name} or None."""
+    mask (T, J) 1 = trusted. joint_map: {model joint: rig point name} or None (the library's
+    built-in rules)."""
     T = rotations.shape[0]
     if method not in METHOD:
         raise MabError(3, "MAB_STATUS_INVALID_VALUE", f"unknown method {method!r}")
@@ -458,7 +647,8 @@ def repair(skeleton, rotations, root_translations, mask, *, fps, method="spline"
         mk = _u8(mask)
         jm = (None, None, 0)
         if joint_map is not None:
-            jm = _i32(_joint_map_indices(skel, joint_map))
+            joints = model_joints(mdl) if mdl is not None else None
+            jm = _i32(_joint_map_indices(skel, joint_map, joints))
         result = ctypes.c_void_p()
         _call("mab_repair", mdl, skel.handle, rot[1], rot[2], tr[1], tr[2], mk[1], mk[2], T,
               jm[1], jm[2], ctypes.byref(opts), ctypes.byref(result))
@@ -468,20 +658,27 @@ def repair(skeleton, rotations, root_translations, mask, *, fps, method="spline"
             library().mab_repair_result_free(result)
 
 
-def _joint_map_indices(skel, joint_map):
-    """{bone: CMU joint} -> int32[31], rig point per CMU joint (the bone's end point: the
-    origin of its first child or its own end point)."""
-    from .cmu import CMU_JOINTS
+def _joint_map_indices(skel, joint_map, joints=None):
+    """{model joint: rig point name} -> int32[model joints]: for each of the filler's joints
+    (`joints`, default CMU's 31) the rig point (mab_skeleton_point_name order) or -1."""
+    if joints is None:
+        from .cmu import CMU_JOINTS
 
+        joints = list(CMU_JOINTS)
     index = {n: i for i, n in enumerate(skel.point_names)}
-    out = np.full(len(CMU_JOINTS), -1, dtype=np.int32)
-    for bone, joint in joint_map.items():
-        if joint not in CMU_JOINTS:
+    out = np.full(len(joints), -1, dtype=np.int32)
+    for joint, point in joint_map.items():
+        if joint not in joints:
             raise MabError(5, "MAB_STATUS_UNKNOWN_JOINT",
-                           f"bone {bone!r} is mapped to {joint!r}, which is not a CMU joint")
-        point = index.get(bone)
-        if point is not None:
-            out[CMU_JOINTS.index(joint)] = point
+                           f"the map names {joint!r}, which is not a joint of the model")
+        if not point:
+            continue
+        p = index.get(point)
+        if p is None:
+            raise MabError(5, "MAB_STATUS_UNKNOWN_JOINT",
+                           f"model joint {joint!r} is mapped to {point!r}, which is not a point "
+                           f"of this rig")
+        out[joints.index(joint)] = p
     return out
 
 

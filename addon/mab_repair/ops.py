@@ -5,7 +5,7 @@ import traceback
 import bpy
 from bpy.props import BoolProperty, EnumProperty
 
-from . import compat, core, native
+from . import compat, core, finetune, native
 
 
 def _armature(context):
@@ -235,10 +235,10 @@ class MAB_OT_repair(bpy.types.Operator):
 
 
 class MAB_OT_mapping_refresh(bpy.types.Operator):
-    """List the armature's bones to type a CMU joint for any the built-in rules miss"""
+    """Map the model's joints to this rig with the library's built-in rules (keeps your edits)"""
 
     bl_idname = "mab.mapping_refresh"
-    bl_label = "List Bones"
+    bl_label = "Map Automatically"
     bl_options = {"REGISTER", "UNDO"}
 
     @classmethod
@@ -246,8 +246,194 @@ class MAB_OT_mapping_refresh(bpy.types.Operator):
         return _poll_armature(cls, context, need_action=False)
 
     def execute(self, context):
-        names = core.refresh_mapping(_armature(context))
-        self.report({"INFO"}, f"{len(names)} bones listed")
+        obj = _armature(context)
+        if not native.available():
+            self.report({"ERROR"}, native.load_error())
+            return {"CANCELLED"}
+        try:
+            mapped, unmapped = core.refresh_mapping(obj, context.scene)
+        except (core.RepairError, native.MabError, native.LibraryError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        except Exception as exc:
+            return _unexpected(self, exc)
+        joints = len(obj.mab.bone_map)
+        self.report({"INFO"}, f"{mapped} of {joints} model joints mapped"
+                              + (f"; unmapped bones (left untouched): {', '.join(unmapped)}"
+                                 if unmapped else ""))
+        return {"FINISHED"}
+
+
+class MAB_OT_mapping_reset(bpy.types.Operator):
+    """Undo your edits of the active map entry (back to the automatic choice)"""
+
+    bl_idname = "mab.mapping_reset"
+    bl_label = "Reset Entry"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = _armature(context)
+        return obj is not None and 0 <= obj.mab.active_map < len(obj.mab.bone_map)
+
+    def execute(self, context):
+        obj = _armature(context)
+        m = obj.mab.bone_map[obj.mab.active_map]
+        m.point = m.auto_point
+        core.mapping_summary(obj)
+        return {"FINISHED"}
+
+
+class MAB_OT_finetune(bpy.types.Operator):
+    """Fine-tune the model on clean motion in the background (Esc or Cancel stops it; the
+    scene and the earlier model stay as they were)"""
+
+    bl_idname = "mab.finetune"
+    bl_label = "Fine-tune"
+    # No UNDO: the scene is not changed (the model goes to the user folder).
+    bl_options = {"REGISTER"}
+
+    _timer = None
+    _job = None
+
+    @classmethod
+    def poll(cls, context):
+        if not _poll_armature(cls, context, need_action=False):
+            return False
+        job = finetune.current["job"]
+        if job is not None and job.running:
+            cls.poll_message_set("A fine-tune is running")
+            return False
+        return True
+
+    def _start(self, context):
+        obj = _armature(context)
+        if not native.available():
+            self.report({"ERROR"}, native.load_error())
+            return None
+        try:
+            return finetune.start(context.scene, obj)
+        except (finetune.FineTuneError, core.RepairError, native.MabError,
+                native.LibraryError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return None
+
+    def invoke(self, context, event):
+        try:
+            job = self._start(context)
+        except Exception as exc:
+            return _unexpected(self, exc)
+        if job is None:
+            return {"CANCELLED"}
+        self._job = job
+        self._obj_name = job.obj_name
+        wm = context.window_manager
+        # Polled from a timer: Blender's thread only reads the job's counters, the UI stays live.
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 100)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        # From a script (no window to run modally in): the same job, waited for here.
+        try:
+            job = self._start(context)
+            if job is None:
+                return {"CANCELLED"}
+            job.wait()
+            return self._end(context, job)
+        except Exception as exc:
+            return _unexpected(self, exc)
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC":
+            job.cancel()
+            return {"RUNNING_MODAL"}
+        if event.type == "TIMER":
+            context.window_manager.progress_update(int(100 * job.fraction()))
+            _redraw(context)
+            if not job.running:
+                return self._end(context, job)
+        return {"PASS_THROUGH"}
+
+    def _end(self, context, job):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+            wm.progress_end()
+        obj = bpy.data.objects.get(job.obj_name)
+        state = finetune.finish(job, obj)
+        _redraw(context)
+        if state == "done":
+            self.report({"INFO"}, job.message)
+            return {"FINISHED"}
+        self.report({"WARNING"} if state == "cancelled" else {"ERROR"}, job.message)
+        return {"CANCELLED"}
+
+
+def _redraw(context):
+    for window in context.window_manager.windows:
+        for area in window.screen.areas:
+            if area.type in ("VIEW_3D", "GRAPH_EDITOR"):
+                area.tag_redraw()
+
+
+class MAB_OT_finetune_cancel(bpy.types.Operator):
+    """Stop the running fine-tune (nothing is saved, the earlier model stays)"""
+
+    bl_idname = "mab.finetune_cancel"
+    bl_label = "Cancel Fine-tune"
+
+    @classmethod
+    def poll(cls, context):
+        job = finetune.current["job"]
+        return job is not None and job.running
+
+    def execute(self, context):
+        finetune.current["job"].cancel()
+        return {"FINISHED"}
+
+
+class MAB_OT_finetune_action_add(bpy.types.Operator):
+    """Add a clean action to fine-tune on (the active action when none is listed)"""
+
+    bl_idname = "mab.finetune_action_add"
+    bl_label = "Add Action"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_armature(cls, context, need_action=False)
+
+    def execute(self, context):
+        s = _armature(context).mab
+        item = s.finetune_actions.add()
+        anim = _armature(context).animation_data
+        item.name = anim.action.name if anim and anim.action else ""
+        s.active_finetune_action = len(s.finetune_actions) - 1
+        return {"FINISHED"}
+
+
+class MAB_OT_finetune_action_remove(bpy.types.Operator):
+    """Remove the active action from the fine-tuning list"""
+
+    bl_idname = "mab.finetune_action_remove"
+    bl_label = "Remove Action"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = _armature(context)
+        return obj is not None and len(obj.mab.finetune_actions) > 0
+
+    def execute(self, context):
+        s = _armature(context).mab
+        i = s.active_finetune_action
+        if 0 <= i < len(s.finetune_actions):
+            s.finetune_actions.remove(i)
+            s.active_finetune_action = max(min(i, len(s.finetune_actions) - 1), 0)
         return {"FINISHED"}
 
 
@@ -281,6 +467,11 @@ classes = (
     MAB_OT_detect,
     MAB_OT_repair,
     MAB_OT_mapping_refresh,
+    MAB_OT_mapping_reset,
+    MAB_OT_finetune,
+    MAB_OT_finetune_cancel,
+    MAB_OT_finetune_action_add,
+    MAB_OT_finetune_action_remove,
 )
 
 

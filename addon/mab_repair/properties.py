@@ -55,11 +55,23 @@ class MAB_PG_bone_report(bpy.types.PropertyGroup):
 
 
 class MAB_PG_bone_map(bpy.types.PropertyGroup):
-    bone: StringProperty(name="Bone", description="Bone of this armature")
-    joint: StringProperty(
-        name="Model joint",
-        description="CMU joint this bone drives (empty: unmapped, left untouched)",
+    joint: StringProperty(name="Model joint", description="Joint of the model (the filler)")
+    point: StringProperty(
+        name="Rig point",
+        description="The rig's point (a bone's head, or '<bone>_end' for its tip) that is this "
+                    "joint; empty: unmapped",
     )
+    auto_point: StringProperty(name="Automatic", description="What the built-in rules chose")
+
+
+class MAB_PG_name(bpy.types.PropertyGroup):
+    name: StringProperty(name="Name")
+
+
+def _model_items(self, context):
+    from . import models
+
+    return models.enum_items(self, context)
 
 
 class MAB_PG_settings(bpy.types.PropertyGroup):
@@ -85,8 +97,13 @@ class MAB_PG_settings(bpy.types.PropertyGroup):
     fps_source: StringProperty(name="Found from")
 
     method: EnumProperty(name="Method", items=METHODS, default="default")
+    model_choice: EnumProperty(
+        name="Model", items=_model_items,
+        description="The model MAB repairs with: the embedded default, one you fine-tuned, "
+                    "or another file",
+    )
     model_path: StringProperty(
-        name="Model", description="Model file (empty: the library's embedded default)",
+        name="Model file", description="Model file (with Model set to Other file)",
         subtype="FILE_PATH",
     )
     max_gap: IntProperty(
@@ -128,14 +145,43 @@ class MAB_PG_settings(bpy.types.PropertyGroup):
     )
 
     bone_map: CollectionProperty(type=MAB_PG_bone_map)
+    rig_points: CollectionProperty(type=MAB_PG_name)
     active_map: IntProperty(default=0)
     use_edited_map: BoolProperty(
-        name="Use edited mapping",
-        description="Map bones as typed in the list instead of the library's built-in rules",
+        name="Use this mapping",
+        description="Repair with the map listed below (as edited) instead of the library's "
+                    "built-in rules",
         default=False,
     )
     mapping_scheme: StringProperty(name="Mapping", description="The rule the last repair mapped with")
-    unmapped: StringProperty(name="Unmapped", description="Marked bones the last repair left untouched")
+    unmapped: StringProperty(name="Unmapped", description="Bones the last repair left untouched")
+    unmapped_bones: StringProperty(name="Unmapped bones",
+                                   description="Bones no mapped joint belongs to (left untouched)")
+
+    finetune_source: EnumProperty(
+        name="Train on", default="TAKE",
+        items=(("TAKE", "This take", "The frames of this armature's action outside every "
+                                     "marked range"),
+               ("ACTIONS", "Chosen actions", "Clean actions listed below, played on this rig")),
+    )
+    finetune_actions: CollectionProperty(type=MAB_PG_name)
+    active_finetune_action: IntProperty(default=0)
+    finetune_epochs: IntProperty(name="Epochs", default=1, min=1, max=1000)
+    finetune_max_steps: IntProperty(
+        name="Steps per epoch", description="At most this many steps per epoch (0: a full pass)",
+        default=0, min=0,
+    )
+    finetune_batch: IntProperty(
+        name="Batch", description="Windows per step (0: the library's default, 96)",
+        default=0, min=0, max=4096,
+    )
+    finetune_learning_rate: FloatProperty(
+        name="Learning rate", description="0: the library's default (1e-4)", default=0.0,
+        min=0.0, precision=6,
+    )
+    finetune_name: StringProperty(
+        name="Save as", description="Name of the fine-tuned model (empty: <armature>-finetuned)",
+    )
 
     report: CollectionProperty(type=MAB_PG_bone_report)
     active_report: IntProperty(default=0)
@@ -143,7 +189,7 @@ class MAB_PG_settings(bpy.types.PropertyGroup):
     last_message: StringProperty(name="Last result")
 
 
-classes = (MAB_PG_range, MAB_PG_bone_report, MAB_PG_bone_map, MAB_PG_settings)
+classes = (MAB_PG_range, MAB_PG_bone_report, MAB_PG_bone_map, MAB_PG_name, MAB_PG_settings)
 
 
 def register():

@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import native
+from . import finetune, native
 from .properties import resolve_method
 
 
@@ -40,9 +40,19 @@ class MAB_UL_bone_map(bpy.types.UIList):
     bl_idname = "MAB_UL_bone_map"
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
-        row = layout.row()
-        row.label(text=item.bone, icon="BONE_DATA")
-        row.prop(item, "joint", text="", emboss=True)
+        split = layout.split(factor=0.4)
+        edited = item.point != item.auto_point
+        split.label(text=item.joint, icon="GREASEPENCIL" if edited else "BONE_DATA")
+        row = split.row()
+        row.alert = not item.point
+        row.prop_search(item, "point", data, "rig_points", text="")
+
+
+class MAB_UL_names(bpy.types.UIList):
+    bl_idname = "MAB_UL_names"
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        layout.prop_search(item, "name", bpy.data, "actions", text="", icon="ACTION")
 
 
 def _armature(context):
@@ -156,9 +166,14 @@ class _Repair(_Base):
         col = layout.column()
         col.prop(s, "method")
         if s.method == "default":
-            col.label(text=f"uses {resolve_method('default')} now")
+            if resolve_method("default") == "mab":
+                col.label(text="uses MAB (the embedded model)")
+            else:
+                col.label(text="uses Spline: this libmab has no trained model", icon="INFO")
         if resolve_method(s.method) == "mab":
-            col.prop(s, "model_path")
+            col.prop(s, "model_choice")
+            if s.model_choice == "FILE":
+                col.prop(s, "model_path")
         col.prop(s, "max_gap")
         col.prop(s, "use_keep_original")
         col.prop(s, "use_selected_only")
@@ -187,18 +202,63 @@ class _Mapping(_Base):
         layout = self.layout
         s = _armature(context).mab
         col = layout.column()
-        col.label(text="Built in: CMU ASF, cgspeed BVH (both namings)")
         if s.mapping_scheme:
             col.label(text=f"last repair mapped by: {s.mapping_scheme}")
         if s.unmapped:
             box = col.box()
-            box.label(text="Unmapped (left untouched):", icon="ERROR")
+            box.label(text="Left untouched by the last repair:", icon="ERROR")
             box.label(text=s.unmapped)
-        col.prop(s, "use_edited_map")
-        if s.use_edited_map:
-            col.operator("mab.mapping_refresh")
-            if len(s.bone_map):
-                col.template_list("MAB_UL_bone_map", "", s, "bone_map", s, "active_map", rows=5)
+        col.operator("mab.mapping_refresh", icon="FILE_REFRESH")
+        if len(s.bone_map):
+            col.label(text="Model joint: rig point (edit to correct)")
+            row = col.row()
+            row.template_list("MAB_UL_bone_map", "", s, "bone_map", s, "active_map", rows=6)
+            row.operator("mab.mapping_reset", icon="LOOP_BACK", text="")
+            col.prop(s, "use_edited_map")
+            if s.unmapped_bones:
+                box = col.box()
+                box.label(text="Bones no joint maps to (left untouched):", icon="INFO")
+                box.label(text=s.unmapped_bones)
+
+
+class _FineTune(_Base):
+    bl_label = "Fine-tune"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        s = _armature(context).mab
+        job = finetune.current["job"]
+        col = layout.column()
+        col.prop(s, "model_choice", text="Start from")
+        if s.model_choice == "FILE":
+            col.prop(s, "model_path")
+        col.prop(s, "finetune_source")
+        if s.finetune_source == "ACTIONS":
+            row = col.row()
+            row.template_list("MAB_UL_names", "", s, "finetune_actions", s,
+                              "active_finetune_action", rows=3)
+            sub = row.column(align=True)
+            sub.operator("mab.finetune_action_add", icon="ADD", text="")
+            sub.operator("mab.finetune_action_remove", icon="REMOVE", text="")
+        row = col.row(align=True)
+        row.prop(s, "finetune_epochs")
+        row.prop(s, "finetune_max_steps", text="Steps")
+        row = col.row(align=True)
+        row.prop(s, "finetune_batch")
+        row.prop(s, "finetune_learning_rate", text="LR")
+        col.prop(s, "finetune_name")
+        if job is not None and job.running:
+            box = layout.box()
+            box.label(text=f"Fine-tuning {job.obj_name}: {100 * job.fraction():.0f}%",
+                      icon="SORTTIME")
+            box.label(text=job.status_line())
+            box.operator("mab.finetune_cancel", icon="CANCEL", text="Cancel")
+        else:
+            layout.operator("mab.finetune", icon="PLAY")
+            if job is not None and job.message:
+                layout.label(text=job.message,
+                             icon="CHECKMARK" if job.state == "done" else "INFO")
 
 
 def _panels():
@@ -207,7 +267,8 @@ def _panels():
     for space, prefix in (("VIEW_3D", "VIEW3D"), ("GRAPH_EDITOR", "GRAPH")):
         parent_id = f"MAB_PT_{prefix}_main"
         for base, suffix in ((_Main, "main"), (_Ranges, "ranges"), (_Units, "units"),
-                             (_Detect, "detect"), (_Repair, "repair"), (_Mapping, "mapping")):
+                             (_Detect, "detect"), (_Repair, "repair"), (_Mapping, "mapping"),
+                             (_FineTune, "finetune")):
             attrs = {"bl_space_type": space, "bl_idname": f"MAB_PT_{prefix}_{suffix}"}
             if suffix != "main":
                 attrs["bl_parent_id"] = parent_id
@@ -215,7 +276,7 @@ def _panels():
     return out
 
 
-classes = [MAB_UL_ranges, MAB_UL_report, MAB_UL_bone_map]
+classes = [MAB_UL_ranges, MAB_UL_report, MAB_UL_bone_map, MAB_UL_names]
 panels = []
 
 

@@ -63,14 +63,34 @@ def test_mab_without_a_model_is_reported(tmp_path, lib):
 def test_unmappable_skeleton_is_reported(tmp_path, lib):
     obj, record = open_fixture("walk_08_01", tmp_path)
     core.add_range(obj, "LeftForeArm", 41, 70)
-    # A map the user typed that names no joint the model has: refused with the reason.
+    # A map that places no joint on the rig: refused with the reason.
     core.refresh_mapping(obj)
     obj.mab.use_edited_map = True
-    obj.mab.bone_map[0].joint = "no_such_joint"
-    with pytest.raises(native.MabError, match="not a CMU joint"):
+    for m in obj.mab.bone_map:
+        m.point = ""
+    with pytest.raises(core.RepairError, match="places no model joint"):
         core.repair(bpy.context.scene, obj, keep_original=False, report=lambda lvl, msg: None)
-    with pytest.raises(RuntimeError, match="not a CMU joint"):
+    with pytest.raises(RuntimeError, match="places no model joint"):
         bpy.ops.mab.repair()
+    # A rig with no bone the built-in rules know is refused too, by the automatic mapping.
+    arm = bpy.data.armatures.new("Odd")
+    odd = bpy.data.objects.new("Odd", arm)
+    bpy.context.scene.collection.objects.link(odd)
+    bpy.context.view_layer.objects.active = odd
+    bpy.ops.object.mode_set(mode="EDIT")
+    prev = None
+    for i, name in enumerate(("aa", "bb", "cc")):
+        e = arm.edit_bones.new(name)
+        e.head = (0, 0, i)
+        e.tail = (0, 0, i + 1)
+        e.parent = prev
+        prev = e
+    bpy.ops.object.mode_set(mode="OBJECT")
+    with pytest.raises(native.MabError) as exc:
+        core.refresh_mapping(odd)
+    assert exc.value.name == "MAB_STATUS_UNKNOWN_JOINT"
+    with pytest.raises(RuntimeError, match="mab_skeleton_map"):
+        bpy.ops.mab.mapping_refresh()
 
 
 def test_missing_library_names_every_path_tried(tmp_path, monkeypatch):

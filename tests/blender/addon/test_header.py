@@ -26,6 +26,9 @@ STRUCTS = {
     "mab_repair_options": native.RepairOptions,
     "mab_repair_counts": native.RepairCounts,
     "mab_bone_report": native.BoneReport,
+    "mab_train_options": native.TrainOptions,
+    "mab_layout_names": native.LayoutNames,
+    "mab_trainer_info": native.TrainerInfo,
 }
 
 
@@ -55,3 +58,15 @@ def test_ctypes_struct_matches_header(name):
     for (f, ctype), (_, ctext) in zip(ours, fields):
         expected = C_TYPES.get(ctext) or STRUCTS.get(ctext)
         assert expected is ctype, (name, f, ctext)
+
+
+def test_abi_version_matches_header():
+    text = open(HEADER).read()
+    m = re.search(r"#define MAB_ABI_VERSION (\d+)", text)
+    assert m, "no MAB_ABI_VERSION in the header"
+    if int(m.group(1)) != native.EXPECTED_ABI_VERSION:
+        pytest.fail(f"cbindings/mab.h is ABI {m.group(1)}, native.py expects "
+                    f"{native.EXPECTED_ABI_VERSION}")
+    # Every call the add-on binds is declared in the header, with the name it binds.
+    for name in native._SIGNATURES:
+        assert re.search(rf"\b{name}\(", text), name

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Blender 3.4 in a real window under Xvfb (the bpy wheels cannot open one): checks that a repair
-# is one undo step that undo reverts and redo restores, and takes a screenshot of the panel on
-# the repaired take (target/addon/screenshot_panel.png, or $MAB_SCREENSHOT).
+# is one undo step that undo reverts and redo restores, takes a screenshot of the panel on
+# the repaired take, then runs a fine-tune from the button (modal: Blender's main loop keeps
+# turning) and cancels it with Esc (nothing saved). The screenshot goes to
+# target/addon/screenshot_panel.png, or $MAB_SCREENSHOT.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../../../.." && pwd)"
@@ -35,12 +37,16 @@ checks = [
     ("undo kept the marked ranges", r.get("ranges_after_undo", 0) > 0),
     ("redo brought the repair back", r.get("repaired_after_redo") is True),
     ("screenshot written", r.get("screenshot_bytes", 0) > 10000),
+    ("fine-tune runs modally", r.get("finetune_invoke") == ["RUNNING_MODAL"]),
+    ("UI kept running during the fine-tune", r.get("finetune_ticks", 0) >= 3),
+    ("Esc cancelled the fine-tune", r.get("finetune_state") == "cancelled"),
+    ("a cancelled fine-tune saved nothing", r.get("finetune_saved") is False),
 ]
 failed = 0
 for name, ok in checks:
     print(("ok   " if ok else "FAIL ") + name)
     failed += not ok
-for k in ("curves_differing_after_undo", "curves_differing_repaired", "action_after_undo", "actions_after_undo"):
+for k in ("finetune_ticks", "finetune_esc", "finetune_message", "curves_differing_after_undo", "curves_differing_repaired", "action_after_undo", "actions_after_undo"):
     if k in r:
         print(f"     {k}: {r[k]}")
 if r.get("error"):

@@ -14,7 +14,7 @@ sys.path.insert(0, os.path.join(REPO, "addon"))
 import numpy as np  # noqa: E402
 
 import mab_repair  # noqa: E402
-from mab_repair import compat, core  # noqa: E402
+from mab_repair import compat, core, finetune  # noqa: E402
 
 args = sys.argv[sys.argv.index("--") + 1:]
 RESULT = args[args.index("--result") + 1]
@@ -132,6 +132,57 @@ def step_shot():
             bpy.ops.screen.screenshot(filepath=SHOT)
         result["screenshot"] = SHOT
         result["screenshot_bytes"] = os.path.getsize(SHOT) if os.path.exists(SHOT) else 0
+        bpy.app.timers.register(step_finetune_start, first_interval=0.5)
+    except Exception:
+        finish(traceback.format_exc())
+    return None
+
+
+TINY = os.path.join(REPO, "blend_fixtures", "tiny_cmu31.safetensors")
+
+
+def step_finetune_start():
+    """The Fine-tune button as the animator presses it: a long run, modal, in the window."""
+    try:
+        win, area, region = view3d()
+        s = bpy.data.objects[NAME].mab
+        s.model_choice = "FILE"
+        s.model_path = TINY
+        s.finetune_epochs = 500
+        s.finetune_max_steps = 0
+        s.finetune_batch = 4
+        s.finetune_name = "window-test"
+        result["finetune_ticks"] = 0
+        with bpy.context.temp_override(window=win, area=area, region=region):
+            result["finetune_invoke"] = sorted(bpy.ops.mab.finetune("INVOKE_DEFAULT"))
+        bpy.app.timers.register(step_finetune_tick, first_interval=0.05)
+    except Exception:
+        finish(traceback.format_exc())
+    return None
+
+
+def step_finetune_tick():
+    """Counts turns of Blender's main loop while the trainer runs (a frozen UI would count
+    none), then presses Esc as the user would, and checks that nothing was saved."""
+    try:
+        job = finetune.current["job"]
+        if job is None:
+            finish("the Fine-tune button started no job")
+            return None
+        if job.running:
+            result["finetune_ticks"] += 1
+            if job.step >= 3 and not result.get("finetune_esc"):
+                win, area, _ = view3d()
+                x, y = area.x + area.width // 2, area.y + area.height // 2
+                win.event_simulate(type="ESC", value="PRESS", x=x, y=y)
+                win.event_simulate(type="ESC", value="RELEASE", x=x, y=y)
+                result["finetune_esc"] = job.step
+            if result["finetune_ticks"] > 1200:
+                job.cancel()
+            return 0.05
+        result["finetune_state"] = job.state
+        result["finetune_message"] = job.message
+        result["finetune_saved"] = os.path.exists(job.out_path)
         finish()
     except Exception:
         finish(traceback.format_exc())
