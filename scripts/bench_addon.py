@@ -1,7 +1,11 @@
 """End-to-end repair benchmark of the Blender add-on: one 31-bone x 10,000-frame action.
 
     .venv-bpy50/bin/python scripts/bench_addon.py [--frames 10000] [--method spline]
-        [--repeat 3] [--json OUT.json]
+        [--repeat 3] [--json OUT.json] [--addon DIR]
+    blender -b --factory-startup --python scripts/bench_addon.py -- [same options]
+
+--addon names the folder holding the mab_repair package to measure (default: this tree's
+addon/), so two versions of the add-on can be timed on the same machine at the same time.
 
 The action is real CMU motion: the cgspeed BVH clips that share one skeleton (the
 MotionBuilder-named ones), imported with Blender's importer and laid end to end until the
@@ -24,7 +28,11 @@ import time
 
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="mab-bench-"))
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "addon"))
+ARGV = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+ADDON = os.path.join(ROOT, "addon")
+if "--addon" in ARGV:
+    ADDON = os.path.abspath(ARGV[ARGV.index("--addon") + 1])
+sys.path.insert(0, ADDON)
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
@@ -97,6 +105,7 @@ def main(argv):
     p.add_argument("--method", default="spline", choices=("spline", "linear", "mab"))
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--json")
+    p.add_argument("--addon", help="folder holding the mab_repair package to measure")
     args = p.parse_args(argv)
     if not native.available():
         sys.exit(native.load_error())
@@ -128,7 +137,7 @@ def main(argv):
         bpy.data.actions.remove(work)
     best = min(runs, key=lambda r: r["total"])
     summary = {
-        "blender": bpy.app.version_string, "bones": len(obj.data.bones), "frames": args.frames,
+        "blender": bpy.app.version_string, "addon": os.path.dirname(mab_repair.__file__), "bones": len(obj.data.bones), "frames": args.frames,
         "ranges": len(obj.mab.ranges), "method": args.method, "library": native.library_path(),
         "best": best, "runs": runs,
         "target_met": best["total"] < 2.0 and best["key_io"] < best["total"] / 3,
@@ -141,4 +150,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    code = main(ARGV)
+    sys.stdout.flush()
+    # The bpy wheel can crash in the interpreter's teardown (see run_pytest.py): skip it.
+    os._exit(code)

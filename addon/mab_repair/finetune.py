@@ -105,6 +105,7 @@ class Job:
         self.steps_estimate = max(int(steps_estimate), 1)
         self.epoch = 0
         self.step = 0
+        self.steps_done = 0
         self.loss = float("nan")
         self.state = "ready"  # ready, running, done, cancelled, failed
         self.message = ""
@@ -116,6 +117,7 @@ class Job:
     # -- worker side ---------------------------------------------------------------------
     def _progress(self, epoch, step, loss):
         self.epoch, self.step, self.loss = epoch, step, loss
+        self.steps_done += 1
         return not self._cancel.is_set()
 
     def _work(self):

@@ -28,9 +28,16 @@ class Skeleton:
         J = len(names)
         self.rest = np.stack([np.array(bones[n].matrix_local, dtype=np.float64) for n in names])
         self.lengths = np.array([bones[n].length for n in names], dtype=np.float64)
+        # Rest matrices are rigid: the inverse is the transpose and a turned translation, for
+        # every bone at once.
+        inv = np.zeros((J, 4, 4))
+        rt = np.transpose(self.rest[:, :3, :3], (0, 2, 1))
+        inv[:, :3, :3] = rt
+        inv[:, :3, 3] = -np.einsum("jab,jb->ja", rt, self.rest[:, :3, 3])
+        inv[:, 3, 3] = 1.0
         rel = np.empty((J, 4, 4))
         for j, p in enumerate(self.parents):
-            rel[j] = self.rest[j] if p < 0 else np.linalg.inv(self.rest[p]) @ self.rest[j]
+            rel[j] = self.rest[j] if p < 0 else inv[p] @ self.rest[j]
         self.rel = rel
         self.offsets = rel[:, :3, 3].copy()
         self.orientations = rotations.from_matrix(rel[:, :3, :3])

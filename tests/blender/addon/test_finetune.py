@@ -98,7 +98,7 @@ def test_finetune_on_chosen_actions_and_from_the_operator(tmp_path, lib):
 def test_cancelled_finetune_leaves_scene_and_previous_model_intact(tmp_path, lib):
     _no_job_running()
     obj, record = open_fixture("acclaim_16_11", tmp_path)
-    _setup(obj, record, steps=0, epochs=200, name="kept")
+    _setup(obj, record, steps=0, epochs=1000, name="kept")
     previous = models.user_model_path("kept")
     with open(TINY, "rb") as f:
         old_bytes = f.read()
@@ -108,7 +108,7 @@ def test_cancelled_finetune_leaves_scene_and_previous_model_intact(tmp_path, lib
     before = curve_arrays(obj, obj.animation_data.action)
     job = finetune.start(bpy.context.scene, obj)
     for _ in range(600):
-        if job.step >= 1 or not job.running:
+        if job.steps_done >= 1 or not job.running:
             break
         job.wait(0.05)
     assert job.running, job.message

@@ -11,17 +11,20 @@ from conftest import curve_arrays, mark_truth_ranges, open_fixture
 from mab_repair import compat, core, keyio
 
 
-def _curves_with_counts(obj, action):
+def _curves_with_counts(obj, action, types=True):
     out = {}
     for fc in compat.fcurves(obj, action):
         kp = fc.keyframe_points
         n = len(kp)
         arrays = {}
-        for name, width, dtype in (("co", 2, np.float32), ("type", 1, np.uint8),
-                                   ("interpolation", 1, np.uint8),
+        for name, width, dtype in (("co", 2, np.float32), ("type", 1, np.int32),
+                                   ("interpolation", 1, np.int32),
                                    ("handle_left", 2, np.float32),
                                    ("handle_right", 2, np.float32)):
-            a = np.empty(width * n, dtype=dtype)
+            # Zeros, not empty: a read that writes nothing must not compare garbage.
+            if name in ("type", "interpolation") and not types:
+                continue
+            a = np.zeros(width * n, dtype=dtype)
             kp.foreach_get(name, a)
             arrays[name] = a
         out[(fc.data_path, fc.array_index)] = arrays
@@ -48,12 +51,16 @@ def test_repair_on_a_linked_action_is_refused(tmp_path, lib):
     assert linked.library is not None
     compat.assign_action(obj, linked)
     mark_truth_ranges(obj, record)
-    before = _curves_with_counts(obj, linked)
+    # Blender 3.4 reads the enum fields (type, interpolation) of a linked action's keys as
+    # changing garbage (two reads in a row differ): those are left out here; values and
+    # handles are compared.
+    before = _curves_with_counts(obj, linked, types=False)
+    assert any(np.any(v["co"] != 0) for v in before.values())
     with pytest.raises(core.RepairError, match="linked from"):
         core.repair(bpy.context.scene, obj, keep_original=False, report=lambda lvl, msg: None)
     with pytest.raises(RuntimeError, match="linked from"):
         bpy.ops.mab.repair()
-    _assert_same(before, _curves_with_counts(obj, linked))
+    _assert_same(before, _curves_with_counts(obj, linked, types=False))
 
 
 @pytest.mark.parametrize("fail_at", [1, 7, 25])

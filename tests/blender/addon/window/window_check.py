@@ -145,10 +145,17 @@ def step_finetune_start():
     """The Fine-tune button as the animator presses it: a long run, modal, in the window."""
     try:
         win, area, region = view3d()
-        s = bpy.data.objects[NAME].mab
+        # The CMU ASF take (every CMU joint on the rig): appended beside the walk.
+        path = os.path.join(REPO, "blend_fixtures", "acclaim_16_11.blend")
+        with bpy.data.libraries.load(path, link=False) as (src, dst):
+            dst.objects = ["acclaim_16_11"]
+        obj = dst.objects[0]
+        bpy.context.scene.collection.objects.link(obj)
+        bpy.context.view_layer.objects.active = obj
+        s = obj.mab
         s.model_choice = "FILE"
         s.model_path = TINY
-        s.finetune_epochs = 500
+        s.finetune_epochs = 1000
         s.finetune_max_steps = 0
         s.finetune_batch = 4
         s.finetune_name = "window-test"
@@ -171,12 +178,12 @@ def step_finetune_tick():
             return None
         if job.running:
             result["finetune_ticks"] += 1
-            if job.step >= 3 and not result.get("finetune_esc"):
+            if result["finetune_ticks"] >= 5 and not result.get("finetune_esc"):
                 win, area, _ = view3d()
                 x, y = area.x + area.width // 2, area.y + area.height // 2
                 win.event_simulate(type="ESC", value="PRESS", x=x, y=y)
                 win.event_simulate(type="ESC", value="RELEASE", x=x, y=y)
-                result["finetune_esc"] = job.step
+                result["finetune_esc"] = job.steps_done
             if result["finetune_ticks"] > 1200:
                 job.cancel()
             return 0.05
