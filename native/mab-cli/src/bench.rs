@@ -28,6 +28,10 @@ pub struct BenchArgs {
     /// A model file for mab (default: the embedded model).
     #[arg(long)]
     model: Option<PathBuf>,
+    /// Clips to run on: `test` (PROTOCOL.md's suggested test split) or `validation` (the
+    /// training run's validation clips, on which every choice of ours is made).
+    #[arg(long, default_value = "test")]
+    split: String,
     /// Also write every figure to this JSON file.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -68,7 +72,14 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
         .split(',')
         .map(|m| Filler::parse(m.trim(), args.model.as_deref()))
         .collect::<Result<Vec<_>, String>>()?;
-    let clips = load_test_clips(&data)?;
+    let validation: [(&'static str, &[&'static str]); 1] =
+        [("validation", &mab_model::data::VALIDATION_CLIPS)];
+    let split: &[(&str, &[&str])] = match args.split.as_str() {
+        "test" => &cmu::TEST_SPLIT,
+        "validation" => &validation,
+        other => return Err(format!("unknown split {other:?} (test or validation)")),
+    };
+    let clips = load_clips(&data, split)?;
 
     let settings: Vec<Setting> = protocols.iter().flat_map(|p| p.settings()).collect();
     let bar = ProgressBar::new((clips.len() * settings.len() * methods.len()) as u64);
@@ -122,7 +133,7 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
             protocol.description(),
             clips.len()
         );
-        let columns: Vec<(&str, Setting)> = cmu::TEST_SPLIT
+        let columns: Vec<(&str, Setting)> = split
             .iter()
             .flat_map(|(cat, _)| protocol.settings().into_iter().map(move |s| (*cat, s)))
             .collect();
@@ -207,10 +218,14 @@ fn format_figure(v: f64, title: &str) -> String {
     }
 }
 
-fn load_test_clips(data: &std::path::Path) -> Result<Vec<TestClip>, String> {
+fn load_clips(
+    data: &std::path::Path,
+    split: &[(&'static str, &[&str])],
+) -> Result<Vec<TestClip>, String> {
     let mut out = Vec::new();
-    for (category, names) in cmu::TEST_SPLIT {
-        for name in names {
+    for (category, names) in split {
+        let category: &'static str = category;
+        for name in names.iter() {
             let (asf_path, amc_path) = cmu::clip_paths(data, name);
             let skel = asf::read_asf(&asf_path).map_err(|e| e.to_string())?;
             let clip = amc::read_amc(&amc_path, &skel)
