@@ -374,8 +374,9 @@ fn parallel_fills(
     }
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<Result<Option<Positions>>>>> =
-        (0..clips.len()).map(|_| std::sync::Mutex::new(None)).collect();
+    let results: Vec<std::sync::Mutex<Option<Result<Option<Positions>>>>> = (0..clips.len())
+        .map(|_| std::sync::Mutex::new(None))
+        .collect();
     std::thread::scope(|scope| {
         for _ in 0..threads.min(clips.len()) {
             scope.spawn(|| loop {
@@ -393,10 +394,9 @@ fn parallel_fills(
         .into_iter()
         .zip(clips)
         .map(|(r, c)| {
-            r.into_inner()
-                .ok()
-                .flatten()
-                .unwrap_or_else(|| Err(Error::Invalid(format!("no prior fill for clip {}", c.name))))
+            r.into_inner().ok().flatten().unwrap_or_else(|| {
+                Err(Error::Invalid(format!("no prior fill for clip {}", c.name)))
+            })
         })
         .collect()
 }
