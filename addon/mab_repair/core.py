@@ -5,6 +5,7 @@ user can act on are raised as `RepairError` with a message (operators turn them 
 `{'CANCELLED'}` + report, the batch entry into a failed take), never left as tracebacks.
 """
 
+import threading
 import time
 
 import numpy as np
@@ -415,18 +416,33 @@ def repair(scene, obj, *, selected_only=None, method=None, model_path=None, max_
                           "Map Automatically, or fill in the rig points (Bone Mapping)")
     t1 = time.perf_counter()
     mpu = s.metres_per_unit
-    out = native.repair(
-        abi_skeleton(skel, mpu),
-        take.rotations,
-        root_translation_to_abi(skel, take.locations, mpu),
-        mask,
-        fps=s.fps,
-        method=method,
-        model_path=bpy.path.abspath(model_path) if model_path else None,
-        max_gap=max_gap,
-        mask_descendants=s.use_descendants,
-        joint_map=joint_map,
-    )
+    args = (abi_skeleton(skel, mpu), take.rotations,
+            root_translation_to_abi(skel, take.locations, mpu), mask)
+    kwargs = dict(fps=s.fps, method=method,
+                  model_path=bpy.path.abspath(model_path) if model_path else None,
+                  max_gap=max_gap, mask_descendants=s.use_descendants, joint_map=joint_map)
+    outcome = {}
+
+    def work():
+        try:
+            outcome["out"] = native.repair(*args, **kwargs)
+        except BaseException as exc:  # handed to Blender's thread below
+            outcome["error"] = exc
+
+    # The library call lets go of Python's lock: while it runs, this thread reads what the
+    # write will need from the curves it can touch (only masked bones are ever rewritten).
+    # The worker never touches Blender data.
+    worker = threading.Thread(target=work, name="mab-repair", daemon=True)
+    worker.start()
+    try:
+        t_pre = time.perf_counter()
+        keyio.prefetch_for_write(take, (mask == 0).any(axis=0))
+        timings["prefetch_keys"] = time.perf_counter() - t_pre
+    finally:
+        worker.join()
+    if "error" in outcome:
+        raise outcome["error"]
+    out = outcome["out"]
     timings["library"] = time.perf_counter() - t1
     progress(0.7)
 

@@ -28,7 +28,7 @@ DENSE_SHARE = 0.5
 
 # Seconds spent inside Blender's own key calls (foreach_get/foreach_set/fcurve.update), as
 # opposed to the add-on's conversions around them; the benchmark reports the split.
-blender_seconds = {"read": 0.0, "write": 0.0}
+blender_seconds = {"read": 0.0, "write": 0.0, "prefetch": 0.0}
 
 
 def _timed(kind, fn, *args):
@@ -111,6 +111,15 @@ def read_keys(fc):
     return co[0::2], co[1::2]
 
 
+def _raw(known):
+    """The interleaved buffer a read_keys pair views, or None."""
+    base = known[0].base
+    if base is not None and base is known[1].base and base.size == 2 * len(known[0]) \
+            and base.dtype == np.float32 and base.flags.c_contiguous:
+        return base
+    return None
+
+
 class Take:
     """One armature's action as arrays, frame index 0 = scene frame `frame_start`.
 
@@ -173,6 +182,7 @@ class Take:
         # curves keyed on every take frame and nothing else.
         self._keys = keys
         self._exact = set()
+        self._prefetched = {}
         self.frame_start = int(np.floor(lo + 1e-3))
         self.frame_end = int(np.ceil(hi - 1e-3))
         T, J = self.frames, len(self.names)
@@ -229,12 +239,12 @@ class Take:
                     keyed[j] &= has
         self.keyed = np.ascontiguousarray(keyed.T)
         self._values = values
-        # Views, no copies: (T, channels) per bone.
-        self.channels = [values[rows].T for rows in rot_rows]
+        # Views, no copies (a bone's rows are consecutive): (T, channels) per bone.
+        self.channels = [values[rows[0]:rows[-1] + 1].T for rows in rot_rows]
 
         self.locations = np.zeros((T, J, 3), dtype=np.float64)
         for j in np.flatnonzero(self.has_location):
-            self.locations[:, j] = values[loc_rows[j]].T
+            self.locations[:, j] = values[loc_rows[j][0]:loc_rows[j][-1] + 1].T
         # float32: what the keys hold and what the library takes.
         self.rotations = np.empty((T, J, 4), dtype=np.float32)
         modes = {}
@@ -243,21 +253,29 @@ class Take:
         for mode, idx in modes.items():
             # (bones, channels, T): each channel a contiguous row per bone.
             block = values[np.array([rot_rows[j] for j in idx])]
-            if mode == "QUATERNION":
-                q = rotations.normalize(np.transpose(block, (2, 0, 1)))
-            elif mode == "AXIS_ANGLE":
-                q = rotations.from_axis_angle(np.transpose(block, (2, 0, 1)))
-            else:
-                q = np.stack(rotations.from_euler_split(block[:, 0], block[:, 1], block[:, 2],
-                                                        mode), axis=-1).transpose(1, 0, 2)
-            if len(idx) == J:
-                self.rotations[:] = q
-            else:
-                self.rotations[:, idx] = q
+            if mode in ("QUATERNION", "AXIS_ANGLE"):
+                conv = rotations.normalize if mode == "QUATERNION" else rotations.from_axis_angle
+                q = conv(np.transpose(block, (2, 0, 1)))
+                if len(idx) == J:
+                    self.rotations[:] = q
+                else:
+                    self.rotations[:, idx] = q
+                continue
+            comps = rotations.from_euler_split(block[:, 0], block[:, 1], block[:, 2], mode)
+            # One strided copy per component straight into the (T, J, 4) layout.
+            target = self.rotations if len(idx) == J else np.empty((T, len(idx), 4), np.float32)
+            for c in range(4):
+                target[:, :, c] = comps[c].T
+            if target is not self.rotations:
+                self.rotations[:, idx] = target
 
     def cached_keys(self, fc):
         """The (frames, values) read for `fc` (used once: a written curve is read afresh)."""
         return self._keys.pop(id(fc), None)
+
+    def prefetched(self, fc):
+        """(types, interpolation) read ahead by prefetch_for_write (used once), or None."""
+        return self._prefetched.pop(id(fc), None)
 
     def exact_curve(self, fc):
         """True when `fc` had, as read, one key on each take frame and no other key."""
@@ -350,8 +368,25 @@ class Journal:
         self.action.update_tag()
 
 
+def prefetch_for_write(take, bones):
+    """Read, for the curves of `bones` ((J,) bool), the key types and interpolation a write
+    needs, ahead of it (core.repair does this while the library works)."""
+    for j in np.flatnonzero(bones):
+        c = take.curves[j]
+        for fc in c.rotation + (c.location if take.parents[j] < 0 else []):
+            if fc is None or id(fc) in take._prefetched:
+                continue
+            kp = fc.keyframe_points
+            n = len(kp)
+            ktype = np.empty(n, dtype=np.uint8)
+            interp = np.empty(n, dtype=np.uint8)
+            _timed("prefetch", kp.foreach_get, "type", ktype)
+            _timed("prefetch", kp.foreach_get, "interpolation", interp)
+            take._prefetched[id(fc)] = (ktype, interp)
+
+
 def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None,
-                journal=None):
+                journal=None, prefetched=None):
     """Put keys (frames[i], values[i]) on `fc`: existing keys on those frames take the new
     value, missing ones are added; every other key keeps its exact value, type and handles.
 
@@ -368,13 +403,23 @@ def _merge_keys(fc, frames, values, key_type_value, known=None, exact_start=None
         frames = np.asarray(frames, dtype=np.float32)
         idx = np.rint(frames - np.float32(exact_start)).astype(np.int64)
         if len(idx) and idx.min() >= 0 and idx.max() < n:
-            interp = np.empty(n, dtype=np.uint8)
-            _timed("write", kp.foreach_get, "interpolation", interp)
+            if prefetched is not None and len(prefetched[0]) == n:
+                ktype, interp = prefetched
+            else:
+                ktype = interp = None
+            if interp is None:
+                interp = np.empty(n, dtype=np.uint8)
+                _timed("write", kp.foreach_get, "interpolation", interp)
             if not np.any(interp == compat.BEZIER_VALUE):
-                co = np.empty(2 * n, dtype=np.float32)
-                co[0::2], co[1::2] = known
-                ktype = np.empty(n, dtype=np.uint8)
-                _timed("write", kp.foreach_get, "type", ktype)
+                raw = _raw(known)
+                if raw is not None:
+                    co = raw.copy()
+                else:
+                    co = np.empty(2 * n, dtype=np.float32)
+                    co[0::2], co[1::2] = known
+                if ktype is None:
+                    ktype = np.empty(n, dtype=np.uint8)
+                    _timed("write", kp.foreach_get, "type", ktype)
                 if journal is not None:
                     journal.record(fc, n, co=co, type=ktype)
                 co[2 * idx + 1] = values
@@ -482,7 +527,6 @@ def _neighbour_reference(values, write, periodic=False):
     idx = np.flatnonzero(write)
     if not len(idx):
         return np.zeros((0,) + values.shape[1:])
-    values = np.asarray(values, dtype=np.float64)
     new_run = np.ones(len(idx), dtype=bool)
     new_run[1:] = idx[1:] != idx[:-1] + 1
     run = np.cumsum(new_run) - 1
@@ -493,7 +537,8 @@ def _neighbour_reference(values, write, periodic=False):
     # A run at the take's edge holds the value on its one inner side.
     a_idx = np.where(has_lo, lo, np.where(has_hi, hi, first))
     b_idx = np.where(has_hi, hi, a_idx)
-    a, b = values[a_idx], values[b_idx]
+    a = np.asarray(values[a_idx], dtype=np.float64)
+    b = np.asarray(values[b_idx], dtype=np.float64)
     if periodic:
         b = rotations.wrap_near(b, a)
     w = ((idx - first[run] + 1) / (last - first + 2)[run])[:, None]
@@ -538,18 +583,20 @@ def _write_bones(take, new_rotations, new_locations, write, key_type_value, jour
         elif c.mode == "AXIS_ANGLE":
             chans = rotations.to_axis_angle(q)
         else:
-            ref = _neighbour_reference(take.channels[j].astype(np.float64), w, periodic=True)
+            ref = _neighbour_reference(take.channels[j], w, periodic=True)
             chans = rotations.to_euler_near(q, c.mode, ref)
         for i in range(chans.shape[-1]):
             fc = _ensure_curve(take, j, "rotation", i, journal)
             exact = take.frame_start if take.exact_curve(fc) else None
             written += sum(_merge_keys(fc, frames, chans[:, i], key_type_value,
-                                       take.cached_keys(fc), exact, journal))
+                                       take.cached_keys(fc), exact, journal,
+                                       take.prefetched(fc)))
         # Only the root's location is part of the repair (the ABI carries no other bone's).
         if take.has_location[j] and take.parents[j] < 0:
             for i in range(3):
                 fc = _ensure_curve(take, j, "location", i, journal)
                 exact = take.frame_start if take.exact_curve(fc) else None
                 written += sum(_merge_keys(fc, frames, new_locations[w, j, i], key_type_value,
-                                           take.cached_keys(fc), exact, journal))
+                                           take.cached_keys(fc), exact, journal,
+                                           take.prefetched(fc)))
     return written

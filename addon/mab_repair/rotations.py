@@ -84,15 +84,22 @@ def from_euler_split(x, y, z, order):
     ang = [np.asarray(a, dtype=dtype) for a in (x, y, z)]
     i, j, k = (_AXIS[c] for c in order)
     p = dtype(_parity(order))
-    half = dtype(0.5)
-    ci, cj, ck = (np.cos(ang[a] * half) for a in (i, j, k))
-    si, sj, sk = (np.sin(ang[a] * half) for a in (i, j, k))
-    ckcj, skcj, cksj, sksj = ck * cj, sk * cj, ck * sj, sk * sj
+    half = [np.multiply(ang[a], dtype(0.5)) for a in (i, j, k)]
+    ci, cj, ck = (np.cos(h) for h in half)
+    si, sj, sk = (np.sin(h, out=h) for h in half)
+    ckcj = ck * cj
+    sksj = sk * sj
+    skcj = np.multiply(sk, cj, out=cj)
+    cksj = np.multiply(ck, sj, out=ck)
     out = [None] * 4
-    out[0] = ckcj * ci + p * sksj * si
-    out[1 + i] = ckcj * si - p * sksj * ci
-    out[1 + j] = cksj * ci + p * skcj * si
-    out[1 + k] = skcj * ci - p * cksj * si
+    out[0] = ckcj * ci
+    out[0] += p * sksj * si
+    out[1 + i] = ckcj * si
+    out[1 + i] -= p * sksj * ci
+    out[1 + j] = cksj * ci
+    out[1 + j] += p * skcj * si
+    out[1 + k] = skcj * ci
+    out[1 + k] -= p * cksj * si
     return tuple(out)
 
 
