@@ -121,6 +121,7 @@ def main(argv):
         compat.assign_action(obj, work)
         mark(obj, args.frames)
         keyio.blender_seconds.update(read=0.0, write=0.0, prefetch=0.0)
+        keyio.convert_seconds.update(read=0.0, write=0.0)
         res = core.repair(bpy.context.scene, obj, method=args.method, keep_original=False,
                           selected_only=False, report=lambda lvl, msg: None)
         tm = res.timings
@@ -129,13 +130,15 @@ def main(argv):
         io = tm["read_keys"] + tm["write_keys"]
         pre = tm.get("prefetch_keys", 0.0)
         inside = dict(keyio.blender_seconds)
+        conv = dict(keyio.convert_seconds)
         runs.append({**tm, "key_io": io, "key_io_with_prefetch": io + pre,
-                     "blender_key_calls": inside,
+                     "blender_key_calls": inside, "rotation_conversion": conv,
                      "frames_filled": res.frames_filled, "keys_written": res.keys_written})
         print(f"run {i + 1}: read keys {tm['read_keys'] * 1e3:.0f} ms "
-              f"(Blender {inside['read'] * 1e3:.0f}), library {tm['library'] * 1e3:.0f} ms "
+              f"(Blender {inside['read'] * 1e3:.0f}, rotations {conv['read'] * 1e3:.0f}), library {tm['library'] * 1e3:.0f} ms "
               f"(key reads beside it {pre * 1e3:.0f}), "
-              f"write keys {tm['write_keys'] * 1e3:.0f} ms (Blender {inside['write'] * 1e3:.0f}), "
+              f"write keys {tm['write_keys'] * 1e3:.0f} ms (Blender {inside['write'] * 1e3:.0f}, "
+              f"rotations {conv['write'] * 1e3:.0f}), "
               f"total {tm['total'] * 1e3:.0f} ms (key I/O {100 * io / tm['total']:.0f}%), "
               f"{res.keys_written} keys written", flush=True)
         compat.assign_action(obj, original)

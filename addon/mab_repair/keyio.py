@@ -29,6 +29,8 @@ DENSE_SHARE = 0.5
 # Seconds spent inside Blender's own key calls (foreach_get/foreach_set/fcurve.update), as
 # opposed to the add-on's conversions around them; the benchmark reports the split.
 blender_seconds = {"read": 0.0, "write": 0.0, "prefetch": 0.0}
+# Seconds spent converting rotations (stored channels <-> quaternions) inside the key phases.
+convert_seconds = {"read": 0.0, "write": 0.0}
 
 
 def _timed(kind, fn, *args):
@@ -250,6 +252,7 @@ class Take:
         modes = {}
         for j, c in enumerate(self.curves):
             modes.setdefault(c.mode, []).append(j)
+        t_convert = time.perf_counter()
         for mode, idx in modes.items():
             # (bones, channels, T): each channel a contiguous row per bone.
             block = values[np.array([rot_rows[j] for j in idx])]
@@ -268,6 +271,7 @@ class Take:
                 target[:, :, c] = comps[c].T
             if target is not self.rotations:
                 self.rotations[:, idx] = target
+        convert_seconds["read"] += time.perf_counter() - t_convert
 
     def cached_keys(self, fc):
         """The (frames, values) read for `fc` (used once: a written curve is read afresh)."""
@@ -576,6 +580,7 @@ def _write_bones(take, new_rotations, new_locations, write, key_type_value, jour
         w = write[:, j]
         frames = frames_all[w]
         q = new_rotations[w, j]
+        t_convert = time.perf_counter()
         # Express the repair in the bone's own channels, continuous with the keys around it.
         if c.mode == "QUATERNION":
             ref = _neighbour_reference(take.rotations[:, j], w)
@@ -585,6 +590,7 @@ def _write_bones(take, new_rotations, new_locations, write, key_type_value, jour
         else:
             ref = _neighbour_reference(take.channels[j], w, periodic=True)
             chans = rotations.to_euler_near(q, c.mode, ref)
+        convert_seconds["write"] += time.perf_counter() - t_convert
         for i in range(chans.shape[-1]):
             fc = _ensure_curve(take, j, "rotation", i, journal)
             exact = take.frame_start if take.exact_curve(fc) else None
