@@ -572,25 +572,47 @@ def write_bones(take, new_rotations, new_locations, write, key_type_value=None):
     return written
 
 
+def _convert_for_curves(mode, q, ref):
+    """Quaternions (n, 4) to the bone's channels for `mode`, near `ref` where it matters."""
+    if mode == "QUATERNION":
+        return rotations.align_signs(rotations.normalize(q), ref)
+    if mode == "AXIS_ANGLE":
+        return rotations.to_axis_angle(q)
+    return rotations.to_euler_near(q, mode, ref)
+
+
 def _write_bones(take, new_rotations, new_locations, write, key_type_value, journal):
     frames_all = np.arange(take.frame_start, take.frame_end + 1, dtype=np.float32)
-    written = 0
-    for j in np.flatnonzero(write.any(axis=0)):
+    bones = np.flatnonzero(write.any(axis=0))
+    t_convert = time.perf_counter()
+    # Every bone's repaired frames in its own channels, continuous with the keys around them;
+    # converted in one call per rotation mode (per-bone calls cost more in overhead than work).
+    parts = {}
+    for j in bones:
         c = take.curves[j]
         w = write[:, j]
-        frames = frames_all[w]
-        q = new_rotations[w, j]
-        t_convert = time.perf_counter()
-        # Express the repair in the bone's own channels, continuous with the keys around it.
         if c.mode == "QUATERNION":
             ref = _neighbour_reference(take.rotations[:, j], w)
-            chans = rotations.align_signs(rotations.normalize(q), ref)
         elif c.mode == "AXIS_ANGLE":
-            chans = rotations.to_axis_angle(q)
+            ref = None
         else:
             ref = _neighbour_reference(take.channels[j], w, periodic=True)
-            chans = rotations.to_euler_near(q, c.mode, ref)
-        convert_seconds["write"] += time.perf_counter() - t_convert
+        parts.setdefault(c.mode, []).append((j, new_rotations[w, j], ref))
+    chans_of = {}
+    for mode, items in parts.items():
+        q = np.concatenate([it[1] for it in items])
+        ref = None if mode == "AXIS_ANGLE" else np.concatenate([it[2] for it in items])
+        chans = _convert_for_curves(mode, q, ref)
+        at = 0
+        for j, qj, _ in items:
+            chans_of[j] = chans[at:at + len(qj)]
+            at += len(qj)
+    convert_seconds["write"] += time.perf_counter() - t_convert
+    written = 0
+    for j in bones:
+        w = write[:, j]
+        frames = frames_all[w]
+        chans = chans_of[j]
         for i in range(chans.shape[-1]):
             fc = _ensure_curve(take, j, "rotation", i, journal)
             exact = take.frame_start if take.exact_curve(fc) else None
