@@ -45,6 +45,9 @@ pub struct TrainArgs {
     /// Start no epoch after this many minutes; the best epoch so far is written.
     #[arg(long)]
     max_minutes: Option<f64>,
+    /// Store the model file's weights as f16 (half the size).
+    #[arg(long)]
+    f16: bool,
 }
 
 pub fn run(args: &TrainArgs) -> Result<(), String> {
@@ -63,6 +66,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.resume = args.resume;
     opts.max_steps_per_epoch = args.steps_per_epoch;
     opts.max_seconds = args.max_minutes.map(|m| m * 60.0);
+    opts.f16 = args.f16;
     opts.prior = serde_json::from_value(serde_json::Value::String(args.prior.replace('-', "_")))
         .map_err(|_| {
             format!(

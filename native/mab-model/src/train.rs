@@ -87,6 +87,8 @@ pub struct TrainOptions {
     /// Start no epoch after this many seconds of this run (the model file is still written,
     /// from the best epoch so far).
     pub max_seconds: Option<f64>,
+    /// Write the model file's weights as f16 (half the size; the shipped default model).
+    pub f16: bool,
 }
 
 impl TrainOptions {
@@ -112,6 +114,7 @@ impl TrainOptions {
             max_steps_per_epoch: None,
             prior: Prior::Blend,
             max_seconds: None,
+            f16: false,
         }
     }
 }
@@ -831,7 +834,11 @@ pub fn train(
     let mut file = ModelFile::new(cfg.clone(), joints.clone(), layout.parents.clone());
     file.normalisation = norm.to_json();
     file.training = record;
-    modelfile::save(&opts.out, &file, &vm)?;
+    if opts.f16 {
+        modelfile::save_f16(&opts.out, &file, &vm)?;
+    } else {
+        modelfile::save(&opts.out, &file, &vm)?;
+    }
     report.history = history;
     report.best_epoch = best.map(|b| b.0);
     report.out = Some(opts.out.clone());
