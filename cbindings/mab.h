@@ -9,9 +9,13 @@
 
 /**
  * The ABI's version: raised whenever a signature, struct layout or status value changes
- * incompatibly. Adding a function does not raise it.
+ * incompatibly. Adding a function does not raise it by itself.
+ *
+ * Version 2: `mab_detect_options` ends with `spike_min_jump`; `mab_skeleton_map`;
+ * `mab_fill`'s confidence under `MAB_METHOD_MAB` comes from dropout passes of the network
+ * (`confidence_passes`, default 8) instead of shifted windows.
  */
-#define MAB_ABI_VERSION 1
+#define MAB_ABI_VERSION 2
 
 /**
  * A confidence of `exp(-spread / MAB_CONFIDENCE_SCALE_M)`: a spread of 2 cm gives 1/e.
@@ -297,8 +301,9 @@ typedef struct {
      */
     size_t max_gap;
     /**
-     * Fills averaged into the confidence output with `MAB_METHOD_MAB` (at least 2; default
-     * 4). The classical methods always compare their three fills.
+     * Dropout passes of the network behind the confidence output with `MAB_METHOD_MAB` (at
+     * least 2; default 8; each costs one fill, and only when the confidence is asked for).
+     * The classical methods ignore it: they always compare their three fills.
      */
     uint32_t confidence_passes;
     /**
@@ -579,11 +584,15 @@ mab_status mab_fill_options_default(mab_fill_options *out);
  *   entries written, gaps left open (longer than `max_gap`, or at an edge under
  *   `MAB_EDGE_LEAVE`) NaN. `out_filled`: `uint8_t[frames][points]`, 1 where a value was
  *   filled. `out_confidence` (may be NULL): `float[frames][points]`, 1 for observed entries,
- *   0 for gaps left open, and for filled entries `exp(-spread / MAB_CONFIDENCE_SCALE_M)`,
- *   where the spread (metres) is the RMS distance of several fills from their mean: for the
- *   network, `confidence_passes` fills whose windows start at different places (hop w·3/4,
- *   w/2, w/3, ...; more context differences, less confidence); for the classical methods,
- *   the spline, linear and pca fills.
+ *   0 for gaps left open, and for filled entries `exp(-spread / MAB_CONFIDENCE_SCALE_M)`
+ *   (a spread of 2 cm gives 0.37), where the spread (metres) is the RMS distance of several
+ *   fills of the entry from their mean, `sqrt(mean_i |p_i - mean|^2)`. For the network, the
+ *   fills are `confidence_passes` passes with its training dropout switched on (Monte Carlo
+ *   dropout), pass `i` seeded with a fixed seed + `i`, so the confidence is deterministic;
+ *   `out_positions` stays the plain fill without dropout, the same as when `out_confidence`
+ *   is NULL. This costs `confidence_passes` extra fills, and a model without dropout is
+ *   `MAB_STATUS_INVALID_VALUE`. For the classical methods the fills are the spline, linear
+ *   and pca fills (whatever `method` is), two extra fills.
  *
  * NaN/Inf in an observed entry: `MAB_STATUS_INVALID_VALUE` naming frame and point; a mask with
  * nothing observed: `MAB_STATUS_NOTHING_OBSERVED`; `frames` or `points` 0 or a length that
@@ -876,8 +885,9 @@ mab_status mab_repair_options_default(mab_repair_options *out);
  * - `joint_map`: `int32_t[model joints]`, for each of the filler's joints the rig point
  *   (`mab_skeleton_point_name` order) that is that joint, or -1; NULL = the built-in rules:
  *   with `MAB_METHOD_MAB`, CMU ASF names, both cgspeed BVH naming schemes, CMU bone names on a
- *   BVH-style rig, or equal point names; with a classical method the rig's own points (a map,
- *   if given, is then read against CMU's 31 joints).
+ *   BVH-style rig, or equal point names (`mab_skeleton_map` returns the map they make); with a
+ *   classical method the rig's own points (a map, if given, is then read against CMU's 31
+ *   joints).
  * - `options`: NULL = `mab_repair_options_default`.
  *
  * Points that sit on their parent's point at rest (the zeroed offsets of cgspeed files) are
@@ -901,6 +911,35 @@ mab_status mab_repair(const mab_model *model,
                       mab_repair_result **out,
                       char *err,
                       size_t err_len);
+
+/**
+ * How the built-in rules map a rig onto the filler's joints: the map `mab_repair` uses with
+ * `MAB_METHOD_MAB` when `joint_map` is NULL, for a caller to show, check or edit and pass
+ * back as `joint_map`.
+ *
+ * - `model`: the filler's joints are the model's; NULL = CMU's 31 joints (the order of
+ *   PROTOCOL.md: root, lhipjoint, lfemur, ...), the joints of the default model.
+ * - `skeleton`: the rig.
+ * - `out_map`: `int32_t[joints]`, `joints` being the model's joint count (31 for NULL), and
+ *   `out_map_len` exactly that (else `MAB_STATUS_BAD_SHAPE`). Entry `m` receives the rig
+ *   point (`mab_skeleton_point_name` order) that stands for joint `m`, or -1 where no rule
+ *   places it. The rules: an ASF skeleton's points by bone name; on a BVH-style rig, for
+ *   CMU's joints, the two cgspeed naming schemes and CMU's bone names by position (an ASF
+ *   bone's end is the next BVH joint's origin, or a leaf's End Site); point names equal to
+ *   joint names; the rule that maps the most joints wins. A joint whose point sits on its
+ *   parent's point at rest (the zeroed offsets of cgspeed files) is still mapped here;
+ *   `mab_repair` treats it as never observed and never writes it back.
+ *
+ * A rig onto which nothing maps: `MAB_STATUS_UNKNOWN_JOINT`, as `mab_repair`. NULL
+ * `skeleton` or `out_map`: `MAB_STATUS_NULL_ARGUMENT`. `out_map` is written only on success.
+ * Thread-safe; both handles stay the caller's.
+ */
+mab_status mab_skeleton_map(const mab_model *model,
+                            const mab_skeleton *skeleton,
+                            int32_t *out_map,
+                            size_t out_map_len,
+                            char *err,
+                            size_t err_len);
 
 /**
  * Frees a repair result. NULL is ignored.

@@ -99,6 +99,8 @@ SIGNATURES = {
     "mab_skeleton_free": ([P], None),
     "mab_skeleton_counts": ([P, C.POINTER(S), C.POINTER(S), ERR, S], C.c_uint32),
     "mab_skeleton_joint_name": ([P, S, C.c_char_p, S, C.POINTER(S), ERR, S], C.c_uint32),
+    "mab_skeleton_point_name": ([P, S, C.c_char_p, S, C.POINTER(S), ERR, S], C.c_uint32),
+    "mab_skeleton_map": ([P, P, I32, S, ERR, S], C.c_uint32),
     "mab_repair_options_default": ([C.POINTER(RepairOptions)], C.c_uint32),
     "mab_repair": ([P, P, F, S, F, S, U8, S, S, I32, S, C.POINTER(RepairOptions), C.POINTER(P), ERR, S],
                    C.c_uint32),
@@ -172,7 +174,7 @@ def fill(model, positions, mask, frames, points, opts):
 
 class Versions(unittest.TestCase):
     def test_versions(self):
-        self.assertEqual(LIB.mab_abi_version(), 1)
+        self.assertEqual(LIB.mab_abi_version(), 2)
         self.assertRegex(LIB.mab_version().decode(), r"^\d+\.\d+\.\d+")
         self.assertEqual(LIB.mab_status_name(BAD_SHAPE), b"MAB_STATUS_BAD_SHAPE")
         self.assertEqual(LIB.mab_set_threads(0, None, 0), INVALID_VALUE)
@@ -273,6 +275,86 @@ class Repair(unittest.TestCase):
         self.assertTrue(all(x["frames_filled"] > 0 for x in report["bones"]))
         LIB.mab_repair_result_free(res)
         LIB.mab_skeleton_free(sk)
+
+
+# PROTOCOL.md's order of the 31 CMU joints (the default model's).
+CMU_JOINTS = """root lhipjoint lfemur ltibia lfoot ltoes rhipjoint rfemur rtibia rfoot rtoes lowerback
+upperback thorax lowerneck upperneck head lclavicle lhumerus lradius lwrist lhand lfingers lthumb
+rclavicle rhumerus rradius rwrist rhand rfingers rthumb""".split()
+
+
+def skeleton_of(motion):
+    sk = P()
+    assert LIB.mab_motion_skeleton(motion.h, C.byref(sk), None, 0) == OK
+    return sk
+
+
+def point_names_of(sk, indices):
+    name = C.create_string_buffer(64)
+    out = []
+    for p in indices:
+        if p < 0:
+            out.append(None)
+            continue
+        assert LIB.mab_skeleton_point_name(sk, p, name, 64, None, None, 0) == OK
+        out.append(name.value.decode())
+    return out
+
+
+class SkeletonMap(unittest.TestCase):
+    def joint_map(self, sk, model=None):
+        out = (C.c_int32 * 31)(*([-7] * 31))
+        e = err()
+        s = LIB.mab_skeleton_map(model, sk, out, 31, e, 512)
+        self.assertEqual(s, OK, e.value)
+        return list(out)
+
+    def test_asf_maps_by_bone_name(self):
+        m = Motion(DATA / "cmu" / "subjects" / "02" / "02_01.amc")
+        sk = skeleton_of(m)
+        self.assertEqual(point_names_of(sk, self.joint_map(sk)), CMU_JOINTS)
+        LIB.mab_skeleton_free(sk)
+
+    def test_both_cgspeed_namings_map_by_position(self):
+        cases = {
+            "08_01_1.bvh": {"root": "Hips", "lfemur": "LeftLeg", "ltoes": "LeftToeBase_end",
+                            "lhumerus": "LeftForeArm", "rwrist": "RightFingerBase",
+                            "head": "Head_end"},
+            "131_01.bvh": {"root": "Hips", "lfemur": "LeftKnee", "ltoes": "LeftToe_end",
+                           "lhumerus": "LeftElbow", "rwrist": "rhand", "head": "Head_end"},
+        }
+        for file, expected in cases.items():
+            m = Motion(DATA / "cmu" / "bvh" / file)
+            sk = skeleton_of(m)
+            indices = self.joint_map(sk)
+            self.assertTrue(all(p >= 0 for p in indices), (file, indices))
+            self.assertEqual(len(set(indices)), 31, file)
+            names = dict(zip(CMU_JOINTS, point_names_of(sk, indices)))
+            for joint, point in expected.items():
+                self.assertEqual(names[joint], point, (file, joint))
+            LIB.mab_skeleton_free(sk)
+
+    def test_misuse(self):
+        m = Motion(DATA / "cmu" / "bvh" / "08_01_1.bvh")
+        sk = skeleton_of(m)
+        out = (C.c_int32 * 31)(*([-7] * 31))
+        e = err()
+        self.assertEqual(LIB.mab_skeleton_map(None, sk, out, 30, e, 512), BAD_SHAPE)
+        self.assertIn(b"31", e.value)
+        self.assertEqual(LIB.mab_skeleton_map(None, None, out, 31, e, 512), NULL_ARGUMENT)
+        self.assertEqual(LIB.mab_skeleton_map(None, sk, None, 31, e, 512), NULL_ARGUMENT)
+        self.assertEqual(list(out), [-7] * 31)
+        LIB.mab_skeleton_free(sk)
+        names = (C.c_char_p * 2)(b"pelvis", b"knee")
+        parents = (C.c_int32 * 2)(-1, 0)
+        offsets = floats([0, 1, 0, 0, -0.5, 0])
+        foreign = P()
+        self.assertEqual(LIB.mab_skeleton_new(names, 2, parents, 2, offsets, 6, None, 0, None, 0,
+                                              C.byref(foreign), e, 512), OK)
+        self.assertEqual(LIB.mab_skeleton_map(None, foreign, out, 31, e, 512), UNKNOWN_JOINT)
+        self.assertIn(b"pass a joint map", e.value)
+        self.assertEqual(list(out), [-7] * 31)
+        LIB.mab_skeleton_free(foreign)
 
 
 class Detect(unittest.TestCase):

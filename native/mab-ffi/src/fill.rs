@@ -36,6 +36,10 @@ pub enum mab_edge {
 /// A confidence of `exp(-spread / MAB_CONFIDENCE_SCALE_M)`: a spread of 2 cm gives 1/e.
 pub const MAB_CONFIDENCE_SCALE_M: f64 = 0.02;
 
+/// Dropout pass `i` of the confidence draws its masks from the generator seeded with
+/// `CONFIDENCE_SEED + i`: fixed, so the confidence of a call never varies.
+const CONFIDENCE_SEED: u64 = 0x6d61_6263_6f6e_6669;
+
 /// Options of `mab_fill` and `mab_repair`; get the defaults from `mab_fill_options_default`
 /// and change what you need.
 #[repr(C)]
@@ -47,8 +51,9 @@ pub struct mab_fill_options {
     pub edge: u32,
     /// Gaps longer than this many frames stay unfilled and unmarked; 0 = no limit (default).
     pub max_gap: usize,
-    /// Fills averaged into the confidence output with `MAB_METHOD_MAB` (at least 2; default
-    /// 4). The classical methods always compare their three fills.
+    /// Dropout passes of the network behind the confidence output with `MAB_METHOD_MAB` (at
+    /// least 2; default 8; each costs one fill, and only when the confidence is asked for).
+    /// The classical methods ignore it: they always compare their three fills.
     pub confidence_passes: u32,
     /// Frames per second of the data (the network resamples to its own rate). Default 120.
     pub fps: f64,
@@ -60,7 +65,7 @@ impl Default for mab_fill_options {
             method: mab_method::Spline as u32,
             edge: mab_edge::Fill as u32,
             max_gap: 0,
-            confidence_passes: 4,
+            confidence_passes: 8,
             fps: 120.0,
         }
     }
@@ -187,37 +192,41 @@ fn classical(method: mab_method) -> Method {
     }
 }
 
+fn required(model: Option<&mab_model>) -> Res<&mab_model> {
+    model.ok_or_else(|| {
+        Fail::new(
+            mab_status::ModelRequired,
+            "method MAB_METHOD_MAB needs a model; pass one",
+        )
+    })
+}
+
+/// The network's output as a fill: it fills every missing entry.
+fn network_filled(out: Positions, mask: &Mask) -> Res<Filled> {
+    let filled = Mask::from_vec(
+        mask.frames,
+        mask.points,
+        mask.data.iter().map(|o| !o).collect(),
+    )?;
+    Ok(Filled {
+        positions: out,
+        filled,
+    })
+}
+
 /// One fill by `method`, with gaps reopened per the settings.
 pub(crate) fn fill_once(
     model: Option<&mab_model>,
     s: &Settings,
     method: mab_method,
-    hop: Option<usize>,
     positions: &Positions,
     mask: &Mask,
     parents: Option<&[Option<usize>]>,
 ) -> Res<Filled> {
     let mut filled = if method == mab_method::Mab {
-        let model = model.ok_or_else(|| {
-            Fail::new(
-                mab_status::ModelRequired,
-                "method MAB_METHOD_MAB needs a model; pass one",
-            )
-        })?;
-        let opts = ::mab_model::infer::InferOptions {
-            hop,
-            ..Default::default()
-        };
-        let (out, _) = ::mab_model::infer::fill_with(&model.loaded, positions, mask, s.fps, &opts)?;
-        let filled = Mask::from_vec(
-            mask.frames,
-            mask.points,
-            mask.data.iter().map(|o| !o).collect(),
-        )?;
-        Filled {
-            positions: out,
-            filled,
-        }
+        let model = required(model)?;
+        let out = ::mab_model::infer::fill(&model.loaded, positions, mask, s.fps)?;
+        network_filled(out, mask)?
     } else {
         let opts = FillOptions {
             max_gap: 0,
@@ -229,8 +238,10 @@ pub(crate) fn fill_once(
     Ok(filled)
 }
 
-/// The fill of `s.method`, and when asked the spread of an ensemble per sample (metres):
-/// window placements for the network, the three classical methods otherwise.
+/// The fill of `s.method`, and when asked the spread per sample (metres): for the network the
+/// standard deviation of `s.passes` seeded dropout passes
+/// ([`::mab_model::infer::fill_with_spread`]), for the classical methods the RMS distance of
+/// the spline, linear and pca fills from their mean. The fill is the same either way.
 pub(crate) fn fill_with_spread(
     model: Option<&mab_model>,
     s: &Settings,
@@ -239,31 +250,32 @@ pub(crate) fn fill_with_spread(
     parents: Option<&[Option<usize>]>,
     want_spread: bool,
 ) -> Res<(Filled, Option<Vec<f64>>)> {
-    let main = fill_once(model, s, s.method, None, positions, mask, parents)?;
     if !want_spread {
-        return Ok((main, None));
+        return Ok((
+            fill_once(model, s, s.method, positions, mask, parents)?,
+            None,
+        ));
     }
-    let mut others = Vec::new();
     if s.method == mab_method::Mab {
-        let window = model.map_or(64, |m| m.loaded.config.window);
-        // Window starts every w/2, w/3, ...: the same frames seen from other contexts.
-        for k in 1..s.passes {
-            let hop = (window / (k + 1)).max(1);
-            others.push(fill_once(
-                model,
-                s,
-                mab_method::Mab,
-                Some(hop),
-                positions,
-                mask,
-                parents,
-            )?);
-        }
-    } else {
-        for m in [mab_method::Spline, mab_method::Linear, mab_method::Pca] {
-            if m != s.method {
-                others.push(fill_once(model, s, m, None, positions, mask, parents)?);
-            }
+        let model = required(model)?;
+        let (out, spread) = ::mab_model::infer::fill_with_spread(
+            &model.loaded,
+            positions,
+            mask,
+            s.fps,
+            &::mab_model::infer::InferOptions::default(),
+            s.passes,
+            CONFIDENCE_SEED,
+        )?;
+        let mut filled = network_filled(out, mask)?;
+        open_gaps(&mut filled, mask, s.max_gap, s.edge);
+        return Ok((filled, Some(spread)));
+    }
+    let main = fill_once(model, s, s.method, positions, mask, parents)?;
+    let mut others = Vec::new();
+    for m in [mab_method::Spline, mab_method::Linear, mab_method::Pca] {
+        if m != s.method {
+            others.push(fill_once(model, s, m, positions, mask, parents)?);
         }
     }
     let (frames, points) = (mask.frames, mask.points);
@@ -335,11 +347,15 @@ pub unsafe extern "C" fn mab_fill_options_default(out: *mut mab_fill_options) ->
 ///   entries written, gaps left open (longer than `max_gap`, or at an edge under
 ///   `MAB_EDGE_LEAVE`) NaN. `out_filled`: `uint8_t[frames][points]`, 1 where a value was
 ///   filled. `out_confidence` (may be NULL): `float[frames][points]`, 1 for observed entries,
-///   0 for gaps left open, and for filled entries `exp(-spread / MAB_CONFIDENCE_SCALE_M)`,
-///   where the spread (metres) is the RMS distance of several fills from their mean: for the
-///   network, `confidence_passes` fills whose windows start at different places (hop w·3/4,
-///   w/2, w/3, ...; more context differences, less confidence); for the classical methods,
-///   the spline, linear and pca fills.
+///   0 for gaps left open, and for filled entries `exp(-spread / MAB_CONFIDENCE_SCALE_M)`
+///   (a spread of 2 cm gives 0.37), where the spread (metres) is the RMS distance of several
+///   fills of the entry from their mean, `sqrt(mean_i |p_i - mean|^2)`. For the network, the
+///   fills are `confidence_passes` passes with its training dropout switched on (Monte Carlo
+///   dropout), pass `i` seeded with a fixed seed + `i`, so the confidence is deterministic;
+///   `out_positions` stays the plain fill without dropout, the same as when `out_confidence`
+///   is NULL. This costs `confidence_passes` extra fills, and a model without dropout is
+///   `MAB_STATUS_INVALID_VALUE`. For the classical methods the fills are the spline, linear
+///   and pca fills (whatever `method` is), two extra fills.
 ///
 /// NaN/Inf in an observed entry: `MAB_STATUS_INVALID_VALUE` naming frame and point; a mask with
 /// nothing observed: `MAB_STATUS_NOTHING_OBSERVED`; `frames` or `points` 0 or a length that

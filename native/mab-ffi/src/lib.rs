@@ -31,8 +31,12 @@ use std::ffi::{c_char, CStr};
 use std::panic::{self, AssertUnwindSafe};
 
 /// The ABI's version: raised whenever a signature, struct layout or status value changes
-/// incompatibly. Adding a function does not raise it.
-pub const MAB_ABI_VERSION: u32 = 1;
+/// incompatibly. Adding a function does not raise it by itself.
+///
+/// Version 2: `mab_detect_options` ends with `spike_min_jump`; `mab_skeleton_map`;
+/// `mab_fill`'s confidence under `MAB_METHOD_MAB` comes from dropout passes of the network
+/// (`confidence_passes`, default 8) instead of shifted windows.
+pub const MAB_ABI_VERSION: u32 = 2;
 
 /// What a call did. The values are fixed forever; a retired value stays reserved.
 #[repr(u32)]

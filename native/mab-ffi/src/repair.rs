@@ -84,6 +84,37 @@ pub unsafe extern "C" fn mab_repair_options_default(out: *mut mab_repair_options
     })
 }
 
+/// The filler's joints, names and parents: the model's, or CMU's 31 without a model (the
+/// joints of the default model).
+fn filler_joints(model: Option<&mab_model>) -> (Vec<String>, Vec<Option<usize>>) {
+    match model {
+        Some(m) => (m.file.joints.clone(), m.file.parents.clone()),
+        None => repair::cmu_model_joints(),
+    }
+}
+
+/// The built-in rules' map of the rig's points onto the filler's joints (what `mab_repair`
+/// uses without a caller map, and what `mab_skeleton_map` reports); one that maps nothing is
+/// `MAB_STATUS_UNKNOWN_JOINT`.
+fn builtin_map(
+    skel: &::mab_motion::Skeleton,
+    names: &[String],
+    parents: &[Option<usize>],
+) -> Res<JointMap> {
+    let m = repair::map_joints(skel, names, parents)?;
+    if m.mapped() == 0 {
+        return Err(Fail::new(
+            mab_status::UnknownJoint,
+            format!(
+                "none of the model's {} joints maps onto this rig's points by the built-in \
+                 rules (CMU ASF names, cgspeed BVH names, point names); pass a joint map",
+                names.len()
+            ),
+        ));
+    }
+    Ok(m)
+}
+
 fn resolve_map(
     skel: &::mab_motion::Skeleton,
     model: Option<&mab_model>,
@@ -91,32 +122,19 @@ fn resolve_map(
     map: Option<&[i32]>,
 ) -> Res<JointMap> {
     let (names, parents) = match (method, model) {
-        (mab_method::Mab, Some(m)) => (m.file.joints.clone(), m.file.parents.clone()),
+        (mab_method::Mab, Some(_)) => filler_joints(model),
         (mab_method::Mab, None) => {
             return Err(Fail::new(
                 mab_status::ModelRequired,
                 "method MAB_METHOD_MAB needs a model; pass one",
             ))
         }
-        _ if map.is_some() => repair::cmu_model_joints(),
+        _ if map.is_some() => filler_joints(None),
         _ => return Ok(repair::map_identity(skel)?),
     };
     let points = skel.points().len();
     match map {
-        None => {
-            let m = repair::map_joints(skel, &names, &parents)?;
-            if m.mapped() == 0 {
-                return Err(Fail::new(
-                    mab_status::UnknownJoint,
-                    format!(
-                        "none of the model's {} joints maps onto this rig's points by the built-in \
-                         rules (CMU ASF names, cgspeed BVH names, point names); pass a joint map",
-                        names.len()
-                    ),
-                ));
-            }
-            Ok(m)
-        }
+        None => builtin_map(skel, &names, &parents),
         Some(map) => {
             if map.len() != names.len() {
                 return Err(Fail::new(
@@ -158,8 +176,9 @@ fn resolve_map(
 /// - `joint_map`: `int32_t[model joints]`, for each of the filler's joints the rig point
 ///   (`mab_skeleton_point_name` order) that is that joint, or -1; NULL = the built-in rules:
 ///   with `MAB_METHOD_MAB`, CMU ASF names, both cgspeed BVH naming schemes, CMU bone names on a
-///   BVH-style rig, or equal point names; with a classical method the rig's own points (a map,
-///   if given, is then read against CMU's 31 joints).
+///   BVH-style rig, or equal point names (`mab_skeleton_map` returns the map they make); with a
+///   classical method the rig's own points (a map, if given, is then read against CMU's 31
+///   joints).
 /// - `options`: NULL = `mab_repair_options_default`.
 ///
 /// Points that sit on their parent's point at rest (the zeroed offsets of cgspeed files) are
@@ -249,7 +268,7 @@ pub unsafe extern "C" fn mab_repair(
         // The filler's own failure (with its status) wins over the repair's wrapping of it.
         let mut filler_fail: Option<Fail> = None;
         let mut filler = |p: &::mab_motion::Positions, m: &Mask| {
-            fill_once(model, &s, s.method, None, p, m, Some(&parents)).map_err(|f| {
+            fill_once(model, &s, s.method, p, m, Some(&parents)).map_err(|f| {
                 let e = ::mab_motion::Error::Invalid(f.message.clone());
                 filler_fail = Some(f);
                 e
@@ -268,6 +287,54 @@ pub unsafe extern "C" fn mab_repair(
             translations,
             joints,
         });
+        Ok(())
+    })
+}
+
+/// How the built-in rules map a rig onto the filler's joints: the map `mab_repair` uses with
+/// `MAB_METHOD_MAB` when `joint_map` is NULL, for a caller to show, check or edit and pass
+/// back as `joint_map`.
+///
+/// - `model`: the filler's joints are the model's; NULL = CMU's 31 joints (the order of
+///   PROTOCOL.md: root, lhipjoint, lfemur, ...), the joints of the default model.
+/// - `skeleton`: the rig.
+/// - `out_map`: `int32_t[joints]`, `joints` being the model's joint count (31 for NULL), and
+///   `out_map_len` exactly that (else `MAB_STATUS_BAD_SHAPE`). Entry `m` receives the rig
+///   point (`mab_skeleton_point_name` order) that stands for joint `m`, or -1 where no rule
+///   places it. The rules: an ASF skeleton's points by bone name; on a BVH-style rig, for
+///   CMU's joints, the two cgspeed naming schemes and CMU's bone names by position (an ASF
+///   bone's end is the next BVH joint's origin, or a leaf's End Site); point names equal to
+///   joint names; the rule that maps the most joints wins. A joint whose point sits on its
+///   parent's point at rest (the zeroed offsets of cgspeed files) is still mapped here;
+///   `mab_repair` treats it as never observed and never writes it back.
+///
+/// A rig onto which nothing maps: `MAB_STATUS_UNKNOWN_JOINT`, as `mab_repair`. NULL
+/// `skeleton` or `out_map`: `MAB_STATUS_NULL_ARGUMENT`. `out_map` is written only on success.
+/// Thread-safe; both handles stay the caller's.
+#[no_mangle]
+pub unsafe extern "C" fn mab_skeleton_map(
+    model: *const mab_model,
+    skeleton: *const mab_skeleton,
+    out_map: *mut i32,
+    out_map_len: usize,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
+        let model = if model.is_null() {
+            None
+        } else {
+            Some(unsafe { handle(model, "model") }?)
+        };
+        let (names, parents) = filler_joints(model);
+        let out = unsafe { Out::new(out_map, out_map_len, names.len(), "out_map") }?;
+        let map = builtin_map(skel, &names, &parents)?;
+        out.write(
+            map.points
+                .iter()
+                .map(|p| p.and_then(|p| i32::try_from(p).ok()).unwrap_or(-1)),
+        );
         Ok(())
     })
 }

@@ -228,6 +228,9 @@ pub unsafe extern "C" fn mab_trainer_new(
                 network::reinit_io_layers(&old, &m.file.config, names.len(), opts.seed)?;
             let mut file = ModelFile::new(cfg, names.clone(), parent_list.clone());
             file.training = m.file.training.clone();
+            // The source's statistics until a run computes the new set's: the run keeps their
+            // prior, on whose inputs the kept layers were trained.
+            file.normalisation = m.file.normalisation.clone();
             (vm, file)
         };
         slot.put(mab_trainer {
@@ -434,13 +437,7 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
     let mut cache = data::MaskCache::default();
     for epoch in 0..o.epochs {
         let windows = data::epoch_windows(
-            &t.clips,
-            &mut cache,
-            &t.layout,
-            &norm,
-            cfg.window,
-            o.seed,
-            epoch,
+            &t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, epoch,
         )?;
         if windows.is_empty() {
             return Err(Fail::new(

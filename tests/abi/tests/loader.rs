@@ -221,7 +221,7 @@ fn versions_and_status_names() {
     let version = f!(mab_version: fn() -> *const c_char);
     let name = f!(mab_status_name: fn(u32) -> *const c_char);
     unsafe {
-        assert_eq!(abi(), 1);
+        assert_eq!(abi(), 2);
         assert_eq!(
             CStr::from_ptr(version()).to_str().unwrap(),
             env!("CARGO_PKG_VERSION")
@@ -1895,6 +1895,276 @@ fn repair_misuse() {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Joint maps
+
+type SkeletonMapFn = unsafe extern "C" fn(H, H, *mut i32, usize, *mut c_char, usize) -> Status;
+
+fn skeleton_map_fn() -> SkeletonMapFn {
+    f!(mab_skeleton_map: fn(H, H, *mut i32, usize, *mut c_char, usize) -> Status)
+}
+
+fn point_name(s: &Skel, p: usize) -> String {
+    let name = f!(mab_skeleton_point_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
+    let mut buf = [0 as c_char; 128];
+    assert_eq!(
+        unsafe { name(s.0, p, buf.as_mut_ptr(), 128, null_mut(), null_mut(), 0) },
+        OK
+    );
+    unsafe { CStr::from_ptr(buf.as_ptr()) }
+        .to_str()
+        .unwrap()
+        .to_string()
+}
+
+/// The built-in map of `skel` onto `model`'s joints (NULL = CMU's 31), as rig point names.
+fn mapped_names(model: H, skel: &Skel) -> (Vec<i32>, Vec<Option<String>>) {
+    let map = skeleton_map_fn();
+    let mut out = vec![-7i32; 31];
+    let mut e = Err::new();
+    let s = unsafe { map(model, skel.0, out.as_mut_ptr(), out.len(), e.p(), e.len()) };
+    assert_eq!(s, OK, "{}", e.text());
+    let names = out
+        .iter()
+        .map(|&p| (p >= 0).then(|| point_name(skel, p as usize)))
+        .collect();
+    (out, names)
+}
+
+#[test]
+fn skeleton_map_on_asf_and_both_cgspeed_namings() {
+    let cmu = mab_motion::masks::CMU_JOINTS;
+    let at = |name: &str| cmu.iter().position(|n| *n == name).unwrap();
+    // An ASF skeleton: its points are the bones' ends, named by bone.
+    let asf = read_motion(&data().join("cmu/subjects/02/02_01.amc"));
+    let asf_skel = motion_skeleton(&asf);
+    let (_, names) = mapped_names(null_mut(), &asf_skel);
+    for (m, n) in names.iter().enumerate() {
+        assert_eq!(n.as_deref(), Some(cmu[m]), "ASF joint {m}");
+    }
+    // cgspeed, both namings: an ASF bone's end is the next BVH joint's origin, a leaf bone's
+    // end its End Site.
+    let cases: [(&str, [(&str, &str); 6]); 2] = [
+        (
+            "cmu/bvh/08_01_1.bvh",
+            [
+                ("root", "Hips"),
+                ("lfemur", "LeftLeg"),
+                ("ltibia", "LeftFoot"),
+                ("ltoes", "LeftToeBase_end"),
+                ("rhumerus", "RightForeArm"),
+                ("head", "Head_end"),
+            ],
+        ),
+        (
+            "cmu/bvh/131_01.bvh",
+            [
+                ("root", "Hips"),
+                ("lfemur", "LeftKnee"),
+                ("ltibia", "LeftAnkle"),
+                ("ltoes", "LeftToe_end"),
+                ("rhumerus", "RightElbow"),
+                ("head", "Head_end"),
+            ],
+        ),
+    ];
+    let model = load_model(tiny_model_file());
+    for (file, expected) in cases {
+        let m = read_motion(&data().join(file));
+        let skel = motion_skeleton(&m);
+        let (map, names) = mapped_names(null_mut(), &skel);
+        assert!(map.iter().all(|p| *p >= 0), "{file}: {names:?}");
+        for (joint, point) in expected {
+            assert_eq!(names[at(joint)].as_deref(), Some(point), "{file}: {joint}");
+        }
+        // Distinct joints get distinct points.
+        let mut sorted = map.clone();
+        sorted.sort();
+        sorted.dedup();
+        assert_eq!(sorted.len(), 31, "{file}: {names:?}");
+        // A model of CMU's joints maps the same way as NULL.
+        assert_eq!(mapped_names(model.0, &skel).0, map, "{file}");
+    }
+}
+
+/// `mab_repair` with no joint map and with the map `mab_skeleton_map` returns gives the same
+/// repair, bit for bit: the two use one rule.
+#[test]
+fn skeleton_map_is_the_map_repair_uses() {
+    let model = load_model(tiny_model_file());
+    let arrays = f!(mab_repair_result_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut u8, usize, *mut c_char, usize) -> Status);
+    let json = f!(mab_repair_result_report_json: fn(H, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
+    let mut opts = RepairOptions::default();
+    assert_eq!(
+        unsafe { f!(mab_repair_options_default: fn(*mut RepairOptions) -> Status)(&mut opts) },
+        OK
+    );
+    opts.fill.method = 3;
+    for (file, bone) in [
+        ("cmu/subjects/02/02_01.amc", "lhumerus"),
+        ("cmu/bvh/08_01_1.bvh", "LeftArm"),
+        ("cmu/bvh/131_01.bvh", "LeftShoulder"),
+    ] {
+        let m = read_motion(&data().join(file));
+        let info = motion_info(&m);
+        let skel = motion_skeleton(&m);
+        let (rot, tr) = pose_arrays(&m, &info);
+        let arm = (0..info.joints)
+            .find(|&j| joint_name(&skel, j) == bone)
+            .unwrap();
+        let mut mask = vec![1u8; info.frames * info.joints];
+        for f in 60..100 {
+            mask[f * info.joints + arm] = 0;
+        }
+        let (map, _) = mapped_names(model.0, &skel);
+        let run = |joint_map: Option<&[i32]>| -> (Vec<f32>, String) {
+            let mut h: H = null_mut();
+            let mut e = Err::new();
+            let (jm, jl) = joint_map.map_or((null(), 0), |m| (m.as_ptr(), m.len()));
+            let s = unsafe {
+                repair_fn()(
+                    model.0,
+                    skel.0,
+                    rot.as_ptr(),
+                    rot.len(),
+                    tr.as_ptr(),
+                    tr.len(),
+                    mask.as_ptr(),
+                    mask.len(),
+                    info.frames,
+                    jm,
+                    jl,
+                    &opts,
+                    &mut h,
+                    e.p(),
+                    e.len(),
+                )
+            };
+            assert_eq!(s, OK, "{file}: {}", e.text());
+            let r = Result_(h);
+            let mut out = vec![0f32; rot.len()];
+            let s = unsafe {
+                arrays(
+                    r.0,
+                    out.as_mut_ptr(),
+                    out.len(),
+                    null_mut(),
+                    0,
+                    null_mut(),
+                    0,
+                    e.p(),
+                    e.len(),
+                )
+            };
+            assert_eq!(s, OK);
+            let mut len = 0usize;
+            assert_eq!(
+                unsafe { json(r.0, null_mut(), 0, &mut len, null_mut(), 0) },
+                OK
+            );
+            let mut text = vec![0 as c_char; len + 1];
+            assert_eq!(
+                unsafe {
+                    json(
+                        r.0,
+                        text.as_mut_ptr(),
+                        text.len(),
+                        null_mut(),
+                        null_mut(),
+                        0,
+                    )
+                },
+                OK
+            );
+            let text = unsafe { CStr::from_ptr(text.as_ptr()) }
+                .to_string_lossy()
+                .into_owned();
+            (out, text)
+        };
+        let (builtin, report) = run(None);
+        let (caller, caller_report) = run(Some(&map));
+        assert!(
+            caller_report.contains("\"joint_map\":\"caller\""),
+            "{caller_report}"
+        );
+        assert!(!report.contains("\"joint_map\":\"caller\""), "{report}");
+        assert_eq!(
+            builtin.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            caller.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            "{file}: the built-in map and mab_skeleton_map's differ"
+        );
+        assert_ne!(builtin, rot, "{file}: nothing was repaired");
+    }
+}
+
+#[test]
+fn skeleton_map_misuse() {
+    let map = skeleton_map_fn();
+    let m = read_motion(&data().join("cmu/bvh/08_01_1.bvh"));
+    let skel = motion_skeleton(&m);
+    let model = load_model(tiny_model_file());
+    let mut e = Err::new();
+    let mut out = vec![-7i32; 32];
+    unsafe {
+        for len in [30, 32, 0] {
+            assert_eq!(
+                map(null_mut(), skel.0, out.as_mut_ptr(), len, e.p(), e.len()),
+                BAD_SHAPE
+            );
+            assert!(e.text().contains("31"), "{}", e.text());
+            assert_eq!(
+                map(model.0, skel.0, out.as_mut_ptr(), len, e.p(), e.len()),
+                BAD_SHAPE
+            );
+        }
+        assert_eq!(
+            map(null_mut(), null_mut(), out.as_mut_ptr(), 31, e.p(), e.len()),
+            NULL_ARGUMENT
+        );
+        assert_eq!(
+            map(null_mut(), skel.0, null_mut(), 31, e.p(), e.len()),
+            NULL_ARGUMENT
+        );
+        assert!(out.iter().all(|v| *v == -7), "written on failure");
+        // A rig whose names and layout no rule knows maps nothing.
+        let names = [c("pelvis"), c("knee")];
+        let ptrs: Vec<*const c_char> = names.iter().map(|n| n.as_ptr()).collect();
+        let parents = [-1i32, 0];
+        let offsets = [0.0f32, 1.0, 0.0, 0.0, -0.5, 0.0];
+        let mut h: H = null_mut();
+        let s = skeleton_new()(
+            ptrs.as_ptr(),
+            2,
+            parents.as_ptr(),
+            2,
+            offsets.as_ptr(),
+            6,
+            null(),
+            0,
+            null(),
+            0,
+            &mut h,
+            e.p(),
+            e.len(),
+        );
+        assert_eq!(s, OK, "{}", e.text());
+        let foreign = Skel(h);
+        for model in [null_mut(), model.0] {
+            assert_eq!(
+                map(model, foreign.0, out.as_mut_ptr(), 31, e.p(), e.len()),
+                UNKNOWN_JOINT
+            );
+            assert!(e.text().contains("pass a joint map"), "{}", e.text());
+        }
+        assert!(out.iter().all(|v| *v == -7), "written on failure");
+        // NULL message buffers are allowed.
+        assert_eq!(
+            map(null_mut(), foreign.0, out.as_mut_ptr(), 31, null_mut(), 0),
+            UNKNOWN_JOINT
+        );
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
 // Detect
 
 #[test]
@@ -2145,35 +2415,39 @@ impl Drop for Model {
 /// it exercises every model call without waiting for the trained default.
 fn tiny_model_file() -> &'static Path {
     static PATH: OnceLock<PathBuf> = OnceLock::new();
-    PATH.get_or_init(|| {
-        use mab_model::{config::Config, modelfile, network, preprocess};
-        let cfg = Config {
-            encoder_hidden: vec![32, 64],
-            attention_heads: 2,
-            head_dim: 32,
-            lstm_hidden: 32,
-            decoder_hidden: vec![64, 32],
-            window: 32,
-            ..Default::default()
-        };
-        let (vm, _) = network::init_varmap(&cfg, 11).unwrap();
-        let (skel, clip) =
-            io::read_motion(&data().join("cmu/subjects/02/02_02.amc"), None).unwrap();
-        let pos = kinematics::forward(&skel, &clip).unwrap();
-        let layout = preprocess::Layout::cmu();
-        let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        let norm = preprocess::Normalisation::from_training(&layout, &joints, &[&pos]).unwrap();
-        let mut file =
-            modelfile::ModelFile::new(cfg, joints, mab_motion::masks::CMU_PARENTS.to_vec());
-        file.normalisation = norm.to_json();
-        let path =
-            std::env::temp_dir().join(format!("mab-abi-tiny-{}.safetensors", std::process::id()));
-        modelfile::save(&path, &file, &vm).unwrap();
-        path
-    })
+    PATH.get_or_init(|| small_model_file(None, "tiny"))
+}
+
+/// [`tiny_model_file`]'s network, with another dropout when given.
+fn small_model_file(dropout: Option<f32>, tag: &str) -> PathBuf {
+    use mab_model::{config::Config, modelfile, network, preprocess};
+    let mut cfg = Config {
+        encoder_hidden: vec![32, 64],
+        attention_heads: 2,
+        head_dim: 32,
+        lstm_hidden: 32,
+        decoder_hidden: vec![64, 32],
+        window: 32,
+        ..Default::default()
+    };
+    if let Some(d) = dropout {
+        cfg.dropout = d;
+    }
+    let (vm, _) = network::init_varmap(&cfg, 11).unwrap();
+    let (skel, clip) = io::read_motion(&data().join("cmu/subjects/02/02_02.amc"), None).unwrap();
+    let pos = kinematics::forward(&skel, &clip).unwrap();
+    let layout = preprocess::Layout::cmu();
+    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let norm = preprocess::Normalisation::from_training(&layout, &joints, &[&pos]).unwrap();
+    let mut file = modelfile::ModelFile::new(cfg, joints, mab_motion::masks::CMU_PARENTS.to_vec());
+    file.normalisation = norm.to_json();
+    let path =
+        std::env::temp_dir().join(format!("mab-abi-{tag}-{}.safetensors", std::process::id()));
+    modelfile::save(&path, &file, &vm).unwrap();
+    path
 }
 
 fn load_model(path: &Path) -> Model {
@@ -2441,6 +2715,138 @@ fn network_fill_and_eight_threads_agree() {
     };
     assert_eq!(s, OK, "{}", e.text());
     drop(Result_(h));
+}
+
+/// The network's confidence comes from seeded dropout passes: asking for it leaves the fill
+/// as it is, the same passes give the same numbers, other pass counts other numbers, and a
+/// model without dropout cannot give it.
+#[test]
+fn network_confidence_from_dropout_passes() {
+    let m = load_model(tiny_model_file());
+    let frames = 200;
+    let p = take(frames);
+    let mask = gap_mask(frames, 80..130);
+    let opts = FillOptions {
+        method: 3,
+        ..fill_defaults()
+    };
+    assert_eq!(opts.confidence_passes, 8);
+    let with = fill_ok(m.0, &p, &mask, frames, &opts);
+    let again = fill_ok(m.0, &p, &mask, frames, &opts);
+    assert_eq!(with.confidence, again.confidence);
+    // Without the confidence output: the same positions, bit for bit.
+    let fill = fill_fn();
+    let mut plain = vec![0f32; p.len()];
+    let mut filled = vec![0u8; mask.len()];
+    let mut e = Err::new();
+    let s = unsafe {
+        fill(
+            m.0,
+            p.as_ptr(),
+            p.len(),
+            mask.as_ptr(),
+            mask.len(),
+            frames,
+            31,
+            null(),
+            0,
+            &opts,
+            plain.as_mut_ptr(),
+            plain.len(),
+            filled.as_mut_ptr(),
+            filled.len(),
+            null_mut(),
+            0,
+            e.p(),
+            e.len(),
+        )
+    };
+    assert_eq!(s, OK, "{}", e.text());
+    assert_eq!(
+        plain.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        with.positions
+            .iter()
+            .map(|v| v.to_bits())
+            .collect::<Vec<_>>()
+    );
+    let mut gap = Vec::new();
+    for (k, o) in mask.iter().enumerate() {
+        if *o == 1 {
+            assert_eq!(with.confidence[k], 1.0);
+        } else {
+            let c = with.confidence[k];
+            assert!(c > 0.0 && c < 1.0, "sample {k}: {c}");
+            gap.push(c);
+        }
+    }
+    // An untrained network is unsure: its dropout moves the filled points by millimetres at
+    // least, so no filled sample is near certainty.
+    assert!(gap.iter().all(|c| *c < 0.999), "{gap:?}");
+    let fewer = fill_ok(
+        m.0,
+        &p,
+        &mask,
+        frames,
+        &FillOptions {
+            confidence_passes: 3,
+            ..opts
+        },
+    );
+    assert_eq!(fewer.positions, with.positions);
+    assert_ne!(fewer.confidence, with.confidence);
+    // No dropout, no confidence; the fill alone still works.
+    let rigid = load_model(&small_model_file(Some(0.0), "nodropout"));
+    let mut out = vec![0f32; p.len()];
+    let mut conf = vec![0f32; mask.len()];
+    let s = unsafe {
+        fill(
+            rigid.0,
+            p.as_ptr(),
+            p.len(),
+            mask.as_ptr(),
+            mask.len(),
+            frames,
+            31,
+            null(),
+            0,
+            &opts,
+            out.as_mut_ptr(),
+            out.len(),
+            filled.as_mut_ptr(),
+            filled.len(),
+            conf.as_mut_ptr(),
+            conf.len(),
+            e.p(),
+            e.len(),
+        )
+    };
+    assert_eq!(s, INVALID_VALUE, "{}", e.text());
+    assert!(e.text().contains("no dropout"), "{}", e.text());
+    assert!(out.iter().all(|v| *v == 0.0), "written on failure");
+    let s = unsafe {
+        fill(
+            rigid.0,
+            p.as_ptr(),
+            p.len(),
+            mask.as_ptr(),
+            mask.len(),
+            frames,
+            31,
+            null(),
+            0,
+            &opts,
+            out.as_mut_ptr(),
+            out.len(),
+            filled.as_mut_ptr(),
+            filled.len(),
+            null_mut(),
+            0,
+            e.p(),
+            e.len(),
+        )
+    };
+    assert_eq!(s, OK, "{}", e.text());
+    assert!(out.iter().all(|v| v.is_finite()));
 }
 
 // ---------------------------------------------------------------------------------------------
