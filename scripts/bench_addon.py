@@ -121,7 +121,9 @@ def main(argv):
         compat.assign_action(obj, work)
         mark(obj, args.frames)
         keyio.blender_seconds.update(read=0.0, write=0.0, prefetch=0.0)
-        keyio.convert_seconds.update(read=0.0, write=0.0)
+        # An older add-on (--addon) may not count its conversions.
+        convert = getattr(keyio, "convert_seconds", {})
+        convert.update(read=0.0, write=0.0)
         res = core.repair(bpy.context.scene, obj, method=args.method, keep_original=False,
                           selected_only=False, report=lambda lvl, msg: None)
         tm = res.timings
@@ -130,7 +132,7 @@ def main(argv):
         io = tm["read_keys"] + tm["write_keys"]
         pre = tm.get("prefetch_keys", 0.0)
         inside = dict(keyio.blender_seconds)
-        conv = dict(keyio.convert_seconds)
+        conv = dict(convert)
         runs.append({**tm, "key_io": io, "key_io_with_prefetch": io + pre,
                      "blender_key_calls": inside, "rotation_conversion": conv,
                      "frames_filled": res.frames_filled, "keys_written": res.keys_written})
