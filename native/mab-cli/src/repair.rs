@@ -1,10 +1,12 @@
 //! `mab repair`: the repair of DESIGN.md on a take file, with no Blender: the masked bones'
 //! rotations over the given (or detected) ranges are rebuilt from filled positions, through
-//! the same library code as the C ABI's `mab_repair` (`mab_motion::repair`).
+//! the same library code as the C ABI's `mab_repair` (`mab_motion::repair`, and for
+//! `--method mab` the network's windowed fill with the rig mapped by the same built-in rules).
 
+use crate::filler::Filler;
 use clap::Args;
 use mab_motion::detect::{self, DetectOptions};
-use mab_motion::fill::{self, FillOptions, Method};
+use mab_motion::fill::FillOptions;
 use mab_motion::kinematics::{self, Pose};
 use mab_motion::repair::{self as rep, EdgePolicy, RepairOptions};
 use mab_motion::skeleton::{Clip, PointKind, Skeleton, SourceFormat};
@@ -32,9 +34,13 @@ pub struct RepairArgs {
     /// Write the report (ranges, per-bone length deviations, unmapped bones) as JSON here.
     #[arg(long)]
     report: Option<PathBuf>,
-    /// linear, spline or pca.
+    /// linear, spline, pca, blend or mab (the network: the rig is mapped onto the model's
+    /// joints by the built-in rules, CMU ASF names or either cgspeed BVH naming).
     #[arg(long, default_value = "spline")]
     method: String,
+    /// A model file for --method mab (default: the model embedded in this build).
+    #[arg(long)]
+    model: Option<PathBuf>,
     /// Leave gaps longer than N frames as they are; 0 repairs every range.
     #[arg(long, default_value_t = 0)]
     max_gap: usize,
@@ -175,17 +181,27 @@ fn repaired_clip(
     Ok(out)
 }
 
-pub fn run(args: &RepairArgs) -> Result<(), String> {
-    let method = match args.method.as_str() {
-        "mab" => {
-            return Err(
-                "method 'mab' is not available in the command line yet; use linear, \
-                        spline or pca (the network is reached through libmab's mab_repair)"
-                    .into(),
-            )
-        }
-        other => other.parse::<Method>().map_err(|e| e.to_string())?,
+/// The filler's joints on this rig: the rig's own points for the classical methods; for the
+/// network the model's joints, placed by `mab_motion::repair::map_joints` as libmab's
+/// `mab_repair` does without a caller map.
+fn joint_map(skel: &Skeleton, method: &Filler, input: &Path) -> Result<rep::JointMap, String> {
+    let Filler::Mab(model) = method else {
+        return rep::map_identity(skel).map_err(|e| e.to_string());
     };
+    let map = rep::map_joints(skel, &model.joints, &model.parents).map_err(|e| e.to_string())?;
+    if map.mapped() == 0 {
+        return Err(format!(
+            "{}: none of the model's {} joints maps onto this take's points by the built-in \
+             rules (CMU ASF names, cgspeed BVH names, point names); use a classical method",
+            input.display(),
+            model.joints.len()
+        ));
+    }
+    Ok(map)
+}
+
+pub fn run(args: &RepairArgs) -> Result<(), String> {
+    let method = Filler::parse(&args.method, args.model.as_deref())?;
     let edge = match args.edge.as_str() {
         "fill" => EdgePolicy::Fill,
         "leave" => EdgePolicy::Leave,
@@ -212,23 +228,20 @@ pub fn run(args: &RepairArgs) -> Result<(), String> {
             }
         }
     }
-    let map = rep::map_identity(&skel).map_err(|e| e.to_string())?;
+    let map = joint_map(&skel, &method, &args.input)?;
     let opts = RepairOptions {
         mask_descendants: !args.no_descendants,
         max_gap: args.max_gap,
         edge,
     };
-    let parents = map.parents.clone();
+    let fill_opts = FillOptions {
+        max_gap: 0,
+        parents: Some(map.parents.clone()),
+    };
     let mut filler = |p: &mab_motion::Positions, m: &Mask| {
-        fill::fill(
-            method,
-            p,
-            m,
-            &FillOptions {
-                max_gap: 0,
-                parents: Some(parents.clone()),
-            },
-        )
+        method
+            .fill(p, m, &fill_opts, clip.fps)
+            .map_err(mab_motion::Error::Invalid)
     };
     let outcome = rep::repair(&skel, &poses, &trusted, &map, &opts, &mut filler)
         .map_err(|e| format!("{}: {e}", args.input.display()))?;
@@ -290,6 +303,7 @@ mod tests {
             output,
             report: Some(report),
             method: "spline".into(),
+            model: None,
             max_gap: 0,
             edge: "fill".into(),
             no_descendants: false,
@@ -410,6 +424,126 @@ mod tests {
         assert!(e.contains("not JSON"), "{e}");
         let mut a = args(input, Some(ranges), out, report);
         a.method = "mab".into();
-        assert!(run(&a).unwrap_err().contains("mab"));
+        a.model = Some(temp("no-such-model.safetensors"));
+        let e = run(&a).unwrap_err();
+        assert!(e.contains("no-such-model"), "{e}");
+        a.method = "spline".into();
+        let e = run(&a).unwrap_err();
+        assert!(e.contains("--model only applies to --method mab"), "{e}");
+    }
+
+    /// A small seeded (untrained) network of CMU's 31 joints with statistics from a real
+    /// clip: the same code path as the trained default, in a fraction of the time.
+    fn tiny_model() -> PathBuf {
+        use mab_model::{config::Config, modelfile, network, preprocess};
+        use mab_motion::masks::{CMU_JOINTS, CMU_PARENTS};
+        let cfg = Config {
+            encoder_hidden: vec![32, 32],
+            attention_heads: 2,
+            head_dim: 16,
+            lstm_hidden: 16,
+            decoder_hidden: vec![32],
+            window: 32,
+            ..Default::default()
+        };
+        let (vm, _) = network::init_varmap(&cfg, 5).unwrap();
+        let (skel, clip) = io::read_motion(
+            &mab_motion::cmu::data_dir().join("cmu/subjects/02/02_02.amc"),
+            None,
+        )
+        .unwrap();
+        let pos = kinematics::forward(&skel, &clip).unwrap();
+        let joints: Vec<String> = CMU_JOINTS.iter().map(|s| s.to_string()).collect();
+        let norm =
+            preprocess::Normalisation::from_training(&preprocess::Layout::cmu(), &joints, &[&pos])
+                .unwrap();
+        let mut file = modelfile::ModelFile::new(cfg, joints, CMU_PARENTS.to_vec());
+        file.normalisation = norm.to_json();
+        let path = temp("tiny.safetensors");
+        modelfile::save(&path, &file, &vm).unwrap();
+        path
+    }
+
+    #[test]
+    fn the_network_repairs_both_cgspeed_namings_and_asf() {
+        let model = tiny_model();
+        for (file, bone, scheme) in [
+            (
+                "cmu/bvh/08_01_1.bvh",
+                "LeftForeArm",
+                "cgspeed-motionbuilder",
+            ),
+            ("cmu/bvh/131_01.bvh", "LeftElbow", "cgspeed-3dsmax"),
+            ("cmu/subjects/02/02_01.amc", "lradius", "cmu-bone-names"),
+        ] {
+            let input = mab_motion::cmu::data_dir().join(file);
+            let ranges = temp(&format!("mab-ranges-{bone}.json"));
+            std::fs::write(
+                &ranges,
+                format!(
+                    r#"{{"ranges": [{{"bone": "{bone}", "frame_start": 40, "frame_end": 79}}]}}"#
+                ),
+            )
+            .unwrap();
+            let (out, report) = (temp("mab-out.bvh"), temp("mab-report.json"));
+            let mut a = args(input.clone(), Some(ranges), out.clone(), report.clone());
+            a.method = "mab".into();
+            a.model = Some(model.clone());
+            run(&a).unwrap_or_else(|e| panic!("{file}: {e}"));
+            let doc: Value =
+                serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+            assert_eq!(doc["method"], "mab", "{file}");
+            assert_eq!(doc["repair"]["joint_map"], scheme, "{file}");
+            assert_eq!(doc["repair"]["mapped_joints"], 31, "{file}");
+            let (skel, after) = bvh::read_bvh(&out).unwrap();
+            let (before_skel, before) = io::read_motion(&input, None).unwrap();
+            let (_, before) = if before_skel.source == SourceFormat::Asf {
+                bvh::from_asf(&before_skel, &before).unwrap()
+            } else {
+                (before_skel, before)
+            };
+            assert_eq!(before.frames, after.frames, "{file}");
+            let offsets = skel.channel_offsets();
+            let j = skel.joint_index(bone).unwrap();
+            let r = offsets[j]..offsets[j] + skel.joints[j].channels.len();
+            let moved = (40..80).any(|f| {
+                before.frame(f)[r.clone()]
+                    .iter()
+                    .zip(&after.frame(f)[r.clone()])
+                    .any(|(x, y)| (x - y).abs() > 1e-3)
+            });
+            assert!(moved, "{file}: the masked {bone} was not rewritten");
+            for f in (0..40).chain(80..before.frames) {
+                let same = before
+                    .frame(f)
+                    .iter()
+                    .zip(after.frame(f))
+                    .all(|(x, y)| (x - y).abs() < 1e-4);
+                assert!(same, "{file}: frame {f} changed outside the range");
+            }
+        }
+    }
+
+    #[test]
+    fn the_embedded_model_or_a_clear_error() {
+        let input = mab_motion::cmu::data_dir().join("cmu/bvh/08_01_1.bvh");
+        let ranges = temp("emb-ranges.json");
+        std::fs::write(
+            &ranges,
+            r#"{"ranges": [{"bone": "LeftForeArm", "frame_start": 50, "frame_end": 59}]}"#,
+        )
+        .unwrap();
+        let mut a = args(input, Some(ranges), temp("emb.bvh"), temp("emb.json"));
+        a.method = "mab".into();
+        match mab_model::default_model_bytes() {
+            Some(_) => run(&a).unwrap(),
+            None => {
+                let e = run(&a).unwrap_err();
+                assert!(
+                    e.contains("no embedded default model") && e.contains("--model"),
+                    "{e}"
+                );
+            }
+        }
     }
 }
