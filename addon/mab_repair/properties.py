@@ -166,7 +166,7 @@ class MAB_PG_settings(bpy.types.PropertyGroup):
     )
     finetune_actions: CollectionProperty(type=MAB_PG_name)
     active_finetune_action: IntProperty(default=0)
-    finetune_epochs: IntProperty(name="Epochs", default=1, min=1, max=1000)
+    finetune_epochs: IntProperty(name="Epochs", default=1, min=1, max=100000)
     finetune_max_steps: IntProperty(
         name="Steps per epoch", description="At most this many steps per epoch (0: a full pass)",
         default=0, min=0,

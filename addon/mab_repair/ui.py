@@ -169,7 +169,8 @@ class _Repair(_Base):
             if resolve_method("default") == "mab":
                 col.label(text="uses MAB (the embedded model)")
             else:
-                col.label(text="uses Spline: this libmab has no trained model", icon="INFO")
+                # Short: the sidebar is narrow (the tooltip of Method says the rest).
+                col.label(text="Spline: no trained model", icon="INFO")
         if resolve_method(s.method) == "mab":
             col.prop(s, "model_choice")
             if s.model_choice == "FILE":

@@ -98,7 +98,7 @@ def test_finetune_on_chosen_actions_and_from_the_operator(tmp_path, lib):
 def test_cancelled_finetune_leaves_scene_and_previous_model_intact(tmp_path, lib):
     _no_job_running()
     obj, record = open_fixture("acclaim_16_11", tmp_path)
-    _setup(obj, record, steps=0, epochs=1000, name="kept")
+    _setup(obj, record, steps=0, epochs=50000, name="kept")
     previous = models.user_model_path("kept")
     with open(TINY, "rb") as f:
         old_bytes = f.read()
@@ -179,14 +179,16 @@ def test_finetune_on_a_bvh_rig_tunes_onto_its_own_points(tmp_path, lib):
     job = finetune.start(bpy.context.scene, obj)
     assert job.wait(120)
     assert job.info["new_joint_set"]
-    if job.state == "failed" and "normalisation statistics: invalid type: null" in job.message:
-        # libmab's trainer reads the prior from the new joint set's (empty) statistics
-        # instead of the source model's (native/mab-ffi/src/train.rs): reported, not ours.
-        pytest.xfail("libmab: fine-tuning onto a new joint set fails: " + job.message)
     assert job.state == "done", job.message
+    core.refresh_mapping(obj, model_handle=None)
     points = [p.name for p in obj.mab.rig_points]
+    assert len(points) == len(obj.data.bones)
     assert native.model_joints(native.model(job.out_path)) == points
     finetune.finish(job, obj)
+    # The tuned model's joints are this rig's points: it maps onto the rig by name, and
+    # repairs.
+    core.refresh_mapping(obj, model_handle=native.model(job.out_path))
+    assert all(m.point == m.joint for m in obj.mab.bone_map)
     res = core.repair(bpy.context.scene, obj, method="mab", keep_original=False,
                       report=lambda lvl, msg: None)
-    assert res.frames_filled > 0
+    assert res.method == "mab" and res.frames_filled > 0

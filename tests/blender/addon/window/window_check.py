@@ -155,7 +155,7 @@ def step_finetune_start():
         s = obj.mab
         s.model_choice = "FILE"
         s.model_path = TINY
-        s.finetune_epochs = 1000
+        s.finetune_epochs = 50000
         s.finetune_max_steps = 0
         s.finetune_batch = 4
         s.finetune_name = "window-test"
