@@ -35,6 +35,7 @@ info = {
     "panel": hasattr(bpy.types, "MAB_PT_VIEW3D_main") and hasattr(bpy.types, "MAB_PT_GRAPH_main"),
     "library": native.library_path() if native.available() else native.load_error(),
     "package_dir": os.path.dirname(sys.modules[module].__file__),
+    "models_dir": sys.modules[module + ".models"].user_models_dir(),
 }
 with open(out, "w") as f:
     json.dump(info, f)
@@ -71,3 +72,12 @@ def test_zip_installs_and_loads_its_own_library(tmp_path):
     assert info["panel"], info
     assert info["package_dir"].startswith(str(tmp_path / "user")), info
     assert info["library"] == os.path.join(info["package_dir"], "lib", "libmab.so"), info
+    # Fine-tuned models go to the user's extension (4.2+) or config (3.x) folder, never into
+    # the installed add-on.
+    models = info["models_dir"]
+    assert models.startswith(str(tmp_path / "user")), info
+    assert not models.startswith(info["package_dir"]), info
+    if kind == "extension":
+        assert os.sep + "extensions" + os.sep in models, info
+    else:
+        assert os.sep + "config" + os.sep in models, info
