@@ -563,7 +563,7 @@ mab_status mab_ranges_get(const mab_ranges *ranges,
 void mab_ranges_free(mab_ranges *ranges);
 
 /**
- * The default options: spline, edge fill, no gap limit, 4 confidence passes, 120 fps.
+ * The default options: spline, edge fill, no gap limit, 8 confidence (dropout) passes, 120 fps.
  * NULL `out`: `MAB_STATUS_NULL_ARGUMENT`. Thread-safe.
  */
 mab_status mab_fill_options_default(mab_fill_options *out);

@@ -322,7 +322,7 @@ pub(crate) fn parents_arg(
     Ok(Some(out))
 }
 
-/// The default options: spline, edge fill, no gap limit, 4 confidence passes, 120 fps.
+/// The default options: spline, edge fill, no gap limit, 8 confidence (dropout) passes, 120 fps.
 /// NULL `out`: `MAB_STATUS_NULL_ARGUMENT`. Thread-safe.
 #[no_mangle]
 pub unsafe extern "C" fn mab_fill_options_default(out: *mut mab_fill_options) -> mab_status {

@@ -3460,7 +3460,7 @@ fn measure_throughput() {
         None => default_config_model_file(),
     };
     let m = load_model(&path);
-    for passes in [0u32, 4] {
+    for passes in [0u32, 8] {
         let o = FillOptions {
             method: 3,
             confidence_passes: passes.max(2),
@@ -3474,7 +3474,8 @@ fn measure_throughput() {
         } else {
             (null_mut(), 0)
         };
-        let n = 5;
+        // Each confidence pass is a whole fill: fewer repeats keep the run short.
+        let n = if passes > 0 { 2 } else { 5 };
         let t0 = std::time::Instant::now();
         for _ in 0..n {
             let s = unsafe {
