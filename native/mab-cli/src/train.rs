@@ -45,6 +45,15 @@ pub struct TrainArgs {
     /// Start no epoch after this many minutes; the best epoch so far is written.
     #[arg(long)]
     max_minutes: Option<f64>,
+    /// Train on these clips only (comma-separated CMU names, e.g. 16_11,16_12).
+    #[arg(long, value_delimiter = ',')]
+    clips: Option<Vec<String>>,
+    /// Validation clips (comma-separated; default: the 16 built-in ones).
+    #[arg(long, value_delimiter = ',')]
+    validation: Option<Vec<String>>,
+    /// Dropout on the BiLSTM's output for a fresh network (the paper's 0.4).
+    #[arg(long, default_value_t = 0.4)]
+    dropout: f32,
     /// Store the model file's weights as f16 (half the size).
     #[arg(long)]
     f16: bool,
@@ -67,6 +76,11 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.max_steps_per_epoch = args.steps_per_epoch;
     opts.max_seconds = args.max_minutes.map(|m| m * 60.0);
     opts.f16 = args.f16;
+    opts.clips = args.clips.clone();
+    opts.config.dropout = args.dropout;
+    if let Some(v) = &args.validation {
+        opts.validation = v.clone();
+    }
     opts.prior = serde_json::from_value(serde_json::Value::String(args.prior.replace('-', "_")))
         .map_err(|_| {
             format!(

@@ -433,6 +433,7 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
         names.iter().map(|n| data[*n].clone()).collect()
     };
     let mut adam = Adam::new(vars, o.learning_rate);
+    adam.eps = ::mab_model::train::ADAM_EPSILON;
     let mut history = Vec::new();
     let mut cache = data::MaskCache::default();
     for epoch in 0..o.epochs {

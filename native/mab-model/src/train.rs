@@ -171,8 +171,17 @@ pub struct TrainReport {
     pub initial_val_loss: f64,
 }
 
+/// Adam's ε in training. The usual 1e-8 assumes gradients far above it; ours are not: the
+/// loss is in metres² of a well-filled clip (about 3e-4 over a classical prior), and with the
+/// residual prior's zeroed output layer the gradients reaching the encoder start near 1e-9
+/// (measured: Adam's second moment 1e-16 to 1e-18 there), so `m / (√v + 1e-8)` held every
+/// layer but the last almost still and training over the blend prior learned nothing in
+/// hundreds of steps. At 1e-12 Adam is again what it is meant to be, a step of about `lr`
+/// whatever the gradient's scale.
+pub const ADAM_EPSILON: f64 = 1e-12;
+
 /// The network's [`Adam`] over every variable of `vm`, in name order, with the names (the
-/// checkpoint keys of its moments).
+/// checkpoint keys of its moments), with [`ADAM_EPSILON`].
 fn adam_over(vm: &VarMap, lr: f64) -> Result<(Adam, Vec<String>)> {
     let data = vm
         .data()
@@ -181,7 +190,9 @@ fn adam_over(vm: &VarMap, lr: f64) -> Result<(Adam, Vec<String>)> {
     let mut names: Vec<String> = data.keys().cloned().collect();
     names.sort();
     let vars = names.iter().map(|n| data[n].clone()).collect();
-    Ok((Adam::new(vars, lr), names))
+    let mut adam = Adam::new(vars, lr);
+    adam.eps = ADAM_EPSILON;
+    Ok((adam, names))
 }
 
 /// Constants of the loss: the de-normalisation and the bones.
@@ -829,7 +840,7 @@ pub fn train(
         "train_clips": dataset.train.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
         "validation_clips": dataset.validation.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
         "loss": "lambda * Loss_p + (1 - lambda) * Loss_b; Loss_p: mean squared error over missing coordinates, Loss_b: mean absolute bone-length error over bones with a missing end; both in the height-scaled facing frame",
-        "optimizer": "Adam (beta 0.9, 0.999, eps 1e-8, no weight decay)",
+        "optimizer": format!("Adam (beta 0.9, 0.999, eps {ADAM_EPSILON:e}, no weight decay)"),
     });
     let mut file = ModelFile::new(cfg.clone(), joints.clone(), layout.parents.clone());
     file.normalisation = norm.to_json();
