@@ -21,8 +21,9 @@
 //! (checked against `AdamW` in its tests) with its moments in the open.
 //!
 //! Missing entries hold zero at the network's input (the paper) or the linear fill across the
-//! gap ([`Prior`]). With [`Prior::LinearResidual`] the output is a correction added to that
-//! fill, and a fresh network starts with its last layer zeroed, i.e. as the linear fill.
+//! gap, or the classical blend fill ([`Prior`]). With a residual prior the output is a
+//! correction added to that fill, and a fresh network starts with its last layer scaled down
+//! ([`RESIDUAL_OUTPUT_SCALE`]), i.e. close to the classical fill.
 //!
 //! Reproducibility: the weights come from [`init_varmap`] (seeded); epoch `e` masks and cuts
 //! its windows with a generator seeded by `(seed, e)`, shuffles with another, and draws its
@@ -574,7 +575,7 @@ fn model_start(
             norm.prior = opts.prior;
             let (vm, mab) = init_varmap(&opts.config, opts.seed)?;
             if opts.prior.residual() {
-                zero_output_layer(&vm, &opts.config)?;
+                shrink_output_layer(&vm, &opts.config)?;
             }
             Ok(Start {
                 cfg: opts.config.clone(),
@@ -858,10 +859,19 @@ pub fn train(
     Ok(report)
 }
 
-/// Zeroes the decoder's last layer, so that a fresh network over the linear prior starts as
-/// exactly the linear fill (its correction is 0) instead of adding random noise to it; the
-/// layer's gradient is not zero, so it learns from the first step.
-fn zero_output_layer(vm: &VarMap, cfg: &Config) -> Result<()> {
+/// How much of its seeded initial scale the decoder's last layer keeps in a fresh network over
+/// a residual prior. Zero (the first attempt) makes the network start as exactly the prior, but
+/// then every gradient above the last layer is multiplied by that layer's weights, so nothing
+/// upstream learns until the last layer has grown out of its batch noise: on the full CMU
+/// training set 300 steps moved the validation RMSE over the blend prior by under 0.01 mm, and
+/// two runs with very different Adam ε gave the same losses to five digits. A small scale keeps
+/// the start within millimetres of the prior (the seeded layer alone adds centimetres) while
+/// gradients reach every layer from the first step.
+pub const RESIDUAL_OUTPUT_SCALE: f64 = 0.05;
+
+/// Scales the decoder's last layer by [`RESIDUAL_OUTPUT_SCALE`] and zeroes its bias, so that a
+/// fresh network over a residual prior starts close to the prior (see the constant).
+fn shrink_output_layer(vm: &VarMap, cfg: &Config) -> Result<()> {
     let [_, last] = io_layer_prefixes(cfg);
     let data = vm
         .data()
@@ -869,7 +879,12 @@ fn zero_output_layer(vm: &VarMap, cfg: &Config) -> Result<()> {
         .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
     for (name, var) in data.iter() {
         if name.starts_with(&last) {
-            var.set(&var.zeros_like()?)?;
+            let scaled = if name.ends_with("bias") {
+                var.zeros_like()?
+            } else {
+                (var.as_tensor() * RESIDUAL_OUTPUT_SCALE)?
+            };
+            var.set(&scaled)?;
         }
     }
     Ok(())
