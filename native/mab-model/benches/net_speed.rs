@@ -80,7 +80,70 @@ fn forward_flop(cfg: &Config) -> f64 {
     2.0 * macs as f64
 }
 
+/// CPU nanoseconds of all this process's threads, from /proc/self/task/*/schedstat (Linux; 0
+/// elsewhere): finer than the clock ticks of /proc/self/stat, for timing single matmuls.
+fn cpu_nanos() -> u64 {
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+        return 0;
+    };
+    dir.flatten()
+        .filter_map(|e| std::fs::read_to_string(e.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .sum()
+}
+
+/// CPU-time GFLOP/s of the matmul shapes one forward pass over `n` rows runs, each with the
+/// weight as a transposed view (what the network does) and pre-transposed.
+fn shapes(n: usize, reps: usize) {
+    let mut rng = DropoutRng::new(5);
+    let windows = n / 64;
+    let cases: Vec<(&str, usize, usize, usize, usize)> = vec![
+        ("enc0", 1, n, 186, 256),
+        ("enc1", 1, n, 256, 512),
+        ("enc2/out/dec0", 1, n, 512, 512),
+        ("qkv", 1, n, 512, 1536),
+        ("w_ih (one dir)", 1, n, 512, 1024),
+        ("w_ih (both)", 1, n, 512, 2048),
+        ("dec1", 1, n, 512, 256),
+        ("dec2", 1, n, 256, 93),
+        ("scores", windows * 4, 64, 128, 64),
+        ("mix", windows * 4, 64, 64, 128),
+        ("recurrent step", 2, windows, 256, 1024),
+    ];
+    for (name, b, m, k, nn) in cases {
+        let a = random(&mut rng, &[b, m, k]);
+        let w = random(&mut rng, &[b, nn, k]);
+        let wt = w.transpose(1, 2).unwrap().contiguous().unwrap();
+        let wv = w.transpose(1, 2).unwrap();
+        let flop = 2.0 * (b * m * k * nn) as f64;
+        for (label, rhs) in [("w.t()", &wv), ("(k,n)", &wt)] {
+            let _ = a.matmul(rhs).unwrap();
+            let c0 = cpu_nanos();
+            let t0 = Instant::now();
+            for _ in 0..reps {
+                std::hint::black_box(a.matmul(rhs).unwrap());
+            }
+            let cpu = (cpu_nanos() - c0) as f64 * 1e-9 / reps as f64;
+            let wall = t0.elapsed().as_secs_f64() / reps as f64;
+            println!(
+                "{name:16} {b:3}x({m:5}x{k:4} @ {k:4}x{nn:5}) {label:6}: {:7.3} CPU-ms {:6.1} GFLOP/CPU-s  wall {:7.3} ms",
+                1e3 * cpu,
+                flop / cpu / 1e9,
+                1e3 * wall
+            );
+        }
+    }
+}
+
 fn main() {
+    if std::env::args().any(|a| a == "shapes") {
+        let n = std::env::args()
+            .filter_map(|a| a.parse::<usize>().ok())
+            .next()
+            .unwrap_or(1344);
+        shapes(n, 40);
+        return;
+    }
     let cfg = Config::default();
     let c = cfg.channels();
     let (vm, mab) = init_varmap(&cfg, 7).unwrap();

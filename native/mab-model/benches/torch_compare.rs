@@ -157,6 +157,8 @@ fn main() {
         .find_map(|a| a.parse::<usize>().ok())
         .unwrap_or(10)
         .max(1);
+    // `fill` among the arguments: the two fills only (for profiling the inference path).
+    let fill_only = std::env::args().any(|a| a == "fill");
     let cfg = Config::default();
     let c = cfg.channels();
     let w = cfg.window;
@@ -164,8 +166,10 @@ fn main() {
     let mut rng = DropoutRng::new(1);
     let threads = rayon::current_num_threads();
     println!("RESULT threads {threads}");
-    let ceiling = matmul_ceiling();
-    println!("RESULT matmul_gflops {ceiling:.1}");
+    if !fill_only {
+        let ceiling = matmul_ceiling();
+        println!("RESULT matmul_gflops {ceiling:.1}");
+    }
 
     let m = observed(&mut rng, FRAMES * c);
     let x: Vec<f32> = uniform(&mut rng, FRAMES * c)
@@ -189,6 +193,9 @@ fn main() {
         }
         println!("RESULT {key} {:.3}", 1e3 * median(times));
         println!("RESULT {key}_cpu {:.3}", 1e3 * cpu / reps as f64);
+    }
+    if fill_only {
+        return;
     }
 
     let n = 96 * w * c;

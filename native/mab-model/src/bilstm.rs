@@ -224,10 +224,12 @@ fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Res
 /// `e^x` to about 2e-7 relative, in plain arithmetic so the gate loops vectorise (a libm call
 /// per element does not); the gates are most of the recurrence's non-matmul time.
 #[inline(always)]
-fn fast_exp(x: f32) -> f32 {
+pub(crate) fn fast_exp(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.0);
     // Round x·log2(e) to the nearest integer with the 1.5·2^23 trick (no SSE4.1 round here).
-    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = shifted - MAGIC;
     // ln 2 split in two so r = x − n·ln 2 keeps its low bits.
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
     let p = 1.0
@@ -235,7 +237,14 @@ fn fast_exp(x: f32) -> f32 {
             + r * (0.5
                 + r * (0.166_666_67
                     + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
-    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    // 2^n from the integer already sitting in the low mantissa bits of `shifted` (the same
+    // value as `n as i32`): integer adds and a shift vectorise, a saturating float-to-int cast
+    // does not.
+    let bits = shifted
+        .to_bits()
+        .wrapping_sub(MAGIC.to_bits())
+        .wrapping_add(127);
+    p * f32::from_bits(bits << 23)
 }
 
 #[inline(always)]
@@ -390,11 +399,25 @@ fn backward_step(
     }
 }
 
-/// `(2, B, K) @ (2, K, N)` through candle's matmul, which is the fastest gemm at hand.
-fn batched_matmul(lhs: &[f32], rows: usize, rhs: &Tensor) -> candle_core::Result<Vec<f32>> {
+/// `(2, B, K) @ (2, K, N)` through candle's matmul, which is the fastest gemm at hand; `lhs` is
+/// moved into the product's input, not copied.
+fn batched_matmul(lhs: Vec<f32>, rows: usize, rhs: &Tensor) -> candle_core::Result<Tensor> {
     let k = rhs.dim(1)?;
-    let lhs = Tensor::from_slice(lhs, (2, rows, k), &Device::Cpu)?;
-    lhs.matmul(rhs)?.flatten_all()?.to_vec1::<f32>()
+    Tensor::from_vec(lhs, (2, rows, k), &Device::Cpu)?.matmul(rhs)
+}
+
+/// Runs `f` on a contiguous f32 CPU tensor's values without copying them.
+fn read<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
+    let (st, layout) = t.storage_and_layout();
+    match &*st {
+        candle_core::Storage::Cpu(cpu) => {
+            let v = contiguous(cpu, layout, "matmul output")?;
+            Ok(f(v))
+        }
+        _ => Err(candle_core::Error::Msg(
+            "bilstm: the recurrence runs on the CPU".into(),
+        )),
+    }
 }
 
 /// The recurrence of both directions over precomputed input projections. `bias[dir]` is the
@@ -426,24 +449,15 @@ pub(crate) fn lstm_forward(
     let mut cells = alloc(kept, h);
     let mut tanh_c = alloc(kept, h);
     let mut hidden = alloc(t, h);
-    let mut hprev = vec![0f32; 2 * bsz * h];
     for s in 0..t {
         let rec = if s == 0 {
             None
         } else {
-            for dir in 0..2 {
-                let src = (s - 1) * bsz * h;
-                hprev[dir * bsz * h..(dir + 1) * bsz * h]
-                    .copy_from_slice(&hidden[dir][src..src + bsz * h]);
-            }
-            Some(batched_matmul(&hprev, bsz, whh_t)?)
-        };
-        let (r0, r1) = match &rec {
-            Some(r) => {
-                let (a, b) = r.split_at(bsz * g4);
-                (Some(a), Some(b))
-            }
-            None => (None, None),
+            let src = (s - 1) * bsz * h..s * bsz * h;
+            let mut hprev = Vec::with_capacity(2 * bsz * h);
+            hprev.extend_from_slice(&hidden[0][src.clone()]);
+            hprev.extend_from_slice(&hidden[1][src]);
+            Some(batched_matmul(hprev, bsz, whh_t)?)
         };
         let [g0, g1] = &mut gates;
         let [c0, c1] = &mut cells;
@@ -472,10 +486,21 @@ pub(crate) fn lstm_forward(
                 prev: (s > 0).then_some((s + 1) % 2),
             }
         };
-        rayon::join(
-            || forward_step(d, 0, s, slots, gx[0], bias[0], r0, buf0),
-            || forward_step(d, 1, s, slots, gx[1], bias[1], r1, buf1),
-        );
+        let run = |r0: Option<&[f32]>, r1: Option<&[f32]>| {
+            rayon::join(
+                || forward_step(d, 0, s, slots, gx[0], bias[0], r0, buf0),
+                || forward_step(d, 1, s, slots, gx[1], bias[1], r1, buf1),
+            )
+        };
+        match &rec {
+            None => {
+                run(None, None);
+            }
+            Some(rec) => read(rec, |r| {
+                let (a, b) = r.split_at(bsz * g4);
+                run(Some(a), Some(b));
+            })?,
+        }
     }
     let mut out = vec![0f32; bsz * t * 2 * h];
     for (dir, hs) in hidden.iter().enumerate() {
@@ -542,7 +567,9 @@ pub(crate) fn lstm_backward(
                 dg_step[dir * bsz * g4..(dir + 1) * bsz * g4]
                     .copy_from_slice(&dg[src..src + bsz * g4]);
             }
-            dh_rec = batched_matmul(&dg_step, bsz, whh)?;
+            dh_rec = batched_matmul(dg_step.clone(), bsz, whh)?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
         }
     }
     let mut dgx = [vec![0f32; bsz * t * g4], vec![0f32; bsz * t * g4]];

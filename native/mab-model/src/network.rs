@@ -31,7 +31,9 @@
 
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Shape, Storage, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp3, DType, Device, InplaceOp1, Layout, Shape, Storage, Tensor,
+};
 use candle_nn::{Init, VarBuilder, VarMap};
 use mab_motion::masks::Rng;
 use rayon::prelude::*;
@@ -39,7 +41,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::attention::SelfAttention;
 use crate::bilstm::{
-    lstm_backward, lstm_forward, BiLstm, Dims, LstmDirection, LstmTape, Projection,
+    fast_exp, lstm_backward, lstm_forward, BiLstm, Dims, LstmDirection, LstmTape, Projection,
 };
 use crate::config::{Activation, Config, PositionEncoding};
 use crate::error::{Error, Result};
@@ -728,24 +730,61 @@ struct RowAdd<'a> {
     rows: usize,
 }
 
-/// `act(pre + bias) (+ add)` over rows of width `bias.len()`.
+/// `act(pre + bias) (+ add)` over rows of width `bias.len()`, written over `pre` (a fresh
+/// matmul output): no second buffer to allocate, zero and fault in.
 fn bias_act(
-    pre: &Tensor,
+    pre: Tensor,
     bias: &[f32],
     act: Option<Activation>,
     add: Option<RowAdd<'_>>,
 ) -> candle_core::Result<Tensor> {
-    let w = bias.len();
-    let shape = pre.shape().clone();
-    let out = read(pre, |p| {
-        let mut out = vec![0f32; p.len()];
-        out.par_chunks_mut(w)
-            .zip(p.par_chunks(w))
+    pre.inplace_op1(&BiasAct { bias, act, add })?;
+    Ok(pre)
+}
+
+struct BiasAct<'a> {
+    bias: &'a [f32],
+    act: Option<Activation>,
+    add: Option<RowAdd<'a>>,
+}
+
+/// The contiguous f32 values of a CPU storage, for writing in place.
+fn values_mut<'s>(
+    storage: &'s mut CpuStorage,
+    layout: &Layout,
+) -> candle_core::Result<&'s mut [f32]> {
+    let range = layout.contiguous_offsets();
+    match (storage, range) {
+        (CpuStorage::F32(v), Some((a, b))) => v
+            .get_mut(a..b)
+            .ok_or_else(|| candle_core::Error::Msg("mab: layout outside its buffer".into())),
+        _ => Err(candle_core::Error::Msg(
+            "mab: in-place pass needs contiguous f32 values".into(),
+        )),
+    }
+}
+
+impl InplaceOp1 for BiasAct<'_> {
+    fn name(&self) -> &'static str {
+        "mab-bias-act"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let w = self.bias.len();
+        let p = values_mut(storage, layout)?;
+        if w == 0 || p.len() % w != 0 {
+            return Err(candle_core::Error::Msg(format!(
+                "mab: {} values are not rows of {w}",
+                p.len()
+            )));
+        }
+        let (bias, act, add) = (self.bias, self.act, self.add);
+        p.par_chunks_mut(w)
             .enumerate()
             .with_min_len(32)
-            .for_each(|(r, (o, x))| {
-                for j in 0..w {
-                    o[j] = x[j] + bias[j];
+            .for_each(|(r, o)| {
+                for (o, b) in o.iter_mut().zip(bias) {
+                    *o += b;
                 }
                 activate_in_place(o, act);
                 if let Some(a) = add {
@@ -755,9 +794,38 @@ fn bias_act(
                     }
                 }
             });
-        out
-    })?;
-    cpu_tensor(out, shape)
+        Ok(())
+    }
+}
+
+/// Softmax over rows of `width`, in place (the attention scores).
+struct SoftmaxRows {
+    width: usize,
+}
+
+impl InplaceOp1 for SoftmaxRows {
+    fn name(&self) -> &'static str {
+        "mab-softmax"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let p = values_mut(storage, layout)?;
+        p.par_chunks_mut(self.width)
+            .with_min_len(64)
+            .for_each(|row| {
+                let mx = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                let mut sum = 0.0;
+                for e in row.iter_mut() {
+                    *e = fast_exp(*e - mx);
+                    sum += *e;
+                }
+                let inv = 1.0 / sum;
+                for e in row.iter_mut() {
+                    *e *= inv;
+                }
+            });
+        Ok(())
+    }
 }
 
 /// The activation over a row, with the variant chosen outside the loop so each loop vectorises.
@@ -837,12 +905,17 @@ fn times(t: &Tensor, m: &[f32]) -> candle_core::Result<Tensor> {
 /// The weights, as the fused passes want them.
 struct HostWeights {
     enc: Vec<(Tensor, Vec<f32>)>,
-    qkv_w: Tensor,
+    /// q, k and v weights `(D, D)` each (the forward runs three products: three outputs of
+    /// `(N, D)` go through the gemm faster than one of `(N, 3D)`, and no concatenation).
+    qkv_parts: [Tensor; 3],
+    /// The three stacked `(3D, D)`, for the backward pass only.
+    qkv_w: Option<Tensor>,
     qkv_b: Vec<f32>,
     out_w: Tensor,
     out_b: Vec<f32>,
     w_ih: [Tensor; 2],
-    whh: Tensor,
+    /// `(2, 4H, H)`, for the backward pass only.
+    whh: Option<Tensor>,
     whh_t: Tensor,
     lstm_bias: [Vec<f32>; 2],
     dec: Vec<(Tensor, Vec<f32>)>,
@@ -897,27 +970,35 @@ impl Mab {
         v
     }
 
-    fn host_weights(&self) -> candle_core::Result<HostWeights> {
+    /// The weights for one pass; `backward` adds the stacked copies only the backward pass
+    /// reads.
+    fn host_weights(&self, backward: bool) -> candle_core::Result<HostWeights> {
         let dense = |l: &Dense| -> candle_core::Result<(Tensor, Vec<f32>)> {
             Ok((l.weight.detach().contiguous()?, values(&l.bias)?))
         };
         let a = &self.attention;
-        let qkv_w = Tensor::cat(
-            &[
-                a.q_proj.weight.detach(),
-                a.k_proj.weight.detach(),
-                a.v_proj.weight.detach(),
-            ],
-            0,
-        )?;
+        let qkv_parts = [
+            a.q_proj.weight.detach().contiguous()?,
+            a.k_proj.weight.detach().contiguous()?,
+            a.v_proj.weight.detach().contiguous()?,
+        ];
+        let qkv_w = if backward {
+            Some(Tensor::cat(&qkv_parts, 0)?)
+        } else {
+            None
+        };
         let qkv_b: Vec<f32> = [&a.q_proj.bias, &a.k_proj.bias, &a.v_proj.bias]
             .iter()
             .map(|b| values(b))
             .collect::<candle_core::Result<Vec<_>>>()?
             .concat();
         let (f, b) = (&self.bilstm.fwd, &self.bilstm.bwd);
-        let whh = Tensor::stack(&[f.w_hh.detach(), b.w_hh.detach()], 0)?;
-        let whh_t = whh.transpose(1, 2)?.contiguous()?;
+        let whh = if backward {
+            Some(Tensor::stack(&[f.w_hh.detach(), b.w_hh.detach()], 0)?)
+        } else {
+            None
+        };
+        let whh_t = Tensor::stack(&[f.w_hh.detach().t()?, b.w_hh.detach().t()?], 0)?;
         let lb = |d: &LstmDirection| values(&(&d.b_ih.detach() + &d.b_hh.detach())?);
         Ok(HostWeights {
             enc: self
@@ -925,6 +1006,7 @@ impl Mab {
                 .iter()
                 .map(dense)
                 .collect::<candle_core::Result<_>>()?,
+            qkv_parts,
             qkv_w,
             qkv_b,
             out_w: a.out_proj.weight.detach().contiguous()?,
@@ -949,7 +1031,7 @@ impl NetOp {
         let n = b * t;
         let c = cfg.channels();
         let act = cfg.activation;
-        let hw = self.net.host_weights()?;
+        let hw = self.net.host_weights(false)?;
         let record = self.record;
 
         let mut inp = vec![0f32; n * 2 * c];
@@ -963,16 +1045,24 @@ impl NetOp {
             PositionEncoding::Sinusoidal => Some(sinusoidal_values(t, dim)),
             PositionEncoding::None => None,
         };
+        // Without a tape the positions go into the last encoder layer's pass; the tape keeps
+        // that layer's activations without them (its gradient is read off them).
+        let fuse_pe = !record && hw.enc.last().is_some_and(|(_, bias)| bias.len() == dim);
         let mut h = inp.clone();
         let mut enc = Vec::new();
-        for (w, bias) in &hw.enc {
-            h = bias_act(&h.matmul(&w.t()?)?, bias, Some(act), None)?;
+        let ne = hw.enc.len();
+        for (i, (w, bias)) in hw.enc.iter().enumerate() {
+            let add = match &pe {
+                Some(pe) if fuse_pe && i + 1 == ne => Some(RowAdd { data: pe, rows: t }),
+                _ => None,
+            };
+            h = bias_act(h.matmul(&w.t()?)?, bias, Some(act), add)?;
             if record {
                 enc.push(h.clone());
             }
         }
         let a0 = match &pe {
-            Some(pe) => {
+            Some(pe) if !fuse_pe => {
                 let rows = RowAdd { data: pe, rows: t };
                 let v = read(&h, |hv| {
                     let mut out = hv.to_vec();
@@ -986,70 +1076,63 @@ impl NetOp {
                 })?;
                 cpu_tensor(v, (n, dim))?
             }
-            None => h.clone(),
+            _ => h.clone(),
         };
 
-        // Attention: q, k, v for all heads at once, heads folded into the batch.
+        // Attention: q, k, v as three products, heads folded into the batch.
         let (nh, hd) = (cfg.attention_heads, cfg.head_dim);
         let scale = 1.0 / (hd as f32).sqrt();
-        let qkv = a0.matmul(&hw.qkv_w.t()?)?;
-        let (q, k, v) = read(&qkv, |s| {
-            let mut q = vec![0f32; n * dim];
-            let mut k = vec![0f32; n * dim];
-            let mut v = vec![0f32; n * dim];
-            let bq = &hw.qkv_b;
-            for r in 0..n {
-                let (bi, ti) = (r / t, r % t);
-                let row = &s[r * 3 * dim..(r + 1) * 3 * dim];
-                for hh in 0..nh {
-                    let dst = ((bi * nh + hh) * t + ti) * hd;
-                    for e in 0..hd {
-                        let j = hh * hd + e;
-                        q[dst + e] = (row[j] + bq[j]) * scale;
-                        k[dst + e] = row[dim + j] + bq[dim + j];
-                        v[dst + e] = row[2 * dim + j] + bq[2 * dim + j];
-                    }
-                }
-            }
-            (q, k, v)
-        })?;
-        let q = cpu_tensor(q, (b * nh, t, hd))?;
-        let k = cpu_tensor(k, (b * nh, t, hd))?;
-        let v = cpu_tensor(v, (b * nh, t, hd))?;
-        let scores = q.matmul(&k.t()?)?;
-        let p = read(&scores, |s| {
-            let mut p = s.to_vec();
-            p.par_chunks_mut(t).with_min_len(64).for_each(|row| {
-                let mx = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-                let mut sum = 0.0;
-                for e in row.iter_mut() {
-                    *e = (*e - mx).exp();
-                    sum += *e;
-                }
-                let inv = 1.0 / sum;
-                for e in row.iter_mut() {
-                    *e *= inv;
-                }
-            });
-            p
-        })?;
-        let p = cpu_tensor(p, (b * nh, t, t))?;
+        let window = t * dim;
+        // (N, D) rows `b·T + t` -> (B·heads, T, d), plus bias, times `sc`; a window at a time.
+        let split = |w: &Tensor, bias: &[f32], sc: f32| -> candle_core::Result<Tensor> {
+            let proj = a0.matmul(&w.t()?)?;
+            let v = read(&proj, |s| {
+                let mut o = vec![0f32; n * dim];
+                o.par_chunks_mut(window)
+                    .zip(s.par_chunks(window))
+                    .for_each(|(o, s)| {
+                        for ti in 0..t {
+                            let row = &s[ti * dim..(ti + 1) * dim];
+                            for hh in 0..nh {
+                                let dst = &mut o[(hh * t + ti) * hd..(hh * t + ti + 1) * hd];
+                                let src = &row[hh * hd..(hh + 1) * hd];
+                                let bb = &bias[hh * hd..(hh + 1) * hd];
+                                for ((d, x), bv) in dst.iter_mut().zip(src).zip(bb) {
+                                    *d = (x + bv) * sc;
+                                }
+                            }
+                        }
+                    });
+                o
+            })?;
+            cpu_tensor(v, (b * nh, t, hd))
+        };
+        let [wq, wk, wv] = &hw.qkv_parts;
+        let q = split(wq, &hw.qkv_b[..dim], scale)?;
+        let k = split(wk, &hw.qkv_b[dim..2 * dim], 1.0)?;
+        let v = split(wv, &hw.qkv_b[2 * dim..3 * dim], 1.0)?;
+        let p = q.matmul(&k.t()?)?;
+        p.inplace_op1(&SoftmaxRows { width: t })?;
         let o = p.matmul(&v)?;
         let om = read(&o, |o| {
             let mut om = vec![0f32; n * dim];
-            for (r, row) in om.chunks_exact_mut(dim).enumerate() {
-                let (bi, ti) = (r / t, r % t);
-                for hh in 0..nh {
-                    let src = ((bi * nh + hh) * t + ti) * hd;
-                    row[hh * hd..(hh + 1) * hd].copy_from_slice(&o[src..src + hd]);
-                }
-            }
+            om.par_chunks_mut(window)
+                .zip(o.par_chunks(window))
+                .for_each(|(om, o)| {
+                    for (ti, row) in om.chunks_exact_mut(dim).enumerate() {
+                        for hh in 0..nh {
+                            let src = (hh * t + ti) * hd;
+                            row[hh * hd..(hh + 1) * hd].copy_from_slice(&o[src..src + hd]);
+                        }
+                    }
+                });
             om
         })?;
+        drop(o);
         let om = cpu_tensor(om, (n, dim))?;
         let a1 = read(&a0, |a0v| -> candle_core::Result<Tensor> {
             bias_act(
-                &om.matmul(&hw.out_w.t()?)?,
+                om.matmul(&hw.out_w.t()?)?,
                 &hw.out_b,
                 None,
                 Some(RowAdd { data: a0v, rows: n }),
@@ -1093,7 +1176,7 @@ impl NetOp {
         let nd = hw.dec.len();
         for (i, (w, bias)) in hw.dec.iter().enumerate() {
             let a = (i + 1 < nd).then_some(act);
-            h = bias_act(&h.matmul(&w.t()?)?, bias, a, None)?;
+            h = bias_act(h.matmul(&w.t()?)?, bias, a, None)?;
             if record {
                 dec.push(h.clone());
             }
@@ -1138,7 +1221,10 @@ impl NetOp {
         let c = cfg.channels();
         let dim = cfg.model_dim();
         let act = cfg.activation;
-        let hw = self.net.host_weights()?;
+        let hw = self.net.host_weights(true)?;
+        let missing = || candle_core::Error::Msg("mab: backward weights not prepared".into());
+        let qkv_w = hw.qkv_w.as_ref().ok_or_else(missing)?;
+        let whh = hw.whh.as_ref().ok_or_else(missing)?;
         // Gradients in `params()` order, filled from the back.
         let mut grads: Vec<Vec<f32>> = Vec::new();
 
@@ -1176,7 +1262,7 @@ impl NetOp {
             time: t,
             hidden: hdim,
         };
-        let (dgx, dbias, dwhh) = read(&g, |gv| lstm_backward(d, &tape.lstm, gv, &hw.whh))??;
+        let (dgx, dbias, dwhh) = read(&g, |gv| lstm_backward(d, &tape.lstm, gv, whh))??;
         let [dgx0, dgx1] = dgx;
         let dgx0 = cpu_tensor(dgx0, (n, 4 * hdim))?;
         let dgx1 = cpu_tensor(dgx1, (n, 4 * hdim))?;
@@ -1247,7 +1333,7 @@ impl NetOp {
         let dqkv = cpu_tensor(dqkv, (n, 3 * dim))?;
         let dbqkv = col_sum(&dqkv, 3 * dim)?;
         let dwqkv = values(&dqkv.t()?.matmul(&tape.a0)?)?;
-        let da0 = (&da1 + dqkv.matmul(&hw.qkv_w)?)?;
+        let da0 = (&da1 + dqkv.matmul(qkv_w)?)?;
         drop(da1);
 
         // Encoder; positions are constants.
@@ -1315,13 +1401,12 @@ impl CustomOp3 for NetOp {
         _s3: &CpuStorage,
         _l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let slice = |s: &'_ CpuStorage, l: &Layout| -> candle_core::Result<Vec<f32>> {
+        fn slice<'s>(s: &'s CpuStorage, l: &Layout) -> candle_core::Result<&'s [f32]> {
             let data = s.as_slice::<f32>()?;
             l.contiguous_offsets()
                 .and_then(|(a, b)| data.get(a..b))
-                .map(|v| v.to_vec())
                 .ok_or_else(|| candle_core::Error::Msg("mab: input not contiguous".into()))
-        };
+        }
         let x = slice(s1, l1)?;
         let m = slice(s2, l2)?;
         let c = self.net.cfg.channels();
@@ -1334,7 +1419,7 @@ impl CustomOp3 for NetOp {
                 self.time
             )));
         }
-        let (out, tape) = self.forward(&x, &m)?;
+        let (out, tape) = self.forward(x, m)?;
         if let Some(tape) = tape {
             if let Ok(mut slot) = self.saved.lock() {
                 *slot = Some(tape);
