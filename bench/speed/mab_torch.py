@@ -109,6 +109,8 @@ def forward_flop():
 
 def main():
     reps = max(1, int(sys.argv[1]) if len(sys.argv) > 1 else 10)
+    # `fill` as a second argument: the two fills only (as the candle side's `fill`).
+    fill_only = "fill" in sys.argv[2:]
     threads = int(os.environ.get("MAB_BENCH_THREADS", "2"))
     torch.set_num_threads(threads)
     torch.manual_seed(7)
@@ -116,15 +118,16 @@ def main():
     print(f"RESULT threads {torch.get_num_threads()}")
     print(f"RESULT torch_version {torch.__version__}")
 
-    n = 2048
-    a, b = torch.rand(n, n) * 2 - 1, torch.rand(n, n) * 2 - 1
-    best = float("inf")
-    for _ in range(5):
-        t0 = time.perf_counter()
-        c = a @ b
-        float(c.sum())
-        best = min(best, time.perf_counter() - t0)
-    print(f"RESULT matmul_gflops {2.0 * n**3 / best / 1e9:.1f}")
+    if not fill_only:
+        n = 2048
+        a, b = torch.rand(n, n) * 2 - 1, torch.rand(n, n) * 2 - 1
+        best = float("inf")
+        for _ in range(5):
+            t0 = time.perf_counter()
+            c = a @ b
+            float(c.sum())
+            best = min(best, time.perf_counter() - t0)
+        print(f"RESULT matmul_gflops {2.0 * n**3 / best / 1e9:.1f}")
 
     net = Mab()
     net.eval()
@@ -140,6 +143,8 @@ def main():
                 cpu += time.process_time() - c0
         print(f"RESULT {key} {1e3 * float(np.median(times)):.3f}")
         print(f"RESULT {key}_cpu {1e3 * cpu / reps:.3f}")
+    if fill_only:
+        return
 
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)

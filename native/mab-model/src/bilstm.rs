@@ -307,12 +307,17 @@ fn forward_step(
         let gx_row = &gx.data[start..start + g4];
         let row = (slots.now * batch + b) * g4;
         let g = &mut buf.gates[row..row + g4];
-        for j in 0..g4 {
-            g[j] = gx_row[j] + bias[j];
-        }
-        if let Some(rec) = rec {
-            for (gj, rj) in g.iter_mut().zip(&rec[b * g4..(b + 1) * g4]) {
-                *gj += rj;
+        match rec {
+            Some(rec) => {
+                let rec = &rec[b * g4..(b + 1) * g4];
+                for j in 0..g4 {
+                    g[j] = gx_row[j] + bias[j] + rec[j];
+                }
+            }
+            None => {
+                for j in 0..g4 {
+                    g[j] = gx_row[j] + bias[j];
+                }
             }
         }
         for v in &mut g[..2 * h] {

@@ -902,6 +902,34 @@ fn times(t: &Tensor, m: &[f32]) -> candle_core::Result<Tensor> {
     cpu_tensor(v, shape)
 }
 
+/// `(2, cols, rows)`: two `(rows, cols)` matrices, each transposed, stacked. A blocked loop:
+/// candle's strided copy goes element by element and cost about 2 ms per call here.
+fn transposed_pair(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    let (rows, cols) = a.dims2()?;
+    if b.dims2()? != (rows, cols) {
+        return Err(candle_core::Error::Msg(
+            "mab: recurrent weights of the two directions differ in shape".into(),
+        ));
+    }
+    let mut out = vec![0f32; 2 * rows * cols];
+    // A cache line of a source row at a time, into 16 output rows written front to back.
+    const BLOCK: usize = 16;
+    for (m, dst) in [a, b].iter().zip(out.chunks_exact_mut(rows * cols)) {
+        let m = m.detach().contiguous()?;
+        read(&m, |src| {
+            for c0 in (0..cols).step_by(BLOCK) {
+                let c1 = (c0 + BLOCK).min(cols);
+                for (r, row) in src.chunks_exact(cols).enumerate() {
+                    for (k, v) in row[c0..c1].iter().enumerate() {
+                        dst[(c0 + k) * rows + r] = *v;
+                    }
+                }
+            }
+        })?;
+    }
+    cpu_tensor(out, (2, cols, rows))
+}
+
 /// The weights, as the fused passes want them.
 struct HostWeights {
     enc: Vec<(Tensor, Vec<f32>)>,
@@ -998,7 +1026,7 @@ impl Mab {
         } else {
             None
         };
-        let whh_t = Tensor::stack(&[f.w_hh.detach().t()?, b.w_hh.detach().t()?], 0)?;
+        let whh_t = transposed_pair(&f.w_hh, &b.w_hh)?;
         let lb = |d: &LstmDirection| values(&(&d.b_ih.detach() + &d.b_hh.detach())?);
         Ok(HostWeights {
             enc: self
@@ -1419,7 +1447,10 @@ impl CustomOp3 for NetOp {
                 self.time
             )));
         }
-        let (out, tape) = self.forward(x, m)?;
+        // The whole pass runs on one of rayon's workers: its joins and parallel loops then
+        // start from inside the pool instead of each waking a worker from outside (dozens of
+        // thread hand-overs per call, which cost most at one thread).
+        let (out, tape) = rayon::scope(|_| self.forward(x, m))?;
         if let Some(tape) = tape {
             if let Ok(mut slot) = self.saved.lock() {
                 *slot = Some(tape);
