@@ -4136,3 +4136,84 @@ fn large_one_million_frames() {
     }
     t.finish();
 }
+
+// ---------------------------------------------------------------------------------------------
+// Fuzz regressions: every input a fuzz target crashed on (fuzz/regressions/TARGET/) and every
+// seed (fuzz/seeds/TARGET/), through the reader the target calls and through libmab.
+
+#[test]
+fn small_fuzz_regressions() {
+    use std::panic::{catch_unwind, AssertUnwindSafe};
+    let fuzz = repo().join("fuzz");
+    let skeleton_text = std::fs::read_to_string(fuzz.join("seeds/asf/tiny.asf")).unwrap();
+    let skeleton =
+        mab_motion::asf::parse_asf(&skeleton_text, Path::new("fuzz-skeleton.asf")).unwrap();
+    let mut replayed = 0;
+    let mut seeds = 0;
+    for (kind, is_seed) in [("regressions", false), ("seeds", true)] {
+        for target in ["asf", "amc", "bvh", "c3d", "modelfile"] {
+            let dir = fuzz.join(kind).join(target);
+            let Ok(entries) = std::fs::read_dir(&dir) else {
+                continue;
+            };
+            let mut files: Vec<PathBuf> = entries.map(|e| e.unwrap().path()).collect();
+            files.sort();
+            for path in files {
+                let bytes = std::fs::read(&path).unwrap();
+                let name = path.display().to_string();
+                let text = std::str::from_utf8(&bytes).ok();
+                let ok = catch_unwind(AssertUnwindSafe(|| match (target, text) {
+                    ("asf", Some(t)) => mab_motion::asf::parse_asf(t, &path).is_ok(),
+                    ("amc", Some(t)) => mab_motion::amc::parse_amc(t, &path, &skeleton).is_ok(),
+                    ("bvh", Some(t)) => mab_motion::bvh::parse_bvh(t, &path).is_ok(),
+                    ("c3d", _) => mab_motion::c3d::parse_c3d(&bytes, &path).is_ok(),
+                    ("modelfile", _) => mab_model::modelfile::load_bytes(&bytes).is_ok(),
+                    _ => false,
+                }))
+                .unwrap_or_else(|_| panic!("{name}: the {target} reader panicked"));
+                // The same bytes through the C ABI, where it reads the format.
+                let mut e = Err::new();
+                let abi = match target {
+                    "modelfile" => Some(load_status(&bytes, &mut e)),
+                    "bvh" | "asf" | "amc" => {
+                        let ext = if target == "amc" { "amc" } else { target };
+                        let p = scratch().join(format!("replay.{ext}"));
+                        std::fs::write(&p, &bytes).unwrap();
+                        let asf = scratch().join("replay-skeleton.asf");
+                        std::fs::write(&asf, &skeleton_text).unwrap();
+                        (target != "asf")
+                            .then(|| read_status(&p, (target == "amc").then_some(&*asf), &mut e))
+                    }
+                    _ => None,
+                };
+                if let Some(s) = abi {
+                    assert_ne!(s, INTERNAL_PANIC, "{name}: {}", e.text());
+                    // The ABI reads more (units, kinematics), so it may refuse what the
+                    // reader takes, never the other way round.
+                    assert!(
+                        s != OK || ok,
+                        "{name}: the ABI took what the reader refused"
+                    );
+                }
+                if is_seed {
+                    assert!(ok, "{name}: a seed must be a valid file");
+                    seeds += 1;
+                } else {
+                    replayed += 1;
+                }
+            }
+        }
+    }
+    assert!(seeds >= 3, "the committed seeds are replayed");
+    eprintln!("fuzz regressions replayed: {replayed}; seeds: {seeds}");
+}
+
+/// Writes the tiny model to `$MAB_WRITE_TINY_MODEL` (for scripts/sanitize.sh, which runs the C
+/// example's network path on it); does nothing without the variable.
+#[test]
+#[ignore]
+fn write_tiny_model() {
+    if let Some(p) = std::env::var_os("MAB_WRITE_TINY_MODEL") {
+        std::fs::write(&p, tiny_model_bytes()).unwrap();
+    }
+}
