@@ -608,6 +608,7 @@ mab_status mab_motion_pose_arrays(const mab_motion *motion, float *rotations, si
 mab_status mab_motion_positions(const mab_motion *motion, float *positions, size_t positions_len, char *err, size_t err_len)
 mab_status mab_repair_options_default(mab_repair_options *out)
 mab_status mab_repair(const mab_model *model, const mab_skeleton *skeleton, const float *rotations, size_t rotations_len, const float *translations, size_t translations_len, const uint8_t *mask, size_t mask_len, size_t frames, const int32_t *joint_map, size_t joint_map_len, const mab_repair_options *options, mab_repair_result **out, char *err, size_t err_len)
+mab_status mab_skeleton_map(const mab_model *model, const mab_skeleton *skeleton, int32_t *out_map, size_t out_map_len, char *err, size_t err_len)
 void mab_repair_result_free(mab_repair_result *result)
 mab_status mab_repair_result_counts(const mab_repair_result *result, mab_repair_counts *out, char *err, size_t err_len)
 mab_status mab_repair_result_pose_arrays(const mab_repair_result *result, float *rotations, size_t rotations_len, float *translations, size_t translations_len, uint8_t *changed, size_t changed_len, char *err, size_t err_len)
@@ -625,7 +626,7 @@ mab_status mab_trainer_run(const mab_trainer *trainer, mab_progress_fn progress,
 
 /// Exports being added to the header by other work, not yet covered here: named, so that any
 /// other new export without hostile cases fails `small_null_pointers`.
-const PENDING: &[&str] = &["mab_skeleton_map"];
+const PENDING: &[&str] = &[];
 
 // ---------------------------------------------------------------------------------------------
 // Fixtures: handles of every kind, made through the ABI from real data.
@@ -1581,6 +1582,17 @@ fn small_null_pointers() {
             made(s, h, f!(mab_repair_result_free: fn(H)))
         }
     );
+    export!("mab_skeleton_map", OK, ["model"], |n, e, el| unsafe {
+        let mut map = [0i32; 31];
+        f!(mab_skeleton_map: fn(H, H, *mut i32, usize, *mut c_char, usize) -> Status)(
+            n.m("model", model_h),
+            n.m("skeleton", skel.0),
+            n.m("out_map", map.as_mut_ptr()),
+            31,
+            e,
+            el,
+        )
+    });
     export!("mab_repair_result_counts", OK, [], |n, e, el| unsafe {
         let mut c = RepairCounts::default();
         f!(mab_repair_result_counts: fn(H, *mut RepairCounts, *mut c_char, usize) -> Status)(
@@ -2814,6 +2826,34 @@ fn repair_cases(t: &mut Table, e: &mut Err, model: H) {
         s,
         e,
     );
+    let map_fn = f!(mab_skeleton_map: fn(H, H, *mut i32, usize, *mut c_char, usize) -> Status);
+    let mut map = [7i32; 32];
+    let s = unsafe { map_fn(model, sk.0, map.as_mut_ptr(), 31, e.p(), e.len()) };
+    t.expect(
+        "`mab_skeleton_map`: a 3-joint rig the built-in maps do not know",
+        UNKNOWN_JOINT,
+        s,
+        e,
+    );
+    assert!(map.iter().all(|m| *m == 7), "nothing written on failure");
+    let s = unsafe { map_fn(model, take.skel.0, map.as_mut_ptr(), 30, e.p(), e.len()) };
+    t.expect(
+        "`mab_skeleton_map`: 30 slots for a 31-joint model",
+        BAD_SHAPE,
+        s,
+        e,
+    );
+    let s = unsafe {
+        map_fn(
+            null_mut(),
+            take.skel.0,
+            map.as_mut_ptr(),
+            32,
+            e.p(),
+            e.len(),
+        )
+    };
+    t.expect("`mab_skeleton_map` (CMU joints): 32 slots", BAD_SHAPE, s, e);
 }
 
 type SkeletonNew = unsafe extern "C" fn(
