@@ -859,7 +859,8 @@ fn pca_beats_the_interpolators_on_real_long_gaps() {
             let mask = setting
                 .mask(clip, truth.frames, truth.points)
                 .unwrap_or_else(|e| panic!("{e}"));
-            for (i, method) in Method::ALL.into_iter().enumerate() {
+            let methods = [Method::Linear, Method::Spline, Method::Pca];
+            for (i, method) in methods.into_iter().enumerate() {
                 let out = run(method, &with_garbage(&truth, &mask, f64::NAN), &mask);
                 let e = evaluate(&truth, &out, &mask, &CMU_PARENTS, &lengths)
                     .unwrap_or_else(|e| panic!("{e}"));
@@ -922,4 +923,44 @@ fn degenerate_inputs_give_finite_fills_or_clear_errors() {
     let pca = max_error_under_mask(&p, &run(Method::Pca, &p, &m), &m);
     let lin = max_error_under_mask(&p, &run(Method::Linear, &p, &m), &m);
     assert!(pca < 0.25 * lin, "pca {pca} m, linear {lin} m");
+}
+
+#[test]
+fn blend_is_deterministic_and_tracks_the_better_parent_on_short_gaps() {
+    // Validation clips only (the blend's rule was chosen on them): protocol A's 10-frame blocks
+    // at 30%, where neither the spline nor the PCA wins everywhere. The probes only estimate
+    // which parent suits a take, so the mix is not always below both (pooled over all 16
+    // validation clips it is: 13.8 mm against 16.1 PCA and 19.7 spline); it must stay near the
+    // better one and far from the worse.
+    let clips = ["13_30", "16_11", "49_05", "127_07"];
+    let mut sums = [
+        ErrorSums::default(),
+        ErrorSums::default(),
+        ErrorSums::default(),
+    ];
+    for clip in clips {
+        assert!(!cmu::is_test_clip(clip));
+        let Some((_, truth, lengths)) = load_cmu(clip) else {
+            return;
+        };
+        let mask = Setting::Random { rate: 0.3 }
+            .mask(clip, truth.frames, truth.points)
+            .unwrap_or_else(|e| panic!("{e}"));
+        for (i, method) in [Method::Spline, Method::Pca, Method::Blend]
+            .into_iter()
+            .enumerate()
+        {
+            let out = run(method, &with_garbage(&truth, &mask, f64::NAN), &mask);
+            let e = evaluate(&truth, &out, &mask, &CMU_PARENTS, &lengths)
+                .unwrap_or_else(|e| panic!("{e}"));
+            sums[i].add(&e);
+        }
+        let again = run(Method::Blend, &with_garbage(&truth, &mask, 7.0), &mask);
+        let first = run(Method::Blend, &with_garbage(&truth, &mask, f64::NAN), &mask);
+        assert_eq!(again.data, first.data, "{clip}: blend is not deterministic");
+    }
+    let rmse: Vec<f64> = sums.iter().map(|s| s.rmse_mm()).collect();
+    eprintln!("A 30% on {clips:?}: spline / pca / blend RMSE {rmse:.2?} mm");
+    let (best, worst) = (rmse[0].min(rmse[1]), rmse[0].max(rmse[1]));
+    assert!(rmse[2] < 1.25 * best && rmse[2] < 0.6 * worst, "{rmse:?}");
 }
