@@ -134,15 +134,17 @@ def main():
     m = (rng.random((FRAMES, C)) < 0.7).astype(np.float32)
     x = ((rng.random((FRAMES, C)) * 2 - 1) * m).astype(np.float32)
     for key, hop in (("fill_ms", WINDOW * 3 // 4), ("fill_nooverlap_ms", WINDOW)):
-        times, cpu = [], 0.0
+        times, cpu, cpu_min = [], 0.0, float("inf")
         for i in range(reps + 2):
             c0, t0 = time.process_time(), time.perf_counter()
             fill(net, x, m, hop)
             if i >= 2:
                 times.append(time.perf_counter() - t0)
                 cpu += time.process_time() - c0
+                cpu_min = min(cpu_min, time.process_time() - c0)
         print(f"RESULT {key} {1e3 * float(np.median(times)):.3f}")
         print(f"RESULT {key}_cpu {1e3 * cpu / reps:.3f}")
+        print(f"RESULT {key}_cpu_min {1e3 * cpu_min:.3f}")
     if fill_only:
         return
 

@@ -14,8 +14,10 @@ SIDES = [
 ROWS = [
     ("fill 1,000 frames, window 64 hop 48 (21 windows, 1 batch)", "fill_ms", "ms"),
     ("  same, CPU time (all threads)", "fill_ms_cpu", "CPU-ms"),
+    ("  same, least CPU time of one call", "fill_ms_cpu_min", "CPU-ms"),
     ("fill 1,000 frames, no overlap (16 windows, 1 batch)", "fill_nooverlap_ms", "ms"),
     ("  same, CPU time (all threads)", "fill_nooverlap_ms_cpu", "CPU-ms"),
+    ("  same, least CPU time of one call", "fill_nooverlap_ms_cpu_min", "CPU-ms"),
     ("training step 96 x 64 (fwd+bwd+Adam, MSE)", "train_ms", "ms"),
     ("  same, CPU time (all threads)", "train_ms_cpu", "CPU-ms"),
     ("matmul ceiling 2048^3 (best of 5)", "matmul_gflops", "GFLOP/s"),
@@ -63,6 +65,8 @@ def main():
     print(head + " candle / best PyTorch |")
     print(f"|{'-' * (w + 2)}|{'-' * 9}|" + "".join(f"{'-' * 16}:|" for _ in sides) + f"{'-' * 22}:|")
     for label, key, unit in ROWS:
+        if not all(key in r for s, _ in sides for r in runs[s]):
+            continue  # a key older runs did not print
         vals = [med(s, key) for s, _ in sides]
         others = [med(s, key) for s in torch_sides]
         best = max(others) if unit == "GFLOP/s" else min(others)

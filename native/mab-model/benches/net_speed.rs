@@ -109,6 +109,7 @@ fn shapes(n: usize, reps: usize) {
         ("scores", windows * 4, 64, 128, 64),
         ("mix", windows * 4, 64, 64, 128),
         ("recurrent step", 2, windows, 256, 1024),
+        ("recurrent, transposed", 2, 1024, 256, windows),
     ];
     for (name, b, m, k, nn) in cases {
         let a = random(&mut rng, &[b, m, k]);

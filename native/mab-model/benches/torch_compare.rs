@@ -52,6 +52,19 @@ fn cpu_seconds() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
+/// CPU nanoseconds of all this process's threads (/proc/self/task/*/schedstat; 0 elsewhere):
+/// fine enough to time one call, whose least over the repetitions is the figure least
+/// disturbed by other load.
+fn cpu_nanos() -> u64 {
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+        return 0;
+    };
+    dir.flatten()
+        .filter_map(|e| std::fs::read_to_string(e.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .sum()
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -181,18 +194,22 @@ fn main() {
     for (key, hop) in [("fill_ms", w * 3 / 4), ("fill_nooverlap_ms", w)] {
         let mut times = Vec::new();
         let mut cpu = 0.0;
+        let mut cpu_min = f64::MAX;
         for i in 0..reps + 2 {
             let c0 = cpu_seconds();
+            let n0 = cpu_nanos();
             let t0 = Instant::now();
             let y = fill(&net, &x, &m, c, w, hop);
             std::hint::black_box(&y);
             if i >= 2 {
                 times.push(t0.elapsed().as_secs_f64());
                 cpu += cpu_seconds() - c0;
+                cpu_min = cpu_min.min((cpu_nanos() - n0) as f64 * 1e-9);
             }
         }
         println!("RESULT {key} {:.3}", 1e3 * median(times));
         println!("RESULT {key}_cpu {:.3}", 1e3 * cpu / reps as f64);
+        println!("RESULT {key}_cpu_min {:.3}", 1e3 * cpu_min);
     }
     if fill_only {
         return;

@@ -454,58 +454,53 @@ pub(crate) fn lstm_forward(
     let mut cells = alloc(kept, h);
     let mut tanh_c = alloc(kept, h);
     let mut hidden = alloc(t, h);
-    for s in 0..t {
-        let rec = if s == 0 {
-            None
-        } else {
-            let src = (s - 1) * bsz * h..s * bsz * h;
-            let mut hprev = Vec::with_capacity(2 * bsz * h);
-            hprev.extend_from_slice(&hidden[0][src.clone()]);
-            hprev.extend_from_slice(&hidden[1][src]);
-            Some(batched_matmul(hprev, bsz, whh_t)?)
-        };
+    // Each direction runs its whole recurrence on its own thread: one hand-over per call
+    // instead of one per step (which, at two threads, cost more than the steps' gate work).
+    let whh_dir = [whh_t.get(0)?, whh_t.get(1)?];
+    let run_dir = |dir: usize,
+                   gates: &mut [f32],
+                   cells: &mut [f32],
+                   tanh_c: &mut [f32],
+                   hidden: &mut [f32]|
+     -> candle_core::Result<()> {
+        for s in 0..t {
+            let slots = if record {
+                Slots {
+                    now: s,
+                    prev: s.checked_sub(1),
+                }
+            } else {
+                Slots {
+                    now: s % 2,
+                    prev: (s > 0).then_some((s + 1) % 2),
+                }
+            };
+            let buf = DirBufs {
+                gates: &mut *gates,
+                cells: &mut *cells,
+                tanh_c: &mut *tanh_c,
+                hidden: &mut *hidden,
+            };
+            if s == 0 {
+                forward_step(d, dir, s, slots, gx[dir], bias[dir], None, buf);
+            } else {
+                let hprev = buf.hidden[(s - 1) * bsz * h..s * bsz * h].to_vec();
+                let rec = Tensor::from_vec(hprev, (bsz, h), &Device::Cpu)?.matmul(&whh_dir[dir])?;
+                read(&rec, |r| {
+                    forward_step(d, dir, s, slots, gx[dir], bias[dir], Some(r), buf)
+                })?;
+            }
+        }
+        Ok(())
+    };
+    {
         let [g0, g1] = &mut gates;
         let [c0, c1] = &mut cells;
         let [t0, t1] = &mut tanh_c;
         let [h0, h1] = &mut hidden;
-        let buf0 = DirBufs {
-            gates: g0,
-            cells: c0,
-            tanh_c: t0,
-            hidden: h0,
-        };
-        let buf1 = DirBufs {
-            gates: g1,
-            cells: c1,
-            tanh_c: t1,
-            hidden: h1,
-        };
-        let slots = if record {
-            Slots {
-                now: s,
-                prev: s.checked_sub(1),
-            }
-        } else {
-            Slots {
-                now: s % 2,
-                prev: (s > 0).then_some((s + 1) % 2),
-            }
-        };
-        let run = |r0: Option<&[f32]>, r1: Option<&[f32]>| {
-            rayon::join(
-                || forward_step(d, 0, s, slots, gx[0], bias[0], r0, buf0),
-                || forward_step(d, 1, s, slots, gx[1], bias[1], r1, buf1),
-            )
-        };
-        match &rec {
-            None => {
-                run(None, None);
-            }
-            Some(rec) => read(rec, |r| {
-                let (a, b) = r.split_at(bsz * g4);
-                run(Some(a), Some(b));
-            })?,
-        }
+        let (r0, r1) = rayon::join(|| run_dir(0, g0, c0, t0, h0), || run_dir(1, g1, c1, t1, h1));
+        r0?;
+        r1?;
     }
     let mut out = vec![0f32; bsz * t * 2 * h];
     for (dir, hs) in hidden.iter().enumerate() {
