@@ -902,7 +902,7 @@ fn times(t: &Tensor, m: &[f32]) -> candle_core::Result<Tensor> {
     cpu_tensor(v, shape)
 }
 
-/// `(2, cols, rows)`: two `(rows, cols)` matrices, each transposed, stacked. A blocked loop:
+/// `(2, cols, rows)`: two `(rows, cols)` matrices, each transposed, stacked. A tiled loop:
 /// candle's strided copy goes element by element and cost about 2 ms per call here.
 fn transposed_pair(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
     let (rows, cols) = a.dims2()?;
@@ -912,16 +912,21 @@ fn transposed_pair(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
         ));
     }
     let mut out = vec![0f32; 2 * rows * cols];
-    // A cache line of a source row at a time, into 16 output rows written front to back.
-    const BLOCK: usize = 16;
+    // Tiles of 8 output rows × 16 columns: each output cache line is written whole, and the
+    // 8 rows open at once stay within the L1's ways (output rows 4 KiB apart alias there).
+    const TILE_C: usize = 8;
+    const TILE_R: usize = 16;
     for (m, dst) in [a, b].iter().zip(out.chunks_exact_mut(rows * cols)) {
         let m = m.detach().contiguous()?;
         read(&m, |src| {
-            for c0 in (0..cols).step_by(BLOCK) {
-                let c1 = (c0 + BLOCK).min(cols);
-                for (r, row) in src.chunks_exact(cols).enumerate() {
-                    for (k, v) in row[c0..c1].iter().enumerate() {
-                        dst[(c0 + k) * rows + r] = *v;
+            for c0 in (0..cols).step_by(TILE_C) {
+                for r0 in (0..rows).step_by(TILE_R) {
+                    let r1 = (r0 + TILE_R).min(rows);
+                    for c in c0..(c0 + TILE_C).min(cols) {
+                        let d = &mut dst[c * rows + r0..c * rows + r1];
+                        for (i, dv) in d.iter_mut().enumerate() {
+                            *dv = src[(r0 + i) * cols + c];
+                        }
                     }
                 }
             }
