@@ -3,7 +3,11 @@
 #   scripts/fuzz.sh [SECONDS_PER_TARGET] [TARGET...]      (default 60 s, every target)
 # Each target runs for that long under AddressSanitizer with a 2 GiB RSS limit, so a panic, an
 # out-of-bounds access, a hang (10 s per input) or unbounded memory is a crash. Exits non-zero if
-# any target crashed, printing the crashing input (kept under fuzz/artifacts/TARGET/).
+# any target crashed, printing the crashing input (kept under fuzz/artifacts/TARGET/) and copying
+# it to fuzz/regressions/TARGET/, where tests/abi/tests/hostile.rs (small_fuzz_regressions)
+# replays it on every test run once it is committed.
+# The reader targets build against mab-motion alone (minutes); the modelfile target needs
+# mab-model and so candle (`--features model`), which is built only when it is asked for.
 # Seeds: fuzz/seeds/TARGET (our own small files) plus pieces of the real data in
 # ${MAB_DATA:-../shared/data}, cut at run time into fuzz/target/corpus/TARGET (never committed).
 # The corpus persists there between runs, so later runs start from what earlier ones found.
@@ -25,7 +29,15 @@ fi
 
 cd "$fuzz"
 # -a: debug assertions and overflow checks, as the tests have (profile test-release).
+t0=$(date +%s)
 cargo fuzz build -a
+echo "fuzz: reader targets built in $(( $(date +%s) - t0 )) s"
+if printf '%s\n' "${targets[@]}" | grep -qx modelfile; then
+    t0=$(date +%s)
+    cargo fuzz build -a --features model modelfile
+    cargo fuzz build -a --features model seed_model
+    echo "fuzz: modelfile target built in $(( $(date +%s) - t0 )) s"
+fi
 bin="$fuzz/target/x86_64-unknown-linux-gnu/release"
 
 # Longest input per target: a little over the largest seed, so mutations stay near real sizes.
@@ -109,6 +121,9 @@ for t in "${targets[@]}"; do
         for a in $(sed -n 's/.*Test unit written to \(.*\)$/\1/p' "$log"); do
             echo "-- crash input $a ($(stat -c %s "$a") bytes):"
             od -A d -c "$a" | head -n 40 || true
+            mkdir -p "$fuzz/regressions/$t"
+            cp -f "$a" "$fuzz/regressions/$t/$(basename "$a")"
+            echo "-- copied to fuzz/regressions/$t/$(basename "$a"): commit it with the fix"
         done
     fi
 done

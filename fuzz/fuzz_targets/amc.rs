@@ -8,54 +8,10 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 // Bone names as in CMU's skeletons, so CMU-style frames in the seeds match them; a bone without
-// degrees of freedom and one with a single axis cover the reader's per-bone channel counts.
-const ASF: &str = "\
-:version 1.10
-:name fuzz
-:units
-  mass 1.0
-  length 0.45
-  angle deg
-:root
-   order TX TY TZ RX RY RZ
-   axis XYZ
-   position 0 0 0
-   orientation 0 0 0
-:bonedata
-  begin
-     id 1
-     name lhipjoint
-     direction 0.5 -0.7 0.3
-     length 2.4
-     axis 0 0 0  XYZ
-  end
-  begin
-     id 2
-     name lfemur
-     direction 0.34202 -0.939693 0
-     length 7.1578
-     axis 0 0 20  XYZ
-    dof rx ry rz
-    limits (-160.0 20.0)
-           (-70.0 70.0)
-           (-60.0 70.0)
-  end
-  begin
-     id 3
-     name ltibia
-     direction 0.34202 -0.939693 0
-     length 7.49137
-     axis 0 0 20   XYZ
-    dof rx
-    limits (-10.0 170.0)
-  end
-:hierarchy
-  begin
-    root lhipjoint
-    lhipjoint lfemur
-    lfemur ltibia
-  end
-";
+// degrees of freedom and one with a single axis cover the reader's per-bone channel counts. The
+// same file is the ASF target's seed and the skeleton the regression replay
+// (tests/abi/tests/hostile.rs) reads AMC inputs against.
+const ASF: &str = include_str!("../seeds/asf/tiny.asf");
 
 fn skeleton() -> &'static Skeleton {
     static SKEL: OnceLock<Skeleton> = OnceLock::new();
