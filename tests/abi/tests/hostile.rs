@@ -3508,7 +3508,10 @@ fn damage_everywhere(bytes: &[u8], flips: usize) -> (usize, usize) {
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
     let header_end = 8 + n;
     let mut lengths: Vec<usize> = (0..=(header_end + 64).min(bytes.len() - 1)).collect();
-    lengths.extend((header_end + 65..bytes.len()).step_by(97));
+    // About 2,000 lengths through the tensor data whatever the model's size: each load copies
+    // the bytes, and the default model is megabytes.
+    let step = ((bytes.len() - header_end) / 2000).max(1);
+    lengths.extend((header_end + 65..bytes.len()).step_by(step));
     lengths.push(bytes.len() - 1);
     for &len in &lengths {
         let s = load_status(&bytes[..len], &mut e);
@@ -3586,7 +3589,7 @@ fn small_model_files() {
     assert!(cuts > header_end && flipped >= 64 + flips);
     t.note(
         "`mab_model_load_bytes`: the tiny model cut to every length up to 64 bytes past its \
-         header, then every 97th length to the end",
+         header, then about 2,000 evenly spaced lengths to the end",
         "`MAB_STATUS_CORRUPT_MODEL` (each)",
         "",
     );
