@@ -1,6 +1,7 @@
 //! Speed of the shipped configuration on this machine: inference over 16 windows × 64 frames
 //! and one training step (forward, MSE loss, backward, Adam update) at batch 96 × 64.
 //! `cargo bench -p mab-model --bench net_speed` (set RAYON_NUM_THREADS to pin the thread count).
+//! `-- shapes [ROWS]` instead times each matmul shape of one forward pass (CPU time per call).
 //! Times are the median of several runs; on a shared machine they are noisy.
 
 use std::time::Instant;
