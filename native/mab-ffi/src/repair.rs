@@ -159,6 +159,12 @@ fn resolve_map(
                     }
                 });
             }
+            if indices.iter().all(Option::is_none) {
+                return Err(Fail::new(
+                    mab_status::UnknownJoint,
+                    "joint_map maps none of the filler's joints onto the rig (every entry -1)",
+                ));
+            }
             Ok(repair::map_from_indices(skel, &indices, &names, &parents)?)
         }
     }

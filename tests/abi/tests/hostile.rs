@@ -2756,12 +2756,9 @@ fn repair_cases(t: &mut Table, e: &mut Err, model: H) {
         ..base
     }
     .run(e);
-    // The header promises UNKNOWN_JOINT for a caller map that maps nothing; the library checks
-    // that only for its built-in maps, and a caller's all -1 map fails later as nothing
-    // observed (reported to the ABI's owner). The table shows what the library does.
     t.expect(
-        "`mab_repair` (network): a caller joint map of all -1 (header: `UNKNOWN_JOINT`)",
-        NOTHING_OBSERVED,
+        "`mab_repair` (network): a caller joint map of all -1",
+        UNKNOWN_JOINT,
         s,
         e,
     );
