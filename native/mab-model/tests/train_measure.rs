@@ -52,7 +52,8 @@ fn measure_step_and_inference() {
         cfg.window,
         1,
         0,
-    ).unwrap();
+    )
+    .unwrap();
     eprintln!(
         "data: {} windows in {:.2} s",
         windows.len(),
