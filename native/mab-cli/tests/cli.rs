@@ -62,7 +62,8 @@ fn real_inputs(dir: &Path) -> (PathBuf, PathBuf, Vec<f64>, Vec<bool>, usize) {
 fn fill_interchange_on_a_real_clip() {
     let dir = scratch("fill");
     let (xp, mp, truth, mask, frames) = real_inputs(&dir);
-    for method in ["linear", "spline", "pca"] {
+    // `mab` is the network embedded in this build.
+    for method in ["linear", "spline", "pca", "blend", "mab"] {
         let out = dir.join(format!("y-{method}.npy"));
         let filled = dir.join(format!("f-{method}.npy"));
         let status = mab()
@@ -155,8 +156,20 @@ fn fill_error(args: &[&str], x: &Path, m: &Path, dir: &Path) -> String {
 fn fill_rejects_bad_input_with_a_reason() {
     let dir = scratch("bad");
     let (xp, mp, _, _, _) = real_inputs(&dir);
-    let e = fill_error(&["--method", "mab"], &xp, &mp, &dir);
-    assert!(e.contains("mab"), "{e}");
+    let e = fill_error(
+        &["--method", "mab", "--model", "/nonexistent/m.safetensors"],
+        &xp,
+        &mp,
+        &dir,
+    );
+    assert!(e.contains("/nonexistent/m.safetensors"), "{e}");
+    let e = fill_error(
+        &["--method", "spline", "--model", "m.safetensors"],
+        &xp,
+        &mp,
+        &dir,
+    );
+    assert!(e.contains("--model"), "{e}");
     let e = fill_error(&["--method", "cubic"], &xp, &mp, &dir);
     assert!(e.contains("cubic"), "{e}");
 
