@@ -55,7 +55,9 @@ asan() {
     grep -q "masked lhumerus over frames 100..159" "$work/asan-spline.log"
     MAB_MODEL="$work/tiny.safetensors" "$work/example-asan" "$take" >"$work/asan-model.log" 2>&1 \
         || { cat "$work/asan-model.log"; echo "sanitize: ASan failed (network)"; exit 1; }
-    grep -q "loading $work/tiny.safetensors" "$work/asan-model.log"
+    # A build with an embedded default model uses it (and the first run was the network too);
+    # one without loads the small model named by MAB_MODEL.
+    grep -qE "loading $work/tiny.safetensors|^default model:" "$work/asan-model.log"
     say "AddressSanitizer: example.c clean (spline and network)"
 }
 
