@@ -40,12 +40,21 @@
 //! The defaults were chosen on validation clips only (listed at [`PcaOptions::default`]),
 //! never on the test clips of PROTOCOL.md.
 
+use rayon::prelude::*;
+
 use crate::linalg::{cholesky, cholesky_solve};
 use crate::masks::Rng;
 use crate::{Mask, Positions};
 
 /// Pivots at or below this make a frame's normal equations count as singular.
 const PIVOT_FLOOR: f64 = 1e-12;
+/// Gap frames per parallel task of a refit's solves (each task factors its own first frame's
+/// normal equations again, so a task should span several changes of the missing pattern).
+const ROWS_PER_TASK: usize = 256;
+/// The covariance is summed over at most this many blocks of frames (one partial matrix
+/// each), of at least this many frames.
+const MAX_BLOCKS: usize = 16;
+const FRAMES_PER_BLOCK: usize = 512;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct PcaOptions {
@@ -117,7 +126,39 @@ struct Model {
 
 /// Replaces the missing entries of `work` (which must be finite everywhere: the caller
 /// initialises the gaps) by their low-rank reconstruction. Observed entries are not written.
+///
+/// Points missing in every frame are left out of the model: they hold nothing to learn from,
+/// and kept in they would make every frame a gap to solve and slow the refits' convergence
+/// (a rig whose end sites the model cannot see took all 50 refits, and 4× the time, for
+/// that). The caller places them on their ancestors afterwards.
 pub(crate) fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
+    let (frames, points) = (work.frames, work.points);
+    let seen: Vec<usize> = (0..points)
+        .filter(|p| (0..frames).any(|f| mask.observed(f, *p)))
+        .collect();
+    if seen.len() == points {
+        return refine_seen(work, mask, opts);
+    }
+    let mut sub = Positions::zeros(frames, seen.len());
+    let mut sub_mask = Mask::all_observed(frames, seen.len());
+    for f in 0..frames {
+        for (q, p) in seen.iter().enumerate() {
+            sub.set(f, q, work.get(f, *p));
+            sub_mask.set(f, q, mask.observed(f, *p));
+        }
+    }
+    refine_seen(&mut sub, &sub_mask, opts);
+    for f in 0..frames {
+        for (q, p) in seen.iter().enumerate() {
+            if !mask.observed(f, *p) {
+                work.set(f, *p, sub.get(f, q));
+            }
+        }
+    }
+}
+
+/// [`refine`] on points each observed somewhere.
+fn refine_seen(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
     let (frames, points) = (work.frames, work.points);
     let dim = 3 * points;
     if frames < 2 || points < 2 || work.data.iter().any(|v| !v.is_finite()) {
@@ -141,19 +182,35 @@ pub(crate) fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
     let mut model = None;
     for _ in 0..opts.max_iterations.max(1) {
         let m = fit(work, &mut subspace, opts);
+        // Each row's solve reads only its own frame's observed coordinates, so the rows are
+        // solved in parallel against this refit and written back afterwards, in order.
+        let solved: Vec<Vec<Option<Vec<f64>>>> = rows
+            .par_chunks(ROWS_PER_TASK)
+            .map(|chunk| {
+                let mut cached: Option<(&[usize], Option<Factor>)> = None;
+                chunk
+                    .iter()
+                    .map(|row| {
+                        if cached
+                            .as_ref()
+                            .is_none_or(|(missing, _)| *missing != row.missing.as_slice())
+                        {
+                            cached = Some((&row.missing, factor(&m, &row.missing)));
+                        }
+                        let (_, fac) = cached.as_ref()?;
+                        Some(solve(
+                            &m,
+                            fac.as_ref()?,
+                            work.frame(row.frame),
+                            &row.missing,
+                        ))
+                    })
+                    .collect()
+            })
+            .collect();
         let mut change = 0.0f64;
-        let mut cached: Option<(&[usize], Option<Factor>)> = None;
-        for row in &rows {
-            if cached
-                .as_ref()
-                .is_none_or(|(missing, _)| *missing != row.missing.as_slice())
-            {
-                cached = Some((&row.missing, factor(&m, &row.missing)));
-            }
-            let Some((_, Some(fac))) = &cached else {
-                continue;
-            };
-            let values = solve(&m, fac, work.frame(row.frame), &row.missing);
+        for (row, values) in rows.iter().zip(solved.into_iter().flatten()) {
+            let Some(values) = values else { continue };
             let frame = work.frame_mut(row.frame);
             for (c, v) in row.missing.iter().zip(values) {
                 change = change.max((v - frame[*c]).abs());
@@ -318,30 +375,19 @@ fn fit(work: &Positions, subspace: &mut Subspace, opts: &PcaOptions) -> Model {
             *v -= m;
         }
     }
+    // The upper triangle of the scatter matrix, summed over a fixed number of blocks of
+    // frames in parallel and then in block order, so the result does not depend on how many
+    // threads there are.
+    let blocks = frames.div_ceil(FRAMES_PER_BLOCK).clamp(1, MAX_BLOCKS);
+    let per_block = frames.div_ceil(blocks).max(1);
+    let partial: Vec<Vec<f64>> = centred
+        .par_chunks(per_block * dim)
+        .map(|block| scatter(block, dim))
+        .collect();
     let mut cov = vec![0.0; dim * dim];
-    // Four frames per pass over the upper triangle: a quarter of the memory traffic on `cov`,
-    // which dominates a refit's cost.
-    let mut quads = centred.chunks_exact(4 * dim);
-    for quad in quads.by_ref() {
-        let (r0, rest) = quad.split_at(dim);
-        let (r1, rest) = rest.split_at(dim);
-        let (r2, r3) = rest.split_at(dim);
-        for i in 0..dim {
-            let (a, b, c, d) = (r0[i], r1[i], r2[i], r3[i]);
-            let out = &mut cov[i * dim + i..(i + 1) * dim];
-            for (j, o) in out.iter_mut().enumerate() {
-                let j = i + j;
-                *o += a * r0[j] + b * r1[j] + c * r2[j] + d * r3[j];
-            }
-        }
-    }
-    for row in quads.remainder().chunks_exact(dim) {
-        for i in 0..dim {
-            let ri = row[i];
-            let out = &mut cov[i * dim + i..(i + 1) * dim];
-            for (o, rj) in out.iter_mut().zip(&row[i..]) {
-                *o += ri * rj;
-            }
+    for part in &partial {
+        for (c, v) in cov.iter_mut().zip(part) {
+            *c += v;
         }
     }
     for i in 0..dim {
@@ -432,6 +478,38 @@ fn fit(work: &Positions, subspace: &mut Subspace, opts: &PcaOptions) -> Model {
             weight_length: opts.distance_weighting,
         };
     }
+}
+
+/// The upper triangle (row-major `dim × dim`, the lower part zero) of `Σ xxᵀ` over the rows of
+/// `rows` (each `dim` long).
+fn scatter(rows: &[f64], dim: usize) -> Vec<f64> {
+    let mut cov = vec![0.0; dim * dim];
+    // Four frames per pass over the triangle: a quarter of the memory traffic on `cov`, which
+    // dominates the cost.
+    let mut quads = rows.chunks_exact(4 * dim);
+    for quad in quads.by_ref() {
+        let (r0, rest) = quad.split_at(dim);
+        let (r1, rest) = rest.split_at(dim);
+        let (r2, r3) = rest.split_at(dim);
+        for i in 0..dim {
+            let (a, b, c, d) = (r0[i], r1[i], r2[i], r3[i]);
+            let out = &mut cov[i * dim + i..(i + 1) * dim];
+            for (j, o) in out.iter_mut().enumerate() {
+                let j = i + j;
+                *o += a * r0[j] + b * r1[j] + c * r2[j] + d * r3[j];
+            }
+        }
+    }
+    for row in quads.remainder().chunks_exact(dim) {
+        for i in 0..dim {
+            let ri = row[i];
+            let out = &mut cov[i * dim + i..(i + 1) * dim];
+            for (o, rj) in out.iter_mut().zip(&row[i..]) {
+                *o += ri * rj;
+            }
+        }
+    }
+    cov
 }
 
 /// Cyclic Jacobi eigenvalue iteration on the symmetric `n × n` matrix `a` (row-major): on
