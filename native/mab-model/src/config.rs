@@ -14,6 +14,8 @@
 //! - Attention: 4 heads × 128 with a residual connection (the BiLSTM sees `x + attention(x)`).
 //! - Dropout 0.4 on the BiLSTM's output (the paper puts its dropout "on the LSTM").
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
@@ -127,6 +129,15 @@ impl Config {
         if self.attention_heads == 0 || self.head_dim == 0 {
             return bad("attention heads and head_dim must be positive".into());
         }
+        // The sizes also come from model files: past this check every width and weight count
+        // derived from them fits in a usize, so arithmetic on them cannot overflow.
+        if self.weight_count().is_none() {
+            return bad(format!(
+                "layer sizes too large: the network's weight count overflows \
+                 (points {}, coords {}, heads {} × {}, lstm_hidden {})",
+                self.points, self.coords, self.attention_heads, self.head_dim, self.lstm_hidden
+            ));
+        }
         let last = self.encoder_hidden[self.encoder_hidden.len() - 1];
         if last != self.model_dim() {
             return bad(format!(
@@ -164,6 +175,39 @@ impl Config {
         Ok(())
     }
 
+    /// How many numbers the network's weights hold (every tensor of [`expected_shapes`]),
+    /// `None` where that overflows a usize.
+    pub fn weight_count(&self) -> Option<usize> {
+        let mut total = 0usize;
+        let mut dense = |i: usize, o: usize| -> Option<()> {
+            total = total.checked_add(o.checked_mul(i)?.checked_add(o)?)?;
+            Some(())
+        };
+        let channels = self.points.checked_mul(self.coords)?;
+        let mut w = channels.checked_mul(2)?;
+        for &h in &self.encoder_hidden {
+            dense(w, h)?;
+            w = h;
+        }
+        let d = self.attention_heads.checked_mul(self.head_dim)?;
+        for _ in 0..4 {
+            dense(d, d)?;
+        }
+        w = self.lstm_hidden.checked_mul(2)?;
+        for &o in self.decoder_hidden.iter().chain([&channels]) {
+            dense(w, o)?;
+            w = o;
+        }
+        let h = self.lstm_hidden;
+        let gates = h.checked_mul(4)?;
+        // Per direction: w_ih (4H, d), w_hh (4H, H), b_ih and b_hh (4H).
+        let per_dir = gates
+            .checked_mul(d)?
+            .checked_add(gates.checked_mul(h)?)?
+            .checked_add(gates.checked_mul(2)?)?;
+        total.checked_add(per_dir.checked_mul(2)?)
+    }
+
     /// The configuration as JSON (the form stored in the model file).
     pub fn to_json(&self) -> String {
         // Serialising plain numbers, strings and vectors cannot fail.
@@ -177,4 +221,46 @@ impl Config {
         cfg.validate()?;
         Ok(cfg)
     }
+}
+
+/// The name and shape of every weight the configuration's network has, without building it
+/// (so a model file's claims can be checked before anything is allocated). Sizes saturate
+/// rather than overflow: [`Config::validate`] refuses such a configuration, and a saturated
+/// shape matches no file.
+pub fn expected_shapes(cfg: &Config) -> BTreeMap<String, Vec<usize>> {
+    let mut out = BTreeMap::new();
+    let mut dense = |name: String, i: usize, o: usize| {
+        out.insert(format!("{name}.weight"), vec![o, i]);
+        out.insert(format!("{name}.bias"), vec![o]);
+    };
+    let channels = cfg.points.saturating_mul(cfg.coords);
+    let mut w = channels.saturating_mul(2);
+    for (i, &h) in cfg.encoder_hidden.iter().enumerate() {
+        dense(format!("encoder.fc{i}"), w, h);
+        w = h;
+    }
+    let d = cfg.attention_heads.saturating_mul(cfg.head_dim);
+    for p in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+        dense(format!("attention.{p}"), d, d);
+    }
+    w = cfg.lstm_hidden.saturating_mul(2);
+    let outs: Vec<usize> = cfg
+        .decoder_hidden
+        .iter()
+        .copied()
+        .chain([channels])
+        .collect();
+    for (i, &o) in outs.iter().enumerate() {
+        dense(format!("decoder.fc{i}"), w, o);
+        w = o;
+    }
+    let h = cfg.lstm_hidden;
+    let gates = h.saturating_mul(4);
+    for dir in ["fwd", "bwd"] {
+        out.insert(format!("bilstm.{dir}.w_ih"), vec![gates, d]);
+        out.insert(format!("bilstm.{dir}.w_hh"), vec![gates, h]);
+        out.insert(format!("bilstm.{dir}.b_ih"), vec![gates]);
+        out.insert(format!("bilstm.{dir}.b_hh"), vec![gates]);
+    }
+    out
 }

@@ -10,6 +10,7 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A tensor operation failed (usually a shape bug or an unsupported device).
+    #[cfg(feature = "network")]
     #[error("tensor: {0}")]
     Candle(#[from] candle_core::Error),
     /// An error from the motion core (readers, kinematics, masks).

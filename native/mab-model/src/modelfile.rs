@@ -13,19 +13,29 @@
 //!
 //! safetensors has no checksum of its own, so a flipped bit in the weights would load as a
 //! silently different model; ours makes every corruption an error. Loading checks, in order:
-//! the container, the metadata, the checksum, then that every tensor the configuration calls
-//! for is present with its shape and holds only finite numbers.
+//! the container, the metadata, that every tensor the configuration calls for is present with
+//! its shape, the checksum, then that the weights hold only finite numbers.
+//!
+//! Two layers. [`decode`] and [`encode`] turn bytes into a [`ModelFile`] and plain [`Weights`]
+//! and back, with no tensor library: all the byte handling, and what the `modelfile` fuzz
+//! target runs (it builds without candle, feature `network` off). With `network` on (the
+//! default), [`load_bytes_on`] is `decode` followed by filling a candle `VarMap`, and
+//! [`to_bytes`] reads a `VarMap` into `Weights` for `encode`.
 
 use std::collections::BTreeMap;
+#[cfg(feature = "network")]
 use std::path::Path;
 
+#[cfg(feature = "network")]
 use candle_core::{DType, Device, Tensor};
+#[cfg(feature = "network")]
 use candle_nn::VarMap;
 use safetensors::tensor::{Dtype, SafeTensors};
 
-use crate::config::Config;
+use crate::config::{expected_shapes, Config};
 use crate::error::{Error, Result};
-use crate::network::{expected_shapes, zeroed_varmap, Mab};
+#[cfg(feature = "network")]
+use crate::network::{zeroed_varmap, Mab};
 
 const FORMAT: &str = "mab-model/1";
 
@@ -204,44 +214,87 @@ fn dtype_name(d: Dtype) -> &'static str {
     }
 }
 
-fn encode(mf: &ModelFile, vars: &VarMap, half: bool) -> Result<Vec<u8>> {
+/// How a model file stores its weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    F32,
+    /// Rounded to f16: half the size; decoding widens to f32.
+    F16,
+}
+
+/// One weight tensor as plain numbers: its shape and its values in row-major order, as f32.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlainTensor {
+    pub shape: Vec<usize>,
+    pub values: Vec<f32>,
+}
+
+/// A model's weights by tensor name (the names and shapes [`expected_shapes`] gives).
+pub type Weights = BTreeMap<String, PlainTensor>;
+
+/// The model file as bytes, from plain weights. `weights` must hold exactly the tensors the
+/// configuration calls for, each with its shape and as many finite values (within f16's range
+/// for [`Precision::F16`]): what would not load again is refused here, before anything is
+/// written.
+pub fn encode(mf: &ModelFile, weights: &Weights, precision: Precision) -> Result<Vec<u8>> {
     let mut meta = metadata(mf)?;
-    // The map must hold exactly what this configuration's network has.
     let expected = expected_shapes(&mf.config);
-    let data = vars
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
-    let mut stored = Vec::new();
+    let mut stored = Vec::with_capacity(expected.len());
     for (name, shape) in &expected {
-        let var = data
+        let t = weights
             .get(name)
-            .ok_or_else(|| Error::Shape(format!("the variable map has no tensor {name}")))?;
-        if var.dims() != shape.as_slice() {
+            .ok_or_else(|| Error::Shape(format!("the weights have no tensor {name}")))?;
+        if t.shape != *shape {
             return Err(Error::Shape(format!(
                 "{name} has shape {:?}, the config calls for {shape:?}",
-                var.dims()
+                t.shape
             )));
         }
-        let flat = var.as_tensor().flatten_all()?.to_device(&Device::Cpu)?;
-        let (dtype, bytes) = if half {
-            let v = flat.to_dtype(DType::F16)?.to_vec1::<half::f16>()?;
-            (Dtype::F16, v.iter().flat_map(|x| x.to_le_bytes()).collect())
-        } else {
-            let v = flat.to_dtype(DType::F32)?.to_vec1::<f32>()?;
-            (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        // A validated configuration's shapes cannot overflow (Config::weight_count).
+        let n: usize = shape.iter().product();
+        if t.values.len() != n {
+            return Err(Error::Shape(format!(
+                "{name} holds {} values for shape {shape:?} ({n})",
+                t.values.len()
+            )));
+        }
+        if let Some(i) = t.values.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "tensor {name} holds a non-finite value ({}) at index {i}",
+                t.values[i]
+            )));
+        }
+        let (dtype, data) = match precision {
+            Precision::F32 => (
+                Dtype::F32,
+                t.values.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            ),
+            Precision::F16 => {
+                let h: Vec<half::f16> = t.values.iter().map(|&x| half::f16::from_f32(x)).collect();
+                if let Some(i) = h.iter().position(|v| !v.is_finite()) {
+                    return Err(Error::Invalid(format!(
+                        "tensor {name}: value {} at index {i} is beyond f16's range (±65504); \
+                         save in f32",
+                        t.values[i]
+                    )));
+                }
+                (Dtype::F16, h.iter().flat_map(|x| x.to_le_bytes()).collect())
+            }
         };
         stored.push(Stored {
             name: name.clone(),
             dtype,
             shape: shape.clone(),
-            data: bytes,
+            data,
         });
     }
-    if data.len() != expected.len() {
-        let extra: Vec<&String> = data.keys().filter(|k| !expected.contains_key(*k)).collect();
+    if weights.len() != expected.len() {
+        let extra: Vec<&String> = weights
+            .keys()
+            .filter(|k| !expected.contains_key(*k))
+            .collect();
         return Err(Error::Shape(format!(
-            "the variable map holds tensors the config does not: {extra:?}"
+            "the weights hold tensors the config does not: {extra:?}"
         )));
     }
     let sum = checksum(
@@ -259,49 +312,11 @@ fn encode(mf: &ModelFile, vars: &VarMap, half: bool) -> Result<Vec<u8>> {
     container(&meta, &stored)
 }
 
-/// The model file as bytes, weights in f32.
-pub fn to_bytes(mf: &ModelFile, vars: &VarMap) -> Result<Vec<u8>> {
-    encode(mf, vars, false)
-}
-
-/// The model file as bytes, weights rounded to f16 (half the size; loading widens to f32).
-pub fn to_bytes_f16(mf: &ModelFile, vars: &VarMap) -> Result<Vec<u8>> {
-    encode(mf, vars, true)
-}
-
-fn write(path: &Path, bytes: &[u8]) -> Result<()> {
-    // Write beside the target and rename, so an interrupted save never leaves half a model.
-    let tmp = path.with_extension("tmp-save");
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-}
-
-pub fn save(path: impl AsRef<Path>, mf: &ModelFile, vars: &VarMap) -> Result<()> {
-    write(path.as_ref(), &to_bytes(mf, vars)?)
-}
-
-pub fn save_f16(path: impl AsRef<Path>, mf: &ModelFile, vars: &VarMap) -> Result<()> {
-    write(path.as_ref(), &to_bytes_f16(mf, vars)?)
-}
-
-/// Reads a model file; errors name the file.
-pub fn load(path: impl AsRef<Path>) -> Result<(ModelFile, Mab, VarMap)> {
-    let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    load_bytes(&bytes).map_err(|e| match e {
-        Error::ModelFile(m) => Error::ModelFile(format!("{}: {m}", path.display())),
-        other => other,
-    })
-}
-
-/// Parses a model from bytes onto the CPU.
-pub fn load_bytes(bytes: &[u8]) -> Result<(ModelFile, Mab, VarMap)> {
-    load_bytes_on(bytes, &Device::Cpu)
-}
-
-/// Parses and validates a model from bytes; every problem is an [`Error::ModelFile`] saying
-/// what is wrong, never a panic.
-pub fn load_bytes_on(bytes: &[u8], device: &Device) -> Result<(ModelFile, Mab, VarMap)> {
+/// Decodes and validates a model file's bytes into its description and plain weights, with no
+/// tensor library (the loader's byte handling: [`load_bytes_on`] calls it, and it is what the
+/// `modelfile` fuzz target runs). Every problem is an [`Error::ModelFile`] saying what is
+/// wrong, never a panic.
+pub fn decode(bytes: &[u8]) -> Result<(ModelFile, Weights)> {
     let bad = |m: String| Error::ModelFile(m);
     let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| {
         bad(format!(
@@ -342,7 +357,7 @@ pub fn load_bytes_on(bytes: &[u8], device: &Device) -> Result<(ModelFile, Mab, V
         other => bad(other.to_string()),
     })?;
 
-    // Everything is checked against the file itself before the network is allocated, so a
+    // Everything is checked against the file itself before the weights are decoded, so a
     // damaged size in the metadata cannot ask for more memory than the file holds.
     let expected = expected_shapes(&mf.config);
     let mut names: Vec<&str> = st.names();
@@ -385,12 +400,9 @@ pub fn load_bytes_on(bytes: &[u8], device: &Device) -> Result<(ModelFile, Mab, V
             "checksum mismatch (stored {want}, computed {got}): the file is damaged"
         )));
     }
-    let (vm, mab) = zeroed_varmap(&mf.config, device)?;
-    let data = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let mut weights = Weights::new();
     for (name, view) in &views {
+        // safetensors has checked that each tensor's bytes are exactly its shape's worth.
         let raw = view.data();
         let values: Vec<f32> = match view.dtype() {
             Dtype::F16 => raw
@@ -408,12 +420,337 @@ pub fn load_bytes_on(bytes: &[u8], device: &Device) -> Result<(ModelFile, Mab, V
                 values[i]
             )));
         }
-        let var = data
-            .get(*name)
-            .ok_or_else(|| bad(format!("tensor {name} is missing")))?;
-        let t = Tensor::from_vec(values, view.shape(), device)?;
-        var.set(&t)?;
+        weights.insert(
+            name.to_string(),
+            PlainTensor {
+                shape: view.shape().to_vec(),
+                values,
+            },
+        );
     }
-    drop(data);
+    Ok((mf, weights))
+}
+
+/// Every tensor of a variable map as plain weights, widened to f32 on the CPU.
+#[cfg(feature = "network")]
+pub fn weights_of(vars: &VarMap) -> Result<Weights> {
+    let data = vars
+        .data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let mut out = Weights::new();
+    for (name, var) in data.iter() {
+        let values = var
+            .as_tensor()
+            .flatten_all()?
+            .to_device(&Device::Cpu)?
+            .to_dtype(DType::F32)?
+            .to_vec1::<f32>()?;
+        out.insert(
+            name.clone(),
+            PlainTensor {
+                shape: var.dims().to_vec(),
+                values,
+            },
+        );
+    }
+    Ok(out)
+}
+
+/// Builds the configuration's network on `device` with the given weights (the candle half of
+/// [`load_bytes_on`]); `weights` must hold exactly the network's tensors with their shapes.
+#[cfg(feature = "network")]
+pub fn varmap_from_weights(
+    cfg: &Config,
+    mut weights: Weights,
+    device: &Device,
+) -> Result<(VarMap, Mab)> {
+    let (vm, mab) = zeroed_varmap(cfg, device)?;
+    {
+        let data = vm
+            .data()
+            .lock()
+            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        for (name, var) in data.iter() {
+            let t = weights
+                .remove(name)
+                .ok_or_else(|| Error::Shape(format!("the weights have no tensor {name}")))?;
+            if t.shape != var.dims() {
+                return Err(Error::Shape(format!(
+                    "{name} has shape {:?}, the network's is {:?}",
+                    t.shape,
+                    var.dims()
+                )));
+            }
+            var.set(&Tensor::from_vec(t.values, t.shape, device)?)?;
+        }
+    }
+    if !weights.is_empty() {
+        let extra: Vec<&String> = weights.keys().collect();
+        return Err(Error::Shape(format!(
+            "the weights hold tensors the network does not: {extra:?}"
+        )));
+    }
+    Ok((vm, mab))
+}
+
+/// The model file as bytes, weights in f32.
+#[cfg(feature = "network")]
+pub fn to_bytes(mf: &ModelFile, vars: &VarMap) -> Result<Vec<u8>> {
+    encode(mf, &weights_of(vars)?, Precision::F32)
+}
+
+/// The model file as bytes, weights rounded to f16 (half the size; loading widens to f32).
+#[cfg(feature = "network")]
+pub fn to_bytes_f16(mf: &ModelFile, vars: &VarMap) -> Result<Vec<u8>> {
+    encode(mf, &weights_of(vars)?, Precision::F16)
+}
+
+#[cfg(feature = "network")]
+fn write(path: &Path, bytes: &[u8]) -> Result<()> {
+    // Write beside the target and rename, so an interrupted save never leaves half a model.
+    let tmp = path.with_extension("tmp-save");
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+#[cfg(feature = "network")]
+pub fn save(path: impl AsRef<Path>, mf: &ModelFile, vars: &VarMap) -> Result<()> {
+    write(path.as_ref(), &to_bytes(mf, vars)?)
+}
+
+#[cfg(feature = "network")]
+pub fn save_f16(path: impl AsRef<Path>, mf: &ModelFile, vars: &VarMap) -> Result<()> {
+    write(path.as_ref(), &to_bytes_f16(mf, vars)?)
+}
+
+/// Reads a model file; errors name the file.
+#[cfg(feature = "network")]
+pub fn load(path: impl AsRef<Path>) -> Result<(ModelFile, Mab, VarMap)> {
+    let path = path.as_ref();
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    load_bytes(&bytes).map_err(|e| match e {
+        Error::ModelFile(m) => Error::ModelFile(format!("{}: {m}", path.display())),
+        other => other,
+    })
+}
+
+/// Parses a model from bytes onto the CPU.
+#[cfg(feature = "network")]
+pub fn load_bytes(bytes: &[u8]) -> Result<(ModelFile, Mab, VarMap)> {
+    load_bytes_on(bytes, &Device::Cpu)
+}
+
+/// Parses and validates a model from bytes ([`decode`]), then builds the network on `device`
+/// ([`varmap_from_weights`]); every problem with the bytes is an [`Error::ModelFile`] saying
+/// what is wrong, never a panic.
+#[cfg(feature = "network")]
+pub fn load_bytes_on(bytes: &[u8], device: &Device) -> Result<(ModelFile, Mab, VarMap)> {
+    let (mf, weights) = decode(bytes)?;
+    let (vm, mab) = varmap_from_weights(&mf.config, weights, device)?;
     Ok((mf, mab, vm))
+}
+
+/// The byte layer on its own, so these run in the build without `network` too.
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> Config {
+        Config {
+            points: 3,
+            encoder_hidden: vec![8, 6],
+            attention_heads: 3,
+            head_dim: 2,
+            lstm_hidden: 4,
+            decoder_hidden: vec![5],
+            window: 4,
+            ..Config::default()
+        }
+    }
+
+    fn description(cfg: &Config) -> ModelFile {
+        let joints = (0..cfg.points).map(|i| format!("j{i}")).collect();
+        let parents = (0..cfg.points).map(|i| i.checked_sub(1)).collect();
+        let mut mf = ModelFile::new(cfg.clone(), joints, parents);
+        mf.normalisation = serde_json::json!({"scale": 0.25});
+        mf
+    }
+
+    /// Distinct values in [-1, 1) from a seeded generator, so a mixed-up tensor shows.
+    fn weights(cfg: &Config, seed: u64) -> Weights {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        expected_shapes(cfg)
+            .into_iter()
+            .map(|(name, shape)| {
+                let n = shape.iter().product();
+                let values = (0..n)
+                    .map(|_| {
+                        s ^= s << 13;
+                        s ^= s >> 7;
+                        s ^= s << 17;
+                        (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+                    })
+                    .collect();
+                (name, PlainTensor { shape, values })
+            })
+            .collect()
+    }
+
+    fn corrupt(bytes: &[u8], what: &str) -> String {
+        match decode(bytes) {
+            Err(Error::ModelFile(m)) => m,
+            Err(e) => panic!("{what}: wrong error kind: {e}"),
+            Ok(_) => panic!("{what}: damaged bytes decoded"),
+        }
+    }
+
+    #[test]
+    fn encode_decode_round_trips() {
+        let cfg = small();
+        let mf = description(&cfg);
+        let w = weights(&cfg, 3);
+        let bytes = encode(&mf, &w, Precision::F32).unwrap();
+        let (mf2, w2) = decode(&bytes).unwrap();
+        assert_eq!(mf2, mf);
+        assert_eq!(w2, w);
+        // Deterministic bytes: decode → encode is a fixed point.
+        assert_eq!(encode(&mf2, &w2, Precision::F32).unwrap(), bytes);
+        let half_bytes = encode(&mf, &w, Precision::F16).unwrap();
+        assert!(half_bytes.len() < bytes.len());
+        let (_, w16) = decode(&half_bytes).unwrap();
+        for (name, t) in &w {
+            let got = &w16[name];
+            assert_eq!(got.shape, t.shape);
+            for (a, b) in t.values.iter().zip(&got.values) {
+                assert_eq!(*b, half::f16::from_f32(*a).to_f32(), "{name}");
+            }
+        }
+        assert_eq!(encode(&mf, &w16, Precision::F16).unwrap(), half_bytes);
+    }
+
+    #[test]
+    fn damaged_bytes_are_refused() {
+        let cfg = small();
+        let bytes = encode(&description(&cfg), &weights(&cfg, 4), Precision::F32).unwrap();
+        for n in (0..bytes.len()).step_by(7).chain([bytes.len() - 1]) {
+            corrupt(&bytes[..n], &format!("truncated to {n}"));
+        }
+        let mut longer = bytes.clone();
+        longer.push(0);
+        corrupt(&longer, "a byte more");
+        let header = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let mut checksum_hits = 0;
+        for (k, pos) in (0..bytes.len()).step_by(3).enumerate() {
+            let mut b = bytes.clone();
+            b[pos] ^= 1 << (k % 8);
+            let msg = corrupt(&b, &format!("bit {} of byte {pos}", k % 8));
+            if pos >= header {
+                // Only the checksum sees a flip in the weights.
+                assert!(msg.contains("checksum"), "byte {pos}: {msg}");
+                checksum_hits += 1;
+            }
+        }
+        assert!(checksum_hits > 100, "{checksum_hits}");
+    }
+
+    /// Sizes whose products overflow are a configuration error, not an arithmetic panic.
+    #[test]
+    fn overflowing_sizes_are_refused() {
+        let huge = Config {
+            attention_heads: 1 << 40,
+            head_dim: 1 << 40,
+            ..Config::default()
+        };
+        assert!(huge.weight_count().is_none());
+        assert!(matches!(huge.validate(), Err(Error::Config(_))));
+        let huge_lstm = Config {
+            lstm_hidden: usize::MAX / 3,
+            ..Config::default()
+        };
+        assert!(huge_lstm.validate().is_err());
+        // Through the file: the config entry claims such sizes.
+        let cfg = small();
+        let bytes = encode(&description(&cfg), &weights(&cfg, 5), Precision::F32).unwrap();
+        let text = String::from_utf8_lossy(&bytes).into_owned();
+        let from = "\\\"attention_heads\\\":3";
+        assert!(text.contains(from));
+        let to = "\\\"attention_heads\\\":1099511627776";
+        let header = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let mut head = std::str::from_utf8(&bytes[8..header])
+            .unwrap()
+            .replace(from, to)
+            .into_bytes();
+        while !head.len().is_multiple_of(8) {
+            head.push(b' ');
+        }
+        let mut damaged = (head.len() as u64).to_le_bytes().to_vec();
+        damaged.extend_from_slice(&head);
+        damaged.extend_from_slice(&bytes[header..]);
+        let msg = corrupt(&damaged, "overflowing sizes");
+        assert!(msg.contains("overflows"), "{msg}");
+    }
+
+    #[test]
+    fn encode_refuses_what_would_not_load() {
+        let cfg = small();
+        let mf = description(&cfg);
+        let good = weights(&cfg, 6);
+        let mut w = good.clone();
+        w.remove("decoder.fc0.bias");
+        assert!(matches!(
+            encode(&mf, &w, Precision::F32),
+            Err(Error::Shape(_))
+        ));
+        let mut w = good.clone();
+        w.get_mut("encoder.fc0.bias").unwrap().values.pop();
+        assert!(matches!(
+            encode(&mf, &w, Precision::F32),
+            Err(Error::Shape(_))
+        ));
+        let mut w = good.clone();
+        w.get_mut("encoder.fc0.weight").unwrap().shape.reverse();
+        assert!(matches!(
+            encode(&mf, &w, Precision::F32),
+            Err(Error::Shape(_))
+        ));
+        let mut w = good.clone();
+        w.insert("extra".into(), good["encoder.fc0.bias"].clone());
+        assert!(matches!(
+            encode(&mf, &w, Precision::F32),
+            Err(Error::Shape(_))
+        ));
+        let mut w = good.clone();
+        w.get_mut("bilstm.fwd.b_hh").unwrap().values[2] = f32::NAN;
+        assert!(matches!(
+            encode(&mf, &w, Precision::F32),
+            Err(Error::Invalid(_))
+        ));
+        // Finite in f32, infinite in f16.
+        let mut w = good.clone();
+        w.get_mut("bilstm.fwd.b_hh").unwrap().values[1] = 70_000.0;
+        assert!(encode(&mf, &w, Precision::F32).is_ok());
+        let Err(Error::Invalid(msg)) = encode(&mf, &w, Precision::F16) else {
+            panic!("an f16 overflow was saved");
+        };
+        assert!(
+            msg.contains("bilstm.fwd.b_hh") && msg.contains("index 1"),
+            "{msg}"
+        );
+        let mut bad = mf.clone();
+        bad.parents[0] = Some(0);
+        assert!(encode(&bad, &good, Precision::F32).is_err());
+    }
+
+    /// The shipped model decodes and re-encodes to the same bytes (f16 → f32 → f16 is exact).
+    #[test]
+    fn the_default_model_is_a_fixed_point() {
+        let Some(bytes) = crate::default_model_bytes() else {
+            eprintln!("no default model in this build");
+            return;
+        };
+        let (mf, w) = decode(bytes).unwrap();
+        assert_eq!(mf.joints.len(), mf.config.points);
+        assert_eq!(encode(&mf, &w, Precision::F16).unwrap(), bytes);
+    }
 }

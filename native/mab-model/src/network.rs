@@ -43,6 +43,8 @@ use crate::attention::SelfAttention;
 use crate::bilstm::{
     fast_exp, lstm_backward, lstm_forward, BiLstm, Dims, LstmDirection, LstmTape, Projection,
 };
+// Lives in config (it needs no tensors, so the candle-free model-file decoder uses it too).
+pub use crate::config::expected_shapes;
 use crate::config::{Activation, Config, PositionEncoding};
 use crate::error::{Error, Result};
 
@@ -504,44 +506,6 @@ impl Mab {
         let mask = Tensor::from_vec(ms, (b, t, c), dev)?;
         self.forward(&x, &mask, None)
     }
-}
-
-/// The name and shape of every weight the configuration's network has, without building it
-/// (so a model file's claims can be checked before anything is allocated).
-pub fn expected_shapes(cfg: &Config) -> std::collections::BTreeMap<String, Vec<usize>> {
-    let mut out = std::collections::BTreeMap::new();
-    let mut dense = |name: String, i: usize, o: usize| {
-        out.insert(format!("{name}.weight"), vec![o, i]);
-        out.insert(format!("{name}.bias"), vec![o]);
-    };
-    let mut w = cfg.input_dim();
-    for (i, &h) in cfg.encoder_hidden.iter().enumerate() {
-        dense(format!("encoder.fc{i}"), w, h);
-        w = h;
-    }
-    let d = cfg.model_dim();
-    for p in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-        dense(format!("attention.{p}"), d, d);
-    }
-    w = cfg.lstm_output();
-    let outs: Vec<usize> = cfg
-        .decoder_hidden
-        .iter()
-        .copied()
-        .chain([cfg.output_dim()])
-        .collect();
-    for (i, &o) in outs.iter().enumerate() {
-        dense(format!("decoder.fc{i}"), w, o);
-        w = o;
-    }
-    let h = cfg.lstm_hidden;
-    for dir in ["fwd", "bwd"] {
-        out.insert(format!("bilstm.{dir}.w_ih"), vec![4 * h, d]);
-        out.insert(format!("bilstm.{dir}.w_hh"), vec![4 * h, h]);
-        out.insert(format!("bilstm.{dir}.b_ih"), vec![4 * h]);
-        out.insert(format!("bilstm.{dir}.b_hh"), vec![4 * h]);
-    }
-    out
 }
 
 /// Builds the network on a fresh `VarMap` with all weights zero (loading fills them in).
