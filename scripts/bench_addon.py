@@ -1,6 +1,6 @@
 """End-to-end repair benchmark of the Blender add-on: one 31-bone x 10,000-frame action.
 
-    .venv-bpy50/bin/python scripts/bench_addon.py [--frames 10000] [--method spline]
+    .venv-bpy50/bin/python scripts/bench_addon.py [--frames 10000] [--method default]
         [--repeat 3] [--json OUT.json] [--addon DIR]
     blender -b --factory-startup --python scripts/bench_addon.py -- [same options]
 
@@ -39,6 +39,7 @@ import numpy as np  # noqa: E402
 
 import mab_repair  # noqa: E402
 from mab_repair import compat, core, keyio, native  # noqa: E402
+from mab_repair.properties import resolve_method  # noqa: E402
 
 
 def data_dir():
@@ -102,13 +103,18 @@ def mark(obj, frames, seed=1):
 def main(argv):
     p = argparse.ArgumentParser(prog="bench_addon.py")
     p.add_argument("--frames", type=int, default=10000)
-    p.add_argument("--method", default="spline", choices=("spline", "linear", "mab"))
+    p.add_argument("--method", default="default",
+                   choices=("default", "spline", "linear", "pca", "mab"),
+                   help="default: what the add-on's Default does (MAB when the library embeds "
+                        "a model, else spline)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--json")
     p.add_argument("--addon", help="folder holding the mab_repair package to measure")
     args = p.parse_args(argv)
     if not native.available():
         sys.exit(native.load_error())
+    if args.method == "default":
+        args.method = resolve_method("default")
     t = time.perf_counter()
     obj = build_action(args.frames)
     print(f"built a {len(obj.data.bones)}-bone x {args.frames}-frame action in "
