@@ -12,7 +12,8 @@
 //!    last frame (values and mask), and the padding's output is dropped. Windows go through
 //!    the network in batches of at most `max_batch` windows, so the working memory is that of
 //!    one batch whatever the clip's length: beyond the output itself, the clip costs only its
-//!    per-frame transform and one weight per frame.
+//!    per-frame transform and one weight per frame. A window with nothing missing is not run:
+//!    none of its output would be used.
 //! 5. Each window's output is mapped back to world positions and accumulated with a raised-
 //!    cosine cross-fade over the overlaps (weights normalised per frame, so a frame covered by
 //!    one window takes that window's value).
@@ -25,7 +26,8 @@ use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
 use crate::network::{DropoutRng, Mab};
 use crate::preprocess::{
-    check_arrays, clip_transform, decode_point, prior_fill, Encoder, Layout, Normalisation,
+    check_arrays, clip_transform, decode_point, prior_fill, ClipTransform, Encoder, Layout,
+    Normalisation,
 };
 use mab_motion::{Mask, Positions};
 
@@ -111,6 +113,9 @@ pub struct InferOptions {
     pub hop: Option<usize>,
     /// Windows per network call.
     pub max_batch: usize,
+    /// Run every window through the network, also those with nothing missing, whose output
+    /// is not used (the fill is the same bit for bit; for tests and timings).
+    pub every_window: bool,
 }
 
 impl Default for InferOptions {
@@ -118,6 +123,7 @@ impl Default for InferOptions {
         InferOptions {
             hop: None,
             max_batch: 64,
+            every_window: false,
         }
     }
 }
@@ -126,6 +132,8 @@ impl Default for InferOptions {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct InferStats {
     pub windows: usize,
+    /// Windows with nothing missing, left out of the network (see [`InferOptions::every_window`]).
+    pub skipped: usize,
     pub batches: usize,
     /// The most windows in one network call.
     pub largest_batch: usize,
@@ -155,7 +163,7 @@ pub fn fill_with(
     fps: f64,
     opts: &InferOptions,
 ) -> Result<(Positions, InferStats)> {
-    fill_seeded(model, positions, mask, fps, opts, None)
+    Prepared::new(model, positions, mask, fps)?.fill(model, opts, None)
 }
 
 /// [`fill_with`], plus the network's own uncertainty about each filled sample (Monte Carlo
@@ -189,7 +197,10 @@ pub fn fill_with_spread(
                 .into(),
         ));
     }
-    let (main, _) = fill_with(model, positions, mask, fps, opts)?;
+    // The resampling, the clip's transform and the prior fill do not depend on the dropout:
+    // made once for the deterministic fill and every pass.
+    let prepared = Prepared::new(model, positions, mask, fps)?;
+    let (main, _) = prepared.fill(model, opts, None)?;
     let n = positions.frames * positions.points;
     // Welford's running mean and squared deviations: Σp and Σ|p|² would cancel badly for
     // points metres from the origin with millimetre spreads.
@@ -197,7 +208,7 @@ pub fn fill_with_spread(
     let mut m2 = vec![0.0f64; n];
     for i in 0..passes {
         let mut rng = DropoutRng::new(seed.wrapping_add(i as u64));
-        let (pass, _) = fill_seeded(model, positions, mask, fps, opts, Some(&mut rng))?;
+        let (pass, _) = prepared.fill(model, opts, Some(&mut rng))?;
         let k = (i + 1) as f64;
         for s in 0..n {
             if mask.data.get(s).copied().unwrap_or(true) {
@@ -220,43 +231,96 @@ pub fn fill_with_spread(
     Ok((main, spread))
 }
 
-/// [`fill_with`] with the network's dropout drawn from `dropout` when given.
-fn fill_seeded(
-    model: &LoadedModel,
-    positions: &Positions,
-    mask: &Mask,
+/// A clip made ready for the network: checked, at the model's rate, with its transform and
+/// prior fill. Filling it again (dropout passes) costs only the network.
+struct Prepared<'a> {
+    /// The caller's clip.
+    positions: &'a Positions,
+    mask: &'a Mask,
     fps: f64,
-    opts: &InferOptions,
-    dropout: Option<&mut DropoutRng>,
-) -> Result<(Positions, InferStats)> {
-    check_input(model, positions, mask)?;
-    if !(fps.is_finite() && fps > 0.0) {
-        return Err(Error::Invalid(format!("frame rate {fps} must be positive")));
+    /// The clip at the model's rate (the caller's own when the rates agree).
+    at_rate: Option<(Positions, Mask)>,
+    tf: Option<ClipTransform>,
+    prior: Option<Positions>,
+}
+
+impl<'a> Prepared<'a> {
+    fn new(
+        model: &LoadedModel,
+        positions: &'a Positions,
+        mask: &'a Mask,
+        fps: f64,
+    ) -> Result<Prepared<'a>> {
+        check_input(model, positions, mask)?;
+        if !(fps.is_finite() && fps > 0.0) {
+            return Err(Error::Invalid(format!("frame rate {fps} must be positive")));
+        }
+        let mut prepared = Prepared {
+            positions,
+            mask,
+            fps,
+            at_rate: None,
+            tf: None,
+            prior: None,
+        };
+        if positions.frames == 0 {
+            return Ok(prepared);
+        }
+        let model_fps = model.config.fps as f64;
+        let same_rate = (fps - model_fps).abs() <= 1e-9 * model_fps || positions.frames == 1;
+        if !same_rate {
+            prepared.at_rate = Some(resample_masked(positions, mask, fps, model_fps));
+        }
+        let (p, m) = prepared.clip();
+        let (norm, layout) = (&model.normalisation, &model.layout);
+        let tf = clip_transform(layout, norm, p, m)?;
+        let prior = prior_fill(norm, layout, p, m)?;
+        prepared.tf = Some(tf);
+        prepared.prior = prior;
+        Ok(prepared)
     }
-    if positions.frames == 0 {
-        return Ok((positions.clone(), InferStats::default()));
-    }
-    let model_fps = model.config.fps as f64;
-    let same_rate = (fps - model_fps).abs() <= 1e-9 * model_fps || positions.frames == 1;
-    let (mut out, stats) = if same_rate {
-        fill_native(model, positions, mask, opts, dropout)?
-    } else {
-        let (p, m) = resample_masked(positions, mask, fps, model_fps);
-        let (filled, stats) = fill_native(model, &p, &m, opts, dropout)?;
-        (
-            resample_to(&filled, model_fps, fps, positions.frames),
-            stats,
-        )
-    };
-    for f in 0..positions.frames {
-        for j in 0..positions.points {
-            if mask.observed(f, j) {
-                let i = (f * positions.points + j) * 3;
-                out.data[i..i + 3].copy_from_slice(&positions.data[i..i + 3]);
-            }
+
+    /// Positions and mask at the model's rate.
+    fn clip(&self) -> (&Positions, &Mask) {
+        match &self.at_rate {
+            Some((p, m)) => (p, m),
+            None => (self.positions, self.mask),
         }
     }
-    Ok((out, stats))
+
+    /// The fill, at the caller's rate, with the network's dropout drawn from `dropout` when
+    /// given; observed entries copied from the input.
+    fn fill(
+        &self,
+        model: &LoadedModel,
+        opts: &InferOptions,
+        dropout: Option<&mut DropoutRng>,
+    ) -> Result<(Positions, InferStats)> {
+        let Some(tf) = &self.tf else {
+            return Ok((self.positions.clone(), InferStats::default()));
+        };
+        let (p, m) = self.clip();
+        let (filled, stats) = fill_native(model, p, m, tf, self.prior.as_ref(), opts, dropout)?;
+        let mut out = match self.at_rate {
+            Some(_) => resample_to(
+                &filled,
+                model.config.fps as f64,
+                self.fps,
+                self.positions.frames,
+            ),
+            None => filled,
+        };
+        let (positions, mask) = (self.positions, self.mask);
+        for f in 0..positions.frames {
+            for j in 0..positions.points {
+                if mask.observed(f, j) {
+                    let i = (f * positions.points + j) * 3;
+                    out.data[i..i + 3].copy_from_slice(&positions.data[i..i + 3]);
+                }
+            }
+        }
+        Ok((out, stats))
+    }
 }
 
 fn check_input(model: &LoadedModel, positions: &Positions, mask: &Mask) -> Result<()> {
@@ -320,6 +384,8 @@ fn fill_native(
     model: &LoadedModel,
     positions: &Positions,
     mask: &Mask,
+    tf: &ClipTransform,
+    prior: Option<&Positions>,
     opts: &InferOptions,
     mut dropout: Option<&mut DropoutRng>,
 ) -> Result<(Positions, InferStats)> {
@@ -330,16 +396,34 @@ fn fill_native(
     let window = cfg.window;
     let hop = opts.hop.unwrap_or((window * 3 / 4).max(1)).clamp(1, window);
     let overlap = window - hop;
-    let tf = clip_transform(&model.layout, norm, positions, mask)?;
-    let prior = prior_fill(norm, &model.layout, positions, mask)?;
-    let encoder = Encoder::new(norm, &tf, positions, mask).with_fill(prior.as_ref());
+    let encoder = Encoder::new(norm, tf, positions, mask).with_fill(prior);
     let residual = norm.prior.residual();
-    let starts = window_starts(frames, window, hop);
     let weights: Vec<f64> = (0..window).map(|k| fade(k, window, overlap)).collect();
-    let mut out = Positions::zeros(frames, points);
+    let all_starts = window_starts(frames, window, hop);
     let mut total = vec![0.0f64; frames];
+    for &start in &all_starts {
+        for (f, w) in (start..frames).zip(&weights) {
+            total[f] += w;
+        }
+    }
+    // A window with nothing missing writes nothing (its frames' observed entries are the
+    // input's), so only windows holding a gap go through the network. The fades are still
+    // those of every window, so each filled value is what the full set of windows gives.
+    let mut open = vec![false; frames];
+    for (f, o) in open.iter_mut().enumerate() {
+        *o = (0..points).any(|j| !mask.observed(f, j));
+    }
+    let starts: Vec<usize> = all_starts
+        .iter()
+        .copied()
+        .filter(|&start| {
+            opts.every_window || open[start..(start + window).min(frames)].contains(&true)
+        })
+        .collect();
+    let mut out = Positions::zeros(frames, points);
     let mut stats = InferStats {
-        windows: starts.len(),
+        windows: all_starts.len(),
+        skipped: all_starts.len() - starts.len(),
         model_frames: frames,
         root_filled: tf.root_filled,
         heading_filled: tf.heading_filled,
@@ -377,7 +461,6 @@ fn fill_native(
                 if f >= frames {
                     break;
                 }
-                total[f] += w;
                 let at = (b * window + k) * c;
                 for j in 0..points {
                     if mask.observed(f, j) {
@@ -395,7 +478,7 @@ fn fill_native(
                     } else {
                         [v[0] as f64, v[1] as f64, v[2] as f64]
                     };
-                    let p = decode_point(norm, &tf, f, j, n);
+                    let p = decode_point(norm, tf, f, j, n);
                     let i = (f * points + j) * 3;
                     for (o, pa) in out.data[i..i + 3].iter_mut().zip(p) {
                         *o += w * pa;

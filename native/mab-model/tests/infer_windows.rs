@@ -155,13 +155,49 @@ fn long_clip_runs_in_bounded_batches() {
     let opts = InferOptions {
         hop: Some(24),
         max_batch: 48,
+        ..InferOptions::default()
     };
     let (y, stats) = fill_with(&model, &long, &mask, 120.0, &opts).unwrap();
     let windows = window_starts(frames, 32, 24).len();
     assert_eq!(stats.windows, windows);
     assert!(stats.largest_batch <= 48);
-    assert_eq!(stats.batches, windows.div_ceil(48));
+    assert_eq!(stats.batches, (windows - stats.skipped).div_ceil(48));
     assert_observed_exact(&long, &mask, &y);
+}
+
+#[test]
+fn windows_without_gaps_are_skipped_and_change_nothing() {
+    let (model, _, _) = model();
+    let x = clip("16_11");
+    let frames = x.frames;
+    assert!(frames > 500);
+    // Two gaps, in frames 100..130 and 400..420: most windows hold none.
+    let mut mask = Mask::all_observed(frames, 31);
+    for f in (100..130).chain(400..420) {
+        for j in [19, 20, 21] {
+            mask.set(f, j, false);
+        }
+    }
+    let (y, stats) = fill_with(&model, &x, &mask, 120.0, &InferOptions::default()).unwrap();
+    let every = InferOptions {
+        every_window: true,
+        ..InferOptions::default()
+    };
+    let (z, all) = fill_with(&model, &x, &mask, 120.0, &every).unwrap();
+    assert_eq!(all.skipped, 0);
+    assert_eq!(stats.windows, all.windows);
+    // Windows start every 24 frames and are 32 long: the ones touching a gap.
+    let touching = window_starts(frames, 32, 24)
+        .into_iter()
+        .filter(|s| (*s..s + 32).any(|f| (100..130).contains(&f) || (400..420).contains(&f)))
+        .count();
+    assert_eq!(stats.windows - stats.skipped, touching);
+    assert!(y
+        .data
+        .iter()
+        .zip(&z.data)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert_observed_exact(&x, &mask, &y);
 }
 
 #[test]

@@ -111,6 +111,7 @@ fn measure_step_and_inference() {
         let opts = InferOptions {
             hop: Some(hop),
             max_batch: batch,
+            ..InferOptions::default()
         };
         let mut best = f64::INFINITY;
         for _ in 0..5 {
