@@ -6,8 +6,9 @@
 # any target crashed, printing the crashing input (kept under fuzz/artifacts/TARGET/) and copying
 # it to fuzz/regressions/TARGET/, where tests/abi/tests/hostile.rs (small_fuzz_regressions)
 # replays it on every test run once it is committed.
-# The reader targets build against mab-motion alone (minutes); the modelfile target needs
-# mab-model and so candle (`--features model`), which is built only when it is asked for.
+# All five targets build together against mab-motion and mab-model without its `network`
+# feature (no candle): the modelfile target fuzzes `modelfile::decode`, the byte handling that
+# `modelfile::load_bytes` runs before it builds the network.
 # Seeds: fuzz/seeds/TARGET (our own small files) plus pieces of the real data in
 # ${MAB_DATA:-../shared/data}, cut at run time into fuzz/target/corpus/TARGET (never committed).
 # The corpus persists there between runs, so later runs start from what earlier ones found.
@@ -29,15 +30,10 @@ fi
 
 cd "$fuzz"
 # -a: debug assertions and overflow checks, as the tests have (profile test-release).
+# One build of every bin in the crate: the five targets and seed_model.
 t0=$(date +%s)
 cargo fuzz build -a
-echo "fuzz: reader targets built in $(( $(date +%s) - t0 )) s"
-if printf '%s\n' "${targets[@]}" | grep -qx modelfile; then
-    t0=$(date +%s)
-    cargo fuzz build -a --features model modelfile
-    cargo fuzz build -a --features model seed_model
-    echo "fuzz: modelfile target built in $(( $(date +%s) - t0 )) s"
-fi
+echo "fuzz: targets built in $(( $(date +%s) - t0 )) s"
 bin="$fuzz/target/x86_64-unknown-linux-gnu/release"
 
 # Longest input per target: a little over the largest seed, so mutations stay near real sizes.
@@ -124,6 +120,12 @@ for t in "${targets[@]}"; do
             mkdir -p "$fuzz/regressions/$t"
             cp -f "$a" "$fuzz/regressions/$t/$(basename "$a")"
             echo "-- copied to fuzz/regressions/$t/$(basename "$a"): commit it with the fix"
+            if [ "$t" = modelfile ]; then
+                # The target also runs each input resealed (checksum recomputed); keep that
+                # form too, so the replay reaches the checks past the checksum.
+                "$bin/seed_model" --reseal "$a" "$fuzz/regressions/$t/$(basename "$a").sealed" \
+                    && echo "-- and its resealed form, $(basename "$a").sealed" || true
+            fi
         done
     fi
 done

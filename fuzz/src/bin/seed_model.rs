@@ -1,13 +1,30 @@
 //! Writes small valid model files (f32 and f16) into the folder given, as seeds for the
-//! `modelfile` target: mutations of a file that loads reach past the container checks.
+//! `modelfile` target: mutations of a file that loads reach past the container checks. The
+//! weights are a seeded pattern, written by `modelfile::encode` (no candle), so the seeds are
+//! the same bytes on every run.
 
-use mab_model::config::Config;
-use mab_model::modelfile::{self, ModelFile};
-use mab_model::network::init_varmap;
+use mab_model::config::{expected_shapes, Config};
+use mab_model::modelfile::{self, ModelFile, PlainTensor, Precision, Weights};
 
 fn main() {
-    let dir = std::env::args().nth(1).expect("usage: seed_model DIR");
-    std::fs::create_dir_all(&dir).expect("create the seed folder");
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    // `seed_model --reseal IN OUT`: IN with its checksum recomputed, the form the modelfile
+    // target's second pass ran (scripts/fuzz.sh keeps it beside a crashing input, so the
+    // replay in hostile.rs reaches the same code).
+    if let [flag, input, output] = &args[..] {
+        if flag == "--reseal" {
+            let bytes = std::fs::read(input).expect("read the input");
+            match modelfile::reseal(&bytes) {
+                Ok(sealed) => std::fs::write(output, sealed).expect("write the resealed input"),
+                Err(e) => eprintln!("seed_model: {input} does not reseal: {e}"),
+            }
+            return;
+        }
+    }
+    let [dir] = &args[..] else {
+        panic!("usage: seed_model DIR | seed_model --reseal IN OUT");
+    };
+    std::fs::create_dir_all(dir).expect("create the seed folder");
     let cfg = Config {
         points: 2,
         encoder_hidden: vec![4],
@@ -18,12 +35,29 @@ fn main() {
         window: 4,
         ..Config::default()
     };
-    let (vm, _) = init_varmap(&cfg, 1).expect("a small network");
-    let mf = ModelFile::new(cfg, vec!["a".into(), "b".into()], vec![None, Some(0)]);
-    let f32_bytes = modelfile::to_bytes(&mf, &vm).expect("encode f32");
-    let f16_bytes = modelfile::to_bytes_f16(&mf, &vm).expect("encode f16");
-    for (name, bytes) in [("small_f32", &f32_bytes), ("small_f16", &f16_bytes)] {
-        modelfile::load_bytes(bytes).expect("the seed loads");
-        std::fs::write(format!("{dir}/{name}"), bytes).expect("write a seed");
+    // xorshift64 from a fixed seed, values in [-1, 1).
+    let mut s: u64 = 0x6D61_622D_6675_7A7A;
+    let weights: Weights = expected_shapes(&cfg)
+        .into_iter()
+        .map(|(name, shape)| {
+            let n = shape.iter().product();
+            let values = (0..n)
+                .map(|_| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+                })
+                .collect();
+            (name, PlainTensor { shape, values })
+        })
+        .collect();
+    let mut mf = ModelFile::new(cfg, vec!["a".into(), "b".into()], vec![None, Some(0)]);
+    mf.normalisation = serde_json::json!({"scale": 0.5});
+    for (name, precision) in [("small_f32", Precision::F32), ("small_f16", Precision::F16)] {
+        let bytes = modelfile::encode(&mf, &weights, precision).expect("encode a seed");
+        modelfile::decode(&bytes).expect("the seed decodes");
+        std::fs::write(format!("{dir}/{name}"), &bytes).expect("write a seed");
+        println!("seed_model: {dir}/{name} ({} bytes)", bytes.len());
     }
 }

@@ -431,6 +431,60 @@ pub fn decode(bytes: &[u8]) -> Result<(ModelFile, Weights)> {
     Ok((mf, weights))
 }
 
+/// The bytes of a model file with its `checksum` entry recomputed over what they now hold,
+/// all else as it was. For fuzzing and for tests that damage a file on purpose past the
+/// checksum (edited weights, a planted NaN): without it every change to the weights stops at
+/// the checksum, and the checks after it are never reached. Bytes that are not a safetensors
+/// file with a metadata map are an [`Error::ModelFile`].
+pub fn reseal(bytes: &[u8]) -> Result<Vec<u8>> {
+    let bad = |m: String| Error::ModelFile(m);
+    let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("safetensors: {e}")))?;
+    let (n, header) =
+        SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("safetensors: {e}")))?;
+    let meta: BTreeMap<String, String> = header
+        .metadata()
+        .as_ref()
+        .ok_or_else(|| bad("no __metadata__".into()))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let mut names = st.names();
+    names.sort_unstable();
+    let mut views = Vec::with_capacity(names.len());
+    for name in names {
+        let view = st
+            .tensor(name)
+            .map_err(|e| bad(format!("tensor {name}: {e}")))?;
+        views.push((name, view));
+    }
+    // The order decode checks in: tensor names sorted, as expected_shapes gives them.
+    let sum = checksum(
+        &meta,
+        views
+            .iter()
+            .map(|(n, v)| (*n, dtype_name(v.dtype()), v.shape(), v.data())),
+    );
+    let end = n
+        .checked_add(8)
+        .filter(|&e| e <= bytes.len())
+        .ok_or_else(|| bad("header past the end".into()))?;
+    let mut json: serde_json::Value =
+        serde_json::from_slice(&bytes[8..end]).map_err(|e| bad(format!("header JSON: {e}")))?;
+    json.get_mut("__metadata__")
+        .and_then(|m| m.as_object_mut())
+        .ok_or_else(|| bad("no __metadata__".into()))?
+        .insert("checksum".into(), serde_json::Value::String(sum));
+    let mut text = serde_json::to_vec(&json).map_err(|e| bad(format!("header JSON: {e}")))?;
+    while !text.len().is_multiple_of(8) {
+        text.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - end);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[end..]);
+    Ok(out)
+}
+
 /// Every tensor of a variable map as plain weights, widened to f32 on the CPU.
 #[cfg(feature = "network")]
 pub fn weights_of(vars: &VarMap) -> Result<Weights> {
@@ -740,6 +794,35 @@ mod tests {
         let mut bad = mf.clone();
         bad.parents[0] = Some(0);
         assert!(encode(&bad, &good, Precision::F32).is_err());
+    }
+
+    /// Past the checksum: a resealed file reaches the value checks, and a valid file reseals
+    /// to itself.
+    #[test]
+    fn reseal_reaches_the_value_checks() {
+        let cfg = small();
+        let mf = description(&cfg);
+        for precision in [Precision::F32, Precision::F16] {
+            let bytes = encode(&mf, &weights(&cfg, 7), precision).unwrap();
+            assert_eq!(reseal(&bytes).unwrap(), bytes);
+            let mut b = bytes.clone();
+            // The last value of the last tensor (in name order) becomes +inf.
+            let k = b.len();
+            match precision {
+                Precision::F32 => b[k - 4..].copy_from_slice(&f32::INFINITY.to_le_bytes()),
+                Precision::F16 => b[k - 2..].copy_from_slice(&half::f16::INFINITY.to_le_bytes()),
+            }
+            assert!(corrupt(&b, "inf").contains("checksum"));
+            let msg = corrupt(&reseal(&b).unwrap(), "resealed inf");
+            assert!(msg.contains("non-finite") && msg.contains("inf"), "{msg}");
+            // Edited but finite weights load once resealed.
+            let mut b = bytes.clone();
+            b[k - 1] ^= 0x01;
+            assert!(decode(&b).is_err());
+            let (_, w) = decode(&reseal(&b).unwrap()).unwrap();
+            assert_ne!(w, weights(&cfg, 7));
+        }
+        assert!(reseal(b"not a model").is_err());
     }
 
     /// The shipped model decodes and re-encodes to the same bytes (f16 → f32 → f16 is exact).
