@@ -39,6 +39,10 @@ pub enum PositionEncoding {
     None,
 }
 
+/// The longest window a configuration may ask for (about nine minutes at 120 fps; the shipped
+/// model's is 64 frames).
+pub const MAX_WINDOW: usize = 1 << 16;
+
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 #[serde(default)]
 pub struct Config {
@@ -168,6 +172,13 @@ impl Config {
         }
         if self.window == 0 {
             return bad("window must be at least one frame".into());
+        }
+        // Inference allocates per window frame, and the window comes from the model file.
+        if self.window > MAX_WINDOW {
+            return bad(format!(
+                "window of {} frames is over the limit of {MAX_WINDOW}",
+                self.window
+            ));
         }
         if !(self.fps.is_finite() && self.fps > 0.0) {
             return bad(format!("fps {} must be positive", self.fps));

@@ -723,6 +723,11 @@ mod tests {
             ..Config::default()
         };
         assert!(huge_lstm.validate().is_err());
+        let long = Config {
+            window: crate::config::MAX_WINDOW + 1,
+            ..Config::default()
+        };
+        assert!(matches!(long.validate(), Err(Error::Config(_))));
         // Through the file: the config entry claims such sizes.
         let cfg = small();
         let bytes = encode(&description(&cfg), &weights(&cfg, 5), Precision::F32).unwrap();
