@@ -39,7 +39,7 @@ pub struct mab_motion_info {
     pub fps: f64,
 }
 
-fn finite(values: &[f32], name: &str) -> Res<()> {
+pub(crate) fn finite(values: &[f32], name: &str) -> Res<()> {
     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
         return Err(Fail::new(
             mab_status::InvalidValue,
@@ -160,48 +160,65 @@ pub(crate) fn build_skeleton(
     Ok(skel)
 }
 
-/// Poses from ABI arrays: `rotations` `(frames, joints, 4)`, `translations` `(frames, 3)`
-/// metres (the root's displacement from its rest offset).
-pub(crate) fn poses_from_arrays(
+/// Frame `f` of the ABI's pose arrays (`float[frames][joints][4]` rotations `(w, x, y, z)`,
+/// `float[frames][3]` metres, the root's displacement from its rest offset) into `pose`, a pose of `skel`; the caller
+/// has checked that `translations` is finite.
+pub(crate) fn pose_from_arrays_into(
     skel: &Skeleton,
     rotations: &[f32],
     translations: &[f32],
-    frames: usize,
-) -> Res<Vec<Pose>> {
+    f: usize,
+    pose: &mut Pose,
+) -> Res<()> {
     let n = skel.joints.len();
-    finite(translations, "translations")?;
-    let m = skel.metres_per_unit;
-    let mut poses = Vec::with_capacity(frames);
-    for f in 0..frames {
-        let mut pose = Pose::rest(skel);
-        for (j, joint) in skel.joints.iter().enumerate() {
-            let at = 4 * (f * n + j);
-            let r = quat(&rotations[at..at + 4], || {
-                format!("rotation of joint {j} ({}) in frame {f}", joint.name)
-            })?;
-            pose.rotations[j] = (joint.axis * r * joint.axis.inverse()).normalize();
-        }
-        pose.root_translation = vec3(&translations[3 * f..3 * f + 3]) / m;
-        poses.push(pose);
+    let (Some(rs), Some(ts)) = (
+        rotations.get(4 * f * n..4 * (f + 1) * n),
+        translations.get(3 * f..3 * f + 3),
+    ) else {
+        return Err(Fail::new(
+            mab_status::BadShape,
+            format!("frame {f} is past the end of the arrays"),
+        ));
+    };
+    if pose.rotations.len() != n || pose.offsets.len() != n {
+        *pose = Pose::rest(skel);
     }
-    Ok(poses)
+    for (j, joint) in skel.joints.iter().enumerate() {
+        let r = quat(&rs[4 * j..4 * j + 4], || {
+            format!("rotation of joint {j} ({}) in frame {f}", joint.name)
+        })?;
+        pose.rotations[j] = (joint.axis * r * joint.axis.inverse()).normalize();
+        pose.offsets[j] = joint.offset;
+    }
+    pose.root_translation = vec3(ts) / skel.metres_per_unit;
+    Ok(())
 }
 
-/// ABI arrays from poses (the inverse of [`poses_from_arrays`]).
+/// ABI arrays from poses (the inverse of [`pose_from_arrays_into`]).
 pub(crate) fn arrays_from_poses(skel: &Skeleton, poses: &[Pose]) -> (Vec<f32>, Vec<f32>) {
     let mut rotations = Vec::with_capacity(poses.len() * skel.joints.len() * 4);
     let mut translations = Vec::with_capacity(poses.len() * 3);
     for pose in poses {
-        for (j, joint) in skel.joints.iter().enumerate() {
-            let r = (joint.axis.inverse() * pose.rotations[j] * joint.axis).normalize();
-            // One hemisphere, so curves written key by key do not flip sign.
-            let r = if r.w < 0.0 { -r } else { r };
-            rotations.extend([r.w as f32, r.x as f32, r.y as f32, r.z as f32]);
-        }
-        let t = pose.root_translation * skel.metres_per_unit;
-        translations.extend([t.x as f32, t.y as f32, t.z as f32]);
+        push_pose_arrays(skel, pose, &mut rotations, &mut translations);
     }
     (rotations, translations)
+}
+
+/// One pose of [`arrays_from_poses`], appended.
+pub(crate) fn push_pose_arrays(
+    skel: &Skeleton,
+    pose: &Pose,
+    rotations: &mut Vec<f32>,
+    translations: &mut Vec<f32>,
+) {
+    for (j, joint) in skel.joints.iter().enumerate() {
+        let r = (joint.axis.inverse() * pose.rotations[j] * joint.axis).normalize();
+        // One hemisphere, so curves written key by key do not flip sign.
+        let r = if r.w < 0.0 { -r } else { r };
+        rotations.extend([r.w as f32, r.x as f32, r.y as f32, r.z as f32]);
+    }
+    let t = pose.root_translation * skel.metres_per_unit;
+    translations.extend([t.x as f32, t.y as f32, t.z as f32]);
 }
 
 /// Makes a skeleton from arrays.

@@ -3,13 +3,14 @@
 
 use crate::fill::{fill_once, mab_fill_options, mab_method, settings};
 use crate::model::mab_model;
-use crate::motion::{arrays_from_poses, mab_skeleton, poses_from_arrays};
+use crate::motion::{mab_skeleton, pose_from_arrays_into, push_pose_arrays};
 use crate::{
     guard, handle, input, mab_status, optional_input, product, put_string, Fail, Out, Res, Slot,
     Value,
 };
-use ::mab_motion::repair::{self, JointMap, RepairOptions, RepairOutcome};
-use ::mab_motion::Mask;
+use ::mab_motion::kinematics::{Pose, PoseSource};
+use ::mab_motion::repair::{self, BoneReport, JointMap, RepairOptions};
+use ::mab_motion::{Mask, Skeleton};
 use std::ffi::c_char;
 
 /// Options of `mab_repair`; get the defaults from `mab_repair_options_default`.
@@ -67,12 +68,40 @@ pub struct mab_repair_counts {
     pub filled: usize,
 }
 
-/// The outcome of `mab_repair`, immutable: read it from any number of threads.
+/// The outcome of `mab_repair`, immutable: read it from any number of threads. It keeps what
+/// the accessors hand out and no more (not the poses as `Pose`s, nor the filled positions):
+/// at a million frames each per-frame copy would cost a gigabyte or more.
 pub struct mab_repair_result {
-    outcome: RepairOutcome,
     rotations: Vec<f32>,
     translations: Vec<f32>,
+    /// `(frames, joints)`, true where the repair rewrote the joint.
+    changed: Mask,
+    bones: Vec<BoneReport>,
+    unmapped: Vec<String>,
+    map: JointMap,
+    filled_samples: usize,
+    frames: usize,
     joints: usize,
+}
+
+/// The caller's arrays as poses, converted when the repair reads a frame (the input is then
+/// not copied; `mab_repair` checks every frame before the repair starts).
+struct ArrayPoses<'a> {
+    skel: &'a Skeleton,
+    rotations: &'a [f32],
+    translations: &'a [f32],
+    frames: usize,
+}
+
+impl PoseSource for ArrayPoses<'_> {
+    fn frames(&self) -> usize {
+        self.frames
+    }
+
+    fn pose_into(&self, f: usize, out: &mut Pose) -> ::mab_motion::Result<()> {
+        pose_from_arrays_into(self.skel, self.rotations, self.translations, f, out)
+            .map_err(|e| ::mab_motion::Error::Invalid(e.message))
+    }
 }
 
 /// The default options: spline fill, no gap limit, edges filled, 120 fps, descendants masked.
@@ -262,7 +291,18 @@ pub unsafe extern "C" fn mab_repair(
                 }
             }
         }
-        let poses = poses_from_arrays(skel, rotations, translations, frames)?;
+        crate::motion::finite(translations, "translations")?;
+        let source = ArrayPoses {
+            skel,
+            rotations,
+            translations,
+            frames,
+        };
+        // Every frame checked now, so that a bad value fails before any work, naming its frame.
+        let mut pose = Pose::rest(skel);
+        for f in 0..frames {
+            pose_from_arrays_into(skel, rotations, translations, f, &mut pose)?;
+        }
         let map = unsafe { optional_input(joint_map, joint_map_len, joint_map_len, "joint_map") }?;
         let map = resolve_map(skel, model, s.method, map)?;
         let parents = map.parents.clone();
@@ -280,17 +320,62 @@ pub unsafe extern "C" fn mab_repair(
                 e
             })
         };
-        let result = repair::repair(skel, &poses, &trusted, &map, &ropts, &mut filler);
-        let outcome = match (result, filler_fail) {
+        // The result's arrays are written as the repair hands out its frames, each frame it
+        // does not hand out converted from the input on the way. Reserved now, they take no
+        // memory until written, which is after the filler has given its arrays back.
+        let mut rotations_out: Vec<f32> = Vec::with_capacity(frames * joints * 4);
+        let mut translations_out: Vec<f32> = Vec::with_capacity(frames * 3);
+        let mut next = 0usize;
+        // Frames `*next..to` from the input, converted as a repaired frame is.
+        let mut copy_through = |next: &mut usize,
+                                to: usize,
+                                rotations_out: &mut Vec<f32>,
+                                translations_out: &mut Vec<f32>|
+         -> ::mab_motion::Result<()> {
+            while *next < to {
+                source.pose_into(*next, &mut pose)?;
+                push_pose_arrays(skel, &pose, rotations_out, translations_out);
+                *next += 1;
+            }
+            Ok(())
+        };
+        let result = repair::repair_with(
+            skel,
+            &source,
+            &trusted,
+            &map,
+            &ropts,
+            &mut filler,
+            &mut |f, repaired| {
+                copy_through(&mut next, f, &mut rotations_out, &mut translations_out)?;
+                push_pose_arrays(skel, &repaired, &mut rotations_out, &mut translations_out);
+                next = f + 1;
+                Ok(())
+            },
+        );
+        let report = match (result, filler_fail) {
             (Ok(o), _) => o,
             (Err(_), Some(f)) => return Err(f),
             (Err(e), None) => return Err(Fail::from(e)),
         };
-        let (rotations, translations) = arrays_from_poses(skel, &outcome.poses);
+        copy_through(&mut next, frames, &mut rotations_out, &mut translations_out)?;
+        if rotations_out.len() != frames * joints * 4 || translations_out.len() != frames * 3 {
+            return Err(Fail::new(
+                mab_status::Internal,
+                "the repair handed its frames out of order",
+            ));
+        }
+        drop(trusted);
+        let filled_samples = report.filled.filled.data.iter().filter(|c| **c).count();
         slot.put(mab_repair_result {
-            outcome,
-            rotations,
-            translations,
+            rotations: rotations_out,
+            translations: translations_out,
+            changed: report.changed,
+            bones: report.bones,
+            unmapped: report.unmapped,
+            map: report.map,
+            filled_samples,
+            frames,
             joints,
         });
         Ok(())
@@ -362,14 +447,13 @@ pub unsafe extern "C" fn mab_repair_result_counts(
     guard(err, err_len, || {
         let r = unsafe { handle(result, "result") }?;
         let o = unsafe { Value::new(out, "out") }?;
-        let o_ = &r.outcome;
         o.put(mab_repair_counts {
-            frames: o_.poses.len(),
+            frames: r.frames,
             joints: r.joints,
-            bones: o_.bones.len(),
-            unmapped: o_.unmapped.len(),
-            changed: o_.changed.data.iter().filter(|c| **c).count(),
-            filled: o_.filled.filled.data.iter().filter(|c| **c).count(),
+            bones: r.bones.len(),
+            unmapped: r.unmapped.len(),
+            changed: r.changed.data.iter().filter(|c| **c).count(),
+            filled: r.filled_samples,
         });
         Ok(())
     })
@@ -404,14 +488,7 @@ pub unsafe extern "C" fn mab_repair_result_pose_arrays(
                 "translations",
             )
         }?;
-        let co = unsafe {
-            Out::optional(
-                changed,
-                changed_len,
-                r.outcome.changed.data.len(),
-                "changed",
-            )
-        }?;
+        let co = unsafe { Out::optional(changed, changed_len, r.changed.data.len(), "changed") }?;
         if let Some(o) = ro {
             o.write(r.rotations.iter().copied());
         }
@@ -419,19 +496,19 @@ pub unsafe extern "C" fn mab_repair_result_pose_arrays(
             o.write(r.translations.iter().copied());
         }
         if let Some(o) = co {
-            o.write(r.outcome.changed.data.iter().map(|c| *c as u8));
+            o.write(r.changed.data.iter().map(|c| *c as u8));
         }
         Ok(())
     })
 }
 
-fn bone(r: &mab_repair_result, index: usize) -> Res<&repair::BoneReport> {
-    r.outcome.bones.get(index).ok_or_else(|| {
+fn bone(r: &mab_repair_result, index: usize) -> Res<&BoneReport> {
+    r.bones.get(index).ok_or_else(|| {
         Fail::new(
             mab_status::UnknownJoint,
             format!(
                 "report entry {index} does not exist; there are {}",
-                r.outcome.bones.len()
+                r.bones.len()
             ),
         )
     })
@@ -496,12 +573,12 @@ pub unsafe extern "C" fn mab_repair_result_unmapped_name(
 ) -> mab_status {
     guard(err, err_len, || {
         let r = unsafe { handle(result, "result") }?;
-        let name = r.outcome.unmapped.get(index).ok_or_else(|| {
+        let name = r.unmapped.get(index).ok_or_else(|| {
             Fail::new(
                 mab_status::UnknownJoint,
                 format!(
                     "unmapped entry {index} does not exist; there are {}",
-                    r.outcome.unmapped.len()
+                    r.unmapped.len()
                 ),
             )
         })?;
@@ -524,7 +601,8 @@ pub unsafe extern "C" fn mab_repair_result_report_json(
 ) -> mab_status {
     guard(err, err_len, || {
         let r = unsafe { handle(result, "result") }?;
-        let text = repair::report_json(&r.outcome).to_string();
+        let text =
+            repair::report_json_of(&r.bones, &r.unmapped, &r.map, r.filled_samples).to_string();
         unsafe { put_string(&text, buf, buf_len, out_len, "the report") }
     })
 }

@@ -415,6 +415,17 @@ pub fn rest_point_lengths(skel: &Skeleton) -> Result<Vec<f64>> {
 /// root's target; per-frame offsets are the reference's. Rotations are free (quaternions):
 /// [`pose_to_frame`] says how a joint with fewer than three rotation channels is written back.
 pub fn inverse(skel: &Skeleton, targets: &Positions, reference: &[Pose]) -> Result<Vec<Pose>> {
+    inverse_labelled(skel, targets, reference, &|f| f)
+}
+
+/// [`inverse`] of rows that are frames `frame_of(row)` of a longer clip (as the errors name
+/// them).
+fn inverse_labelled(
+    skel: &Skeleton,
+    targets: &Positions,
+    reference: &[Pose],
+    frame_of: &dyn Fn(usize) -> usize,
+) -> Result<Vec<Pose>> {
     let rig = Rig::new(skel)?;
     if targets.points != rig.points.len()
         || targets.data.len() != targets.frames * targets.points * 3
@@ -437,11 +448,12 @@ pub fn inverse(skel: &Skeleton, targets: &Positions, reference: &[Pose]) -> Resu
     let inv_m = 1.0 / skel.metres_per_unit;
     let mut solver = Solver::default();
     let mut out = Vec::with_capacity(targets.frames);
-    for (f, refpose) in reference.iter().enumerate() {
+    for (row_index, refpose) in reference.iter().enumerate() {
+        let f = frame_of(row_index);
         refpose
             .check(skel)
             .map_err(|e| Error::Shape(format!("reference frame {f}: {e}")))?;
-        let row = targets.frame(f);
+        let row = targets.frame(row_index);
         solver.target.clear();
         for (k, c) in row.chunks_exact(3).enumerate() {
             if !c.iter().all(|v| v.is_finite()) {
@@ -635,16 +647,231 @@ pub fn interpolate_reference(poses: &[Pose], known: &Mask) -> Result<Vec<Pose>> 
                     (None, Some(b)) => (b, b, 0.0),
                     (None, None) => continue,
                 };
-                let (pa, pb) = (&poses[a], &poses[b]);
-                pose.rotations[j] = pa.rotations[j].slerp(pb.rotations[j], t).normalize();
-                pose.offsets[j] = pa.offsets[j].lerp(pb.offsets[j], t);
-                if j == 0 {
-                    pose.root_translation = pa.root_translation.lerp(pb.root_translation, t);
-                }
+                blend_joint(pose, &poses[a], &poses[b], j, t);
             }
         }
     }
     Ok(out)
+}
+
+/// Joint `j` of `pose` between `pa` (t = 0) and `pb` (t = 1): the one formula of
+/// [`interpolate_reference`] and [`GapReference`], so that both give the same bits.
+fn blend_joint(pose: &mut Pose, pa: &Pose, pb: &Pose, j: usize, t: f64) {
+    pose.rotations[j] = pa.rotations[j].slerp(pb.rotations[j], t).normalize();
+    pose.offsets[j] = pa.offsets[j].lerp(pb.offsets[j], t);
+    if j == 0 {
+        pose.root_translation = pa.root_translation.lerp(pb.root_translation, t);
+    }
+}
+
+/// Poses read one frame at a time. A clip's `Vec<Pose>` costs about 1.8 KB a frame for 31
+/// joints, more than every other per-frame array of a repair together, so callers that hold
+/// the motion in another form (the C ABI's float arrays) hand poses out on demand instead.
+pub trait PoseSource {
+    fn frames(&self) -> usize;
+    /// Frame `f`'s pose, written into `out` (its buffers reused).
+    fn pose_into(&self, f: usize, out: &mut Pose) -> Result<()>;
+}
+
+impl PoseSource for [Pose] {
+    fn frames(&self) -> usize {
+        self.len()
+    }
+
+    fn pose_into(&self, f: usize, out: &mut Pose) -> Result<()> {
+        let p = self
+            .get(f)
+            .ok_or_else(|| Error::Shape(format!("frame {f} of a {}-frame motion", self.len())))?;
+        out.root_translation = p.root_translation;
+        out.rotations.clone_from(&p.rotations);
+        out.offsets.clone_from(&p.offsets);
+        Ok(())
+    }
+}
+
+/// A few recently read poses, so that the frames around a gap are not read again for every
+/// frame inside it.
+pub struct PoseCache {
+    slots: Vec<(usize, Pose)>,
+    next: usize,
+}
+
+impl PoseCache {
+    const SLOTS: usize = 8;
+
+    pub fn new() -> PoseCache {
+        PoseCache {
+            slots: Vec::with_capacity(Self::SLOTS),
+            next: 0,
+        }
+    }
+
+    /// The slots holding frames `a` and `b`, read from `poses` where they are not there.
+    fn pair<P: PoseSource + ?Sized>(
+        &mut self,
+        poses: &P,
+        a: usize,
+        b: usize,
+    ) -> Result<(usize, usize)> {
+        let sa = self.slot(poses, a, None)?;
+        let sb = self.slot(poses, b, Some(sa))?;
+        Ok((sa, sb))
+    }
+
+    /// The slot holding frame `f`, read from `poses` if it is not there; slot `keep` is not
+    /// the one evicted.
+    fn slot<P: PoseSource + ?Sized>(
+        &mut self,
+        poses: &P,
+        f: usize,
+        keep: Option<usize>,
+    ) -> Result<usize> {
+        if let Some(i) = self.slots.iter().position(|(g, _)| *g == f) {
+            return Ok(i);
+        }
+        if self.slots.len() < Self::SLOTS {
+            let mut pose = Pose {
+                root_translation: DVec3::ZERO,
+                rotations: Vec::new(),
+                offsets: Vec::new(),
+            };
+            poses.pose_into(f, &mut pose)?;
+            self.slots.push((f, pose));
+            return Ok(self.slots.len() - 1);
+        }
+        if keep == Some(self.next) {
+            self.next = (self.next + 1) % Self::SLOTS;
+        }
+        let i = self.next;
+        self.next = (self.next + 1) % Self::SLOTS;
+        // Marked empty first, so that a failed read leaves no stale frame behind.
+        self.slots[i].0 = usize::MAX;
+        poses.pose_into(f, &mut self.slots[i].1)?;
+        self.slots[i].0 = f;
+        Ok(i)
+    }
+}
+
+impl Default for PoseCache {
+    fn default() -> Self {
+        PoseCache::new()
+    }
+}
+
+/// [`interpolate_reference`] one frame at a time: the gaps of a `known` mask, kept per joint,
+/// and the reference pose of any frame computed from the poses around its gaps when asked.
+/// Same arithmetic, same bits; memory is the gap list, not a copy of the clip.
+pub struct GapReference {
+    frames: usize,
+    /// Per joint, its runs of unknown frames `(first, last)`, in order.
+    gaps: Vec<Vec<(usize, usize)>>,
+}
+
+impl GapReference {
+    /// `known` is `(frames, joints)` as for [`interpolate_reference`].
+    pub fn new(known: &Mask) -> Result<GapReference> {
+        if known.data.len() != known.frames * known.points {
+            return Err(Error::Shape(format!(
+                "known-pose mask has {} entries for {} x {}",
+                known.data.len(),
+                known.frames,
+                known.points
+            )));
+        }
+        Ok(GapReference {
+            frames: known.frames,
+            gaps: (0..known.points).map(|j| known.gaps(j)).collect(),
+        })
+    }
+
+    /// Frame `f` of [`interpolate_reference`]`(poses, known)`, into `out`.
+    pub fn reference_into<P: PoseSource + ?Sized>(
+        &self,
+        poses: &P,
+        f: usize,
+        cache: &mut PoseCache,
+        out: &mut Pose,
+    ) -> Result<()> {
+        if poses.frames() != self.frames {
+            return Err(Error::Shape(format!(
+                "known-pose mask is {} frames, poses are {}",
+                self.frames,
+                poses.frames()
+            )));
+        }
+        poses.pose_into(f, out)?;
+        if out.rotations.len() != self.gaps.len() || out.offsets.len() != self.gaps.len() {
+            return Err(Error::Shape(format!(
+                "pose of frame {f} does not have the mask's {} joints",
+                self.gaps.len()
+            )));
+        }
+        for (j, gaps) in self.gaps.iter().enumerate() {
+            let i = gaps.partition_point(|g| g.1 < f);
+            let Some(&(first, last)) = gaps.get(i).filter(|g| g.0 <= f) else {
+                continue;
+            };
+            let before = first.checked_sub(1);
+            let after = (last + 1 < self.frames).then_some(last + 1);
+            let (a, b, t) = match (before, after) {
+                (Some(a), Some(b)) => (a, b, (f - a) as f64 / (b - a) as f64),
+                (Some(a), None) => (a, a, 0.0),
+                (None, Some(b)) => (b, b, 0.0),
+                (None, None) => continue,
+            };
+            let (sa, sb) = cache.pair(poses, a, b)?;
+            let (pa, pb) = (&cache.slots[sa].1, &cache.slots[sb].1);
+            if pa.rotations.len() != out.rotations.len()
+                || pb.rotations.len() != out.rotations.len()
+                || pa.offsets.len() != out.offsets.len()
+                || pb.offsets.len() != out.offsets.len()
+            {
+                return Err(Error::Shape(format!(
+                    "poses of frames {a} and {b} do not have frame {f}'s joints"
+                )));
+            }
+            blend_joint(out, pa, pb, j, t);
+        }
+        Ok(())
+    }
+}
+
+/// Forward kinematics one pose at a time, the rig worked out once: the same numbers as
+/// [`forward_poses`] gives for that frame.
+pub struct Forward<'a> {
+    rig: Rig<'a>,
+    origins: Vec<DVec3>,
+    worlds: Vec<DQuat>,
+}
+
+impl<'a> Forward<'a> {
+    pub fn new(skel: &'a Skeleton) -> Result<Forward<'a>> {
+        Ok(Forward {
+            rig: Rig::new(skel)?,
+            origins: Vec::new(),
+            worlds: Vec::new(),
+        })
+    }
+
+    /// Points of the skeleton (as [`Skeleton::points`]).
+    pub fn points(&self) -> usize {
+        self.rig.points.len()
+    }
+
+    /// The pose's points in metres, `points * 3` values written into `out`.
+    pub fn points_into(&mut self, pose: &Pose, out: &mut [f64]) -> Result<()> {
+        pose.check(self.rig.skel)?;
+        if out.len() != 3 * self.rig.points.len() {
+            return Err(Error::Shape(format!(
+                "{} values for the positions of {} points",
+                out.len(),
+                self.rig.points.len()
+            )));
+        }
+        self.rig.world(pose, &mut self.origins, &mut self.worlds);
+        self.rig.points_into(&self.origins, &self.worlds, out);
+        Ok(())
+    }
 }
 
 /// Which joints' poses survive a set of missing points: `(frames, joints)`, `true` where every
@@ -709,8 +936,38 @@ pub fn repair_poses(
     observed.check_shape(filled)?;
     let known = known_joints(skel, observed)?;
     let reference = interpolate_reference(original, &known)?;
-    let mut solved = inverse(skel, filled, &reference)?;
+    repair_poses_at(skel, &|f| f, filled, original, &reference, &known)
+}
+
+/// [`repair_poses`] for some frames of a clip, each row of the arguments one of them: row `r`
+/// is frame `frame_of(r)` (errors name that frame). `reference` is [`interpolate_reference`]'s
+/// pose of the frame and `known` [`known_joints`]' row of it (`(rows, joints)`). Frames are
+/// solved independently, so a caller can solve only the frames with something to repair, a
+/// chunk at a time, and get the bits the whole clip would.
+pub fn repair_poses_at(
+    skel: &Skeleton,
+    frame_of: &dyn Fn(usize) -> usize,
+    filled: &Positions,
+    original: &[Pose],
+    reference: &[Pose],
+    known: &Mask,
+) -> Result<Vec<Pose>> {
     let n = skel.joints.len();
+    if original.len() != filled.frames
+        || known.frames != filled.frames
+        || known.points != n
+        || known.data.len() != known.frames * n
+    {
+        return Err(Error::Shape(format!(
+            "{} original poses and a {} x {} known-pose mask for {} frames of targets and \
+             {n} joints",
+            original.len(),
+            known.frames,
+            known.points,
+            filled.frames
+        )));
+    }
+    let mut solved = inverse_labelled(skel, filled, reference, frame_of)?;
     let mut untouched = vec![vec![false; n]; solved.len()];
     for (f, keep) in untouched.iter_mut().enumerate() {
         for (j, joint) in skel.joints.iter().enumerate() {
@@ -727,7 +984,9 @@ pub fn repair_poses(
             }
         }
     };
-    for ((pose, keep), orig) in solved.iter_mut().zip(&untouched).zip(original) {
+    for (r, ((pose, keep), orig)) in solved.iter_mut().zip(&untouched).zip(original).enumerate() {
+        orig.check(skel)
+            .map_err(|e| Error::Shape(format!("frame {}: {e}", frame_of(r))))?;
         restore(pose, keep, orig);
     }
     // Joints with fewer than three rotation axes: fit the repaired joints within their
@@ -1341,6 +1600,92 @@ mod tests {
             let [a, b, c] = decompose_outer_first(q, axes);
             let other = crate::rotation::compose_outer_first(&axes, &[a + pi, pi - b, c + pi]);
             assert!(close(q, other), "{axes:?}");
+        }
+    }
+
+    /// A hidden-point mask of `frames x points` with `gaps` runs on points chosen by a fixed
+    /// LCG, some touching the first or last frame (all of a repair's reference cases).
+    fn lcg_mask(frames: usize, points: usize, gaps: usize, max_len: usize, seed: u64) -> Mask {
+        let mut state = seed;
+        let mut next = |n: usize| {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 33) as usize) % n.max(1)
+        };
+        let mut m = Mask::all_observed(frames, points);
+        for _ in 0..gaps {
+            let p = next(points);
+            let len = 1 + next(max_len);
+            let start = next(frames + 10).saturating_sub(5);
+            for f in start..(start + len).min(frames) {
+                m.set(f, p, false);
+            }
+        }
+        m
+    }
+
+    /// The frame-by-frame reference and the chunked solve are what `mab_repair` runs on a
+    /// million frames; they must give the whole-clip functions' bits, on a rig whose knees
+    /// take the channel fit (ASF) and on one that does not (BVH), with more gaps than the pose
+    /// cache has slots open at once.
+    #[test]
+    fn frame_by_frame_reference_and_chunked_solve_match_the_whole_clip() {
+        let d = crate::cmu::data_dir();
+        let (asf, asf_clip) =
+            crate::io::read_motion(&d.join("cmu/subjects/02/02_01.amc"), None).unwrap();
+        let (bvh, bvh_clip) = crate::bvh::read_bvh(&d.join("cmu/bvh/08_01_1.bvh")).unwrap();
+        for (seed, (skel, clip)) in [(1u64, (&asf, &asf_clip)), (2, (&bvh, &bvh_clip))] {
+            let poses = poses_from_clip(skel, clip).unwrap();
+            let truth = forward_poses(skel, &poses).unwrap();
+            let observed = lcg_mask(truth.frames, truth.points, 120, 40, seed);
+            let known = known_joints(skel, &observed).unwrap();
+            let whole = interpolate_reference(&poses, &known).unwrap();
+            let by_frame = GapReference::new(&known).unwrap();
+            let mut cache = PoseCache::new();
+            let mut pose = Pose::rest(skel);
+            // Backwards too, so that the cache is hit and evicted out of order.
+            for f in (0..poses.len()).chain((0..poses.len()).rev()) {
+                by_frame
+                    .reference_into(poses.as_slice(), f, &mut cache, &mut pose)
+                    .unwrap();
+                assert_eq!(pose, whole[f], "{}: reference of frame {f}", skel.name);
+            }
+
+            // Targets off the truth where hidden, so that the solve has work to do.
+            let mut targets = truth.clone();
+            for f in 0..targets.frames {
+                for k in 0..targets.points {
+                    if !observed.observed(f, k) {
+                        let p = targets.get(f, k) + DVec3::new(0.01, -0.02, 0.015);
+                        targets.set(f, k, p);
+                    }
+                }
+            }
+            let all = repair_poses(skel, &targets, &poses, &observed).unwrap();
+            let rows: Vec<usize> = (0..poses.len()).filter(|f| f % 3 != 1).collect();
+            for chunk in rows.chunks(7) {
+                let mut t = Positions::zeros(chunk.len(), targets.points);
+                let mut k = Mask::all_observed(chunk.len(), skel.joints.len());
+                for (r, &f) in chunk.iter().enumerate() {
+                    t.frame_mut(r).copy_from_slice(targets.frame(f));
+                    for j in 0..skel.joints.len() {
+                        k.set(r, j, known.observed(f, j));
+                    }
+                }
+                let original: Vec<Pose> = chunk.iter().map(|&f| poses[f].clone()).collect();
+                let reference: Vec<Pose> = chunk.iter().map(|&f| whole[f].clone()).collect();
+                let got =
+                    repair_poses_at(skel, &|r| chunk[r], &t, &original, &reference, &k).unwrap();
+                for (r, &f) in chunk.iter().enumerate() {
+                    assert_eq!(got[r], all[f], "{}: solved frame {f}", skel.name);
+                }
+            }
+            assert!(
+                (0..poses.len()).any(|f| all[f] != poses[f]),
+                "{}: nothing was solved",
+                skel.name
+            );
         }
     }
 }

@@ -21,7 +21,7 @@
 //!    there are none), in millimetres and per cent.
 
 use crate::fill::Filled;
-use crate::kinematics::{self, Pose};
+use crate::kinematics::{self, Pose, PoseSource};
 use crate::masks::{CMU_JOINTS, CMU_PARENTS};
 use crate::skeleton::{Channel, PointKind, Skeleton, SourceFormat};
 use crate::{Error, Mask, Positions, Result};
@@ -385,7 +385,60 @@ pub fn repair(
     opts: &RepairOptions,
     filler: &mut dyn FnMut(&Positions, &Mask) -> Result<Filled>,
 ) -> Result<RepairOutcome> {
-    let frames = poses.len();
+    let mut repaired = poses.to_vec();
+    let report = repair_with(skel, poses, trusted, map, opts, filler, &mut |f, pose| {
+        match repaired.get_mut(f) {
+            Some(slot) => *slot = pose,
+            None => return Err(Error::Shape(format!("repaired frame {f} is past the end"))),
+        }
+        Ok(())
+    })?;
+    Ok(RepairOutcome {
+        poses: repaired,
+        changed: report.changed,
+        bones: report.bones,
+        unmapped: report.unmapped,
+        filled: report.filled,
+        observed: report.observed,
+        map: report.map,
+    })
+}
+
+/// What [`repair_with`] answers besides the poses it hands out: [`RepairOutcome`] without
+/// the poses.
+#[derive(Clone, Debug)]
+pub struct RepairReport {
+    /// `(frames, rig joints)`, `true` where the joint's pose was rewritten.
+    pub changed: Mask,
+    pub bones: Vec<BoneReport>,
+    /// Rig joints that were masked somewhere but that no mapped point pins: left as they were.
+    pub unmapped: Vec<String>,
+    /// The model-space positions after filling `(frames, model joints, 3)`, NaN where unknown.
+    pub filled: Filled,
+    /// The model-space mask given to the filler.
+    pub observed: Mask,
+    pub map: JointMap,
+}
+
+/// Frames whose poses are solved together (their targets, input, reference and solved poses
+/// are held at once: about 7 KB a frame for 31 joints).
+const SOLVE_CHUNK: usize = 2048;
+
+/// [`repair`] without a copy of the clip: `poses` are read frame by frame, and `out` receives
+/// `(frame, repaired pose)` for every frame that can differ from its input (frames with a
+/// hidden point), in increasing frame order; every other frame's repaired pose is its input
+/// pose. Only those frames are solved, a chunk at a time, so beyond the filler's own arrays
+/// the memory is per-frame masks. The results are [`repair`]'s, bit for bit.
+pub fn repair_with<P: PoseSource + ?Sized>(
+    skel: &Skeleton,
+    poses: &P,
+    trusted: &Mask,
+    map: &JointMap,
+    opts: &RepairOptions,
+    filler: &mut dyn FnMut(&Positions, &Mask) -> Result<Filled>,
+    out: &mut dyn FnMut(usize, Pose) -> Result<()>,
+) -> Result<RepairReport> {
+    let frames = poses.frames();
     let joints = skel.joints.len();
     if trusted.frames != frames || trusted.points != joints || trusted.data.len() != frames * joints
     {
@@ -404,10 +457,21 @@ pub fn repair(
         )));
     }
     let rig_points = skel.points();
-    let original = kinematics::forward_poses(skel, poses)?;
+    let points = rig_points.len();
+    let mut fk = kinematics::Forward::new(skel)?;
+    if let Some((m, p)) = map
+        .points
+        .iter()
+        .enumerate()
+        .find_map(|(m, p)| p.filter(|p| *p >= points).map(|p| (m, p)))
+    {
+        return Err(Error::Invalid(format!(
+            "joint map entry {m} names rig point {p}; the rig has {points} points"
+        )));
+    }
 
     // 1. Unknown rig points.
-    let mut observed = Mask::all_observed(frames, rig_points.len());
+    let mut observed = Mask::all_observed(frames, points);
     let mut bad = vec![false; joints];
     for f in 0..frames {
         for (j, joint) in skel.joints.iter().enumerate() {
@@ -430,33 +494,37 @@ pub fn repair(
         }
     }
 
-    // 2. Model space.
+    // 2. Model space: the observed mapped points, by forward kinematics frame by frame.
+    let mapped: Vec<(usize, usize)> = map
+        .points
+        .iter()
+        .enumerate()
+        .filter(|(m, _)| !map.degenerate[*m])
+        .filter_map(|(m, p)| p.map(|p| (m, p)))
+        .collect();
     let mut model_pos = Positions::from_vec(frames, models, vec![f64::NAN; frames * models * 3])?;
     let mut model_mask = Mask::from_vec(frames, models, vec![false; frames * models])?;
-    for (m, p) in map.points.iter().enumerate() {
-        let Some(p) = *p else { continue };
-        if map.degenerate[m] {
-            continue;
-        }
-        for f in 0..frames {
+    let mut pose = Pose::rest(skel);
+    let mut row = vec![0.0; 3 * points];
+    for f in 0..frames {
+        poses.pose_into(f, &mut pose)?;
+        fk.points_into(&pose, &mut row)
+            .map_err(|e| Error::Shape(format!("frame {f}: {e}")))?;
+        for &(m, p) in &mapped {
             if observed.observed(f, p) {
-                model_pos.set(f, m, original.get(f, p));
+                model_pos.set(f, m, DVec3::new(row[3 * p], row[3 * p + 1], row[3 * p + 2]));
                 model_mask.set(f, m, true);
             }
         }
     }
-    let unchanged = Mask::all_observed(frames, joints);
     let nothing_hidden = observed.data.iter().all(|o| *o);
     if nothing_hidden || frames == 0 {
         let filled = Filled {
             positions: model_pos,
             filled: Mask::from_vec(frames, models, vec![false; frames * models])?,
         };
-        let mut changed = unchanged;
-        changed.data.iter_mut().for_each(|c| *c = false);
-        return Ok(RepairOutcome {
-            poses: poses.to_vec(),
-            changed,
+        return Ok(RepairReport {
+            changed: Mask::from_vec(frames, joints, vec![false; frames * joints])?,
             bones: Vec::new(),
             unmapped: Vec::new(),
             filled,
@@ -482,36 +550,29 @@ pub fn repair(
     }
     open_gaps(&mut filled, &model_mask, opts.max_gap, opts.edge);
 
+    // 5. (here, while the filler's input is at hand) Report; then the input goes.
+    let bones = bone_report(skel, map, frames, &model_pos, &model_mask, &filled)?;
+    drop(model_pos);
+
     // 4. Targets and inverse kinematics.
-    let mut model_of_point: Vec<Option<usize>> = vec![None; rig_points.len()];
-    for (m, p) in map.points.iter().enumerate() {
-        if let Some(p) = *p {
-            if !map.degenerate[m] {
-                model_of_point[p] = Some(m);
-            }
-        }
+    let mut model_of_point: Vec<Option<usize>> = vec![None; points];
+    for &(m, p) in &mapped {
+        model_of_point[p] = Some(m);
     }
     let known = kinematics::known_joints(skel, &observed)?;
-    let reference = kinematics::interpolate_reference(poses, &known)?;
-    let reference_pos = kinematics::forward_poses(skel, &reference)?;
-    let mut targets = original.clone();
+    // Where a gap was left open, the rotations that move the point stay as they were.
     let mut solve_mask = observed.clone();
     for f in 0..frames {
         for (k, model) in model_of_point.iter().enumerate() {
-            if observed.observed(f, k) {
-                continue;
-            }
-            match *model {
-                Some(m) if filled.filled.observed(f, m) => {
-                    targets.set(f, k, filled.positions.get(f, m))
+            if let Some(m) = *model {
+                if !observed.observed(f, k) && !filled.filled.observed(f, m) {
+                    solve_mask.set(f, k, true);
                 }
-                // A gap left open: the rotations that move this point stay as they were.
-                Some(_) => solve_mask.set(f, k, true),
-                None => targets.set(f, k, reference_pos.get(f, k)),
             }
         }
     }
-    let mut repaired = kinematics::repair_poses(skel, &targets, poses, &solve_mask)?;
+    let solve_known = kinematics::known_joints(skel, &solve_mask)?;
+    drop(solve_mask);
 
     // Rig joints that no mapped point pins keep their own rotation.
     let mut pinned = vec![false; joints];
@@ -532,31 +593,108 @@ pub fn repair(
         .map(|j| j.channels.iter().any(|c| matches!(c, Channel::Rotation(_))))
         .collect();
     let mut unmapped = Vec::new();
+    let mut kept_joints = Vec::new();
     for j in 0..joints {
         let orphan = rotates[j] && has_pins[j] && !pinned[j];
         let masked_somewhere = (0..frames).any(|f| !known.observed(f, j));
         if orphan && masked_somewhere {
             unmapped.push(skel.joints[j].name.clone());
-            for (f, pose) in repaired.iter_mut().enumerate() {
-                pose.rotations[j] = poses[f].rotations[j];
-            }
-        }
-    }
-    let mut changed = Mask::from_vec(frames, joints, vec![false; frames * joints])?;
-    for f in 0..frames {
-        for j in 0..joints {
-            let a = &poses[f];
-            let b = &repaired[f];
-            let moved = a.rotations[j].dot(b.rotations[j]).abs() < 1.0 - 1e-12
-                || (j == 0 && a.root_translation.distance(b.root_translation) > 1e-12);
-            changed.set(f, j, moved);
+            kept_joints.push(j);
         }
     }
 
-    // 5. Report.
+    // Every other frame comes out as it went in: no point of it is hidden, so every joint
+    // is known and keeps its pose.
+    let work: Vec<usize> = (0..frames)
+        .filter(|&f| (0..points).any(|k| !observed.observed(f, k)))
+        .collect();
+    let reference_of = kinematics::GapReference::new(&known)?;
+    let solve_reference_of = kinematics::GapReference::new(&solve_known)?;
+    let mut cache = kinematics::PoseCache::new();
+    let mut changed = Mask::from_vec(frames, joints, vec![false; frames * joints])?;
+    let mut reference = Pose::rest(skel);
+    let mut reference_row = vec![0.0; 3 * points];
+    for chunk in work.chunks(SOLVE_CHUNK) {
+        let rows = chunk.len();
+        let mut targets = Positions::zeros(rows, points);
+        let mut originals = vec![Pose::rest(skel); rows];
+        let mut references = vec![Pose::rest(skel); rows];
+        let mut chunk_known = Mask::all_observed(rows, joints);
+        for (r, &f) in chunk.iter().enumerate() {
+            poses.pose_into(f, &mut originals[r])?;
+            fk.points_into(&originals[r], targets.frame_mut(r))
+                .map_err(|e| Error::Shape(format!("frame {f}: {e}")))?;
+            let mut reference_ready = false;
+            for (k, model) in model_of_point.iter().enumerate() {
+                if observed.observed(f, k) {
+                    continue;
+                }
+                match *model {
+                    Some(m) if filled.filled.observed(f, m) => {
+                        targets.set(r, k, filled.positions.get(f, m))
+                    }
+                    Some(_) => {}
+                    None => {
+                        if !reference_ready {
+                            reference_of.reference_into(poses, f, &mut cache, &mut reference)?;
+                            fk.points_into(&reference, &mut reference_row)?;
+                            reference_ready = true;
+                        }
+                        let c = &reference_row[3 * k..3 * k + 3];
+                        targets.set(r, k, DVec3::new(c[0], c[1], c[2]));
+                    }
+                }
+            }
+            solve_reference_of.reference_into(poses, f, &mut cache, &mut references[r])?;
+            for j in 0..joints {
+                chunk_known.set(r, j, solve_known.observed(f, j));
+            }
+        }
+        let solved = kinematics::repair_poses_at(
+            skel,
+            &|r| chunk.get(r).copied().unwrap_or(r),
+            &targets,
+            &originals,
+            &references,
+            &chunk_known,
+        )?;
+        drop(references);
+        for ((mut pose, a), &f) in solved.into_iter().zip(&originals).zip(chunk) {
+            for &j in &kept_joints {
+                pose.rotations[j] = a.rotations[j];
+            }
+            for j in 0..joints {
+                let moved = a.rotations[j].dot(pose.rotations[j]).abs() < 1.0 - 1e-12
+                    || (j == 0 && a.root_translation.distance(pose.root_translation) > 1e-12);
+                changed.set(f, j, moved);
+            }
+            out(f, pose)?;
+        }
+    }
+
+    Ok(RepairReport {
+        changed,
+        bones,
+        unmapped,
+        filled,
+        observed: model_mask,
+        map: map.clone(),
+    })
+}
+
+/// Step 5: per model bone with filled frames, how far the filled lengths depart from the
+/// clip's own (`model_pos`/`model_mask`: the filler's input).
+fn bone_report(
+    skel: &Skeleton,
+    map: &JointMap,
+    frames: usize,
+    model_pos: &Positions,
+    model_mask: &Mask,
+    filled: &Filled,
+) -> Result<Vec<BoneReport>> {
     let rest = kinematics::forward_pose(skel, &Pose::rest(skel))?;
     let mut bones = Vec::new();
-    for (m, parent) in model_parents.iter().enumerate() {
+    for (m, parent) in map.parents.iter().enumerate() {
         let Some(q) = *parent else { continue };
         let (Some(pm), Some(pq)) = (map.points[m], map.points.get(q).copied().flatten()) else {
             continue;
@@ -624,7 +762,7 @@ pub fn repair(
         let mean = sum / n as f64;
         bones.push(BoneReport {
             joint: m,
-            name: model_names[m].clone(),
+            name: map.names[m].clone(),
             frames_filled: n,
             reference_m,
             mean_mm: mean * 1000.0,
@@ -634,21 +772,28 @@ pub fn repair(
             ranges,
         });
     }
-    Ok(RepairOutcome {
-        poses: repaired,
-        changed,
-        bones,
-        unmapped,
-        filled,
-        observed: model_mask,
-        map: map.clone(),
-    })
+    Ok(bones)
 }
 
 /// The report as JSON: the bones, the unmapped rig joints and the map's scheme.
 pub fn report_json(outcome: &RepairOutcome) -> serde_json::Value {
-    let bones: Vec<serde_json::Value> = outcome
-        .bones
+    report_json_of(
+        &outcome.bones,
+        &outcome.unmapped,
+        &outcome.map,
+        outcome.filled.filled.data.iter().filter(|f| **f).count(),
+    )
+}
+
+/// [`report_json`] from its parts (for a caller that kept the report but not the filled
+/// positions): `filled_samples` is the count of filled model-space samples.
+pub fn report_json_of(
+    bones: &[BoneReport],
+    unmapped: &[String],
+    map: &JointMap,
+    filled_samples: usize,
+) -> serde_json::Value {
+    let bones: Vec<serde_json::Value> = bones
         .iter()
         .map(|b| {
             serde_json::json!({
@@ -670,11 +815,11 @@ pub fn report_json(outcome: &RepairOutcome) -> serde_json::Value {
         .collect();
     serde_json::json!({
         "bones": bones,
-        "unmapped": outcome.unmapped,
-        "joint_map": outcome.map.scheme,
-        "mapped_joints": outcome.map.mapped(),
-        "degenerate_joints": outcome.map.degenerate.iter().filter(|d| **d).count(),
-        "filled_samples": outcome.filled.filled.data.iter().filter(|f| **f).count(),
+        "unmapped": unmapped,
+        "joint_map": map.scheme,
+        "mapped_joints": map.mapped(),
+        "degenerate_joints": map.degenerate.iter().filter(|d| **d).count(),
+        "filled_samples": filled_samples,
     })
 }
 
@@ -823,6 +968,62 @@ mod tests {
         assert!(out.unmapped.is_empty());
         let json = report_json(&out);
         assert_eq!(json["joint_map"], "asf");
+    }
+
+    /// `repair_with` hands out each frame with a hidden point once, in order, and no other;
+    /// with the untouched frames being the input, that is `repair`'s motion.
+    #[test]
+    fn repair_with_hands_out_only_frames_with_hidden_points_in_order() {
+        let (names, parents) = cmu_model_joints();
+        let d = data();
+        let (skel, clip) = io::read_motion(&d.join("cmu/subjects/02/02_01.amc"), None).unwrap();
+        let poses = kinematics::poses_from_clip(&skel, &clip).unwrap();
+        let frames = poses.len();
+        let map = map_joints(&skel, &names, &parents).unwrap();
+        let mut trusted = Mask::all_observed(frames, skel.joints.len());
+        let (lhumerus, rtibia) = (
+            skel.joint_index("lhumerus").unwrap(),
+            skel.joint_index("rtibia").unwrap(),
+        );
+        for f in (0..20).chain(150..190) {
+            trusted.set(f, lhumerus, false);
+        }
+        for f in 170..frames {
+            trusted.set(f, rtibia, false);
+        }
+        let mut filler =
+            |p: &Positions, m: &Mask| fill(Method::Spline, p, m, &FillOptions::default());
+        let whole = repair(
+            &skel,
+            &poses,
+            &trusted,
+            &map,
+            &RepairOptions::default(),
+            &mut filler,
+        )
+        .unwrap();
+        let mut handed = Vec::new();
+        let mut merged = poses.clone();
+        let report = repair_with(
+            &skel,
+            poses.as_slice(),
+            &trusted,
+            &map,
+            &RepairOptions::default(),
+            &mut filler,
+            &mut |f, pose| {
+                handed.push(f);
+                merged[f] = pose;
+                Ok(())
+            },
+        )
+        .unwrap();
+        let expected: Vec<usize> = (0..20).chain(150..frames).collect();
+        assert_eq!(handed, expected);
+        assert_eq!(merged, whole.poses);
+        assert_eq!(report.changed, whole.changed);
+        assert_eq!(report.bones, whole.bones);
+        assert!((0..frames).any(|f| whole.changed.observed(f, rtibia)));
     }
 
     #[test]
