@@ -3655,19 +3655,16 @@ fn small_model_files() {
         &e,
     );
 
-    // A forged file that passes the container and checksum checks: a NaN weight.
+    // A forged file that passes the container and checksum checks: a NaN weight, planted in
+    // the bytes (saving refuses one) and sealed with a recomputed checksum.
     {
         use mab_model::modelfile;
-        let (file, _, vm) = modelfile::load_bytes(bytes).unwrap();
-        {
-            let data = vm.data().lock().unwrap();
-            let mut names: Vec<&String> = data.keys().collect();
-            names.sort();
-            let var = &data[names[0]];
-            let nan = var.affine(0.0, f64::NAN).unwrap();
-            var.set(&nan).unwrap();
-        }
-        let forged = modelfile::to_bytes(&file, &vm).unwrap();
+        let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let mut forged = bytes.to_vec();
+        // The first tensor's data starts right after the header. 0x7fc00000 little-endian is
+        // an f32 NaN, and read as two f16 values its second one is a NaN too.
+        forged[8 + header..8 + header + 4].copy_from_slice(&[0x00, 0x00, 0xc0, 0x7f]);
+        let forged = modelfile::reseal(&forged).unwrap();
         let s = load_status(&forged, &mut e);
         t.expect(
             "`mab_model_load_bytes`: a NaN weight under a valid checksum",
