@@ -3910,9 +3910,10 @@ fn small_fine_tune_cancelled() {
 // resident memory over the call.
 
 const MILLION: usize = 1_000_000;
-/// `mab_repair` keeps about 11 KB per frame of a 31-joint rig (10.8 GiB at a million frames,
-/// measured): more than a CI machine can spare, so its case is a fifth of that.
-const REPAIR_FRAMES: usize = 200_000;
+/// `mab_repair`'s case runs at the full million frames too: it reads the caller's arrays frame
+/// by frame and solves only the frames with something hidden, so what it holds beyond the
+/// filler's arrays is per-frame masks and the result.
+const REPAIR_FRAMES: usize = MILLION;
 
 /// (case, documented status, bound on the growth of the process's peak memory over the call,
 /// MiB). The bounds are about 1.3× what was measured (see docs/promises.md), so a change that
@@ -3921,7 +3922,9 @@ const MILLION_CASES: &[(&str, Status, u64)] = &[
     ("fill_spline", OK, 2000),
     ("fill_linear", OK, 2000),
     ("detect", OK, 2700),
-    ("repair_spline", OK, 2800),
+    // Measured 1,590 MiB at 1M frames (1.63 KB a frame: the filler's input and its working
+    // copy at the peak; 11.1 KB a frame before the repair stopped copying the clip).
+    ("repair_spline", OK, 2100),
 ];
 
 fn vm_kib(field: &str) -> u64 {
@@ -4159,7 +4162,7 @@ fn large_one_million_frames() {
             "fill_spline" => "`mab_fill` spline, 1,000,000 frames × 31 points, a 30-frame arm gap per 1,000 frames",
             "fill_linear" => "`mab_fill` linear, the same clip",
             "detect" => "`mab_detect`, 1,000,000 frames × 31 points, one spike",
-            "repair_spline" => "`mab_repair` spline, 200,000 frames of a 31-joint CMU rig, 200 arm gaps",
+            "repair_spline" => "`mab_repair` spline, 1,000,000 frames of a 31-joint CMU rig, 1,000 arm gaps",
             other => other,
         };
         t.note(
