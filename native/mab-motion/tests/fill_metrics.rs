@@ -964,3 +964,63 @@ fn blend_is_deterministic_and_tracks_the_better_parent_on_short_gaps() {
     let (best, worst) = (rmse[0].min(rmse[1]), rmse[0].max(rmse[1]));
     assert!(rmse[2] < 1.25 * best && rmse[2] < 0.6 * worst, "{rmse:?}");
 }
+
+#[test]
+fn pca_is_the_same_on_any_number_of_threads_and_skips_never_observed_points() {
+    // The refits run in parallel over fixed blocks, so the thread count must not move a bit.
+    let Some((_, truth, _)) = load_cmu("16_11") else {
+        return;
+    };
+    let mut mask = Setting::LongGap { gap: 40 }
+        .mask("16_11", truth.frames, truth.points)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let on = |threads: usize, mask: &Mask| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| run(Method::Pca, &truth, mask))
+    };
+    let bits = |p: &Positions| p.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let one = on(1, &mask);
+    assert_eq!(bits(&one), bits(&on(3, &mask)));
+
+    // A point hidden in every frame (a rig without fingers) is left out of the model: the
+    // other points' fill is what it would be without that point, and the hidden point sits on
+    // its parent (fill.rs's rule for points never observed).
+    let lfingers = 22;
+    for f in 0..truth.frames {
+        mask.set(f, lfingers, false);
+    }
+    let with_hidden = on(2, &mask);
+    let keep: Vec<usize> = (0..truth.points).filter(|p| *p != lfingers).collect();
+    let sub = |p: &Positions| {
+        let mut out = Positions::zeros(p.frames, keep.len());
+        for f in 0..p.frames {
+            for (q, j) in keep.iter().enumerate() {
+                out.set(f, q, p.get(f, *j));
+            }
+        }
+        out
+    };
+    let mut sub_mask = Mask::all_observed(truth.frames, keep.len());
+    for f in 0..truth.frames {
+        for (q, j) in keep.iter().enumerate() {
+            sub_mask.set(f, q, mask.observed(f, *j));
+        }
+    }
+    let parents: Vec<Option<usize>> = keep
+        .iter()
+        .map(|j| CMU_PARENTS[*j].map(|p| keep.iter().position(|k| *k == p).unwrap()))
+        .collect();
+    let opts = FillOptions {
+        parents: Some(parents),
+        ..FillOptions::default()
+    };
+    let without = fill(Method::Pca, &sub(&truth), &sub_mask, &opts).unwrap();
+    assert_eq!(bits(&sub(&with_hidden)), bits(&without.positions));
+    let parent = CMU_PARENTS[lfingers].unwrap();
+    for f in 0..truth.frames {
+        assert_eq!(with_hidden.get(f, lfingers), with_hidden.get(f, parent));
+    }
+}

@@ -187,23 +187,12 @@ fn refine_seen(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
         let solved: Vec<Vec<Option<Vec<f64>>>> = rows
             .par_chunks(ROWS_PER_TASK)
             .map(|chunk| {
-                let mut cached: Option<(&[usize], Option<Factor>)> = None;
+                let mut factors = Factors::new(&m);
                 chunk
                     .iter()
                     .map(|row| {
-                        if cached
-                            .as_ref()
-                            .is_none_or(|(missing, _)| *missing != row.missing.as_slice())
-                        {
-                            cached = Some((&row.missing, factor(&m, &row.missing)));
-                        }
-                        let (_, fac) = cached.as_ref()?;
-                        Some(solve(
-                            &m,
-                            fac.as_ref()?,
-                            work.frame(row.frame),
-                            &row.missing,
-                        ))
+                        let fac = factors.get(&row.missing)?;
+                        Some(solve(&m, fac, work.frame(row.frame), &row.missing))
                     })
                     .collect()
             })
@@ -575,6 +564,37 @@ struct Factor {
     weight: Vec<f64>,
 }
 
+/// The factors of the missing patterns met lately: a take's patterns recur (the frames of one
+/// gap share theirs, and so do the points of a limb hidden together). At most
+/// [`Factors::KEEP`] are kept, so memory stays bounded whatever the take.
+struct Factors<'m> {
+    model: &'m Model,
+    kept: std::collections::HashMap<Vec<usize>, Option<Factor>>,
+}
+
+impl<'m> Factors<'m> {
+    const KEEP: usize = 64;
+
+    fn new(model: &'m Model) -> Self {
+        Factors {
+            model,
+            kept: std::collections::HashMap::new(),
+        }
+    }
+
+    /// The factor for `missing`, `None` when its equations are singular.
+    fn get(&mut self, missing: &[usize]) -> Option<&Factor> {
+        if !self.kept.contains_key(missing) {
+            if self.kept.len() >= Self::KEEP {
+                self.kept.clear();
+            }
+            self.kept
+                .insert(missing.to_vec(), factor(self.model, missing));
+        }
+        self.kept.get(missing)?.as_ref()
+    }
+}
+
 /// Factors the normal equations of the fit of `[t; z]` to a frame's coordinates other than
 /// `missing`. `None` when they are singular (nothing observed).
 fn factor(model: &Model, missing: &[usize]) -> Option<Factor> {
@@ -694,8 +714,8 @@ fn solve(model: &Model, factor: &Factor, frame: &[f64], missing: &[usize]) -> Ve
 /// well the model does depends mostly on what it is missing.
 fn blend_boundaries(work: &mut Positions, mask: &Mask, model: &Model, opts: &PcaOptions) {
     let (frames, points) = (work.frames, work.points);
-    let mut residual = vec![vec![0.0; 0]; 3];
-    let mut known = Vec::new();
+    // Every gap with observed frames beside it: (point, first, last, lo, hi).
+    let mut gaps = Vec::new();
     for p in 0..points {
         for (first, last) in mask.gaps(p) {
             let context = if last + 1 - first <= opts.blend_context_max_gap {
@@ -705,40 +725,68 @@ fn blend_boundaries(work: &mut Positions, mask: &Mask, model: &Model, opts: &Pca
             };
             let lo = first.saturating_sub(context);
             let hi = (last + context).min(frames - 1);
-            known.clear();
-            known.extend((lo..=hi).map(|f| mask.observed(f, p)));
-            if !known.iter().any(|k| *k) {
-                continue;
+            if (lo..=hi).any(|f| mask.observed(f, p)) {
+                gaps.push((p, first, last, lo, hi));
             }
-            for r in residual.iter_mut() {
-                r.clear();
-                r.resize(hi + 1 - lo, 0.0);
-            }
-            let mut cached: Option<(Vec<usize>, Option<Factor>)> = None;
-            for f in (lo..=hi).filter(|f| mask.observed(*f, p)) {
-                let like = if f < first { first } else { last };
-                let missing: Vec<usize> = (0..3 * points)
-                    .filter(|c| !mask.observed(like, c / 3) || !mask.observed(f, c / 3))
-                    .collect();
-                if cached.as_ref().is_none_or(|(m, _)| *m != missing) {
-                    let fac = factor(model, &missing);
-                    cached = Some((missing, fac));
-                }
-                let Some((missing, Some(fac))) = &cached else {
-                    continue;
-                };
-                let predicted = solve(model, fac, work.frame(f), missing);
-                for (c, v) in missing.iter().zip(predicted) {
-                    if c / 3 == p {
-                        residual[c % 3][f - lo] = work.frame(f)[*c] - v;
+        }
+    }
+    // The model's error at each observed frame beside a gap, with the missing pattern of the
+    // gap's own first (or last) frame. Each solve reads only coordinates observed in its frame,
+    // which no correction below writes, so they run in parallel and in any order; sorted by
+    // frame, the points of a limb hidden together come one after another and share factors.
+    let mut probes = Vec::new();
+    for (g, &(p, first, last, lo, hi)) in gaps.iter().enumerate() {
+        for f in (lo..=hi).filter(|f| mask.observed(*f, p)) {
+            let like = if f < first { first } else { last };
+            probes.push((f, like, p, g));
+        }
+    }
+    probes.sort_unstable();
+    let errors: Vec<Option<[f64; 3]>> = probes
+        .par_chunks(ROWS_PER_TASK)
+        .flat_map_iter(|chunk| {
+            let mut factors = Factors::new(model);
+            let mut missing = Vec::new();
+            let frame_of = &*work;
+            chunk
+                .iter()
+                .map(|&(f, like, p, _)| {
+                    missing.clear();
+                    missing.extend(
+                        (0..3 * points)
+                            .filter(|c| !mask.observed(like, c / 3) || !mask.observed(f, c / 3)),
+                    );
+                    let fac = factors.get(&missing)?;
+                    let predicted = solve(model, fac, frame_of.frame(f), &missing);
+                    let mut e = [0.0; 3];
+                    for (c, v) in missing.iter().zip(predicted) {
+                        if c / 3 == p {
+                            e[c % 3] = frame_of.frame(f)[*c] - v;
+                        }
                     }
-                }
+                    Some(e)
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let mut residual: Vec<[Vec<f64>; 3]> = gaps
+        .iter()
+        .map(|&(_, _, _, lo, hi)| std::array::from_fn(|_| vec![0.0; hi + 1 - lo]))
+        .collect();
+    for (&(f, _, _, g), e) in probes.iter().zip(errors) {
+        if let Some(e) = e {
+            let lo = gaps[g].3;
+            for axis in 0..3 {
+                residual[g][axis][f - lo] = e[axis];
             }
-            for (axis, r) in residual.iter_mut().enumerate() {
-                super::spline::fill_track(r, &known);
-                for f in first..=last {
-                    work.frame_mut(f)[3 * p + axis] += r[f - lo];
-                }
+        }
+    }
+    for (&(p, first, last, lo, hi), r) in gaps.iter().zip(residual.iter_mut()) {
+        let known: Vec<bool> = (lo..=hi).map(|f| mask.observed(f, p)).collect();
+        for (axis, r) in r.iter_mut().enumerate() {
+            super::spline::fill_track(r, &known);
+            for f in first..=last {
+                work.frame_mut(f)[3 * p + axis] += r[f - lo];
             }
         }
     }
