@@ -245,7 +245,7 @@ pub fn run(args: &RepairArgs) -> Result<(), String> {
     };
     let outcome = rep::repair(&skel, &poses, &trusted, &map, &opts, &mut filler)
         .map_err(|e| format!("{}: {e}", args.input.display()))?;
-    let out_clip = repaired_clip(&skel, &clip, &outcome.poses, &outcome.changed)?;
+    let out_clip = repaired_clip(&skel, &clip, &outcome.poses, &outcome.report.changed)?;
     bvh::write_bvh_file(&args.output, &skel, &out_clip).map_err(|e| e.to_string())?;
 
     let ranges: Vec<Value> = marked
@@ -254,18 +254,18 @@ pub fn run(args: &RepairArgs) -> Result<(), String> {
             json!({"bone": m.bone, "frame_start": m.first, "frame_end": m.last, "kind": m.kind, "score": m.score})
         })
         .collect();
-    let changed = outcome.changed.data.iter().filter(|c| **c).count();
+    let changed = outcome.report.changed.data.iter().filter(|c| **c).count();
     println!(
         "{}: {} range(s), {} rotation(s) rewritten over {} frames; written to {}",
         args.input.display(),
         marked.len(),
         changed,
         (0..clip.frames)
-            .filter(|&f| (0..skel.joints.len()).any(|j| outcome.changed.observed(f, j)))
+            .filter(|&f| (0..skel.joints.len()).any(|j| outcome.report.changed.observed(f, j)))
             .count(),
         args.output.display()
     );
-    for b in &outcome.bones {
+    for b in &outcome.report.bones {
         println!(
             "  {:<20} {:>5} frames  mean {:>7.2} mm ({:.2}%)  max {:>7.2} mm ({:.2}%)",
             b.name, b.frames_filled, b.mean_mm, b.mean_percent, b.max_mm, b.max_percent
@@ -277,7 +277,7 @@ pub fn run(args: &RepairArgs) -> Result<(), String> {
             "output": args.output.display().to_string(),
             "method": method.name(),
             "ranges": ranges,
-            "repair": rep::report_json(&outcome),
+            "repair": rep::report_json(&outcome.report),
         });
         let text = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
         std::fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))?;

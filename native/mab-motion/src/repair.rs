@@ -353,16 +353,7 @@ pub struct RangeDeviation {
 pub struct RepairOutcome {
     /// One pose per frame; only masked ranges differ from the input.
     pub poses: Vec<Pose>,
-    /// `(frames, rig joints)`, `true` where the joint's pose was rewritten.
-    pub changed: Mask,
-    pub bones: Vec<BoneReport>,
-    /// Rig joints that were masked somewhere but that no mapped point pins: left as they were.
-    pub unmapped: Vec<String>,
-    /// The model-space positions after filling `(frames, model joints, 3)`, NaN where unknown.
-    pub filled: Filled,
-    /// The model-space mask given to the filler.
-    pub observed: Mask,
-    pub map: JointMap,
+    pub report: RepairReport,
 }
 
 /// Joints each point's position depends on: the joints whose rotation moves it directly.
@@ -395,17 +386,11 @@ pub fn repair(
     })?;
     Ok(RepairOutcome {
         poses: repaired,
-        changed: report.changed,
-        bones: report.bones,
-        unmapped: report.unmapped,
-        filled: report.filled,
-        observed: report.observed,
-        map: report.map,
+        report,
     })
 }
 
-/// What [`repair_with`] answers besides the poses it hands out: [`RepairOutcome`] without
-/// the poses.
+/// What a repair says besides the poses ([`repair_with`] hands those out as it goes).
 #[derive(Clone, Debug)]
 pub struct RepairReport {
     /// `(frames, rig joints)`, `true` where the joint's pose was rewritten.
@@ -776,12 +761,12 @@ fn bone_report(
 }
 
 /// The report as JSON: the bones, the unmapped rig joints and the map's scheme.
-pub fn report_json(outcome: &RepairOutcome) -> serde_json::Value {
+pub fn report_json(report: &RepairReport) -> serde_json::Value {
     report_json_of(
-        &outcome.bones,
-        &outcome.unmapped,
-        &outcome.map,
-        outcome.filled.filled.data.iter().filter(|f| **f).count(),
+        &report.bones,
+        &report.unmapped,
+        &report.map,
+        report.filled.filled.data.iter().filter(|f| **f).count(),
     )
 }
 
@@ -941,12 +926,12 @@ mod tests {
         // Only the masked range changed.
         for f in 0..frames {
             for j in 0..skel.joints.len() {
-                if out.changed.observed(f, j) {
+                if out.report.changed.observed(f, j) {
                     assert!((100..130).contains(&f), "frame {f} joint {j} changed");
                 }
             }
         }
-        assert!((100..130).any(|f| out.changed.observed(f, lradius)));
+        assert!((100..130).any(|f| out.report.changed.observed(f, lradius)));
         // The repaired wrist is near the truth (a 30-frame spline gap on a walk).
         let truth = kinematics::forward_poses(&skel, &poses).unwrap();
         let got = kinematics::forward_poses(&skel, &out.poses).unwrap();
@@ -956,6 +941,7 @@ mod tests {
             .fold(0.0, f64::max);
         assert!(worst < 0.1, "wrist off by {worst} m");
         let bone = out
+            .report
             .bones
             .iter()
             .find(|b| b.name == "lradius")
@@ -965,8 +951,8 @@ mod tests {
         assert_eq!((bone.ranges[0].first, bone.ranges[0].last), (100, 129));
         assert!((bone.ranges[0].max_mm - bone.max_mm).abs() < 1e-9);
         assert!(bone.max_mm >= bone.mean_mm && bone.mean_mm >= 0.0);
-        assert!(out.unmapped.is_empty());
-        let json = report_json(&out);
+        assert!(out.report.unmapped.is_empty());
+        let json = report_json(&out.report);
         assert_eq!(json["joint_map"], "asf");
     }
 
@@ -1021,9 +1007,9 @@ mod tests {
         let expected: Vec<usize> = (0..20).chain(150..frames).collect();
         assert_eq!(handed, expected);
         assert_eq!(merged, whole.poses);
-        assert_eq!(report.changed, whole.changed);
-        assert_eq!(report.bones, whole.bones);
-        assert!((0..frames).any(|f| whole.changed.observed(f, rtibia)));
+        assert_eq!(report.changed, whole.report.changed);
+        assert_eq!(report.bones, whole.report.bones);
+        assert!((0..frames).any(|f| whole.report.changed.observed(f, rtibia)));
     }
 
     #[test]
