@@ -12,228 +12,24 @@
 //! Tests named `small_*` are quick and run under valgrind in `scripts/sanitize.sh`; the
 //! `large_*` ones (a million frames, peak memory measured in a child process) run natively.
 
-use libloading::Library;
 use std::collections::BTreeMap;
 use std::ffi::{c_char, c_void, CStr, CString};
 use std::path::{Path, PathBuf};
 use std::ptr::{null, null_mut};
 use std::sync::{Mutex, OnceLock};
 
-type H = *mut c_void;
-type Status = u32;
-const OK: Status = 0;
-const NULL_ARGUMENT: Status = 1;
-const BAD_SHAPE: Status = 2;
-const INVALID_VALUE: Status = 3;
-const NOTHING_OBSERVED: Status = 4;
-const UNKNOWN_JOINT: Status = 5;
-const PARSE: Status = 6;
-const IO: Status = 7;
-const CORRUPT_MODEL: Status = 8;
-const NO_DEFAULT_MODEL: Status = 9;
-const BUFFER_TOO_SMALL: Status = 10;
-const CANCELLED: Status = 11;
-const MODEL_REQUIRED: Status = 13;
-const INTERNAL_PANIC: Status = 14;
+#[macro_use]
+mod common;
+use common::*;
 
 // ---------------------------------------------------------------------------------------------
-// The header's structs, as the C caller sees them.
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct FillOptions {
-    method: u32,
-    edge: u32,
-    max_gap: usize,
-    confidence_passes: u32,
-    fps: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct RepairOptions {
-    fill: FillOptions,
-    mask_descendants: u8,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct MotionInfo {
-    frames: usize,
-    joints: usize,
-    points: usize,
-    fps: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct ModelInfo {
-    joints: usize,
-    window: usize,
-    fps: f64,
-    parameters: usize,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct BoneReport {
-    joint: usize,
-    frames_filled: usize,
-    reference_mm: f64,
-    mean_mm: f64,
-    max_mm: f64,
-    mean_percent: f64,
-    max_percent: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct RepairCounts {
-    frames: usize,
-    joints: usize,
-    bones: usize,
-    unmapped: usize,
-    changed: usize,
-    filled: usize,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct DetectOptions {
-    spikes: u8,
-    frozen: u8,
-    bone_lengths: u8,
-    spike_threshold: f64,
-    frozen_speed: f64,
-    neighbour_speed: f64,
-    frozen_min_frames: usize,
-    bone_relative: f64,
-    bone_absolute: f64,
-    spike_min_jump: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct Range {
-    point: usize,
-    first_frame: usize,
-    last_frame: usize,
-    kind: u32,
-    score: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct TrainOptions {
-    epochs: usize,
-    batch: usize,
-    learning_rate: f64,
-    lambda: f64,
-    seed: u64,
-    max_steps_per_epoch: usize,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug)]
-struct LayoutNames {
-    root: *const c_char,
-    left_shoulder: *const c_char,
-    right_shoulder: *const c_char,
-    head: *const c_char,
-    left_foot: *const c_char,
-    right_foot: *const c_char,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct TrainerInfo {
-    clips: usize,
-    frames_given: usize,
-    frames_used: usize,
-    joints: usize,
-    new_joint_set: u8,
-}
-
-type Progress = Option<unsafe extern "C" fn(*mut c_void, usize, usize, f64) -> bool>;
-
-// ---------------------------------------------------------------------------------------------
-// The library
-
-fn library_path() -> PathBuf {
-    if let Some(p) = std::env::var_os("MAB_LIB") {
-        return PathBuf::from(p);
-    }
-    let exe = std::env::current_exe().expect("test binary path");
-    let deps = exe.parent().expect("deps folder");
-    for dir in [deps, deps.parent().unwrap_or(deps)] {
-        let p = dir.join("libmab.so");
-        if p.is_file() {
-            return p;
-        }
-    }
-    panic!(
-        "libmab.so not found beside {} (set MAB_LIB)",
-        deps.display()
-    );
-}
-
-fn lib() -> &'static Library {
-    static LIB: OnceLock<Library> = OnceLock::new();
-    LIB.get_or_init(|| unsafe { Library::new(library_path()) }.expect("load libmab.so"))
-}
-
-/// A function of the library by name and C signature (checked against the header by
-/// `small_null_pointers`, so a changed signature fails there instead of being called wrongly).
-macro_rules! f {
-    ($name:ident : fn($($arg:ty),*) $(-> $ret:ty)?) => {
-        sym::<unsafe extern "C" fn($($arg),*) $(-> $ret)?>(concat!(stringify!($name), "\0"))
-    };
-}
-
-fn sym<T: Copy>(name: &str) -> T {
-    // SAFETY: each call site states the C signature of the header.
-    let s: libloading::Symbol<T> = unsafe { lib().get(name.as_bytes()) }.expect(name);
-    *s
-}
-
-/// A message buffer.
-struct Err([c_char; 1024]);
-
-impl Err {
-    fn new() -> Err {
-        Err([0; 1024])
-    }
-    /// Clears it and hands it to a call.
-    fn p(&mut self) -> *mut c_char {
-        self.0.fill(0);
-        self.0.as_mut_ptr()
-    }
-    fn len(&self) -> usize {
-        self.0.len()
-    }
-    fn text(&self) -> String {
-        unsafe { CStr::from_ptr(self.0.as_ptr()) }
-            .to_string_lossy()
-            .into_owned()
-    }
-}
+// Status names and a scratch folder
 
 fn status_name(s: Status) -> String {
     let name = f!(mab_status_name: fn(u32) -> *const c_char);
     unsafe { CStr::from_ptr(name(s)) }
         .to_string_lossy()
         .into_owned()
-}
-
-/// `$MAB_DATA`, else `<repo>/../shared/data`.
-fn data() -> PathBuf {
-    std::env::var_os("MAB_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join("../shared/data"))
-}
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
 /// A private scratch folder for this process.
@@ -244,14 +40,6 @@ fn scratch() -> &'static Path {
         std::fs::create_dir_all(&d).unwrap();
         d
     })
-}
-
-fn c(s: &str) -> CString {
-    CString::new(s).unwrap()
-}
-
-fn cpath(p: &Path) -> CString {
-    c(p.to_str().unwrap())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -643,38 +431,10 @@ fn model_free() -> unsafe extern "C" fn(H) {
     f!(mab_model_free: fn(H))
 }
 
-/// A small seeded (untrained) model of CMU's 31 joints with real normalisation statistics, as
-/// loader.rs makes it; its bytes.
+/// [`small_model_bytes`] with the default dropout, made once (loader.rs's `tiny` model).
 fn tiny_model_bytes() -> &'static [u8] {
     static BYTES: OnceLock<Vec<u8>> = OnceLock::new();
-    BYTES.get_or_init(|| {
-        use mab_model::{config::Config, modelfile, network, preprocess};
-        use mab_motion::{io, kinematics};
-        let cfg = Config {
-            encoder_hidden: vec![32, 64],
-            attention_heads: 2,
-            head_dim: 32,
-            lstm_hidden: 32,
-            decoder_hidden: vec![64, 32],
-            window: 32,
-            ..Default::default()
-        };
-        let (vm, _) = network::init_varmap(&cfg, 11).unwrap();
-        let (skel, clip) =
-            io::read_motion(&data().join("cmu/subjects/02/02_02.amc"), None).unwrap();
-        let pos = kinematics::forward(&skel, &clip).unwrap();
-        let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        let norm =
-            preprocess::Normalisation::from_training(&preprocess::Layout::cmu(), &joints, &[&pos])
-                .unwrap();
-        let mut file =
-            modelfile::ModelFile::new(cfg, joints, mab_motion::masks::CMU_PARENTS.to_vec());
-        file.normalisation = norm.to_json();
-        modelfile::to_bytes(&file, &vm).unwrap()
-    })
+    BYTES.get_or_init(|| small_model_bytes(None))
 }
 
 fn tiny_model_file() -> &'static Path {
@@ -800,31 +560,6 @@ fn gap_mask(frames: usize, points: usize) -> Vec<u8> {
     m
 }
 
-type FillFn = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    usize,
-    *const i32,
-    usize,
-    *const FillOptions,
-    *mut f32,
-    usize,
-    *mut u8,
-    usize,
-    *mut f32,
-    usize,
-    *mut c_char,
-    usize,
-) -> Status;
-
-fn fill_fn() -> FillFn {
-    f!(mab_fill: fn(H, *const f32, usize, *const u8, usize, usize, usize, *const i32, usize, *const FillOptions, *mut f32, usize, *mut u8, usize, *mut f32, usize, *mut c_char, usize) -> Status)
-}
-
 fn fill_defaults() -> FillOptions {
     let d = f!(mab_fill_options_default: fn(*mut FillOptions) -> Status);
     let mut o = FillOptions::default();
@@ -853,28 +588,6 @@ fn train_defaults() -> TrainOptions {
     o
 }
 
-type RepairFn = unsafe extern "C" fn(
-    H,
-    H,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    *const i32,
-    usize,
-    *const RepairOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-
-fn repair_fn() -> RepairFn {
-    f!(mab_repair: fn(H, H, *const f32, usize, *const f32, usize, *const u8, usize, usize, *const i32, usize, *const RepairOptions, *mut H, *mut c_char, usize) -> Status)
-}
-
 /// A mask over a take: the left arm (rig joints 18..=20) occluded over the middle third.
 fn repair_mask(t: &Take) -> Vec<u8> {
     let mut m = vec![1u8; t.frames * t.joints];
@@ -884,41 +597,6 @@ fn repair_mask(t: &Take) -> Vec<u8> {
         }
     }
     m
-}
-
-type TrainerNew = unsafe extern "C" fn(
-    H,
-    *const *const c_char,
-    usize,
-    *const i32,
-    usize,
-    *const LayoutNames,
-    *const TrainOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-type AddClip = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    f64,
-    *mut c_char,
-    usize,
-) -> Status;
-type Run = unsafe extern "C" fn(H, Progress, *mut c_void, *mut H, *mut c_char, usize) -> Status;
-
-fn trainer_new_fn() -> TrainerNew {
-    f!(mab_trainer_new: fn(H, *const *const c_char, usize, *const i32, usize, *const LayoutNames, *const TrainOptions, *mut H, *mut c_char, usize) -> Status)
-}
-fn add_clip_fn() -> AddClip {
-    f!(mab_trainer_add_clip: fn(H, *const f32, usize, *const u8, usize, usize, f64, *mut c_char, usize) -> Status)
-}
-fn run_fn() -> Run {
-    f!(mab_trainer_run: fn(H, Progress, *mut c_void, *mut H, *mut c_char, usize) -> Status)
 }
 
 /// Quick fine-tuning settings: `epochs` of `steps` steps of 4 windows.
@@ -2852,22 +2530,6 @@ fn repair_cases(t: &mut Table, e: &mut Err, model: H) {
     };
     t.expect("`mab_skeleton_map` (CMU joints): 32 slots", BAD_SHAPE, s, e);
 }
-
-type SkeletonNew = unsafe extern "C" fn(
-    *const *const c_char,
-    usize,
-    *const i32,
-    usize,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
 
 fn skeleton_cases(t: &mut Table, e: &mut Err) {
     let new: SkeletonNew = f!(mab_skeleton_new: fn(*const *const c_char, usize, *const i32, usize, *const f32, usize, *const f32, usize, *const f32, usize, *mut H, *mut c_char, usize) -> Status);

@@ -6,211 +6,15 @@
 //! (`target/<profile>/libmab.so` or `.../deps/libmab.so`), which cargo builds first because
 //! this crate depends on mab-ffi.
 
-use libloading::Library;
 use mab_motion::{cmu, io, kinematics};
 use std::ffi::{c_char, c_void, CStr, CString};
 use std::path::{Path, PathBuf};
 use std::ptr::{null, null_mut};
 use std::sync::OnceLock;
 
-type H = *mut c_void;
-type Status = u32;
-const OK: Status = 0;
-const NULL_ARGUMENT: Status = 1;
-const BAD_SHAPE: Status = 2;
-const INVALID_VALUE: Status = 3;
-const NOTHING_OBSERVED: Status = 4;
-const UNKNOWN_JOINT: Status = 5;
-const PARSE: Status = 6;
-const IO: Status = 7;
-const CORRUPT_MODEL: Status = 8;
-const NO_DEFAULT_MODEL: Status = 9;
-const BUFFER_TOO_SMALL: Status = 10;
-const CANCELLED: Status = 11;
-const TOO_LATE: Status = 12;
-const MODEL_REQUIRED: Status = 13;
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct FillOptions {
-    method: u32,
-    edge: u32,
-    max_gap: usize,
-    confidence_passes: u32,
-    fps: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct RepairOptions {
-    fill: FillOptions,
-    mask_descendants: u8,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct MotionInfo {
-    frames: usize,
-    joints: usize,
-    points: usize,
-    fps: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct ModelInfo {
-    joints: usize,
-    window: usize,
-    fps: f64,
-    parameters: usize,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct BoneReport {
-    joint: usize,
-    frames_filled: usize,
-    reference_mm: f64,
-    mean_mm: f64,
-    max_mm: f64,
-    mean_percent: f64,
-    max_percent: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct RepairCounts {
-    frames: usize,
-    joints: usize,
-    bones: usize,
-    unmapped: usize,
-    changed: usize,
-    filled: usize,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct DetectOptions {
-    spikes: u8,
-    frozen: u8,
-    bone_lengths: u8,
-    spike_threshold: f64,
-    frozen_speed: f64,
-    neighbour_speed: f64,
-    frozen_min_frames: usize,
-    bone_relative: f64,
-    bone_absolute: f64,
-    spike_min_jump: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct Range {
-    point: usize,
-    first_frame: usize,
-    last_frame: usize,
-    kind: u32,
-    score: f64,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct TrainOptions {
-    epochs: usize,
-    batch: usize,
-    learning_rate: f64,
-    lambda: f64,
-    seed: u64,
-    max_steps_per_epoch: usize,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug)]
-struct LayoutNames {
-    root: *const c_char,
-    left_shoulder: *const c_char,
-    right_shoulder: *const c_char,
-    head: *const c_char,
-    left_foot: *const c_char,
-    right_foot: *const c_char,
-}
-
-#[repr(C)]
-#[derive(Copy, Clone, Debug, Default)]
-struct TrainerInfo {
-    clips: usize,
-    frames_given: usize,
-    frames_used: usize,
-    joints: usize,
-    new_joint_set: u8,
-}
-
-fn library_path() -> PathBuf {
-    if let Some(p) = std::env::var_os("MAB_LIB") {
-        return PathBuf::from(p);
-    }
-    let exe = std::env::current_exe().expect("test binary path");
-    let deps = exe.parent().expect("deps folder");
-    for dir in [deps, deps.parent().unwrap_or(deps)] {
-        let p = dir.join("libmab.so");
-        if p.is_file() {
-            return p;
-        }
-    }
-    panic!(
-        "libmab.so not found beside {} (set MAB_LIB)",
-        deps.display()
-    );
-}
-
-fn lib() -> &'static Library {
-    static LIB: OnceLock<Library> = OnceLock::new();
-    LIB.get_or_init(|| unsafe { Library::new(library_path()) }.expect("load libmab.so"))
-}
-
-/// A function of the library by name and C signature.
-macro_rules! f {
-    ($name:ident : fn($($arg:ty),*) $(-> $ret:ty)?) => {
-        sym::<unsafe extern "C" fn($($arg),*) $(-> $ret)?>(concat!(stringify!($name), "\0"))
-    };
-}
-
-fn sym<T: Copy>(name: &str) -> T {
-    // SAFETY: each call site states the C signature of the header.
-    let s: libloading::Symbol<T> = unsafe { lib().get(name.as_bytes()) }.expect(name);
-    *s
-}
-
-/// A message buffer and a way to read it.
-struct Err([c_char; 512]);
-
-impl Err {
-    fn new() -> Err {
-        Err([0; 512])
-    }
-    fn p(&mut self) -> *mut c_char {
-        self.0.as_mut_ptr()
-    }
-    fn len(&self) -> usize {
-        self.0.len()
-    }
-    fn text(&self) -> String {
-        unsafe { CStr::from_ptr(self.0.as_ptr()) }
-            .to_string_lossy()
-            .into_owned()
-    }
-}
-
-/// `$MAB_DATA`, else `<repo>/../shared/data`.
-fn data() -> PathBuf {
-    std::env::var_os("MAB_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"))
-}
-
-fn c(s: &str) -> CString {
-    CString::new(s).unwrap()
-}
+#[macro_use]
+mod common;
+use common::*;
 
 // ---------------------------------------------------------------------------------------------
 // Versions and statuses
@@ -264,26 +68,6 @@ impl Drop for Skel {
         let free = f!(mab_skeleton_free: fn(H));
         unsafe { free(self.0) };
     }
-}
-
-type SkeletonNew = unsafe extern "C" fn(
-    *const *const c_char,
-    usize,
-    *const i32,
-    usize,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-
-fn skeleton_new() -> SkeletonNew {
-    f!(mab_skeleton_new: fn(*const *const c_char, usize, *const i32, usize, *const f32, usize, *const f32, usize, *const f32, usize, *mut H, *mut c_char, usize) -> Status)
 }
 
 #[test]
@@ -762,31 +546,6 @@ fn reading_takes_and_bad_files() {
 
 // ---------------------------------------------------------------------------------------------
 // Filling positions
-
-type FillFn = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    usize,
-    *const i32,
-    usize,
-    *const FillOptions,
-    *mut f32,
-    usize,
-    *mut u8,
-    usize,
-    *mut f32,
-    usize,
-    *mut c_char,
-    usize,
-) -> Status;
-
-fn fill_fn() -> FillFn {
-    f!(mab_fill: fn(H, *const f32, usize, *const u8, usize, usize, usize, *const i32, usize, *const FillOptions, *mut f32, usize, *mut u8, usize, *mut f32, usize, *mut c_char, usize) -> Status)
-}
 
 fn fill_defaults() -> FillOptions {
     let d = f!(mab_fill_options_default: fn(*mut FillOptions) -> Status);
@@ -1291,28 +1050,6 @@ fn fill_misuse() {
 
 // ---------------------------------------------------------------------------------------------
 // Repair
-
-type RepairFn = unsafe extern "C" fn(
-    H,
-    H,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    *const i32,
-    usize,
-    *const RepairOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-
-fn repair_fn() -> RepairFn {
-    f!(mab_repair: fn(H, H, *const f32, usize, *const f32, usize, *const u8, usize, usize, *const i32, usize, *const RepairOptions, *mut H, *mut c_char, usize) -> Status)
-}
 
 struct Result_(H);
 
@@ -2420,33 +2157,9 @@ fn tiny_model_file() -> &'static Path {
 
 /// [`tiny_model_file`]'s network, with another dropout when given.
 fn small_model_file(dropout: Option<f32>, tag: &str) -> PathBuf {
-    use mab_model::{config::Config, modelfile, network, preprocess};
-    let mut cfg = Config {
-        encoder_hidden: vec![32, 64],
-        attention_heads: 2,
-        head_dim: 32,
-        lstm_hidden: 32,
-        decoder_hidden: vec![64, 32],
-        window: 32,
-        ..Default::default()
-    };
-    if let Some(d) = dropout {
-        cfg.dropout = d;
-    }
-    let (vm, _) = network::init_varmap(&cfg, 11).unwrap();
-    let (skel, clip) = io::read_motion(&data().join("cmu/subjects/02/02_02.amc"), None).unwrap();
-    let pos = kinematics::forward(&skel, &clip).unwrap();
-    let layout = preprocess::Layout::cmu();
-    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let norm = preprocess::Normalisation::from_training(&layout, &joints, &[&pos]).unwrap();
-    let mut file = modelfile::ModelFile::new(cfg, joints, mab_motion::masks::CMU_PARENTS.to_vec());
-    file.normalisation = norm.to_json();
     let path =
         std::env::temp_dir().join(format!("mab-abi-{tag}-{}.safetensors", std::process::id()));
-    modelfile::save(&path, &file, &vm).unwrap();
+    std::fs::write(&path, small_model_bytes(dropout)).unwrap();
     path
 }
 
@@ -2869,43 +2582,11 @@ unsafe extern "C" fn count_steps(user: *mut c_void, _epoch: usize, step: usize, 
     true
 }
 
-type TrainerNew = unsafe extern "C" fn(
-    H,
-    *const *const c_char,
-    usize,
-    *const i32,
-    usize,
-    *const LayoutNames,
-    *const TrainOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-type AddClip = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    f64,
-    *mut c_char,
-    usize,
-) -> Status;
-type Run = unsafe extern "C" fn(
-    H,
-    Option<unsafe extern "C" fn(*mut c_void, usize, usize, f64) -> bool>,
-    *mut c_void,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-
 #[test]
 fn fine_tuning_cancel_and_finish() {
-    let new: TrainerNew = f!(mab_trainer_new: fn(H, *const *const c_char, usize, *const i32, usize, *const LayoutNames, *const TrainOptions, *mut H, *mut c_char, usize) -> Status);
-    let add: AddClip = f!(mab_trainer_add_clip: fn(H, *const f32, usize, *const u8, usize, usize, f64, *mut c_char, usize) -> Status);
-    let run: Run = f!(mab_trainer_run: fn(H, Option<unsafe extern "C" fn(*mut c_void, usize, usize, f64) -> bool>, *mut c_void, *mut H, *mut c_char, usize) -> Status);
+    let new = trainer_new_fn();
+    let add = add_clip_fn();
+    let run = run_fn();
     let info = f!(mab_trainer_get_info: fn(H, *mut TrainerInfo, *mut c_char, usize) -> Status);
     let free = f!(mab_trainer_free: fn(H));
     let defaults = f!(mab_train_options_default: fn(*mut TrainOptions) -> Status);
@@ -3218,9 +2899,9 @@ fn fine_tuning_cancel_and_finish() {
 /// statistics from the clips, and the layout names checked.
 #[test]
 fn fine_tuning_a_new_joint_set() {
-    let new: TrainerNew = f!(mab_trainer_new: fn(H, *const *const c_char, usize, *const i32, usize, *const LayoutNames, *const TrainOptions, *mut H, *mut c_char, usize) -> Status);
-    let add: AddClip = f!(mab_trainer_add_clip: fn(H, *const f32, usize, *const u8, usize, usize, f64, *mut c_char, usize) -> Status);
-    let run: Run = f!(mab_trainer_run: fn(H, Option<unsafe extern "C" fn(*mut c_void, usize, usize, f64) -> bool>, *mut c_void, *mut H, *mut c_char, usize) -> Status);
+    let new = trainer_new_fn();
+    let add = add_clip_fn();
+    let run = run_fn();
     let info = f!(mab_trainer_get_info: fn(H, *mut TrainerInfo, *mut c_char, usize) -> Status);
     let free = f!(mab_trainer_free: fn(H));
     let model_info = f!(mab_model_get_info: fn(H, *mut ModelInfo, *mut c_char, usize) -> Status);
@@ -3511,9 +3192,9 @@ fn measure_throughput() {
         );
     }
     // One fine-tune epoch over 36,000 frames (five minutes at 120 fps) of training clips.
-    let new: TrainerNew = f!(mab_trainer_new: fn(H, *const *const c_char, usize, *const i32, usize, *const LayoutNames, *const TrainOptions, *mut H, *mut c_char, usize) -> Status);
-    let add: AddClip = f!(mab_trainer_add_clip: fn(H, *const f32, usize, *const u8, usize, usize, f64, *mut c_char, usize) -> Status);
-    let run: Run = f!(mab_trainer_run: fn(H, Option<unsafe extern "C" fn(*mut c_void, usize, usize, f64) -> bool>, *mut c_void, *mut H, *mut c_char, usize) -> Status);
+    let new = trainer_new_fn();
+    let add = add_clip_fn();
+    let run = run_fn();
     let o = TrainOptions {
         epochs: 1,
         batch: 96,
@@ -3601,34 +3282,17 @@ fn measure_throughput() {
 
 /// A seeded model of the default configuration (about 3.5 M parameters), for timings.
 fn default_config_model_file() -> PathBuf {
-    use mab_model::{config::Config, modelfile, network, preprocess};
-    let cfg = Config::default();
-    let (vm, _) = network::init_varmap(&cfg, 5).unwrap();
-    let (skel, clip) = io::read_motion(&data().join("cmu/subjects/02/02_02.amc"), None).unwrap();
-    let pos = kinematics::forward(&skel, &clip).unwrap();
-    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let norm =
-        preprocess::Normalisation::from_training(&preprocess::Layout::cmu(), &joints, &[&pos])
-            .unwrap();
-    let mut file = modelfile::ModelFile::new(cfg, joints, mab_motion::masks::CMU_PARENTS.to_vec());
-    file.normalisation = norm.to_json();
     let path = std::env::temp_dir().join(format!(
         "mab-abi-default-config-{}.safetensors",
         std::process::id()
     ));
-    modelfile::save(&path, &file, &vm).unwrap();
+    let bytes = seeded_model_bytes(mab_model::config::Config::default(), 5);
+    std::fs::write(&path, bytes).unwrap();
     path
 }
 
 // ---------------------------------------------------------------------------------------------
 // The other two distances: the Python ctypes suite and the C example, against the same library.
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 /// tests/abi/test_ctypes.py with this library.
 #[test]
