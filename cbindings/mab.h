@@ -209,7 +209,9 @@ typedef struct mab_motion mab_motion;
 typedef struct mab_ranges mab_ranges;
 
 /**
- * The outcome of `mab_repair`, immutable: read it from any number of threads.
+ * The outcome of `mab_repair`, immutable: read it from any number of threads. It holds only
+ * what its accessors hand out (the rotation and translation arrays, the changed mask and the
+ * report), about 0.5 KB per frame of a 31-joint rig.
  */
 typedef struct mab_repair_result mab_repair_result;
 

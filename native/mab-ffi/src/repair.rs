@@ -68,9 +68,9 @@ pub struct mab_repair_counts {
     pub filled: usize,
 }
 
-/// The outcome of `mab_repair`, immutable: read it from any number of threads. It keeps what
-/// the accessors hand out and no more (not the poses as `Pose`s, nor the filled positions):
-/// at a million frames each per-frame copy would cost a gigabyte or more.
+/// The outcome of `mab_repair`, immutable: read it from any number of threads. It holds only
+/// what its accessors hand out (the rotation and translation arrays, the changed mask and the
+/// report), about 0.5 KB per frame of a 31-joint rig.
 pub struct mab_repair_result {
     rotations: Vec<f32>,
     translations: Vec<f32>,
