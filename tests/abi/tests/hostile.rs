@@ -5,8 +5,8 @@
 //! cancelled at every stage. Every case asserts the status the header documents.
 //!
 //! The table in `docs/hostile_inputs.md` is written by these tests: each test owns one section
-//! of it and fails when the committed section differs from what it saw. After a deliberate
-//! change, regenerate it with
+//! of it, and one row of its summary in README.md, and fails when the committed section or row
+//! differs from what it saw. After a deliberate change, regenerate both with
 //! `MAB_WRITE_TABLE=1 cargo test --profile test-release -p mab-abi-tests --test hostile`.
 //!
 //! Tests named `small_*` are quick and run under valgrind in `scripts/sanitize.sh`; the
@@ -58,14 +58,29 @@ struct Table {
 }
 
 const DOC: &str = "docs/hostile_inputs.md";
-/// Sections in document order: (name, test that owns it).
-const SECTIONS: &[(&str, &str)] = &[
-    ("null", "small_null_pointers"),
-    ("shapes", "small_shapes_and_values"),
-    ("files", "small_mocap_files"),
-    ("models", "small_model_files"),
-    ("cancel", "small_fine_tune_cancelled"),
-    ("million", "large_one_million_frames"),
+/// The README's summary of the table (a row a section) sits between the markers
+/// `<!-- begin hostile-summary -->` and `<!-- end hostile-summary -->`.
+const README: &str = "README.md";
+/// Sections in document order: (name, title, test that owns it).
+const SECTIONS: &[(&str, &str, &str)] = &[
+    (
+        "null",
+        "NULL for every pointer argument",
+        "small_null_pointers",
+    ),
+    ("shapes", "Shapes and values", "small_shapes_and_values"),
+    ("files", "Mocap files", "small_mocap_files"),
+    ("models", "Model files", "small_model_files"),
+    (
+        "cancel",
+        "Fine-tunes cancelled at every stage",
+        "small_fine_tune_cancelled",
+    ),
+    (
+        "million",
+        "A million frames (peak memory bounded)",
+        "large_one_million_frames",
+    ),
 ];
 
 impl Table {
@@ -146,11 +161,110 @@ impl Table {
         s
     }
 
-    /// Compares this section with the committed document, or writes it there with
-    /// `MAB_WRITE_TABLE=1`.
+    /// This section's row of the README's summary: its title (a link to its part of the
+    /// table), how many rows it has, and how many of them returned each status.
+    fn summary_row(&self) -> String {
+        let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+        let mut other = 0;
+        for r in &self.rows {
+            match r.status.find("`MAB_STATUS_") {
+                Some(a) => {
+                    let name = &r.status[a + 1..];
+                    let name = &name[..name.find('`').unwrap_or(name.len())];
+                    *counts.entry(name).or_default() += 1;
+                }
+                None => other += 1,
+            }
+        }
+        let mut by_count: Vec<(&str, usize)> = counts.into_iter().collect();
+        by_count.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(b.0)));
+        let mut statuses: Vec<String> = by_count
+            .iter()
+            .map(|(name, n)| format!("`{name}` ×{n}"))
+            .collect();
+        if other > 0 {
+            statuses.push(format!("described in the table ×{other}"));
+        }
+        let anchor: String = self
+            .title
+            .to_lowercase()
+            .chars()
+            .filter(|c| c.is_alphanumeric() || *c == ' ' || *c == '-')
+            .map(|c| if c == ' ' { '-' } else { c })
+            .collect();
+        format!(
+            "| [{}]({DOC}#{anchor}) | {} | {} |",
+            self.title,
+            self.rows.len(),
+            statuses.join(", ")
+        )
+    }
+
+    /// Compares this section's row of the README's summary with the committed README, or
+    /// writes it there with `MAB_WRITE_TABLE=1` (the other sections' rows kept, in
+    /// [`SECTIONS`] order).
+    fn finish_summary(&self) {
+        let path = repo().join(README);
+        let readme = std::fs::read_to_string(&path).unwrap();
+        let (begin, end) = (
+            "<!-- begin hostile-summary -->\n",
+            "<!-- end hostile-summary -->\n",
+        );
+        let (a, b) = readme
+            .find(begin)
+            .and_then(|a| readme[a..].find(end).map(|b| (a + begin.len(), a + b)))
+            .unwrap_or_else(|| panic!("{README} has no hostile-summary block"));
+        let row = self.summary_row();
+        let title_of = |line: &str| {
+            line.strip_prefix("| [")
+                .and_then(|l| l.split_once("]("))
+                .map(|(t, _)| t.to_string())
+        };
+        if std::env::var_os("MAB_WRITE_TABLE").is_none() {
+            assert!(
+                readme[a..b].lines().any(|l| l == row),
+                "{README}'s hostile-summary lacks this row (regenerate with MAB_WRITE_TABLE=1):\n{row}\n--- committed\n{}",
+                &readme[a..b]
+            );
+            return;
+        }
+        let mut rows: BTreeMap<usize, String> = BTreeMap::new();
+        for line in readme[a..b].lines() {
+            if let Some(i) = title_of(line).and_then(|t| SECTIONS.iter().position(|s| s.1 == t)) {
+                rows.insert(i, line.to_string());
+            }
+        }
+        let own = SECTIONS
+            .iter()
+            .position(|s| s.0 == self.section)
+            .expect("a section of SECTIONS");
+        rows.insert(own, row);
+        let mut block = String::from(
+            "| hostile inputs (each row a part of the table) | calls | statuses returned |\n\
+             | --- | ---: | --- |\n",
+        );
+        for line in rows.values() {
+            block.push_str(line);
+            block.push('\n');
+        }
+        let out = format!("{}{block}{}", &readme[..a], &readme[b..]);
+        std::fs::write(&path, out).unwrap();
+    }
+
+    /// Compares this section with the committed document (and its summary row with the
+    /// README), or writes them there with `MAB_WRITE_TABLE=1`.
     fn finish(self) {
         static LOCK: Mutex<()> = Mutex::new(());
         let _guard = LOCK.lock().unwrap_or_else(|p| p.into_inner());
+        assert!(
+            SECTIONS
+                .iter()
+                .any(|s| s.0 == self.section && s.1 == self.title),
+            "section {} ({}) is not in SECTIONS",
+            self.section,
+            self.title
+        );
+        self.finish_summary();
         let path = repo().join(DOC);
         let begin = format!("<!-- begin {} -->\n", self.section);
         let end = format!("<!-- end {} -->\n", self.section);
@@ -162,7 +276,7 @@ impl Table {
             .map(|(a, b)| &doc[a + begin.len()..b]);
         if std::env::var_os("MAB_WRITE_TABLE").is_some() {
             let mut sections: BTreeMap<&str, String> = BTreeMap::new();
-            for (name, _) in SECTIONS {
+            for (name, _, _) in SECTIONS {
                 let b = format!("<!-- begin {name} -->\n");
                 let e = format!("<!-- end {name} -->\n");
                 let old = doc
@@ -174,12 +288,11 @@ impl Table {
             }
             sections.insert(self.section, body);
             let mut out = String::from(DOC_HEAD);
-            for (name, owner) in SECTIONS {
+            for (name, _, _) in SECTIONS {
                 out.push_str(&format!(
                     "<!-- begin {name} -->\n{}<!-- end {name} -->\n\n",
                     sections[name]
                 ));
-                let _ = owner;
             }
             out.push_str(DOC_TAIL);
             std::fs::write(&path, out).unwrap();
@@ -187,8 +300,8 @@ impl Table {
         }
         let owner = SECTIONS
             .iter()
-            .find(|(n, _)| *n == self.section)
-            .map(|(_, o)| *o)
+            .find(|(n, _, _)| *n == self.section)
+            .map(|(_, _, o)| *o)
             .unwrap_or("?");
         match current {
             Some(c) if c == body => {}
