@@ -129,8 +129,9 @@ struct Model {
 ///
 /// Points missing in every frame are left out of the model: they hold nothing to learn from,
 /// and kept in they would make every frame a gap to solve and slow the refits' convergence
-/// (a rig whose end sites the model cannot see took all 50 refits, and 4× the time, for
-/// that). The caller places them on their ancestors afterwards.
+/// (the add-on benchmark's rig, which has no bone for 10 of the model's 31 joints, took all
+/// 50 refits and 1.9 s, against 0.3 s without them). The caller places them on their
+/// ancestors afterwards.
 pub(crate) fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
     let (frames, points) = (work.frames, work.points);
     let seen: Vec<usize> = (0..points)
