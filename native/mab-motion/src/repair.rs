@@ -826,6 +826,16 @@ mod tests {
         cmu::data_dir()
     }
 
+    /// CMU 02_01 (a walk) as poses, with the CMU model's joint names and their map onto it.
+    fn walk_02_01() -> (Skeleton, Vec<Pose>, Vec<String>, JointMap) {
+        let (names, parents) = cmu_model_joints();
+        let (skel, clip) =
+            io::read_motion(&data().join("cmu/subjects/02/02_01.amc"), None).unwrap();
+        let poses = kinematics::poses_from_clip(&skel, &clip).unwrap();
+        let map = map_joints(&skel, &names, &parents).unwrap();
+        (skel, poses, names, map)
+    }
+
     #[test]
     fn both_cgspeed_schemes_and_asf_map_every_cmu_joint() {
         let (names, parents) = cmu_model_joints();
@@ -897,12 +907,8 @@ mod tests {
 
     #[test]
     fn repair_restores_a_masked_arm_and_reports_bones() {
-        let (names, parents) = cmu_model_joints();
-        let d = data();
-        let (skel, clip) = io::read_motion(&d.join("cmu/subjects/02/02_01.amc"), None).unwrap();
-        let poses = kinematics::poses_from_clip(&skel, &clip).unwrap();
+        let (skel, poses, names, map) = walk_02_01();
         let frames = poses.len();
-        let map = map_joints(&skel, &names, &parents).unwrap();
         let mut trusted = Mask::all_observed(frames, skel.joints.len());
         let lradius = skel.joint_index("lradius").unwrap();
         for f in 100..130 {
@@ -960,12 +966,8 @@ mod tests {
     /// with the untouched frames being the input, that is `repair`'s motion.
     #[test]
     fn repair_with_hands_out_only_frames_with_hidden_points_in_order() {
-        let (names, parents) = cmu_model_joints();
-        let d = data();
-        let (skel, clip) = io::read_motion(&d.join("cmu/subjects/02/02_01.amc"), None).unwrap();
-        let poses = kinematics::poses_from_clip(&skel, &clip).unwrap();
+        let (skel, poses, _, map) = walk_02_01();
         let frames = poses.len();
-        let map = map_joints(&skel, &names, &parents).unwrap();
         let mut trusted = Mask::all_observed(frames, skel.joints.len());
         let (lhumerus, rtibia) = (
             skel.joint_index("lhumerus").unwrap(),

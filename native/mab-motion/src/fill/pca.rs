@@ -748,7 +748,7 @@ fn blend_boundaries(work: &mut Positions, mask: &Mask, model: &Model, opts: &Pca
         .flat_map_iter(|chunk| {
             let mut factors = Factors::new(model);
             let mut missing = Vec::new();
-            let frame_of = &*work;
+            let positions = &*work;
             chunk
                 .iter()
                 .map(|&(f, like, p, _)| {
@@ -758,11 +758,11 @@ fn blend_boundaries(work: &mut Positions, mask: &Mask, model: &Model, opts: &Pca
                             .filter(|c| !mask.observed(like, c / 3) || !mask.observed(f, c / 3)),
                     );
                     let fac = factors.get(&missing)?;
-                    let predicted = solve(model, fac, frame_of.frame(f), &missing);
+                    let predicted = solve(model, fac, positions.frame(f), &missing);
                     let mut e = [0.0; 3];
                     for (c, v) in missing.iter().zip(predicted) {
                         if c / 3 == p {
-                            e[c % 3] = frame_of.frame(f)[*c] - v;
+                            e[c % 3] = positions.frame(f)[*c] - v;
                         }
                     }
                     Some(e)
