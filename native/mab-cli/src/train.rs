@@ -29,9 +29,11 @@ pub struct TrainArgs {
     /// Start from a model file, or `default` for the embedded model (fine-tuning).
     #[arg(long)]
     init: Option<String>,
-    /// Continue from the last checkpoint in the checkpoint folder.
-    #[arg(long)]
-    resume: bool,
+    /// Continue from a checkpoint: its folder or its `last.safetensors` (without a value: the
+    /// checkpoint folder). Weights, Adam's state, the step count, the data order and the log
+    /// go on as if the run had never stopped.
+    #[arg(long, num_args = 0..=1, default_missing_value = "", value_name = "CHECKPOINT")]
+    resume: Option<PathBuf>,
     /// Where checkpoints go (default: OUT's name + ".checkpoints" beside it).
     #[arg(long)]
     checkpoints: Option<PathBuf>,
@@ -61,7 +63,23 @@ pub struct TrainArgs {
 
 pub fn run(args: &TrainArgs) -> Result<(), String> {
     let data = args.data.clone().unwrap_or_else(mab_motion::cmu::data_dir);
-    let checkpoints = args.checkpoints.clone().unwrap_or_else(|| {
+    let resume_dir = args.resume.as_ref().filter(|p| !p.as_os_str().is_empty()).map(|p| {
+        if p.is_file() {
+            p.parent().map(PathBuf::from).unwrap_or_default()
+        } else {
+            p.clone()
+        }
+    });
+    if let (Some(r), Some(c)) = (&resume_dir, &args.checkpoints) {
+        if r != c {
+            return Err(format!(
+                "--resume {} and --checkpoints {} name different folders",
+                r.display(),
+                c.display()
+            ));
+        }
+    }
+    let checkpoints = resume_dir.or_else(|| args.checkpoints.clone()).unwrap_or_else(|| {
         let mut name = args.out.file_name().unwrap_or_default().to_os_string();
         name.push(".checkpoints");
         args.out.with_file_name(name)
@@ -72,7 +90,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.lr = args.lr;
     opts.lambda = args.lambda;
     opts.seed = args.seed;
-    opts.resume = args.resume;
+    opts.resume = args.resume.is_some();
     opts.max_steps_per_epoch = args.steps_per_epoch;
     opts.max_seconds = args.max_minutes.map(|m| m * 60.0);
     opts.f16 = args.f16;
@@ -119,11 +137,17 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         bar.set_position(p.step as u64);
         bar.set_message(format!("loss {:.5} ({:.2} s/step)", p.loss, p.step_seconds));
         if let Some(v) = p.validation_loss {
-            bar.println(format!(
-                "epoch {}/{}: validation loss {v:.6}",
+            let line = format!(
+                "epoch {}/{}: train loss {:.4}, validation loss {v:.4} (the prior scores 1 on the training windows)",
                 p.epoch + 1,
-                p.epochs
-            ));
+                p.epochs,
+                p.loss
+            );
+            if lines {
+                eprintln!("{line}");
+            } else {
+                bar.println(line);
+            }
         }
         true
     })

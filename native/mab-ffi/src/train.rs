@@ -16,9 +16,9 @@ use ::mab_model::modelfile::ModelFile;
 use ::mab_model::network::Adam;
 use ::mab_model::network::{self, DropoutRng};
 use ::mab_model::preprocess::{Layout, Normalisation};
-use ::mab_model::train::{loss, BatchTensors, LossSpace};
+use ::mab_model::train::{calibrate, train_step, LossSpace};
 use ::mab_motion::masks::Rng;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use std::ffi::{c_char, c_void};
 use std::time::Instant;
@@ -359,12 +359,6 @@ pub unsafe extern "C" fn mab_trainer_get_info(
     })
 }
 
-fn scalar(t: &Tensor) -> Res<f64> {
-    t.to_dtype(DType::F64)
-        .and_then(|t| t.to_scalar::<f64>())
-        .map_err(|e| Fail::new(mab_status::Internal, e.to_string()))
-}
-
 /// Runs the fine-tuning and, on success, puts the trained model in `*out` (a new handle the
 /// caller frees with `mab_model_free`; save it with `mab_model_save`). `progress` (may be
 /// NULL) is called after every step with `user`; returning `false` stops the run:
@@ -421,8 +415,14 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
     } else {
         Normalisation::from_json(&t.file.normalisation)?
     };
-    let device = Device::Cpu;
-    let space = LossSpace::new(&t.layout, &norm, &device)?;
+    let mut norm = norm;
+    let mut cache = data::MaskCache::default();
+    // The loss's units from the first epoch's windows (and, for a new joint set, whose last
+    // layer is new, its output scale).
+    let first = data::epoch_windows(&t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, 0)?;
+    let scales = calibrate(&first, &t.layout, &mut norm, t.new_set);
+    drop(first);
+    let space = LossSpace::new(&t.layout, &norm, scales, &Device::Cpu)?;
     let vars = {
         let data = vm
             .data()
@@ -435,7 +435,6 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
     let mut adam = Adam::new(vars, o.learning_rate);
     adam.eps = ::mab_model::train::ADAM_EPSILON;
     let mut history = Vec::new();
-    let mut cache = data::MaskCache::default();
     for epoch in 0..o.epochs {
         let windows = data::epoch_windows(
             &t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, epoch,
@@ -456,14 +455,7 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
         let mut sum = 0.0;
         for (s, chunk) in order.chunks(o.batch).take(steps).enumerate() {
             let b = windows.gather(chunk);
-            let bt = BatchTensors::new(&b, &space, &device)?;
-            let y = mab.forward(&bt.x, &bt.mask, Some(&mut dropout))?;
-            let (total, _, _, _) = loss(&y, &bt, &space, o.lambda)?;
-            let grads = total
-                .backward()
-                .map_err(|e| Fail::new(mab_status::Internal, e.to_string()))?;
-            adam.step(&grads)?;
-            let l = scalar(&total)?;
+            let l = train_step(&mab, &mut adam, &space, &b, o.lambda, Some(&mut dropout))?.total;
             if !l.is_finite() {
                 return Err(Fail::new(
                     mab_status::InvalidValue,
@@ -498,6 +490,7 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
         "lambda": o.lambda,
         "seed": o.seed,
         "history": history,
+        "loss_scales": scales,
         "wall_seconds": started.elapsed().as_secs_f64(),
     });
     from_parts(file, mab, vm)

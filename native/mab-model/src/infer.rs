@@ -470,10 +470,11 @@ fn fill_native(
                     let v = &y[at + j * 3..at + j * 3 + 3];
                     let u = &x[at + j * 3..at + j * 3 + 3];
                     let n = if residual {
+                        let g = |a: usize| norm.output_gain(j * 3 + a);
                         [
-                            v[0] as f64 + u[0] as f64,
-                            v[1] as f64 + u[1] as f64,
-                            v[2] as f64 + u[2] as f64,
+                            v[0] as f64 * g(0) + u[0] as f64,
+                            v[1] as f64 * g(1) + u[1] as f64,
+                            v[2] as f64 * g(2) + u[2] as f64,
                         ]
                     } else {
                         [v[0] as f64, v[1] as f64, v[2] as f64]

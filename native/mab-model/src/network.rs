@@ -206,6 +206,17 @@ pub struct Adam {
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
+    /// Per variable, in order: the norms of the last step (all zero for a variable that had
+    /// no gradient), for the training log.
+    pub last: Vec<StepNorms>,
+}
+
+/// L2 norms of one variable's gradient, its update and its weights after the update.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepNorms {
+    pub grad: f64,
+    pub update: f64,
+    pub weight: f64,
 }
 
 impl Adam {
@@ -222,6 +233,7 @@ impl Adam {
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
+            last: Vec::new(),
         }
     }
 
@@ -240,8 +252,10 @@ impl Adam {
         let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
         let (c1, c2) = ((1.0 - self.beta1) as f32, (1.0 - self.beta2) as f32);
         let (lr, eps) = (self.lr as f32, self.eps as f32);
+        self.last.clear();
         for ((var, m), v) in self.vars.iter().zip(&mut self.m).zip(&mut self.v) {
             let Some(g) = grads.get(var.as_tensor()) else {
+                self.last.push(StepNorms::default());
                 continue;
             };
             let g = values(&g.to_dtype(DType::F32)?)?;
@@ -253,19 +267,36 @@ impl Adam {
                     theta.len()
                 )));
             }
-            theta
+            // Per chunk: sums of squares of the gradient, the update and the new weights,
+            // added in chunk order (the same figures on any thread count).
+            let sums: Vec<[f64; 3]> = theta
                 .par_chunks_mut(16384)
                 .zip(m.par_chunks_mut(16384))
                 .zip(v.par_chunks_mut(16384))
                 .zip(g.par_chunks(16384))
-                .for_each(|(((th, m), v), g)| {
+                .map(|(((th, m), v), g)| {
+                    let mut s = [0f64; 3];
                     for i in 0..th.len() {
                         m[i] = m[i] * b1 + g[i] * c1;
                         v[i] = v[i] * b2 + g[i] * g[i] * c2;
                         let adjusted = (m[i] * scale_m) / ((v[i] * scale_v).sqrt() + eps);
-                        th[i] -= adjusted * lr;
+                        let du = adjusted * lr;
+                        th[i] -= du;
+                        s[0] += (g[i] as f64) * (g[i] as f64);
+                        s[1] += (du as f64) * (du as f64);
+                        s[2] += (th[i] as f64) * (th[i] as f64);
                     }
-                });
+                    s
+                })
+                .collect();
+            let total = sums.iter().fold([0f64; 3], |a, s| {
+                [a[0] + s[0], a[1] + s[1], a[2] + s[2]]
+            });
+            self.last.push(StepNorms {
+                grad: total[0].sqrt(),
+                update: total[1].sqrt(),
+                weight: total[2].sqrt(),
+            });
             let t = Tensor::from_vec(theta, var.shape(), var.device())?.to_dtype(var.dtype())?;
             var.set(&t)?;
         }

@@ -163,6 +163,14 @@ pub struct Normalisation {
     /// What missing entries hold at the network's input; its output for them is added to it.
     #[serde(default)]
     pub prior: Prior,
+    /// Per normalised coordinate, with a residual prior: the network's output for a missing
+    /// entry is multiplied by this before it is added to the prior. A fresh model takes the
+    /// root mean square of the prior's error per coordinate over its training windows
+    /// (`train::residual_output_scale`), so the network works with outputs of order one
+    /// instead of corrections a few hundredths of the coordinate's range. Empty (the models
+    /// made before it): 1.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub output_scale: Vec<f64>,
 }
 
 impl Normalisation {
@@ -203,6 +211,22 @@ impl Normalisation {
             return Err(Error::Invalid(format!(
                 "normalisation scale {i} is {}, not a positive number",
                 self.scale[i]
+            )));
+        }
+        if !self.output_scale.is_empty() && self.output_scale.len() != points * 3 {
+            return Err(Error::Invalid(format!(
+                "normalisation has {} output scales for {points} points",
+                self.output_scale.len()
+            )));
+        }
+        if let Some(i) = self
+            .output_scale
+            .iter()
+            .position(|s| !(s.is_finite() && *s > 0.0))
+        {
+            return Err(Error::Invalid(format!(
+                "normalisation output scale {i} is {}, not a positive number",
+                self.output_scale[i]
             )));
         }
         if let Some(i) = self.centre.iter().position(|c| !c.is_finite()) {
@@ -304,6 +328,7 @@ impl Normalisation {
             height_top: String::new(),
             height_feet: Vec::new(),
             prior: Prior::Zero,
+            output_scale: Vec::new(),
         }
         .with_names(layout, joints))
     }
@@ -316,6 +341,17 @@ impl Normalisation {
         self.height_top = name(layout.top);
         self.height_feet = layout.feet.iter().map(|f| name(*f)).collect();
         self
+    }
+
+    /// What the network's output for a missing coordinate `c` is multiplied by (see
+    /// [`Normalisation::output_scale`]); 1 without a residual prior.
+    #[inline]
+    pub fn output_gain(&self, c: usize) -> f64 {
+        if self.prior.residual() {
+            self.output_scale.get(c).copied().unwrap_or(1.0)
+        } else {
+            1.0
+        }
     }
 
     /// Local coordinate `c` (0..points×3) → normalised.

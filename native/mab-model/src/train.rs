@@ -152,6 +152,118 @@ pub struct EpochRecord {
     /// RMSE over the validation windows' missing coordinates, millimetres.
     pub val_rmse_mm: f64,
     pub seconds: f64,
+    /// Adam steps taken by the end of this epoch (over the whole run, resumes included).
+    #[serde(default)]
+    pub total_steps: usize,
+    /// The prior's own RMSE over the same validation entries, millimetres (what the network
+    /// corrects).
+    #[serde(default)]
+    pub val_prior_rmse_mm: f64,
+    /// Per layer ([`layer_of`]), the mean over the epoch's steps of the gradient's L2 norm
+    /// and of the update's norm over the weights' norm.
+    #[serde(default)]
+    pub layers: Vec<LayerNorms>,
+}
+
+/// One layer's figures in an [`EpochRecord`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LayerNorms {
+    pub layer: String,
+    pub grad_norm: f64,
+    pub update_ratio: f64,
+}
+
+/// The layer a variable belongs to: its name without the last component
+/// (`encoder.fc0.weight` → `encoder.fc0`, `bilstm.fwd.w_ih` → `bilstm.fwd`).
+pub fn layer_of(name: &str) -> &str {
+    name.rsplit_once('.').map_or(name, |(l, _)| l)
+}
+
+/// The per-layer norms of one Adam step, `names` being the variables' names in Adam's order.
+fn step_layer_norms(adam: &Adam, names: &[String]) -> Vec<LayerNorms> {
+    let mut out: Vec<(String, [f64; 3])> = Vec::new();
+    for (n, s) in names.iter().zip(&adam.last) {
+        let l = layer_of(n);
+        if out.last().is_none_or(|(k, _)| k != l) {
+            out.push((l.to_string(), [0.0; 3]));
+        }
+        if let Some((_, acc)) = out.last_mut() {
+            acc[0] += s.grad * s.grad;
+            acc[1] += s.update * s.update;
+            acc[2] += s.weight * s.weight;
+        }
+    }
+    out.into_iter()
+        .map(|(layer, a)| LayerNorms {
+            layer,
+            grad_norm: a[0].sqrt(),
+            update_ratio: a[1].sqrt() / a[2].sqrt().max(1e-30),
+        })
+        .collect()
+}
+
+/// What one training step gives back.
+#[derive(Clone, Copy, Debug)]
+pub struct StepLoss {
+    pub total: f64,
+    pub position: f64,
+    pub bone: f64,
+}
+
+/// One training step: the network's forward pass (dropout from `dropout` when given), the
+/// loss, the backward pass and Adam's update. The one step `train`, the C ABI's fine-tuning
+/// and the overfit tests run. The caller checks the loss is finite.
+pub fn train_step(
+    mab: &Mab,
+    adam: &mut Adam,
+    space: &LossSpace,
+    batch: &Batch,
+    lambda: f64,
+    dropout: Option<&mut DropoutRng>,
+) -> Result<StepLoss> {
+    let device = Device::Cpu;
+    let bt = BatchTensors::new(batch, space, &device)?;
+    let out = mab.forward(&bt.x, &bt.mask, dropout)?;
+    let (total, lp, lb, _) = loss(&out, &bt, space, lambda)?;
+    let grads = total.backward()?;
+    adam.step(&grads)?;
+    Ok(StepLoss {
+        total: scalar(&total)?,
+        position: scalar(&lp)?,
+        bone: scalar(&lb)?,
+    })
+}
+
+/// The loss scales of a run and, for a fresh model over a residual prior, its output scale:
+/// both from the run's first-epoch training windows.
+pub fn calibrate(windows: &Windows, layout: &Layout, norm: &mut Normalisation, fresh: bool) -> LossScales {
+    if fresh && norm.prior.residual() {
+        norm.output_scale = residual_output_scale(windows);
+    }
+    LossScales::measure(windows, layout, norm)
+}
+
+/// The prior's RMSE over `windows`' missing coordinates, millimetres.
+pub fn prior_rmse_mm(windows: &Windows, norm: &Normalisation) -> f64 {
+    let c = windows.channels;
+    let (mut sum, mut n) = (0.0f64, 0.0f64);
+    for (r, ((x, m), t)) in windows
+        .x
+        .chunks_exact(c)
+        .zip(windows.mask.chunks_exact(c))
+        .zip(windows.target.chunks_exact(c))
+        .enumerate()
+    {
+        let metres = windows.metres_per_unit[r / windows.window] as f64;
+        for k in 0..c {
+            if m[k] == 0.0 {
+                let d = (x[k] as f64 - t[k] as f64) * norm.scale[k] * metres;
+                sum += d * d;
+                n += 1.0;
+            }
+        }
+    }
+    (sum / n.max(1.0)).sqrt() * 1000.0
 }
 
 #[derive(Clone, Debug)]
@@ -183,7 +295,7 @@ pub const ADAM_EPSILON: f64 = 1e-12;
 
 /// The network's [`Adam`] over every variable of `vm`, in name order, with the names (the
 /// checkpoint keys of its moments), with [`ADAM_EPSILON`].
-fn adam_over(vm: &VarMap, lr: f64) -> Result<(Adam, Vec<String>)> {
+pub fn adam_over(vm: &VarMap, lr: f64) -> Result<(Adam, Vec<String>)> {
     let data = vm
         .data()
         .lock()
@@ -196,20 +308,133 @@ fn adam_over(vm: &VarMap, lr: f64) -> Result<(Adam, Vec<String>)> {
     Ok((adam, names))
 }
 
-/// Constants of the loss: the de-normalisation and the bones.
+/// The loss's units, measured once per run on its training windows (the first epoch's): the
+/// prior's own errors. `Loss_p` is the mean squared position error over the missing
+/// coordinates divided by [`LossScales::position`], `Loss_b` the mean squared bone-length error
+/// over the bones with a missing end divided by [`LossScales::bone`]; so the prior alone
+/// scores 1 in each (a network that halves the prior's squared error scores 0.5), the two
+/// terms are of one size whatever the data's units, and `λ` weighs them as the paper means.
+/// (The first version summed metres² and absolute metres: on a well-filled batch the bone
+/// term was 300× the position term, and a fixed batch could not be fitted.)
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossScales {
+    /// The prior's mean squared error over the missing coordinates, local units².
+    pub position: f64,
+    /// The prior's mean squared bone-length error over the bones with a missing end, local
+    /// units².
+    pub bone: f64,
+}
+
+/// Local coordinates of one window's frame `f` (channel-major rows of `c`), from normalised.
+fn to_local(v: &[f32], norm: &Normalisation, c: usize) -> f64 {
+    norm.decode(c, v[c] as f64)
+}
+
+impl LossScales {
+    /// The prior's errors over `windows` (what the network's input holds where entries are
+    /// missing, against the ground truth). Floored so that a set the prior fills perfectly
+    /// still gives finite losses.
+    pub fn measure(windows: &Windows, layout: &Layout, norm: &Normalisation) -> LossScales {
+        let c = windows.channels;
+        let (mut sp, mut np, mut sb, mut nb) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let bones: Vec<(usize, usize)> = layout
+            .parents
+            .iter()
+            .enumerate()
+            .filter_map(|(j, p)| p.map(|p| (j, p)))
+            .collect();
+        let rows = windows.x.len() / c.max(1);
+        for r in 0..rows {
+            let x = &windows.x[r * c..(r + 1) * c];
+            let m = &windows.mask[r * c..(r + 1) * c];
+            let t = &windows.target[r * c..(r + 1) * c];
+            let w = r / windows.window;
+            for k in 0..c {
+                if m[k] == 0.0 {
+                    let d = to_local(x, norm, k) - to_local(t, norm, k);
+                    sp += d * d;
+                    np += 1.0;
+                }
+            }
+            for &(j, p) in &bones {
+                if m[j * 3] != 0.0 && m[p * 3] != 0.0 {
+                    continue;
+                }
+                let len = (0..3)
+                    .map(|a| {
+                        let d = to_local(x, norm, j * 3 + a) - to_local(x, norm, p * 3 + a);
+                        d * d
+                    })
+                    .sum::<f64>()
+                    .sqrt();
+                let e = len - windows.bones[w * windows.points + j] as f64;
+                sb += e * e;
+                nb += 1.0;
+            }
+        }
+        // A millimetre at the reference height, squared: the floor.
+        let floor = 1e-6;
+        LossScales {
+            position: (sp / np.max(1.0)).max(floor),
+            bone: (sb / nb.max(1.0)).max(floor),
+        }
+    }
+}
+
+/// Per normalised coordinate: the root mean square of the prior's error over the missing
+/// entries of `windows` (the output scale of a fresh model over a residual prior, see
+/// [`Normalisation::output_scale`]). A coordinate never missing there takes the mean square
+/// over all coordinates; every value is floored at 1e-4.
+pub fn residual_output_scale(windows: &Windows) -> Vec<f64> {
+    let c = windows.channels;
+    let mut sum = vec![0.0f64; c];
+    let mut count = vec![0.0f64; c];
+    for ((x, m), t) in windows
+        .x
+        .chunks_exact(c)
+        .zip(windows.mask.chunks_exact(c))
+        .zip(windows.target.chunks_exact(c))
+    {
+        for k in 0..c {
+            if m[k] == 0.0 {
+                let d = (x[k] - t[k]) as f64;
+                sum[k] += d * d;
+                count[k] += 1.0;
+            }
+        }
+    }
+    let all = sum.iter().sum::<f64>() / count.iter().sum::<f64>().max(1.0);
+    sum.iter()
+        .zip(&count)
+        .map(|(s, n)| {
+            let ms = if *n > 0.0 { s / n } else { all };
+            ms.sqrt().max(1e-4)
+        })
+        .collect()
+}
+
+/// Constants of the loss: the de-normalisation, the output scale, the bones and the units.
 pub struct LossSpace {
     scale: Tensor,
     centre: Tensor,
+    /// `(1, 1, C)`: what the network's output for a missing entry is multiplied by.
+    gain: Tensor,
     children: Tensor,
     parents: Tensor,
     child_list: Vec<usize>,
     parent_list: Vec<usize>,
     points: usize,
     residual: bool,
+    pub scales: LossScales,
 }
 
 impl LossSpace {
-    pub fn new(layout: &Layout, norm: &Normalisation, device: &Device) -> Result<LossSpace> {
+    pub fn new(
+        layout: &Layout,
+        norm: &Normalisation,
+        scales: LossScales,
+        device: &Device,
+    ) -> Result<LossSpace> {
         let c = layout.points() * 3;
         let f = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
         let (child_list, parent_list): (Vec<usize>, Vec<usize>) = layout
@@ -219,15 +444,18 @@ impl LossSpace {
             .filter_map(|(j, p)| p.map(|p| (j, p)))
             .unzip();
         let idx = |v: &[usize]| v.iter().map(|i| *i as u32).collect::<Vec<u32>>();
+        let gain: Vec<f32> = (0..c).map(|k| norm.output_gain(k) as f32).collect();
         Ok(LossSpace {
             scale: Tensor::from_vec(f(&norm.scale), (1, 1, c), device)?,
             centre: Tensor::from_vec(f(&norm.centre), (1, 1, c), device)?,
+            gain: Tensor::from_vec(gain, (1, 1, c), device)?,
             children: Tensor::new(idx(&child_list), device)?,
             parents: Tensor::new(idx(&parent_list), device)?,
             child_list,
             parent_list,
             points: layout.points(),
             residual: norm.prior.residual(),
+            scales,
         })
     }
 }
@@ -283,8 +511,20 @@ impl BatchTensors {
     }
 }
 
-/// The loss of one batch's output: `(total, Loss_p, Loss_b)` as scalar tensors, plus the sum
-/// of squared errors in metres² over the missing coordinates.
+/// The network's output as positions: observed entries as they are, missing ones the
+/// output (times the output scale, plus the prior with a residual prior). Normalised units.
+pub fn filled(out: &Tensor, batch: &BatchTensors, space: &LossSpace) -> Result<Tensor> {
+    if !space.residual {
+        return Ok(out.clone());
+    }
+    let miss = batch.mask.affine(-1.0, 1.0)?;
+    // out = mask·x + miss·pred, so out·(mask + miss·gain) = mask·x + miss·gain·pred.
+    let g = batch.mask.broadcast_add(&miss.broadcast_mul(&space.gain)?)?;
+    Ok(((out * g)? + (&miss * &batch.x)?)?)
+}
+
+/// The loss of one batch's output (see [`LossScales`]): `(total, Loss_p, Loss_b)` as scalar
+/// tensors, plus the sum of squared errors in metres² over the missing coordinates.
 pub fn loss(
     out: &Tensor,
     batch: &BatchTensors,
@@ -297,23 +537,18 @@ pub fn loss(
             .broadcast_add(&space.centre)?)
     };
     let miss = batch.mask.affine(-1.0, 1.0)?;
-    // With a residual prior a missing entry's output adds to what its input held.
-    let filled = if space.residual {
-        (out + (&miss * &batch.x)?)?
-    } else {
-        out.clone()
-    };
-    let q = local(&filled)?;
+    let q = local(&filled(out, batch, space)?)?;
     let qt = local(&batch.target)?;
     let diff = ((&q - &qt)? * miss)?;
-    let sq = diff.sqr()?;
-    let loss_p = (sq.sum_all()? / batch.missing.max(1.0))?;
+    let loss_p =
+        (diff.sqr()?.sum_all()? / (batch.missing.max(1.0) * space.scales.position))?;
     let sq_m = diff.broadcast_mul(&batch.metres)?.sqr()?.sum_all()?;
     let q4 = q.reshape((n, t, c / 3, 3))?;
     let d = (q4.index_select(&space.children, 2)? - q4.index_select(&space.parents, 2)?)?;
     let len = (d.sqr()?.sum(3)? + 1e-12)?.sqrt()?;
-    let err = len.broadcast_sub(&batch.bones)?.abs()?;
-    let loss_b = ((err * &batch.bone_weight)?.sum_all()? / batch.weighted_bones.max(1.0))?;
+    let err = len.broadcast_sub(&batch.bones)?.sqr()?;
+    let loss_b = ((err * &batch.bone_weight)?.sum_all()?
+        / (batch.weighted_bones.max(1.0) * space.scales.bone))?;
     let total = ((&loss_p * lambda)? + (&loss_b * (1.0 - lambda))?)?;
     Ok((total, loss_p, loss_b, sq_m))
 }
@@ -376,6 +611,9 @@ pub struct CheckpointMeta {
     pub dropout_state: [u64; 4],
     pub train_clips: Vec<String>,
     pub validation_clips: Vec<String>,
+    /// The loss's units (measured anew on every start; kept for the record).
+    #[serde(default)]
+    pub loss_scales: Option<LossScales>,
 }
 
 const CHECKPOINT: &str = "last.safetensors";
@@ -416,6 +654,31 @@ fn write_safetensors(
     Ok(())
 }
 
+/// Rounds the training state to what a checkpoint stores: weights to f16, Adam's moments to
+/// bf16 (the second moment reaches 1e-18, below f16's range). The run that wrote the
+/// checkpoint goes on from the rounded state, so a resumed run is the same as one that never
+/// stopped; the checkpoint stays at 2 bytes a value (about 21 MB for the paper's network).
+fn round_state(vm: &VarMap, adam: &mut Adam) -> Result<()> {
+    {
+        let data = vm
+            .data()
+            .lock()
+            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        for var in data.values() {
+            let t = var.as_tensor().to_dtype(DType::F16)?.to_dtype(DType::F32)?;
+            var.set(&t)?;
+        }
+    }
+    let round = |v: &mut Vec<f32>| {
+        for x in v.iter_mut() {
+            *x = half::bf16::from_f32(*x).to_f32();
+        }
+    };
+    adam.m.iter_mut().for_each(round);
+    adam.v.iter_mut().for_each(round);
+    Ok(())
+}
+
 fn save_checkpoint(
     dir: &Path,
     vm: &VarMap,
@@ -425,18 +688,18 @@ fn save_checkpoint(
 ) -> Result<()> {
     let mut tensors = Vec::new();
     for (k, t) in var_tensors(vm)? {
-        tensors.push((format!("model/{k}"), t));
+        tensors.push((format!("model/{k}"), t.to_dtype(DType::F16)?));
     }
     for (i, n) in names.iter().enumerate() {
         let shape = adam.vars()[i].shape().clone();
         let dev = &Device::Cpu;
         tensors.push((
             format!("adam_m/{n}"),
-            Tensor::from_slice(&adam.m[i], &shape, dev)?,
+            Tensor::from_slice(&adam.m[i], &shape, dev)?.to_dtype(DType::BF16)?,
         ));
         tensors.push((
             format!("adam_v/{n}"),
-            Tensor::from_slice(&adam.v[i], &shape, dev)?,
+            Tensor::from_slice(&adam.v[i], &shape, dev)?.to_dtype(DType::BF16)?,
         ));
     }
     let meta = serde_json::to_string(meta).map_err(|e| Error::Invalid(e.to_string()))?;
@@ -481,16 +744,31 @@ fn set_vars(vm: &VarMap, tensors: &HashMap<String, Tensor>, prefix: &str) -> Res
     Ok(())
 }
 
-fn write_log(dir: &Path, history: &[EpochRecord]) -> Result<()> {
-    let path = dir.join(LOG);
+/// The training log: one row per epoch (the checkpoint's history), with the per-layer
+/// gradient norms and update/weight ratios as `grad_norm:LAYER` and `update_ratio:LAYER`
+/// columns. Loss columns are in the run's units ([`LossScales`]: the prior scores 1).
+pub fn log_csv(history: &[EpochRecord]) -> String {
+    let layers: Vec<&str> = history
+        .iter()
+        .find(|r| !r.layers.is_empty())
+        .map(|r| r.layers.iter().map(|l| l.layer.as_str()).collect())
+        .unwrap_or_default();
     let mut text = String::from(
-        "epoch,steps,train_loss,train_loss_p,train_loss_b,val_loss,val_loss_p,val_loss_b,val_rmse_mm,seconds\n",
+        "epoch,steps,total_steps,train_loss,train_loss_p,train_loss_b,val_loss,val_loss_p,val_loss_b,val_rmse_mm,val_prior_rmse_mm,seconds",
     );
+    for l in &layers {
+        text.push_str(&format!(",grad_norm:{l}"));
+    }
+    for l in &layers {
+        text.push_str(&format!(",update_ratio:{l}"));
+    }
+    text.push('\n');
     for r in history {
         text.push_str(&format!(
-            "{},{},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.4},{:.2}\n",
+            "{},{},{},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.4},{:.4},{:.2}",
             r.epoch,
             r.steps,
+            r.total_steps,
             r.train_loss,
             r.train_loss_p,
             r.train_loss_b,
@@ -498,12 +776,27 @@ fn write_log(dir: &Path, history: &[EpochRecord]) -> Result<()> {
             r.val_loss_p,
             r.val_loss_b,
             r.val_rmse_mm,
+            r.val_prior_rmse_mm,
             r.seconds
         ));
+        for l in &layers {
+            let v = r.layers.iter().find(|x| x.layer == *l).map(|x| x.grad_norm);
+            text.push_str(&v.map_or(",".to_string(), |v| format!(",{v:.4e}")));
+        }
+        for l in &layers {
+            let v = r.layers.iter().find(|x| x.layer == *l).map(|x| x.update_ratio);
+            text.push_str(&v.map_or(",".to_string(), |v| format!(",{v:.4e}")));
+        }
+        text.push('\n');
     }
+    text
+}
+
+fn write_log(dir: &Path, history: &[EpochRecord]) -> Result<()> {
+    let path = dir.join(LOG);
     let tmp = path.with_extension("tmp");
     let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    f.write_all(text.as_bytes())
+    f.write_all(log_csv(history).as_bytes())
         .map_err(|e| Error::io(&tmp, e))?;
     drop(f);
     std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))
@@ -573,10 +866,7 @@ fn model_start(
             let clips: Vec<&mab_motion::Positions> = train.iter().map(|c| &c.positions).collect();
             let mut norm = Normalisation::from_training(layout, joints, &clips)?;
             norm.prior = opts.prior;
-            let (vm, mab) = init_varmap(&opts.config, opts.seed)?;
-            if opts.prior.residual() {
-                shrink_output_layer(&vm, &opts.config)?;
-            }
+            let (vm, mab) = fresh_network(&opts.config, opts.seed, opts.prior)?;
             Ok(Start {
                 cfg: opts.config.clone(),
                 norm,
@@ -636,7 +926,23 @@ pub fn train(
         )));
     }
     let device = Device::Cpu;
-    let space = LossSpace::new(&layout, &norm, &device)?;
+    let mut cache = data::MaskCache::default();
+    // The loss's units (and a fresh model's output scale) from the first epoch's windows,
+    // the same on every start of the run.
+    let mut norm = norm;
+    let first = data::epoch_windows(
+        &dataset.train,
+        &mut cache,
+        &layout,
+        &norm,
+        cfg.window,
+        opts.seed,
+        0,
+    )?;
+    let fresh = meta.is_none() && opts.init.is_none();
+    let scales = calibrate(&first, &layout, &mut norm, fresh);
+    drop(first);
+    let space = LossSpace::new(&layout, &norm, scales, &device)?;
     let (mut adam, adam_names) = adam_over(&vm, opts.lr)?;
     let mut history = Vec::new();
     let mut best: Option<(usize, f64)> = None;
@@ -666,6 +972,11 @@ pub fn train(
         first_epoch = meta.epoch;
     }
     let val = data::validation_windows(&dataset.validation, &layout, &norm, cfg.window)?;
+    let val_prior_rmse = if val.is_empty() {
+        f64::NAN
+    } else {
+        prior_rmse_mm(&val, &norm)
+    };
     let initial_val_loss = if val.is_empty() {
         f64::NAN
     } else {
@@ -685,7 +996,6 @@ pub fn train(
     };
     let (mut step_time, mut step_count) = (0.0, 0usize);
     let mut dropout = DropoutRng::new(stream_seed(opts.seed, 2, first_epoch as u64));
-    let mut cache = data::MaskCache::default();
     for epoch in first_epoch..opts.epochs {
         if opts
             .max_seconds
@@ -717,15 +1027,21 @@ pub fn train(
         }
         dropout = DropoutRng::new(stream_seed(opts.seed, 2, epoch as u64));
         let (mut sum_l, mut sum_p, mut sum_b) = (0.0, 0.0, 0.0);
+        let mut layer_sums: Vec<LayerNorms> = Vec::new();
         for (s, chunk) in order.chunks(opts.batch).take(steps).enumerate() {
             let t0 = Instant::now();
             let b = windows.gather(chunk);
-            let bt = BatchTensors::new(&b, &space, &device)?;
-            let out = mab.forward(&bt.x, &bt.mask, Some(&mut dropout))?;
-            let (total, lp, lb, _) = loss(&out, &bt, &space, opts.lambda)?;
-            let grads = total.backward()?;
-            adam.step(&grads)?;
-            let l = scalar(&total)?;
+            let step = train_step(&mab, &mut adam, &space, &b, opts.lambda, Some(&mut dropout))?;
+            let l = step.total;
+            for (k, n) in step_layer_norms(&adam, &adam_names).into_iter().enumerate() {
+                match layer_sums.get_mut(k) {
+                    Some(acc) => {
+                        acc.grad_norm += n.grad_norm;
+                        acc.update_ratio += n.update_ratio;
+                    }
+                    None => layer_sums.push(n),
+                }
+            }
             if !l.is_finite() {
                 return Err(Error::Invalid(format!(
                     "the training loss became {l} at epoch {}, step {}",
@@ -734,8 +1050,8 @@ pub fn train(
                 )));
             }
             sum_l += l;
-            sum_p += scalar(&lp)?;
-            sum_b += scalar(&lb)?;
+            sum_p += step.position;
+            sum_b += step.bone;
             let dt = t0.elapsed().as_secs_f64();
             step_time += dt;
             step_count += 1;
@@ -775,13 +1091,28 @@ pub fn train(
             val_loss_b: vb,
             val_rmse_mm: rmse,
             seconds: epoch_start.elapsed().as_secs_f64(),
+            total_steps: adam.step as usize,
+            val_prior_rmse_mm: val_prior_rmse,
+            layers: layer_sums
+                .into_iter()
+                .map(|l| LayerNorms {
+                    grad_norm: l.grad_norm / n,
+                    update_ratio: l.update_ratio / n,
+                    layer: l.layer,
+                })
+                .collect(),
         };
         history.push(record);
+        round_state(&vm, &mut adam)?;
         // The weights to ship are the best validation epoch's (the last one without
         // validation clips).
         if best.is_none_or(|(_, b)| vl < b || vl.is_nan()) {
             best = Some((epoch + 1, vl));
-            write_safetensors(&opts.checkpoint_dir.join(BEST), &var_tensors(&vm)?, None)?;
+            let half: Vec<(String, Tensor)> = var_tensors(&vm)?
+                .into_iter()
+                .map(|(k, t)| Ok((k, t.to_dtype(DType::F16)?)))
+                .collect::<Result<_>>()?;
+            write_safetensors(&opts.checkpoint_dir.join(BEST), &half, None)?;
         }
         let meta = CheckpointMeta {
             version: 1,
@@ -799,6 +1130,7 @@ pub fn train(
             dropout_state: dropout.state(),
             train_clips: dataset.train.iter().map(|c| c.name.clone()).collect(),
             validation_clips: dataset.validation.iter().map(|c| c.name.clone()).collect(),
+            loss_scales: Some(scales),
         };
         save_checkpoint(&opts.checkpoint_dir, &vm, &adam, &adam_names, &meta)?;
         write_log(&opts.checkpoint_dir, &history)?;
@@ -840,7 +1172,8 @@ pub fn train(
         "history": history,
         "train_clips": dataset.train.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
         "validation_clips": dataset.validation.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
-        "loss": "lambda * Loss_p + (1 - lambda) * Loss_b; Loss_p: mean squared error over missing coordinates, Loss_b: mean absolute bone-length error over bones with a missing end; both in the height-scaled facing frame",
+        "loss": "lambda * Loss_p + (1 - lambda) * Loss_b; Loss_p: mean squared error over missing coordinates, Loss_b: mean squared bone-length error over bones with a missing end; both in the height-scaled facing frame, each divided by the prior's own value on the first epoch's training windows (loss_scales)",
+        "loss_scales": scales,
         "optimizer": format!("Adam (beta 0.9, 0.999, eps {ADAM_EPSILON:e}, no weight decay)"),
     });
     let mut file = ModelFile::new(cfg.clone(), joints.clone(), layout.parents.clone());
@@ -888,6 +1221,16 @@ fn shrink_output_layer(vm: &VarMap, cfg: &Config) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// A network as `mab train` starts it: seeded weights ([`init_varmap`]) and, over a residual
+/// prior, the last layer scaled down ([`RESIDUAL_OUTPUT_SCALE`]).
+pub fn fresh_network(cfg: &Config, seed: u64, prior: Prior) -> Result<(VarMap, Mab)> {
+    let (vm, mab) = init_varmap(cfg, seed)?;
+    if prior.residual() {
+        shrink_output_layer(&vm, cfg)?;
+    }
+    Ok((vm, mab))
 }
 
 /// The model a fine-tuning run starts from.

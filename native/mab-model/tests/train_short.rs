@@ -151,14 +151,39 @@ fn resume_continues_exactly_and_cancel_keeps_the_checkpoint() {
     let (_, ta) = read_checkpoint(&whole.join("ckpt/last.safetensors")).unwrap();
     let (_, tb) = read_checkpoint(&parts.join("ckpt/last.safetensors")).unwrap();
     assert_eq!(ta.len(), tb.len());
+    let values = |t: &candle_core::Tensor| -> Vec<f32> {
+        t.to_dtype(candle_core::DType::F32)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
     for (k, t) in &ta {
-        let x: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-        let y: Vec<f32> = tb[k].flatten_all().unwrap().to_vec1().unwrap();
+        let (x, y) = (values(t), values(&tb[k]));
         assert!(
             x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()),
             "{k} differs"
         );
     }
+    // The log too: every figure of every epoch but the wall time.
+    for (ra, rb) in a.history.iter().zip(&b.history) {
+        let mut rb = rb.clone();
+        rb.seconds = ra.seconds;
+        assert_eq!(format!("{ra:?}"), format!("{rb:?}"));
+    }
+    let log = |d: &std::path::Path| -> Vec<String> {
+        std::fs::read_to_string(d.join("ckpt/train_log.csv"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let cols: Vec<&str> = l.split(',').collect();
+                // Drop the wall-time column ("seconds").
+                [&cols[..11], &cols[12..]].concat().join(",")
+            })
+            .collect()
+    };
+    assert_eq!(log(&whole), log(&parts));
     // A resume with another seed is refused.
     let mut other = options(&parts, 3);
     other.resume = true;

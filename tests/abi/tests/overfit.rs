@@ -1,0 +1,171 @@
+//! The overfit test of the training path through the C ABI's fine-tuning
+//! (`mab_trainer_new`, `mab_trainer_add_clip`, `mab_trainer_run`): the twin of
+//! native/mab-model/tests/train_overfit.rs. The paper's network, fresh as `mab train` makes it
+//! over the blend prior (dropout 0), fine-tunes on 4 clips of one window each cut from CMU
+//! 01_01, batch 4: every epoch is the same 4 windows, and the blend prior's masks cycle
+//! through `PRIOR_VARIANTS` (8) fixed variants, so epoch `e` and `e + 8` see the same batch.
+//! The loss of the last cycle must fall to 1% of the first cycle's, and, since the loss is in
+//! units of the prior's own error on the first epoch's batch (`LossScales`), the position
+//! term there at the end bounds the fill's RMSE against blend's: total ≤ 0.038 means
+//! `Loss_p` ≤ 0.04, an RMSE at most a fifth of blend's on those masked entries.
+
+#[macro_use]
+mod common;
+use common::*;
+use std::ffi::{c_char, c_void};
+use std::ptr::{null, null_mut};
+
+use mab_model::config::Config;
+use mab_model::data::{self, ClipData, PRIOR_VARIANTS};
+use mab_model::preprocess::{Layout, Normalisation, Prior};
+use mab_model::train::{fresh_network, residual_output_scale};
+
+const CLIP: &str = "01_01";
+
+/// The model file: a fresh network and 01_01's statistics with the blend prior, its output
+/// scale measured on the first epoch's windows of the 4 clips, as `mab train` would.
+fn model_bytes(clips: &[ClipData], cfg: &Config) -> Vec<u8> {
+    let layout = Layout::cmu();
+    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let whole = data::load_clip(&data(), CLIP, 120.0).unwrap();
+    let mut norm = Normalisation::from_training(&layout, &joints, &[&whole]).unwrap();
+    norm.prior = Prior::Blend;
+    let first = data::epoch_windows(
+        clips,
+        &mut Default::default(),
+        &layout,
+        &norm,
+        cfg.window,
+        SEED,
+        0,
+    )
+    .unwrap();
+    assert_eq!(first.len(), 4, "every clip's window has a gap");
+    norm.output_scale = residual_output_scale(&first);
+    let (vm, _) = fresh_network(cfg, 1, norm.prior).unwrap();
+    let mut file = mab_model::modelfile::ModelFile::new(
+        cfg.clone(),
+        joints,
+        mab_motion::masks::CMU_PARENTS.to_vec(),
+    );
+    file.normalisation = norm.to_json();
+    mab_model::modelfile::to_bytes(&file, &vm).unwrap()
+}
+
+const SEED: u64 = 3;
+
+unsafe extern "C" fn record(user: *mut c_void, _epoch: usize, _step: usize, loss: f64) -> bool {
+    let losses = unsafe { &mut *(user as *mut Vec<f64>) };
+    losses.push(loss);
+    true
+}
+
+#[test]
+fn fine_tuning_through_the_abi_memorises_a_fixed_batch() {
+    let cfg = Config {
+        dropout: 0.0,
+        ..Config::default()
+    };
+    let whole = data::load_clip(&data(), CLIP, 120.0).unwrap();
+    let clips: Vec<ClipData> = (0..4)
+        .map(|k| {
+            let mut p = mab_motion::Positions::zeros(cfg.window, whole.points);
+            let n = cfg.window * whole.points * 3;
+            p.data
+                .copy_from_slice(&whole.data[k * n..(k + 1) * n]);
+            ClipData {
+                name: format!("{CLIP}:{k}"),
+                positions: p,
+            }
+        })
+        .collect();
+    let bytes = model_bytes(&clips, &cfg);
+    let mut e = Err::new();
+    let load = f!(mab_model_load_bytes: fn(*const u8, usize, *mut H, *mut c_char, usize) -> Status);
+    let mut model: H = null_mut();
+    assert_eq!(
+        unsafe { load(bytes.as_ptr(), bytes.len(), &mut model, e.p(), e.len()) },
+        OK,
+        "{}",
+        e.text()
+    );
+    let cycles = 38;
+    let epochs = cycles * PRIOR_VARIANTS as usize;
+    let opts = TrainOptions {
+        epochs,
+        batch: 4,
+        learning_rate: 1e-3,
+        lambda: 0.95,
+        seed: SEED,
+        max_steps_per_epoch: 0,
+    };
+    let mut trainer: H = null_mut();
+    let s = unsafe {
+        trainer_new_fn()(
+            model,
+            null(),
+            0,
+            null(),
+            0,
+            null(),
+            &opts,
+            &mut trainer,
+            e.p(),
+            e.len(),
+        )
+    };
+    assert_eq!(s, OK, "{}", e.text());
+    for c in &clips {
+        let p: Vec<f32> = c.positions.data.iter().map(|v| *v as f32).collect();
+        let valid = vec![1u8; cfg.window * c.positions.points];
+        let s = unsafe {
+            add_clip_fn()(
+                trainer,
+                p.as_ptr(),
+                p.len(),
+                valid.as_ptr(),
+                valid.len(),
+                cfg.window,
+                120.0,
+                e.p(),
+                e.len(),
+            )
+        };
+        assert_eq!(s, OK, "{}", e.text());
+    }
+    let mut losses: Vec<f64> = Vec::new();
+    let mut trained: H = null_mut();
+    let s = unsafe {
+        run_fn()(
+            trainer,
+            Some(record),
+            &mut losses as *mut Vec<f64> as *mut c_void,
+            &mut trained,
+            e.p(),
+            e.len(),
+        )
+    };
+    assert_eq!(s, OK, "{}", e.text());
+    assert_eq!(losses.len(), epochs, "one step per epoch");
+    let v = PRIOR_VARIANTS as usize;
+    let mean = |l: &[f64]| l.iter().sum::<f64>() / l.len() as f64;
+    let (first, last) = (mean(&losses[..v]), mean(&losses[epochs - v..]));
+    let variant0 = losses[epochs - v];
+    eprintln!(
+        "ABI fine-tuning: mean loss of the first cycle {first:.4e}, of the last {last:.4e} \
+         ({:.2}%); first batch at the start {:.4e}, at the end {variant0:.4e}",
+        100.0 * last / first,
+        losses[0]
+    );
+    assert!(last <= 0.01 * first, "loss {first} -> {last}");
+    assert!(variant0 <= 0.038, "loss on the first batch at the end {variant0}");
+    let free = f!(mab_model_free: fn(H));
+    unsafe {
+        free(trained);
+        f!(mab_trainer_free: fn(H))(trainer);
+        free(model);
+    }
+}
