@@ -56,6 +56,9 @@ pub struct TrainArgs {
     /// Dropout on the BiLSTM's output for a fresh network (the paper's 0.4).
     #[arg(long, default_value_t = 0.4)]
     dropout: f32,
+    /// Clip each step's gradients to this global L2 norm.
+    #[arg(long)]
+    max_grad_norm: Option<f64>,
     /// Store the model file's weights as f16 (half the size).
     #[arg(long)]
     f16: bool,
@@ -94,6 +97,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.max_steps_per_epoch = args.steps_per_epoch;
     opts.max_seconds = args.max_minutes.map(|m| m * 60.0);
     opts.f16 = args.f16;
+    opts.max_grad_norm = args.max_grad_norm;
     opts.clips = args.clips.clone();
     opts.config.dropout = args.dropout;
     if let Some(v) = &args.validation {
@@ -137,8 +141,9 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
         bar.set_position(p.step as u64);
         bar.set_message(format!("loss {:.5} ({:.2} s/step)", p.loss, p.step_seconds));
         if let Some(v) = p.validation_loss {
+            let (rmse, prior) = p.validation_rmse_mm.unwrap_or((f64::NAN, f64::NAN));
             let line = format!(
-                "epoch {}/{}: train loss {:.4}, validation loss {v:.4} (the prior scores 1 on the training windows)",
+                "epoch {}/{}: train loss {:.4}, validation loss {v:.4} (the prior scores 1 on the training windows); validation RMSE {rmse:.3} mm, prior {prior:.3} mm",
                 p.epoch + 1,
                 p.epochs,
                 p.loss

@@ -419,7 +419,9 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
     let mut cache = data::MaskCache::default();
     // The loss's units from the first epoch's windows (and, for a new joint set, whose last
     // layer is new, its output scale).
-    let first = data::epoch_windows(&t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, 0)?;
+    let first = data::epoch_windows(
+        &t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, 0,
+    )?;
     let scales = calibrate(&first, &t.layout, &mut norm, t.new_set);
     drop(first);
     let space = LossSpace::new(&t.layout, &norm, scales, &Device::Cpu)?;

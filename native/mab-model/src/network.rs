@@ -209,6 +209,10 @@ pub struct Adam {
     /// Per variable, in order: the norms of the last step (all zero for a variable that had
     /// no gradient), for the training log.
     pub last: Vec<StepNorms>,
+    /// Scale the gradients down to this global L2 norm when they exceed it (`None`: never).
+    pub max_grad_norm: Option<f64>,
+    /// The global gradient norm of the last step, before clipping (0 without clipping).
+    pub last_global_norm: f64,
 }
 
 /// L2 norms of one variable's gradient, its update and its weights after the update.
@@ -234,6 +238,8 @@ impl Adam {
             beta2: 0.999,
             eps: 1e-8,
             last: Vec::new(),
+            max_grad_norm: None,
+            last_global_norm: 0.0,
         }
     }
 
@@ -252,13 +258,35 @@ impl Adam {
         let (b1, b2) = (self.beta1 as f32, self.beta2 as f32);
         let (c1, c2) = ((1.0 - self.beta1) as f32, (1.0 - self.beta2) as f32);
         let (lr, eps) = (self.lr as f32, self.eps as f32);
+        // Gradient clipping by the global norm over every variable.
+        let mut clip = 1f32;
+        if let Some(max) = self.max_grad_norm {
+            let mut sq = 0f64;
+            for var in &self.vars {
+                if let Some(g) = grads.get(var.as_tensor()) {
+                    sq += g
+                        .to_dtype(DType::F64)?
+                        .sqr()?
+                        .sum_all()?
+                        .to_scalar::<f64>()?;
+                }
+            }
+            let norm = sq.sqrt();
+            self.last_global_norm = norm;
+            if norm > max {
+                clip = (max / norm) as f32;
+            }
+        }
         self.last.clear();
         for ((var, m), v) in self.vars.iter().zip(&mut self.m).zip(&mut self.v) {
             let Some(g) = grads.get(var.as_tensor()) else {
                 self.last.push(StepNorms::default());
                 continue;
             };
-            let g = values(&g.to_dtype(DType::F32)?)?;
+            let mut g = values(&g.to_dtype(DType::F32)?)?;
+            if clip < 1.0 {
+                g.iter_mut().for_each(|v| *v *= clip);
+            }
             let mut theta = values(&var.as_tensor().to_dtype(DType::F32)?)?;
             if g.len() != theta.len() || m.len() != theta.len() {
                 return Err(Error::Shape(format!(
@@ -289,9 +317,9 @@ impl Adam {
                     s
                 })
                 .collect();
-            let total = sums.iter().fold([0f64; 3], |a, s| {
-                [a[0] + s[0], a[1] + s[1], a[2] + s[2]]
-            });
+            let total = sums
+                .iter()
+                .fold([0f64; 3], |a, s| [a[0] + s[0], a[1] + s[1], a[2] + s[2]]);
             self.last.push(StepNorms {
                 grad: total[0].sqrt(),
                 update: total[1].sqrt(),

@@ -90,6 +90,8 @@ pub struct TrainOptions {
     pub max_seconds: Option<f64>,
     /// Write the model file's weights as f16 (half the size; the shipped default model).
     pub f16: bool,
+    /// Clip each step's gradients to this global L2 norm (`None`: no clipping).
+    pub max_grad_norm: Option<f64>,
 }
 
 impl TrainOptions {
@@ -116,6 +118,7 @@ impl TrainOptions {
             prior: Prior::Blend,
             max_seconds: None,
             f16: false,
+            max_grad_norm: None,
         }
     }
 }
@@ -133,6 +136,9 @@ pub struct Progress {
     pub loss: f64,
     /// Set once the epoch's validation is done.
     pub validation_loss: Option<f64>,
+    /// With the validation: the network's RMSE over the validation windows' missing entries
+    /// and its prior's, millimetres.
+    pub validation_rmse_mm: Option<(f64, f64)>,
     pub step_seconds: f64,
     pub elapsed_seconds: f64,
 }
@@ -236,7 +242,12 @@ pub fn train_step(
 
 /// The loss scales of a run and, for a fresh model over a residual prior, its output scale:
 /// both from the run's first-epoch training windows.
-pub fn calibrate(windows: &Windows, layout: &Layout, norm: &mut Normalisation, fresh: bool) -> LossScales {
+pub fn calibrate(
+    windows: &Windows,
+    layout: &Layout,
+    norm: &mut Normalisation,
+    fresh: bool,
+) -> LossScales {
     if fresh && norm.prior.residual() {
         norm.output_scale = residual_output_scale(windows);
     }
@@ -349,12 +360,10 @@ impl LossScales {
             let m = &windows.mask[r * c..(r + 1) * c];
             let t = &windows.target[r * c..(r + 1) * c];
             let w = r / windows.window;
-            for k in 0..c {
-                if m[k] == 0.0 {
-                    let d = to_local(x, norm, k) - to_local(t, norm, k);
-                    sp += d * d;
-                    np += 1.0;
-                }
+            for (k, _) in m.iter().enumerate().filter(|(_, m)| **m == 0.0) {
+                let d = to_local(x, norm, k) - to_local(t, norm, k);
+                sp += d * d;
+                np += 1.0;
             }
             for &(j, p) in &bones {
                 if m[j * 3] != 0.0 && m[p * 3] != 0.0 {
@@ -519,7 +528,9 @@ pub fn filled(out: &Tensor, batch: &BatchTensors, space: &LossSpace) -> Result<T
     }
     let miss = batch.mask.affine(-1.0, 1.0)?;
     // out = mask·x + miss·pred, so out·(mask + miss·gain) = mask·x + miss·gain·pred.
-    let g = batch.mask.broadcast_add(&miss.broadcast_mul(&space.gain)?)?;
+    let g = batch
+        .mask
+        .broadcast_add(&miss.broadcast_mul(&space.gain)?)?;
     Ok(((out * g)? + (&miss * &batch.x)?)?)
 }
 
@@ -540,8 +551,7 @@ pub fn loss(
     let q = local(&filled(out, batch, space)?)?;
     let qt = local(&batch.target)?;
     let diff = ((&q - &qt)? * miss)?;
-    let loss_p =
-        (diff.sqr()?.sum_all()? / (batch.missing.max(1.0) * space.scales.position))?;
+    let loss_p = (diff.sqr()?.sum_all()? / (batch.missing.max(1.0) * space.scales.position))?;
     let sq_m = diff.broadcast_mul(&batch.metres)?.sqr()?.sum_all()?;
     let q4 = q.reshape((n, t, c / 3, 3))?;
     let d = (q4.index_select(&space.children, 2)? - q4.index_select(&space.parents, 2)?)?;
@@ -784,7 +794,11 @@ pub fn log_csv(history: &[EpochRecord]) -> String {
             text.push_str(&v.map_or(",".to_string(), |v| format!(",{v:.4e}")));
         }
         for l in &layers {
-            let v = r.layers.iter().find(|x| x.layer == *l).map(|x| x.update_ratio);
+            let v = r
+                .layers
+                .iter()
+                .find(|x| x.layer == *l)
+                .map(|x| x.update_ratio);
             text.push_str(&v.map_or(",".to_string(), |v| format!(",{v:.4e}")));
         }
         text.push('\n');
@@ -944,6 +958,7 @@ pub fn train(
     drop(first);
     let space = LossSpace::new(&layout, &norm, scales, &device)?;
     let (mut adam, adam_names) = adam_over(&vm, opts.lr)?;
+    adam.max_grad_norm = opts.max_grad_norm;
     let mut history = Vec::new();
     let mut best: Option<(usize, f64)> = None;
     let mut first_epoch = 0;
@@ -1062,6 +1077,7 @@ pub fn train(
                 steps,
                 loss: l,
                 validation_loss: None,
+                validation_rmse_mm: None,
                 step_seconds: dt,
                 elapsed_seconds: started.elapsed().as_secs_f64(),
             });
@@ -1141,6 +1157,7 @@ pub fn train(
             steps,
             loss: sum_l / n,
             validation_loss: Some(vl),
+            validation_rmse_mm: Some((rmse, val_prior_rmse)),
             step_seconds: 0.0,
             elapsed_seconds: started.elapsed().as_secs_f64(),
         });

@@ -1,0 +1,81 @@
+//! Probe (ignored): 4 one-window clips under the blend prior's 8 mask variants, cycled.
+use candle_core::Device;
+use mab_model::config::Config;
+use mab_model::data::{self, ClipData};
+use mab_model::network::DropoutRng;
+use mab_model::preprocess::{Layout, Normalisation, Prior};
+use mab_model::train::{adam_over, calibrate, fresh_network, train_step, LossSpace};
+use mab_motion::cmu;
+
+#[test]
+#[ignore]
+fn probe_cycle() {
+    let lr: f64 = std::env::var("LR")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1e-3);
+    let cycles: usize = std::env::var("CYCLES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(38);
+    let variants: usize = std::env::var("VARIANTS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(8);
+    let cfg = Config {
+        dropout: 0.0,
+        ..Config::default()
+    };
+    let whole = data::load_clip(&cmu::data_dir(), "01_01", 120.0).unwrap();
+    let clips: Vec<ClipData> = (0..4)
+        .map(|k| {
+            let mut p = mab_motion::Positions::zeros(cfg.window, whole.points);
+            let n = cfg.window * whole.points * 3;
+            p.data.copy_from_slice(&whole.data[k * n..(k + 1) * n]);
+            ClipData {
+                name: format!("c{k}"),
+                positions: p,
+            }
+        })
+        .collect();
+    let layout = Layout::cmu();
+    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let mut norm = Normalisation::from_training(&layout, &joints, &[&whole]).unwrap();
+    norm.prior = match std::env::var("PRIOR").as_deref() {
+        Ok("zero") => Prior::Zero,
+        Ok("linear") => Prior::Linear,
+        Ok("linres") => Prior::LinearResidual,
+        _ => Prior::Blend,
+    };
+    let mut cache = Default::default();
+    let ws: Vec<_> = (0..variants)
+        .map(|e| data::epoch_windows(&clips, &mut cache, &layout, &norm, cfg.window, 3, e).unwrap())
+        .collect();
+    let scales = calibrate(&ws[0], &layout, &mut norm, true);
+    let space = LossSpace::new(&layout, &norm, scales, &Device::Cpu).unwrap();
+    let (vm, mab) = fresh_network(&cfg, 1, norm.prior).unwrap();
+    let (mut adam, _) = adam_over(&vm, lr).unwrap();
+    adam.max_grad_norm = std::env::var("CLIP").ok().and_then(|s| s.parse().ok());
+    let mut dr = DropoutRng::new(1);
+    for c in 0..cycles {
+        let mut ls = Vec::new();
+        for w in &ws {
+            let idx: Vec<usize> = (0..w.len()).collect();
+            let b = w.gather(&idx);
+            ls.push(
+                train_step(&mab, &mut adam, &space, &b, 0.95, Some(&mut dr))
+                    .unwrap()
+                    .total,
+            );
+        }
+        if c % 4 == 0 || c + 1 == cycles {
+            eprintln!(
+                "lr {lr} clip {:?} cycle {c}: {:.3?} gnorm {:.3e}",
+                adam.max_grad_norm, ls, adam.last_global_norm
+            );
+        }
+    }
+}
