@@ -14,8 +14,11 @@
  * Version 2: `mab_detect_options` ends with `spike_min_jump`; `mab_skeleton_map`;
  * `mab_fill`'s confidence under `MAB_METHOD_MAB` comes from dropout passes of the network
  * (`confidence_passes`, default 8) instead of shifted windows.
+ *
+ * Version 3: `mab_train_options` ends with `mask_variants`; fine-tuning's loss is in units of
+ * the prior's own error (the progress callback's loss is 1 for the prior alone).
  */
-#define MAB_ABI_VERSION 2
+#define MAB_ABI_VERSION 3
 
 /**
  * A confidence of `exp(-spread / MAB_CONFIDENCE_SCALE_M)`: a spread of 2 cm gives 1/e.
@@ -443,6 +446,12 @@ typedef struct {
      * At most this many steps per epoch; 0 = one pass over the epoch's windows (default).
      */
     size_t max_steps_per_epoch;
+    /**
+     * How many training masks each clip cycles through (epoch `e` uses mask `e mod n`);
+     * 0 = the default: 8 with the blend prior (whose fill is computed once per mask), a new
+     * mask every epoch with the others. 1 trains on one fixed mask per clip. (ABI 3.)
+     */
+    size_t mask_variants;
 } mab_train_options;
 
 /**

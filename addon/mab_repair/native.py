@@ -19,7 +19,7 @@ import numpy as np
 LIBRARY_NAMES = {"linux": "libmab.so", "darwin": "libmab.dylib", "win32": "mab.dll"}
 # The ABI version this module was written against (cbindings/mab.h): 2 adds
 # mab_skeleton_map, the automatic bone mapping the panel shows.
-EXPECTED_ABI_VERSION = 2
+EXPECTED_ABI_VERSION = 3
 
 _state = {"lib": None, "error": None, "path": None, "tried": None}
 
@@ -237,6 +237,7 @@ class TrainOptions(ctypes.Structure):
         ("lambda", ctypes.c_double),
         ("seed", ctypes.c_uint64),
         ("max_steps_per_epoch", c_size),
+        ("mask_variants", c_size),
     ]
 
 

@@ -174,7 +174,7 @@ def fill(model, positions, mask, frames, points, opts):
 
 class Versions(unittest.TestCase):
     def test_versions(self):
-        self.assertEqual(LIB.mab_abi_version(), 2)
+        self.assertEqual(LIB.mab_abi_version(), 3)
         self.assertRegex(LIB.mab_version().decode(), r"^\d+\.\d+\.\d+")
         self.assertEqual(LIB.mab_status_name(BAD_SHAPE), b"MAB_STATUS_BAD_SHAPE")
         self.assertEqual(LIB.mab_set_threads(0, None, 0), INVALID_VALUE)

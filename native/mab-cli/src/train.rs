@@ -56,6 +56,10 @@ pub struct TrainArgs {
     /// Dropout on the BiLSTM's output for a fresh network (the paper's 0.4).
     #[arg(long, default_value_t = 0.4)]
     dropout: f32,
+    /// Mask variants the epochs cycle through (epoch e uses variant e mod N; default: 8 with
+    /// the blend prior, a new mask every epoch with the others).
+    #[arg(long)]
+    mask_variants: Option<u64>,
     /// Clip each step's gradients to this global L2 norm.
     #[arg(long)]
     max_grad_norm: Option<f64>,
@@ -66,13 +70,17 @@ pub struct TrainArgs {
 
 pub fn run(args: &TrainArgs) -> Result<(), String> {
     let data = args.data.clone().unwrap_or_else(mab_motion::cmu::data_dir);
-    let resume_dir = args.resume.as_ref().filter(|p| !p.as_os_str().is_empty()).map(|p| {
-        if p.is_file() {
-            p.parent().map(PathBuf::from).unwrap_or_default()
-        } else {
-            p.clone()
-        }
-    });
+    let resume_dir = args
+        .resume
+        .as_ref()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(|p| {
+            if p.is_file() {
+                p.parent().map(PathBuf::from).unwrap_or_default()
+            } else {
+                p.clone()
+            }
+        });
     if let (Some(r), Some(c)) = (&resume_dir, &args.checkpoints) {
         if r != c {
             return Err(format!(
@@ -82,11 +90,13 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
             ));
         }
     }
-    let checkpoints = resume_dir.or_else(|| args.checkpoints.clone()).unwrap_or_else(|| {
-        let mut name = args.out.file_name().unwrap_or_default().to_os_string();
-        name.push(".checkpoints");
-        args.out.with_file_name(name)
-    });
+    let checkpoints = resume_dir
+        .or_else(|| args.checkpoints.clone())
+        .unwrap_or_else(|| {
+            let mut name = args.out.file_name().unwrap_or_default().to_os_string();
+            name.push(".checkpoints");
+            args.out.with_file_name(name)
+        });
     let mut opts = TrainOptions::new(data, args.out.clone(), checkpoints);
     opts.epochs = args.epochs;
     opts.batch = args.batch;
@@ -98,6 +108,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.max_seconds = args.max_minutes.map(|m| m * 60.0);
     opts.f16 = args.f16;
     opts.max_grad_norm = args.max_grad_norm;
+    opts.mask_variants = args.mask_variants;
     opts.clips = args.clips.clone();
     opts.config.dropout = args.dropout;
     if let Some(v) = &args.validation {

@@ -36,7 +36,10 @@ use std::panic::{self, AssertUnwindSafe};
 /// Version 2: `mab_detect_options` ends with `spike_min_jump`; `mab_skeleton_map`;
 /// `mab_fill`'s confidence under `MAB_METHOD_MAB` comes from dropout passes of the network
 /// (`confidence_passes`, default 8) instead of shifted windows.
-pub const MAB_ABI_VERSION: u32 = 2;
+///
+/// Version 3: `mab_train_options` ends with `mask_variants`; fine-tuning's loss is in units of
+/// the prior's own error (the progress callback's loss is 1 for the prior alone).
+pub const MAB_ABI_VERSION: u32 = 3;
 
 /// What a call did. The values are fixed forever; a retired value stays reserved.
 #[repr(u32)]

@@ -39,6 +39,10 @@ pub struct mab_train_options {
     pub seed: u64,
     /// At most this many steps per epoch; 0 = one pass over the epoch's windows (default).
     pub max_steps_per_epoch: usize,
+    /// How many training masks each clip cycles through (epoch `e` uses mask `e mod n`);
+    /// 0 = the default: 8 with the blend prior (whose fill is computed once per mask), a new
+    /// mask every epoch with the others. 1 trains on one fixed mask per clip. (ABI 3.)
+    pub mask_variants: usize,
 }
 
 impl Default for mab_train_options {
@@ -50,6 +54,7 @@ impl Default for mab_train_options {
             lambda: 0.95,
             seed: 0,
             max_steps_per_epoch: 0,
+            mask_variants: 0,
         }
     }
 }
@@ -416,7 +421,10 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
         Normalisation::from_json(&t.file.normalisation)?
     };
     let mut norm = norm;
-    let mut cache = data::MaskCache::default();
+    let mut cache = match o.mask_variants {
+        0 => data::MaskCache::default(),
+        n => data::MaskCache::cycling(n as u64),
+    };
     // The loss's units from the first epoch's windows (and, for a new joint set, whose last
     // layer is new, its output scale).
     let first = data::epoch_windows(

@@ -317,20 +317,38 @@ pub struct MaskedClip {
 }
 
 /// The training masks (and prior fills) of each mask variant, made when first needed.
-/// Without a whole-clip prior every epoch is its own variant and nothing is kept.
+/// By default a whole-clip prior cycles through [`PRIOR_VARIANTS`] variants and any other
+/// prior gives every epoch a variant of its own (and nothing is kept); [`MaskCache::cycling`]
+/// sets the cycle's length for any prior.
 #[derive(Default)]
 pub struct MaskCache {
     variants: std::collections::HashMap<u64, Vec<MaskedClip>>,
+    cycle: Option<u64>,
 }
 
 impl MaskCache {
-    /// The variant an epoch uses.
-    fn variant_of(norm: &Normalisation, epoch: usize) -> u64 {
-        if norm.prior.fill_method().is_some() {
-            epoch as u64 % PRIOR_VARIANTS
-        } else {
-            epoch as u64
+    /// A cache whose epochs cycle through `n` (at least 1) mask variants: epoch `e` uses
+    /// variant `e mod n`, with every prior. The masks are those the default draws for the
+    /// same variants.
+    pub fn cycling(n: u64) -> MaskCache {
+        MaskCache {
+            variants: Default::default(),
+            cycle: Some(n.max(1)),
         }
+    }
+
+    /// The variant an epoch uses.
+    fn variant_of(&self, norm: &Normalisation, epoch: usize) -> u64 {
+        match self.cycle {
+            Some(n) => epoch as u64 % n,
+            None if norm.prior.fill_method().is_some() => epoch as u64 % PRIOR_VARIANTS,
+            None => epoch as u64,
+        }
+    }
+
+    /// Whether made variants are kept (else only the last one is).
+    fn keeps(&self, norm: &Normalisation) -> bool {
+        self.cycle.is_some() || norm.prior.fill_method().is_some()
     }
 
     fn masked(
@@ -353,7 +371,7 @@ impl MaskCache {
                 .zip(fills)
                 .map(|(mask, fill)| MaskedClip { mask, fill })
                 .collect();
-            if norm.prior.fill_method().is_none() {
+            if !self.keeps(norm) {
                 self.variants.clear();
             }
             self.variants.insert(variant, made);
@@ -413,7 +431,7 @@ pub fn epoch_windows(
     seed: u64,
     epoch: usize,
 ) -> Result<Windows> {
-    let variant = MaskCache::variant_of(norm, epoch);
+    let variant = cache.variant_of(norm, epoch);
     let masked = cache.masked(clips, layout, norm, seed, variant)?;
     let mut rng = Rng::new(stream_seed(seed, 1, epoch as u64));
     let mut out = Windows::new(window, layout.points());

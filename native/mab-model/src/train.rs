@@ -92,6 +92,8 @@ pub struct TrainOptions {
     pub f16: bool,
     /// Clip each step's gradients to this global L2 norm (`None`: no clipping).
     pub max_grad_norm: Option<f64>,
+    /// Mask variants the epochs cycle through (`None`: [`data::MaskCache`]'s default).
+    pub mask_variants: Option<u64>,
 }
 
 impl TrainOptions {
@@ -119,6 +121,7 @@ impl TrainOptions {
             max_seconds: None,
             f16: false,
             max_grad_norm: None,
+            mask_variants: None,
         }
     }
 }
@@ -940,7 +943,9 @@ pub fn train(
         )));
     }
     let device = Device::Cpu;
-    let mut cache = data::MaskCache::default();
+    let mut cache = opts
+        .mask_variants
+        .map_or_else(data::MaskCache::default, data::MaskCache::cycling);
     // The loss's units (and a fresh model's output scale) from the first epoch's windows,
     // the same on every start of the run.
     let mut norm = norm;

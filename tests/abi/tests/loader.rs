@@ -25,7 +25,7 @@ fn versions_and_status_names() {
     let version = f!(mab_version: fn() -> *const c_char);
     let name = f!(mab_status_name: fn(u32) -> *const c_char);
     unsafe {
-        assert_eq!(abi(), 2);
+        assert_eq!(abi(), 3);
         assert_eq!(
             CStr::from_ptr(version()).to_str().unwrap(),
             env!("CARGO_PKG_VERSION")
@@ -2943,6 +2943,7 @@ fn fine_tuning_a_new_joint_set() {
         lambda: 0.95,
         seed: 3,
         max_steps_per_epoch: 2,
+        mask_variants: 0,
     };
     let source = load_model(tiny_model_file());
     let frames = 300;
@@ -3202,6 +3203,7 @@ fn measure_throughput() {
         lambda: 0.95,
         seed: 0,
         max_steps_per_epoch: 0,
+        mask_variants: 0,
     };
     let mut t: H = null_mut();
     let mut e = Err::new();

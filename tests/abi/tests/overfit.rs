@@ -2,12 +2,11 @@
 //! (`mab_trainer_new`, `mab_trainer_add_clip`, `mab_trainer_run`): the twin of
 //! native/mab-model/tests/train_overfit.rs. The paper's network, fresh as `mab train` makes it
 //! over the blend prior (dropout 0), fine-tunes on 4 clips of one window each cut from CMU
-//! 01_01, batch 4: every epoch is the same 4 windows, and the blend prior's masks cycle
-//! through `PRIOR_VARIANTS` (8) fixed variants, so epoch `e` and `e + 8` see the same batch.
-//! The loss of the last cycle must fall to 1% of the first cycle's, and, since the loss is in
-//! units of the prior's own error on the first epoch's batch (`LossScales`), the position
-//! term there at the end bounds the fill's RMSE against blend's: total ≤ 0.038 means
-//! `Loss_p` ≤ 0.04, an RMSE at most a fifth of blend's on those masked entries.
+//! 01_01, batch 4, one fixed mask per clip (`mask_variants` 1): every epoch is the same batch.
+//! After 300 steps the loss must be at most 1% of the first, and since the loss is in units
+//! of the prior's own error on that batch (`LossScales`: the prior alone scores 1), a final
+//! total ≤ 0.038 means `Loss_p` ≤ 0.04: an RMSE over the masked entries at most a fifth of
+//! blend's.
 
 #[macro_use]
 mod common;
@@ -16,7 +15,7 @@ use std::ffi::{c_char, c_void};
 use std::ptr::{null, null_mut};
 
 use mab_model::config::Config;
-use mab_model::data::{self, ClipData, PRIOR_VARIANTS};
+use mab_model::data::{self, ClipData};
 use mab_model::preprocess::{Layout, Normalisation, Prior};
 use mab_model::train::{fresh_network, residual_output_scale};
 
@@ -35,7 +34,7 @@ fn model_bytes(clips: &[ClipData], cfg: &Config) -> Vec<u8> {
     norm.prior = Prior::Blend;
     let first = data::epoch_windows(
         clips,
-        &mut Default::default(),
+        &mut data::MaskCache::cycling(1),
         &layout,
         &norm,
         cfg.window,
@@ -74,8 +73,7 @@ fn fine_tuning_through_the_abi_memorises_a_fixed_batch() {
         .map(|k| {
             let mut p = mab_motion::Positions::zeros(cfg.window, whole.points);
             let n = cfg.window * whole.points * 3;
-            p.data
-                .copy_from_slice(&whole.data[k * n..(k + 1) * n]);
+            p.data.copy_from_slice(&whole.data[k * n..(k + 1) * n]);
             ClipData {
                 name: format!("{CLIP}:{k}"),
                 positions: p,
@@ -92,8 +90,7 @@ fn fine_tuning_through_the_abi_memorises_a_fixed_batch() {
         "{}",
         e.text()
     );
-    let cycles = 38;
-    let epochs = cycles * PRIOR_VARIANTS as usize;
+    let epochs = 300;
     let opts = TrainOptions {
         epochs,
         batch: 4,
@@ -101,6 +98,7 @@ fn fine_tuning_through_the_abi_memorises_a_fixed_batch() {
         lambda: 0.95,
         seed: SEED,
         max_steps_per_epoch: 0,
+        mask_variants: 1,
     };
     let mut trainer: H = null_mut();
     let s = unsafe {
@@ -150,18 +148,16 @@ fn fine_tuning_through_the_abi_memorises_a_fixed_batch() {
     };
     assert_eq!(s, OK, "{}", e.text());
     assert_eq!(losses.len(), epochs, "one step per epoch");
-    let v = PRIOR_VARIANTS as usize;
-    let mean = |l: &[f64]| l.iter().sum::<f64>() / l.len() as f64;
-    let (first, last) = (mean(&losses[..v]), mean(&losses[epochs - v..]));
-    let variant0 = losses[epochs - v];
+    let (first, last) = (losses[0], losses[epochs - 1]);
     eprintln!(
-        "ABI fine-tuning: mean loss of the first cycle {first:.4e}, of the last {last:.4e} \
-         ({:.2}%); first batch at the start {:.4e}, at the end {variant0:.4e}",
-        100.0 * last / first,
-        losses[0]
+        "ABI fine-tuning: loss {first:.4e} -> {last:.4e} ({:.2}% of the first)",
+        100.0 * last / first
     );
     assert!(last <= 0.01 * first, "loss {first} -> {last}");
-    assert!(variant0 <= 0.038, "loss on the first batch at the end {variant0}");
+    assert!(
+        last <= 0.038,
+        "final loss {last}: the fill is not 5x better than blend"
+    );
     let free = f!(mab_model_free: fn(H));
     unsafe {
         free(trained);

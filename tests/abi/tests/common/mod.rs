@@ -124,6 +124,7 @@ pub struct TrainOptions {
     pub lambda: f64,
     pub seed: u64,
     pub max_steps_per_epoch: usize,
+    pub mask_variants: usize,
 }
 
 #[repr(C)]
