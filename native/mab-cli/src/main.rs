@@ -1,6 +1,7 @@
 //! `mab`: inspect mocap files, fill gaps in position arrays, and benchmark the fillers.
 
 mod bench;
+mod curve;
 mod fill;
 mod filler;
 mod inspect;
@@ -39,6 +40,8 @@ enum Command {
     Repair(repair::RepairArgs),
     /// Train (or fine-tune) the MAB network on CMU clips, with checkpoints and resume.
     Train(train::TrainArgs),
+    /// Draw a training run's learning curve (its log.csv) as an SVG.
+    Curve(curve::CurveArgs),
 }
 
 fn main() -> ExitCode {
@@ -49,6 +52,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => bench::run(&args),
         Command::Repair(args) => repair::run(&args),
         Command::Train(args) => train::run(&args),
+        Command::Curve(args) => curve::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
