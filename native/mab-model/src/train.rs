@@ -1095,6 +1095,9 @@ pub fn train(
                 return Ok(report);
             }
         }
+        // The checkpoint's precision first, so that the figures below are those of the weights
+        // the checkpoint and the model file hold.
+        round_state(&vm, &mut adam)?;
         let (vl, vp, vb, rmse) = if val.is_empty() {
             (f64::NAN, f64::NAN, f64::NAN, f64::NAN)
         } else {
@@ -1124,7 +1127,6 @@ pub fn train(
                 .collect(),
         };
         history.push(record);
-        round_state(&vm, &mut adam)?;
         // The weights to ship are the best validation epoch's (the last one without
         // validation clips).
         if best.is_none_or(|(_, b)| vl < b || vl.is_nan()) {

@@ -60,7 +60,8 @@ fn measure_step_and_inference() {
         t0.elapsed().as_secs_f64()
     );
     let (vm, mab) = init_varmap(&cfg, 1).unwrap();
-    let space = LossSpace::new(&layout, &norm, &Device::Cpu).unwrap();
+    let scales = mab_model::train::LossScales::measure(&windows, &layout, &norm);
+    let space = LossSpace::new(&layout, &norm, scales, &Device::Cpu).unwrap();
     let vars = {
         let data = vm.data().lock().unwrap();
         let mut names: Vec<&String> = data.keys().collect();

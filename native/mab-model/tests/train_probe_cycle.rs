@@ -79,3 +79,53 @@ fn probe_cycle() {
         }
     }
 }
+
+#[test]
+#[ignore]
+fn probe_activation_scale() {
+    use candle_core::Tensor;
+    let cfg = Config::default();
+    let whole = data::load_clip(&cmu::data_dir(), "01_01", 120.0).unwrap();
+    let clips = vec![ClipData {
+        name: "01_01".into(),
+        positions: whole.clone(),
+    }];
+    let layout = Layout::cmu();
+    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let mut norm = Normalisation::from_training(&layout, &joints, &[&whole]).unwrap();
+    norm.prior = Prior::LinearResidual;
+    let w = data::validation_windows(&clips, &layout, &norm, cfg.window).unwrap();
+    let b = w.gather(&[0, 1, 2, 3]);
+    let (_vm, mab) = fresh_network(&cfg, 1, norm.prior).unwrap();
+    let x = Tensor::from_slice(&b.x, (4 * 64, 93), &Device::Cpu).unwrap();
+    let m = Tensor::from_slice(&b.mask, (4 * 64, 93), &Device::Cpu).unwrap();
+    let mut h = Tensor::cat(&[&x, &m], 1).unwrap();
+    let rms = |t: &Tensor| {
+        t.sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .sqrt()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    eprintln!("input rms {:.3}", rms(&h));
+    for (i, l) in mab.encoder.iter().enumerate() {
+        let z = l.forward(&h).unwrap();
+        h = z.maximum(&(&z * 0.01).unwrap()).unwrap();
+        eprintln!("encoder {i} rms {:.3}", rms(&h));
+    }
+    // How much of the encoder output varies with the input (across frames) vs its mean.
+    let mean = h.mean_keepdim(0).unwrap();
+    let dev = h.broadcast_sub(&mean).unwrap();
+    eprintln!(
+        "encoder output: mean-part rms {:.3}, varying-part rms {:.3}; positions rms {:.3}",
+        rms(&mean),
+        rms(&dev),
+        (0.5f32).sqrt()
+    );
+}
