@@ -115,7 +115,7 @@ def forward_explicit(p, x, mask, cfg):
     dim = nh * hd
     h = h.reshape(b, t, dim)
     if cfg["position"] == "sinusoidal":
-        h = h + sinusoidal(t, dim).to(h.dtype)
+        h = h + cfg.get("position_scale", 1.0) * sinusoidal(t, dim).to(h.dtype)
     # attention.rs: y = x + out_proj(softmax(q kᵀ / √d) v), heads = contiguous channel blocks.
     x2 = h.reshape(b * t, dim)
 
@@ -194,7 +194,7 @@ class Stock(nn.Module):
         for l in self.encoder:
             h = self.act(l(h))
         if self.cfg["position"] == "sinusoidal":
-            h = h + sinusoidal(t, h.shape[2]).to(h.dtype)
+            h = h + self.cfg.get("position_scale", 1.0) * sinusoidal(t, h.shape[2]).to(h.dtype)
         a, _ = self.attention(h, h, h, need_weights=False)
         h, _ = self.bilstm(h + a)
         for i, l in enumerate(self.decoder):

@@ -55,6 +55,10 @@ pub struct Config {
     pub attention_heads: usize,
     pub head_dim: usize,
     pub position: PositionEncoding,
+    /// What the sinusoidal position encodings are multiplied by before they are added to the
+    /// encoder's output. 1 is Vaswani et al.'s; a model file without the field has 1.
+    #[serde(default = "unit_scale")]
+    pub position_scale: f32,
     /// Hidden units per direction of the bidirectional LSTM (its output is twice this).
     pub lstm_hidden: usize,
     /// Dropout probability on the BiLSTM's output, used in training only.
@@ -68,6 +72,10 @@ pub struct Config {
     pub fps: f32,
 }
 
+fn unit_scale() -> f32 {
+    1.0
+}
+
 impl Default for Config {
     fn default() -> Self {
         Config {
@@ -77,6 +85,7 @@ impl Default for Config {
             attention_heads: 4,
             head_dim: 128,
             position: PositionEncoding::Sinusoidal,
+            position_scale: 1.0,
             lstm_hidden: 256,
             dropout: 0.4,
             decoder_hidden: vec![512, 256],
@@ -149,6 +158,12 @@ impl Config {
                 self.attention_heads,
                 self.head_dim,
                 self.model_dim()
+            ));
+        }
+        if !(self.position_scale.is_finite() && self.position_scale >= 0.0) {
+            return bad(format!(
+                "position_scale {} is not a finite number ≥ 0",
+                self.position_scale
             ));
         }
         if self.position == PositionEncoding::Sinusoidal && !self.model_dim().is_multiple_of(2) {

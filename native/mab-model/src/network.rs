@@ -92,22 +92,22 @@ fn activate(x: &Tensor, act: Activation) -> Result<Tensor> {
 
 /// Sinusoidal position encodings `(T, D)`: `sin(t / 10000^(2i/D))` in channel `2i`, `cos` in
 /// `2i + 1`.
-pub fn sinusoidal_positions(t: usize, dim: usize, device: &Device) -> Result<Tensor> {
+pub fn sinusoidal_positions(t: usize, dim: usize, scale: f32, device: &Device) -> Result<Tensor> {
     Ok(Tensor::from_vec(
-        sinusoidal_values(t, dim),
+        sinusoidal_values(t, dim, scale),
         (t, dim),
         device,
     )?)
 }
 
-fn sinusoidal_values(t: usize, dim: usize) -> Vec<f32> {
+fn sinusoidal_values(t: usize, dim: usize, scale: f32) -> Vec<f32> {
     let mut pe = vec![0f32; t * dim];
     for (ti, row) in pe.chunks_exact_mut(dim).enumerate() {
         for i in 0..dim / 2 {
             let freq = (10000f64).powf(-((2 * i) as f64) / dim as f64);
             let a = ti as f64 * freq;
-            row[2 * i] = a.sin() as f32;
-            row[2 * i + 1] = a.cos() as f32;
+            row[2 * i] = a.sin() as f32 * scale;
+            row[2 * i + 1] = a.cos() as f32 * scale;
         }
     }
     pe
@@ -490,7 +490,12 @@ impl Mab {
         let dim = self.cfg.model_dim();
         let mut h = h.reshape((b, t, dim))?;
         if self.cfg.position == PositionEncoding::Sinusoidal {
-            h = h.broadcast_add(&sinusoidal_positions(t, dim, x.device())?)?;
+            h = h.broadcast_add(&sinusoidal_positions(
+                t,
+                dim,
+                self.cfg.position_scale,
+                x.device(),
+            )?)?;
         }
         let h = self.attention.forward(&h)?;
         let mut h = self.bilstm.forward(&h)?;
@@ -1098,7 +1103,7 @@ impl NetOp {
         let inp = cpu_tensor(inp, (n, 2 * c))?;
         let dim = cfg.model_dim();
         let pe = match cfg.position {
-            PositionEncoding::Sinusoidal => Some(sinusoidal_values(t, dim)),
+            PositionEncoding::Sinusoidal => Some(sinusoidal_values(t, dim, cfg.position_scale)),
             PositionEncoding::None => None,
         };
         // Without a tape the positions go into the last encoder layer's pass; the tape keeps

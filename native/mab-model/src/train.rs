@@ -393,36 +393,29 @@ impl LossScales {
     }
 }
 
-/// Per normalised coordinate: the root mean square of the prior's error over the missing
-/// entries of `windows` (the output scale of a fresh model over a residual prior, see
-/// [`Normalisation::output_scale`]). A coordinate never missing there takes the mean square
-/// over all coordinates; every value is floored at 1e-4.
+/// The output scale of a fresh model over a residual prior (see
+/// [`Normalisation::output_scale`]): the root mean square of the prior's error over all the
+/// missing entries of `windows`, normalised units, the same for every coordinate (floored at
+/// 1e-4). One value rather than one per coordinate: a coordinate the first windows rarely hide
+/// got a scale of a thousandth, which capped the corrections the network could make there
+/// when a later mask hid it over a long gap (measured on 4 windows under 8 masks: 200 steps
+/// took the summed loss from 70.6 to 32.9 with per-coordinate scales, to 11.3 with one).
 pub fn residual_output_scale(windows: &Windows) -> Vec<f64> {
     let c = windows.channels;
-    let mut sum = vec![0.0f64; c];
-    let mut count = vec![0.0f64; c];
+    let (mut sum, mut count) = (0.0f64, 0.0f64);
     for ((x, m), t) in windows
         .x
         .chunks_exact(c)
         .zip(windows.mask.chunks_exact(c))
         .zip(windows.target.chunks_exact(c))
     {
-        for k in 0..c {
-            if m[k] == 0.0 {
-                let d = (x[k] - t[k]) as f64;
-                sum[k] += d * d;
-                count[k] += 1.0;
-            }
+        for k in (0..c).filter(|k| m[*k] == 0.0) {
+            let d = (x[k] - t[k]) as f64;
+            sum += d * d;
+            count += 1.0;
         }
     }
-    let all = sum.iter().sum::<f64>() / count.iter().sum::<f64>().max(1.0);
-    sum.iter()
-        .zip(&count)
-        .map(|(s, n)| {
-            let ms = if *n > 0.0 { s / n } else { all };
-            ms.sqrt().max(1e-4)
-        })
-        .collect()
+    vec![(sum / count.max(1.0)).sqrt().max(1e-4); c]
 }
 
 /// Constants of the loss: the de-normalisation, the output scale, the bones and the units.

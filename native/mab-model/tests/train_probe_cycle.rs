@@ -22,10 +22,19 @@ fn probe_cycle() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(8);
-    let cfg = Config {
+    let mut cfg = Config {
         dropout: 0.0,
         ..Config::default()
     };
+    if std::env::var("NOPOS").is_ok() {
+        cfg.position = mab_model::config::PositionEncoding::None;
+    }
+    if let Some(v) = std::env::var("POSSCALE")
+        .ok()
+        .and_then(|s| s.parse::<f32>().ok())
+    {
+        cfg.position_scale = v;
+    }
     let whole = data::load_clip(&cmu::data_dir(), "01_01", 120.0).unwrap();
     let clips: Vec<ClipData> = (0..4)
         .map(|k| {
@@ -55,6 +64,17 @@ fn probe_cycle() {
         .map(|e| data::epoch_windows(&clips, &mut cache, &layout, &norm, cfg.window, 3, e).unwrap())
         .collect();
     let scales = calibrate(&ws[0], &layout, &mut norm, true);
+    if std::env::var("GLOBALSCALE").is_ok() {
+        let ms =
+            norm.output_scale.iter().map(|v| v * v).sum::<f64>() / norm.output_scale.len() as f64;
+        let min = norm
+            .output_scale
+            .iter()
+            .cloned()
+            .fold(f64::INFINITY, f64::min);
+        eprintln!("output scale: rms {:.4}, min {min:.2e}", ms.sqrt());
+        norm.output_scale = vec![ms.sqrt(); norm.output_scale.len()];
+    }
     let space = LossSpace::new(&layout, &norm, scales, &Device::Cpu).unwrap();
     let (vm, mab) = fresh_network(&cfg, 1, norm.prior).unwrap();
     let (mut adam, _) = adam_over(&vm, lr).unwrap();
