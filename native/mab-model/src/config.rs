@@ -56,8 +56,9 @@ pub struct Config {
     pub head_dim: usize,
     pub position: PositionEncoding,
     /// What the sinusoidal position encodings are multiplied by before they are added to the
-    /// encoder's output. 1 is Vaswani et al.'s; a model file without the field has 1.
-    #[serde(default = "unit_scale")]
+    /// encoder's output. 1 is Vaswani et al.'s; a model file without the field has 1 (and 1
+    /// is not written, so the files made before the field stay byte for byte the same).
+    #[serde(default = "unit_scale", skip_serializing_if = "is_unit_scale")]
     pub position_scale: f32,
     /// Hidden units per direction of the bidirectional LSTM (its output is twice this).
     pub lstm_hidden: usize,
@@ -74,6 +75,10 @@ pub struct Config {
 
 fn unit_scale() -> f32 {
     1.0
+}
+
+fn is_unit_scale(v: &f32) -> bool {
+    *v == 1.0
 }
 
 impl Default for Config {
