@@ -155,6 +155,9 @@ pub struct EpochRecord {
     pub train_loss: f64,
     pub train_loss_p: f64,
     pub train_loss_b: f64,
+    /// The prior's loss on the same training batches (see [`StepLoss::prior`]).
+    #[serde(default)]
+    pub train_prior_loss: f64,
     pub val_loss: f64,
     pub val_loss_p: f64,
     pub val_loss_b: f64,
@@ -217,6 +220,10 @@ pub struct StepLoss {
     pub total: f64,
     pub position: f64,
     pub bone: f64,
+    /// The loss of the prior alone (no correction) on the same batch: the loss's units make
+    /// it 1 on the first epoch's windows, but batches differ (a mask that hides a limb over
+    /// a long gap is harder than one that hides a few markers), so progress is the ratio.
+    pub prior: f64,
 }
 
 /// One training step: the network's forward pass (dropout from `dropout` when given), the
@@ -236,10 +243,12 @@ pub fn train_step(
     let (total, lp, lb, _) = loss(&out, &bt, space, lambda)?;
     let grads = total.backward()?;
     adam.step(&grads)?;
+    let prior = loss(&prior_output(&bt, space)?, &bt, space, lambda)?.0;
     Ok(StepLoss {
         total: scalar(&total)?,
         position: scalar(&lp)?,
         bone: scalar(&lb)?,
+        prior: scalar(&prior)?,
     })
 }
 
@@ -530,6 +539,16 @@ pub fn filled(out: &Tensor, batch: &BatchTensors, space: &LossSpace) -> Result<T
     Ok(((out * g)? + (&miss * &batch.x)?)?)
 }
 
+/// The network output that leaves the prior as it is: zero corrections with a residual
+/// prior, the input itself (which holds the prior) otherwise.
+pub fn prior_output(batch: &BatchTensors, space: &LossSpace) -> Result<Tensor> {
+    Ok(if space.residual {
+        (&batch.x * &batch.mask)?
+    } else {
+        batch.x.clone()
+    })
+}
+
 /// The loss of one batch's output (see [`LossScales`]): `(total, Loss_p, Loss_b)` as scalar
 /// tensors, plus the sum of squared errors in metres² over the missing coordinates.
 pub fn loss(
@@ -760,7 +779,7 @@ pub fn log_csv(history: &[EpochRecord]) -> String {
         .map(|r| r.layers.iter().map(|l| l.layer.as_str()).collect())
         .unwrap_or_default();
     let mut text = String::from(
-        "epoch,steps,total_steps,train_loss,train_loss_p,train_loss_b,val_loss,val_loss_p,val_loss_b,val_rmse_mm,val_prior_rmse_mm,seconds",
+        "epoch,steps,total_steps,train_loss,train_loss_p,train_loss_b,val_loss,val_loss_p,val_loss_b,val_rmse_mm,val_prior_rmse_mm,seconds,train_prior_loss",
     );
     for l in &layers {
         text.push_str(&format!(",grad_norm:{l}"));
@@ -771,7 +790,7 @@ pub fn log_csv(history: &[EpochRecord]) -> String {
     text.push('\n');
     for r in history {
         text.push_str(&format!(
-            "{},{},{},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.4},{:.4},{:.2}",
+            "{},{},{},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.4},{:.4},{:.2},{:.8e}",
             r.epoch,
             r.steps,
             r.total_steps,
@@ -783,7 +802,8 @@ pub fn log_csv(history: &[EpochRecord]) -> String {
             r.val_loss_b,
             r.val_rmse_mm,
             r.val_prior_rmse_mm,
-            r.seconds
+            r.seconds,
+            r.train_prior_loss
         ));
         for l in &layers {
             let v = r.layers.iter().find(|x| x.layer == *l).map(|x| x.grad_norm);
@@ -1039,7 +1059,7 @@ pub fn train(
             steps = steps.min(cap.max(1));
         }
         dropout = DropoutRng::new(stream_seed(opts.seed, 2, epoch as u64));
-        let (mut sum_l, mut sum_p, mut sum_b) = (0.0, 0.0, 0.0);
+        let (mut sum_l, mut sum_p, mut sum_b, mut sum_prior) = (0.0, 0.0, 0.0, 0.0);
         let mut layer_sums: Vec<LayerNorms> = Vec::new();
         for (s, chunk) in order.chunks(opts.batch).take(steps).enumerate() {
             let t0 = Instant::now();
@@ -1065,6 +1085,7 @@ pub fn train(
             sum_l += l;
             sum_p += step.position;
             sum_b += step.bone;
+            sum_prior += step.prior;
             let dt = t0.elapsed().as_secs_f64();
             step_time += dt;
             step_count += 1;
@@ -1103,6 +1124,7 @@ pub fn train(
             train_loss: sum_l / n,
             train_loss_p: sum_p / n,
             train_loss_b: sum_b / n,
+            train_prior_loss: sum_prior / n,
             val_loss: vl,
             val_loss_p: vp,
             val_loss_b: vb,

@@ -11,7 +11,7 @@ use mab_model::data::{self, ClipData};
 use mab_model::network::DropoutRng;
 use mab_model::preprocess::{Layout, Normalisation, Prior};
 use mab_model::train::{
-    adam_over, calibrate, fresh_network, loss, train_step, BatchTensors, LossSpace,
+    adam_over, calibrate, fresh_network, loss, prior_output, train_step, BatchTensors, LossSpace,
 };
 use mab_motion::cmu;
 
@@ -63,7 +63,7 @@ fn the_training_step_memorises_a_fixed_batch() {
         (sq.to_scalar::<f32>().unwrap() as f64 / missing).sqrt() * 1000.0
     };
     let net = rmse(&mab.forward(&bt.x, &bt.mask, None).unwrap());
-    let blend = rmse(&(&bt.x * &bt.mask).unwrap());
+    let blend = rmse(&prior_output(&bt, &space).unwrap());
     let (first, last) = (losses[0], *losses.last().unwrap());
     eprintln!(
         "loss {first:.4e} -> {last:.4e} ({:.2}% of the first); RMSE over the masked entries: \
