@@ -241,6 +241,22 @@ impl Log {
                     .push(Series::new(label, ys, colour, Dash::Solid));
             }
         }
+        // The prior's own loss on the same training batches (batches differ in difficulty, so
+        // progress is the gap between this and the training loss). Older logs lack it, and
+        // their records read 0: not a measurement.
+        if let Some(mut ys) = col("train_prior_loss") {
+            ys.iter_mut()
+                .filter(|v| **v <= 0.0)
+                .for_each(|v| *v = f64::NAN);
+            if ys.iter().any(|v| v.is_finite()) {
+                loss.series.push(Series::new(
+                    "prior, same training batches",
+                    ys,
+                    GREY,
+                    Dash::Dashed,
+                ));
+            }
+        }
         loss.reference = Some((1.0, "prior"));
         loss.best = self
             .best()
@@ -515,7 +531,23 @@ fn draw_panel(
         .y_label_area_size(Y_LABEL_W)
         .build_cartesian_2d(ctx.x.clone(), y.clone())
         .map_err(err)?;
-    let y_label = |v: &f64| if y.sci { fmt_sci(*v) } else { fmt_num(*v) };
+    // On a linear axis the ticks' spacing sets the decimals (a range of 18.55–18.60 mm needs
+    // two, which three significant figures would round away).
+    let step = y
+        .bold
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .fold(f64::INFINITY, f64::min);
+    let decimals = if !y.log && step.is_finite() && step > 0.0 {
+        Some((-step.log10().floor()).max(0.0) as usize)
+    } else {
+        None
+    };
+    let y_label = |v: &f64| match (y.sci, decimals) {
+        (true, _) => fmt_sci(*v),
+        (false, Some(d)) if d > 0 => format!("{v:.d$}"),
+        _ => fmt_num(*v),
+    };
     let mut mesh = chart.configure_mesh();
     mesh.x_label_formatter(&|v| fmt_steps(*v))
         .y_label_formatter(&y_label)

@@ -171,6 +171,10 @@ pub struct EpochRecord {
     /// corrects).
     #[serde(default)]
     pub val_prior_rmse_mm: f64,
+    /// The RMS of the network's correction (its fill minus its prior's) over the same
+    /// entries, millimetres: 0 for a network that leaves the prior as it is.
+    #[serde(default)]
+    pub val_correction_rms_mm: f64,
     /// Per layer ([`layer_of`]), the mean over the epoch's steps of the gradient's L2 norm
     /// and of the update's norm over the weights' norm.
     #[serde(default)]
@@ -582,17 +586,19 @@ fn scalar(t: &Tensor) -> Result<f64> {
     Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
 }
 
-/// Validation over fixed windows, no dropout: `(loss, Loss_p, Loss_b, RMSE mm)`, each the mean
-/// over every missing entry / weighted bone of the set.
+/// Validation over fixed windows, no dropout: `(loss, Loss_p, Loss_b, RMSE mm, correction RMS
+/// mm)`, each the mean over every missing entry / weighted bone of the set. The correction is
+/// how far the network moves the missing entries from its prior.
 pub fn validate(
     mab: &Mab,
     windows: &Windows,
     space: &LossSpace,
     lambda: f64,
     batch: usize,
-) -> Result<(f64, f64, f64, f64)> {
+) -> Result<(f64, f64, f64, f64, f64)> {
     let device = Device::Cpu;
     let (mut sp, mut sb, mut sm, mut np, mut nb) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let mut sc = 0.0;
     let idx: Vec<usize> = (0..windows.len()).collect();
     for chunk in idx.chunks(batch.max(1)) {
         let b = windows.gather(chunk);
@@ -602,6 +608,10 @@ pub fn validate(
         sp += scalar(&lp)? * bt.missing.max(1.0);
         sb += scalar(&lb)? * bt.weighted_bones.max(1.0);
         sm += scalar(&sq)?;
+        let moved = (filled(&out, &bt, space)? - filled(&prior_output(&bt, space)?, &bt, space)?)?
+            .broadcast_mul(&space.scale)?
+            .broadcast_mul(&bt.metres)?;
+        sc += scalar(&moved.sqr()?.sum_all()?)?;
         np += bt.missing;
         nb += bt.weighted_bones;
     }
@@ -612,6 +622,7 @@ pub fn validate(
         lp,
         lb,
         (sm / np.max(1.0)).sqrt() * 1000.0,
+        (sc / np.max(1.0)).sqrt() * 1000.0,
     ))
 }
 
@@ -779,7 +790,7 @@ pub fn log_csv(history: &[EpochRecord]) -> String {
         .map(|r| r.layers.iter().map(|l| l.layer.as_str()).collect())
         .unwrap_or_default();
     let mut text = String::from(
-        "epoch,steps,total_steps,train_loss,train_loss_p,train_loss_b,val_loss,val_loss_p,val_loss_b,val_rmse_mm,val_prior_rmse_mm,seconds,train_prior_loss",
+        "epoch,steps,total_steps,train_loss,train_loss_p,train_loss_b,val_loss,val_loss_p,val_loss_b,val_rmse_mm,val_prior_rmse_mm,seconds,train_prior_loss,val_correction_rms_mm",
     );
     for l in &layers {
         text.push_str(&format!(",grad_norm:{l}"));
@@ -790,7 +801,7 @@ pub fn log_csv(history: &[EpochRecord]) -> String {
     text.push('\n');
     for r in history {
         text.push_str(&format!(
-            "{},{},{},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.4},{:.4},{:.2},{:.8e}",
+            "{},{},{},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.8e},{:.4},{:.4},{:.2},{:.8e},{:.4}",
             r.epoch,
             r.steps,
             r.total_steps,
@@ -803,7 +814,8 @@ pub fn log_csv(history: &[EpochRecord]) -> String {
             r.val_rmse_mm,
             r.val_prior_rmse_mm,
             r.seconds,
-            r.train_prior_loss
+            r.train_prior_loss,
+            r.val_correction_rms_mm
         ));
         for l in &layers {
             let v = r.layers.iter().find(|x| x.layer == *l).map(|x| x.grad_norm);
@@ -1112,8 +1124,8 @@ pub fn train(
         // The checkpoint's precision first, so that the figures below are those of the weights
         // the checkpoint and the model file hold.
         round_state(&vm, &mut adam)?;
-        let (vl, vp, vb, rmse) = if val.is_empty() {
-            (f64::NAN, f64::NAN, f64::NAN, f64::NAN)
+        let (vl, vp, vb, rmse, moved) = if val.is_empty() {
+            (f64::NAN, f64::NAN, f64::NAN, f64::NAN, f64::NAN)
         } else {
             validate(&mab, &val, &space, opts.lambda, opts.batch)?
         };
@@ -1132,6 +1144,7 @@ pub fn train(
             seconds: epoch_start.elapsed().as_secs_f64(),
             total_steps: adam.step as usize,
             val_prior_rmse_mm: val_prior_rmse,
+            val_correction_rms_mm: moved,
             layers: layer_sums
                 .into_iter()
                 .map(|l| LayerNorms {

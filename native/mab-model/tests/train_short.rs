@@ -175,6 +175,8 @@ fn resume_continues_exactly_and_cancel_keeps_the_checkpoint() {
             (ra.val_loss_b, rb.val_loss_b),
             (ra.val_rmse_mm, rb.val_rmse_mm),
             (ra.val_prior_rmse_mm, rb.val_prior_rmse_mm),
+            (ra.val_correction_rms_mm, rb.val_correction_rms_mm),
+            (ra.train_prior_loss, rb.train_prior_loss),
         ] {
             assert!(close(x, y), "epoch {}: {x} vs {y}", ra.epoch);
         }
