@@ -149,3 +149,49 @@ fn probe_activation_scale() {
         (0.5f32).sqrt()
     );
 }
+
+/// A small network over the linear prior on the whole training set: does it beat linear
+/// interpolation on the validation clips within a few hundred steps?
+#[test]
+#[ignore]
+fn probe_small_network_full_data() {
+    use mab_model::train::{train, TrainOptions};
+    let lr: f64 = std::env::var("LR")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1e-3);
+    let dir = std::env::temp_dir().join(format!("mab-probe-small-{}", std::process::id()));
+    let mut o = TrainOptions::new(cmu::data_dir(), dir.join("m.safetensors"), dir.join("ckpt"));
+    o.config = Config {
+        encoder_hidden: vec![128, 128],
+        attention_heads: 2,
+        head_dim: 64,
+        lstm_hidden: 64,
+        decoder_hidden: vec![128],
+        dropout: 0.0,
+        ..Config::default()
+    };
+    o.prior = match std::env::var("PRIOR").as_deref() {
+        Ok("zero") => Prior::Zero,
+        Ok("linear") => Prior::Linear,
+        Ok("blend") => Prior::Blend,
+        _ => Prior::LinearResidual,
+    };
+    o.lr = lr;
+    o.batch = 32;
+    o.epochs = 12;
+    o.max_steps_per_epoch = Some(25);
+    let r = train(&o, &mut |_| true).unwrap();
+    for h in &r.history {
+        eprintln!(
+            "step {} train {:.4} (prior {:.4}) val RMSE {:.3} mm (prior {:.3}) correction {:.3} mm",
+            h.total_steps,
+            h.train_loss,
+            h.train_prior_loss,
+            h.val_rmse_mm,
+            h.val_prior_rmse_mm,
+            h.val_correction_rms_mm
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
