@@ -1,4 +1,9 @@
-//! Probe (ignored): 4 one-window clips under the blend prior's 8 mask variants, cycled.
+//! Training probes (`#[ignore]`; run by hand with `--ignored --nocapture`, settings from the
+//! environment): 4 one-window clips under the blend prior's 8 cycling mask variants
+//! (`probe_cycle`: LR, CYCLES, VARIANTS, PRIOR, NOPOS, POSSCALE, CLIP, GLOBALSCALE), the
+//! encoder's activation scale at initialisation (`probe_activation_scale`), and a small network
+//! over the whole training set (`probe_small_network_full_data`: LR, PRIOR). Their figures are
+//! in docs/MODEL_CARD.md.
 use candle_core::Device;
 use mab_model::config::Config;
 use mab_model::data::{self, ClipData};
@@ -7,21 +12,31 @@ use mab_model::preprocess::{Layout, Normalisation, Prior};
 use mab_model::train::{adam_over, calibrate, fresh_network, train_step, LossSpace};
 use mab_motion::cmu;
 
+/// The environment variable `name` parsed, or `default`.
+fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default)
+}
+
+/// The prior named by `PRIOR` (zero, linear, linres, blend), or `default`.
+fn env_prior(default: Prior) -> Prior {
+    match std::env::var("PRIOR").as_deref() {
+        Ok("zero") => Prior::Zero,
+        Ok("linear") => Prior::Linear,
+        Ok("linres") => Prior::LinearResidual,
+        Ok("blend") => Prior::Blend,
+        _ => default,
+    }
+}
+
 #[test]
 #[ignore]
 fn probe_cycle() {
-    let lr: f64 = std::env::var("LR")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1e-3);
-    let cycles: usize = std::env::var("CYCLES")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(38);
-    let variants: usize = std::env::var("VARIANTS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(8);
+    let lr: f64 = env_or("LR", 1e-3);
+    let cycles: usize = env_or("CYCLES", 38);
+    let variants: usize = env_or("VARIANTS", 8);
     let mut cfg = Config {
         dropout: 0.0,
         ..Config::default()
@@ -29,12 +44,7 @@ fn probe_cycle() {
     if std::env::var("NOPOS").is_ok() {
         cfg.position = mab_model::config::PositionEncoding::None;
     }
-    if let Some(v) = std::env::var("POSSCALE")
-        .ok()
-        .and_then(|s| s.parse::<f32>().ok())
-    {
-        cfg.position_scale = v;
-    }
+    cfg.position_scale = env_or("POSSCALE", cfg.position_scale);
     let whole = data::load_clip(&cmu::data_dir(), "01_01", 120.0).unwrap();
     let clips: Vec<ClipData> = (0..4)
         .map(|k| {
@@ -53,12 +63,7 @@ fn probe_cycle() {
         .map(|s| s.to_string())
         .collect();
     let mut norm = Normalisation::from_training(&layout, &joints, &[&whole]).unwrap();
-    norm.prior = match std::env::var("PRIOR").as_deref() {
-        Ok("zero") => Prior::Zero,
-        Ok("linear") => Prior::Linear,
-        Ok("linres") => Prior::LinearResidual,
-        _ => Prior::Blend,
-    };
+    norm.prior = env_prior(Prior::Blend);
     let mut cache = Default::default();
     let ws: Vec<_> = (0..variants)
         .map(|e| data::epoch_windows(&clips, &mut cache, &layout, &norm, cfg.window, 3, e).unwrap())
@@ -156,10 +161,7 @@ fn probe_activation_scale() {
 #[ignore]
 fn probe_small_network_full_data() {
     use mab_model::train::{train, TrainOptions};
-    let lr: f64 = std::env::var("LR")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1e-3);
+    let lr: f64 = env_or("LR", 1e-3);
     let dir = std::env::temp_dir().join(format!("mab-probe-small-{}", std::process::id()));
     let mut o = TrainOptions::new(cmu::data_dir(), dir.join("m.safetensors"), dir.join("ckpt"));
     o.config = Config {
@@ -171,12 +173,7 @@ fn probe_small_network_full_data() {
         dropout: 0.0,
         ..Config::default()
     };
-    o.prior = match std::env::var("PRIOR").as_deref() {
-        Ok("zero") => Prior::Zero,
-        Ok("linear") => Prior::Linear,
-        Ok("blend") => Prior::Blend,
-        _ => Prior::LinearResidual,
-    };
+    o.prior = env_prior(Prior::LinearResidual);
     o.lr = lr;
     o.batch = 32;
     o.epochs = 12;
