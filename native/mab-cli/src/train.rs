@@ -41,9 +41,11 @@ pub struct TrainArgs {
     #[arg(long)]
     steps_per_epoch: Option<usize>,
     /// What a fresh network sees in a missing entry: zero, linear, linear-residual or blend
-    /// (the classical blend fill, which the network corrects).
-    #[arg(long, default_value = "blend")]
-    prior: String,
+    /// (the classical blend fill, which the network corrects); default blend. With --init, a
+    /// prior other than the model's switches it (e.g. a direct model to a correction over
+    /// blend: its last layer is scaled down and its output scale measured anew).
+    #[arg(long)]
+    prior: Option<String>,
     /// Start no epoch after this many minutes; the best epoch so far is written.
     #[arg(long)]
     max_minutes: Option<f64>,
@@ -114,13 +116,10 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     if let Some(v) = &args.validation {
         opts.validation = v.clone();
     }
-    opts.prior = serde_json::from_value(serde_json::Value::String(args.prior.replace('-', "_")))
-        .map_err(|_| {
-            format!(
-                "unknown prior {:?} (zero, linear, linear-residual or blend)",
-                args.prior
-            )
-        })?;
+    let prior = args.prior.as_deref().unwrap_or("blend");
+    opts.prior = serde_json::from_value(serde_json::Value::String(prior.replace('-', "_")))
+        .map_err(|_| format!("unknown prior {prior:?} (zero, linear, linear-residual or blend)"))?;
+    opts.switch_prior = args.prior.is_some() && args.init.is_some();
     opts.init = args.init.as_deref().map(|s| match s {
         "default" => Init::Default,
         path => Init::File(PathBuf::from(path)),

@@ -94,6 +94,10 @@ pub struct TrainOptions {
     pub max_grad_norm: Option<f64>,
     /// Mask variants the epochs cycle through (`None`: [`data::MaskCache`]'s default).
     pub mask_variants: Option<u64>,
+    /// With `init`: switch the model to `prior` when its own differs (e.g. from a model that
+    /// predicts positions to a correction over `blend`). Its last layer is then scaled down
+    /// as a fresh network's is, and its output scale measured anew on the first windows.
+    pub switch_prior: bool,
 }
 
 impl TrainOptions {
@@ -122,6 +126,7 @@ impl TrainOptions {
             f16: false,
             max_grad_norm: None,
             mask_variants: None,
+            switch_prior: false,
         }
     }
 }
@@ -853,6 +858,8 @@ struct Start {
     adam: Option<(usize, HashMap<String, Tensor>)>,
     meta: Option<CheckpointMeta>,
     init_record: String,
+    /// The starting model was switched to another prior ([`TrainOptions::switch_prior`]).
+    switched: bool,
 }
 
 fn model_start(
@@ -883,17 +890,27 @@ fn model_start(
             mab,
             adam: Some((meta.adam_t, tensors)),
             init_record: "resumed".into(),
+            switched: false,
             meta: Some(meta),
         });
     }
     match &opts.init {
         Some(init) => {
             let (file, mab, vm) = load_init(init)?;
-            let norm = Normalisation::from_json(&file.normalisation)?;
-            let record = match init {
+            let mut norm = Normalisation::from_json(&file.normalisation)?;
+            let mut record = match init {
                 Init::Default => "the embedded default model".to_string(),
                 Init::File(p) => p.display().to_string(),
             };
+            let switched = opts.switch_prior && norm.prior != opts.prior;
+            if switched {
+                record = format!("{record}, prior {:?} -> {:?}", norm.prior, opts.prior);
+                norm.prior = opts.prior;
+                norm.output_scale.clear();
+                if opts.prior.residual() {
+                    shrink_output_layer(&vm, &file.config)?;
+                }
+            }
             Ok(Start {
                 cfg: file.config.clone(),
                 norm,
@@ -902,6 +919,7 @@ fn model_start(
                 adam: None,
                 meta: None,
                 init_record: record,
+                switched,
             })
         }
         None => {
@@ -917,6 +935,7 @@ fn model_start(
                 adam: None,
                 meta: None,
                 init_record: format!("seeded ({})", opts.seed),
+                switched: false,
             })
         }
     }
@@ -960,6 +979,7 @@ pub fn train(
         adam: adam_state,
         meta,
         init_record,
+        switched,
     } = start;
     if cfg.points != layout.points() {
         return Err(Error::Config(format!(
@@ -983,7 +1003,8 @@ pub fn train(
         opts.seed,
         0,
     )?;
-    let fresh = meta.is_none() && opts.init.is_none();
+    // A fresh model, or one switched to another prior, measures its output scale.
+    let fresh = meta.is_none() && (opts.init.is_none() || switched);
     let scales = calibrate(&first, &layout, &mut norm, fresh);
     drop(first);
     let space = LossSpace::new(&layout, &norm, scales, &device)?;

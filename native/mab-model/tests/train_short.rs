@@ -209,3 +209,44 @@ fn resume_continues_exactly_and_cancel_keeps_the_checkpoint() {
     std::fs::remove_dir_all(&whole).ok();
     std::fs::remove_dir_all(&parts).ok();
 }
+
+#[test]
+fn init_can_switch_a_direct_model_to_a_residual_prior() {
+    use mab_model::preprocess::{Normalisation, Prior};
+    let dir = scratch("switch");
+    // A model that predicts positions from the linear fill, a few steps in: far from the
+    // linear fill's own accuracy.
+    let mut direct = options(&dir, 1);
+    direct.prior = Prior::Linear;
+    direct.max_steps_per_epoch = Some(4);
+    let d = train(&direct, &mut |_| true).unwrap();
+    // Switched to a correction over the same fill: it starts near the fill's accuracy.
+    let mut tune = options(&dir, 1);
+    tune.checkpoint_dir = dir.join("tune");
+    tune.out = dir.join("switched.safetensors");
+    tune.init = Some(Init::File(d.out.clone().unwrap()));
+    tune.prior = Prior::LinearResidual;
+    tune.switch_prior = true;
+    tune.max_steps_per_epoch = Some(2);
+    let t = train(&tune, &mut |_| true).unwrap();
+    let (file, _, _) = mab_model::modelfile::load(t.out.as_ref().unwrap()).unwrap();
+    let norm = Normalisation::from_json(&file.normalisation).unwrap();
+    assert_eq!(norm.prior, Prior::LinearResidual);
+    assert_eq!(norm.output_scale.len(), 93);
+    let direct_val = d.history[0].val_loss;
+    assert!(
+        t.initial_val_loss < 0.5 * direct_val,
+        "switched model starts at {} (the direct one ended at {direct_val})",
+        t.initial_val_loss
+    );
+    // Without the switch the file's prior is kept.
+    let mut keep = tune.clone();
+    keep.switch_prior = false;
+    keep.checkpoint_dir = dir.join("keep");
+    keep.out = dir.join("kept.safetensors");
+    let k = train(&keep, &mut |_| true).unwrap();
+    let (file, _, _) = mab_model::modelfile::load(k.out.as_ref().unwrap()).unwrap();
+    let norm = Normalisation::from_json(&file.normalisation).unwrap();
+    assert_eq!(norm.prior, Prior::Linear);
+    std::fs::remove_dir_all(&dir).ok();
+}
