@@ -175,7 +175,7 @@ class Job:
     def status_line(self):
         if self.running:
             return (f"epoch {self.epoch + 1}/{self.epochs}, step {self.step} "
-                    f"(~{self.steps_estimate}), loss {self.loss:.4g}")
+                    f"(~{self.steps_estimate}), loss {self.loss:.4g} (the prior alone: 1)")
         return self.message
 
 
