@@ -431,7 +431,8 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
         &t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, 0,
     )?;
     let scales = calibrate(&first, &t.layout, &mut norm, t.new_set);
-    drop(first);
+    // Epoch 0 trains on these windows.
+    let mut first = Some(first);
     let space = LossSpace::new(&t.layout, &norm, scales, &Device::Cpu)?;
     let vars = {
         let data = vm
@@ -446,9 +447,12 @@ fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> 
     adam.eps = ::mab_model::train::ADAM_EPSILON;
     let mut history = Vec::new();
     for epoch in 0..o.epochs {
-        let windows = data::epoch_windows(
-            &t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, epoch,
-        )?;
+        let windows = match first.take().filter(|_| epoch == 0) {
+            Some(w) => w,
+            None => data::epoch_windows(
+                &t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, epoch,
+            )?,
+        };
         if windows.is_empty() {
             return Err(Fail::new(
                 mab_status::NothingObserved,

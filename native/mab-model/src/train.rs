@@ -277,23 +277,10 @@ pub fn calibrate(
 
 /// The prior's RMSE over `windows`' missing coordinates, millimetres.
 pub fn prior_rmse_mm(windows: &Windows, norm: &Normalisation) -> f64 {
-    let c = windows.channels;
     let (mut sum, mut n) = (0.0f64, 0.0f64);
-    for (r, ((x, m), t)) in windows
-        .x
-        .chunks_exact(c)
-        .zip(windows.mask.chunks_exact(c))
-        .zip(windows.target.chunks_exact(c))
-        .enumerate()
-    {
-        let metres = windows.metres_per_unit[r / windows.window] as f64;
-        for k in 0..c {
-            if m[k] == 0.0 {
-                let d = (x[k] as f64 - t[k] as f64) * norm.scale[k] * metres;
-                sum += d * d;
-                n += 1.0;
-            }
-        }
+    for (w, k, d) in prior_errors(windows) {
+        sum += (d * norm.scale[k] * windows.metres_per_unit[w] as f64).powi(2);
+        n += 1.0;
     }
     (sum / n.max(1.0)).sqrt() * 1000.0
 }
@@ -362,13 +349,35 @@ fn to_local(v: &[f32], norm: &Normalisation, c: usize) -> f64 {
     norm.decode(c, v[c] as f64)
 }
 
+/// Every missing entry of `windows`: its window, its coordinate and the prior's error there
+/// (input minus ground truth), normalised units.
+fn prior_errors(windows: &Windows) -> impl Iterator<Item = (usize, usize, f64)> + '_ {
+    let c = windows.channels.max(1);
+    let per_window = windows.window * c;
+    windows
+        .mask
+        .iter()
+        .enumerate()
+        .filter(|(_, m)| **m == 0.0)
+        .map(move |(i, _)| {
+            let d = windows.x[i] as f64 - windows.target[i] as f64;
+            (i / per_window.max(1), i % c, d)
+        })
+}
+
 impl LossScales {
     /// The prior's errors over `windows` (what the network's input holds where entries are
     /// missing, against the ground truth). Floored so that a set the prior fills perfectly
     /// still gives finite losses.
     pub fn measure(windows: &Windows, layout: &Layout, norm: &Normalisation) -> LossScales {
         let c = windows.channels;
-        let (mut sp, mut np, mut sb, mut nb) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        // Position: the decoded difference is the normalised one times the coordinate's scale.
+        let (mut sp, mut np) = (0.0f64, 0.0f64);
+        for (_, k, d) in prior_errors(windows) {
+            sp += (d * norm.scale[k]).powi(2);
+            np += 1.0;
+        }
+        let (mut sb, mut nb) = (0.0f64, 0.0f64);
         let bones: Vec<(usize, usize)> = layout
             .parents
             .iter()
@@ -379,13 +388,7 @@ impl LossScales {
         for r in 0..rows {
             let x = &windows.x[r * c..(r + 1) * c];
             let m = &windows.mask[r * c..(r + 1) * c];
-            let t = &windows.target[r * c..(r + 1) * c];
             let w = r / windows.window;
-            for (k, _) in m.iter().enumerate().filter(|(_, m)| **m == 0.0) {
-                let d = to_local(x, norm, k) - to_local(t, norm, k);
-                sp += d * d;
-                np += 1.0;
-            }
             for &(j, p) in &bones {
                 if m[j * 3] != 0.0 && m[p * 3] != 0.0 {
                     continue;
@@ -419,21 +422,12 @@ impl LossScales {
 /// when a later mask hid it over a long gap (measured on 4 windows under 8 masks: 200 steps
 /// took the summed loss from 70.6 to 32.9 with per-coordinate scales, to 11.3 with one).
 pub fn residual_output_scale(windows: &Windows) -> Vec<f64> {
-    let c = windows.channels;
     let (mut sum, mut count) = (0.0f64, 0.0f64);
-    for ((x, m), t) in windows
-        .x
-        .chunks_exact(c)
-        .zip(windows.mask.chunks_exact(c))
-        .zip(windows.target.chunks_exact(c))
-    {
-        for k in (0..c).filter(|k| m[*k] == 0.0) {
-            let d = (x[k] - t[k]) as f64;
-            sum += d * d;
-            count += 1.0;
-        }
+    for (_, _, d) in prior_errors(windows) {
+        sum += d * d;
+        count += 1.0;
     }
-    vec![(sum / count.max(1.0)).sqrt().max(1e-4); c]
+    vec![(sum / count.max(1.0)).sqrt().max(1e-4); windows.channels]
 }
 
 /// Constants of the loss: the de-normalisation, the output scale, the bones and the units.
@@ -858,8 +852,9 @@ struct Start {
     adam: Option<(usize, HashMap<String, Tensor>)>,
     meta: Option<CheckpointMeta>,
     init_record: String,
-    /// The starting model was switched to another prior ([`TrainOptions::switch_prior`]).
-    switched: bool,
+    /// The model's output scale is to be measured on the first windows: a seeded model, or
+    /// one switched to another prior ([`TrainOptions::switch_prior`]).
+    new_output_scale: bool,
 }
 
 fn model_start(
@@ -890,7 +885,7 @@ fn model_start(
             mab,
             adam: Some((meta.adam_t, tensors)),
             init_record: "resumed".into(),
-            switched: false,
+            new_output_scale: false,
             meta: Some(meta),
         });
     }
@@ -919,7 +914,7 @@ fn model_start(
                 adam: None,
                 meta: None,
                 init_record: record,
-                switched,
+                new_output_scale: switched,
             })
         }
         None => {
@@ -935,7 +930,7 @@ fn model_start(
                 adam: None,
                 meta: None,
                 init_record: format!("seeded ({})", opts.seed),
-                switched: false,
+                new_output_scale: true,
             })
         }
     }
@@ -979,7 +974,7 @@ pub fn train(
         adam: adam_state,
         meta,
         init_record,
-        switched,
+        new_output_scale,
     } = start;
     if cfg.points != layout.points() {
         return Err(Error::Config(format!(
@@ -1003,10 +998,9 @@ pub fn train(
         opts.seed,
         0,
     )?;
-    // A fresh model, or one switched to another prior, measures its output scale.
-    let fresh = meta.is_none() && (opts.init.is_none() || switched);
-    let scales = calibrate(&first, &layout, &mut norm, fresh);
-    drop(first);
+    let scales = calibrate(&first, &layout, &mut norm, new_output_scale);
+    // Epoch 0 trains on these windows (a resumed run starts later and drops them).
+    let mut first = Some(first);
     let space = LossSpace::new(&layout, &norm, scales, &device)?;
     let (mut adam, adam_names) = adam_over(&vm, opts.lr)?;
     adam.max_grad_norm = opts.max_grad_norm;
@@ -1070,15 +1064,18 @@ pub fn train(
             break;
         }
         let epoch_start = Instant::now();
-        let windows = data::epoch_windows(
-            &dataset.train,
-            &mut cache,
-            &layout,
-            &norm,
-            cfg.window,
-            opts.seed,
-            epoch,
-        )?;
+        let windows = match first.take().filter(|_| epoch == 0) {
+            Some(w) => w,
+            None => data::epoch_windows(
+                &dataset.train,
+                &mut cache,
+                &layout,
+                &norm,
+                cfg.window,
+                opts.seed,
+                epoch,
+            )?,
+        };
         if windows.is_empty() {
             return Err(Error::Invalid(format!(
                 "no training windows of {} frames",
