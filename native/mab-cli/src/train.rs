@@ -65,6 +65,14 @@ pub struct TrainArgs {
     /// Clip each step's gradients to this global L2 norm.
     #[arg(long)]
     max_grad_norm: Option<f64>,
+    /// Classical fills a fresh network also sees, as extra input channels beside its prior
+    /// (comma-separated: linear, spline, pca, blend), so it can pick between them per joint.
+    #[arg(long, value_delimiter = ',')]
+    stack: Option<Vec<String>>,
+    /// Benchmark settings the training and validation masks draw from: `mixed` (protocols A,
+    /// B and C) or `ab` (the paper's A and B only). Pass the same value when resuming.
+    #[arg(long, default_value = "mixed")]
+    masks: String,
     /// Store the model file's weights as f16 (half the size).
     #[arg(long)]
     f16: bool,
@@ -111,6 +119,17 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.f16 = args.f16;
     opts.max_grad_norm = args.max_grad_norm;
     opts.mask_variants = args.mask_variants;
+    opts.masks = mab_model::data::MaskFamily::parse(&args.masks)
+        .ok_or_else(|| format!("unknown --masks {:?} (mixed or ab)", args.masks))?;
+    opts.stacked = args
+        .stack
+        .iter()
+        .flatten()
+        .map(|m| {
+            m.parse::<mab_motion::fill::Method>()
+                .map_err(|e| e.to_string())
+        })
+        .collect::<Result<_, _>>()?;
     opts.clips = args.clips.clone();
     opts.config.dropout = args.dropout;
     if let Some(v) = &args.validation {

@@ -5,6 +5,9 @@
 //! - Input per frame: `points × 3` normalised positions with missing entries zeroed, then
 //!   `points × 3` mask channels (1 = observed). The paper only multiplies the mask into the
 //!   positions; with the mask as input a zero can never be mistaken for a position.
+//!   Optionally (`stacked`, issue 11) classical fills follow as more groups of `points × 3`,
+//!   each as its difference from the prior, and the network outputs a mixing weight per fill
+//!   and channel beside its correction.
 //! - Activation: LeakyReLU with slope 0.01 after every encoder layer and every decoder layer but
 //!   the last, which is linear (positions are normalised to [−1, 1] but a linear output does not
 //!   saturate near the edges the way tanh would).
@@ -71,6 +74,17 @@ pub struct Config {
     pub window: usize,
     /// Capture rate the model was trained at (frames per second).
     pub fps: f32,
+    /// Extra input groups of `points × coords` channels after the mask: the classical fills
+    /// the model's normalisation names in `stacked` (each as its difference from the
+    /// prior). The network then also outputs one mixing weight per fill and channel, so it
+    /// can move each missing entry toward whichever fill it trusts there (see
+    /// `train::filled`). 0 (the paper's input and output, and not written) by default.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub stacked: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 fn unit_scale() -> f32 {
@@ -97,23 +111,31 @@ impl Default for Config {
             activation: Activation::LeakyRelu { slope: 0.01 },
             window: 64,
             fps: 120.0,
+            stacked: 0,
         }
     }
 }
 
 impl Config {
-    /// Position channels per frame (`points × coords`), which is also the output width.
+    /// Position channels per frame (`points × coords`).
     pub fn channels(&self) -> usize {
         self.points * self.coords
     }
 
-    /// Input width per frame: positions then mask channels.
+    /// Input width per frame of the first layer: positions, mask channels, then the
+    /// stacked fills.
     pub fn input_dim(&self) -> usize {
-        2 * self.channels()
+        (2 + self.stacked) * self.channels()
+    }
+
+    /// Width per frame of the position input [`crate::network::Mab::forward`] takes: the
+    /// positions, then the stacked fills.
+    pub fn position_input(&self) -> usize {
+        (1 + self.stacked) * self.channels()
     }
 
     pub fn output_dim(&self) -> usize {
-        self.channels()
+        (1 + self.stacked) * self.channels()
     }
 
     /// Width of the attention (and of the encoder's last layer).
@@ -215,7 +237,7 @@ impl Config {
             Some(())
         };
         let channels = self.points.checked_mul(self.coords)?;
-        let mut w = channels.checked_mul(2)?;
+        let mut w = channels.checked_mul(self.stacked.checked_add(2)?)?;
         for &h in &self.encoder_hidden {
             dense(w, h)?;
             w = h;
@@ -225,7 +247,8 @@ impl Config {
             dense(d, d)?;
         }
         w = self.lstm_hidden.checked_mul(2)?;
-        for &o in self.decoder_hidden.iter().chain([&channels]) {
+        let out = channels.checked_mul(self.stacked.checked_add(1)?)?;
+        for &o in self.decoder_hidden.iter().chain([&out]) {
             dense(w, o)?;
             w = o;
         }

@@ -15,7 +15,7 @@ use mab_motion::masks::{self, HardCase, Rng};
 use mab_motion::{amc, asf, cmu, kinematics, Mask, Positions};
 
 use crate::error::{Error, Result};
-use crate::preprocess::{bone_lengths, clip_transform, prior_fill, Encoder, Layout, Normalisation};
+use crate::preprocess::{bone_lengths, clip_transform, Encoder, Layout, Normalisation, PriorFills};
 
 /// Validation clips: whole clips, about 10% of the non-test clips, spread over the subjects
 /// and motion types (playground, walking/running/jumping, uneven terrain, modern dance,
@@ -135,10 +135,42 @@ pub fn resample(positions: &Positions, from: f64, to: f64) -> Positions {
     out
 }
 
-/// One of the ten benchmark settings, drawn uniformly.
-fn draw_chunk_mask(frames: usize, points: usize, rng: &mut Rng) -> Mask {
+/// Which benchmark settings training masks are drawn from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum MaskFamily {
+    /// All ten: A (0.1/0.3/0.5), B (40/80/120) and C (limb/root/edges/dense).
+    #[default]
+    Mixed,
+    /// The paper's six: A and B only.
+    PaperOnly,
+}
+
+impl MaskFamily {
+    pub fn name(self) -> &'static str {
+        match self {
+            MaskFamily::Mixed => "mixed",
+            MaskFamily::PaperOnly => "ab",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<MaskFamily> {
+        [MaskFamily::Mixed, MaskFamily::PaperOnly]
+            .into_iter()
+            .find(|f| f.name() == s)
+    }
+
+    fn settings(self) -> usize {
+        match self {
+            MaskFamily::Mixed => 10,
+            MaskFamily::PaperOnly => 6,
+        }
+    }
+}
+
+/// One of the family's benchmark settings, drawn uniformly.
+fn draw_chunk_mask(frames: usize, points: usize, family: MaskFamily, rng: &mut Rng) -> Mask {
     let seed = rng.next_u64();
-    match rng.below(10) {
+    match rng.below(family.settings()) {
         0 => masks::protocol_a(frames, points, 0.1, seed),
         1 => masks::protocol_a(frames, points, 0.3, seed),
         2 => masks::protocol_a(frames, points, 0.5, seed),
@@ -155,10 +187,15 @@ fn draw_chunk_mask(frames: usize, points: usize, rng: &mut Rng) -> Mask {
 /// A training mask of a whole clip: chunks of [`MASK_CHUNK`] frames, each with a setting of
 /// its own.
 pub fn mixed_mask(frames: usize, points: usize, rng: &mut Rng) -> Mask {
+    family_mask(frames, points, MaskFamily::Mixed, rng)
+}
+
+/// [`mixed_mask`] with the settings of `family`.
+pub fn family_mask(frames: usize, points: usize, family: MaskFamily, rng: &mut Rng) -> Mask {
     let mut mask = Mask::all_observed(frames, points);
     for start in (0..frames).step_by(MASK_CHUNK) {
         let len = MASK_CHUNK.min(frames - start);
-        let chunk = draw_chunk_mask(len, points, rng);
+        let chunk = draw_chunk_mask(len, points, family, rng);
         let n = len * points;
         mask.data[start * points..start * points + n].copy_from_slice(&chunk.data);
     }
@@ -185,6 +222,10 @@ pub struct Windows {
     pub metres_per_unit: Vec<f32>,
     /// Per window: the clip it came from.
     pub clip: Vec<usize>,
+    /// Stacked fill groups per frame ([`Normalisation::stacked`]).
+    pub stacked: usize,
+    /// The stacked fills' channels, `(count, window, stacked × points × 3)`.
+    pub extra: Vec<f32>,
 }
 
 impl Windows {
@@ -196,11 +237,12 @@ impl Windows {
         self.len() == 0
     }
 
-    fn new(window: usize, points: usize) -> Windows {
+    fn new(window: usize, points: usize, norm: &Normalisation) -> Windows {
         Windows {
             window,
             channels: points * 3,
             points,
+            stacked: norm.stacked.len(),
             ..Windows::default()
         }
     }
@@ -215,7 +257,7 @@ impl Windows {
         clip_index: usize,
         positions: &Positions,
         mask: &Mask,
-        fill: Option<&Positions>,
+        fills: &PriorFills,
         starts: impl Iterator<Item = usize>,
     ) -> Result<()> {
         let tf = clip_transform(layout, norm, positions, mask)?;
@@ -230,7 +272,10 @@ impl Windows {
         let mut m = vec![0f32; c];
         let mut t = vec![0f32; c];
         let mut t_mask = vec![0f32; c];
-        let input = Encoder::new(norm, &tf, positions, mask).with_fill(fill);
+        let mut e = vec![0f32; self.stacked * c];
+        let input = Encoder::new(norm, &tf, positions, mask)
+            .with_fill(fills.prior.as_ref())
+            .with_stacked(&fills.stacked);
         let truth = Encoder::new(norm, &tf, positions, &full);
         for start in starts {
             if mask.data[start * mask.points..(start + self.window) * mask.points]
@@ -245,6 +290,10 @@ impl Windows {
                 self.x.extend_from_slice(&x);
                 self.mask.extend_from_slice(&m);
                 self.target.extend_from_slice(&t);
+                if self.stacked > 0 {
+                    input.encode_stacked(f, &x, &mut e);
+                    self.extra.extend_from_slice(&e);
+                }
             }
             self.bones.extend_from_slice(&bones);
             self.metres_per_unit.push((1.0 / tf.scale) as f32);
@@ -266,7 +315,10 @@ impl Windows {
             target: Vec::with_capacity(indices.len() * per),
             bones: Vec::with_capacity(indices.len() * self.points),
             metres_per_unit: Vec::with_capacity(indices.len()),
+            stacked: self.stacked,
+            extra: Vec::with_capacity(indices.len() * per * self.stacked),
         };
+        let per_extra = per * self.stacked;
         for &i in indices {
             b.x.extend_from_slice(&self.x[i * per..(i + 1) * per]);
             b.mask.extend_from_slice(&self.mask[i * per..(i + 1) * per]);
@@ -275,6 +327,8 @@ impl Windows {
             b.bones
                 .extend_from_slice(&self.bones[i * self.points..(i + 1) * self.points]);
             b.metres_per_unit.push(self.metres_per_unit[i]);
+            b.extra
+                .extend_from_slice(&self.extra[i * per_extra..(i + 1) * per_extra]);
         }
         b
     }
@@ -292,6 +346,8 @@ pub struct Batch {
     pub target: Vec<f32>,
     pub bones: Vec<f32>,
     pub metres_per_unit: Vec<f32>,
+    pub stacked: usize,
+    pub extra: Vec<f32>,
 }
 
 /// splitmix-style mixing of a seed with a stream number, so each epoch (and each purpose)
@@ -309,11 +365,11 @@ pub fn stream_seed(seed: u64, purpose: u64, index: u64) -> u64 {
 /// training steps, so it is computed once per variant and kept).
 pub const PRIOR_VARIANTS: u64 = 8;
 
-/// One clip under one training mask, with the prior's whole-clip fill when it has one.
+/// One clip under one training mask, with its whole-clip fills.
 #[derive(Clone, Debug)]
 pub struct MaskedClip {
     pub mask: Mask,
-    pub fill: Option<Positions>,
+    pub fills: PriorFills,
 }
 
 /// The training masks (and prior fills) of each mask variant, made when first needed.
@@ -324,6 +380,7 @@ pub struct MaskedClip {
 pub struct MaskCache {
     variants: std::collections::HashMap<u64, Vec<MaskedClip>>,
     cycle: Option<u64>,
+    family: MaskFamily,
 }
 
 impl MaskCache {
@@ -334,21 +391,28 @@ impl MaskCache {
         MaskCache {
             variants: Default::default(),
             cycle: Some(n.max(1)),
+            family: MaskFamily::Mixed,
         }
+    }
+
+    /// The same cache drawing its masks from `family`.
+    pub fn with_family(mut self, family: MaskFamily) -> MaskCache {
+        self.family = family;
+        self
     }
 
     /// The variant an epoch uses.
     fn variant_of(&self, norm: &Normalisation, epoch: usize) -> u64 {
         match self.cycle {
             Some(n) => epoch as u64 % n,
-            None if norm.prior.fill_method().is_some() => epoch as u64 % PRIOR_VARIANTS,
+            None if PriorFills::needed(norm) => epoch as u64 % PRIOR_VARIANTS,
             None => epoch as u64,
         }
     }
 
     /// Whether made variants are kept (else only the last one is).
     fn keeps(&self, norm: &Normalisation) -> bool {
-        self.cycle.is_some() || norm.prior.fill_method().is_some()
+        self.cycle.is_some() || PriorFills::needed(norm)
     }
 
     fn masked(
@@ -363,13 +427,20 @@ impl MaskCache {
             let mut rng = Rng::new(stream_seed(seed, 4, variant));
             let masks: Vec<Mask> = clips
                 .iter()
-                .map(|c| mixed_mask(c.positions.frames, c.positions.points, &mut rng))
+                .map(|c| {
+                    family_mask(
+                        c.positions.frames,
+                        c.positions.points,
+                        self.family,
+                        &mut rng,
+                    )
+                })
                 .collect();
             let fills = parallel_fills(clips, &masks, layout, norm)?;
             let made = masks
                 .into_iter()
                 .zip(fills)
-                .map(|(mask, fill)| MaskedClip { mask, fill })
+                .map(|(mask, fills)| MaskedClip { mask, fills })
                 .collect();
             if !self.keeps(norm) {
                 self.variants.clear();
@@ -386,13 +457,13 @@ fn parallel_fills(
     masks: &[Mask],
     layout: &Layout,
     norm: &Normalisation,
-) -> Result<Vec<Option<Positions>>> {
-    if norm.prior.fill_method().is_none() {
-        return Ok(vec![None; clips.len()]);
+) -> Result<Vec<PriorFills>> {
+    if !PriorFills::needed(norm) {
+        return Ok(vec![PriorFills::default(); clips.len()]);
     }
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<Result<Option<Positions>>>>> = (0..clips.len())
+    let results: Vec<std::sync::Mutex<Option<Result<PriorFills>>>> = (0..clips.len())
         .map(|_| std::sync::Mutex::new(None))
         .collect();
     std::thread::scope(|scope| {
@@ -400,7 +471,7 @@ fn parallel_fills(
             scope.spawn(|| loop {
                 let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let Some(c) = clips.get(i) else { break };
-                let r = prior_fill(norm, layout, &c.positions, &masks[i])
+                let r = PriorFills::of(norm, layout, &c.positions, &masks[i])
                     .map_err(|e| Error::Invalid(format!("prior fill of clip {}: {e}", c.name)));
                 if let Ok(mut slot) = results[i].lock() {
                     *slot = Some(r);
@@ -434,7 +505,7 @@ pub fn epoch_windows(
     let variant = cache.variant_of(norm, epoch);
     let masked = cache.masked(clips, layout, norm, seed, variant)?;
     let mut rng = Rng::new(stream_seed(seed, 1, epoch as u64));
-    let mut out = Windows::new(window, layout.points());
+    let mut out = Windows::new(window, layout.points(), norm);
     for (k, (c, m)) in clips.iter().zip(masked).enumerate() {
         let p = &c.positions;
         if p.frames < window {
@@ -442,7 +513,7 @@ pub fn epoch_windows(
         }
         let phase = rng.below(window.min(p.frames - window + 1));
         let starts = (phase..=p.frames - window).step_by(window);
-        out.push_clip(layout, norm, k, p, &m.mask, m.fill.as_ref(), starts)
+        out.push_clip(layout, norm, k, p, &m.mask, &m.fills, starts)
             .map_err(|e| Error::Invalid(format!("training clip {}: {e}", c.name)))?;
     }
     Ok(out)
@@ -456,12 +527,23 @@ pub fn validation_windows(
     norm: &Normalisation,
     window: usize,
 ) -> Result<Windows> {
-    let mut out = Windows::new(window, layout.points());
+    validation_windows_of(clips, layout, norm, window, MaskFamily::Mixed)
+}
+
+/// [`validation_windows`] with masks of `family` (seeded by the clip's name and the family).
+pub fn validation_windows_of(
+    clips: &[ClipData],
+    layout: &Layout,
+    norm: &Normalisation,
+    window: usize,
+    family: MaskFamily,
+) -> Result<Windows> {
+    let mut out = Windows::new(window, layout.points(), norm);
     let masks: Vec<Mask> = clips
         .iter()
         .map(|c| {
-            let mut rng = Rng::new(masks::mask_seed(&c.name, "validation", "mixed"));
-            mixed_mask(c.positions.frames, c.positions.points, &mut rng)
+            let mut rng = Rng::new(masks::mask_seed(&c.name, "validation", family.name()));
+            family_mask(c.positions.frames, c.positions.points, family, &mut rng)
         })
         .collect();
     let fills = parallel_fills(clips, &masks, layout, norm)?;
@@ -471,7 +553,7 @@ pub fn validation_windows(
             continue;
         }
         let starts = (0..=p.frames - window).step_by(window);
-        out.push_clip(layout, norm, k, p, mask, fill.as_ref(), starts)
+        out.push_clip(layout, norm, k, p, mask, fill, starts)
             .map_err(|e| Error::Invalid(format!("validation clip {}: {e}", c.name)))?;
     }
     Ok(out)

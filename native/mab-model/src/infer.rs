@@ -26,8 +26,8 @@ use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
 use crate::network::{DropoutRng, Mab};
 use crate::preprocess::{
-    check_arrays, clip_transform, decode_point, prior_fill, ClipTransform, Encoder, Layout,
-    Normalisation,
+    check_arrays, clip_transform, decode_point, ClipTransform, Encoder, Layout, Normalisation,
+    PriorFills,
 };
 use mab_motion::{Mask, Positions};
 
@@ -67,6 +67,14 @@ impl LoadedModel {
         }
         let normalisation =
             Normalisation::from_json(normalisation).map_err(|e| Error::ModelFile(e.to_string()))?;
+        if normalisation.stacked.len() != config.stacked {
+            return Err(Error::ModelFile(format!(
+                "the network takes {} stacked fills, its normalisation names {} ({:?})",
+                config.stacked,
+                normalisation.stacked.len(),
+                normalisation.stacked
+            )));
+        }
         let layout = normalisation
             .layout(&joints, &parents)
             .map_err(|e| Error::ModelFile(e.to_string()))?;
@@ -241,7 +249,7 @@ struct Prepared<'a> {
     /// The clip at the model's rate (the caller's own when the rates agree).
     at_rate: Option<(Positions, Mask)>,
     tf: Option<ClipTransform>,
-    prior: Option<Positions>,
+    fills: PriorFills,
 }
 
 impl<'a> Prepared<'a> {
@@ -261,7 +269,7 @@ impl<'a> Prepared<'a> {
             fps,
             at_rate: None,
             tf: None,
-            prior: None,
+            fills: PriorFills::default(),
         };
         if positions.frames == 0 {
             return Ok(prepared);
@@ -274,9 +282,8 @@ impl<'a> Prepared<'a> {
         let (p, m) = prepared.clip();
         let (norm, layout) = (&model.normalisation, &model.layout);
         let tf = clip_transform(layout, norm, p, m)?;
-        let prior = prior_fill(norm, layout, p, m)?;
+        prepared.fills = PriorFills::of(norm, layout, p, m)?;
         prepared.tf = Some(tf);
-        prepared.prior = prior;
         Ok(prepared)
     }
 
@@ -300,7 +307,7 @@ impl<'a> Prepared<'a> {
             return Ok((self.positions.clone(), InferStats::default()));
         };
         let (p, m) = self.clip();
-        let (filled, stats) = fill_native(model, p, m, tf, self.prior.as_ref(), opts, dropout)?;
+        let (filled, stats) = fill_native(model, p, m, tf, &self.fills, opts, dropout)?;
         let mut out = match self.at_rate {
             Some(_) => resample_to(
                 &filled,
@@ -385,7 +392,7 @@ fn fill_native(
     positions: &Positions,
     mask: &Mask,
     tf: &ClipTransform,
-    prior: Option<&Positions>,
+    fills: &PriorFills,
     opts: &InferOptions,
     mut dropout: Option<&mut DropoutRng>,
 ) -> Result<(Positions, InferStats)> {
@@ -393,10 +400,15 @@ fn fill_native(
     let norm = &model.normalisation;
     let (frames, points) = (positions.frames, positions.points);
     let c = cfg.channels();
+    // Per frame the network takes the positions, then the stacked fills; it gives the
+    // positions, then the fills' mixing weights.
+    let (xw, yw) = (cfg.position_input(), cfg.output_dim());
     let window = cfg.window;
     let hop = opts.hop.unwrap_or((window * 3 / 4).max(1)).clamp(1, window);
     let overlap = window - hop;
-    let encoder = Encoder::new(norm, tf, positions, mask).with_fill(prior);
+    let encoder = Encoder::new(norm, tf, positions, mask)
+        .with_fill(fills.prior.as_ref())
+        .with_stacked(&fills.stacked);
     let residual = norm.prior.residual();
     let weights: Vec<f64> = (0..window).map(|k| fade(k, window, overlap)).collect();
     let all_starts = window_starts(frames, window, hop);
@@ -437,16 +449,18 @@ fn fill_native(
         let n = batch.len();
         x.clear();
         m.clear();
-        x.resize(n * window * c, 0f32);
+        x.resize(n * window * xw, 0f32);
         m.resize(n * window * c, 0f32);
         for (b, &start) in batch.iter().enumerate() {
             for k in 0..window {
                 let f = (start + k).min(frames - 1);
-                let at = (b * window + k) * c;
-                encoder.encode_frame(f, &mut x[at..at + c], &mut m[at..at + c]);
+                let (at, ax) = ((b * window + k) * c, (b * window + k) * xw);
+                encoder.encode_frame(f, &mut x[ax..ax + c], &mut m[at..at + c]);
+                let (pos, rest) = x[ax..ax + xw].split_at_mut(c);
+                encoder.encode_stacked(f, pos, rest);
             }
         }
-        let xt = Tensor::from_slice(&x, (n, window, c), &device)?;
+        let xt = Tensor::from_slice(&x, (n, window, xw), &device)?;
         let mt = Tensor::from_slice(&m, (n, window, c), &device)?;
         let y = model
             .mab
@@ -461,24 +475,27 @@ fn fill_native(
                 if f >= frames {
                     break;
                 }
-                let at = (b * window + k) * c;
+                let (ay, ax) = ((b * window + k) * yw, (b * window + k) * xw);
                 for j in 0..points {
                     if mask.observed(f, j) {
                         continue;
                     }
-                    // With a residual prior the output adds to what the input held.
-                    let v = &y[at + j * 3..at + j * 3 + 3];
-                    let u = &x[at + j * 3..at + j * 3 + 3];
-                    let n = if residual {
-                        let g = |a: usize| norm.output_gain(j * 3 + a);
-                        [
-                            v[0] as f64 * g(0) + u[0] as f64,
-                            v[1] as f64 * g(1) + u[1] as f64,
-                            v[2] as f64 * g(2) + u[2] as f64,
-                        ]
-                    } else {
-                        [v[0] as f64, v[1] as f64, v[2] as f64]
-                    };
+                    // With a residual prior the output adds to what the input held, and
+                    // each stacked fill's difference from it, times its weight (as
+                    // `train::filled` does).
+                    let n: [f64; 3] = std::array::from_fn(|a| {
+                        let i = j * 3 + a;
+                        let v = y[ay + i] as f64;
+                        if !residual {
+                            return v;
+                        }
+                        let mixed: f64 = (0..cfg.stacked)
+                            .map(|s| {
+                                y[ay + (1 + s) * c + i] as f64 * x[ax + (1 + s) * c + i] as f64
+                            })
+                            .sum();
+                        v * norm.output_gain(i) + x[ax + i] as f64 + mixed / norm.stacked_scale
+                    });
                     let p = decode_point(norm, tf, f, j, n);
                     let i = (f * points + j) * 3;
                     for (o, pa) in out.data[i..i + 3].iter_mut().zip(p) {

@@ -399,6 +399,10 @@ impl Mab {
     /// 1 = observed; `C = points × coords`. Returns `(B, T, C)` with observed entries copied
     /// from `x`. Dropout is applied when a generator is given (training).
     ///
+    /// With `Config::stacked = K > 0`, `x` is `(B, T, (1 + K)·C)`: the positions, then the K
+    /// stacked channels; the output is `(B, T, (1 + K)·C)`: the positions as above, then the
+    /// K raw mixing weights (`train::filled` says how they combine).
+    ///
     /// On the CPU the whole network runs as one candle op with a hand-written backward pass;
     /// gradients reach every weight (and `x` and `mask`) through candle's autograd as usual.
     /// Elsewhere it falls back to [`Mab::forward_reference`].
@@ -448,19 +452,23 @@ impl Mab {
 
     fn check_input(&self, x: &Tensor, mask: &Tensor) -> Result<(usize, usize)> {
         let (b, t, c) = x.dims3()?;
-        if c != self.cfg.channels() {
+        if c != self.cfg.position_input() {
             return Err(Error::Shape(format!(
-                "the model takes {} points × {} coordinates = {} channels per frame, got {c}",
+                "the model takes {} points × {} coordinates × {} groups (positions and {} \
+                 stacked fills) = {} channels per frame, got {c}",
                 self.cfg.points,
                 self.cfg.coords,
-                self.cfg.channels()
+                1 + self.cfg.stacked,
+                self.cfg.stacked,
+                self.cfg.position_input()
             )));
         }
-        if mask.dims() != x.dims() {
+        if mask.dims() != [b, t, self.cfg.channels()] {
             return Err(Error::Shape(format!(
-                "mask {:?} and positions {:?} differ",
+                "mask {:?} does not fit positions {:?} ({} channels per frame)",
                 mask.dims(),
-                x.dims()
+                x.dims(),
+                self.cfg.channels()
             )));
         }
         if b == 0 || t == 0 {
@@ -481,9 +489,15 @@ impl Mab {
         dropout: Option<&mut DropoutRng>,
     ) -> Result<Tensor> {
         self.check_input(x, mask)?;
-        let (b, t, c) = x.dims3()?;
+        let (b, t, _) = x.dims3()?;
+        let c = self.cfg.channels();
         let act = self.cfg.activation;
-        let mut h = Tensor::cat(&[x, mask], 2)?.reshape((b * t, 2 * c))?;
+        let main = x.narrow(2, 0, c)?;
+        let mut parts = vec![main.clone(), mask.clone()];
+        if self.cfg.stacked > 0 {
+            parts.push(x.narrow(2, c, self.cfg.stacked * c)?);
+        }
+        let mut h = Tensor::cat(&parts, 2)?.reshape((b * t, self.cfg.input_dim()))?;
         for layer in &self.encoder {
             h = activate(&layer.forward(&h)?, act)?;
         }
@@ -513,16 +527,30 @@ impl Mab {
                 h = activate(&h, act)?;
             }
         }
-        let pred = h.reshape((b, t, c))?;
-        let keep = (mask * x)?;
-        let fill = (mask.affine(-1.0, 1.0)? * pred)?;
-        Ok((keep + fill)?)
+        let pred = h.reshape((b, t, self.cfg.output_dim()))?;
+        let keep = (mask * main)?;
+        let fill = (mask.affine(-1.0, 1.0)? * pred.narrow(2, 0, c)?)?;
+        let out = (keep + fill)?;
+        if self.cfg.stacked == 0 {
+            return Ok(out);
+        }
+        Ok(Tensor::cat(
+            &[&out, &pred.narrow(2, c, self.cfg.stacked * c)?],
+            2,
+        )?)
     }
 
     /// [`Mab::forward`] without dropout, for untrusted input: checks shapes, that the mask
     /// holds only 0 and 1, and that every observed value is finite (naming the first bad
     /// window, frame and channel); values under the mask are ignored whatever they hold.
     pub fn forward_checked(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        if self.cfg.stacked > 0 {
+            return Err(Error::Invalid(format!(
+                "this model takes {} stacked fills beside its positions; fill through \
+                 mab_model::infer, which makes them",
+                self.cfg.stacked
+            )));
+        }
         let (b, t, c) = x.dims3()?;
         if mask.dims() != x.dims() {
             return Err(Error::Shape(format!(
@@ -1091,16 +1119,21 @@ impl NetOp {
         let (b, t) = (self.batch, self.time);
         let n = b * t;
         let c = cfg.channels();
+        // x holds per row the positions then the stacked fills; the first layer's input is
+        // positions, mask, stacked fills.
+        let (xw, iw) = (cfg.position_input(), cfg.input_dim());
         let act = cfg.activation;
         let hw = self.net.host_weights(false)?;
         let record = self.record;
 
-        let mut inp = vec![0f32; n * 2 * c];
-        for (r, row) in inp.chunks_exact_mut(2 * c).enumerate() {
-            row[..c].copy_from_slice(&x[r * c..(r + 1) * c]);
-            row[c..].copy_from_slice(&m[r * c..(r + 1) * c]);
+        let mut inp = vec![0f32; n * iw];
+        for (r, row) in inp.chunks_exact_mut(iw).enumerate() {
+            let xr = &x[r * xw..(r + 1) * xw];
+            row[..c].copy_from_slice(&xr[..c]);
+            row[c..2 * c].copy_from_slice(&m[r * c..(r + 1) * c]);
+            row[2 * c..].copy_from_slice(&xr[c..]);
         }
-        let inp = cpu_tensor(inp, (n, 2 * c))?;
+        let inp = cpu_tensor(inp, (n, iw))?;
         let dim = cfg.model_dim();
         let pe = match cfg.position {
             PositionEncoding::Sinusoidal => Some(sinusoidal_values(t, dim, cfg.position_scale)),
@@ -1242,10 +1275,17 @@ impl NetOp {
                 dec.push(h.clone());
             }
         }
+        // Per row: the positions (observed entries copied), then the raw mixing weights.
+        let ow = cfg.output_dim();
         let out = read(&h, |pred| {
-            (0..n * c)
-                .map(|i| m[i] * x[i] + (1.0 - m[i]) * pred[i])
-                .collect::<Vec<f32>>()
+            let mut out = pred.to_vec();
+            for (r, row) in out.chunks_exact_mut(ow).enumerate() {
+                for j in 0..c {
+                    let i = r * c + j;
+                    row[j] = m[i] * x[r * xw + j] + (1.0 - m[i]) * row[j];
+                }
+            }
+            out
         })?;
         let tape = match (record, lstm) {
             (true, Some(lstm)) => Some(NetTape {
@@ -1295,8 +1335,14 @@ impl NetOp {
             .last()
             .ok_or_else(|| candle_core::Error::Msg("mab: decoder has no layers".into()))?;
         let pred_v = values(pred)?;
-        let dpred: Vec<f32> = (0..n * c).map(|i| (1.0 - m[i]) * dout[i]).collect();
-        let mut g = cpu_tensor(dpred, (n, c))?;
+        let ow = cfg.output_dim();
+        let mut dpred = dout.to_vec();
+        for (r, row) in dpred.chunks_exact_mut(ow).enumerate() {
+            for j in 0..c {
+                row[j] *= 1.0 - m[r * c + j];
+            }
+        }
+        let mut g = cpu_tensor(dpred, (n, ow))?;
         let nd = hw.dec.len();
         let mut dec_grads = Vec::new();
         for i in (0..nd).rev() {
@@ -1411,14 +1457,16 @@ impl NetOp {
             enc_grads.push((values(&dw)?, db));
         }
         let dinp = values(&g)?;
-        let mut dx = vec![0f32; n * c];
+        let (xw, iw) = (cfg.position_input(), cfg.input_dim());
+        let mut dx = vec![0f32; n * xw];
         let mut dm = vec![0f32; n * c];
         for r in 0..n {
             for j in 0..c {
-                let i = r * c + j;
-                dx[i] = dinp[r * 2 * c + j] + m[i] * dout[i];
-                dm[i] = dinp[r * 2 * c + c + j] + dout[i] * (x[i] - pred_v[i]);
+                let (i, o) = (r * c + j, r * ow + j);
+                dx[r * xw + j] = dinp[r * iw + j] + m[i] * dout[o];
+                dm[i] = dinp[r * iw + c + j] + dout[o] * (x[r * xw + j] - pred_v[o]);
             }
+            dx[r * xw + c..(r + 1) * xw].copy_from_slice(&dinp[r * iw + 2 * c..(r + 1) * iw]);
         }
 
         // Flatten in `params()` order.
@@ -1471,7 +1519,8 @@ impl CustomOp3 for NetOp {
         let x = slice(s1, l1)?;
         let m = slice(s2, l2)?;
         let c = self.net.cfg.channels();
-        if x.len() != self.batch * self.time * c || m.len() != x.len() {
+        let rows = self.batch * self.time;
+        if x.len() != rows * self.net.cfg.position_input() || m.len() != rows * c {
             return Err(candle_core::Error::Msg(format!(
                 "mab: {} positions and {} mask values for {} windows × {} frames × {c}",
                 x.len(),
@@ -1491,7 +1540,7 @@ impl CustomOp3 for NetOp {
         }
         Ok((
             CpuStorage::F32(out),
-            Shape::from((self.batch, self.time, c)),
+            Shape::from((self.batch, self.time, self.net.cfg.output_dim())),
         ))
     }
 
@@ -1518,10 +1567,9 @@ impl CustomOp3 for NetOp {
                 flat.elem_count()
             )));
         }
-        let shape = x.shape().clone();
         Ok((
-            Some(cpu_tensor(dx, shape.clone())?),
-            Some(cpu_tensor(dm, shape)?),
+            Some(cpu_tensor(dx, x.shape().clone())?),
+            Some(cpu_tensor(dm, mask.shape().clone())?),
             Some(cpu_tensor(dw, flat.elem_count())?),
         ))
     }

@@ -171,6 +171,33 @@ pub struct Normalisation {
     /// made before it): 1.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub output_scale: Vec<f64>,
+    /// Classical fills (mab-motion method names) given to the network as extra input
+    /// channels beside its prior, one group of `points × 3` each, in this order
+    /// ([`Config::stacked`](crate::config::Config::stacked) counts them): observed entries
+    /// hold the observation, missing ones that fill. Empty: the network sees its prior only.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub stacked: Vec<String>,
+    /// What the stacked channels (a fill minus the prior, normalised units) are multiplied
+    /// by: [`STACKED_SCALE`] unless a model file says otherwise.
+    #[serde(
+        default = "default_stacked_scale",
+        skip_serializing_if = "is_default_stacked_scale"
+    )]
+    pub stacked_scale: f64,
+}
+
+/// The default [`Normalisation::stacked_scale`]: about one over the blend fill's RMS error in
+/// normalised units on the CMU training windows (0.03 to 0.045), so the stacked channels are of order
+/// one. A constant rather than a measurement, because windows are cut before a run measures
+/// anything.
+pub const STACKED_SCALE: f64 = 32.0;
+
+fn default_stacked_scale() -> f64 {
+    STACKED_SCALE
+}
+
+fn is_default_stacked_scale(v: &f64) -> bool {
+    *v == STACKED_SCALE
 }
 
 impl Normalisation {
@@ -229,6 +256,7 @@ impl Normalisation {
                 self.output_scale[i]
             )));
         }
+        self.stacked_methods()?;
         if let Some(i) = self.centre.iter().position(|c| !c.is_finite()) {
             return Err(Error::Invalid(format!(
                 "normalisation centre {i} is not finite"
@@ -329,8 +357,24 @@ impl Normalisation {
             height_feet: Vec::new(),
             prior: Prior::Zero,
             output_scale: Vec::new(),
+            stacked: Vec::new(),
+            stacked_scale: STACKED_SCALE,
         }
         .with_names(layout, joints))
+    }
+
+    /// The fills of [`Normalisation::stacked`], parsed.
+    pub fn stacked_methods(&self) -> Result<Vec<mab_motion::fill::Method>> {
+        self.stacked
+            .iter()
+            .map(|s| {
+                s.parse().map_err(|_| {
+                    Error::Invalid(format!(
+                        "normalisation stacks an unknown fill {s:?} (linear, spline, pca or blend)"
+                    ))
+                })
+            })
+            .collect()
     }
 
     /// Records the names (from `joints`) of the layout's frame and height points.
@@ -737,6 +781,51 @@ pub fn prior_fill(
     ))
 }
 
+/// The whole-clip fills of [`Normalisation::stacked`], in its order.
+pub fn stacked_fills(
+    norm: &Normalisation,
+    layout: &Layout,
+    positions: &Positions,
+    mask: &Mask,
+) -> Result<Vec<Positions>> {
+    let opts = mab_motion::fill::FillOptions {
+        max_gap: 0,
+        parents: Some(layout.parents.clone()),
+    };
+    norm.stacked_methods()?
+        .into_iter()
+        .map(|m| Ok(mab_motion::fill::fill(m, positions, mask, &opts)?.positions))
+        .collect()
+}
+
+/// The whole-clip fills a clip's windows need: the prior's (when it has one) and the
+/// stacked ones.
+#[derive(Clone, Debug, Default)]
+pub struct PriorFills {
+    pub prior: Option<Positions>,
+    pub stacked: Vec<Positions>,
+}
+
+impl PriorFills {
+    /// The fills `norm` asks for, of one clip under `mask`.
+    pub fn of(
+        norm: &Normalisation,
+        layout: &Layout,
+        positions: &Positions,
+        mask: &Mask,
+    ) -> Result<PriorFills> {
+        Ok(PriorFills {
+            prior: prior_fill(norm, layout, positions, mask)?,
+            stacked: stacked_fills(norm, layout, positions, mask)?,
+        })
+    }
+
+    /// Whether `norm` needs whole-clip fills (made once per mask variant and kept).
+    pub fn needed(norm: &Normalisation) -> bool {
+        norm.prior.fill_method().is_some() || !norm.stacked.is_empty()
+    }
+}
+
 /// Steps 1–3 for a whole clip under a mask, frame by frame: the network's input (normalised
 /// coordinates, the prior where missing) and mask channels.
 pub struct Encoder<'a> {
@@ -748,6 +837,8 @@ pub struct Encoder<'a> {
     gaps: Vec<Vec<(usize, usize)>>,
     /// The whole-clip fill of a [`Prior::fill_method`] prior, world coordinates.
     fill: Option<&'a Positions>,
+    /// The fills of [`Normalisation::stacked`], world coordinates.
+    stacked: &'a [Positions],
 }
 
 impl<'a> Encoder<'a> {
@@ -769,6 +860,42 @@ impl<'a> Encoder<'a> {
             mask,
             gaps,
             fill: None,
+            stacked: &[],
+        }
+    }
+
+    /// Uses `fills` (from [`stacked_fills`]) for the stacked input channels.
+    pub fn with_stacked(mut self, fills: &'a [Positions]) -> Encoder<'a> {
+        self.stacked = fills;
+        self
+    }
+
+    /// Writes frame `f`'s stacked channels (`stacked × points × 3`, fill-major) into `out`,
+    /// given the frame's positions `x` from [`Encoder::encode_frame`]: where a point is
+    /// missing, how far each fill lies from what `x` holds there, times
+    /// [`Normalisation::stacked_scale`]; 0 where it is observed (every fill agrees with the
+    /// observation) or the fill is not finite. As differences the fills' disagreement is of
+    /// order one at the input instead of a few hundredths on top of the positions.
+    pub fn encode_stacked(&self, f: usize, x: &[f32], out: &mut [f32]) {
+        let c = self.positions.points * 3;
+        let gain = self.norm.stacked_scale;
+        for (k, fill) in self.stacked.iter().enumerate() {
+            for j in 0..self.positions.points {
+                let q = if self.mask.observed(f, j) {
+                    None
+                } else {
+                    let p = xyz(fill, f, j);
+                    p.iter()
+                        .all(|v| v.is_finite())
+                        .then(|| self.tf.to_local(f, p))
+                };
+                for a in 0..3 {
+                    let i = j * 3 + a;
+                    out[k * c + i] = q.map_or(0.0, |q| {
+                        ((self.norm.encode(i, q[a]) - x[i] as f64) * gain) as f32
+                    });
+                }
+            }
         }
     }
 

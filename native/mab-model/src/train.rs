@@ -94,6 +94,11 @@ pub struct TrainOptions {
     pub max_grad_norm: Option<f64>,
     /// Mask variants the epochs cycle through (`None`: [`data::MaskCache`]'s default).
     pub mask_variants: Option<u64>,
+    /// Classical fills given to a fresh network as extra input channels beside its prior
+    /// ([`Normalisation::stacked`]); a model started from a file or checkpoint keeps its own.
+    pub stacked: Vec<mab_motion::fill::Method>,
+    /// Which benchmark settings the training masks draw from.
+    pub masks: data::MaskFamily,
     /// With `init`: switch the model to `prior` when its own differs (e.g. from a model that
     /// predicts positions to a correction over `blend`). Its last layer is then scaled down
     /// as a fresh network's is, and its output scale measured anew on the first windows.
@@ -126,6 +131,8 @@ impl TrainOptions {
             f16: false,
             max_grad_norm: None,
             mask_variants: None,
+            stacked: Vec::new(),
+            masks: data::MaskFamily::Mixed,
             switch_prior: false,
         }
     }
@@ -248,7 +255,7 @@ pub fn train_step(
 ) -> Result<StepLoss> {
     let device = Device::Cpu;
     let bt = BatchTensors::new(batch, space, &device)?;
-    let out = mab.forward(&bt.x, &bt.mask, dropout)?;
+    let out = mab.forward(&bt.input, &bt.mask, dropout)?;
     let (total, lp, lb, _) = loss(&out, &bt, space, lambda)?;
     let grads = total.backward()?;
     adam.step(&grads)?;
@@ -442,6 +449,8 @@ pub struct LossSpace {
     parent_list: Vec<usize>,
     points: usize,
     residual: bool,
+    /// [`Normalisation::stacked_scale`].
+    stacked_scale: f64,
     pub scales: LossScales,
 }
 
@@ -472,6 +481,7 @@ impl LossSpace {
             parent_list,
             points: layout.points(),
             residual: norm.prior.residual(),
+            stacked_scale: norm.stacked_scale,
             scales,
         })
     }
@@ -479,7 +489,12 @@ impl LossSpace {
 
 /// A batch on the device, with what the loss needs.
 pub struct BatchTensors {
+    /// `(B, T, C)` the positions (the prior where missing).
     pub x: Tensor,
+    /// What the network takes: `x`, then the stacked fills when the model has them.
+    pub input: Tensor,
+    /// `(B, T, stacked, C)` each stacked fill minus `x`, normalised units (0 where observed).
+    stacked: Option<Tensor>,
     pub mask: Tensor,
     target: Tensor,
     /// `(B, 1, bones)` clip bone lengths.
@@ -515,8 +530,20 @@ impl BatchTensors {
                     .map(move |j| b.bones[i * space.points + j])
             })
             .collect();
+        let x = Tensor::from_slice(&b.x, (n, t, c), device)?;
+        let (input, stacked) = if b.stacked > 0 {
+            let e = Tensor::from_slice(&b.extra, (n, t, b.stacked * c), device)?;
+            let d = e
+                .reshape((n, t, b.stacked, c))?
+                .affine(1.0 / space.stacked_scale, 0.0)?;
+            (Tensor::cat(&[&x, &e], 2)?, Some(d))
+        } else {
+            (x.clone(), None)
+        };
         Ok(BatchTensors {
-            x: Tensor::from_slice(&b.x, (n, t, c), device)?,
+            x,
+            input,
+            stacked,
             mask: Tensor::from_slice(&b.mask, (n, t, c), device)?,
             target: Tensor::from_slice(&b.target, (n, t, c), device)?,
             bones: Tensor::from_vec(bones, (n, 1, nb), device)?,
@@ -530,23 +557,48 @@ impl BatchTensors {
 
 /// The network's output as positions: observed entries as they are, missing ones the
 /// output (times the output scale, plus the prior with a residual prior). Normalised units.
+///
+/// With stacked fills the output's first `C` channels are the correction and the rest one
+/// weight per fill and channel: a missing entry becomes `prior + gain·correction +
+/// Σ_k w_k·(fill_k − prior)`, so the network can move it toward whichever fill it trusts.
 pub fn filled(out: &Tensor, batch: &BatchTensors, space: &LossSpace) -> Result<Tensor> {
+    let c = space.points * 3;
+    let main = out.narrow(2, 0, c)?;
     if !space.residual {
-        return Ok(out.clone());
+        return Ok(main);
     }
     let miss = batch.mask.affine(-1.0, 1.0)?;
     // out = mask·x + miss·pred, so out·(mask + miss·gain) = mask·x + miss·gain·pred.
     let g = batch
         .mask
         .broadcast_add(&miss.broadcast_mul(&space.gain)?)?;
-    Ok(((out * g)? + (&miss * &batch.x)?)?)
+    let mut q = ((main * g)? + (&miss * &batch.x)?)?;
+    if let Some(d) = &batch.stacked {
+        let (n, t, k, _) = d.dims4()?;
+        let w = out.narrow(2, c, k * c)?.reshape((n, t, k, c))?;
+        q = (q + ((w * d)?.sum(2)? * &miss)?)?;
+    }
+    Ok(q)
 }
 
-/// The network output that leaves the prior as it is: zero corrections with a residual
-/// prior, the input itself (which holds the prior) otherwise.
+/// The network output that leaves the prior as it is: zero corrections (and mixing
+/// weights) with a residual prior, the input itself (which holds the prior) otherwise.
 pub fn prior_output(batch: &BatchTensors, space: &LossSpace) -> Result<Tensor> {
     Ok(if space.residual {
-        (&batch.x * &batch.mask)?
+        let keep = (&batch.x * &batch.mask)?;
+        match &batch.stacked {
+            Some(d) => {
+                let (n, t, k, c) = d.dims4()?;
+                Tensor::cat(
+                    &[
+                        &keep,
+                        &Tensor::zeros((n, t, k * c), keep.dtype(), keep.device())?,
+                    ],
+                    2,
+                )?
+            }
+            None => keep,
+        }
     } else {
         batch.x.clone()
     })
@@ -560,7 +612,7 @@ pub fn loss(
     space: &LossSpace,
     lambda: f64,
 ) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
-    let (n, t, c) = out.dims3()?;
+    let (n, t, c) = batch.x.dims3()?;
     let local = |v: &Tensor| -> Result<Tensor> {
         Ok(v.broadcast_mul(&space.scale)?
             .broadcast_add(&space.centre)?)
@@ -602,7 +654,7 @@ pub fn validate(
     for chunk in idx.chunks(batch.max(1)) {
         let b = windows.gather(chunk);
         let bt = BatchTensors::new(&b, space, &device)?;
-        let out = mab.forward(&bt.x, &bt.mask, None)?;
+        let out = mab.forward(&bt.input, &bt.mask, None)?;
         let (_, lp, lb, sq) = loss(&out, &bt, space, lambda)?;
         sp += scalar(&lp)? * bt.missing.max(1.0);
         sb += scalar(&lb)? * bt.weighted_bones.max(1.0);
@@ -921,9 +973,21 @@ fn model_start(
             let clips: Vec<&mab_motion::Positions> = train.iter().map(|c| &c.positions).collect();
             let mut norm = Normalisation::from_training(layout, joints, &clips)?;
             norm.prior = opts.prior;
-            let (vm, mab) = fresh_network(&opts.config, opts.seed, opts.prior)?;
+            if !opts.stacked.is_empty() && !opts.prior.residual() {
+                return Err(Error::Invalid(format!(
+                    "stacked fills mix into a correction over the prior; the prior {:?} is \
+                     not one the network corrects (use blend or linear-residual)",
+                    opts.prior
+                )));
+            }
+            norm.stacked = opts.stacked.iter().map(|m| m.name().to_string()).collect();
+            let cfg = Config {
+                stacked: opts.stacked.len(),
+                ..opts.config.clone()
+            };
+            let (vm, mab) = fresh_network(&cfg, opts.seed, opts.prior)?;
             Ok(Start {
-                cfg: opts.config.clone(),
+                cfg,
                 norm,
                 vm,
                 mab,
@@ -985,7 +1049,8 @@ pub fn train(
     let device = Device::Cpu;
     let mut cache = opts
         .mask_variants
-        .map_or_else(data::MaskCache::default, data::MaskCache::cycling);
+        .map_or_else(data::MaskCache::default, data::MaskCache::cycling)
+        .with_family(opts.masks);
     // The loss's units (and a fresh model's output scale) from the first epoch's windows,
     // the same on every start of the run.
     let mut norm = norm;
@@ -1031,7 +1096,8 @@ pub fn train(
         best = meta.best_epoch.zip(meta.best_val_loss);
         first_epoch = meta.epoch;
     }
-    let val = data::validation_windows(&dataset.validation, &layout, &norm, cfg.window)?;
+    let val =
+        data::validation_windows_of(&dataset.validation, &layout, &norm, cfg.window, opts.masks)?;
     let val_prior_rmse = if val.is_empty() {
         f64::NAN
     } else {

@@ -41,9 +41,14 @@ fn check(cfg: &Config, b: usize, t: usize, seed: u64, dropout: bool) {
         .collect();
     let mask =
         Var::from_tensor(&Tensor::from_vec(mvals, &shape[..], &Device::Cpu).unwrap()).unwrap();
-    let x0 = (random(&mut rng, &shape, 1.0) * mask.as_tensor()).unwrap();
+    let mut x0 = (random(&mut rng, &shape, 1.0) * mask.as_tensor()).unwrap();
+    if cfg.stacked > 0 {
+        // The stacked fills follow the positions in each frame.
+        let extra = random(&mut rng, &[b, t, cfg.stacked * c], 1.0);
+        x0 = Tensor::cat(&[&x0, &extra], 2).unwrap();
+    }
     let x = Var::from_tensor(&x0).unwrap();
-    let probe = random(&mut rng, &shape, 1.0);
+    let probe = random(&mut rng, &[b, t, cfg.output_dim()], 1.0);
 
     let mut d1 = DropoutRng::new(seed + 7);
     let mut d2 = DropoutRng::new(seed + 7);
@@ -123,6 +128,16 @@ fn small() -> Config {
         window: 6,
         ..Config::default()
     }
+}
+
+#[test]
+fn fused_matches_reference_with_stacked_fills() {
+    let cfg = Config {
+        stacked: 2,
+        ..small()
+    };
+    check(&cfg, 3, 6, 5, false);
+    check(&cfg, 2, 6, 6, true);
 }
 
 #[test]

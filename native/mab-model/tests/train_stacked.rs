@@ -1,0 +1,133 @@
+//! A network with stacked fills (issue 11, item 5): the training path's fill (`train::filled`)
+//! and inference's (`infer::fill_with`) agree on a real CMU clip, and the mixing weights
+//! learn: on a fixed batch the training loss falls well below the prior's.
+
+use candle_core::Device;
+use mab_model::config::Config;
+use mab_model::data::{self, ClipData};
+use mab_model::infer::{fill_with, InferOptions, LoadedModel};
+use mab_model::modelfile::ModelFile;
+use mab_model::network::init_varmap;
+use mab_model::preprocess::{clip_transform, decode_point, Layout, Normalisation, Prior};
+use mab_model::train::{adam_over, filled, train_step, BatchTensors, LossScales, LossSpace};
+use mab_motion::masks::{self, Rng, CMU_JOINTS, CMU_PARENTS};
+use mab_motion::{cmu, Mask};
+
+const WINDOW: usize = 32;
+
+fn config() -> Config {
+    Config {
+        encoder_hidden: vec![48, 32],
+        attention_heads: 2,
+        head_dim: 16,
+        lstm_hidden: 16,
+        decoder_hidden: vec![32],
+        window: WINDOW,
+        dropout: 0.0,
+        stacked: 2,
+        ..Config::default()
+    }
+}
+
+fn names() -> Vec<String> {
+    CMU_JOINTS.iter().map(|s| s.to_string()).collect()
+}
+
+/// Clip 16_11's first 128 frames, and a blend-prior normalisation stacking spline and pca.
+fn setup() -> (ClipData, Normalisation, Layout) {
+    let positions = data::load_clip(&cmu::data_dir(), "16_11", 120.0)
+        .expect("the shared CMU data")
+        .slice_frames(0, 4 * WINDOW);
+    let layout = Layout::cmu();
+    let mut norm = Normalisation::from_training(&layout, &names(), &[&positions]).unwrap();
+    norm.prior = Prior::Blend;
+    norm.stacked = vec!["spline".into(), "pca".into()];
+    norm.output_scale = vec![0.04; 93];
+    let clip = ClipData {
+        name: "16_11".into(),
+        positions,
+    };
+    (clip, norm, layout)
+}
+
+/// The mask `data::validation_windows` draws for the clip.
+fn validation_mask(clip: &ClipData) -> Mask {
+    let mut rng = Rng::new(masks::mask_seed(&clip.name, "validation", "mixed"));
+    data::mixed_mask(clip.positions.frames, 31, &mut rng)
+}
+
+#[test]
+fn training_and_inference_fill_alike() {
+    let (clip, norm, layout) = setup();
+    let cfg = config();
+    let (_, mab) = init_varmap(&cfg, 3).unwrap();
+    let windows = data::validation_windows(std::slice::from_ref(&clip), &layout, &norm, WINDOW)
+        .unwrap();
+    assert_eq!(windows.len(), 4, "every window holds a gap");
+    assert_eq!(windows.stacked, 2);
+    let scales = LossScales::measure(&windows, &layout, &norm);
+    let space = LossSpace::new(&layout, &norm, scales, &Device::Cpu).unwrap();
+    let bt = BatchTensors::new(&windows.gather(&[0, 1, 2, 3]), &space, &Device::Cpu).unwrap();
+    let out = mab.forward(&bt.input, &bt.mask, None).unwrap();
+    assert_eq!(out.dims(), [4, WINDOW, 3 * 93]);
+    let q: Vec<f32> = filled(&out, &bt, &space)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+
+    let mut file = ModelFile::new(cfg.clone(), names(), CMU_PARENTS.to_vec());
+    file.normalisation = norm.to_json();
+    let model = LoadedModel::from_parts(file, mab).unwrap();
+    let mask = validation_mask(&clip);
+    let opts = InferOptions {
+        hop: Some(WINDOW),
+        ..InferOptions::default()
+    };
+    let (y, _) = fill_with(&model, &clip.positions, &mask, 120.0, &opts).unwrap();
+
+    let tf = clip_transform(&layout, &norm, &clip.positions, &mask).unwrap();
+    let (mut worst, mut moved) = (0.0f64, 0.0f64);
+    for f in 0..clip.positions.frames {
+        for j in 0..31 {
+            if mask.observed(f, j) {
+                continue;
+            }
+            let i = (f * 31 + j) * 3;
+            let n = [q[i] as f64, q[i + 1] as f64, q[i + 2] as f64];
+            let p = decode_point(&norm, &tf, f, j, n);
+            for a in 0..3 {
+                worst = worst.max((p[a] - y.data[i + a]).abs());
+                moved = moved.max((y.data[i + a] - clip.positions.data[i + a]).abs());
+            }
+        }
+    }
+    assert!(moved > 1e-3, "nothing was filled ({moved} m)");
+    assert!(worst < 1e-4, "training and inference fills differ by {worst} m");
+}
+
+#[test]
+fn a_stacked_network_fits_a_fixed_batch() {
+    let (clip, mut norm, layout) = setup();
+    norm.output_scale.clear();
+    let windows = data::validation_windows(std::slice::from_ref(&clip), &layout, &norm, WINDOW)
+        .unwrap();
+    let mut norm = norm;
+    let scales = mab_model::train::calibrate(&windows, &layout, &mut norm, true);
+    let space = LossSpace::new(&layout, &norm, scales, &Device::Cpu).unwrap();
+    let (vm, mab) = mab_model::train::fresh_network(&config(), 5, Prior::Blend).unwrap();
+    let (mut adam, _) = adam_over(&vm, 3e-3).unwrap();
+    let batch = windows.gather(&[0, 1, 2, 3]);
+    let first = train_step(&mab, &mut adam, &space, &batch, 0.95, None).unwrap();
+    let mut last = first.clone();
+    for _ in 0..150 {
+        last = train_step(&mab, &mut adam, &space, &batch, 0.95, None).unwrap();
+    }
+    assert!(
+        last.total < 0.2 * first.prior,
+        "loss {} after 150 steps, the prior's {}",
+        last.total,
+        first.prior
+    );
+}
