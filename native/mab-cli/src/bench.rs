@@ -70,7 +70,11 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
     let methods = args
         .methods
         .split(',')
-        .map(|m| Filler::parse(m.trim(), args.model.as_deref()))
+        .map(|m| {
+            // --model is the file for mab; the classical methods beside it take none.
+            let m = m.trim();
+            Filler::parse(m, args.model.as_deref().filter(|_| m == "mab"))
+        })
         .collect::<Result<Vec<_>, String>>()?;
     let validation: [(&'static str, &[&'static str]); 1] =
         [("validation", &mab_model::data::VALIDATION_CLIPS)];
@@ -129,8 +133,13 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
     let mut rows = Vec::new();
     for protocol in &protocols {
         println!(
-            "\nProtocol {protocol}: {} — suggested test split, {} clips, masks seeded per clip",
+            "\nProtocol {protocol}: {} — {} split, {} clips, masks seeded per clip",
             protocol.description(),
+            if args.split == "test" {
+                "suggested test"
+            } else {
+                "validation"
+            },
             clips.len()
         );
         let columns: Vec<(&str, Setting)> = split

@@ -153,6 +153,25 @@ fn fill_error(args: &[&str], x: &Path, m: &Path, dir: &Path) -> String {
 }
 
 #[test]
+fn bench_gives_its_model_to_mab_only() {
+    // The classical methods beside mab take no model: the run gets as far as reading the
+    // model file (which does not exist) instead of refusing --model.
+    let out = mab()
+        .args([
+            "bench",
+            "--methods",
+            "blend,mab",
+            "--model",
+            "/nonexistent/b.safetensors",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("/nonexistent/b.safetensors"), "{e}");
+}
+
+#[test]
 fn fill_rejects_bad_input_with_a_reason() {
     let dir = scratch("bad");
     let (xp, mp, _, _, _) = real_inputs(&dir);

@@ -288,7 +288,8 @@ pub fn expected_shapes(cfg: &Config) -> BTreeMap<String, Vec<usize>> {
         out.insert(format!("{name}.bias"), vec![o]);
     };
     let channels = cfg.points.saturating_mul(cfg.coords);
-    let mut w = channels.saturating_mul(2);
+    let groups = 1usize.saturating_add(cfg.stacked);
+    let mut w = channels.saturating_mul(groups.saturating_add(1));
     for (i, &h) in cfg.encoder_hidden.iter().enumerate() {
         dense(format!("encoder.fc{i}"), w, h);
         w = h;
@@ -302,7 +303,7 @@ pub fn expected_shapes(cfg: &Config) -> BTreeMap<String, Vec<usize>> {
         .decoder_hidden
         .iter()
         .copied()
-        .chain([channels])
+        .chain([channels.saturating_mul(groups)])
         .collect();
     for (i, &o) in outs.iter().enumerate() {
         dense(format!("decoder.fc{i}"), w, o);

@@ -6,7 +6,7 @@ use candle_core::Device;
 use mab_model::config::Config;
 use mab_model::data::{self, ClipData};
 use mab_model::infer::{fill_with, InferOptions, LoadedModel};
-use mab_model::modelfile::ModelFile;
+use mab_model::modelfile::{self, ModelFile};
 use mab_model::network::init_varmap;
 use mab_model::preprocess::{clip_transform, decode_point, Layout, Normalisation, Prior};
 use mab_model::train::{adam_over, filled, train_step, BatchTensors, LossScales, LossSpace};
@@ -60,9 +60,9 @@ fn validation_mask(clip: &ClipData) -> Mask {
 fn training_and_inference_fill_alike() {
     let (clip, norm, layout) = setup();
     let cfg = config();
-    let (_, mab) = init_varmap(&cfg, 3).unwrap();
-    let windows = data::validation_windows(std::slice::from_ref(&clip), &layout, &norm, WINDOW)
-        .unwrap();
+    let (vm, mab) = init_varmap(&cfg, 3).unwrap();
+    let windows =
+        data::validation_windows(std::slice::from_ref(&clip), &layout, &norm, WINDOW).unwrap();
     assert_eq!(windows.len(), 4, "every window holds a gap");
     assert_eq!(windows.stacked, 2);
     let scales = LossScales::measure(&windows, &layout, &norm);
@@ -79,13 +79,21 @@ fn training_and_inference_fill_alike() {
 
     let mut file = ModelFile::new(cfg.clone(), names(), CMU_PARENTS.to_vec());
     file.normalisation = norm.to_json();
-    let model = LoadedModel::from_parts(file, mab).unwrap();
+    let model = LoadedModel::from_parts(file.clone(), mab).unwrap();
     let mask = validation_mask(&clip);
     let opts = InferOptions {
         hop: Some(WINDOW),
         ..InferOptions::default()
     };
     let (y, _) = fill_with(&model, &clip.positions, &mask, 120.0, &opts).unwrap();
+    // The model file keeps the stacked fills and the wider first and last layers.
+    let path = std::env::temp_dir().join(format!("mab-stacked-{}.safetensors", std::process::id()));
+    modelfile::save(&path, &file, &vm).unwrap();
+    let again = LoadedModel::load(&path).unwrap();
+    std::fs::remove_file(&path).ok();
+    assert_eq!(again.normalisation.stacked, ["spline", "pca"]);
+    let (y2, _) = fill_with(&again, &clip.positions, &mask, 120.0, &opts).unwrap();
+    assert_eq!(y, y2, "the saved model fills as the one in memory");
 
     let tf = clip_transform(&layout, &norm, &clip.positions, &mask).unwrap();
     let (mut worst, mut moved) = (0.0f64, 0.0f64);
@@ -104,15 +112,18 @@ fn training_and_inference_fill_alike() {
         }
     }
     assert!(moved > 1e-3, "nothing was filled ({moved} m)");
-    assert!(worst < 1e-4, "training and inference fills differ by {worst} m");
+    assert!(
+        worst < 1e-4,
+        "training and inference fills differ by {worst} m"
+    );
 }
 
 #[test]
 fn a_stacked_network_fits_a_fixed_batch() {
     let (clip, mut norm, layout) = setup();
     norm.output_scale.clear();
-    let windows = data::validation_windows(std::slice::from_ref(&clip), &layout, &norm, WINDOW)
-        .unwrap();
+    let windows =
+        data::validation_windows(std::slice::from_ref(&clip), &layout, &norm, WINDOW).unwrap();
     let mut norm = norm;
     let scales = mab_model::train::calibrate(&windows, &layout, &mut norm, true);
     let space = LossSpace::new(&layout, &norm, scales, &Device::Cpu).unwrap();
