@@ -6,8 +6,8 @@
 //! cargo run --release -p mab-model --example prior_mix [-- DATA_DIR]
 //! ```
 //!
-//! For every validation clip and every protocol A/B setting (masks seeded as `mab bench`
-//! seeds them), the fills linear, spline, pca and blend. Printed per setting, RMSE (mm) over
+//! For every validation clip and every protocol A/B setting (the masks `mab bench` draws),
+//! the fills linear, spline, pca and blend. Printed per setting, RMSE (mm) over
 //! the masked entries:
 //! - each fill;
 //! - `oracle`: per entry the better of spline and pca (a bound, not a method);
@@ -21,7 +21,7 @@ use std::path::PathBuf;
 
 use mab_model::data;
 use mab_motion::fill::{self, FillOptions, Method};
-use mab_motion::masks::{self, CMU_PARENTS};
+use mab_motion::masks::{Setting, CMU_PARENTS};
 use mab_motion::{Mask, Positions};
 
 const BUCKETS: [usize; 6] = [2, 5, 10, 20, 40, usize::MAX];
@@ -123,43 +123,20 @@ fn main() {
         max_gap: 0,
         parents: Some(CMU_PARENTS.to_vec()),
     };
-    let settings: Vec<(&str, String, Box<dyn Fn(&Positions, u64) -> Mask>)> = vec![
-        (
-            "A",
-            "0.1".into(),
-            Box::new(|p, s| masks::protocol_a(p.frames, p.points, 0.1, s)),
-        ),
-        (
-            "A",
-            "0.3".into(),
-            Box::new(|p, s| masks::protocol_a(p.frames, p.points, 0.3, s)),
-        ),
-        (
-            "A",
-            "0.5".into(),
-            Box::new(|p, s| masks::protocol_a(p.frames, p.points, 0.5, s)),
-        ),
-        (
-            "B",
-            "40".into(),
-            Box::new(|p, s| masks::protocol_b(p.frames, p.points, 40, s)),
-        ),
-        (
-            "B",
-            "80".into(),
-            Box::new(|p, s| masks::protocol_b(p.frames, p.points, 80, s)),
-        ),
-        (
-            "B",
-            "120".into(),
-            Box::new(|p, s| masks::protocol_b(p.frames, p.points, 120, s)),
-        ),
+    let settings = [
+        Setting::Random { rate: 0.1 },
+        Setting::Random { rate: 0.3 },
+        Setting::Random { rate: 0.5 },
+        Setting::LongGap { gap: 40 },
+        Setting::LongGap { gap: 80 },
+        Setting::LongGap { gap: 120 },
     ];
     println!("setting  linear  spline     pca   blend  oracle     mix  mix/gap  (mm, even clips; mix fitted on odd)");
-    for (proto, setting, draw) in &settings {
+    for setting in settings {
+        let (proto, label) = (setting.protocol().name(), setting.name());
         let mut entries = Vec::new();
         for (k, (name, pos)) in clips.iter().enumerate() {
-            let mask = draw(pos, masks::mask_seed(name, proto, setting));
+            let mask = setting.mask(name, pos.frames, pos.points).expect("mask");
             let f = |m| fill::fill(m, pos, &mask, &opts).expect("fill").positions;
             let (lin, spl, pca, bl) = (
                 f(Method::Linear),
@@ -201,7 +178,7 @@ fn main() {
         let test: Vec<&Entry> = entries.iter().filter(|e| e.half == 0).collect();
         let mix = |e: &Entry, w: &[f64; 3]| e.blend + (0..3).map(|i| w[i] * e.d[i]).sum::<f64>();
         println!(
-            "{proto} {setting:>5} {:7.2} {:7.2} {:7.2} {:7.2} {:7.2} {:7.2} {:8.2}   w={:.2?}",
+            "{proto} {label:>5} {:7.2} {:7.2} {:7.2} {:7.2} {:7.2} {:7.2} {:8.2}   w={:.2?}",
             rmse_mm(test.iter().map(|e| e.blend + e.d[0] - e.truth)),
             rmse_mm(test.iter().map(|e| e.blend + e.d[1] - e.truth)),
             rmse_mm(test.iter().map(|e| e.blend + e.d[2] - e.truth)),
