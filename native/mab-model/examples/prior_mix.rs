@@ -17,6 +17,9 @@
 //!   the joint) bucket. Both are fitted on the odd clips and scored on the even ones, so they
 //!   are what a learned mix could reach, not a fit to the scored data.
 
+// Index loops over 3×3 systems read as the algebra they are.
+#![allow(clippy::needless_range_loop)]
+
 use std::path::PathBuf;
 
 use mab_model::data;

@@ -105,8 +105,8 @@ fn training_and_inference_fill_alike() {
             let i = (f * 31 + j) * 3;
             let n = [q[i] as f64, q[i + 1] as f64, q[i + 2] as f64];
             let p = decode_point(&norm, &tf, f, j, n);
-            for a in 0..3 {
-                worst = worst.max((p[a] - y.data[i + a]).abs());
+            for (a, pa) in p.iter().enumerate() {
+                worst = worst.max((pa - y.data[i + a]).abs());
                 moved = moved.max((y.data[i + a] - clip.positions.data[i + a]).abs());
             }
         }
@@ -124,14 +124,13 @@ fn a_stacked_network_fits_a_fixed_batch() {
     norm.output_scale.clear();
     let windows =
         data::validation_windows(std::slice::from_ref(&clip), &layout, &norm, WINDOW).unwrap();
-    let mut norm = norm;
     let scales = mab_model::train::calibrate(&windows, &layout, &mut norm, true);
     let space = LossSpace::new(&layout, &norm, scales, &Device::Cpu).unwrap();
     let (vm, mab) = mab_model::train::fresh_network(&config(), 5, Prior::Blend).unwrap();
     let (mut adam, _) = adam_over(&vm, 3e-3).unwrap();
     let batch = windows.gather(&[0, 1, 2, 3]);
     let first = train_step(&mab, &mut adam, &space, &batch, 0.95, None).unwrap();
-    let mut last = first.clone();
+    let mut last = first;
     for _ in 0..150 {
         last = train_step(&mab, &mut adam, &space, &batch, 0.95, None).unwrap();
     }
