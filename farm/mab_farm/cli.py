@@ -1,0 +1,371 @@
+"""`mab-farm repair INPUT_DIR --out OUT_DIR ...`: repair a folder of takes on Dask.
+
+Exit status: 0 when every take is repaired (or was already), 2 when some failed or were
+refused (the report says which and why), 1 when the run could not start (bad arguments,
+missing tools, another run holding OUT_DIR), 130 when interrupted.
+"""
+
+import argparse
+import fcntl
+import os
+import shutil
+import signal
+import sys
+import time
+
+from . import plan as planner
+from . import report as reporting
+from .task import _write_json_atomic, run_take, sha256_file
+
+EXIT_OK, EXIT_SETUP, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 2, 130
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+METHODS = ("linear", "spline", "pca", "blend", "mab")
+
+
+class Usage(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise Usage(f"{self.prog}: {message}")
+
+
+def parse_args(argv):
+    p = _Parser(prog="farm.sh", description="Repair a folder of mocap takes on Dask.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("repair", help="repair every take under INPUT_DIR into OUT_DIR")
+    r.add_argument("input_dir", metavar="INPUT_DIR",
+                   help="folder searched recursively for .bvh, .amc (with NN.asf) and .blend")
+    r.add_argument("--out", required=True, metavar="OUT_DIR",
+                   help="where repaired takes go, mirroring INPUT_DIR's folders")
+    r.add_argument("--method", default="spline", choices=METHODS,
+                   help="filler (default spline, as `mab repair`); .blend takes take "
+                        "linear, spline or mab")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--detect", action="store_true",
+                   help="find the ranges with the detectors (the default for .bvh/.amc)")
+    g.add_argument("--ranges-dir", metavar="DIR",
+                   help="ranges per take: DIR/<same relative path>.json, `mab repair "
+                        "--ranges` form; .blend takes use the ranges stored in them")
+    r.add_argument("--model", metavar="FILE", help="model file for --method mab")
+    r.add_argument("--max-gap", type=int, default=0, metavar="N",
+                   help="leave gaps longer than N frames (0: repair every range)")
+    r.add_argument("--edge", choices=("fill", "leave"), default=None,
+                   help="ranges touching the first or last frame (.bvh/.amc; mab's default)")
+    r.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes (default: one per core)")
+    r.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="use this running Dask scheduler instead of a local cluster")
+    r.add_argument("--dashboard", default=":8787", metavar="[HOST]:PORT",
+                   help="local cluster's dashboard address (default :8787, another port if "
+                        "taken)")
+    r.add_argument("--retries", type=int, default=3, metavar="N",
+                   help="times a take may lose its worker before it fails (default 3)")
+    r.add_argument("--take-timeout", type=float, default=None, metavar="S",
+                   help="fail a take whose tool runs longer than S seconds")
+    r.add_argument("--report", metavar="R.json",
+                   help="the run's report (always also written to OUT_DIR/_farm/report.json)")
+    r.add_argument("--html", metavar="R.html", help="a one-page summary with plots")
+    r.add_argument("--mab", metavar="PATH", help="the mab binary (default $MAB_BIN, then "
+                                                 "target/release/mab)")
+    r.add_argument("--blender", metavar="PATH",
+                   help="Blender for .blend takes (default $MAB_BLENDER, then blender on PATH)")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace outputs this farm did not write (its own are redone when "
+                        "their key changes)")
+    r.add_argument("--dry-run", action="store_true",
+                   help="list what would run, be skipped or refused; run nothing")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    if args.max_gap < 0:
+        raise Usage("--max-gap must not be negative")
+    if args.workers is not None and args.workers < 1:
+        raise Usage("--workers must be at least 1")
+    if args.workers is not None and args.scheduler:
+        raise Usage("--workers is for the local cluster; a --scheduler has its own workers")
+    if args.model and not os.path.isfile(args.model):
+        raise Usage(f"--model {args.model}: no such file")
+    if args.ranges_dir and not os.path.isdir(args.ranges_dir):
+        raise Usage(f"--ranges-dir {args.ranges_dir}: no such folder")
+    if not args.ranges_dir:
+        args.detect = True
+    return args
+
+
+def _which(path):
+    if not path:
+        return None
+    if os.sep in path:
+        return os.path.abspath(path) if os.path.isfile(path) else None
+    return shutil.which(path)
+
+
+def resolve_tools(args):
+    mab = _which(args.mab or os.environ.get("MAB_BIN")
+                 or os.path.join(REPO, "target", "release", "mab"))
+    if not mab:
+        raise Usage("no mab binary: build it (cargo build --release -p mab-cli), or give "
+                    "--mab PATH or $MAB_BIN")
+    blender = _which(args.blender or os.environ.get("MAB_BLENDER") or "blender")
+    libmab = os.environ.get("MAB_LIBRARY") or os.path.join(REPO, "target", "release",
+                                                            "libmab.so")
+    tools = {"mab": mab, "mab_hash": sha256_file(mab), "blender": blender,
+             "batch_py": os.path.join(REPO, "addon", "mab_repair", "batch.py"),
+             "libmab": libmab if os.path.isfile(libmab) else None,
+             "blender_env": {"MAB_LIBRARY": libmab} if os.path.isfile(libmab) else {}}
+    if tools["libmab"]:
+        tools["libmab_hash"] = sha256_file(libmab)
+    return tools
+
+
+def _check_blend_tools(plans, tools):
+    for p in plans:
+        if p["spec"]["kind"] != "blend" or p["action"] != "run":
+            continue
+        if not tools["blender"]:
+            p.update(action="refuse", reason="no Blender: give --blender PATH or $MAB_BLENDER")
+        elif not tools["libmab"]:
+            p.update(action="refuse", reason="no libmab for the add-on: build it (cargo build "
+                     "--release -p mab-ffi) or set $MAB_LIBRARY")
+
+
+def _lock(out_dir):
+    path = os.path.join(out_dir, planner.FARM_DIR, "lock")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    f = open(path, "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise Usage(f"another run is writing to {out_dir} (it holds {path})")
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def _print_plan(plans, out=sys.stdout):
+    width = max(len(p["spec"]["rel"]) for p in plans)
+    for p in plans:
+        print(f"{p['action']:<7} {p['spec']['rel']:<{width}}  {p['reason']}", file=out)
+    counts = {a: sum(1 for p in plans if p["action"] == a) for a in ("run", "skip", "refuse")}
+    print(f"{len(plans)} takes: {counts['run']} to run, {counts['skip']} done already, "
+          f"{counts['refuse']} refused", file=out)
+
+
+def _one_line(e):
+    status = e["status"]
+    rel = e["rel"]
+    if status == "ok":
+        devs = [b.get("max_mm") or 0 for b in e.get("bone_lengths", [])]
+        dev = f", max bone-length deviation {max(devs):.1f} mm" if devs else ""
+        return (f"ok      {rel}: {len(e.get('ranges', []))} ranges, "
+                f"{e.get('frames_filled', 0)} frames filled{dev}; {e.get('seconds', 0):.2f} s "
+                f"on {e.get('worker') or e.get('host')}")
+    return f"{status.upper():<7} {rel}: {e.get('error')}  (log: {e.get('log')})"
+
+
+def _skipped_entry(p):
+    rec = p.get("record") or {}
+    e = dict(rec.get("entry") or {})
+    e.update(status="skipped", reason=p["reason"], rel=p["spec"]["rel"],
+             input=p["spec"]["input"], key=p["spec"]["key"])
+    e.setdefault("outputs", list(rec.get("outputs", {})))
+    return e
+
+
+def _refused_entry(p):
+    s = p["spec"]
+    return {"input": s["input"], "rel": s["rel"], "kind": s["kind"], "method": s["method"],
+            "key": s.get("key"), "status": "failed", "error": p["reason"],
+            "outputs": [], "log": None}
+
+
+def _start_client(args):
+    import dask
+    from distributed import Client, LocalCluster
+
+    dask.config.set({"distributed.scheduler.allowed-failures": max(0, args.retries)})
+    if args.scheduler:
+        client = Client(args.scheduler, timeout="30s")
+        # Workers need only this one standard-library module to run a take.
+        client.upload_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "task.py"))
+        return client, None
+    n = args.workers or os.cpu_count() or 1
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                           dashboard_address=args.dashboard, silence_logs=40)
+    return Client(cluster), cluster
+
+
+def run(args):
+    out_dir = os.path.abspath(args.out)
+    tools = resolve_tools(args)
+    if args.dry_run:
+        plans = planner.build(args, tools)
+        _check_blend_tools(plans, tools)
+        _print_plan(plans)
+        return EXIT_OK
+    os.makedirs(out_dir, exist_ok=True)
+    lock = _lock(out_dir)
+    t_start = time.time()
+    removed = planner.clean_stale_temporaries(out_dir)
+    if removed:
+        print(f"removed {removed} temporary file(s) an interrupted run left in {out_dir}")
+    plans = planner.build(args, tools)
+    _check_blend_tools(plans, tools)
+    todo = [p for p in plans if p["action"] == "run"]
+    entries = {p["spec"]["rel"]: _skipped_entry(p) for p in plans if p["action"] == "skip"}
+    entries.update({p["spec"]["rel"]: _refused_entry(p) for p in plans
+                    if p["action"] == "refuse"})
+    for e in entries.values():
+        if e["status"] != "skipped":
+            print(_one_line(e))
+    print(f"{len(plans)} takes: {len(todo)} to run, "
+          f"{sum(1 for p in plans if p['action'] == 'skip')} done already, "
+          f"{sum(1 for p in plans if p['action'] == 'refuse')} refused")
+    cluster_info = {}
+    interrupted = False
+    if todo:
+        interrupted = _run_on_dask(args, todo, entries, cluster_info)
+    ordered = [entries[p["spec"]["rel"]] for p in plans]
+    doc = reporting.build_report(args, tools, ordered, cluster_info, t_start, interrupted)
+    _write_json_atomic(os.path.join(out_dir, planner.FARM_DIR, "report.json"), doc)
+    if args.report:
+        _write_json_atomic(os.path.abspath(args.report), doc)
+    if args.html:
+        reporting.write_html(doc, os.path.abspath(args.html))
+    s = doc["summary"]
+    print(f"done in {doc['seconds']:.1f} s: {s['ok']} repaired, {s['skipped']} skipped (done), "
+          f"{s['failed']} failed" + (f", {s['interrupted']} interrupted" if interrupted else ""))
+    for e in ordered:
+        if e["status"] not in ("ok", "skipped"):
+            print(f"  {e['status']}: {e['rel']}: {e.get('error')}")
+    lock.close()
+    if interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_OK if s["failed"] == 0 else EXIT_FAILED
+
+
+def _run_on_dask(args, todo, entries, info):
+    from distributed import as_completed
+    from distributed.scheduler import KilledWorker
+
+    client, cluster = _start_client(args)
+    interrupted = False
+    futures = {}
+    try:
+        info["scheduler"] = client.scheduler.address
+        info["dashboard"] = client.dashboard_link
+        workers = client.run(os.getpid)
+        info["workers"] = {w: pid for w, pid in sorted(workers.items())}
+        print(f"scheduler {info['scheduler']}, dashboard {info['dashboard']}")
+        print("workers: " + ", ".join(f"{w} (pid {pid})" for w, pid in
+                                      info["workers"].items()))
+        # Biggest first: long takes start early, so the run does not end on one of them.
+        todo = sorted(todo, key=lambda p: -os.path.getsize(p["spec"]["input"]))
+        for p in todo:
+            s = p["spec"]
+            if os.path.exists(s["log"]):
+                os.remove(s["log"])
+            f = client.submit(run_take, s, key=f"take-{s['key'][:16]}-{s['rel']}", pure=False,
+                              retries=0)
+            futures[f] = p
+        bar = _progress(len(todo), args.no_progress)
+        try:
+            for f in as_completed(list(futures)):
+                p = futures[f]
+                try:
+                    e = f.result()
+                except KilledWorker as exc:
+                    e = _refused_entry(p)
+                    e["error"] = (f"lost its worker {args.retries + 1} times (the last: "
+                                  f"{getattr(exc, 'last_worker', None)}); see its log")
+                    e["log"] = p["spec"]["log"]
+                except Exception as exc:  # noqa: BLE001
+                    e = _refused_entry(p)
+                    e["error"] = f"{type(exc).__name__}: {exc}"
+                    e["log"] = p["spec"]["log"]
+                e["attempts"] = _attempts(p["spec"]["log"])
+                entries[p["spec"]["rel"]] = e
+                bar.write(_one_line(e))
+                bar.update(1)
+        finally:
+            bar.close()
+    except KeyboardInterrupt:
+        interrupted = True
+        print("interrupted: takes in flight are lost (their outputs are untouched); "
+              "run the same command again to finish", file=sys.stderr)
+        for f, p in futures.items():
+            if p["spec"]["rel"] not in entries:
+                entries[p["spec"]["rel"]] = _refused_entry(p) | {
+                    "status": "interrupted", "error": "the run was interrupted"}
+        try:
+            client.cancel(list(futures))
+        except Exception:  # noqa: BLE001
+            pass
+    finally:
+        try:
+            client.close(timeout=10)
+        finally:
+            if cluster is not None:
+                cluster.close(timeout=10)
+    return interrupted
+
+
+def _attempts(log):
+    try:
+        with open(log) as f:
+            return sum(1 for ln in f if ln.startswith("start "))
+    except OSError:
+        return 0
+
+
+class _NoBar:
+    def write(self, text):
+        print(text, flush=True)
+
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
+def _progress(total, disabled):
+    if disabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, unit="take", file=sys.stderr, dynamic_ncols=True,
+               mininterval=0.5, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} takes "
+                                           "[{elapsed}<{remaining}, {rate_fmt}]")
+
+    class _Bar:
+        def write(self, text):
+            bar.write(text, file=sys.stdout)
+            sys.stdout.flush()
+
+        def update(self, n):
+            bar.update(n)
+
+        def close(self):
+            bar.close()
+
+    return _Bar()
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+
+    def _term(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    try:
+        args = parse_args(argv)
+        return run(args)
+    except (Usage, planner.PlanError) as exc:
+        print(f"farm.sh: error: {exc}", file=sys.stderr)
+        return EXIT_SETUP
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
