@@ -14,3 +14,4 @@ export MAB_BPY_PYTHON="${MAB_BPY_PYTHON:-$root/.venv-bpy50/bin/python}"
 export MAB_REQUIRE_BPY=1
 cargo test --workspace --profile test-release "$@"
 "$root/scripts/test_blender.sh"
+"$root/scripts/farm.sh" selftest

@@ -226,6 +226,8 @@ def run(args):
     interrupted = False
     if todo:
         interrupted = _run_on_dask(args, todo, entries, cluster_info)
+    # What attempts on lost workers left under temporary names (their tools died with them).
+    planner.clean_stale_temporaries(out_dir)
     ordered = [entries[p["spec"]["rel"]] for p in plans]
     doc = reporting.build_report(args, tools, ordered, cluster_info, t_start, interrupted)
     _write_json_atomic(os.path.join(out_dir, planner.FARM_DIR, "report.json"), doc)

@@ -23,6 +23,7 @@ import re
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 import uuid
@@ -123,10 +124,20 @@ def summarise_batch_take(entry):
     }
 
 
+def _die_with_worker(cmd):
+    """The command, so that it is killed when the thread waiting on it goes (a worker process
+    killed mid-take): util-linux's setpriv sets the parent-death signal and execs it. Without
+    setpriv a lost worker's tool runs on to its end, writing only its own temporary name."""
+    setpriv = shutil.which("setpriv")
+    if setpriv and sys.platform.startswith("linux"):
+        return [setpriv, "--pdeathsig", "KILL", "--", *cmd]
+    return cmd
+
+
 def _run(cmd, env, timeout, log_path):
     _log(log_path, "$ " + " ".join(cmd))
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout,
+        proc = subprocess.run(_die_with_worker(cmd), capture_output=True, text=True, env=env, timeout=timeout,
                               stdin=subprocess.DEVNULL)
     except subprocess.TimeoutExpired as exc:
         _log(log_path, f"timed out after {timeout} s")
@@ -161,6 +172,8 @@ def _repair_mab(spec, entry, log_path):
         rc, stdout, stderr = _run(cmd, None, spec.get("timeout"), log_path)
         if rc != 0:
             entry["error"] = _last_error_line(stderr, stdout)
+            if os.path.exists(tmp_out):
+                os.remove(tmp_out)
             return None
         with open(tmp_rep) as f:
             rep = json.load(f)
