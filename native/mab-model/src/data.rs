@@ -7,7 +7,7 @@
 //! computed from that mask, and then windows are cut from it. The mask mixes protocols A, B
 //! and C: each clip is cut into chunks of [`MASK_CHUNK`] frames and every chunk draws one
 //! of the ten benchmark settings (A: 0.1/0.3/0.5, B: 40/80/120, C: limb/root/edges/dense) at
-//! random, with a seed of its own.
+//! random, with a seed of its own ([`MaskFamily::PaperOnly`]: the six of A and B only).
 
 use std::path::{Path, PathBuf};
 

@@ -701,6 +701,10 @@ pub struct CheckpointMeta {
     /// The loss's units (measured anew on every start; kept for the record).
     #[serde(default)]
     pub loss_scales: Option<LossScales>,
+    /// The family the training masks were drawn from ([`data::MaskFamily::name`]; absent in
+    /// checkpoints written before it was recorded). A resume must draw from the same one.
+    #[serde(default)]
+    pub masks: Option<String>,
 }
 
 const CHECKPOINT: &str = "last.safetensors";
@@ -924,6 +928,13 @@ fn model_start(
                 opts.checkpoint_dir.display(),
                 meta.seed,
                 opts.seed
+            )));
+        }
+        if let Some(m) = meta.masks.as_deref().filter(|m| *m != opts.masks.name()) {
+            return Err(Error::Invalid(format!(
+                "the checkpoint in {} drew its masks from {m:?}, not {:?}; resume with --masks {m}",
+                opts.checkpoint_dir.display(),
+                opts.masks.name()
             )));
         }
         let cfg = meta.config.clone();
@@ -1266,6 +1277,7 @@ pub fn train(
             train_clips: dataset.train.iter().map(|c| c.name.clone()).collect(),
             validation_clips: dataset.validation.iter().map(|c| c.name.clone()).collect(),
             loss_scales: Some(scales),
+            masks: Some(opts.masks.name().to_string()),
         };
         save_checkpoint(&opts.checkpoint_dir, &vm, &adam, &adam_names, &meta)?;
         write_log(&opts.checkpoint_dir, &history)?;

@@ -206,6 +206,12 @@ fn resume_continues_exactly_and_cancel_keeps_the_checkpoint() {
     other.resume = true;
     other.seed = 1;
     assert!(train(&other, &mut |_| true).is_err());
+    // So is one drawing its masks from another family.
+    let mut other = options(&parts, 3);
+    other.resume = true;
+    other.masks = mab_model::data::MaskFamily::PaperOnly;
+    let e = train(&other, &mut |_| true).unwrap_err().to_string();
+    assert!(e.contains("--masks mixed"), "{e}");
     std::fs::remove_dir_all(&whole).ok();
     std::fs::remove_dir_all(&parts).ok();
 }
