@@ -271,6 +271,7 @@ def _run_on_dask(args, todo, entries, info):
             f = client.submit(run_take, s, key=f"take-{s['key'][:16]}-{s['rel']}", pure=False,
                               retries=0)
             futures[f] = p
+        t_tasks = time.perf_counter()
         bar = _progress(len(todo), args.no_progress)
         try:
             for f in as_completed(list(futures)):
@@ -292,6 +293,8 @@ def _run_on_dask(args, todo, entries, info):
                 bar.update(1)
         finally:
             bar.close()
+        # From the first submit to the last result: the run less cluster start and shutdown.
+        info["tasks_seconds"] = time.perf_counter() - t_tasks
     except KeyboardInterrupt:
         interrupted = True
         print("interrupted: takes in flight are lost (their outputs are untouched); "

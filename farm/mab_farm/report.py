@@ -63,34 +63,48 @@ _COLOURS = {"ok": "#2a7f3f", "skipped": "#6b8fb3", "failed": "#c0392b",
 
 
 def _svg_deviation(entries):
-    rows = [e for e in entries if e.get("deviation")]
-    if not rows:
-        return "<p>No take had a bone filled, so there is no deviation to plot.</p>"
-    label_w, bar_w, row_h, top = 220, 520, 18, 30
-    top_mm = max(e["deviation"]["max_mm"] for e in rows) or 1.0
-    height = top + row_h * len(rows) + 30
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{label_w + bar_w + 120}" '
+    """One row per take: a bar to the worst bone's max deviation, a tick at the mean; takes
+    with no bone filled, and failed ones, say so in their row."""
+    if not entries:
+        return ""
+    label_w, bar_w, row_h, top = 230, 480, 18, 30
+    devs = [e["deviation"]["max_mm"] for e in entries if e.get("deviation")]
+    top_mm = max(devs) if devs and max(devs) > 0 else 1.0
+    height = top + row_h * len(entries) + 30
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{label_w + bar_w + 260}" '
              f'height="{height}" font-family="sans-serif" font-size="12">',
+             '<rect width="100%" height="100%" fill="white"/>',
              f'<text x="{label_w}" y="16">bone-length deviation per take, mm '
-             f'(bar: worst bone\'s max; tick: mean over filled bones)</text>']
+             f'(bar: the worst bone\'s max; tick: the mean over filled bones)</text>']
     for k in range(0, 5):
         x = label_w + bar_w * k / 4
         parts.append(f'<line x1="{x:.1f}" y1="{top - 4}" x2="{x:.1f}" '
                      f'y2="{height - 26}" stroke="#ddd"/>'
                      f'<text x="{x:.1f}" y="{height - 10}" text-anchor="middle">'
                      f'{top_mm * k / 4:.1f}</text>')
-    for i, e in enumerate(rows):
+    for i, e in enumerate(entries):
         y = top + i * row_h
-        d = e["deviation"]
+        d = e.get("deviation")
+        colour = _COLOURS.get(e["status"], "#888")
+        label = (f'<text x="{label_w - 6}" y="{y + 12}" text-anchor="end">'
+                 f'{html.escape(e["rel"][-34:])}</text>')
+        if e["status"] in ("failed", "interrupted"):
+            why = html.escape(str(e.get("error") or e["status"])[-90:])
+            parts.append(f'<g><title>{html.escape(str(e.get("error")))}</title>{label}'
+                         f'<text x="{label_w + 4}" y="{y + 12}" fill="{colour}">'
+                         f'{e["status"].upper()}: {why}</text></g>')
+            continue
+        if not d:
+            parts.append(f'<g>{label}<text x="{label_w + 4}" y="{y + 12}" fill="#888">'
+                         f'no bone with a length filled ({len(e.get("ranges") or [])} '
+                         f'ranges)</text></g>')
+            continue
         w = bar_w * d["max_mm"] / top_mm
         xm = label_w + bar_w * d["mean_mm"] / top_mm
-        colour = _COLOURS.get(e["status"], "#888")
         title = html.escape(f"{e['rel']}: max {d['max_mm']:.2f} mm ({d['worst_bone']}), "
                             f"mean {d['mean_mm']:.2f} mm")
         parts.append(
-            f'<g><title>{title}</title>'
-            f'<text x="{label_w - 6}" y="{y + 12}" text-anchor="end">'
-            f'{html.escape(e["rel"][-32:])}</text>'
+            f'<g><title>{title}</title>{label}'
             f'<rect x="{label_w}" y="{y + 2}" width="{w:.1f}" height="{row_h - 5}" '
             f'fill="{colour}" opacity="0.75"/>'
             f'<line x1="{xm:.1f}" y1="{y}" x2="{xm:.1f}" y2="{y + row_h - 1}" '
