@@ -180,6 +180,24 @@ def _refused_entry(p):
             "outputs": [], "log": None}
 
 
+def _upload_task_module(client):
+    """Ship mab_farm.task (standard library only) to the cluster's scheduler and workers as a
+    zip on their import path, so a farm's workers need `distributed` and nothing of ours."""
+    import tempfile
+    import zipfile
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    folder = tempfile.mkdtemp(prefix="mab-farm-upload-")
+    path = os.path.join(folder, "mab_farm_task.zip")
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("mab_farm/__init__.py", '"""mab_farm\'s worker side (uploaded)."""\n')
+        z.write(os.path.join(here, "task.py"), "mab_farm/task.py")
+    try:
+        client.upload_file(path)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def _start_client(args):
     import dask
     from distributed import Client, LocalCluster
@@ -187,8 +205,7 @@ def _start_client(args):
     dask.config.set({"distributed.scheduler.allowed-failures": max(0, args.retries)})
     if args.scheduler:
         client = Client(args.scheduler, timeout="30s")
-        # Workers need only this one standard-library module to run a take.
-        client.upload_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "task.py"))
+        _upload_task_module(client)
         return client, None
     n = args.workers or os.cpu_count() or 1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,

@@ -263,3 +263,47 @@ def test_ranges_dir_refusals_and_an_interrupted_run(tmp_path):
     for t in takes:
         assert (out / t).read_bytes() == (tmp_path / f"mab_{t}").read_bytes(), t
     assert no_temporaries(out) == []
+
+
+def test_an_existing_scheduler_with_workers_that_lack_the_package(tmp_path):
+    """`--scheduler`: a `dask scheduler` and a `dask worker` started by hand, as on a farm,
+    whose Python has `distributed` but not mab_farm (the client uploads the worker side)."""
+    env = farm_env()
+    bare = {k: v for k, v in env.items() if k != "PYTHONPATH"}
+    dask_cli = os.path.join(os.path.dirname(sys.executable), "dask")
+    sched_file = tmp_path / "scheduler.json"
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            [dask_cli, "scheduler", "--scheduler-file", str(sched_file), "--port", "0",
+             "--dashboard-address", ":0", "--host", "127.0.0.1"], env=bare, cwd=tmp_path,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        t_end = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < t_end:
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(subprocess.Popen(
+            [dask_cli, "worker", address, "--nworkers", "2", "--nthreads", "1"], env=bare,
+            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        inp = tmp_path / "shoot"
+        inp.mkdir()
+        for t in ("131_01.bvh", "39_05_2.bvh"):
+            os.symlink(data(f"cmu/bvh/{t}"), inp / t)
+        out = tmp_path / "out"
+        run = subprocess.run(farm_cmd("repair", str(inp), "--out", str(out), "--scheduler",
+                                      address, "--no-progress"),
+                             capture_output=True, text=True, env=env, timeout=180)
+        assert run.returncode == 0, run.stdout + run.stderr
+        assert f"scheduler {address}" in run.stdout
+        doc = json.loads((out / "_farm" / "report.json").read_text())
+        assert doc["all_ok"] and doc["summary"]["ok"] == 2
+        for t in ("131_01.bvh", "39_05_2.bvh"):
+            want = direct_repair(data(f"cmu/bvh/{t}"), str(tmp_path / t), "--detect")
+            assert (out / t).read_bytes() == want, t
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
