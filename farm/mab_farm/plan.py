@@ -67,6 +67,8 @@ def build(args, tools):
     out_dir = os.path.abspath(args.out)
     if not os.path.isdir(input_dir):
         raise PlanError(f"{args.input_dir}: no such folder")
+    if os.path.realpath(out_dir) == os.path.realpath(input_dir):
+        raise PlanError("OUT_DIR must not be INPUT_DIR: the takes would be written over")
     farm = os.path.join(out_dir, FARM_DIR)
     inputs = find_inputs(input_dir, out_dir)
     if not inputs:
@@ -134,6 +136,10 @@ def build(args, tools):
             plan.update(action="refuse", reason=f"{claimed[out]} writes {out} too")
             continue
         claimed[out] = rel
+        if os.path.realpath(out) == os.path.realpath(path) or (
+                os.path.exists(out) and os.path.samefile(out, path)):
+            plan.update(action="refuse", reason=f"{out} is the input itself")
+            continue
         if plan["action"] != "run":
             continue
         record = _read_record(spec["record"])

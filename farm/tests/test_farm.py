@@ -289,6 +289,10 @@ def test_an_existing_scheduler_with_workers_that_lack_the_package(tmp_path):
         inp.mkdir()
         for t in ("131_01.bvh", "39_05_2.bvh"):
             os.symlink(data(f"cmu/bvh/{t}"), inp / t)
+        # An ASF/AMC take: the clip with its subject's skeleton beside it.
+        (inp / "amc").mkdir()
+        for f in ("09.asf", "09_10.amc"):
+            os.symlink(data(f"cmu/subjects/09/{f}"), inp / "amc" / f)
         out = tmp_path / "out"
         run = subprocess.run(farm_cmd("repair", str(inp), "--out", str(out), "--scheduler",
                                       address, "--no-progress"),
@@ -296,10 +300,15 @@ def test_an_existing_scheduler_with_workers_that_lack_the_package(tmp_path):
         assert run.returncode == 0, run.stdout + run.stderr
         assert f"scheduler {address}" in run.stdout
         doc = json.loads((out / "_farm" / "report.json").read_text())
-        assert doc["all_ok"] and doc["summary"]["ok"] == 2
+        assert doc["all_ok"] and doc["summary"]["ok"] == 3
         for t in ("131_01.bvh", "39_05_2.bvh"):
             want = direct_repair(data(f"cmu/bvh/{t}"), str(tmp_path / t), "--detect")
             assert (out / t).read_bytes() == want, t
+        want = direct_repair(data("cmu/subjects/09/09_10.amc"), str(tmp_path / "09_10.bvh"),
+                             "--detect")
+        assert (out / "amc" / "09_10.bvh").read_bytes() == want
+        amc = next(e for e in doc["takes"] if e["rel"] == "amc/09_10.amc")
+        assert amc["ranges"], amc  # its four all-zero first frames, at least
     finally:
         for p in reversed(procs):
             p.terminate()
