@@ -316,3 +316,56 @@ def test_an_existing_scheduler_with_workers_that_lack_the_package(tmp_path):
                 p.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_a_run_killed_outright_loses_only_takes_in_flight(tmp_path):
+    """SIGKILL of the farm itself (no handler runs): the takes already recorded stay done and
+    whole, no output is half-written, and the same command finishes the rest."""
+    env = farm_env()
+    inp = tmp_path / "shoot"
+    inp.mkdir()
+    ranges = tmp_path / "ranges"
+    ranges.mkdir()
+    takes = sorted(n for n in os.listdir(os.path.join(DATA, "cmu", "bvh"))
+                   if n.startswith(("08_", "12_")))[:8]
+    marked = {"ranges": [{"bone": "LeftForeArm", "frame_start": 50, "frame_end": 89},
+                         {"bone": "RightLeg", "frame_start": 100, "frame_end": 160}]}
+    for t in takes:
+        os.symlink(data(f"cmu/bvh/{t}"), inp / t)
+        (ranges / (t[:-4] + ".json")).write_text(json.dumps(marked))
+    out = tmp_path / "out"
+    cmd = farm_cmd("repair", str(inp), "--out", str(out), "--workers", "2", "--method", "mab",
+                   "--ranges-dir", str(ranges), "--no-progress", "--dashboard", ":0")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=env)
+    manifest = out / "_farm" / "manifest"
+    t_end = time.monotonic() + 120
+    while time.monotonic() < t_end and proc.poll() is None:
+        if manifest.is_dir() and any(manifest.iterdir()):
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.kill()
+    proc.wait()
+    time.sleep(1)  # the cluster's processes go with it (workers lose their nanny and scheduler)
+    wants = {t: direct_repair(data(f"cmu/bvh/{t}"), str(tmp_path / t), "--ranges",
+                              str(ranges / (t[:-4] + ".json")), "--method", "mab")
+             for t in takes}
+    records = [json.loads(p.read_text()) for p in manifest.iterdir()]
+    # Done: recorded, and the output renamed into place (a kill between the two renames
+    # leaves a record whose output checksum does not match, which the rerun redoes).
+    done = {r["rel"] for r in records
+            if all(os.path.isfile(o) and open(o, "rb").read() == wants[r["rel"]]
+                   for o in r["outputs"])}
+    assert done and len(done) < len(takes), done
+    for t in takes:  # whatever is there is whole
+        if (out / t).exists():
+            assert (out / t).read_bytes() == wants[t], t
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240)
+    assert again.returncode == 0, again.stdout + again.stderr
+    doc = json.loads((out / "_farm" / "report.json").read_text())
+    assert doc["summary"]["skipped"] >= len(done) and doc["all_ok"], doc["summary"]
+    assert {e["rel"] for e in doc["takes"] if e["status"] == "skipped"} >= done
+    for t in takes:
+        assert (out / t).read_bytes() == wants[t], t
+    assert no_temporaries(out) == []
