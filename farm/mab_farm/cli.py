@@ -61,7 +61,8 @@ def parse_args(argv):
                    help="local cluster's dashboard address (default :8787, another port if "
                         "taken)")
     r.add_argument("--retries", type=int, default=3, metavar="N",
-                   help="times a take may lose its worker before it fails (default 3)")
+                   help="times a take may lose its worker before it fails (default 3; a "
+                        "--scheduler keeps its own distributed.scheduler.allowed-failures)")
     r.add_argument("--take-timeout", type=float, default=None, metavar="S",
                    help="fail a take whose tool runs longer than S seconds")
     r.add_argument("--report", metavar="R.json",
@@ -208,8 +209,15 @@ def _start_client(args):
         _upload_task_module(client)
         return client, None
     n = args.workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=args.dashboard, silence_logs=40)
+    # Ctrl-C in a terminal reaches the whole process group: the workers (and their tools)
+    # start with SIGINT ignored, so the client alone handles it and closes the cluster in
+    # order (a worker's tool then dies with its worker, see task._die_with_worker).
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=args.dashboard, silence_logs=40)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     return Client(cluster), cluster
 
 
@@ -256,8 +264,12 @@ def run(args):
     print(f"done in {doc['seconds']:.1f} s: {s['ok']} repaired, {s['skipped']} skipped (done), "
           f"{s['failed']} failed" + (f", {s['interrupted']} interrupted" if interrupted else ""))
     for e in ordered:
-        if e["status"] not in ("ok", "skipped"):
-            print(f"  {e['status']}: {e['rel']}: {e.get('error')}")
+        if e["status"] == "failed":
+            print(f"  failed: {e['rel']}: {e.get('error')}")
+    lost = [e["rel"] for e in ordered if e["status"] == "interrupted"]
+    if lost:
+        print(f"  interrupted: {', '.join(lost[:10])}"
+              + (f" and {len(lost) - 10} more" if len(lost) > 10 else ""))
     lock.close()
     if interrupted:
         return EXIT_INTERRUPTED
@@ -314,12 +326,8 @@ def _run_on_dask(args, todo, entries, info):
         info["tasks_seconds"] = time.perf_counter() - t_tasks
     except KeyboardInterrupt:
         interrupted = True
-        print("interrupted: takes in flight are lost (their outputs are untouched); "
+        print("interrupted: stopping; takes not finished keep their old outputs (or none); "
               "run the same command again to finish", file=sys.stderr)
-        for f, p in futures.items():
-            if p["spec"]["rel"] not in entries:
-                entries[p["spec"]["rel"]] = _refused_entry(p) | {
-                    "status": "interrupted", "error": "the run was interrupted"}
         try:
             client.cancel(list(futures))
         except Exception:  # noqa: BLE001
@@ -330,7 +338,25 @@ def _run_on_dask(args, todo, entries, info):
         finally:
             if cluster is not None:
                 cluster.close(timeout=10)
+    if interrupted:
+        # Now that no worker runs: what finished (recorded) counts, the rest was lost.
+        for p in futures.values():
+            if p["spec"]["rel"] not in entries:
+                entries[p["spec"]["rel"]] = _finished_or_interrupted(p)
     return interrupted
+
+
+def _finished_or_interrupted(p):
+    """A take whose result the client had not collected when interrupted: done if its worker
+    recorded it (outputs in place, checksums matching), else interrupted."""
+    s = p["spec"]
+    record = planner._read_record(s["record"])
+    if record and record.get("key") == s["key"] and planner._outputs_intact(record):
+        e = dict(record.get("entry") or {})
+        e.update(status="ok", attempts=_attempts(s["log"]))
+        return e
+    return _refused_entry(p) | {"status": "interrupted", "error": "the run was interrupted",
+                                "log": s["log"]}
 
 
 def _attempts(log):

@@ -240,13 +240,16 @@ def test_ranges_dir_refusals_and_an_interrupted_run(tmp_path):
     (ranges / "131_01.json").write_text(json.dumps(
         {"ranges": [{"bone": "LeftElbow", "frame_start": 300, "frame_end": 419},
                     {"bone": "RightKnee", "frame_start": 600, "frame_end": 700}]}))
+    # As a terminal's Ctrl-C: SIGINT to the whole process group (client, nannies, workers).
     proc = subprocess.Popen(cmd + ["--overwrite", "--method", "mab"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+                            stderr=subprocess.PIPE, text=True, env=env, process_group=0)
     wait_for_start(out / "_farm" / "logs" / "131_01.bvh.log", proc)
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stdout + stderr
-    assert "interrupted" in stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr, stderr
+    doc = json.loads((out / "_farm" / "report.json").read_text())
+    assert doc["interrupted"] and doc["summary"]["interrupted"] >= 1, doc["summary"]
     # Every output is whole: the earlier pca repair, the new mab one, or the foreign file.
     wants = {t: {direct_repair(data(f"cmu/bvh/{t}"), str(tmp_path / f"{m}_{t}"), "--ranges",
                                str(ranges / (t[:-4] + ".json")), "--method", m)
