@@ -203,7 +203,12 @@ def _start_client(args):
     import dask
     from distributed import Client, LocalCluster
 
-    dask.config.set({"distributed.scheduler.allowed-failures": max(0, args.retries)})
+    dask.config.set({
+        "distributed.scheduler.allowed-failures": max(0, args.retries),
+        # Local workers fork from one server process that imported distributed once, instead
+        # of each starting a fresh interpreter (spawn): faster to start, restart and close.
+        "distributed.worker.multiprocessing-method": "forkserver",
+    })
     if args.scheduler:
         client = Client(args.scheduler, timeout="30s")
         _upload_task_module(client)
