@@ -77,7 +77,10 @@ def parse_args(argv):
                         "their key changes)")
     r.add_argument("--dry-run", action="store_true",
                    help="list what would run, be skipped or refused; run nothing")
-    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--redo", action="store_true",
+                   help="run every take again, done or not (e.g. after a new mab build)")
+    r.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (there is none either when stderr is not a terminal)")
     args = p.parse_args(argv)
     if args.max_gap < 0:
         raise Usage("--max-gap must not be negative")
@@ -306,6 +309,7 @@ def _run_on_dask(args, todo, entries, info):
                               retries=0)
             futures[f] = p
         t_tasks = time.perf_counter()
+        done_count = 0
         bar = _progress(len(todo), args.no_progress)
         try:
             for f in as_completed(list(futures)):
@@ -323,7 +327,8 @@ def _run_on_dask(args, todo, entries, info):
                     e["log"] = p["spec"]["log"]
                 e["attempts"] = _attempts(p["spec"]["log"])
                 entries[p["spec"]["rel"]] = e
-                bar.write(_one_line(e))
+                done_count += 1
+                bar.write(f"[{done_count}/{len(todo)}] " + _one_line(e))
                 bar.update(1)
         finally:
             bar.close()
@@ -384,7 +389,7 @@ class _NoBar:
 
 
 def _progress(total, disabled):
-    if disabled:
+    if disabled or not sys.stderr.isatty():
         return _NoBar()
     from tqdm import tqdm
 

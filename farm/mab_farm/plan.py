@@ -145,7 +145,8 @@ def build(args, tools):
         record = _read_record(spec["record"])
         owned = set(record["outputs"]) if record else set()
         spec["owned"] = sorted(owned)
-        if record and record.get("key") == spec["key"] and _outputs_intact(record):
+        if (record and record.get("key") == spec["key"] and not args.redo
+                and _outputs_intact(record)):
             plan.update(action="skip", reason="done (same input, method, model and options)",
                         record=record)
         elif os.path.exists(out) and out not in owned and not args.overwrite:
@@ -153,6 +154,8 @@ def build(args, tools):
                         reason=f"{out} exists and is not this farm's output (use --overwrite)")
         elif record and record.get("key") != spec["key"]:
             plan["reason"] = "changed since the last run"
+        elif record and args.redo:
+            plan["reason"] = "done, run again (--redo)"
     return plans
 
 

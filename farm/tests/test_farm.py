@@ -198,6 +198,12 @@ def test_farm_repairs_survives_a_killed_worker_and_resumes(tmp_path):
     assert lines == {TAKES[0]: "run", TAKES[1]: "skip", TAKES[2]: "skip",
                      "day2/damaged.bvh": "run", "day2/walk_08_01.blend": "skip"}, dry.stdout
     assert snapshot(out) == before
+    dry = subprocess.run(farm_cmd("repair", str(inp), "--out", str(out), "--detect",
+                                  "--method", "spline", "--redo", "--dry-run"),
+                         capture_output=True, text=True, env=env, timeout=120)
+    # (TAKES[0] changed above; the other three finished takes run again only for --redo)
+    assert dry.stdout.count("run again (--redo)") == 3, dry.stdout
+    assert "5 takes: 5 to run" in dry.stdout, dry.stdout
 
 
 def test_ranges_dir_refusals_and_an_interrupted_run(tmp_path):
