@@ -222,8 +222,9 @@ def _repair_blend(spec, entry, log_path):
         bad = [t for t in takes if t.get("status") != "ok"]
         if bad or rc != 0 or not takes:
             first = bad[0] if bad else {}
-            entry["error"] = (f"take {first.get('take')}: {first.get('error')}" if bad
-                              else _last_error_line(stderr, stdout))
+            why = " ".join(str(first.get("error") or "").split())
+            entry["error"] = ((f"take {first['take']}: {why}" if first.get("take") else why)
+                              if bad else _last_error_line(stderr, stdout))
             return None
         # One output per armature; a file with one take keeps the input's name.
         moves = []

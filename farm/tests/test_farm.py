@@ -302,14 +302,21 @@ def test_an_existing_scheduler_with_workers_that_lack_the_package(tmp_path):
         (inp / "amc").mkdir()
         for f in ("09.asf", "09_10.amc"):
             os.symlink(data(f"cmu/subjects/09/{f}"), inp / "amc" / f)
+        # A damaged .blend (cut short): Blender's own reason comes back.
+        with open(FIXTURE_BLEND, "rb") as f:
+            (inp / "cut.blend").write_bytes(f.read()[:100_000])
         out = tmp_path / "out"
         run = subprocess.run(farm_cmd("repair", str(inp), "--out", str(out), "--scheduler",
                                       address, "--no-progress"),
                              capture_output=True, text=True, env=env, timeout=180)
-        assert run.returncode == 0, run.stdout + run.stderr
+        assert run.returncode == 2, run.stdout + run.stderr
         assert f"scheduler {address}" in run.stdout
         doc = json.loads((out / "_farm" / "report.json").read_text())
-        assert doc["all_ok"] and doc["summary"]["ok"] == 3
+        assert doc["summary"]["ok"] == 3 and doc["summary"]["failed"] == 1, doc["summary"]
+        cut = next(e for e in doc["takes"] if e["rel"] == "cut.blend")
+        # (Blender 3.4 says "Failed to read blend file '.../cut.blend': Missing DNA block")
+        assert "cut.blend" in cut["error"] and "blend file" in cut["error"], cut
+        assert not (out / "cut.blend").exists()
         for t in ("131_01.bvh", "39_05_2.bvh"):
             want = direct_repair(data(f"cmu/bvh/{t}"), str(tmp_path / t), "--detect")
             assert (out / t).read_bytes() == want, t
