@@ -297,10 +297,16 @@ def _run_on_dask(args, todo, entries, info):
         workers = client.run(os.getpid)
         info["workers"] = {w: pid for w, pid in sorted(workers.items())}
         print(f"scheduler {info['scheduler']}, dashboard {info['dashboard']}")
-        print("workers: " + ", ".join(f"{w} (pid {pid})" for w, pid in
-                                      info["workers"].items()))
-        # Biggest first: long takes start early, so the run does not end on one of them.
-        todo = sorted(todo, key=lambda p: -os.path.getsize(p["spec"]["input"]))
+        listed = [f"{w} (pid {pid})" for w, pid in info["workers"].items()]
+        if not listed:
+            print("workers: none yet; the takes wait for the scheduler's first worker")
+        else:
+            print(f"workers ({len(listed)}): " + ", ".join(listed[:8])
+                  + (f" and {len(listed) - 8} more" if len(listed) > 8 else ""))
+        # Longest first, so the run does not end waiting on one of them: .blend takes (a
+        # Blender start each), then the biggest files.
+        todo = sorted(todo, key=lambda p: (p["spec"]["kind"] != "blend",
+                                           -os.path.getsize(p["spec"]["input"])))
         for p in todo:
             s = p["spec"]
             if os.path.exists(s["log"]):
