@@ -12,6 +12,7 @@ use mab_motion::repair::{self as rep, EdgePolicy, RepairOptions};
 use mab_motion::skeleton::{Clip, PointKind, Skeleton, SourceFormat};
 use mab_motion::{bvh, io, Mask};
 use serde_json::{json, Value};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -255,32 +256,38 @@ pub fn run(args: &RepairArgs) -> Result<(), String> {
         })
         .collect();
     let changed = outcome.report.changed.data.iter().filter(|c| **c).count();
-    println!(
-        "{}: {} range(s), {} rotation(s) rewritten over {} frames; written to {}",
-        args.input.display(),
-        marked.len(),
-        changed,
-        (0..clip.frames)
-            .filter(|&f| (0..skel.joints.len()).any(|j| outcome.report.changed.observed(f, j)))
-            .count(),
-        args.output.display()
-    );
-    for b in &outcome.report.bones {
-        println!(
-            "  {:<20} {:>5} frames  mean {:>7.2} mm ({:.2}%)  max {:>7.2} mm ({:.2}%)",
-            b.name, b.frames_filled, b.mean_mm, b.mean_percent, b.max_mm, b.max_percent
-        );
-    }
+    let frames = (0..clip.frames)
+        .filter(|&f| (0..skel.joints.len()).any(|j| outcome.report.changed.observed(f, j)))
+        .count();
     if let Some(path) = &args.report {
         let report = json!({
             "input": args.input.display().to_string(),
             "output": args.output.display().to_string(),
             "method": method.name(),
             "ranges": ranges,
+            "rotations_rewritten": changed,
+            "frames_rewritten": frames,
             "repair": rep::report_json(&outcome.report),
         });
         let text = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
         std::fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    // The summary is for a person; a reader that stops early (`| head`) is not an error, and
+    // everything is already written.
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(
+        out,
+        "{}: {} range(s), {changed} rotation(s) rewritten over {frames} frames; written to {}",
+        args.input.display(),
+        marked.len(),
+        args.output.display()
+    );
+    for b in &outcome.report.bones {
+        let _ = writeln!(
+            out,
+            "  {:<20} {:>5} frames  mean {:>7.2} mm ({:.2}%)  max {:>7.2} mm ({:.2}%)",
+            b.name, b.frames_filled, b.mean_mm, b.mean_percent, b.max_mm, b.max_percent
+        );
     }
     Ok(())
 }
@@ -360,6 +367,10 @@ mod tests {
         assert!(moved, "the masked forearm was rewritten");
         let doc: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
         assert_eq!(doc["ranges"][0]["bone"], "LeftForeArm");
+        // The range covers frames 50..=89; the forearm's rewrite is inside it.
+        let frames = doc["frames_rewritten"].as_u64().unwrap();
+        assert!((1..=40).contains(&frames), "{frames} frames rewritten");
+        assert!(doc["rotations_rewritten"].as_u64().unwrap() >= frames);
         assert!(doc["repair"]["bones"]
             .as_array()
             .unwrap()

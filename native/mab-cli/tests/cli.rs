@@ -153,6 +153,31 @@ fn fill_error(args: &[&str], x: &Path, m: &Path, dir: &Path) -> String {
 }
 
 #[test]
+fn repair_into_a_closed_pipe_still_writes_and_succeeds() {
+    // `mab repair … | head -c 0`: the summary's reader is gone before it is printed.
+    let dir = scratch("pipe");
+    let input = mab_motion::cmu::data_dir().join("cmu/bvh/08_01_1.bvh");
+    let (out, report) = (dir.join("out.bvh"), dir.join("report.json"));
+    let mut child = mab()
+        .args(["repair"])
+        .arg(&input)
+        .args(["--detect", "--method", "spline", "--output"])
+        .arg(&out)
+        .arg("--report")
+        .arg(&report)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let done = child.wait_with_output().unwrap();
+    let e = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "{e}");
+    assert!(!e.contains("panicked"), "{e}");
+    assert!(out.exists() && report.exists());
+}
+
+#[test]
 fn bench_gives_its_model_to_mab_only() {
     // The classical methods beside mab take no model: the run gets as far as reading the
     // model file (which does not exist) instead of refusing --model.
