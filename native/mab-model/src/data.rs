@@ -159,6 +159,8 @@ impl MaskFamily {
             .find(|f| f.name() == s)
     }
 
+    /// How many of [`draw_chunk_mask`]'s settings the family draws from (A and B come
+    /// first there).
     fn settings(self) -> usize {
         match self {
             MaskFamily::Mixed => 10,

@@ -762,42 +762,6 @@ impl Prior {
     }
 }
 
-/// The whole-clip fill a prior needs (`None` for the priors computed window by window).
-pub fn prior_fill(
-    norm: &Normalisation,
-    layout: &Layout,
-    positions: &Positions,
-    mask: &Mask,
-) -> Result<Option<Positions>> {
-    let Some(method) = norm.prior.fill_method() else {
-        return Ok(None);
-    };
-    let opts = mab_motion::fill::FillOptions {
-        max_gap: 0,
-        parents: Some(layout.parents.clone()),
-    };
-    Ok(Some(
-        mab_motion::fill::fill(method, positions, mask, &opts)?.positions,
-    ))
-}
-
-/// The whole-clip fills of [`Normalisation::stacked`], in its order.
-pub fn stacked_fills(
-    norm: &Normalisation,
-    layout: &Layout,
-    positions: &Positions,
-    mask: &Mask,
-) -> Result<Vec<Positions>> {
-    let opts = mab_motion::fill::FillOptions {
-        max_gap: 0,
-        parents: Some(layout.parents.clone()),
-    };
-    norm.stacked_methods()?
-        .into_iter()
-        .map(|m| Ok(mab_motion::fill::fill(m, positions, mask, &opts)?.positions))
-        .collect()
-}
-
 /// The whole-clip fills a clip's windows need: the prior's (when it has one) and the
 /// stacked ones.
 #[derive(Clone, Debug, Default)]
@@ -807,16 +771,49 @@ pub struct PriorFills {
 }
 
 impl PriorFills {
-    /// The fills `norm` asks for, of one clip under `mask`.
+    /// The fills `norm` asks for, of one clip under `mask`. Each is made once: a blend prior
+    /// reuses the stacked pca and spline fills it is mixed from.
     pub fn of(
         norm: &Normalisation,
         layout: &Layout,
         positions: &Positions,
         mask: &Mask,
     ) -> Result<PriorFills> {
+        use mab_motion::fill::{self, blend, pca::PcaOptions, Method};
+        let opts = fill::FillOptions {
+            max_gap: 0,
+            parents: Some(layout.parents.clone()),
+        };
+        let methods = norm.stacked_methods()?;
+        let stacked = methods
+            .iter()
+            .map(|m| fill::fill(*m, positions, mask, &opts))
+            .collect::<mab_motion::Result<Vec<_>>>()?;
+        let made = |m: Method| -> mab_motion::Result<fill::Filled> {
+            match methods.iter().position(|x| *x == m) {
+                Some(i) => Ok(stacked[i].clone()),
+                None => fill::fill(m, positions, mask, &opts),
+            }
+        };
+        let prior = match norm.prior.fill_method() {
+            None => None,
+            Some(Method::Blend) => {
+                let pca_opts = PcaOptions::default();
+                let (f, _) = blend::mix(
+                    positions,
+                    mask,
+                    &opts,
+                    &pca_opts,
+                    made(Method::Pca)?,
+                    || made(Method::Spline),
+                )?;
+                Some(f.positions)
+            }
+            Some(m) => Some(made(m)?.positions),
+        };
         Ok(PriorFills {
-            prior: prior_fill(norm, layout, positions, mask)?,
-            stacked: stacked_fills(norm, layout, positions, mask)?,
+            prior,
+            stacked: stacked.into_iter().map(|f| f.positions).collect(),
         })
     }
 
@@ -864,7 +861,7 @@ impl<'a> Encoder<'a> {
         }
     }
 
-    /// Uses `fills` (from [`stacked_fills`]) for the stacked input channels.
+    /// Uses `fills` (from [`PriorFills::of`]) for the stacked input channels.
     pub fn with_stacked(mut self, fills: &'a [Positions]) -> Encoder<'a> {
         self.stacked = fills;
         self
@@ -899,7 +896,7 @@ impl<'a> Encoder<'a> {
         }
     }
 
-    /// Uses `fill` (world coordinates, the clip's shape; from [`prior_fill`]) for the
+    /// Uses `fill` (world coordinates, the clip's shape; from [`PriorFills::of`]) for the
     /// missing entries.
     pub fn with_fill(mut self, fill: Option<&'a Positions>) -> Encoder<'a> {
         self.fill = fill;

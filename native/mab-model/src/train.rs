@@ -1065,15 +1065,18 @@ pub fn train(
     // The loss's units (and a fresh model's output scale) from the first epoch's windows,
     // the same on every start of the run.
     let mut norm = norm;
-    let first = data::epoch_windows(
-        &dataset.train,
-        &mut cache,
-        &layout,
-        &norm,
-        cfg.window,
-        opts.seed,
-        0,
-    )?;
+    let cut = |cache: &mut data::MaskCache, norm: &Normalisation, epoch: usize| {
+        data::epoch_windows(
+            &dataset.train,
+            cache,
+            &layout,
+            norm,
+            cfg.window,
+            opts.seed,
+            epoch,
+        )
+    };
+    let first = cut(&mut cache, &norm, 0)?;
     let scales = calibrate(&first, &layout, &mut norm, new_output_scale);
     // Epoch 0 trains on these windows (a resumed run starts later and drops them).
     let mut first = Some(first);
@@ -1143,15 +1146,7 @@ pub fn train(
         let epoch_start = Instant::now();
         let windows = match first.take().filter(|_| epoch == 0) {
             Some(w) => w,
-            None => data::epoch_windows(
-                &dataset.train,
-                &mut cache,
-                &layout,
-                &norm,
-                cfg.window,
-                opts.seed,
-                epoch,
-            )?,
+            None => cut(&mut cache, &norm, epoch)?,
         };
         if windows.is_empty() {
             return Err(Error::Invalid(format!(

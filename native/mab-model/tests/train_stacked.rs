@@ -8,7 +8,9 @@ use mab_model::data::{self, ClipData};
 use mab_model::infer::{fill_with, InferOptions, LoadedModel};
 use mab_model::modelfile::{self, ModelFile};
 use mab_model::network::init_varmap;
-use mab_model::preprocess::{clip_transform, decode_point, Layout, Normalisation, Prior};
+use mab_model::preprocess::{
+    clip_transform, decode_point, Layout, Normalisation, Prior, PriorFills,
+};
 use mab_model::train::{adam_over, filled, train_step, BatchTensors, LossScales, LossSpace};
 use mab_motion::masks::{self, Rng, CMU_JOINTS, CMU_PARENTS};
 use mab_motion::{cmu, Mask};
@@ -116,6 +118,25 @@ fn training_and_inference_fill_alike() {
         worst < 1e-4,
         "training and inference fills differ by {worst} m"
     );
+}
+
+#[test]
+fn the_blend_prior_made_from_the_stacked_fills_is_blend() {
+    let (clip, norm, layout) = setup();
+    let mask = validation_mask(&clip);
+    let fills = PriorFills::of(&norm, &layout, &clip.positions, &mask).unwrap();
+    let opts = mab_motion::fill::FillOptions {
+        max_gap: 0,
+        parents: Some(CMU_PARENTS.to_vec()),
+    };
+    let fill = |m| {
+        mab_motion::fill::fill(m, &clip.positions, &mask, &opts)
+            .unwrap()
+            .positions
+    };
+    use mab_motion::fill::Method;
+    assert_eq!(fills.prior, Some(fill(Method::Blend)));
+    assert_eq!(fills.stacked, [fill(Method::Spline), fill(Method::Pca)]);
 }
 
 #[test]

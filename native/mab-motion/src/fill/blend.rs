@@ -163,13 +163,30 @@ pub fn fill(
     opts: &FillOptions,
     pca_opts: &PcaOptions,
 ) -> Result<(Filled, BlendWeights)> {
+    let pca = fill_with(Method::Pca, positions, mask, opts, pca_opts)?;
+    mix(positions, mask, opts, pca_opts, pca, || {
+        fill_with(Method::Spline, positions, mask, opts, pca_opts)
+    })
+}
+
+/// [`fill`] from the take's `pca` fill (made with the same options), asking `spline` for the
+/// spline fill only when a gap is short enough to need it: for callers that have made those
+/// fills already.
+pub fn mix(
+    positions: &Positions,
+    mask: &Mask,
+    opts: &FillOptions,
+    pca_opts: &PcaOptions,
+    pca: Filled,
+    spline: impl FnOnce() -> Result<Filled>,
+) -> Result<(Filled, BlendWeights)> {
     let w = weights(positions, mask, opts, pca_opts)?;
-    let mut out = fill_with(Method::Pca, positions, mask, opts, pca_opts)?;
+    let mut out = pca;
     let short = |p: usize| mask.gaps(p).iter().any(|(a, b)| b - a < SHORT_GAP);
     if !(0..mask.points).any(short) {
         return Ok((out, w));
     }
-    let spline = fill_with(Method::Spline, positions, mask, opts, pca_opts)?;
+    let spline = spline()?;
     for p in 0..mask.points {
         for (first, last) in mask.gaps(p) {
             let wp = pca_weight(&w, last - first + 1);
