@@ -128,7 +128,8 @@ enum mab_method
      */
     MAB_METHOD_PCA = 2,
     /**
-     * The MAB network; needs a model.
+     * The MAB network, its fill then projected onto the bone lengths that the take's
+     * observed frames measure (as `mab fill --method mab`); needs a model.
      */
     MAB_METHOD_MAB = 3,
 };

@@ -22,7 +22,9 @@ pub struct BenchArgs {
     /// Protocols to run: A, B, C, or a comma-separated list.
     #[arg(long, default_value = "A,B")]
     protocol: String,
-    /// Methods to compare, comma-separated (linear, spline, pca, blend, mab).
+    /// Methods to compare, comma-separated: linear, spline, pca, blend (each also as
+    /// NAME+bones, projected onto the bone lengths), mab, mab-raw (the network without the
+    /// projection).
     #[arg(long, default_value = "linear,spline,pca,blend,mab")]
     methods: String,
     /// A model file for mab (default: the embedded model).
@@ -73,7 +75,12 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
         .map(|m| {
             // --model is the file for mab; the classical methods beside it take none.
             let m = m.trim();
-            Filler::parse(m, args.model.as_deref().filter(|_| m == "mab"))
+            Filler::parse(
+                m,
+                args.model
+                    .as_deref()
+                    .filter(|_| m == "mab" || m == "mab-raw"),
+            )
         })
         .collect::<Result<Vec<_>, String>>()?;
     let validation: [(&'static str, &[&'static str]); 1] =

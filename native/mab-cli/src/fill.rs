@@ -19,7 +19,9 @@ pub struct FillArgs {
     /// Where to write the filled positions (float32, (T, J, 3)).
     #[arg(long)]
     output: PathBuf,
-    /// linear, spline, pca, blend or mab.
+    /// linear, spline, pca or blend (each also as NAME+bones: then projected onto the
+    /// take's bone lengths), mab (the network, then that projection) or mab-raw (the network
+    /// alone).
     #[arg(long, default_value = "spline")]
     method: String,
     /// A model file for --method mab (default: the embedded model).
@@ -110,7 +112,7 @@ fn fill_markers(
     opts: &FillOptions,
     fps: f64,
 ) -> Result<Filled, String> {
-    if let Filler::Mab(_) = method {
+    if method.model().is_some() {
         return Err(
             "--method mab fills the 31 CMU skeleton points; a .c3d's markers need a classical \
              method (linear, spline, pca or blend)"

@@ -1,28 +1,43 @@
 //! The fill methods the commands offer: the classical ones of mab-motion and the MAB network
 //! (a model file, or the model embedded in the binary).
 
-use mab_model::infer::LoadedModel;
+use mab_model::infer::{InferOptions, LoadedModel};
 use mab_motion::fill::{self, FillOptions, Filled, Method};
+use mab_motion::masks::CMU_PARENTS;
 use mab_motion::{Mask, Positions};
 use std::path::Path;
 
 pub enum Filler {
-    Classical(Method),
-    Mab(Box<LoadedModel>),
+    /// A classical fill; with `keep_bones`, projected onto the take's bone lengths after it
+    /// (`NAME+bones`).
+    Classical { method: Method, keep_bones: bool },
+    /// The network; `keep_bones` off (`mab-raw`) leaves out the bone-length projection that
+    /// `mab` ends with.
+    Mab {
+        model: Box<LoadedModel>,
+        keep_bones: bool,
+    },
 }
 
+/// What the bone-length projection is called on a method's name.
+const BONES: &str = "+bones";
+
 impl Filler {
-    /// `name` is linear, spline, pca, blend or mab; `model` is a model file for mab (default:
-    /// the embedded one).
+    /// `name` is linear, spline, pca or blend, each optionally with `+bones`, or mab or mab-raw;
+    /// `model` is a model file for mab (default: the embedded one).
     pub fn parse(name: &str, model: Option<&Path>) -> Result<Filler, String> {
-        if name != "mab" {
+        if name != "mab" && name != "mab-raw" {
             if model.is_some() {
                 return Err("--model only applies to --method mab".into());
             }
-            return name
+            let (base, keep_bones) = match name.strip_suffix(BONES) {
+                Some(base) => (base, true),
+                None => (name, false),
+            };
+            return base
                 .parse::<Method>()
-                .map(Filler::Classical)
-                .map_err(|e| format!("{e}, or mab"));
+                .map(|method| Filler::Classical { method, keep_bones })
+                .map_err(|e| format!("{e}, each optionally with {BONES}, or mab or mab-raw"));
         }
         let loaded = match model {
             Some(path) => LoadedModel::load(path).map_err(|e| e.to_string())?,
@@ -36,18 +51,47 @@ impl Filler {
                     .map_err(|e| format!("the embedded default model: {e}"))?
             }
         };
-        Ok(Filler::Mab(Box::new(loaded)))
+        Ok(Filler::Mab {
+            model: Box::new(loaded),
+            keep_bones: name == "mab",
+        })
     }
 
     pub fn name(&self) -> &'static str {
         match self {
-            Filler::Classical(m) => m.name(),
-            Filler::Mab(_) => "mab",
+            Filler::Classical {
+                method,
+                keep_bones: false,
+            } => method.name(),
+            Filler::Classical {
+                method,
+                keep_bones: true,
+            } => match method {
+                Method::Linear => "linear+bones",
+                Method::Spline => "spline+bones",
+                Method::Pca => "pca+bones",
+                Method::Blend => "blend+bones",
+            },
+            Filler::Mab {
+                keep_bones: true, ..
+            } => "mab",
+            Filler::Mab {
+                keep_bones: false, ..
+            } => "mab-raw",
+        }
+    }
+
+    /// The network's model, for `mab` and `mab-raw`.
+    pub fn model(&self) -> Option<&LoadedModel> {
+        match self {
+            Filler::Mab { model, .. } => Some(model),
+            Filler::Classical { .. } => None,
         }
     }
 
     /// Fills the missing entries of `positions` captured at `fps`. The network needs its own
-    /// joints (CMU's 31 points for the default model) in its order.
+    /// joints (CMU's 31 points for the default model) in its order; a classical fill with
+    /// `+bones` needs `opts.parents`, or CMU's 31 points.
     pub fn fill(
         &self,
         positions: &Positions,
@@ -56,16 +100,51 @@ impl Filler {
         fps: f64,
     ) -> Result<Filled, String> {
         match self {
-            Filler::Classical(m) => {
-                fill::fill(*m, positions, mask, opts).map_err(|e| e.to_string())
+            Filler::Classical { method, keep_bones } => {
+                let mut out =
+                    fill::fill(*method, positions, mask, opts).map_err(|e| e.to_string())?;
+                if *keep_bones {
+                    let parents = match &opts.parents {
+                        Some(p) => p.clone(),
+                        None if positions.points == CMU_PARENTS.len() => CMU_PARENTS.to_vec(),
+                        None => {
+                            return Err(format!(
+                                "{}: the bone-length projection needs a skeleton, and these \
+                                 {} points have none",
+                                self.name(),
+                                positions.points
+                            ))
+                        }
+                    };
+                    // Gaps left open (NaN) stay open: only what the fill wrote moves.
+                    let movable = unfilled(&out.filled);
+                    fill::bones::keep_observed_lengths(&mut out.positions, &movable, &parents)
+                        .map_err(|e| e.to_string())?;
+                }
+                Ok(out)
             }
-            Filler::Mab(model) => {
-                let out = mab_model::infer::fill(model, positions, mask, fps)
-                    .map_err(|e| e.to_string())?;
+            Filler::Mab { model, keep_bones } => {
+                let opts_infer = InferOptions {
+                    keep_bone_lengths: *keep_bones,
+                    ..InferOptions::default()
+                };
+                let (out, _) =
+                    mab_model::infer::fill_with(model, positions, mask, fps, &opts_infer)
+                        .map_err(|e| e.to_string())?;
                 Ok(open_long_gaps(out, mask, opts.max_gap))
             }
         }
     }
+}
+
+/// A mask for the projection that marks missing only what the fill wrote: observed entries
+/// and gaps left open (NaN) stay as they are.
+fn unfilled(filled: &Mask) -> Mask {
+    let mut m = filled.clone();
+    for o in m.data.iter_mut() {
+        *o = !*o;
+    }
+    m
 }
 
 /// The classical fillers' rule for the network's output: gaps longer than `max_gap` (when it

@@ -35,8 +35,10 @@ pub struct RepairArgs {
     /// Write the report (ranges, per-bone length deviations, unmapped bones) as JSON here.
     #[arg(long)]
     report: Option<PathBuf>,
-    /// linear, spline, pca, blend or mab (the network: the rig is mapped onto the model's
-    /// joints by the built-in rules, CMU ASF names or either cgspeed BVH naming).
+    /// linear, spline, pca, blend (each also as NAME+bones, projected onto the take's bone
+    /// lengths), mab or mab-raw (the network, with and without that projection: the rig is
+    /// mapped onto the model's joints by the built-in rules, CMU ASF names or either cgspeed
+    /// BVH naming).
     #[arg(long, default_value = "spline")]
     method: String,
     /// A model file for --method mab (default: the model embedded in this build).
@@ -186,7 +188,7 @@ fn repaired_clip(
 /// network the model's joints, placed by `mab_motion::repair::map_joints` as libmab's
 /// `mab_repair` does without a caller map.
 fn joint_map(skel: &Skeleton, method: &Filler, input: &Path) -> Result<rep::JointMap, String> {
-    let Filler::Mab(model) = method else {
+    let Some(model) = method.model() else {
         return rep::map_identity(skel).map_err(|e| e.to_string());
     };
     let map = rep::map_joints(skel, &model.joints, &model.parents).map_err(|e| e.to_string())?;

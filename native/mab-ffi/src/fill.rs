@@ -18,7 +18,8 @@ pub enum mab_method {
     Linear = 1,
     /// Low-rank reconstruction from the other points (Gløersen & Federolf 2016).
     Pca = 2,
-    /// The MAB network; needs a model.
+    /// The MAB network, its fill then projected onto the bone lengths that the take's
+    /// observed frames measure (as `mab fill --method mab`); needs a model.
     Mab = 3,
 }
 

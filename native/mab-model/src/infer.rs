@@ -124,6 +124,10 @@ pub struct InferOptions {
     /// Run every window through the network, also those with nothing missing, whose output
     /// is not used (the fill is the same bit for bit; for tests and timings).
     pub every_window: bool,
+    /// Project the filled points onto the take's bone lengths, measured on its observed
+    /// frames, after the network ([`mab_motion::fill::bones`]; default on). Off gives the
+    /// network's own fill, `mab-raw` in `mab bench`.
+    pub keep_bone_lengths: bool,
 }
 
 impl Default for InferOptions {
@@ -132,6 +136,7 @@ impl Default for InferOptions {
             hop: None,
             max_batch: 64,
             every_window: false,
+            keep_bone_lengths: true,
         }
     }
 }
@@ -325,6 +330,9 @@ impl<'a> Prepared<'a> {
                     out.data[i..i + 3].copy_from_slice(&positions.data[i..i + 3]);
                 }
             }
+        }
+        if opts.keep_bone_lengths {
+            mab_motion::fill::bones::keep_observed_lengths(&mut out, mask, &model.parents)?;
         }
         Ok((out, stats))
     }

@@ -83,8 +83,10 @@ fn training_and_inference_fill_alike() {
     file.normalisation = norm.to_json();
     let model = LoadedModel::from_parts(file.clone(), mab).unwrap();
     let mask = validation_mask(&clip);
+    // The network's own fill: the training path knows nothing of the bone-length projection.
     let opts = InferOptions {
         hop: Some(WINDOW),
+        keep_bone_lengths: false,
         ..InferOptions::default()
     };
     let (y, _) = fill_with(&model, &clip.positions, &mask, 120.0, &opts).unwrap();

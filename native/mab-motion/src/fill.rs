@@ -19,6 +19,7 @@
 //!   the positions and `false` in [`Filled::filled`].
 
 pub mod blend;
+pub mod bones;
 mod linear;
 pub mod pca;
 mod spline;

@@ -1,7 +1,7 @@
 //! Masks, metrics and the classical fillers, on hand-made cases, synthetic signals and (when
 //! the shared data is there) real CMU validation clips.
 
-use mab_motion::fill::{fill, fill_with, pca::PcaOptions, FillOptions, Method};
+use mab_motion::fill::{bones, fill, fill_with, pca::PcaOptions, FillOptions, Method};
 use mab_motion::masks::{
     mask_for, mask_seed, protocol_a, protocol_b, protocol_c, HardCase, Protocol, Setting,
     CMU_JOINTS, CMU_PARENTS,
@@ -882,6 +882,51 @@ fn pca_beats_the_interpolators_on_real_long_gaps() {
         rmse[2],
         rmse[1]
     );
+}
+
+#[test]
+fn keeping_bone_lengths_lowers_error_on_real_gaps_and_moves_only_filled_points() {
+    // A validation clip; blend's fill under protocol B 80 and A 30%, projected onto the
+    // lengths that the masked take's own observed frames give.
+    let clip = "05_02";
+    assert!(!cmu::is_test_clip(clip));
+    let Some((_, truth, lengths)) = load_cmu(clip) else {
+        return;
+    };
+    for setting in [Setting::LongGap { gap: 80 }, Setting::Random { rate: 0.3 }] {
+        let mask = setting
+            .mask(clip, truth.frames, truth.points)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let filled = run(Method::Blend, &with_garbage(&truth, &mask, f64::NAN), &mask);
+        let mut kept = filled.clone();
+        bones::keep_observed_lengths(&mut kept, &mask, &CMU_PARENTS)
+            .unwrap_or_else(|e| panic!("{e}"));
+        for f in 0..truth.frames {
+            for j in 0..truth.points {
+                if mask.observed(f, j) {
+                    assert_eq!(kept.xyz(f, j), truth.xyz(f, j), "frame {f} point {j}");
+                }
+            }
+        }
+        let score = |p: &Positions| {
+            evaluate(&truth, p, &mask, &CMU_PARENTS, &lengths).unwrap_or_else(|e| panic!("{e}"))
+        };
+        let (before, after) = (score(&filled), score(&kept));
+        eprintln!(
+            "{setting}: blend RMSE {:.2} -> {:.2} mm, BLE {:.2} -> {:.2} mm",
+            before.rmse_mm(),
+            after.rmse_mm(),
+            before.ble_mm(),
+            after.ble_mm()
+        );
+        assert!(after.ble_mm() < 0.2, "{setting}: BLE {}", after.ble_mm());
+        assert!(
+            after.rmse_mm() < 0.9 * before.rmse_mm(),
+            "{setting}: RMSE {} -> {}",
+            before.rmse_mm(),
+            after.rmse_mm()
+        );
+    }
 }
 
 #[test]
