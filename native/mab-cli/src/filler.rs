@@ -11,12 +11,9 @@ pub enum Filler {
     /// A classical fill; with `keep_bones`, projected onto the take's bone lengths after it
     /// (`NAME+bones`).
     Classical { method: Method, keep_bones: bool },
-    /// The network; `keep_bones` off (`mab-raw`) leaves out the bone-length projection that
-    /// `mab` ends with.
-    Mab {
-        model: Box<LoadedModel>,
-        keep_bones: bool,
-    },
+    /// The network; `raw` (`mab-raw`) is its own fill, without what `mab` adds to it (the
+    /// prior past the network's reach, the bone-length projection).
+    Mab { model: Box<LoadedModel>, raw: bool },
 }
 
 /// What the bone-length projection is called on a method's name.
@@ -53,7 +50,7 @@ impl Filler {
         };
         Ok(Filler::Mab {
             model: Box::new(loaded),
-            keep_bones: name == "mab",
+            raw: name == "mab-raw",
         })
     }
 
@@ -72,12 +69,8 @@ impl Filler {
                 Method::Pca => "pca+bones",
                 Method::Blend => "blend+bones",
             },
-            Filler::Mab {
-                keep_bones: true, ..
-            } => "mab",
-            Filler::Mab {
-                keep_bones: false, ..
-            } => "mab-raw",
+            Filler::Mab { raw: false, .. } => "mab",
+            Filler::Mab { raw: true, .. } => "mab-raw",
         }
     }
 
@@ -123,9 +116,12 @@ impl Filler {
                 }
                 Ok(out)
             }
-            Filler::Mab { model, keep_bones } => {
+            Filler::Mab { model, raw } => {
+                // mab-raw is the network alone: neither the projection nor the prior past
+                // the network's reach.
                 let opts_infer = InferOptions {
-                    keep_bone_lengths: *keep_bones,
+                    keep_bone_lengths: !*raw,
+                    prior_beyond_window: !*raw,
                     ..InferOptions::default()
                 };
                 let (out, _) =

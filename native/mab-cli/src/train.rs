@@ -69,6 +69,10 @@ pub struct TrainArgs {
     /// (comma-separated: linear, spline, pca, blend), so it can pick between them per joint.
     #[arg(long, value_delimiter = ',')]
     stack: Option<Vec<String>>,
+    /// Project the prior's and the stacked fills onto each take's observed bone lengths before
+    /// the network sees them (a model from --init that does not is switched to it).
+    #[arg(long)]
+    project_fills: bool,
     /// Benchmark settings the training and validation masks draw from: `mixed` (protocols A,
     /// B and C) or `ab` (the paper's A and B only). Pass the same value when resuming.
     #[arg(long, default_value = "mixed")]
@@ -119,6 +123,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.f16 = args.f16;
     opts.max_grad_norm = args.max_grad_norm;
     opts.mask_variants = args.mask_variants;
+    opts.project_fills = args.project_fills;
     opts.masks = mab_model::data::MaskFamily::parse(&args.masks)
         .ok_or_else(|| format!("unknown --masks {:?} (mixed or ab)", args.masks))?;
     opts.stacked = args

@@ -128,6 +128,12 @@ pub struct InferOptions {
     /// frames, after the network ([`mab_motion::fill::bones`]; default on). Off gives the
     /// network's own fill, `mab-raw` in `mab bench`.
     pub keep_bone_lengths: bool,
+    /// Entries more than one window (`Config::window` frames, at the model's rate) from the
+    /// nearest frame where their joint is observed keep the prior's value, not the
+    /// network's: no window the network filled them in showed it that joint. Chosen on the
+    /// validation clips (`examples/network_reach.rs`; docs/MODEL_CARD.md); default on. Off,
+    /// with `keep_bone_lengths` off, gives the network's own fill (`mab-raw`).
+    pub prior_beyond_window: bool,
 }
 
 impl Default for InferOptions {
@@ -137,6 +143,7 @@ impl Default for InferOptions {
             max_batch: 64,
             every_window: false,
             keep_bone_lengths: true,
+            prior_beyond_window: true,
         }
     }
 }
@@ -312,7 +319,15 @@ impl<'a> Prepared<'a> {
             return Ok((self.positions.clone(), InferStats::default()));
         };
         let (p, m) = self.clip();
-        let (filled, stats) = fill_native(model, p, m, tf, &self.fills, opts, dropout)?;
+        let (mut filled, stats) = fill_native(model, p, m, tf, &self.fills, opts, dropout)?;
+        if let (true, Some(prior)) = (opts.prior_beyond_window, &self.fills.prior) {
+            let reach = model.config.window;
+            for (s, d) in m.frames_to_observed().into_iter().enumerate() {
+                if d > reach {
+                    filled.data[3 * s..3 * s + 3].copy_from_slice(&prior.data[3 * s..3 * s + 3]);
+                }
+            }
+        }
         let mut out = match self.at_rate {
             Some(_) => resample_to(
                 &filled,

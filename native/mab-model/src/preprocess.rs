@@ -184,6 +184,11 @@ pub struct Normalisation {
         skip_serializing_if = "is_default_stacked_scale"
     )]
     pub stacked_scale: f64,
+    /// The prior's and the stacked fills are projected onto the clip's observed bone lengths
+    /// ([`mab_motion::fill::bones::keep_observed_lengths`]) before the network sees them.
+    /// False (the models made before it): the fills as the methods give them.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub project_fills: bool,
 }
 
 /// The default [`Normalisation::stacked_scale`]: about one over the blend fill's RMS error in
@@ -359,6 +364,7 @@ impl Normalisation {
             output_scale: Vec::new(),
             stacked: Vec::new(),
             stacked_scale: STACKED_SCALE,
+            project_fills: false,
         }
         .with_names(layout, joints))
     }
@@ -811,10 +817,16 @@ impl PriorFills {
             }
             Some(m) => Some(made(m)?.positions),
         };
-        Ok(PriorFills {
+        let mut fills = PriorFills {
             prior,
             stacked: stacked.into_iter().map(|f| f.positions).collect(),
-        })
+        };
+        if norm.project_fills {
+            for f in fills.prior.iter_mut().chain(fills.stacked.iter_mut()) {
+                fill::bones::keep_observed_lengths(f, mask, &layout.parents)?;
+            }
+        }
+        Ok(fills)
     }
 
     /// Whether `norm` needs whole-clip fills (made once per mask variant and kept).

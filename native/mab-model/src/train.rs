@@ -97,6 +97,10 @@ pub struct TrainOptions {
     /// Classical fills given to a fresh network as extra input channels beside its prior
     /// ([`Normalisation::stacked`]); a model started from a file or checkpoint keeps its own.
     pub stacked: Vec<mab_motion::fill::Method>,
+    /// Project the prior's and the stacked fills onto each clip's observed bone lengths
+    /// ([`Normalisation::project_fills`]); a model started from a file or checkpoint that
+    /// does not is switched to it.
+    pub project_fills: bool,
     /// Which benchmark settings the training masks draw from.
     pub masks: data::MaskFamily,
     /// With `init`: switch the model to `prior` when its own differs (e.g. from a model that
@@ -132,6 +136,7 @@ impl TrainOptions {
             max_grad_norm: None,
             mask_variants: None,
             stacked: Vec::new(),
+            project_fills: false,
             masks: data::MaskFamily::Mixed,
             switch_prior: false,
         }
@@ -960,6 +965,10 @@ fn model_start(
                 Init::Default => "the embedded default model".to_string(),
                 Init::File(p) => p.display().to_string(),
             };
+            if opts.project_fills && !norm.project_fills {
+                norm.project_fills = true;
+                record = format!("{record}, fills projected onto the bone lengths");
+            }
             let switched = opts.switch_prior && norm.prior != opts.prior;
             if switched {
                 record = format!("{record}, prior {:?} -> {:?}", norm.prior, opts.prior);
@@ -992,6 +1001,7 @@ fn model_start(
                 )));
             }
             norm.stacked = opts.stacked.iter().map(|m| m.name().to_string()).collect();
+            norm.project_fills = opts.project_fills;
             let cfg = Config {
                 stacked: opts.stacked.len(),
                 ..opts.config.clone()

@@ -87,6 +87,7 @@ fn training_and_inference_fill_alike() {
     let opts = InferOptions {
         hop: Some(WINDOW),
         keep_bone_lengths: false,
+        prior_beyond_window: false,
         ..InferOptions::default()
     };
     let (y, _) = fill_with(&model, &clip.positions, &mask, 120.0, &opts).unwrap();

@@ -144,6 +144,35 @@ impl Mask {
         out
     }
 
+    /// Per `(frame, point)`, row-major like `data`: how many frames away the nearest frame
+    /// is where the point is observed (0 where it is observed; `usize::MAX` for a point never
+    /// observed).
+    pub fn frames_to_observed(&self) -> Vec<usize> {
+        let (t, n) = (self.frames, self.points);
+        let mut out = vec![usize::MAX; t * n];
+        for p in 0..n {
+            let mut last = None;
+            for f in 0..t {
+                if self.observed(f, p) {
+                    last = Some(f);
+                }
+                if let Some(l) = last {
+                    out[f * n + p] = f - l;
+                }
+            }
+            let mut next = None;
+            for f in (0..t).rev() {
+                if self.observed(f, p) {
+                    next = Some(f);
+                }
+                if let Some(x) = next {
+                    out[f * n + p] = out[f * n + p].min(x - f);
+                }
+            }
+        }
+        out
+    }
+
     /// Same shape as `positions`, or an error saying how they differ.
     pub fn check_shape(&self, positions: &Positions) -> Result<()> {
         if self.frames != positions.frames || self.points != positions.points {
@@ -153,5 +182,24 @@ impl Mask {
             )));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_to_observed_counts_to_the_nearer_side() {
+        // Point 0: observed at frames 0 and 6; point 1: never.
+        let mut m = Mask::all_observed(8, 2);
+        for f in 0..8 {
+            m.set(f, 0, f == 0 || f == 6);
+            m.set(f, 1, false);
+        }
+        let d = m.frames_to_observed();
+        let p0: Vec<usize> = (0..8).map(|f| d[f * 2]).collect();
+        assert_eq!(p0, [0, 1, 2, 3, 2, 1, 0, 1]);
+        assert!((0..8).all(|f| d[f * 2 + 1] == usize::MAX));
     }
 }
