@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Markdown tables from `mab bench --json FILE`: per protocol, RMSE and BLE (mm) per method,
 the paper's reported figures (PAPER_TABLES.md, units unstated) beside ours, whether `mab` beats
-every classical method in each cell, and, for protocol B, mab's RMSE over the spline's.
+every classical method in each cell (and, when the bench ran it, `blend+bones`: blend with the
+bone-length projection that mab ends with), and, for protocol B, mab's RMSE over the spline's.
 
     python3 scripts/bench_tables.py bench.json > tables.md
 """
@@ -52,6 +53,13 @@ def main(path):
                     else:
                         wins.append("yes" if mine[metric] < min(rivals) else "**no**")
                 print("| mab beats all classical | " + " | ".join(wins) + " |")
+                if "blend+bones" in methods:
+                    # The projection mab ends with, on blend alone: what the network adds.
+                    over = []
+                    for c, s in cols:
+                        mine, rival = cell.get((protocol, c, s, "mab")), cell.get((protocol, c, s, "blend+bones"))
+                        over.append("-" if not (mine and rival) else ("yes" if mine[metric] < rival[metric] else "**no**"))
+                    print("| mab beats blend+bones | " + " | ".join(over) + " |")
                 if protocol == "B" and metric == "rmse_mm":
                     ratios = []
                     for c, s in cols:

@@ -62,8 +62,9 @@ fn real_inputs(dir: &Path) -> (PathBuf, PathBuf, Vec<f64>, Vec<bool>, usize) {
 fn fill_interchange_on_a_real_clip() {
     let dir = scratch("fill");
     let (xp, mp, truth, mask, frames) = real_inputs(&dir);
-    // `mab` is the network embedded in this build.
-    for method in ["linear", "spline", "pca", "blend", "mab"] {
+    // `mab` is the network embedded in this build, `mab-raw` the same without the steps
+    // after it; `blend+bones` is blend projected onto the bone lengths.
+    for method in ["linear", "spline", "pca", "blend", "blend+bones", "mab", "mab-raw"] {
         let out = dir.join(format!("y-{method}.npy"));
         let filled = dir.join(format!("f-{method}.npy"));
         let status = mab()
@@ -216,6 +217,8 @@ fn fill_rejects_bad_input_with_a_reason() {
     assert!(e.contains("--model"), "{e}");
     let e = fill_error(&["--method", "cubic"], &xp, &mp, &dir);
     assert!(e.contains("cubic"), "{e}");
+    let e = fill_error(&["--method", "cubic+bones"], &xp, &mp, &dir);
+    assert!(e.contains("cubic") && e.contains("+bones"), "{e}");
 
     // Mask of the wrong shape.
     let small = dir.join("small.npy");
@@ -277,6 +280,9 @@ fn fill_of_other_joint_counts_needs_no_skeleton_for_interpolators() {
     for (a, b) in y.iter().zip(&v) {
         assert!((a - b).abs() < 1e-5, "{a} vs {b}");
     }
+    // Keeping bone lengths needs bones.
+    let e = fill_error(&["--method", "linear+bones"], &x, &mk, &dir);
+    assert!(e.contains("skeleton") && e.contains("2 points"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

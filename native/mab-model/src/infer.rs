@@ -226,9 +226,16 @@ pub fn fill_with_spread(
     // points metres from the origin with millimetre spreads.
     let mut mean = vec![0.0f64; 3 * n];
     let mut m2 = vec![0.0f64; n];
+    // The passes fill with the network everywhere: past its reach the fill keeps the prior,
+    // which dropout does not move, and a spread of 0 there would claim a certainty the
+    // network does not have.
+    let pass_opts = InferOptions {
+        prior_beyond_window: false,
+        ..opts.clone()
+    };
     for i in 0..passes {
         let mut rng = DropoutRng::new(seed.wrapping_add(i as u64));
-        let (pass, _) = prepared.fill(model, opts, Some(&mut rng))?;
+        let (pass, _) = prepared.fill(model, &pass_opts, Some(&mut rng))?;
         let k = (i + 1) as f64;
         for s in 0..n {
             if mask.data.get(s).copied().unwrap_or(true) {

@@ -7,7 +7,8 @@ use mab_model::data::load_clip;
 use mab_model::infer::{fill_with, fill_with_spread, InferOptions, LoadedModel};
 use mab_model::modelfile::ModelFile;
 use mab_model::network::init_varmap;
-use mab_model::preprocess::{Layout, Normalisation};
+use mab_model::preprocess::{Layout, Normalisation, Prior};
+use mab_motion::fill::{fill, FillOptions, Method};
 use mab_motion::masks::{CMU_JOINTS, CMU_PARENTS};
 use mab_motion::{cmu, Mask, Positions};
 
@@ -84,4 +85,46 @@ fn too_few_passes_and_no_dropout_are_errors() {
     assert!(e.to_string().contains("at least 2"), "{e}");
     let e = fill_with_spread(&model(0.0), &x, &mask, 120.0, &opts, 8, 0).unwrap_err();
     assert!(e.to_string().contains("no dropout"), "{e}");
+}
+
+#[test]
+fn past_the_reach_the_fill_is_the_prior_and_the_spread_still_the_networks() {
+    let mut m = model(0.4);
+    m.normalisation.prior = Prior::Blend;
+    let x = clip("16_11").slice_frames(0, 240);
+    let mut mask = Mask::all_observed(x.frames, 31);
+    // The left forearm and hand for 100 frames: frames 102 to 137 are over one window (32)
+    // from the nearest observation.
+    for f in 70..170 {
+        for j in [19, 20] {
+            mask.set(f, j, false);
+        }
+    }
+    let opts = |reach: bool| InferOptions {
+        keep_bone_lengths: false,
+        prior_beyond_window: reach,
+        ..InferOptions::default()
+    };
+    let (kept, _) = fill_with(&m, &x, &mask, 120.0, &opts(true)).unwrap();
+    let (net, _) = fill_with(&m, &x, &mask, 120.0, &opts(false)).unwrap();
+    let opt = FillOptions {
+        max_gap: 0,
+        parents: Some(CMU_PARENTS.to_vec()),
+    };
+    let blend = fill(Method::Blend, &x, &mask, &opt).unwrap().positions;
+    let far = mask.frames_to_observed();
+    for f in 70..170 {
+        for j in [19, 20] {
+            let (k, n, b) = (kept.xyz(f, j), net.xyz(f, j), blend.xyz(f, j));
+            if far[f * 31 + j] > 32 {
+                assert_eq!(k, b, "frame {f} point {j}: past the reach, the prior");
+            } else {
+                assert_eq!(k, n, "frame {f} point {j}: within the reach, the network");
+            }
+        }
+    }
+    assert_ne!(kept, net);
+    let (filled, spread) = fill_with_spread(&m, &x, &mask, 120.0, &opts(true), 3, 5).unwrap();
+    assert_eq!(filled, kept);
+    assert!((103..137).all(|f| spread[f * 31 + 19] > 0.0));
 }
