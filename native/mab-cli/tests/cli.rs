@@ -64,7 +64,15 @@ fn fill_interchange_on_a_real_clip() {
     let (xp, mp, truth, mask, frames) = real_inputs(&dir);
     // `mab` is the network embedded in this build, `mab-raw` the same without the steps
     // after it; `blend+bones` is blend projected onto the bone lengths.
-    for method in ["linear", "spline", "pca", "blend", "blend+bones", "mab", "mab-raw"] {
+    for method in [
+        "linear",
+        "spline",
+        "pca",
+        "blend",
+        "blend+bones",
+        "mab",
+        "mab-raw",
+    ] {
         let out = dir.join(format!("y-{method}.npy"));
         let filled = dir.join(format!("f-{method}.npy"));
         let status = mab()

@@ -79,7 +79,8 @@ pub fn project(
                 let (a, b) = (positions.get(f, j), positions.get(f, p));
                 let d = a - b;
                 let len = d.length();
-                if !(len > DEGENERATE) {
+                // A NaN length (an open gap's end) is not above the floor either.
+                if len.is_nan() || len <= DEGENERATE {
                     continue;
                 }
                 let step = d * ((len - l) / len * share);
