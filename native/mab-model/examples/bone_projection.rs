@@ -9,12 +9,12 @@
 //! and after `fill::bones::project` with the lengths measured on the masked take's own
 //! observed frames. BLE is scored against the skeleton's lengths as `mab bench` does.
 
-use std::path::PathBuf;
+#[path = "common/mod.rs"]
+mod common;
 
-use mab_model::data;
 use mab_model::infer::{self, LoadedModel};
-use mab_motion::fill::{self, bones, FillOptions, Method};
-use mab_motion::masks::{Setting, CMU_PARENTS};
+use mab_motion::fill::{self, bones, Method};
+use mab_motion::masks::CMU_PARENTS;
 use mab_motion::metrics::{self, ErrorSums};
 use mab_motion::Positions;
 
@@ -22,35 +22,12 @@ fn main() {
     let model = std::env::args()
         .nth(1)
         .map(|p| LoadedModel::load(p).expect("model"));
-    let dir = std::env::args()
-        .nth(2)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| data::data_dir(None));
-    let clips: Vec<(String, Positions)> = data::VALIDATION_CLIPS
-        .iter()
-        .map(|c| {
-            (
-                c.to_string(),
-                data::load_clip(&dir, c, 120.0).expect("clip"),
-            )
-        })
-        .collect();
+    let clips = common::validation_clips(2);
     let parents = CMU_PARENTS.to_vec();
-    let opts = FillOptions {
-        max_gap: 0,
-        parents: Some(parents.clone()),
-    };
-    let settings = [
-        Setting::Random { rate: 0.1 },
-        Setting::Random { rate: 0.3 },
-        Setting::Random { rate: 0.5 },
-        Setting::LongGap { gap: 40 },
-        Setting::LongGap { gap: 80 },
-        Setting::LongGap { gap: 120 },
-    ];
+    let opts = common::fill_options();
     let names = ["pca", "blend", "mab"];
     println!("RMSE / BLE (mm), as filled -> projected onto the take's bone lengths");
-    for setting in settings {
+    for setting in common::AB_SETTINGS {
         let mut sums = vec![[ErrorSums::default(), ErrorSums::default()]; names.len()];
         for (name, pos) in &clips {
             let mask = setting.mask(name, pos.frames, pos.points).expect("mask");

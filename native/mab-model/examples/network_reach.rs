@@ -9,56 +9,33 @@
 //! and the network within `D` frames of the joint's nearest observed frame with the prior
 //! beyond, for several `D`. Chosen on validation only.
 
-use std::path::PathBuf;
+#[path = "common/mod.rs"]
+mod common;
 
-use mab_model::data;
 use mab_model::infer::{self, InferOptions, LoadedModel};
-use mab_motion::fill::{self, bones, FillOptions, Method};
-use mab_motion::masks::{Setting, CMU_PARENTS};
+use mab_motion::fill::{self, bones, Method};
+use mab_motion::masks::CMU_PARENTS;
 use mab_motion::metrics::{self, ErrorSums};
-use mab_motion::{Mask, Positions};
+use mab_motion::Mask;
 
 const REACH: [usize; 7] = [5, 10, 20, 30, 40, 60, 80];
 
 fn main() {
     let model = LoadedModel::load(std::env::args().nth(1).expect("MODEL")).expect("model");
-    let dir = std::env::args()
-        .nth(2)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| data::data_dir(None));
-    let clips: Vec<(String, Positions)> = data::VALIDATION_CLIPS
-        .iter()
-        .map(|c| {
-            (
-                c.to_string(),
-                data::load_clip(&dir, c, 120.0).expect("clip"),
-            )
-        })
-        .collect();
+    let clips = common::validation_clips(2);
     let parents = CMU_PARENTS.to_vec();
-    let opts = FillOptions {
-        max_gap: 0,
-        parents: Some(parents.clone()),
-    };
+    let opts = common::fill_options();
     let raw = InferOptions {
         keep_bone_lengths: false,
         prior_beyond_window: false,
         ..InferOptions::default()
     };
-    let settings = [
-        Setting::Random { rate: 0.1 },
-        Setting::Random { rate: 0.3 },
-        Setting::Random { rate: 0.5 },
-        Setting::LongGap { gap: 40 },
-        Setting::LongGap { gap: 80 },
-        Setting::LongGap { gap: 120 },
-    ];
     let mut header = String::from("setting   prior    mab");
     for d in REACH {
         header += &format!("  <={d:<3}");
     }
     println!("{header}   (RMSE mm after the projection; prior beyond D frames)");
-    for setting in settings {
+    for setting in common::AB_SETTINGS {
         let mut sums = vec![ErrorSums::default(); 2 + REACH.len()];
         for (name, pos) in &clips {
             let mask = setting.mask(name, pos.frames, pos.points).expect("mask");

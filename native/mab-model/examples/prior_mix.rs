@@ -20,12 +20,11 @@
 // Index loops over 3×3 systems read as the algebra they are.
 #![allow(clippy::needless_range_loop)]
 
-use std::path::PathBuf;
+#[path = "common/mod.rs"]
+mod common;
 
-use mab_model::data;
-use mab_motion::fill::{self, FillOptions, Method};
-use mab_motion::masks::{Setting, CMU_PARENTS};
-use mab_motion::{Mask, Positions};
+use mab_motion::fill::{self, Method};
+use mab_motion::Mask;
 
 const BUCKETS: [usize; 6] = [2, 5, 10, 20, 40, usize::MAX];
 
@@ -109,33 +108,10 @@ fn rmse_mm(v: impl Iterator<Item = f64>) -> f64 {
 }
 
 fn main() {
-    let dir = std::env::args()
-        .nth(1)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| data::data_dir(None));
-    let clips: Vec<(String, Positions)> = data::VALIDATION_CLIPS
-        .iter()
-        .map(|c| {
-            (
-                c.to_string(),
-                data::load_clip(&dir, c, 120.0).expect("clip"),
-            )
-        })
-        .collect();
-    let opts = FillOptions {
-        max_gap: 0,
-        parents: Some(CMU_PARENTS.to_vec()),
-    };
-    let settings = [
-        Setting::Random { rate: 0.1 },
-        Setting::Random { rate: 0.3 },
-        Setting::Random { rate: 0.5 },
-        Setting::LongGap { gap: 40 },
-        Setting::LongGap { gap: 80 },
-        Setting::LongGap { gap: 120 },
-    ];
+    let clips = common::validation_clips(1);
+    let opts = common::fill_options();
     println!("setting  linear  spline     pca   blend  oracle     mix  mix/gap  (mm, even clips; mix fitted on odd)");
-    for setting in settings {
+    for setting in common::AB_SETTINGS {
         let (proto, label) = (setting.protocol().name(), setting.name());
         let mut entries = Vec::new();
         for (k, (name, pos)) in clips.iter().enumerate() {
