@@ -74,7 +74,8 @@ pub struct TrainArgs {
     #[arg(long)]
     project_fills: bool,
     /// Benchmark settings the training and validation masks draw from: `mixed` (protocols A,
-    /// B and C) or `ab` (the paper's A and B only). Pass the same value when resuming.
+    /// B and C), `ab` (the paper's A and B only) or `b` (B's long gaps only). Pass the same
+    /// value when resuming.
     #[arg(long, default_value = "mixed")]
     masks: String,
     /// Store the model file's weights as f16 (half the size).
@@ -125,7 +126,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.mask_variants = args.mask_variants;
     opts.project_fills = args.project_fills;
     opts.masks = mab_model::data::MaskFamily::parse(&args.masks)
-        .ok_or_else(|| format!("unknown --masks {:?} (mixed or ab)", args.masks))?;
+        .ok_or_else(|| format!("unknown --masks {:?} (mixed, ab or b)", args.masks))?;
     opts.stacked = args
         .stack
         .iter()

@@ -143,6 +143,8 @@ pub enum MaskFamily {
     Mixed,
     /// The paper's six: A and B only.
     PaperOnly,
+    /// Protocol B's three long-gap settings only.
+    LongGaps,
 }
 
 impl MaskFamily {
@@ -150,21 +152,27 @@ impl MaskFamily {
         match self {
             MaskFamily::Mixed => "mixed",
             MaskFamily::PaperOnly => "ab",
+            MaskFamily::LongGaps => "b",
         }
     }
 
     pub fn parse(s: &str) -> Option<MaskFamily> {
-        [MaskFamily::Mixed, MaskFamily::PaperOnly]
-            .into_iter()
-            .find(|f| f.name() == s)
+        [
+            MaskFamily::Mixed,
+            MaskFamily::PaperOnly,
+            MaskFamily::LongGaps,
+        ]
+        .into_iter()
+        .find(|f| f.name() == s)
     }
 
-    /// How many of [`draw_chunk_mask`]'s settings the family draws from (A and B come
-    /// first there).
-    fn settings(self) -> usize {
+    /// The first of [`draw_chunk_mask`]'s settings the family draws from and how many (A
+    /// and B come first there, then C).
+    fn settings(self) -> (usize, usize) {
         match self {
-            MaskFamily::Mixed => 10,
-            MaskFamily::PaperOnly => 6,
+            MaskFamily::Mixed => (0, 10),
+            MaskFamily::PaperOnly => (0, 6),
+            MaskFamily::LongGaps => (3, 3),
         }
     }
 }
@@ -172,7 +180,8 @@ impl MaskFamily {
 /// One of the family's benchmark settings, drawn uniformly.
 fn draw_chunk_mask(frames: usize, points: usize, family: MaskFamily, rng: &mut Rng) -> Mask {
     let seed = rng.next_u64();
-    match rng.below(family.settings()) {
+    let (first, count) = family.settings();
+    match first + rng.below(count) {
         0 => masks::protocol_a(frames, points, 0.1, seed),
         1 => masks::protocol_a(frames, points, 0.3, seed),
         2 => masks::protocol_a(frames, points, 0.5, seed),
@@ -569,4 +578,32 @@ pub fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
         v.swap(i, j);
     }
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_gap_masks_hide_only_long_runs_and_names_parse() {
+        let mut rng = Rng::new(11);
+        let mask = family_mask(8 * MASK_CHUNK, 31, MaskFamily::LongGaps, &mut rng);
+        assert!(mask.missing_count() > 0);
+        for p in 0..31 {
+            for (first, last) in mask.gaps(p) {
+                assert!(
+                    last - first + 1 >= 40,
+                    "point {p}: a gap of {first}..={last}"
+                );
+            }
+        }
+        for f in [
+            MaskFamily::Mixed,
+            MaskFamily::PaperOnly,
+            MaskFamily::LongGaps,
+        ] {
+            assert_eq!(MaskFamily::parse(f.name()), Some(f));
+        }
+        assert_eq!(MaskFamily::parse("c"), None);
+    }
 }
