@@ -143,6 +143,30 @@ fn the_blend_prior_made_from_the_stacked_fills_is_blend() {
 }
 
 #[test]
+fn projected_fills_are_the_fills_kept_on_the_bone_lengths() {
+    let (clip, mut norm, layout) = setup();
+    let mask = validation_mask(&clip);
+    let plain = PriorFills::of(&norm, &layout, &clip.positions, &mask).unwrap();
+    norm.project_fills = true;
+    let kept = PriorFills::of(&norm, &layout, &clip.positions, &mask).unwrap();
+    let mut expect = plain.prior.clone().unwrap();
+    mab_motion::fill::bones::keep_observed_lengths(&mut expect, &mask, &CMU_PARENTS).unwrap();
+    assert_eq!(kept.prior, Some(expect));
+    assert_ne!(kept.prior, plain.prior);
+    for (k, p) in kept.stacked.iter().zip(&plain.stacked) {
+        let mut e = p.clone();
+        mab_motion::fill::bones::keep_observed_lengths(&mut e, &mask, &CMU_PARENTS).unwrap();
+        assert_eq!(k, &e);
+    }
+    // The flag travels with the model file's normalisation; models without it read as off.
+    let json = norm.to_json();
+    assert_eq!(json["project_fills"], true);
+    norm.project_fills = false;
+    assert!(norm.to_json().get("project_fills").is_none());
+    assert!(Normalisation::from_json(&json).unwrap().project_fills);
+}
+
+#[test]
 fn a_stacked_network_fits_a_fixed_batch() {
     let (clip, mut norm, layout) = setup();
     norm.output_scale.clear();
