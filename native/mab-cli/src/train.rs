@@ -73,6 +73,10 @@ pub struct TrainArgs {
     /// the network sees them (a model from --init that does not is switched to it).
     #[arg(long)]
     project_fills: bool,
+    /// Also train on each training clip's mirror image (left and right swapped). Pass it
+    /// again when resuming.
+    #[arg(long)]
+    mirror: bool,
     /// Benchmark settings the training and validation masks draw from: `mixed` (protocols A,
     /// B and C), `ab` (the paper's A and B only) or `b` (B's long gaps only). Pass the same
     /// value when resuming.
@@ -125,6 +129,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.max_grad_norm = args.max_grad_norm;
     opts.mask_variants = args.mask_variants;
     opts.project_fills = args.project_fills;
+    opts.mirror = args.mirror;
     opts.masks = mab_model::data::MaskFamily::parse(&args.masks)
         .ok_or_else(|| format!("unknown --masks {:?} (mixed, ab or b)", args.masks))?;
     opts.stacked = args

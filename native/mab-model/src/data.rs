@@ -37,6 +37,43 @@ pub struct ClipData {
     pub positions: Positions,
 }
 
+/// What a mirrored training clip's name ends with.
+pub const MIRRORED: &str = " mirrored";
+
+/// `clip` seen in a mirror: every x coordinate negated (the plane x = 0; y stays up) and each
+/// left point swapped with its right twin (CMU names `l…` and `r…`), so the result is a
+/// motion a person could make, with the same bone lengths. Training with it (`mab train
+/// --mirror`) doubles the clips the network learns from; its masks are its own, since they
+/// are seeded by the name.
+pub fn mirrored(clip: &ClipData) -> ClipData {
+    let names = masks::CMU_JOINTS;
+    let twin: Vec<usize> = (0..names.len())
+        .map(|j| {
+            let other = match names[j].as_bytes().first() {
+                Some(b'l') => format!("r{}", &names[j][1..]),
+                Some(b'r') => format!("l{}", &names[j][1..]),
+                _ => String::new(),
+            };
+            names.iter().position(|n| *n == other).unwrap_or(j)
+        })
+        .collect();
+    let p = &clip.positions;
+    let mut out = p.clone();
+    if p.points == names.len() {
+        for f in 0..p.frames {
+            for (j, &t) in twin.iter().enumerate() {
+                let v = p.xyz(f, t);
+                let i = (f * p.points + j) * 3;
+                out.data[i..i + 3].copy_from_slice(&[-v[0], v[1], v[2]]);
+            }
+        }
+    }
+    ClipData {
+        name: format!("{}{MIRRORED}", clip.name),
+        positions: out,
+    }
+}
+
 /// Training and validation clips.
 #[derive(Clone, Debug)]
 pub struct Dataset {
@@ -583,6 +620,40 @@ pub fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_mirrored_clip_swaps_sides_flips_x_and_keeps_bone_lengths() {
+        let Ok(positions) = load_clip(&data_dir(None), "16_11", 120.0) else {
+            panic!("the shared CMU data (16_11)");
+        };
+        let clip = ClipData {
+            name: "16_11".into(),
+            positions: positions.slice_frames(0, 50),
+        };
+        let m = mirrored(&clip);
+        assert_eq!(m.name, "16_11 mirrored");
+        let (l, r) = (20, 27); // lwrist, rwrist
+        assert_eq!(masks::CMU_JOINTS[l], "lwrist");
+        assert_eq!(masks::CMU_JOINTS[r], "rwrist");
+        let flipped = |v: &[f64]| [-v[0], v[1], v[2]];
+        assert_eq!(m.positions.xyz(7, l), flipped(clip.positions.xyz(7, r)));
+        // The spine has no twin: it is only flipped.
+        assert_eq!(m.positions.xyz(7, 11), flipped(clip.positions.xyz(7, 11)));
+        let all = Mask::all_observed(50, 31);
+        let parents = masks::CMU_PARENTS.to_vec();
+        let before = mab_motion::metrics::median_bone_lengths(&clip.positions, &all, &parents);
+        let after = mab_motion::metrics::median_bone_lengths(&m.positions, &all, &parents);
+        // The same bones, the left ones now on the right.
+        let sorted = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v
+        };
+        for (x, y) in sorted(before.unwrap()).iter().zip(sorted(after.unwrap())) {
+            assert!((x - y).abs() < 1e-9, "{x} vs {y}");
+        }
+        let back = mirrored(&m);
+        assert_eq!(back.positions, clip.positions);
+    }
 
     #[test]
     fn long_gap_masks_hide_only_long_runs_and_names_parse() {

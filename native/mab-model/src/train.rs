@@ -103,6 +103,8 @@ pub struct TrainOptions {
     pub project_fills: bool,
     /// Which benchmark settings the training masks draw from.
     pub masks: data::MaskFamily,
+    /// Train on every training clip and its mirror image too ([`data::mirrored`]).
+    pub mirror: bool,
     /// With `init`: switch the model to `prior` when its own differs (e.g. from a model that
     /// predicts positions to a correction over `blend`). Its last layer is then scaled down
     /// as a fresh network's is, and its output scale measured anew on the first windows.
@@ -138,6 +140,7 @@ impl TrainOptions {
             stacked: Vec::new(),
             project_fills: false,
             masks: data::MaskFamily::Mixed,
+            mirror: false,
             switch_prior: false,
         }
     }
@@ -710,6 +713,9 @@ pub struct CheckpointMeta {
     /// checkpoints written before it was recorded). A resume must draw from the same one.
     #[serde(default)]
     pub masks: Option<String>,
+    /// Whether the training clips' mirror images were trained on too (absent: no).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub mirror: bool,
 }
 
 const CHECKPOINT: &str = "last.safetensors";
@@ -942,6 +948,14 @@ fn model_start(
                 opts.masks.name()
             )));
         }
+        if meta.mirror != opts.mirror {
+            return Err(Error::Invalid(format!(
+                "the checkpoint in {} was trained {} the mirrored clips; resume {} --mirror",
+                opts.checkpoint_dir.display(),
+                if meta.mirror { "with" } else { "without" },
+                if meta.mirror { "with" } else { "without" },
+            )));
+        }
         let cfg = meta.config.clone();
         let norm = Normalisation::from_json(&meta.normalisation)?;
         let (vm, mab) = init_varmap(&cfg, opts.seed)?;
@@ -1049,7 +1063,11 @@ pub fn train(
     // the stored one, which needs the file first, so read the rate from there.
     let fps = start_fps(opts)?;
     let val_names: Vec<&str> = opts.validation.iter().map(String::as_str).collect();
-    let dataset = data::load_dataset(&opts.data, fps, &val_names, opts.clips.as_deref())?;
+    let mut dataset = data::load_dataset(&opts.data, fps, &val_names, opts.clips.as_deref())?;
+    if opts.mirror {
+        let mirrored: Vec<_> = dataset.train.iter().map(data::mirrored).collect();
+        dataset.train.extend(mirrored);
+    }
     let start = model_start(opts, &layout, &joints, &dataset.train)?;
     let Start {
         cfg,
@@ -1283,6 +1301,7 @@ pub fn train(
             validation_clips: dataset.validation.iter().map(|c| c.name.clone()).collect(),
             loss_scales: Some(scales),
             masks: Some(opts.masks.name().to_string()),
+            mirror: opts.mirror,
         };
         save_checkpoint(&opts.checkpoint_dir, &vm, &adam, &adam_names, &meta)?;
         write_log(&opts.checkpoint_dir, &history)?;
