@@ -212,6 +212,12 @@ fn resume_continues_exactly_and_cancel_keeps_the_checkpoint() {
     other.masks = mab_model::data::MaskFamily::PaperOnly;
     let e = train(&other, &mut |_| true).unwrap_err().to_string();
     assert!(e.contains("--masks mixed"), "{e}");
+    // And one adding the mirrored clips that the run did not train on.
+    let mut other = options(&parts, 3);
+    other.resume = true;
+    other.mirror = true;
+    let e = train(&other, &mut |_| true).unwrap_err().to_string();
+    assert!(e.contains("without the mirrored clips"), "{e}");
     std::fs::remove_dir_all(&whole).ok();
     std::fs::remove_dir_all(&parts).ok();
 }
