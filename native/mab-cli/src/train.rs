@@ -73,6 +73,10 @@ pub struct TrainArgs {
     /// the network sees them (a model from --init that does not is switched to it).
     #[arg(long)]
     project_fills: bool,
+    /// Ramp the learning rate up over the optimiser's first N steps (for --init runs, whose
+    /// Adam moments start empty).
+    #[arg(long, default_value_t = 0)]
+    warmup: usize,
     /// Also train on each training clip's mirror image (left and right swapped). Pass it
     /// again when resuming.
     #[arg(long)]
@@ -130,6 +134,7 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.mask_variants = args.mask_variants;
     opts.project_fills = args.project_fills;
     opts.mirror = args.mirror;
+    opts.warmup = args.warmup;
     opts.masks = mab_model::data::MaskFamily::parse(&args.masks)
         .ok_or_else(|| format!("unknown --masks {:?} (mixed, ab or b)", args.masks))?;
     opts.stacked = args

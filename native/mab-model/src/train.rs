@@ -105,6 +105,10 @@ pub struct TrainOptions {
     pub masks: data::MaskFamily,
     /// Train on every training clip and its mirror image too ([`data::mirrored`]).
     pub mirror: bool,
+    /// Ramp the learning rate up linearly over the optimiser's first `warmup` steps. A run
+    /// from `init` starts with empty Adam moments, whose first steps move every weight by
+    /// about `lr` whatever its gradient: a jolt to a trained network. 0: no ramp.
+    pub warmup: usize,
     /// With `init`: switch the model to `prior` when its own differs (e.g. from a model that
     /// predicts positions to a correction over `blend`). Its last layer is then scaled down
     /// as a fresh network's is, and its output scale measured anew on the first windows.
@@ -141,6 +145,7 @@ impl TrainOptions {
             project_fills: false,
             masks: data::MaskFamily::Mixed,
             mirror: false,
+            warmup: 0,
             switch_prior: false,
         }
     }
@@ -274,6 +279,16 @@ pub fn train_step(
         bone: scalar(&lb)?,
         prior: scalar(&prior)?,
     })
+}
+
+/// The learning rate of the optimiser's step `taken + 1`: `lr` scaled by `(taken + 1) /
+/// warmup` until the ramp is done. A function of the optimiser's own step count, so a
+/// resumed run continues the ramp where it was.
+pub fn warmed_lr(lr: f64, warmup: usize, taken: u64) -> f64 {
+    if warmup == 0 {
+        return lr;
+    }
+    lr * ((taken + 1) as f64 / warmup as f64).min(1.0)
 }
 
 /// The loss scales of a run and, for a fresh model over a residual prior, its output scale:
@@ -1194,6 +1209,7 @@ pub fn train(
         for (s, chunk) in order.chunks(opts.batch).take(steps).enumerate() {
             let t0 = Instant::now();
             let b = windows.gather(chunk);
+            adam.lr = warmed_lr(opts.lr, opts.warmup, adam.step);
             let step = train_step(&mab, &mut adam, &space, &b, opts.lambda, Some(&mut dropout))?;
             let l = step.total;
             for (k, n) in step_layer_norms(&adam, &adam_names).into_iter().enumerate() {
@@ -1338,6 +1354,7 @@ pub fn train(
         "epochs": history.len(),
         "batch": opts.batch,
         "lr": opts.lr,
+        "warmup": opts.warmup,
         "lambda": opts.lambda,
         "seed": opts.seed,
         "best_epoch": best.map(|b| b.0),
@@ -1428,4 +1445,18 @@ fn start_fps(opts: &TrainOptions) -> Result<f64> {
         return Ok(load_init(init)?.0.config.fps as f64);
     }
     Ok(opts.config.fps as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::warmed_lr;
+
+    #[test]
+    fn the_ramp_is_linear_then_flat() {
+        assert_eq!(warmed_lr(1e-3, 0, 0), 1e-3);
+        assert!((warmed_lr(1e-3, 4, 0) - 2.5e-4).abs() < 1e-18);
+        assert!((warmed_lr(1e-3, 4, 1) - 5e-4).abs() < 1e-18);
+        assert_eq!(warmed_lr(1e-3, 4, 3), 1e-3);
+        assert_eq!(warmed_lr(1e-3, 4, 100), 1e-3);
+    }
 }
