@@ -269,6 +269,10 @@ struct Prepared<'a> {
     at_rate: Option<(Positions, Mask)>,
     tf: Option<ClipTransform>,
     fills: PriorFills,
+    /// Per `(frame, point)` at the model's rate: frames to the joint's nearest observation.
+    frames_to_observed: Vec<usize>,
+    /// Each bone's length on the caller's observed frames, for the projection.
+    bone_lengths: Vec<f64>,
 }
 
 impl<'a> Prepared<'a> {
@@ -289,6 +293,8 @@ impl<'a> Prepared<'a> {
             at_rate: None,
             tf: None,
             fills: PriorFills::default(),
+            frames_to_observed: Vec::new(),
+            bone_lengths: Vec::new(),
         };
         if positions.frames == 0 {
             return Ok(prepared);
@@ -301,7 +307,12 @@ impl<'a> Prepared<'a> {
         let (p, m) = prepared.clip();
         let (norm, layout) = (&model.normalisation, &model.layout);
         let tf = clip_transform(layout, norm, p, m)?;
-        prepared.fills = PriorFills::of(norm, layout, p, m)?;
+        let fills = PriorFills::of(norm, layout, p, m)?;
+        let far = m.frames_to_observed();
+        prepared.fills = fills;
+        prepared.frames_to_observed = far;
+        prepared.bone_lengths =
+            mab_motion::metrics::median_bone_lengths(positions, mask, &model.parents)?;
         prepared.tf = Some(tf);
         Ok(prepared)
     }
@@ -329,7 +340,7 @@ impl<'a> Prepared<'a> {
         let (mut filled, stats) = fill_native(model, p, m, tf, &self.fills, opts, dropout)?;
         if let (true, Some(prior)) = (opts.prior_beyond_window, &self.fills.prior) {
             let reach = model.config.window;
-            for (s, d) in m.frames_to_observed().into_iter().enumerate() {
+            for (s, &d) in self.frames_to_observed.iter().enumerate() {
                 if d > reach {
                     filled.data[3 * s..3 * s + 3].copy_from_slice(&prior.data[3 * s..3 * s + 3]);
                 }
@@ -354,7 +365,14 @@ impl<'a> Prepared<'a> {
             }
         }
         if opts.keep_bone_lengths {
-            mab_motion::fill::bones::keep_observed_lengths(&mut out, mask, &model.parents)?;
+            use mab_motion::fill::bones;
+            bones::project(
+                &mut out,
+                mask,
+                &model.parents,
+                &self.bone_lengths,
+                bones::SWEEPS,
+            )?;
         }
         Ok((out, stats))
     }
