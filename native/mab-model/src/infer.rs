@@ -183,7 +183,7 @@ pub fn fill_with(
     fps: f64,
     opts: &InferOptions,
 ) -> Result<(Positions, InferStats)> {
-    Prepared::new(model, positions, mask, fps)?.fill(model, opts, None)
+    Prepared::new(model, positions, mask, fps)?.fill(model, opts)
 }
 
 /// [`fill_with`], plus the network's own uncertainty about each filled sample (Monte Carlo
@@ -220,12 +220,6 @@ pub fn fill_with_spread(
     // The resampling, the clip's transform and the prior fill do not depend on the dropout:
     // made once for the deterministic fill and every pass.
     let prepared = Prepared::new(model, positions, mask, fps)?;
-    let (main, _) = prepared.fill(model, opts, None)?;
-    let n = positions.frames * positions.points;
-    // Welford's running mean and squared deviations: Σp and Σ|p|² would cancel badly for
-    // points metres from the origin with millimetre spreads.
-    let mut mean = vec![0.0f64; 3 * n];
-    let mut m2 = vec![0.0f64; n];
     // The passes fill with the network everywhere: past its reach the fill keeps the prior,
     // which dropout does not move, and a spread of 0 there would claim a certainty the
     // network does not have.
@@ -233,9 +227,17 @@ pub fn fill_with_spread(
         prior_beyond_window: false,
         ..opts.clone()
     };
-    for i in 0..passes {
-        let mut rng = DropoutRng::new(seed.wrapping_add(i as u64));
-        let (pass, _) = prepared.fill(model, &pass_opts, Some(&mut rng))?;
+    let mut rngs: Vec<DropoutRng> = (0..passes)
+        .map(|i| DropoutRng::new(seed.wrapping_add(i as u64)))
+        .collect();
+    let (mut fills, _) = prepared.fill_passes(model, opts, &pass_opts, &mut rngs)?;
+    let main = fills.remove(0);
+    let n = positions.frames * positions.points;
+    // Welford's running mean and squared deviations: Σp and Σ|p|² would cancel badly for
+    // points metres from the origin with millimetre spreads.
+    let mut mean = vec![0.0f64; 3 * n];
+    let mut m2 = vec![0.0f64; n];
+    for (i, pass) in fills.iter().enumerate() {
         let k = (i + 1) as f64;
         for s in 0..n {
             if mask.data.get(s).copied().unwrap_or(true) {
@@ -325,19 +327,46 @@ impl<'a> Prepared<'a> {
         }
     }
 
-    /// The fill, at the caller's rate, with the network's dropout drawn from `dropout` when
-    /// given; observed entries copied from the input.
-    fn fill(
+    /// The fill, at the caller's rate, observed entries copied from the input.
+    fn fill(&self, model: &LoadedModel, opts: &InferOptions) -> Result<(Positions, InferStats)> {
+        let (mut outs, stats) = self.fill_passes(model, opts, opts, &mut [])?;
+        Ok((outs.swap_remove(0), stats))
+    }
+
+    /// The fill under `opts`, then one fill under `pass_opts` per generator in `rngs` with the
+    /// network's dropout drawn from it: the network's trunk runs once for all of them
+    /// ([`Mab::forward_passes`]).
+    fn fill_passes(
         &self,
         model: &LoadedModel,
         opts: &InferOptions,
-        dropout: Option<&mut DropoutRng>,
-    ) -> Result<(Positions, InferStats)> {
+        pass_opts: &InferOptions,
+        rngs: &mut [DropoutRng],
+    ) -> Result<(Vec<Positions>, InferStats)> {
         let Some(tf) = &self.tf else {
-            return Ok((self.positions.clone(), InferStats::default()));
+            return Ok((
+                vec![self.positions.clone(); 1 + rngs.len()],
+                InferStats::default(),
+            ));
         };
         let (p, m) = self.clip();
-        let (mut filled, stats) = fill_native(model, p, m, tf, &self.fills, opts, dropout)?;
+        let (filled, stats) = fill_native(model, p, m, tf, &self.fills, opts, rngs)?;
+        let outs = filled
+            .into_iter()
+            .enumerate()
+            .map(|(i, f)| self.finish(model, if i == 0 { opts } else { pass_opts }, f))
+            .collect::<Result<_>>()?;
+        Ok((outs, stats))
+    }
+
+    /// The network's fill at the model's rate made the caller's: the prior past the
+    /// network's reach, back to the caller's rate, observed entries copied, bone lengths.
+    fn finish(
+        &self,
+        model: &LoadedModel,
+        opts: &InferOptions,
+        mut filled: Positions,
+    ) -> Result<Positions> {
         if let (true, Some(prior)) = (opts.prior_beyond_window, &self.fills.prior) {
             let reach = model.config.window;
             for (s, &d) in self.frames_to_observed.iter().enumerate() {
@@ -374,7 +403,7 @@ impl<'a> Prepared<'a> {
                 bones::SWEEPS,
             )?;
         }
-        Ok((out, stats))
+        Ok(out)
     }
 }
 
@@ -442,22 +471,21 @@ fn fill_native(
     tf: &ClipTransform,
     fills: &PriorFills,
     opts: &InferOptions,
-    mut dropout: Option<&mut DropoutRng>,
-) -> Result<(Positions, InferStats)> {
+    rngs: &mut [DropoutRng],
+) -> Result<(Vec<Positions>, InferStats)> {
     let cfg = &model.config;
     let norm = &model.normalisation;
     let (frames, points) = (positions.frames, positions.points);
     let c = cfg.channels();
     // Per frame the network takes the positions, then the stacked fills; it gives the
     // positions, then the fills' mixing weights.
-    let (xw, yw) = (cfg.position_input(), cfg.output_dim());
+    let xw = cfg.position_input();
     let window = cfg.window;
     let hop = opts.hop.unwrap_or((window * 3 / 4).max(1)).clamp(1, window);
     let overlap = window - hop;
     let encoder = Encoder::new(norm, tf, positions, mask)
         .with_fill(fills.prior.as_ref())
         .with_stacked(&fills.stacked);
-    let residual = norm.prior.residual();
     let weights: Vec<f64> = (0..window).map(|k| fade(k, window, overlap)).collect();
     let all_starts = window_starts(frames, window, hop);
     let mut total = vec![0.0f64; frames];
@@ -480,7 +508,7 @@ fn fill_native(
             opts.every_window || open[start..(start + window).min(frames)].contains(&true)
         })
         .collect();
-    let mut out = Positions::zeros(frames, points);
+    let mut outs = vec![Positions::zeros(frames, points); 1 + rngs.len()];
     let mut stats = InferStats {
         windows: all_starts.len(),
         skipped: all_starts.len() - starts.len(),
@@ -510,58 +538,90 @@ fn fill_native(
         }
         let xt = Tensor::from_slice(&x, (n, window, xw), &device)?;
         let mt = Tensor::from_slice(&m, (n, window, c), &device)?;
-        let y = model
-            .mab
-            .forward(&xt, &mt, dropout.as_deref_mut())?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let ys: Vec<Tensor> = if rngs.is_empty() {
+            vec![model.mab.forward(&xt, &mt, None)?]
+        } else {
+            // The dropout passes redo only the rows of frames with a gap: no other row's
+            // output is read.
+            let rows: Vec<bool> = batch
+                .iter()
+                .flat_map(|&start| (start..start + window).map(|f| f < frames && open[f]))
+                .collect();
+            model.mab.forward_passes(&xt, &mt, rngs, Some(&rows))?
+        };
         stats.batches += 1;
         stats.largest_batch = stats.largest_batch.max(n);
-        for (b, &start) in batch.iter().enumerate() {
-            for (k, w) in weights.iter().enumerate() {
-                let f = start + k;
-                if f >= frames {
-                    break;
+        for (y, out) in ys.iter().zip(outs.iter_mut()) {
+            let y = y.flatten_all()?.to_vec1::<f32>()?;
+            add_windows(model, tf, mask, batch, &weights, &x, &y, out);
+        }
+    }
+    for out in &mut outs {
+        for (f, t) in total.iter().enumerate() {
+            if *t <= 0.0 {
+                return Err(Error::Invalid(format!("frame {f} was in no window")));
+            }
+            for v in out.frame_mut(f) {
+                *v /= t;
+            }
+        }
+    }
+    Ok((outs, stats))
+}
+
+/// Adds one network call's output `y` for the windows starting at `batch` (inputs `x`) into
+/// `out`, each filled entry decoded and weighted by its slot's cross-fade.
+#[allow(clippy::too_many_arguments)]
+fn add_windows(
+    model: &LoadedModel,
+    tf: &ClipTransform,
+    mask: &Mask,
+    batch: &[usize],
+    weights: &[f64],
+    x: &[f32],
+    y: &[f32],
+    out: &mut Positions,
+) {
+    let cfg = &model.config;
+    let norm = &model.normalisation;
+    let (frames, points) = (mask.frames, mask.points);
+    let c = cfg.channels();
+    let (xw, yw) = (cfg.position_input(), cfg.output_dim());
+    let window = cfg.window;
+    let residual = norm.prior.residual();
+    for (b, &start) in batch.iter().enumerate() {
+        for (k, w) in weights.iter().enumerate() {
+            let f = start + k;
+            if f >= frames {
+                break;
+            }
+            let (ay, ax) = ((b * window + k) * yw, (b * window + k) * xw);
+            for j in 0..points {
+                if mask.observed(f, j) {
+                    continue;
                 }
-                let (ay, ax) = ((b * window + k) * yw, (b * window + k) * xw);
-                for j in 0..points {
-                    if mask.observed(f, j) {
-                        continue;
+                // With a residual prior the output adds to what the input held, and
+                // each stacked fill's difference from it, times its weight (as
+                // `train::filled` does).
+                let n: [f64; 3] = std::array::from_fn(|a| {
+                    let i = j * 3 + a;
+                    let v = y[ay + i] as f64;
+                    if !residual {
+                        return v;
                     }
-                    // With a residual prior the output adds to what the input held, and
-                    // each stacked fill's difference from it, times its weight (as
-                    // `train::filled` does).
-                    let n: [f64; 3] = std::array::from_fn(|a| {
-                        let i = j * 3 + a;
-                        let v = y[ay + i] as f64;
-                        if !residual {
-                            return v;
-                        }
-                        let mixed: f64 = (0..cfg.stacked)
-                            .map(|s| {
-                                y[ay + (1 + s) * c + i] as f64 * x[ax + (1 + s) * c + i] as f64
-                            })
-                            .sum();
-                        v * norm.output_gain(i) + x[ax + i] as f64 + mixed / norm.stacked_scale
-                    });
-                    let p = decode_point(norm, tf, f, j, n);
-                    let i = (f * points + j) * 3;
-                    for (o, pa) in out.data[i..i + 3].iter_mut().zip(p) {
-                        *o += w * pa;
-                    }
+                    let mixed: f64 = (0..cfg.stacked)
+                        .map(|s| y[ay + (1 + s) * c + i] as f64 * x[ax + (1 + s) * c + i] as f64)
+                        .sum();
+                    v * norm.output_gain(i) + x[ax + i] as f64 + mixed / norm.stacked_scale
+                });
+                let p = decode_point(norm, tf, f, j, n);
+                let i = (f * points + j) * 3;
+                for (o, pa) in out.data[i..i + 3].iter_mut().zip(p) {
+                    *o += w * pa;
                 }
             }
         }
     }
-    for (f, t) in total.iter().enumerate() {
-        if *t <= 0.0 {
-            return Err(Error::Invalid(format!("frame {f} was in no window")));
-        }
-        for v in out.frame_mut(f) {
-            *v /= t;
-        }
-    }
-    Ok((out, stats))
 }
 
 /// Resamples a masked clip from `from` to `to` frames per second: linear between neighbours,

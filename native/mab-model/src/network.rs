@@ -450,6 +450,46 @@ impl Mab {
         }
     }
 
+    /// [`Mab::forward`] without dropout, then once with dropout per generator in `rngs`
+    /// (Monte Carlo dropout), for inference: the encoder, attention and BiLSTM, which the
+    /// dropout comes after, run once, and only the decoder runs again, on every pass's rows
+    /// stacked into one product. Pass `i`'s output is `forward(x, mask, Some(&mut rngs[i]))`'s
+    /// (each generator advances as that call would advance it) except that rows (window ×
+    /// frame, `b·T + t`) that `rows` leaves out keep the output without dropout. Without
+    /// dropout in the config every pass is the plain output.
+    pub fn forward_passes(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        rngs: &mut [DropoutRng],
+        rows: Option<&[bool]>,
+    ) -> Result<Vec<Tensor>> {
+        let (b, t) = self.check_input(x, mask)?;
+        if !x.device().is_cpu() || self.cfg.dropout <= 0.0 {
+            let mut outs = vec![self.forward(x, mask, None)?];
+            for rng in rngs.iter_mut() {
+                outs.push(self.forward(x, mask, Some(rng))?);
+            }
+            return Ok(outs);
+        }
+        let op = NetOp {
+            net: self.clone(),
+            batch: b,
+            time: t,
+            drop: None,
+            record: false,
+            saved: Mutex::new(None),
+        };
+        let f32s = |t: &Tensor| values(&t.to_dtype(DType::F32)?);
+        let (xv, mv) = (f32s(x)?, f32s(mask)?);
+        let outs = rayon::scope(|_| op.forward_passes(&xv, &mv, rngs, rows))?;
+        let shape = (b, t, self.cfg.output_dim());
+        Ok(outs
+            .into_iter()
+            .map(|o| cpu_tensor(o, shape))
+            .collect::<candle_core::Result<_>>()?)
+    }
+
     fn check_input(&self, x: &Tensor, mask: &Tensor) -> Result<(usize, usize)> {
         let (b, t, c) = x.dims3()?;
         if c != self.cfg.position_input() {
@@ -1113,8 +1153,150 @@ impl Mab {
     }
 }
 
+/// The encoder, attention and BiLSTM of one pass (everything before the dropout), and what
+/// they keep for the backward pass.
+struct Trunk {
+    inp: Tensor,
+    enc: Vec<Tensor>,
+    a0: Tensor,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    p: Tensor,
+    om: Tensor,
+    a1: Tensor,
+    /// The BiLSTM's output, `(B·T, 2H)` row-major.
+    hl: Vec<f32>,
+    lstm: Option<LstmTape>,
+}
+
 impl NetOp {
     fn forward(&self, x: &[f32], m: &[f32]) -> candle_core::Result<(Vec<f32>, Option<NetTape>)> {
+        let hw = self.net.host_weights(false)?;
+        let Trunk {
+            inp,
+            enc,
+            a0,
+            q,
+            k,
+            v,
+            p,
+            om,
+            a1,
+            hl,
+            lstm,
+        } = self.trunk(&hw, x, m)?;
+        let hl = match &self.drop {
+            Some(mask) => hl.iter().zip(mask).map(|(a, b)| a * b).collect(),
+            None => hl,
+        };
+        let n = self.batch * self.time;
+        let hd_t = cpu_tensor(hl, (n, self.net.cfg.lstm_output()))?;
+        let (pred, dec) = self.decode(&hw, hd_t.clone())?;
+        let ow = self.net.cfg.output_dim();
+        let out = read(&pred, |pred| {
+            let mut out = pred.to_vec();
+            for (r, row) in out.chunks_exact_mut(ow).enumerate() {
+                self.copy_through(row, r, x, m);
+            }
+            out
+        })?;
+        let tape = match (self.record, lstm) {
+            (true, Some(lstm)) => Some(NetTape {
+                inp,
+                enc,
+                a0,
+                q,
+                k,
+                v,
+                p,
+                om,
+                a1,
+                lstm,
+                drop: self.drop.clone(),
+                hd: hd_t,
+                dec,
+            }),
+            _ => None,
+        };
+        Ok((out, tape))
+    }
+
+    /// The output without dropout, then once per generator with dropout drawn from it (as
+    /// [`NetOp::forward`] draws it), the trunk run once for all of them. In the dropout passes
+    /// only the rows `rows` picks (all without it) go through the decoder again; the others
+    /// keep the output without dropout. Each generator still draws the masks of every row, so
+    /// its stream is the one `forward` would consume.
+    fn forward_passes(
+        &self,
+        x: &[f32],
+        m: &[f32],
+        rngs: &mut [DropoutRng],
+        rows: Option<&[bool]>,
+    ) -> candle_core::Result<Vec<Vec<f32>>> {
+        let cfg = &self.net.cfg;
+        let hw = self.net.host_weights(false)?;
+        let hl = self.trunk(&hw, x, m)?.hl;
+        let (n, w, ow) = (self.batch * self.time, cfg.lstm_output(), cfg.output_dim());
+        let picked = |r: usize| rows.is_none_or(|s| s.get(r).copied().unwrap_or(false));
+        // The decoder's input for every pass, stacked: the rows without dropout, then each
+        // pass's picked rows.
+        let mut stacked = hl.clone();
+        let mut picks = Vec::new();
+        for (i, rng) in rngs.iter_mut().enumerate() {
+            let drop = rng.dropout_values(n * w, cfg.dropout);
+            for r in (0..n).filter(|&r| picked(r)) {
+                let (h, d) = (&hl[r * w..(r + 1) * w], &drop[r * w..(r + 1) * w]);
+                stacked.extend(h.iter().zip(d).map(|(a, b)| a * b));
+                picks.push((i, r));
+            }
+        }
+        let total = stacked.len() / w;
+        let (pred, _) = self.decode(&hw, cpu_tensor(stacked, (total, w))?)?;
+        read(&pred, |pred| {
+            let mut base = pred[..n * ow].to_vec();
+            for (r, row) in base.chunks_exact_mut(ow).enumerate() {
+                self.copy_through(row, r, x, m);
+            }
+            let mut outs = vec![base; 1 + rngs.len()];
+            for (k, &(i, r)) in picks.iter().enumerate() {
+                let row = &mut outs[1 + i][r * ow..(r + 1) * ow];
+                row.copy_from_slice(&pred[(n + k) * ow..(n + k + 1) * ow]);
+                self.copy_through(row, r, x, m);
+            }
+            outs
+        })
+    }
+
+    /// The decoder over rows of BiLSTM output: its last layer's output, and with a tape every
+    /// layer's.
+    fn decode(&self, hw: &HostWeights, h: Tensor) -> candle_core::Result<(Tensor, Vec<Tensor>)> {
+        let act = self.net.cfg.activation;
+        let mut h = h;
+        let mut dec = Vec::new();
+        let nd = hw.dec.len();
+        for (i, (w, bias)) in hw.dec.iter().enumerate() {
+            let a = (i + 1 < nd).then_some(act);
+            h = bias_act(h.matmul(&w.t()?)?, bias, a, None)?;
+            if self.record {
+                dec.push(h.clone());
+            }
+        }
+        Ok((h, dec))
+    }
+
+    /// Row `r` of the output: the positions with observed entries copied from the input, then
+    /// the raw mixing weights.
+    fn copy_through(&self, row: &mut [f32], r: usize, x: &[f32], m: &[f32]) {
+        let cfg = &self.net.cfg;
+        let (c, xw) = (cfg.channels(), cfg.position_input());
+        for j in 0..c {
+            let i = r * c + j;
+            row[j] = m[i] * x[r * xw + j] + (1.0 - m[i]) * row[j];
+        }
+    }
+
+    fn trunk(&self, hw: &HostWeights, x: &[f32], m: &[f32]) -> candle_core::Result<Trunk> {
         let cfg = &self.net.cfg;
         let (b, t) = (self.batch, self.time);
         let n = b * t;
@@ -1123,7 +1305,6 @@ impl NetOp {
         // positions, mask, stacked fills.
         let (xw, iw) = (cfg.position_input(), cfg.input_dim());
         let act = cfg.activation;
-        let hw = self.net.host_weights(false)?;
         let record = self.record;
 
         let mut inp = vec![0f32; n * iw];
@@ -1259,53 +1440,19 @@ impl NetOp {
             })
         })???;
         drop((gx0, gx1));
-        let hl = match &self.drop {
-            Some(mask) => hl.iter().zip(mask).map(|(a, b)| a * b).collect(),
-            None => hl,
-        };
-        let hd_t = cpu_tensor(hl, (n, 2 * hdim))?;
-
-        let mut h = hd_t.clone();
-        let mut dec = Vec::new();
-        let nd = hw.dec.len();
-        for (i, (w, bias)) in hw.dec.iter().enumerate() {
-            let a = (i + 1 < nd).then_some(act);
-            h = bias_act(h.matmul(&w.t()?)?, bias, a, None)?;
-            if record {
-                dec.push(h.clone());
-            }
-        }
-        // Per row: the positions (observed entries copied), then the raw mixing weights.
-        let ow = cfg.output_dim();
-        let out = read(&h, |pred| {
-            let mut out = pred.to_vec();
-            for (r, row) in out.chunks_exact_mut(ow).enumerate() {
-                for j in 0..c {
-                    let i = r * c + j;
-                    row[j] = m[i] * x[r * xw + j] + (1.0 - m[i]) * row[j];
-                }
-            }
-            out
-        })?;
-        let tape = match (record, lstm) {
-            (true, Some(lstm)) => Some(NetTape {
-                inp,
-                enc,
-                a0,
-                q,
-                k,
-                v,
-                p,
-                om,
-                a1,
-                lstm,
-                drop: self.drop.clone(),
-                hd: hd_t,
-                dec,
-            }),
-            _ => None,
-        };
-        Ok((out, tape))
+        Ok(Trunk {
+            inp,
+            enc,
+            a0,
+            q,
+            k,
+            v,
+            p,
+            om,
+            a1,
+            hl,
+            lstm,
+        })
     }
 
     /// Gradients of `x`, `mask` and the flat weights from the output's gradient.

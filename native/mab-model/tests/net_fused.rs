@@ -184,3 +184,52 @@ fn fused_matches_reference_wider() {
     };
     check(&cfg, 4, 20, 5, true);
 }
+
+/// `forward_passes` (trunk once, decoder per pass) gives `forward`'s output without dropout
+/// and, per generator, `forward`'s with dropout from the same seed: on the rows it is asked
+/// for, and the output without dropout on the others. Each generator is left where `forward`
+/// leaves it.
+#[test]
+fn dropout_passes_share_the_trunk() {
+    let cfg = Config {
+        stacked: 1,
+        dropout: 0.3,
+        ..small()
+    };
+    let (_, net) = init_varmap(&cfg, 11).unwrap();
+    let (b, t, c) = (3, 6, cfg.channels());
+    let mut rng = DropoutRng::new(12);
+    let mvals: Vec<f32> = (0..b * t * c)
+        .map(|_| (rng.next_f32() < 0.6) as u8 as f32)
+        .collect();
+    let mask = Tensor::from_vec(mvals, (b, t, c), &Device::Cpu).unwrap();
+    let x = random(&mut rng, &[b, t, cfg.position_input()], 1.0);
+    let rows: Vec<bool> = (0..b * t).map(|r| r % 4 != 1).collect();
+    for pick in [None, Some(&rows[..])] {
+        let mut rngs: Vec<DropoutRng> = (0..3).map(|i| DropoutRng::new(40 + i)).collect();
+        let outs = net.forward_passes(&x, &mask, &mut rngs, pick).unwrap();
+        assert_eq!(outs.len(), 4);
+        let plain = net.forward(&x, &mask, None).unwrap();
+        assert!(max_abs(&(&outs[0] - &plain).unwrap()) < 1e-6);
+        let ow = cfg.output_dim();
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let plain = flat(&plain);
+        for (i, out) in outs[1..].iter().enumerate() {
+            let mut own = DropoutRng::new(40 + i as u64);
+            let want = flat(&net.forward(&x, &mask, Some(&mut own)).unwrap());
+            assert_eq!(own.state(), rngs[i].state(), "pass {i}: generator state");
+            let got = flat(out);
+            let mut moved = 0;
+            for r in 0..b * t {
+                let asked = pick.is_none_or(|p| p[r]);
+                let reference = if asked { &want } else { &plain };
+                for k in r * ow..(r + 1) * ow {
+                    let d = (got[k] - reference[k]).abs();
+                    assert!(d < 1e-5, "pass {i} row {r} value {k}: {d}");
+                    moved += (asked && (want[k] - plain[k]).abs() > 1e-4) as usize;
+                }
+            }
+            assert!(moved > 0, "pass {i}: dropout changed nothing");
+        }
+    }
+}

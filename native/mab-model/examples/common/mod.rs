@@ -1,3 +1,4 @@
+#![allow(dead_code)]
 //! What the validation probes among the examples share: the 16 validation clips, the six
 //! settings of protocols A and B (the masks `mab bench` draws), and the fill options.
 
