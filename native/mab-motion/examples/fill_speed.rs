@@ -2,11 +2,15 @@
 //! shape (scripts/bench_addon.py): in every 120-frame segment, 3 points and their descendants
 //! missing for 40 frames.
 //!
-//!     cargo run --release -p mab-motion --example fill_speed -- [FRAMES] [REPEATS]
+//!     cargo run --release -p mab-motion --example fill_speed -- [FRAMES] [REPEATS] [MASK]
+//!
+//! MASK `a30` masks as protocol A at 30% instead (`Setting::Random`, 10-frame blocks of
+//! single points: a new missing pattern every few frames, the training masks' shape).
 //!
 //! The take is CMU subject 14's clips 14_02 and 14_06 (AMC, 31 points) laid end to end and
-//! cut to FRAMES (default 10,000). Prints the best of REPEATS (default 3) per method, and the
-//! RMSE over the missing entries so that a faster fill can be checked to be the same fill.
+//! cut to FRAMES (default 10,000). Prints the best of REPEATS (default 3) per method in wall
+//! time and in CPU time of the whole process (less moved by other load), and the RMSE over
+//! the missing entries so that a faster fill can be checked to be the same fill.
 
 use std::time::Instant;
 
@@ -39,6 +43,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     let mut mask = Mask::all_observed(frames, points);
+    if args.get(2).map(String::as_str) == Some("a30") {
+        let mask = mab_motion::masks::Setting::Random { rate: 0.3 }.mask("14_02", frames, points)?;
+        println!(
+            "{frames} frames x {points} points, protocol A 30%: {} missing entries",
+            mask.missing_count()
+        );
+        return run(&truth, &mask, &FillOptions::default(), repeats);
+    }
     let mut rng = Rng::new(1);
     let mut candidates: Vec<usize> = (1..points).collect();
     for seg in (0..frames).step_by(120) {
@@ -82,12 +94,13 @@ fn run(
 ) -> Result<(), Box<dyn std::error::Error>> {
     let (frames, points) = (truth.frames, truth.points);
     for method in Method::ALL {
-        let mut best = f64::INFINITY;
+        let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
         let mut rmse = 0.0;
         for _ in 0..repeats {
-            let t = Instant::now();
+            let (t, cpu) = (Instant::now(), cpu_seconds());
             let out = fill(method, truth, mask, opts)?;
             best = best.min(t.elapsed().as_secs_f64());
+            best_cpu = best_cpu.min(cpu_seconds() - cpu);
             let (mut sum, mut n) = (0.0, 0usize);
             for f in 0..frames {
                 for p in 0..points {
@@ -100,11 +113,25 @@ fn run(
             rmse = (sum / n.max(1) as f64).sqrt();
         }
         println!(
-            "{:>7}: {:8.1} ms  (RMSE {:.4} mm)",
+            "{:>7}: {:8.1} ms, {:6.0} CPU-ms  (RMSE {:.4} mm)",
             method.name(),
             best * 1e3,
+            best_cpu * 1e3,
             rmse * 1e3
         );
     }
     Ok(())
+}
+
+/// User + system seconds of this process, all threads (/proc; 0 elsewhere), in 10 ms ticks.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    let Some(rest) = stat.rsplit(')').next() else {
+        return 0.0;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
 }

@@ -6,21 +6,17 @@
 /// is not finite or not above `min_pivot` (the matrix is not safely positive definite).
 pub(crate) fn cholesky(a: &mut [f64], n: usize, min_pivot: f64) -> Option<()> {
     for j in 0..n {
-        let mut d = a[j * n + j];
-        for l in 0..j {
-            d -= a[j * n + l] * a[j * n + l];
-        }
+        let row = &a[j * n..j * n + j];
+        let d = a[j * n + j] - dot(row, row);
         if !d.is_finite() || d <= min_pivot {
             return None;
         }
         let d = d.sqrt();
         a[j * n + j] = d;
+        let inv = 1.0 / d;
         for i in j + 1..n {
-            let mut s = a[i * n + j];
-            for l in 0..j {
-                s -= a[i * n + l] * a[j * n + l];
-            }
-            a[i * n + j] = s / d;
+            let s = a[i * n + j] - dot(&a[i * n..i * n + j], &a[j * n..j * n + j]);
+            a[i * n + j] = s * inv;
         }
     }
     Some(())
@@ -29,19 +25,37 @@ pub(crate) fn cholesky(a: &mut [f64], n: usize, min_pivot: f64) -> Option<()> {
 /// Solves `L Lᵀ x = b` in place, `lower` from [`cholesky`].
 pub(crate) fn cholesky_solve(lower: &[f64], b: &mut [f64], n: usize) {
     for i in 0..n {
-        let mut s = b[i];
-        for l in 0..i {
-            s -= lower[i * n + l] * b[l];
-        }
+        let s = b[i] - dot(&lower[i * n..i * n + i], &b[..i]);
         b[i] = s / lower[i * n + i];
     }
+    // `Lᵀ x = y` by columns of `Lᵀ` (rows of `L`, contiguous): each solved value is taken
+    // out of the ones above it at once.
     for i in (0..n).rev() {
-        let mut s = b[i];
-        for l in i + 1..n {
-            s -= lower[l * n + i] * b[l];
+        b[i] /= lower[i * n + i];
+        let x = b[i];
+        for (bl, l) in b[..i].iter_mut().zip(&lower[i * n..i * n + i]) {
+            *bl -= l * x;
         }
-        b[i] = s / lower[i * n + i];
     }
+}
+
+/// `Σ a_i b_i` for slices of one length, in four running sums (independent chains the CPU
+/// can overlap), always added in the same order.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    debug_assert_eq!(a.len(), b.len());
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    let mut s = [0.0f64; 4];
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            s[k] += x[k] * y[k];
+        }
+    }
+    let mut t = (s[0] + s[2]) + (s[1] + s[3]);
+    for (x, y) in ra.iter().zip(rb) {
+        t += x * y;
+    }
+    t
 }
 
 #[cfg(test)]

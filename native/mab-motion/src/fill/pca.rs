@@ -40,6 +40,7 @@
 //! The defaults were chosen on validation clips only (listed at [`PcaOptions::default`]),
 //! never on the test clips of PROTOCOL.md.
 
+use ndarray::Array2;
 use rayon::prelude::*;
 
 use crate::linalg::{cholesky, cholesky_solve};
@@ -122,6 +123,44 @@ struct Model {
     drift: Vec<f64>,
     /// [`PcaOptions::distance_weighting`].
     weight_length: f64,
+    /// Per point `p`, the lower triangle of `Σ_axis v vᵀ` (`n × n`, `n = 3 + k`, row-major),
+    /// `v = [e_axis; basis[3p + axis]]`: the point's term of the normal equations, so that
+    /// the weighted equations of a missing pattern are a weighted sum of these.
+    gram: Vec<f64>,
+}
+
+impl Model {
+    /// `dim × n`: row `c` is `[e_axis(c); basis[c]]`, what a solution `[t; z]` is multiplied
+    /// by to give coordinate `c` (less the mean).
+    fn lift(&self) -> Array2<f64> {
+        let (dim, k) = (self.dim, self.k);
+        let mut lift = Array2::zeros((dim, 3 + k));
+        for (c, mut row) in lift.rows_mut().into_iter().enumerate() {
+            row[c % 3] = 1.0;
+            for (o, b) in row.iter_mut().skip(3).zip(&self.basis[c * k..(c + 1) * k]) {
+                *o = *b;
+            }
+        }
+        lift
+    }
+
+    fn grams(dim: usize, k: usize, basis: &[f64]) -> Vec<f64> {
+        let n = 3 + k;
+        let mut gram = vec![0.0; (dim / 3) * n * n];
+        let mut v = vec![0.0; n];
+        for c in 0..dim {
+            let g = &mut gram[(c / 3) * n * n..(c / 3 + 1) * n * n];
+            v.fill(0.0);
+            v[c % 3] = 1.0;
+            v[3..].copy_from_slice(&basis[c * k..(c + 1) * k]);
+            for i in 0..n {
+                for (o, vj) in g[i * n..i * n + i + 1].iter_mut().zip(&v) {
+                    *o += v[i] * vj;
+                }
+            }
+        }
+        gram
+    }
 }
 
 /// Replaces the missing entries of `work` (which must be finite everywhere: the caller
@@ -185,18 +224,10 @@ fn refine_seen(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
         let m = fit(work, &mut subspace, opts);
         // Each row's solve reads only its own frame's observed coordinates, so the rows are
         // solved in parallel against this refit and written back afterwards, in order.
+        let lift = m.lift();
         let solved: Vec<Vec<Option<Vec<f64>>>> = rows
             .par_chunks(ROWS_PER_TASK)
-            .map(|chunk| {
-                let mut factors = Factors::new(&m);
-                chunk
-                    .iter()
-                    .map(|row| {
-                        let fac = factors.get(&row.missing)?;
-                        Some(solve(&m, fac, work.frame(row.frame), &row.missing))
-                    })
-                    .collect()
-            })
+            .map(|chunk| solve_rows(&m, &lift, work, chunk))
             .collect();
         let mut change = 0.0f64;
         for (row, values) in rows.iter().zip(solved.into_iter().flatten()) {
@@ -458,6 +489,7 @@ fn fit(work: &Positions, subspace: &mut Subspace, opts: &PcaOptions) -> Model {
                 drift[(c % 3) * k + i] += basis[c * k + i];
             }
         }
+        let gram = Model::grams(dim, k, &basis);
         return Model {
             dim,
             k,
@@ -466,40 +498,17 @@ fn fit(work: &Positions, subspace: &mut Subspace, opts: &PcaOptions) -> Model {
             ridge,
             drift,
             weight_length: opts.distance_weighting,
+            gram,
         };
     }
 }
 
-/// The upper triangle (row-major `dim × dim`, the lower part zero) of `Σ xxᵀ` over the rows of
-/// `rows` (each `dim` long).
+/// The upper triangle (row-major `dim × dim`; below it whatever the product gives) of
+/// `Σ xxᵀ` over the rows of `rows` (each `dim` long), as one matrix product.
 fn scatter(rows: &[f64], dim: usize) -> Vec<f64> {
-    let mut cov = vec![0.0; dim * dim];
-    // Four frames per pass over the triangle: a quarter of the memory traffic on `cov`, which
-    // dominates the cost.
-    let mut quads = rows.chunks_exact(4 * dim);
-    for quad in quads.by_ref() {
-        let (r0, rest) = quad.split_at(dim);
-        let (r1, rest) = rest.split_at(dim);
-        let (r2, r3) = rest.split_at(dim);
-        for i in 0..dim {
-            let (a, b, c, d) = (r0[i], r1[i], r2[i], r3[i]);
-            let out = &mut cov[i * dim + i..(i + 1) * dim];
-            for (j, o) in out.iter_mut().enumerate() {
-                let j = i + j;
-                *o += a * r0[j] + b * r1[j] + c * r2[j] + d * r3[j];
-            }
-        }
-    }
-    for row in quads.remainder().chunks_exact(dim) {
-        for i in 0..dim {
-            let ri = row[i];
-            let out = &mut cov[i * dim + i..(i + 1) * dim];
-            for (o, rj) in out.iter_mut().zip(&row[i..]) {
-                *o += ri * rj;
-            }
-        }
-    }
-    cov
+    let x = ndarray::ArrayView2::from_shape((rows.len() / dim, dim), rows)
+        .expect("whole rows of dim values");
+    x.t().dot(&x).into_raw_vec_and_offset().0
 }
 
 /// Cyclic Jacobi eigenvalue iteration on the symmetric `n × n` matrix `a` (row-major): on
@@ -601,54 +610,75 @@ impl<'m> Factors<'m> {
 fn factor(model: &Model, missing: &[usize]) -> Option<Factor> {
     let (k, dim) = (model.k, model.dim);
     let n = 3 + k;
-    // Normal equations over every coordinate, then the missing ones taken out.
     let mut a = vec![0.0; n * n];
-    let points = (dim / 3) as f64;
-    for axis in 0..3 {
-        a[axis * n + axis] = points;
-        for i in 0..k {
-            let d = model.drift[axis * k + i];
-            a[axis * n + 3 + i] = d;
-            a[(3 + i) * n + axis] = d;
-        }
-    }
-    for i in 0..k {
-        a[(3 + i) * n + 3 + i] = 1.0 + model.ridge[i];
-    }
     let mut is_missing = vec![false; dim];
     for c in missing {
         is_missing[*c] = true;
-        let axis = c % 3;
-        let row = &model.basis[c * k..(c + 1) * k];
-        a[axis * n + axis] -= 1.0;
+    }
+    if model.weight_length <= 0.0 {
+        // Normal equations over every coordinate, then the missing ones taken out.
+        let points = (dim / 3) as f64;
+        for axis in 0..3 {
+            a[axis * n + axis] = points;
+            for i in 0..k {
+                let d = model.drift[axis * k + i];
+                a[axis * n + 3 + i] = d;
+                a[(3 + i) * n + axis] = d;
+            }
+        }
         for i in 0..k {
-            a[axis * n + 3 + i] -= row[i];
-            a[(3 + i) * n + axis] -= row[i];
-            let out = &mut a[(3 + i) * n + 3..(3 + i) * n + 3 + k];
-            for (o, r) in out.iter_mut().zip(row) {
-                *o -= row[i] * r;
+            a[(3 + i) * n + 3 + i] = 1.0 + model.ridge[i];
+        }
+        for c in missing {
+            let axis = c % 3;
+            let row = &model.basis[c * k..(c + 1) * k];
+            a[axis * n + axis] -= 1.0;
+            for i in 0..k {
+                a[axis * n + 3 + i] -= row[i];
+                a[(3 + i) * n + axis] -= row[i];
+                let out = &mut a[(3 + i) * n + 3..(3 + i) * n + 3 + k];
+                for (o, r) in out.iter_mut().zip(row) {
+                    *o -= row[i] * r;
+                }
             }
         }
     }
     let mut weight = vec![1.0; dim];
     if model.weight_length > 0.0 {
         weigh_by_distance(model, &is_missing, &mut weight);
-        // The weights change every term, so the equations are summed over the observed
-        // coordinates afresh.
-        a.fill(0.0);
+        // The weights change every term, so the equations are summed afresh: the lower
+        // triangle (all the factorisation reads), a weighted sum of the observed points' own
+        // terms.
         for i in 0..k {
             a[(3 + i) * n + 3 + i] = model.ridge[i];
         }
-        for c in (0..dim).filter(|c| !is_missing[*c]) {
-            let (w, axis) = (weight[c], c % 3);
-            let row = &model.basis[c * k..(c + 1) * k];
-            a[axis * n + axis] += w;
-            for i in 0..k {
-                a[axis * n + 3 + i] += w * row[i];
-                a[(3 + i) * n + axis] += w * row[i];
-                let out = &mut a[(3 + i) * n + 3..(3 + i) * n + 3 + k];
-                for (o, r) in out.iter_mut().zip(row) {
-                    *o += w * row[i] * r;
+        for p in 0..dim / 3 {
+            let coords = 3 * p..3 * p + 3;
+            if coords.clone().all(|c| is_missing[c]) {
+                continue;
+            }
+            if coords.clone().any(|c| is_missing[c]) {
+                // Part of the point missing: its observed coordinates one by one.
+                for c in coords.filter(|c| !is_missing[*c]) {
+                    let (w, axis) = (weight[c], c % 3);
+                    let row = &model.basis[c * k..(c + 1) * k];
+                    a[axis * n + axis] += w;
+                    for i in 0..k {
+                        a[(3 + i) * n + axis] += w * row[i];
+                        let out = &mut a[(3 + i) * n + 3..(3 + i) * n + 4 + i];
+                        for (o, r) in out.iter_mut().zip(row) {
+                            *o += w * row[i] * r;
+                        }
+                    }
+                }
+                continue;
+            }
+            let w = weight[3 * p];
+            let g = &model.gram[p * n * n..(p + 1) * n * n];
+            for i in 0..n {
+                let (o, g) = (&mut a[i * n..i * n + i + 1], &g[i * n..i * n + i + 1]);
+                for (o, g) in o.iter_mut().zip(g) {
+                    *o += w * g;
                 }
             }
         }
@@ -682,6 +712,60 @@ fn weigh_by_distance(model: &Model, is_missing: &[bool], weight: &mut [f64]) {
         let w = (-(d / model.weight_length).powi(2)).exp().max(0.05);
         weight[3 * p..3 * p + 3].fill(w);
     }
+}
+
+/// [`solve`] for the rows of one task, their products batched: the right-hand sides of every
+/// row as one product of the rows' weighted, centred coordinates with `lift`, and the
+/// reconstructions as one product of the solutions with `liftᵀ`. Rows whose equations are
+/// singular get `None`.
+fn solve_rows(
+    model: &Model,
+    lift: &Array2<f64>,
+    work: &Positions,
+    rows: &[GapFrame],
+) -> Vec<Option<Vec<f64>>> {
+    let (dim, n) = (model.dim, 3 + model.k);
+    // The task's missing patterns, in order of first use (a gap's frames share theirs).
+    let mut factors: Vec<Option<Factor>> = Vec::new();
+    let mut index: std::collections::HashMap<&[usize], usize> = Default::default();
+    let mut of_row = Vec::with_capacity(rows.len());
+    for (r, row) in rows.iter().enumerate() {
+        if r > 0 && rows[r - 1].missing == row.missing {
+            of_row.push(of_row[r - 1]);
+            continue;
+        }
+        let next = factors.len();
+        let i = *index.entry(row.missing.as_slice()).or_insert(next);
+        if i == next {
+            factors.push(factor(model, &row.missing));
+        }
+        of_row.push(i);
+    }
+    let mut y = Array2::<f64>::zeros((rows.len(), dim));
+    for ((row, &i), mut out) in rows.iter().zip(&of_row).zip(y.rows_mut()) {
+        let Some(fac) = &factors[i] else { continue };
+        let frame = work.frame(row.frame);
+        for (c, o) in out.iter_mut().enumerate() {
+            if !fac.is_missing[c] {
+                *o = (frame[c] - model.mean[c]) * fac.weight[c];
+            }
+        }
+    }
+    let mut b = y.dot(lift);
+    for (&i, mut rhs) in of_row.iter().zip(b.rows_mut()) {
+        if let (Some(fac), Some(rhs)) = (&factors[i], rhs.as_slice_mut()) {
+            cholesky_solve(&fac.lower, rhs, n);
+        }
+    }
+    let predicted = b.dot(&lift.t());
+    rows.iter()
+        .zip(&of_row)
+        .zip(predicted.rows())
+        .map(|((row, &i), p)| {
+            factors[i].as_ref()?;
+            Some(row.missing.iter().map(|c| model.mean[*c] + p[*c]).collect())
+        })
+        .collect()
 }
 
 /// The model's values for the coordinates `missing` of one frame, fitted to the frame's other
