@@ -2,17 +2,19 @@
 //! `mab bench`'s own A/B masks.
 //!
 //! ```text
-//! cargo run --release -p mab-model --example confidence -- MODEL [DATA_DIR] [PASSES]
+//! cargo run --release -p mab-model --example confidence -- MODEL [DATA_DIR] [PASSES] [cost]
 //! ```
+//!
+//! (`cost` stops after part 1.)
 //!
 //! 1. **Cost**: a 1,000-frame validation take (protocol A 30% and B 80), `fill_with` against
 //!    `fill_with_spread` with PASSES (default 8) dropout passes, end to end (preparation,
 //!    network, projection), median of 5 calls each, and the ratio.
 //! 2. **Reliability**: every filled entry of every validation clip in the six A/B settings,
 //!    binned by its spread (deciles); per bin the RMS spread, the measured RMS error of the
-//!    fill and their ratio, and the share of entries whose error is within 2 cm. Then the
-//!    least-squares gain `k` in `error ≈ k · spread` over the bins, and the scale
-//!    `S = 0.02 m / k` that makes `exp(−spread / S)` read as `exp(−expected error / 2 cm)`.
+//!    fill, the share of entries whose error is within 2 cm, and the mean confidence
+//!    `exp(−spread / S)` for the scale `S` fitted so that the confidence is that share (least
+//!    squares over the bins), beside the mean confidence with the old, unchecked S = 20 mm.
 
 #[path = "common/mod.rs"]
 mod common;
@@ -24,6 +26,8 @@ use mab_motion::masks::Setting;
 
 /// The seed the ABI's confidence uses (mab-ffi's `CONFIDENCE_SEED`).
 const SEED: u64 = 0x6d61_6263_6f6e_6669;
+/// The error a confidence speaks of: the chance that the fill is within this of the truth.
+const NEAR_M: f64 = 0.02;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -80,6 +84,9 @@ fn main() {
         );
     }
     println!("load average at the end of the timings: {}", load());
+    if std::env::args().nth(4).as_deref() == Some("cost") {
+        return;
+    }
 
     // (spread m, error m) of every filled entry.
     let mut pairs: Vec<(f64, f64)> = Vec::new();
@@ -101,39 +108,72 @@ fn main() {
         }
     }
     pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let bins = 10;
+    let parts: Vec<&[(f64, f64)]> = (0..bins)
+        .map(|b| &pairs[b * pairs.len() / bins..(b + 1) * pairs.len() / bins])
+        .collect();
+    let within = |part: &[(f64, f64)]| {
+        part.iter().filter(|p| p.1 <= NEAR_M).count() as f64 / part.len() as f64
+    };
+    let predicted = |part: &[(f64, f64)], scale: f64| {
+        part.iter().map(|p| (-p.0 / scale).exp()).sum::<f64>() / part.len() as f64
+    };
+    // The scale whose confidence, averaged over each bin, best matches the bin's share of
+    // entries within 2 cm (least squares over the bins, on a log grid from 0.1 mm to 100 mm).
+    let shares: Vec<f64> = parts.iter().map(|p| within(p)).collect();
+    let fitted = (0..=300)
+        .map(|i| 1e-4 * 10f64.powf(i as f64 / 100.0))
+        .map(|scale| {
+            let loss: f64 = parts
+                .iter()
+                .zip(&shares)
+                .map(|(p, share)| (predicted(p, scale) - share).powi(2))
+                .sum();
+            (loss, scale)
+        })
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, scale)| scale)
+        .expect("a grid");
     println!(
-        "\n# reliability: {} filled entries, 16 validation clips, A 10/30/50% and B 40/80/120",
+        "\n# reliability: {} filled entries, 16 validation clips, A 10/30/50% and B 40/80/120, \
+         {passes} passes",
         pairs.len()
     );
-    println!("| spread bin (mm) | entries | RMS spread (mm) | RMS error (mm) | error / spread | error ≤ 2 cm |");
-    println!("| --- | ---: | ---: | ---: | ---: | ---: |");
-    let bins = 10;
-    let (mut sxy, mut sxx) = (0.0, 0.0);
-    for b in 0..bins {
-        let part = &pairs[b * pairs.len() / bins..(b + 1) * pairs.len() / bins];
+    println!(
+        "| spread bin (mm) | entries | RMS spread (mm) | RMS error (mm) | error ≤ 2 cm | \
+         confidence, S = {:.1} mm | confidence, S = 20 mm |",
+        1e3 * fitted
+    );
+    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for (part, share) in parts.iter().zip(&shares) {
         let n = part.len() as f64;
         let rms = |f: &dyn Fn(&(f64, f64)) -> f64| {
             (part.iter().map(|p| f(p).powi(2)).sum::<f64>() / n).sqrt()
         };
-        let (s, e) = (rms(&|p| p.0), rms(&|p| p.1));
-        let near = part.iter().filter(|p| p.1 <= 0.02).count() as f64 / n;
-        sxy += s * e * n;
-        sxx += s * s * n;
         println!(
-            "| {:.2}–{:.2} | {} | {:.2} | {:.2} | {:.1} | {:.0}% |",
+            "| {:.2}–{:.2} | {} | {:.2} | {:.1} | {:.0}% | {:.0}% | {:.0}% |",
             1e3 * part[0].0,
             1e3 * part[part.len() - 1].0,
             part.len(),
-            1e3 * s,
-            1e3 * e,
-            e / s,
-            100.0 * near
+            1e3 * rms(&|p| p.0),
+            1e3 * rms(&|p| p.1),
+            100.0 * share,
+            100.0 * predicted(part, fitted),
+            100.0 * predicted(part, 0.02),
         );
     }
-    let k = sxy / sxx;
+    let worst = |scale: f64| {
+        parts
+            .iter()
+            .zip(&shares)
+            .map(|(p, share)| (predicted(p, scale) - share).abs())
+            .fold(0.0, f64::max)
+    };
     println!(
-        "\nleast squares over the bins: error ≈ {k:.2} × spread; exp(−spread / S) reads as \
-         exp(−error / 2 cm) with S = {:.2} mm",
-        1e3 * 0.02 / k
+        "\nfitted S = {:.2} mm: the confidence exp(−spread / S) is the chance that the fill is \
+         within 2 cm; worst bin off by {:.0} points (S = 20 mm: {:.0} points)",
+        1e3 * fitted,
+        100.0 * worst(fitted),
+        100.0 * worst(0.02)
     );
 }

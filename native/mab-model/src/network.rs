@@ -1239,20 +1239,52 @@ impl NetOp {
         let hl = self.trunk(&hw, x, m)?.hl;
         let (n, w, ow) = (self.batch * self.time, cfg.lstm_output(), cfg.output_dim());
         let picked = |r: usize| rows.is_none_or(|s| s.get(r).copied().unwrap_or(false));
-        // The decoder's input for every pass, stacked: the rows without dropout, then each
-        // pass's picked rows.
-        let mut stacked = hl.clone();
+        let Some(((w0, b0), rest)) = hw.dec.split_first() else {
+            return Err(candle_core::Error::Msg("mab: a decoder without layers".into()));
+        };
+        // The decoder's first layer is linear in its input, and dropout zeroes a fraction p
+        // of it and scales the rest by s = 1/(1 − p): a pass's product is s·(W₀h − W₀h_d),
+        // h_d the dropped entries only. So W₀h is made once, and each pass takes out the
+        // columns of W₀ of its dropped entries (about p of them) instead of a whole product.
+        let d0 = b0.len();
+        let z0 = values(&cpu_tensor(hl.clone(), (n, w))?.matmul(&w0.t()?)?)?;
+        let w0t = values(&w0.t()?.contiguous()?)?;
+        let keep = 1.0 / (1.0 - cfg.dropout);
+        // The first layer's output (before bias and activation) for every pass, stacked: the
+        // rows without dropout, then each pass's picked rows.
+        let mut stacked = z0.clone();
         let mut picks = Vec::new();
         for (i, rng) in rngs.iter_mut().enumerate() {
             let drop = rng.dropout_values(n * w, cfg.dropout);
             for r in (0..n).filter(|&r| picked(r)) {
-                let (h, d) = (&hl[r * w..(r + 1) * w], &drop[r * w..(r + 1) * w]);
-                stacked.extend(h.iter().zip(d).map(|(a, b)| a * b));
+                let at = stacked.len();
+                stacked.extend_from_slice(&z0[r * d0..(r + 1) * d0]);
+                let out = &mut stacked[at..];
+                for (j, (h, d)) in hl[r * w..(r + 1) * w]
+                    .iter()
+                    .zip(&drop[r * w..(r + 1) * w])
+                    .enumerate()
+                {
+                    if *d == 0.0 {
+                        for (o, wj) in out.iter_mut().zip(&w0t[j * d0..(j + 1) * d0]) {
+                            *o -= h * wj;
+                        }
+                    }
+                }
+                for o in out.iter_mut() {
+                    *o *= keep;
+                }
                 picks.push((i, r));
             }
         }
-        let total = stacked.len() / w;
-        let (pred, _) = self.decode(&hw, cpu_tensor(stacked, (total, w))?)?;
+        let total = stacked.len() / d0;
+        let first = (!rest.is_empty()).then_some(cfg.activation);
+        let mut h = bias_act(cpu_tensor(stacked, (total, d0))?, b0, first, None)?;
+        for (i, (wl, bl)) in rest.iter().enumerate() {
+            let a = (i + 1 < rest.len()).then_some(cfg.activation);
+            h = bias_act(h.matmul(&wl.t()?)?, bl, a, None)?;
+        }
+        let pred = h;
         read(&pred, |pred| {
             let mut base = pred[..n * ow].to_vec();
             for (r, row) in base.chunks_exact_mut(ow).enumerate() {
