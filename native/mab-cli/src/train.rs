@@ -81,6 +81,10 @@ pub struct TrainArgs {
     /// again when resuming.
     #[arg(long)]
     mirror: bool,
+    /// Also train on each training clip (and mirror image) played at these speeds, e.g.
+    /// 0.8,1.25 (resampled in time at the same frame rate). Pass the same again when resuming.
+    #[arg(long, value_delimiter = ',')]
+    speeds: Vec<f64>,
     /// Benchmark settings the training and validation masks draw from: `mixed` (protocols A,
     /// B and C), `ab` (the paper's A and B only) or `b` (B's long gaps only). Pass the same
     /// value when resuming.
@@ -134,6 +138,10 @@ pub fn run(args: &TrainArgs) -> Result<(), String> {
     opts.mask_variants = args.mask_variants;
     opts.project_fills = args.project_fills;
     opts.mirror = args.mirror;
+    if let Some(s) = args.speeds.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+        return Err(format!("--speeds: {s} is not a positive speed"));
+    }
+    opts.speeds = args.speeds.clone();
     opts.warmup = args.warmup;
     opts.masks = mab_model::data::MaskFamily::parse(&args.masks)
         .ok_or_else(|| format!("unknown --masks {:?} (mixed, ab or b)", args.masks))?;

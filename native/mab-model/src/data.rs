@@ -74,6 +74,17 @@ pub fn mirrored(clip: &ClipData) -> ClipData {
     }
 }
 
+/// `clip` played `speed` times as fast (0.8: slower, longer; 1.25: faster, shorter), resampled
+/// linearly at the same frame rate: the same poses on another time course. Training with it
+/// (`mab train --speeds`) gives the network motions no capture holds; its masks are its own,
+/// since they are seeded by the name.
+pub fn at_speed(clip: &ClipData, speed: f64) -> ClipData {
+    ClipData {
+        name: format!("{} at {speed}x", clip.name),
+        positions: resample(&clip.positions, speed, 1.0),
+    }
+}
+
 /// Training and validation clips.
 #[derive(Clone, Debug)]
 pub struct Dataset {
@@ -620,6 +631,28 @@ pub fn shuffled(n: usize, rng: &mut Rng) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_clip_at_another_speed_keeps_its_poses_on_another_time_course() {
+        let clip = ClipData {
+            name: "16_11".into(),
+            positions: load_clip(&mab_motion::cmu::data_dir(), "16_11", 120.0).unwrap(),
+        };
+        let fast = at_speed(&clip, 1.25);
+        assert_eq!(fast.name, "16_11 at 1.25x");
+        let p = &clip.positions;
+        assert_eq!(fast.positions.frames, ((p.frames - 1) as f64 / 1.25) as usize + 1);
+        // Frame 4 of the fast clip is frame 5 of the clip; frame 1 lies a quarter of the way
+        // from its frame 1 to its frame 2.
+        assert_eq!(fast.positions.frame(4), p.frame(5));
+        for (k, v) in fast.positions.frame(1).iter().enumerate() {
+            let want = p.frame(1)[k] + 0.25 * (p.frame(2)[k] - p.frame(1)[k]);
+            assert!((v - want).abs() < 1e-12);
+        }
+        let slow = at_speed(&clip, 0.8);
+        assert_eq!(slow.positions.frames, ((p.frames - 1) as f64 / 0.8 + 1e-9) as usize + 1);
+        assert_eq!(slow.positions.frame(5), p.frame(4));
+    }
 
     #[test]
     fn a_mirrored_clip_swaps_sides_flips_x_and_keeps_bone_lengths() {

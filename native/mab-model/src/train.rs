@@ -105,6 +105,9 @@ pub struct TrainOptions {
     pub masks: data::MaskFamily,
     /// Train on every training clip and its mirror image too ([`data::mirrored`]).
     pub mirror: bool,
+    /// Also train on every training clip (and mirror image) played at these speeds
+    /// ([`data::at_speed`]); empty: none.
+    pub speeds: Vec<f64>,
     /// Ramp the learning rate up linearly over the optimiser's first `warmup` steps. A run
     /// from `init` starts with empty Adam moments, whose first steps move every weight by
     /// about `lr` whatever its gradient: a jolt to a trained network. 0: no ramp.
@@ -145,6 +148,7 @@ impl TrainOptions {
             project_fills: false,
             masks: data::MaskFamily::Mixed,
             mirror: false,
+            speeds: Vec::new(),
             warmup: 0,
             switch_prior: false,
         }
@@ -731,6 +735,9 @@ pub struct CheckpointMeta {
     /// Whether the training clips' mirror images were trained on too (absent: no).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub mirror: bool,
+    /// The speeds the training clips were also played at (absent: none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub speeds: Vec<f64>,
 }
 
 const CHECKPOINT: &str = "last.safetensors";
@@ -971,6 +978,14 @@ fn model_start(
                 if meta.mirror { "with" } else { "without" },
             )));
         }
+        if meta.speeds != opts.speeds {
+            return Err(Error::Invalid(format!(
+                "the checkpoint in {} was trained with the clips also at speeds {:?}; resume \
+                 with the same --speeds",
+                opts.checkpoint_dir.display(),
+                meta.speeds
+            )));
+        }
         let cfg = meta.config.clone();
         let norm = Normalisation::from_json(&meta.normalisation)?;
         let (vm, mab) = init_varmap(&cfg, opts.seed)?;
@@ -1083,6 +1098,12 @@ pub fn train(
         let mirrored: Vec<_> = dataset.train.iter().map(data::mirrored).collect();
         dataset.train.extend(mirrored);
     }
+    let played: Vec<_> = opts
+        .speeds
+        .iter()
+        .flat_map(|s| dataset.train.iter().map(move |c| data::at_speed(c, *s)))
+        .collect();
+    dataset.train.extend(played);
     let start = model_start(opts, &layout, &joints, &dataset.train)?;
     let Start {
         cfg,
@@ -1318,6 +1339,7 @@ pub fn train(
             loss_scales: Some(scales),
             masks: Some(opts.masks.name().to_string()),
             mirror: opts.mirror,
+            speeds: opts.speeds.clone(),
         };
         save_checkpoint(&opts.checkpoint_dir, &vm, &adam, &adam_names, &meta)?;
         write_log(&opts.checkpoint_dir, &history)?;
