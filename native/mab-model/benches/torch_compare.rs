@@ -14,7 +14,8 @@
 //! - `<key>_cpu`: CPU milliseconds (all threads) per call, the mean over the timed calls.
 //!
 //! Medians over repetitions; `cargo bench -p mab-model --bench torch_compare -- [reps]`, with
-//! RAYON_NUM_THREADS set to the thread count the PyTorch side uses.
+//! RAYON_NUM_THREADS set to the thread count the PyTorch side uses. `-- profile [reps]` prints
+//! per-op tables of the fill and the training step instead (bench/speed/profile.sh).
 
 use std::time::Instant;
 
@@ -172,6 +173,10 @@ fn main() {
         .max(1);
     // `fill` among the arguments: the two fills only (for profiling the inference path).
     let fill_only = std::env::args().any(|a| a == "fill");
+    // `profile`: per-op tables of the fill and the training step instead (bench/speed/profile.sh).
+    if std::env::args().any(|a| a == "profile") {
+        return profile(reps);
+    }
     let cfg = Config::default();
     let c = cfg.channels();
     let w = cfg.window;
@@ -241,4 +246,96 @@ fn main() {
     println!("RESULT train_ms_cpu {:.1}", 1e3 * cpu / steps as f64);
     let flop = 3.0 * forward_flop(&cfg) * (96 * w) as f64;
     println!("RESULT train_gflops {:.1}", flop / step / 1e9);
+}
+
+/// Per-op wall time of the 21-window fill and of the training step (`mab_model::profile`),
+/// `reps` calls each after two warm-up calls, as markdown tables: milliseconds per call, share
+/// of the call, and for the sections with products their GFLOP/s against this run's matmul
+/// ceiling.
+fn profile(reps: usize) {
+    let cfg = Config::default();
+    let (c, w) = (cfg.channels(), cfg.window);
+    let (vm, mab) = init_varmap(&cfg, 7).unwrap();
+    let mut rng = DropoutRng::new(1);
+    let ceiling = matmul_ceiling();
+    println!(
+        "{} threads; matmul ceiling {ceiling:.1} GFLOP/s (2048³ f32, best of 5)",
+        rayon::current_num_threads()
+    );
+    let table = |what: &str, calls: usize, total: f64| {
+        let entries = mab_model::profile::take();
+        let timed: f64 = entries.iter().map(|e| e.seconds).sum();
+        println!(
+            "\n{what}: {:.1} ms per call, {:.0}% of it in the sections below",
+            1e3 * total,
+            100.0 * timed / calls as f64 / total
+        );
+        println!("| section | ms per call | share | GFLOP/s | of the ceiling |");
+        println!("| --- | ---: | ---: | ---: | ---: |");
+        for e in entries {
+            let ms = 1e3 * e.seconds / calls as f64;
+            let rate = if e.flop > 0.0 {
+                let g = e.flop / e.seconds / 1e9;
+                (format!("{g:.1}"), format!("{:.0}%", 100.0 * g / ceiling))
+            } else {
+                ("".into(), "".into())
+            };
+            println!(
+                "| {} | {ms:.2} | {:.0}% | {} | {} |",
+                e.name,
+                100.0 * e.seconds / calls as f64 / total,
+                rate.0,
+                rate.1
+            );
+        }
+    };
+    let m = observed(&mut rng, FRAMES * c);
+    let x: Vec<f32> = uniform(&mut rng, FRAMES * c)
+        .iter()
+        .zip(&m)
+        .map(|(v, o)| v * o)
+        .collect();
+    let net = mab.detached();
+    for _ in 0..2 {
+        std::hint::black_box(fill(&net, &x, &m, c, w, w * 3 / 4));
+    }
+    mab_model::profile::enable(true);
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        std::hint::black_box(fill(&net, &x, &m, c, w, w * 3 / 4));
+    }
+    let per = t0.elapsed().as_secs_f64() / reps as f64;
+    mab_model::profile::enable(false);
+    table(
+        "fill of 1,000 frames, window 64 hop 48 (21 windows)",
+        reps,
+        per,
+    );
+
+    let n = 96 * w * c;
+    let mask = Tensor::from_vec(observed(&mut rng, n), (96, w, c), &Device::Cpu).unwrap();
+    let target = Tensor::from_vec(uniform(&mut rng, n), (96, w, c), &Device::Cpu).unwrap();
+    let xin = (&target * &mask).unwrap();
+    let mut opt = Adam::new(vm.all_vars(), 1e-3);
+    let mut drop = DropoutRng::new(3);
+    let step = |opt: &mut Adam, drop: &mut DropoutRng| {
+        let y = mab.forward(&xin, &mask, Some(drop)).unwrap();
+        let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
+        let grads = loss.backward().unwrap();
+        opt.step(&grads).unwrap();
+    };
+    step(&mut opt, &mut drop);
+    let steps = (reps / 2).max(3);
+    mab_model::profile::enable(true);
+    let t0 = Instant::now();
+    for _ in 0..steps {
+        step(&mut opt, &mut drop);
+    }
+    let per = t0.elapsed().as_secs_f64() / steps as f64;
+    mab_model::profile::enable(false);
+    table(
+        "training step, batch 96 × 64 (forward with dropout, MSE, backward, Adam)",
+        steps,
+        per,
+    );
 }

@@ -19,6 +19,7 @@ pub mod modelfile;
 #[cfg(feature = "network")]
 pub mod network;
 pub mod preprocess;
+pub mod profile;
 #[cfg(feature = "network")]
 pub mod train;
 

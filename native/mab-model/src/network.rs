@@ -47,6 +47,7 @@ use crate::bilstm::{
 pub use crate::config::expected_shapes;
 use crate::config::{Activation, Config, PositionEncoding};
 use crate::error::{Error, Result};
+use crate::profile::Marks;
 
 /// A fully connected layer, `y = x Wᵀ + b`, weights `weight (out, in)` and `bias (out)`.
 #[derive(Clone, Debug)]
@@ -250,6 +251,7 @@ impl Adam {
     /// One update from the gradients of a backward pass; variables without a gradient are
     /// left alone (their moments too).
     pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
+        let mut marks = Marks::start();
         self.step += 1;
         let t = self.step.min(i32::MAX as u64) as i32;
         let scale_m = (1.0 / (1.0 - self.beta1.powi(t))) as f32;
@@ -328,6 +330,7 @@ impl Adam {
             let t = Tensor::from_vec(theta, var.shape(), var.device())?.to_dtype(var.dtype())?;
             var.set(&t)?;
         }
+        marks.mark("Adam update", 0.0);
         Ok(())
     }
 }
@@ -1191,8 +1194,15 @@ impl NetOp {
             None => hl,
         };
         let n = self.batch * self.time;
+        let mut marks = Marks::start();
         let hd_t = cpu_tensor(hl, (n, self.net.cfg.lstm_output()))?;
         let (pred, dec) = self.decode(&hw, hd_t.clone())?;
+        let dec_flop: f64 = hw
+            .dec
+            .iter()
+            .map(|(w, _)| 2.0 * n as f64 * w.elem_count() as f64)
+            .sum();
+        marks.mark("fwd dropout, decoder", dec_flop);
         let ow = self.net.cfg.output_dim();
         let out = read(&pred, |pred| {
             let mut out = pred.to_vec();
@@ -1201,6 +1211,7 @@ impl NetOp {
             }
             out
         })?;
+        marks.mark("fwd copy-through", 0.0);
         let tape = match (self.record, lstm) {
             (true, Some(lstm)) => Some(NetTape {
                 inp,
@@ -1240,7 +1251,9 @@ impl NetOp {
         let (n, w, ow) = (self.batch * self.time, cfg.lstm_output(), cfg.output_dim());
         let picked = |r: usize| rows.is_none_or(|s| s.get(r).copied().unwrap_or(false));
         let Some(((w0, b0), rest)) = hw.dec.split_first() else {
-            return Err(candle_core::Error::Msg("mab: a decoder without layers".into()));
+            return Err(candle_core::Error::Msg(
+                "mab: a decoder without layers".into(),
+            ));
         };
         // The decoder's first layer is linear in its input, and dropout zeroes a fraction p
         // of it and scales the rest by s = 1/(1 − p): a pass's product is s·(W₀h − W₀h_d),
@@ -1338,6 +1351,14 @@ impl NetOp {
         let (xw, iw) = (cfg.position_input(), cfg.input_dim());
         let act = cfg.activation;
         let record = self.record;
+        let mut marks = Marks::start();
+        let nf = n as f64;
+        let dense = |layers: &[(Tensor, Vec<f32>)]| -> f64 {
+            layers
+                .iter()
+                .map(|(w, _)| 2.0 * nf * w.elem_count() as f64)
+                .sum()
+        };
 
         let mut inp = vec![0f32; n * iw];
         for (r, row) in inp.chunks_exact_mut(iw).enumerate() {
@@ -1385,6 +1406,7 @@ impl NetOp {
             }
             _ => h.clone(),
         };
+        marks.mark("fwd encoder", dense(&hw.enc));
 
         // Attention: q, k, v as three products, heads folded into the batch.
         let (nh, hd) = (cfg.attention_heads, cfg.head_dim);
@@ -1418,9 +1440,13 @@ impl NetOp {
         let q = split(wq, &hw.qkv_b[..dim], scale)?;
         let k = split(wk, &hw.qkv_b[dim..2 * dim], 1.0)?;
         let v = split(wv, &hw.qkv_b[2 * dim..3 * dim], 1.0)?;
+        let square = 2.0 * nf * (dim * dim) as f64;
+        marks.mark("fwd attention q, k, v", 3.0 * square);
         let p = q.matmul(&k.t()?)?;
         p.inplace_op1(&SoftmaxRows { width: t })?;
         let o = p.matmul(&v)?;
+        let core = 2.0 * 2.0 * nf * (t * dim) as f64;
+        marks.mark("fwd attention scores, softmax, values", core);
         let om = read(&o, |o| {
             let mut om = vec![0f32; n * dim];
             om.par_chunks_mut(window)
@@ -1445,11 +1471,16 @@ impl NetOp {
                 Some(RowAdd { data: a0v, rows: n }),
             )
         })??;
+        marks.mark("fwd attention output", square);
 
         // BiLSTM: one input projection per direction, then the recurrence.
         let hdim = cfg.lstm_hidden;
         let gx0 = a1.matmul(&hw.w_ih[0].t()?)?;
         let gx1 = a1.matmul(&hw.w_ih[1].t()?)?;
+        marks.mark(
+            "fwd LSTM input products",
+            2.0 * 2.0 * nf * (dim * 4 * hdim) as f64,
+        );
         let d = Dims {
             batch: b,
             time: t,
@@ -1472,6 +1503,10 @@ impl NetOp {
             })
         })???;
         drop((gx0, gx1));
+        marks.mark(
+            "fwd LSTM recurrence",
+            2.0 * 2.0 * nf * (hdim * 4 * hdim) as f64,
+        );
         Ok(Trunk {
             inp,
             enc,
@@ -1505,6 +1540,15 @@ impl NetOp {
         let missing = || candle_core::Error::Msg("mab: backward weights not prepared".into());
         let qkv_w = hw.qkv_w.as_ref().ok_or_else(missing)?;
         let whh = hw.whh.as_ref().ok_or_else(missing)?;
+        let mut marks = Marks::start();
+        let nf = n as f64;
+        // Each weight's gradient and the input's: twice the forward product.
+        let twice = |layers: &[(Tensor, Vec<f32>)]| -> f64 {
+            layers
+                .iter()
+                .map(|(w, _)| 4.0 * nf * w.elem_count() as f64)
+                .sum()
+        };
         // Gradients in `params()` order, filled from the back.
         let mut grads: Vec<Vec<f32>> = Vec::new();
 
@@ -1537,6 +1581,7 @@ impl NetOp {
             g = dpre.matmul(w)?;
             dec_grads.push((values(&dw)?, db));
         }
+        marks.mark("bwd decoder", twice(&hw.dec));
 
         // Dropout, then the BiLSTM.
         if let Some(mask) = &tape.drop {
@@ -1549,6 +1594,10 @@ impl NetOp {
             hidden: hdim,
         };
         let (dgx, dbias, dwhh) = read(&g, |gv| lstm_backward(d, &tape.lstm, gv, whh))??;
+        marks.mark(
+            "bwd LSTM recurrence",
+            2.0 * 4.0 * nf * (hdim * 4 * hdim) as f64,
+        );
         let [dgx0, dgx1] = dgx;
         let dgx0 = cpu_tensor(dgx0, (n, 4 * hdim))?;
         let dgx1 = cpu_tensor(dgx1, (n, 4 * hdim))?;
@@ -1556,11 +1605,16 @@ impl NetOp {
         let dwih1 = dgx1.t()?.matmul(&tape.a1)?;
         let da1 = (dgx0.matmul(&hw.w_ih[0])? + dgx1.matmul(&hw.w_ih[1])?)?;
         drop((dgx0, dgx1));
+        marks.mark(
+            "bwd LSTM input products",
+            2.0 * 4.0 * nf * (dim * 4 * hdim) as f64,
+        );
 
         // Attention output projection and residual.
         let dwo = da1.t()?.matmul(&tape.om)?;
         let dbo = col_sum(&da1, dim)?;
         let dom = da1.matmul(&hw.out_w)?;
+        marks.mark("bwd attention output", 4.0 * nf * (dim * dim) as f64);
         let (nh, hd) = (cfg.attention_heads, cfg.head_dim);
         let scale = 1.0 / (hd as f32).sqrt();
         let d_o = read(&dom, |s| {
@@ -1596,6 +1650,10 @@ impl NetOp {
         let ds = cpu_tensor(ds, (b * nh, t, t))?;
         let dq = ds.matmul(&tape.k)?;
         let dk = ds.t()?.matmul(&tape.q)?;
+        marks.mark(
+            "bwd attention scores, softmax, values",
+            4.0 * 2.0 * nf * (t * dim) as f64,
+        );
         let dqkv = read(&dq, |dq| {
             read(&dk, |dk| {
                 read(&dv, |dv| {
@@ -1621,6 +1679,7 @@ impl NetOp {
         let dwqkv = values(&dqkv.t()?.matmul(&tape.a0)?)?;
         let da0 = (&da1 + dqkv.matmul(qkv_w)?)?;
         drop(da1);
+        marks.mark("bwd attention q, k, v", 3.0 * 4.0 * nf * (dim * dim) as f64);
 
         // Encoder; positions are constants.
         let mut g = da0;
@@ -1635,6 +1694,7 @@ impl NetOp {
             g = dpre.matmul(w)?;
             enc_grads.push((values(&dw)?, db));
         }
+        marks.mark("bwd encoder", twice(&hw.enc));
         let dinp = values(&g)?;
         let (xw, iw) = (cfg.position_input(), cfg.input_dim());
         let mut dx = vec![0f32; n * xw];
@@ -1671,7 +1731,9 @@ impl NetOp {
             grads.push(dw);
             grads.push(db);
         }
-        Ok((dx, dm, grads.concat()))
+        let flat = grads.concat();
+        marks.mark("bwd input gradients, gather", 0.0);
+        Ok((dx, dm, flat))
     }
 }
 
