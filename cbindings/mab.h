@@ -16,14 +16,27 @@
  * (`confidence_passes`, default 8) instead of shifted windows.
  *
  * Version 3: `mab_train_options` ends with `mask_variants`; fine-tuning's loss is in units of
- * the prior's own error (the progress callback's loss is 1 for the prior alone).
+ * the prior's own error (the progress callback's loss is 1 for the prior alone). Within
+ * version 3 (no signature or layout changed): `MAB_METHOD_MAB` ends with the bone-length
+ * projection, and its confidence is calibrated (`MAB_NETWORK_CONFIDENCE_SCALE_M`, new).
  */
 #define MAB_ABI_VERSION 3
 
 /**
- * A confidence of `exp(-spread / MAB_CONFIDENCE_SCALE_M)`: a spread of 2 cm gives 1/e.
+ * The classical methods' confidence is `exp(-spread / MAB_CONFIDENCE_SCALE_M)`: a spread of
+ * 2 cm gives 1/e. Not calibrated against real error.
  */
 #define MAB_CONFIDENCE_SCALE_M 0.02
+
+/**
+ * `MAB_METHOD_MAB`'s confidence is `exp(-spread / MAB_NETWORK_CONFIDENCE_SCALE_M)`, the
+ * spread that of its dropout passes. Calibrated on the shipped model and the 16 validation
+ * clips under protocols A and B (docs/abi_notes.md, mab-model's `examples/confidence.rs`): a confidence
+ * `c` means a chance of about `c` that the filled point is within 2 cm of the truth (each
+ * tenth of the filled entries, by spread, within 4 points of it). A fine-tuned model may
+ * need another scale.
+ */
+#define MAB_NETWORK_CONFIDENCE_SCALE_M 0.003
 
 /**
  * What a call did. The values are fixed forever; a retired value stays reserved.
@@ -308,7 +321,8 @@ typedef struct {
     size_t max_gap;
     /**
      * Dropout passes of the network behind the confidence output with `MAB_METHOD_MAB` (at
-     * least 2; default 8; each costs one fill, and only when the confidence is asked for).
+     * least 2; default 8; only when the confidence is asked for; each repeats only the
+     * network's decoder, so 8 cost about 0.3–0.5 of a plain fill more).
      * The classical methods ignore it: they always compare their three fills.
      */
     uint32_t confidence_passes;
@@ -596,13 +610,16 @@ mab_status mab_fill_options_default(mab_fill_options *out);
  *   entries written, gaps left open (longer than `max_gap`, or at an edge under
  *   `MAB_EDGE_LEAVE`) NaN. `out_filled`: `uint8_t[frames][points]`, 1 where a value was
  *   filled. `out_confidence` (may be NULL): `float[frames][points]`, 1 for observed entries,
- *   0 for gaps left open, and for filled entries `exp(-spread / MAB_CONFIDENCE_SCALE_M)`
- *   (a spread of 2 cm gives 0.37), where the spread (metres) is the RMS distance of several
+ *   0 for gaps left open, and for filled entries `exp(-spread / scale)` with
+ *   `MAB_NETWORK_CONFIDENCE_SCALE_M` (3 mm, calibrated: the chance that the point is within
+ *   2 cm) for `MAB_METHOD_MAB` and `MAB_CONFIDENCE_SCALE_M` (2 cm, not calibrated) for the
+ *   classical methods, where the spread (metres) is the RMS distance of several
  *   fills of the entry from their mean, `sqrt(mean_i |p_i - mean|^2)`. For the network, the
  *   fills are `confidence_passes` passes with its training dropout switched on (Monte Carlo
  *   dropout), pass `i` seeded with a fixed seed + `i`, so the confidence is deterministic;
  *   `out_positions` stays the plain fill without dropout, the same as when `out_confidence`
- *   is NULL. This costs `confidence_passes` extra fills, and a model without dropout is
+ *   is NULL. The passes repeat only the network's decoder (8 cost 0.3–0.5 of a plain fill
+ *   more), and a model without dropout is
  *   `MAB_STATUS_INVALID_VALUE`. For the classical methods the fills are the spline, linear
  *   and pca fills (whatever `method` is), two extra fills.
  *

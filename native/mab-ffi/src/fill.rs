@@ -34,8 +34,17 @@ pub enum mab_edge {
     Leave = 1,
 }
 
-/// A confidence of `exp(-spread / MAB_CONFIDENCE_SCALE_M)`: a spread of 2 cm gives 1/e.
+/// The classical methods' confidence is `exp(-spread / MAB_CONFIDENCE_SCALE_M)`: a spread of
+/// 2 cm gives 1/e. Not calibrated against real error.
 pub const MAB_CONFIDENCE_SCALE_M: f64 = 0.02;
+
+/// `MAB_METHOD_MAB`'s confidence is `exp(-spread / MAB_NETWORK_CONFIDENCE_SCALE_M)`, the
+/// spread that of its dropout passes. Calibrated on the shipped model and the 16 validation
+/// clips under protocols A and B (docs/abi_notes.md, mab-model's `examples/confidence.rs`): a confidence
+/// `c` means a chance of about `c` that the filled point is within 2 cm of the truth (each
+/// tenth of the filled entries, by spread, within 4 points of it). A fine-tuned model may
+/// need another scale.
+pub const MAB_NETWORK_CONFIDENCE_SCALE_M: f64 = 0.003;
 
 /// Dropout pass `i` of the confidence draws its masks from the generator seeded with
 /// `CONFIDENCE_SEED + i`: fixed, so the confidence of a call never varies.
@@ -53,7 +62,8 @@ pub struct mab_fill_options {
     /// Gaps longer than this many frames stay unfilled and unmarked; 0 = no limit (default).
     pub max_gap: usize,
     /// Dropout passes of the network behind the confidence output with `MAB_METHOD_MAB` (at
-    /// least 2; default 8; each costs one fill, and only when the confidence is asked for).
+    /// least 2; default 8; only when the confidence is asked for; each repeats only the
+    /// network's decoder, so 8 cost about 0.3–0.5 of a plain fill more).
     /// The classical methods ignore it: they always compare their three fills.
     pub confidence_passes: u32,
     /// Frames per second of the data (the network resamples to its own rate). Default 120.
@@ -348,13 +358,16 @@ pub unsafe extern "C" fn mab_fill_options_default(out: *mut mab_fill_options) ->
 ///   entries written, gaps left open (longer than `max_gap`, or at an edge under
 ///   `MAB_EDGE_LEAVE`) NaN. `out_filled`: `uint8_t[frames][points]`, 1 where a value was
 ///   filled. `out_confidence` (may be NULL): `float[frames][points]`, 1 for observed entries,
-///   0 for gaps left open, and for filled entries `exp(-spread / MAB_CONFIDENCE_SCALE_M)`
-///   (a spread of 2 cm gives 0.37), where the spread (metres) is the RMS distance of several
+///   0 for gaps left open, and for filled entries `exp(-spread / scale)` with
+///   `MAB_NETWORK_CONFIDENCE_SCALE_M` (3 mm, calibrated: the chance that the point is within
+///   2 cm) for `MAB_METHOD_MAB` and `MAB_CONFIDENCE_SCALE_M` (2 cm, not calibrated) for the
+///   classical methods, where the spread (metres) is the RMS distance of several
 ///   fills of the entry from their mean, `sqrt(mean_i |p_i - mean|^2)`. For the network, the
 ///   fills are `confidence_passes` passes with its training dropout switched on (Monte Carlo
 ///   dropout), pass `i` seeded with a fixed seed + `i`, so the confidence is deterministic;
 ///   `out_positions` stays the plain fill without dropout, the same as when `out_confidence`
-///   is NULL. This costs `confidence_passes` extra fills, and a model without dropout is
+///   is NULL. The passes repeat only the network's decoder (8 cost 0.3–0.5 of a plain fill
+///   more), and a model without dropout is
 ///   `MAB_STATUS_INVALID_VALUE`. For the classical methods the fills are the spline, linear
 ///   and pca fills (whatever `method` is), two extra fills.
 ///
@@ -418,11 +431,16 @@ pub unsafe extern "C" fn mab_fill(
         op.write(filled.positions.data.iter().map(|v| *v as f32));
         of.write(filled.filled.data.iter().map(|f| *f as u8));
         if let (Some(oc), Some(spread)) = (oc, spread) {
+            let scale = if s.method == mab_method::Mab {
+                MAB_NETWORK_CONFIDENCE_SCALE_M
+            } else {
+                MAB_CONFIDENCE_SCALE_M
+            };
             oc.write((0..n).map(|k| {
                 if m.data[k] {
                     1.0
                 } else if filled.filled.data[k] {
-                    (-spread[k] / MAB_CONFIDENCE_SCALE_M).exp() as f32
+                    (-spread[k] / scale).exp() as f32
                 } else {
                     0.0
                 }

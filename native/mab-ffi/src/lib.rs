@@ -38,7 +38,9 @@ use std::panic::{self, AssertUnwindSafe};
 /// (`confidence_passes`, default 8) instead of shifted windows.
 ///
 /// Version 3: `mab_train_options` ends with `mask_variants`; fine-tuning's loss is in units of
-/// the prior's own error (the progress callback's loss is 1 for the prior alone).
+/// the prior's own error (the progress callback's loss is 1 for the prior alone). Within
+/// version 3 (no signature or layout changed): `MAB_METHOD_MAB` ends with the bone-length
+/// projection, and its confidence is calibrated (`MAB_NETWORK_CONFIDENCE_SCALE_M`, new).
 pub const MAB_ABI_VERSION: u32 = 3;
 
 /// What a call did. The values are fixed forever; a retired value stays reserved.

@@ -641,7 +641,10 @@ mod tests {
         let fast = at_speed(&clip, 1.25);
         assert_eq!(fast.name, "16_11 at 1.25x");
         let p = &clip.positions;
-        assert_eq!(fast.positions.frames, ((p.frames - 1) as f64 / 1.25) as usize + 1);
+        assert_eq!(
+            fast.positions.frames,
+            ((p.frames - 1) as f64 / 1.25) as usize + 1
+        );
         // Frame 4 of the fast clip is frame 5 of the clip; frame 1 lies a quarter of the way
         // from its frame 1 to its frame 2.
         assert_eq!(fast.positions.frame(4), p.frame(5));
@@ -650,7 +653,10 @@ mod tests {
             assert!((v - want).abs() < 1e-12);
         }
         let slow = at_speed(&clip, 0.8);
-        assert_eq!(slow.positions.frames, ((p.frames - 1) as f64 / 0.8 + 1e-9) as usize + 1);
+        assert_eq!(
+            slow.positions.frames,
+            ((p.frames - 1) as f64 / 0.8 + 1e-9) as usize + 1
+        );
         assert_eq!(slow.positions.frame(5), p.frame(4));
     }
 
