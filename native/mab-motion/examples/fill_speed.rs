@@ -44,7 +44,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let mut mask = Mask::all_observed(frames, points);
     if args.get(2).map(String::as_str) == Some("a30") {
-        let mask = mab_motion::masks::Setting::Random { rate: 0.3 }.mask("14_02", frames, points)?;
+        let mask =
+            mab_motion::masks::Setting::Random { rate: 0.3 }.mask("14_02", frames, points)?;
         println!(
             "{frames} frames x {points} points, protocol A 30%: {} missing entries",
             mask.missing_count()
