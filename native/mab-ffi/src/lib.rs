@@ -130,7 +130,7 @@ impl From<::mab_motion::Error> for Fail {
             E::Io { .. } => mab_status::Io,
             E::Parse { .. } => mab_status::Parse,
             E::Shape(_) => mab_status::BadShape,
-            E::Invalid(m) if m.contains("nothing is observed") => mab_status::NothingObserved,
+            E::NothingObserved(_) => mab_status::NothingObserved,
             E::Invalid(_) => mab_status::InvalidValue,
         };
         Fail::new(status, e.to_string())
@@ -151,7 +151,7 @@ impl From<::mab_model::error::Error> for Fail {
             E::Candle(_) => mab_status::Internal,
             E::Config(_) => mab_status::InvalidValue,
             E::Shape(_) => mab_status::BadShape,
-            E::Invalid(m) if m.contains("nothing is observed") => mab_status::NothingObserved,
+            E::NothingObserved(_) => mab_status::NothingObserved,
             E::Invalid(_) => mab_status::InvalidValue,
             E::ModelFile(_) => mab_status::CorruptModel,
             E::Io { .. } => mab_status::Io,

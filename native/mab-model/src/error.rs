@@ -25,6 +25,9 @@ pub enum Error {
     /// Values that are not acceptable (NaN in observed entries, a mask that is not 0/1, ...).
     #[error("invalid input: {0}")]
     Invalid(String),
+    /// Input with no observed value to work from (the message says what was empty).
+    #[error("invalid input: {0}")]
+    NothingObserved(String),
     /// A model file (or byte buffer) that is not a valid mab model; the message says what is wrong.
     #[error("corrupt model file: {0}")]
     ModelFile(String),

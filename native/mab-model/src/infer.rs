@@ -431,7 +431,7 @@ fn check_input(model: &LoadedModel, positions: &Positions, mask: &Mask) -> Resul
         }
     }
     if positions.frames > 0 && mask.data.iter().all(|o| !o) {
-        return Err(Error::Invalid(
+        return Err(Error::NothingObserved(
             "nothing is observed: the mask is all missing".into(),
         ));
     }

@@ -638,7 +638,7 @@ impl ClipTransform {
                 }
             }
             if !interpolate_track(&mut root, 3, &known) {
-                return Err(Error::Invalid(
+                return Err(Error::NothingObserved(
                     "nothing is observed in the clip: no frame has an observed point".into(),
                 ));
             }

@@ -27,6 +27,10 @@ pub enum Error {
     /// Values that are not acceptable (NaN in observed entries, unknown joints, ...).
     #[error("invalid input: {0}")]
     Invalid(String),
+    /// Input with no observed value to work from (the message says what was empty). A kind of
+    /// its own so that front ends can tell it apart without reading the message.
+    #[error("invalid input: {0}")]
+    NothingObserved(String),
 }
 
 impl Error {

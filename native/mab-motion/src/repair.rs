@@ -518,7 +518,7 @@ pub fn repair_with<P: PoseSource + ?Sized>(
         });
     }
     if model_mask.data.iter().all(|o| !o) {
-        return Err(Error::Invalid(format!(
+        return Err(Error::NothingObserved(format!(
             "nothing is observed: no mapped model joint is visible in any frame ({} of {models} \
              model joints mapped onto the rig)",
             map.mapped()
