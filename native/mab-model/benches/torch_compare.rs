@@ -37,6 +37,25 @@ fn observed(rng: &mut DropoutRng, n: usize) -> Vec<f32> {
         .collect()
 }
 
+/// The fills' clip: `FRAMES` frames of uniform values, 70% observed (zero where missing).
+fn clip(rng: &mut DropoutRng, c: usize) -> (Vec<f32>, Vec<f32>) {
+    let m = observed(rng, FRAMES * c);
+    let x = uniform(rng, FRAMES * c)
+        .iter()
+        .zip(&m)
+        .map(|(v, o)| v * o)
+        .collect();
+    (x, m)
+}
+
+/// The training step's batch of 96 windows: input, mask (70% observed) and target.
+fn training_batch(rng: &mut DropoutRng, w: usize, c: usize) -> (Tensor, Tensor, Tensor) {
+    let n = 96 * w * c;
+    let mask = Tensor::from_vec(observed(rng, n), (96, w, c), &Device::Cpu).unwrap();
+    let target = Tensor::from_vec(uniform(rng, n), (96, w, c), &Device::Cpu).unwrap();
+    ((&target * &mask).unwrap(), mask, target)
+}
+
 /// CPU seconds (user + system, all threads) this process has used, from /proc (Linux; 0
 /// elsewhere): on a loaded machine wall time swings with the other load, CPU time much less.
 fn cpu_seconds() -> f64 {
@@ -189,12 +208,7 @@ fn main() {
         println!("RESULT matmul_gflops {ceiling:.1}");
     }
 
-    let m = observed(&mut rng, FRAMES * c);
-    let x: Vec<f32> = uniform(&mut rng, FRAMES * c)
-        .iter()
-        .zip(&m)
-        .map(|(v, o)| v * o)
-        .collect();
+    let (x, m) = clip(&mut rng, c);
     let net = mab.detached();
     for (key, hop) in [("fill_ms", w * 3 / 4), ("fill_nooverlap_ms", w)] {
         let mut times = Vec::new();
@@ -220,10 +234,7 @@ fn main() {
         return;
     }
 
-    let n = 96 * w * c;
-    let mask = Tensor::from_vec(observed(&mut rng, n), (96, w, c), &Device::Cpu).unwrap();
-    let target = Tensor::from_vec(uniform(&mut rng, n), (96, w, c), &Device::Cpu).unwrap();
-    let xin = (&target * &mask).unwrap();
+    let (xin, mask, target) = training_batch(&mut rng, w, c);
     let mut opt = Adam::new(vm.all_vars(), 1e-3);
     let mut drop = DropoutRng::new(3);
     let steps = (reps / 2).max(3);
@@ -289,12 +300,7 @@ fn profile(reps: usize) {
             );
         }
     };
-    let m = observed(&mut rng, FRAMES * c);
-    let x: Vec<f32> = uniform(&mut rng, FRAMES * c)
-        .iter()
-        .zip(&m)
-        .map(|(v, o)| v * o)
-        .collect();
+    let (x, m) = clip(&mut rng, c);
     let net = mab.detached();
     for _ in 0..2 {
         std::hint::black_box(fill(&net, &x, &m, c, w, w * 3 / 4));
@@ -312,10 +318,7 @@ fn profile(reps: usize) {
         per,
     );
 
-    let n = 96 * w * c;
-    let mask = Tensor::from_vec(observed(&mut rng, n), (96, w, c), &Device::Cpu).unwrap();
-    let target = Tensor::from_vec(uniform(&mut rng, n), (96, w, c), &Device::Cpu).unwrap();
-    let xin = (&target * &mask).unwrap();
+    let (xin, mask, target) = training_batch(&mut rng, w, c);
     let mut opt = Adam::new(vm.all_vars(), 1e-3);
     let mut drop = DropoutRng::new(3);
     let step = |opt: &mut Adam, drop: &mut DropoutRng| {
