@@ -1,5 +1,7 @@
 //! `mab`: inspect mocap files, fill gaps in position arrays, and benchmark the fillers.
 
+#![forbid(unsafe_code)]
+
 mod bench;
 mod curve;
 mod fill;

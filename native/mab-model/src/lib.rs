@@ -6,6 +6,8 @@
 //! what needs no tensors: [`config`], [`preprocess`], [`data`], the model file's byte handling
 //! ([`modelfile::decode`] and [`modelfile::encode`]) and [`default_model_bytes`].
 
+#![forbid(unsafe_code)]
+
 #[cfg(feature = "network")]
 pub mod attention;
 #[cfg(feature = "network")]

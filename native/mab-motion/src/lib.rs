@@ -9,7 +9,7 @@
 //!   (degrees for rotations, file units for translations);
 //! - world positions are a [`Positions`] array `(frames, points, 3)` in metres, and which
 //!   entries are observed is a [`Mask`] `(frames, points)`, 1 = observed.
-#![deny(unsafe_code)]
+#![forbid(unsafe_code)]
 
 pub mod amc;
 pub mod asf;
