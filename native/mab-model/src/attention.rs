@@ -10,8 +10,8 @@
 use candle_core::{Tensor, D};
 use candle_nn::VarBuilder;
 
+use crate::dense::Dense;
 use crate::error::{Error, Result};
-use crate::network::Dense;
 
 #[derive(Clone, Debug)]
 pub struct SelfAttention {

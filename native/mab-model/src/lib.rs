@@ -14,6 +14,8 @@ pub mod attention;
 pub mod bilstm;
 pub mod config;
 pub mod data;
+#[cfg(feature = "network")]
+pub mod dense;
 pub mod error;
 #[cfg(feature = "network")]
 pub mod infer;
@@ -21,6 +23,7 @@ pub mod modelfile;
 #[cfg(feature = "network")]
 pub mod network;
 pub mod preprocess;
+#[cfg(feature = "network")]
 pub mod profile;
 #[cfg(feature = "network")]
 pub mod train;

@@ -34,7 +34,7 @@ use std::sync::Mutex;
 use candle_core::{
     CpuStorage, CustomOp3, DType, Device, InplaceOp1, Layout, Shape, Storage, Tensor,
 };
-use candle_nn::{Init, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 use mab_motion::masks::Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -49,36 +49,7 @@ use crate::config::{Activation, Config, PositionEncoding};
 use crate::error::{Error, Result};
 use crate::profile::Marks;
 
-/// A fully connected layer, `y = x Wᵀ + b`, weights `weight (out, in)` and `bias (out)`.
-#[derive(Clone, Debug)]
-pub struct Dense {
-    pub weight: Tensor,
-    pub bias: Tensor,
-}
-
-impl Dense {
-    pub fn new(input: usize, output: usize, vb: VarBuilder) -> Result<Self> {
-        // Zeros as the hint: a VarMap-backed builder would otherwise spend time drawing from
-        // candle's unseeded generator, which `init_varmap` overwrites anyway.
-        Ok(Dense {
-            weight: vb.get_with_hints((output, input), "weight", Init::Const(0.0))?,
-            bias: vb.get_with_hints(output, "bias", Init::Const(0.0))?,
-        })
-    }
-
-    /// The same layer cut from the autograd graph (shares storage).
-    pub fn detached(&self) -> Dense {
-        Dense {
-            weight: self.weight.detach(),
-            bias: self.bias.detach(),
-        }
-    }
-
-    /// `x: (N, in) -> (N, out)`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?)
-    }
-}
+pub use crate::dense::Dense;
 
 fn activate(x: &Tensor, act: Activation) -> Result<Tensor> {
     Ok(match act {
