@@ -6,8 +6,8 @@
 //! `dof`, CMU's `lhipjoint`/`rhipjoint`, have none), in any order. Frames of all zeros are kept:
 //! [`Clip::without_blank_frames`] drops them where a caller wants that.
 
-use crate::io::{self, number, quote};
 use crate::skeleton::{Clip, Skeleton, SourceFormat};
+use crate::text::{self, number, quote};
 use crate::{Error, Result};
 use std::collections::HashMap;
 use std::path::Path;
@@ -17,7 +17,7 @@ pub const CMU_FPS: f64 = 120.0;
 
 /// Reads an `.amc` file against its skeleton.
 pub fn read_amc(path: &Path, skel: &Skeleton) -> Result<Clip> {
-    let text = io::read_text(path)?;
+    let text = text::read_text(path)?;
     parse_amc(&text, path, skel)
 }
 
@@ -64,7 +64,7 @@ pub fn parse_amc(text: &str, file: &Path, skel: &Skeleton) -> Result<Clip> {
         Ok(())
     };
 
-    for (ln, raw) in io::numbered_lines(text) {
+    for (ln, raw) in text::numbered_lines(text) {
         let toks: Vec<&str> = raw.split_ascii_whitespace().collect();
         let Some(&first) = toks.first() else { continue };
         if first.starts_with('#') {
@@ -169,7 +169,7 @@ pub fn parse_amc(text: &str, file: &Path, skel: &Skeleton) -> Result<Clip> {
         Some(f) => finish(f, &mut clip)?,
         None => {
             return Err(err(
-                io::last_line_number(text),
+                text::last_line_number(text),
                 "unexpected end of file: no frames".into(),
             ))
         }

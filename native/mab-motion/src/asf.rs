@@ -20,9 +20,9 @@
 //! inches). Angles are degrees unless `:units angle rad`. Bone translation (`tx`, `ty`,
 //! `tz`) and length (`l`) degrees of freedom are rejected as unsupported; CMU has none.
 
-use crate::io::{self, numbers, quote};
 use crate::rotation::compose_inner_first;
 use crate::skeleton::{Axis, Channel, Joint, Skeleton, SourceFormat};
+use crate::text::{self, numbers, quote};
 use crate::{Error, Result};
 use glam::{DQuat, DVec3};
 use std::collections::HashMap;
@@ -30,7 +30,7 @@ use std::path::Path;
 
 /// Reads an `.asf` file.
 pub fn read_asf(path: &Path) -> Result<Skeleton> {
-    let text = io::read_text(path)?;
+    let text = text::read_text(path)?;
     parse_asf(&text, path)
 }
 
@@ -80,7 +80,7 @@ pub fn parse_asf(text: &str, file: &Path) -> Result<Skeleton> {
     let mut links: Vec<(String, String, usize)> = Vec::new();
     let mut hierarchy_state = 0u8; // 0 not begun, 1 inside begin..end, 2 ended
 
-    for (ln, raw) in io::numbered_lines(text) {
+    for (ln, raw) in text::numbered_lines(text) {
         let content = raw.split('#').next().unwrap_or("");
         let toks: Vec<&str> = content.split_ascii_whitespace().collect();
         let Some(&first) = toks.first() else { continue };
@@ -330,7 +330,7 @@ pub fn parse_asf(text: &str, file: &Path) -> Result<Skeleton> {
         }
     }
 
-    let eof = io::last_line_number(text);
+    let eof = text::last_line_number(text);
     if let Some(b) = &open_bone {
         return Err(err(
             eof,

@@ -23,9 +23,9 @@
 //! written file reproduces the skeleton and clip exactly, frame rate aside (`Frame Time` is
 //! printed the same way, and `1 / (1 / fps)` may differ from `fps` in the last bit).
 
-use crate::io::{self, number, quote};
 use crate::rotation::{compose_inner_first, decompose_outer_first};
 use crate::skeleton::{Axis, Channel, Clip, Joint, Skeleton, SourceFormat};
+use crate::text::{self, number, quote};
 use crate::{Error, Result};
 use glam::{DQuat, DVec3};
 use std::collections::HashMap;
@@ -34,7 +34,7 @@ use std::path::Path;
 
 /// Reads a `.bvh` file.
 pub fn read_bvh(path: &Path) -> Result<(Skeleton, Clip)> {
-    let text = io::read_text(path)?;
+    let text = text::read_text(path)?;
     parse_bvh(&text, path)
 }
 
@@ -47,7 +47,7 @@ struct Tok<'a> {
 
 /// Words of the HIERARCHY part, read line by line so that MOTION can switch to lines.
 struct Words<'a> {
-    lines: std::iter::Peekable<io::NumberedLines<'a>>,
+    lines: std::iter::Peekable<text::NumberedLines<'a>>,
     current: Vec<Tok<'a>>,
     at: usize,
     last_line: usize,
@@ -56,7 +56,7 @@ struct Words<'a> {
 impl<'a> Words<'a> {
     fn new(text: &'a str) -> Self {
         Words {
-            lines: io::numbered_lines(text).peekable(),
+            lines: text::numbered_lines(text).peekable(),
             current: Vec::new(),
             at: 0,
             last_line: 1,

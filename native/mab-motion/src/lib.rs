@@ -28,6 +28,7 @@ pub mod positions;
 pub mod repair;
 pub mod rotation;
 pub mod skeleton;
+mod text;
 
 pub use error::{Error, Result};
 pub use positions::{Mask, Positions};
