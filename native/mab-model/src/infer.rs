@@ -194,7 +194,9 @@ pub fn fill_with(
 /// the same as [`fill_with`]'s, so asking for the spread never changes the fill.
 ///
 /// Deterministic: the same inputs, options and seed give the same spread bit for bit, on any
-/// number of threads. Costs `1 + passes` fills. A model whose config has no dropout cannot
+/// number of threads. The network's trunk runs once for the fill and every pass; the passes
+/// repeat only its decoder ([`Mab::forward_passes`]), so 8 of them cost about 0.3–0.5 of a
+/// plain fill more (docs/abi_notes.md). A model whose config has no dropout cannot
 /// tell its confidence this way and is an error, as is `passes < 2`.
 pub fn fill_with_spread(
     model: &LoadedModel,
