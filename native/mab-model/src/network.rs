@@ -1026,15 +1026,7 @@ struct HostWeights {
 
 /// What the forward pass keeps for the backward pass.
 struct NetTape {
-    inp: Tensor,
-    enc: Vec<Tensor>,
-    a0: Tensor,
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    p: Tensor,
-    om: Tensor,
-    a1: Tensor,
+    trunk: TrunkKept,
     lstm: LstmTape,
     drop: Option<Vec<f32>>,
     hd: Tensor,
@@ -1127,9 +1119,8 @@ impl Mab {
     }
 }
 
-/// The encoder, attention and BiLSTM of one pass (everything before the dropout), and what
-/// they keep for the backward pass.
-struct Trunk {
+/// What the encoder and the attention keep of one pass for the backward pass.
+struct TrunkKept {
     inp: Tensor,
     enc: Vec<Tensor>,
     a0: Tensor,
@@ -1139,27 +1130,28 @@ struct Trunk {
     p: Tensor,
     om: Tensor,
     a1: Tensor,
+}
+
+/// The encoder, attention and BiLSTM of one pass (everything before the dropout).
+struct Trunk {
+    kept: TrunkKept,
     /// The BiLSTM's output, `(B·T, 2H)` row-major.
     hl: Vec<f32>,
     lstm: Option<LstmTape>,
 }
 
+/// The matrix-product FLOP of `rows` rows through dense `layers` (2 per multiply-add).
+fn layers_flop(layers: &[(Tensor, Vec<f32>)], rows: usize) -> f64 {
+    layers
+        .iter()
+        .map(|(w, _)| 2.0 * rows as f64 * w.elem_count() as f64)
+        .sum()
+}
+
 impl NetOp {
     fn forward(&self, x: &[f32], m: &[f32]) -> candle_core::Result<(Vec<f32>, Option<NetTape>)> {
         let hw = self.net.host_weights(false)?;
-        let Trunk {
-            inp,
-            enc,
-            a0,
-            q,
-            k,
-            v,
-            p,
-            om,
-            a1,
-            hl,
-            lstm,
-        } = self.trunk(&hw, x, m)?;
+        let Trunk { kept, hl, lstm } = self.trunk(&hw, x, m)?;
         let hl = match &self.drop {
             Some(mask) => hl.iter().zip(mask).map(|(a, b)| a * b).collect(),
             None => hl,
@@ -1167,13 +1159,8 @@ impl NetOp {
         let n = self.batch * self.time;
         let mut marks = Marks::start();
         let hd_t = cpu_tensor(hl, (n, self.net.cfg.lstm_output()))?;
-        let (pred, dec) = self.decode(&hw, hd_t.clone())?;
-        let dec_flop: f64 = hw
-            .dec
-            .iter()
-            .map(|(w, _)| 2.0 * n as f64 * w.elem_count() as f64)
-            .sum();
-        marks.mark("fwd dropout, decoder", dec_flop);
+        let (pred, dec) = self.decode(&hw.dec, hd_t.clone())?;
+        marks.mark("fwd dropout, decoder", layers_flop(&hw.dec, n));
         let ow = self.net.cfg.output_dim();
         let out = read(&pred, |pred| {
             let mut out = pred.to_vec();
@@ -1185,15 +1172,7 @@ impl NetOp {
         marks.mark("fwd copy-through", 0.0);
         let tape = match (self.record, lstm) {
             (true, Some(lstm)) => Some(NetTape {
-                inp,
-                enc,
-                a0,
-                q,
-                k,
-                v,
-                p,
-                om,
-                a1,
+                trunk: kept,
                 lstm,
                 drop: self.drop.clone(),
                 hd: hd_t,
@@ -1263,12 +1242,8 @@ impl NetOp {
         }
         let total = stacked.len() / d0;
         let first = (!rest.is_empty()).then_some(cfg.activation);
-        let mut h = bias_act(cpu_tensor(stacked, (total, d0))?, b0, first, None)?;
-        for (i, (wl, bl)) in rest.iter().enumerate() {
-            let a = (i + 1 < rest.len()).then_some(cfg.activation);
-            h = bias_act(h.matmul(&wl.t()?)?, bl, a, None)?;
-        }
-        let pred = h;
+        let h = bias_act(cpu_tensor(stacked, (total, d0))?, b0, first, None)?;
+        let (pred, _) = self.decode(rest, h)?;
         read(&pred, |pred| {
             let mut base = pred[..n * ow].to_vec();
             for (r, row) in base.chunks_exact_mut(ow).enumerate() {
@@ -1284,14 +1259,18 @@ impl NetOp {
         })
     }
 
-    /// The decoder over rows of BiLSTM output: its last layer's output, and with a tape every
-    /// layer's.
-    fn decode(&self, hw: &HostWeights, h: Tensor) -> candle_core::Result<(Tensor, Vec<Tensor>)> {
+    /// Decoder `layers` (the last one linear) over rows of their input: the last layer's
+    /// output, and with a tape every layer's.
+    fn decode(
+        &self,
+        layers: &[(Tensor, Vec<f32>)],
+        h: Tensor,
+    ) -> candle_core::Result<(Tensor, Vec<Tensor>)> {
         let act = self.net.cfg.activation;
         let mut h = h;
         let mut dec = Vec::new();
-        let nd = hw.dec.len();
-        for (i, (w, bias)) in hw.dec.iter().enumerate() {
+        let nd = layers.len();
+        for (i, (w, bias)) in layers.iter().enumerate() {
             let a = (i + 1 < nd).then_some(act);
             h = bias_act(h.matmul(&w.t()?)?, bias, a, None)?;
             if self.record {
@@ -1324,12 +1303,6 @@ impl NetOp {
         let record = self.record;
         let mut marks = Marks::start();
         let nf = n as f64;
-        let dense = |layers: &[(Tensor, Vec<f32>)]| -> f64 {
-            layers
-                .iter()
-                .map(|(w, _)| 2.0 * nf * w.elem_count() as f64)
-                .sum()
-        };
 
         let mut inp = vec![0f32; n * iw];
         for (r, row) in inp.chunks_exact_mut(iw).enumerate() {
@@ -1377,7 +1350,7 @@ impl NetOp {
             }
             _ => h.clone(),
         };
-        marks.mark("fwd encoder", dense(&hw.enc));
+        marks.mark("fwd encoder", layers_flop(&hw.enc, n));
 
         // Attention: q, k, v as three products, heads folded into the batch.
         let (nh, hd) = (cfg.attention_heads, cfg.head_dim);
@@ -1479,15 +1452,17 @@ impl NetOp {
             2.0 * 2.0 * nf * (hdim * 4 * hdim) as f64,
         );
         Ok(Trunk {
-            inp,
-            enc,
-            a0,
-            q,
-            k,
-            v,
-            p,
-            om,
-            a1,
+            kept: TrunkKept {
+                inp,
+                enc,
+                a0,
+                q,
+                k,
+                v,
+                p,
+                om,
+                a1,
+            },
             hl,
             lstm,
         })
@@ -1513,13 +1488,8 @@ impl NetOp {
         let whh = hw.whh.as_ref().ok_or_else(missing)?;
         let mut marks = Marks::start();
         let nf = n as f64;
-        // Each weight's gradient and the input's: twice the forward product.
-        let twice = |layers: &[(Tensor, Vec<f32>)]| -> f64 {
-            layers
-                .iter()
-                .map(|(w, _)| 4.0 * nf * w.elem_count() as f64)
-                .sum()
-        };
+        // Each weight's gradient and the input's: twice the forward products.
+        let twice = |layers: &[(Tensor, Vec<f32>)]| 2.0 * layers_flop(layers, n);
         // Gradients in `params()` order, filled from the back.
         let mut grads: Vec<Vec<f32>> = Vec::new();
 
@@ -1572,8 +1542,8 @@ impl NetOp {
         let [dgx0, dgx1] = dgx;
         let dgx0 = cpu_tensor(dgx0, (n, 4 * hdim))?;
         let dgx1 = cpu_tensor(dgx1, (n, 4 * hdim))?;
-        let dwih0 = dgx0.t()?.matmul(&tape.a1)?;
-        let dwih1 = dgx1.t()?.matmul(&tape.a1)?;
+        let dwih0 = dgx0.t()?.matmul(&tape.trunk.a1)?;
+        let dwih1 = dgx1.t()?.matmul(&tape.trunk.a1)?;
         let da1 = (dgx0.matmul(&hw.w_ih[0])? + dgx1.matmul(&hw.w_ih[1])?)?;
         drop((dgx0, dgx1));
         marks.mark(
@@ -1582,7 +1552,7 @@ impl NetOp {
         );
 
         // Attention output projection and residual.
-        let dwo = da1.t()?.matmul(&tape.om)?;
+        let dwo = da1.t()?.matmul(&tape.trunk.om)?;
         let dbo = col_sum(&da1, dim)?;
         let dom = da1.matmul(&hw.out_w)?;
         marks.mark("bwd attention output", 4.0 * nf * (dim * dim) as f64);
@@ -1601,10 +1571,10 @@ impl NetOp {
             o
         })?;
         let d_o = cpu_tensor(d_o, (b * nh, t, hd))?;
-        let dp = d_o.matmul(&tape.v.t()?)?;
-        let dv = tape.p.t()?.matmul(&d_o)?;
+        let dp = d_o.matmul(&tape.trunk.v.t()?)?;
+        let dv = tape.trunk.p.t()?.matmul(&d_o)?;
         let ds = read(&dp, |dp| {
-            read(&tape.p, |p| {
+            read(&tape.trunk.p, |p| {
                 let mut ds = vec![0f32; dp.len()];
                 ds.par_chunks_mut(t)
                     .zip(dp.par_chunks(t).zip(p.par_chunks(t)))
@@ -1619,8 +1589,8 @@ impl NetOp {
             })
         })??;
         let ds = cpu_tensor(ds, (b * nh, t, t))?;
-        let dq = ds.matmul(&tape.k)?;
-        let dk = ds.t()?.matmul(&tape.q)?;
+        let dq = ds.matmul(&tape.trunk.k)?;
+        let dk = ds.t()?.matmul(&tape.trunk.q)?;
         marks.mark(
             "bwd attention scores, softmax, values",
             4.0 * 2.0 * nf * (t * dim) as f64,
@@ -1647,7 +1617,7 @@ impl NetOp {
         })???;
         let dqkv = cpu_tensor(dqkv, (n, 3 * dim))?;
         let dbqkv = col_sum(&dqkv, 3 * dim)?;
-        let dwqkv = values(&dqkv.t()?.matmul(&tape.a0)?)?;
+        let dwqkv = values(&dqkv.t()?.matmul(&tape.trunk.a0)?)?;
         let da0 = (&da1 + dqkv.matmul(qkv_w)?)?;
         drop(da1);
         marks.mark("bwd attention q, k, v", 3.0 * 4.0 * nf * (dim * dim) as f64);
@@ -1658,8 +1628,12 @@ impl NetOp {
         let mut enc_grads = Vec::new();
         for i in (0..ne).rev() {
             let (w, bias) = &hw.enc[i];
-            let dpre = act_grad(&g, &tape.enc[i], act)?;
-            let input = if i == 0 { &tape.inp } else { &tape.enc[i - 1] };
+            let dpre = act_grad(&g, &tape.trunk.enc[i], act)?;
+            let input = if i == 0 {
+                &tape.trunk.inp
+            } else {
+                &tape.trunk.enc[i - 1]
+            };
             let db = col_sum(&dpre, bias.len())?;
             let dw = dpre.t()?.matmul(input)?;
             g = dpre.matmul(w)?;
