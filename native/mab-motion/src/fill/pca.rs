@@ -574,34 +574,47 @@ struct Factor {
     weight: Vec<f64>,
 }
 
-/// The factors of the missing patterns met lately: a take's patterns recur (the frames of one
-/// gap share theirs, and so do the points of a limb hidden together). At most
-/// [`Factors::KEEP`] are kept, so memory stays bounded whatever the take.
+/// The factors of the missing patterns one parallel task meets, by index: a take's patterns
+/// recur (the frames of one gap share theirs, and so do the points of a limb hidden
+/// together). A task holds at most [`ROWS_PER_TASK`] rows, so at most that many factors are
+/// kept.
 struct Factors<'m> {
     model: &'m Model,
-    kept: std::collections::HashMap<Vec<usize>, Option<Factor>>,
+    /// Per pattern met, in order: its coordinates and its factor (`None`: singular).
+    met: Vec<(Vec<usize>, Option<Factor>)>,
+    index: std::collections::HashMap<Vec<usize>, usize>,
 }
 
 impl<'m> Factors<'m> {
-    const KEEP: usize = 64;
-
     fn new(model: &'m Model) -> Self {
         Factors {
             model,
-            kept: std::collections::HashMap::new(),
+            met: Vec::new(),
+            index: std::collections::HashMap::new(),
         }
     }
 
-    /// The factor for `missing`, `None` when its equations are singular.
-    fn get(&mut self, missing: &[usize]) -> Option<&Factor> {
-        if !self.kept.contains_key(missing) {
-            if self.kept.len() >= Self::KEEP {
-                self.kept.clear();
+    /// The index of `missing`'s factor, made when first met. The pattern asked for last is
+    /// checked first: consecutive rows mostly share theirs.
+    fn index(&mut self, missing: &[usize]) -> usize {
+        if let Some(last) = self.met.len().checked_sub(1) {
+            if self.met[last].0 == missing {
+                return last;
             }
-            self.kept
-                .insert(missing.to_vec(), factor(self.model, missing));
         }
-        self.kept.get(missing)?.as_ref()
+        if let Some(i) = self.index.get(missing) {
+            return *i;
+        }
+        let i = self.met.len();
+        self.met
+            .push((missing.to_vec(), factor(self.model, missing)));
+        self.index.insert(missing.to_vec(), i);
+        i
+    }
+
+    /// The factor at `i` (from [`Factors::index`]), `None` when its equations are singular.
+    fn get(&self, i: usize) -> Option<&Factor> {
+        self.met[i].1.as_ref()
     }
 }
 
@@ -725,25 +738,11 @@ fn solve_rows(
     rows: &[GapFrame],
 ) -> Vec<Option<Vec<f64>>> {
     let (dim, n) = (model.dim, 3 + model.k);
-    // The task's missing patterns, in order of first use (a gap's frames share theirs).
-    let mut factors: Vec<Option<Factor>> = Vec::new();
-    let mut index: std::collections::HashMap<&[usize], usize> = Default::default();
-    let mut of_row = Vec::with_capacity(rows.len());
-    for (r, row) in rows.iter().enumerate() {
-        if r > 0 && rows[r - 1].missing == row.missing {
-            of_row.push(of_row[r - 1]);
-            continue;
-        }
-        let next = factors.len();
-        let i = *index.entry(row.missing.as_slice()).or_insert(next);
-        if i == next {
-            factors.push(factor(model, &row.missing));
-        }
-        of_row.push(i);
-    }
+    let mut factors = Factors::new(model);
+    let of_row: Vec<usize> = rows.iter().map(|r| factors.index(&r.missing)).collect();
     let mut y = Array2::<f64>::zeros((rows.len(), dim));
     for ((row, &i), mut out) in rows.iter().zip(&of_row).zip(y.rows_mut()) {
-        let Some(fac) = &factors[i] else { continue };
+        let Some(fac) = factors.get(i) else { continue };
         let frame = work.frame(row.frame);
         for (c, o) in out.iter_mut().enumerate() {
             if !fac.is_missing[c] {
@@ -753,7 +752,7 @@ fn solve_rows(
     }
     let mut b = y.dot(lift);
     for (&i, mut rhs) in of_row.iter().zip(b.rows_mut()) {
-        if let (Some(fac), Some(rhs)) = (&factors[i], rhs.as_slice_mut()) {
+        if let (Some(fac), Some(rhs)) = (factors.get(i), rhs.as_slice_mut()) {
             cholesky_solve(&fac.lower, rhs, n);
         }
     }
@@ -762,7 +761,7 @@ fn solve_rows(
         .zip(&of_row)
         .zip(predicted.rows())
         .map(|((row, &i), p)| {
-            factors[i].as_ref()?;
+            factors.get(i)?;
             Some(row.missing.iter().map(|c| model.mean[*c] + p[*c]).collect())
         })
         .collect()
@@ -841,7 +840,8 @@ fn blend_boundaries(work: &mut Positions, mask: &Mask, model: &Model, opts: &Pca
                         (0..3 * points)
                             .filter(|c| !mask.observed(like, c / 3) || !mask.observed(f, c / 3)),
                     );
-                    let fac = factors.get(&missing)?;
+                    let i = factors.index(&missing);
+                    let fac = factors.get(i)?;
                     let predicted = solve(model, fac, positions.frame(f), &missing);
                     let mut e = [0.0; 3];
                     for (c, v) in missing.iter().zip(predicted) {
