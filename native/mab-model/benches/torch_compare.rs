@@ -56,6 +56,26 @@ fn training_batch(rng: &mut DropoutRng, w: usize, c: usize) -> (Tensor, Tensor, 
     ((&target * &mask).unwrap(), mask, target)
 }
 
+/// One training step: forward with dropout, plain MSE against `target`, backward, Adam.
+fn train_step(mab: &Mab, opt: &mut Adam, drop: &mut DropoutRng, [x, mask, target]: [&Tensor; 3]) {
+    let y = mab.forward(x, mask, Some(drop)).unwrap();
+    let loss = (&y - target).unwrap().sqr().unwrap().mean_all().unwrap();
+    let grads = loss.backward().unwrap();
+    opt.step(&grads).unwrap();
+}
+
+/// Seconds per call of `calls` calls of `f` with the per-op profile collecting.
+fn profiled(calls: usize, mut f: impl FnMut()) -> f64 {
+    mab_model::profile::enable(true);
+    let t0 = Instant::now();
+    for _ in 0..calls {
+        f();
+    }
+    let per = t0.elapsed().as_secs_f64() / calls as f64;
+    mab_model::profile::enable(false);
+    per
+}
+
 /// CPU seconds (user + system, all threads) this process has used, from /proc (Linux; 0
 /// elsewhere): on a loaded machine wall time swings with the other load, CPU time much less.
 fn cpu_seconds() -> f64 {
@@ -243,10 +263,7 @@ fn main() {
     for i in 0..steps + 1 {
         let c0 = cpu_seconds();
         let t0 = Instant::now();
-        let y = mab.forward(&xin, &mask, Some(&mut drop)).unwrap();
-        let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
-        let grads = loss.backward().unwrap();
-        opt.step(&grads).unwrap();
+        train_step(&mab, &mut opt, &mut drop, [&xin, &mask, &target]);
         if i >= 1 {
             times.push(t0.elapsed().as_secs_f64());
             cpu += cpu_seconds() - c0;
@@ -305,13 +322,9 @@ fn profile(reps: usize) {
     for _ in 0..2 {
         std::hint::black_box(fill(&net, &x, &m, c, w, w * 3 / 4));
     }
-    mab_model::profile::enable(true);
-    let t0 = Instant::now();
-    for _ in 0..reps {
+    let per = profiled(reps, || {
         std::hint::black_box(fill(&net, &x, &m, c, w, w * 3 / 4));
-    }
-    let per = t0.elapsed().as_secs_f64() / reps as f64;
-    mab_model::profile::enable(false);
+    });
     table(
         "fill of 1,000 frames, window 64 hop 48 (21 windows)",
         reps,
@@ -321,21 +334,10 @@ fn profile(reps: usize) {
     let (xin, mask, target) = training_batch(&mut rng, w, c);
     let mut opt = Adam::new(vm.all_vars(), 1e-3);
     let mut drop = DropoutRng::new(3);
-    let step = |opt: &mut Adam, drop: &mut DropoutRng| {
-        let y = mab.forward(&xin, &mask, Some(drop)).unwrap();
-        let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
-        let grads = loss.backward().unwrap();
-        opt.step(&grads).unwrap();
-    };
-    step(&mut opt, &mut drop);
+    let batch = [&xin, &mask, &target];
+    train_step(&mab, &mut opt, &mut drop, batch);
     let steps = (reps / 2).max(3);
-    mab_model::profile::enable(true);
-    let t0 = Instant::now();
-    for _ in 0..steps {
-        step(&mut opt, &mut drop);
-    }
-    let per = t0.elapsed().as_secs_f64() / steps as f64;
-    mab_model::profile::enable(false);
+    let per = profiled(steps, || train_step(&mab, &mut opt, &mut drop, batch));
     table(
         "training step, batch 96 × 64 (forward with dropout, MSE, backward, Adam)",
         steps,
