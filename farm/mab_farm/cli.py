@@ -15,11 +15,13 @@ import time
 
 from . import plan as planner
 from . import report as reporting
-from .task import _write_json_atomic, run_take, sha256_file
+from .task import _write_json_atomic, run_take
 
 EXIT_OK, EXIT_SETUP, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 2, 130
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 METHODS = ("linear", "spline", "pca", "blend", "mab")
+# `--dashboard auto` serves the dashboard for runs of at least this many takes.
+DASHBOARD_TAKES = 50
 
 
 class Usage(Exception):
@@ -57,9 +59,11 @@ def parse_args(argv):
                    help="local worker processes (default: one per core)")
     r.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="use this running Dask scheduler instead of a local cluster")
-    r.add_argument("--dashboard", default=":8787", metavar="[HOST]:PORT",
-                   help="local cluster's dashboard address (default :8787, another port if "
-                        "taken)")
+    r.add_argument("--dashboard", default="auto", metavar="[HOST]:PORT|auto|off",
+                   help="the local cluster's dashboard: an address to serve it at (another "
+                        f"port if taken), off, or auto (the default): at :8787 when at "
+                        f"least {DASHBOARD_TAKES} takes are to run, off for a shorter run, "
+                        "which it would slow by its start (about a second)")
     r.add_argument("--retries", type=int, default=3, metavar="N",
                    help="times a take may lose its worker before it fails (default 3; a "
                         "--scheduler keeps its own distributed.scheduler.allowed-failures)")
@@ -114,12 +118,12 @@ def resolve_tools(args):
     blender = _which(args.blender or os.environ.get("MAB_BLENDER") or "blender")
     libmab = os.environ.get("MAB_LIBRARY") or os.path.join(REPO, "target", "release",
                                                             "libmab.so")
-    tools = {"mab": mab, "mab_hash": sha256_file(mab), "blender": blender,
+    tools = {"mab": mab, "mab_hash": planner.cached_sha256(mab), "blender": blender,
              "batch_py": os.path.join(REPO, "addon", "mab_repair", "batch.py"),
              "libmab": libmab if os.path.isfile(libmab) else None,
              "blender_env": {"MAB_LIBRARY": libmab} if os.path.isfile(libmab) else {}}
     if tools["libmab"]:
-        tools["libmab_hash"] = sha256_file(libmab)
+        tools["libmab_hash"] = planner.cached_sha256(libmab)
     return tools
 
 
@@ -202,7 +206,34 @@ def _upload_task_module(client):
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def _start_client(args):
+def _start_forkserver():
+    """Start multiprocessing's fork server now, importing only `distributed`, so that it
+    loads on the other core while this process plans the run; the local cluster's worker
+    processes are then forked from it in a fraction of a second. Left to itself, distributed
+    starts the server when the first worker starts, and first imports every optional package
+    it knows of (bokeh, pandas, ...) in this process to preload them there."""
+    import multiprocessing
+    import multiprocessing.forkserver
+
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["distributed"])
+    # Started with SIGINT ignored, which its processes keep: see _start_client.
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        multiprocessing.forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _dashboard_address(args, takes):
+    if args.dashboard == "off":
+        return None
+    if args.dashboard == "auto":
+        return ":8787" if takes >= DASHBOARD_TAKES else None
+    return args.dashboard
+
+
+def _start_client(args, takes):
     import dask
     from distributed import Client, LocalCluster
 
@@ -216,6 +247,13 @@ def _start_client(args):
         client = Client(args.scheduler, timeout="30s")
         _upload_task_module(client)
         return client, None
+    import distributed.utils
+
+    # The fork server runs already (_start_forkserver), with its preload; distributed's own
+    # would only import its optional packages here, to no use. (A private flag: without it,
+    # the same run is only slower.)
+    if getattr(distributed.utils, "_forkserver_preload_set", None) is False:
+        distributed.utils._forkserver_preload_set = True
     n = args.workers or os.cpu_count() or 1
     # Ctrl-C in a terminal reaches the whole process group: the workers (and their tools)
     # start with SIGINT ignored, so the client alone handles it and closes the cluster in
@@ -223,16 +261,36 @@ def _start_client(args):
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=args.dashboard, silence_logs=40)
+                               dashboard_address=_dashboard_address(args, takes),
+                               silence_logs=40)
     finally:
         signal.signal(signal.SIGINT, previous)
     return Client(cluster), cluster
 
 
+def _local_tool_threads(args):
+    """Threads for each local worker's tool: the cores shared among the workers (the tools
+    would otherwise each start one thread per core and fight over them)."""
+    n = args.workers or os.cpu_count() or 1
+    return max(1, (os.cpu_count() or 1) // n)
+
+
+def _import_distributed_meanwhile():
+    """Import distributed (most of a second) on a thread while this one hashes the tools
+    and plans the run; the thread is joined before the cluster starts."""
+    import importlib
+    import threading
+
+    t = threading.Thread(target=importlib.import_module, args=("distributed",), daemon=True,
+                         name="import-distributed")
+    t.start()
+    return t
+
+
 def run(args):
     out_dir = os.path.abspath(args.out)
-    tools = resolve_tools(args)
     if args.dry_run:
+        tools = resolve_tools(args)
         plans = planner.build(args, tools)
         _check_blend_tools(plans, tools)
         _print_plan(plans)
@@ -240,12 +298,20 @@ def run(args):
     os.makedirs(out_dir, exist_ok=True)
     lock = _lock(out_dir)
     t_start = time.time()
+    if not args.scheduler:
+        _start_forkserver()
+    importing = _import_distributed_meanwhile()
+    tools = resolve_tools(args)
     removed = planner.clean_stale_temporaries(out_dir)
     if removed:
         print(f"removed {removed} temporary file(s) an interrupted run left in {out_dir}")
     plans = planner.build(args, tools)
     _check_blend_tools(plans, tools)
     todo = [p for p in plans if p["action"] == "run"]
+    if not args.scheduler:
+        for p in todo:
+            if p["spec"]["kind"] == "mab":
+                p["spec"]["tool_env"] = {"RAYON_NUM_THREADS": str(_local_tool_threads(args))}
     entries = {p["spec"]["rel"]: _skipped_entry(p) for p in plans if p["action"] == "skip"}
     entries.update({p["spec"]["rel"]: _refused_entry(p) for p in plans
                     if p["action"] == "refuse"})
@@ -258,6 +324,7 @@ def run(args):
     cluster_info = {}
     interrupted = False
     if todo:
+        importing.join()
         interrupted = _run_on_dask(args, todo, entries, cluster_info)
     # What attempts on lost workers left under temporary names (their tools died with them).
     planner.clean_stale_temporaries(out_dir)
@@ -288,15 +355,21 @@ def _run_on_dask(args, todo, entries, info):
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
 
-    client, cluster = _start_client(args)
+    client, cluster = _start_client(args, len(todo))
     interrupted = False
     futures = {}
     try:
         info["scheduler"] = client.scheduler.address
-        info["dashboard"] = client.dashboard_link
+        served = cluster is None or _dashboard_address(args, len(todo)) is not None
+        info["dashboard"] = client.dashboard_link if served else None
         workers = client.run(os.getpid)
         info["workers"] = {w: pid for w, pid in sorted(workers.items())}
-        print(f"scheduler {info['scheduler']}, dashboard {info['dashboard']}")
+        if info["dashboard"] or args.scheduler:
+            print(f"scheduler {info['scheduler']}, dashboard {info['dashboard']}")
+        else:
+            print(f"scheduler {info['scheduler']}, dashboard off ("
+                  + (f"a run of {len(todo)} takes; " if args.dashboard == "auto" else "")
+                  + "--dashboard :8787 serves it)")
         listed = [f"{w} (pid {pid})" for w, pid in info["workers"].items()]
         if not listed:
             print("workers: none yet; the takes wait for the scheduler's first worker")

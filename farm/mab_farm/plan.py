@@ -51,6 +51,45 @@ def subject_asf(amc):
     return None
 
 
+def _cache_path():
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "mab-farm", "sha256.json")
+
+
+def cached_sha256(path):
+    """sha256_file(path) for the big files hashed on every run (the mab binary, libmab, a
+    model: 100 MB and more, a quarter of a second each): remembered per user, keyed by the
+    file's inode, size, modification and change times, so that a rebuilt or replaced file
+    is hashed again. Without a writable cache folder it just hashes."""
+    real = os.path.realpath(path)
+    st = os.stat(real)
+    stamp = [st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns]
+    cache_file = _cache_path()
+    try:
+        with open(cache_file) as f:
+            cache = json.load(f)
+        if not isinstance(cache, dict):
+            cache = {}
+    except (OSError, ValueError):
+        cache = {}
+    hit = cache.get(real)
+    if isinstance(hit, dict) and hit.get("stat") == stamp and hit.get("sha256"):
+        return hit["sha256"]
+    digest = sha256_file(real)
+    cache[real] = {"stat": stamp, "sha256": digest}
+    if len(cache) > 64:  # the oldest entries out (dicts keep insertion order)
+        cache = dict(list(cache.items())[-64:])
+    try:
+        os.makedirs(os.path.dirname(cache_file), exist_ok=True)
+        tmp = f"{cache_file}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            json.dump(cache, f)
+        os.replace(tmp, cache_file)
+    except OSError:
+        pass
+    return digest
+
+
 def take_key(parts):
     text = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:32]
@@ -58,6 +97,10 @@ def take_key(parts):
 
 def _hash_or_none(path):
     return sha256_file(path) if path and os.path.isfile(path) else None
+
+
+def _model_hash(path):
+    return cached_sha256(path) if path and os.path.isfile(path) else None
 
 
 def build(args, tools):
@@ -73,7 +116,7 @@ def build(args, tools):
     inputs = find_inputs(input_dir, out_dir)
     if not inputs:
         raise PlanError(f"{args.input_dir}: no .bvh, .amc or .blend takes in it")
-    model_hash = _hash_or_none(args.model)
+    model_hash = _model_hash(args.model)
     if args.method == "mab" and not args.model:
         # The embedded model is part of the binary (or libmab for .blend takes).
         model_hash = "embedded"

@@ -25,6 +25,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 
@@ -148,6 +149,122 @@ def _run(cmd, env, timeout, log_path):
     return proc.returncode, proc.stdout, proc.stderr
 
 
+class _BatchTool:
+    """One `mab batch` process kept by a worker thread for all its takes: the start and the
+    model load are paid once per worker, not once per take. Each take is one JSON line in
+    (the arguments `mab` would get), one JSON line back; the files it writes are those of
+    `mab repair` alone, through the same code. The tool dies with its worker (setpriv's
+    parent-death signal); a tool that died, timed out or hung is replaced at the next take."""
+
+    def __init__(self, mab, env):
+        self.mab, self.env = mab, env
+        self.stderr = tempfile.TemporaryFile()
+        self.proc = subprocess.Popen(_die_with_worker([mab, "batch"]), stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=self.stderr, env=env)
+        self.answered = 0
+
+    def alive(self):
+        return self.proc.poll() is None
+
+    def new_stderr(self):
+        self.stderr.flush()
+        self.stderr.seek(0)
+        text = self.stderr.read().decode(errors="replace")
+        self.stderr.seek(0)
+        self.stderr.truncate()
+        return text
+
+    def close(self):
+        if self.alive():
+            self.proc.kill()
+        self.proc.wait()
+        self.stderr.close()
+
+    def run(self, args, timeout):
+        """(answer dict or None, stderr text, why None): None when the tool ended or timed out
+        without answering."""
+        import select
+
+        try:
+            self.proc.stdin.write((json.dumps(args) + "\n").encode())
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            self.proc.wait()
+            return None, self.new_stderr(), "the tool had ended before the take was sent"
+        fd = self.proc.stdout.fileno()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        chunks = []
+        while True:
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([fd], [], [], wait)
+            if not ready:
+                self.close()
+                return None, "", f"timed out after {timeout} s"
+            chunk = os.read(fd, 1 << 16)
+            if not chunk:
+                self.proc.wait()
+                return None, self.new_stderr(), (f"the tool ended (exit status "
+                                                 f"{self.proc.returncode}) without answering")
+            chunks.append(chunk)
+            if chunk.endswith(b"\n"):
+                break
+        self.answered += 1
+        return json.loads(b"".join(chunks)), self.new_stderr(), None
+
+
+# Per worker thread (a worker may run several takes at once on a --scheduler's cluster):
+# the tool of each (binary, environment) it has used.
+_TOOLS = threading.local()
+
+
+def _tool(mab, env):
+    tools = _TOOLS.__dict__.setdefault("by_key", {})
+    key = (mab, json.dumps(env, sort_keys=True) if env else None)
+    tool = tools.get(key)
+    if tool is None or not tool.alive():
+        if tool is not None:
+            tool.close()
+        tool = tools[key] = _BatchTool(mab, env)
+    return tool
+
+
+# Binaries without `mab batch` (built before it): their takes run one process each.
+_NO_BATCH = set()
+
+
+def _run_batched(cmd, env, timeout, log_path):
+    """`cmd` (a `mab repair ...` command) run as one job of this thread's `mab batch`, logged
+    as `_run` logs a command: (exit status, stdout, stderr) as the command alone gives them."""
+    if cmd[0] in _NO_BATCH:
+        return _run(cmd, env, timeout, log_path)
+    tool = _tool(cmd[0], env)
+    first = tool.answered == 0
+    _log(log_path, "$ " + " ".join(cmd) + f"   (as a job of mab batch, pid {tool.proc.pid}, "
+                   f"job {tool.answered + 1})")
+    answer, stderr, why = tool.run(cmd[1:], timeout)
+    if answer is None and first and "unrecognized subcommand" in stderr:
+        _NO_BATCH.add(cmd[0])
+        _log(log_path, f"{cmd[0]} has no `batch` command: running the take on its own")
+        return _run(cmd, env, timeout, log_path)
+    if answer is None and not why.startswith("timed out"):
+        # The tool ended without answering: killed from outside, perhaps before the take was
+        # even sent (a death not yet reaped looks alive), or by the take itself. Once more on
+        # a fresh tool; a take that kills its tool fails the second time.
+        _log(log_path, f"{why}\n--- stderr\n{stderr}--- once more, on a new tool")
+        tool = _tool(cmd[0], env)
+        _log(log_path, f"(mab batch, pid {tool.proc.pid}, job {tool.answered + 1})")
+        answer, stderr, why = tool.run(cmd[1:], timeout)
+    if answer is None:
+        _log(log_path, f"{why}\n--- stderr\n{stderr}")
+        return None, "", (stderr.strip() + "\n" if stderr.strip() else "") + why
+    stdout = answer.get("output", "") if answer.get("ok") else ""
+    err = stderr + ("" if answer.get("ok") else "mab: " + answer.get("error", "") + "\n")
+    rc = 0 if answer.get("ok") else 1
+    _log(log_path, "--- stdout\n" + stdout + "--- stderr\n" + err
+         + f"--- exit status {rc} ({answer.get('seconds', 0):.3f} s in the tool)")
+    return rc, stdout, err
+
+
 def _repair_mab(spec, entry, log_path):
     out = spec["outputs"][0]
     tag = uuid.uuid4().hex[:12]
@@ -168,8 +285,12 @@ def _repair_mab(spec, entry, log_path):
         cmd += ["--max-gap", str(spec["max_gap"])]
     if spec.get("edge"):
         cmd += ["--edge", spec["edge"]]
+    env = None
+    if spec.get("tool_env"):
+        env = dict(os.environ)
+        env.update(spec["tool_env"])
     try:
-        rc, stdout, stderr = _run(cmd, None, spec.get("timeout"), log_path)
+        rc, stdout, stderr = _run_batched(cmd, env, spec.get("timeout"), log_path)
         if rc != 0:
             entry["error"] = _last_error_line(stderr, stdout)
             if os.path.exists(tmp_out):

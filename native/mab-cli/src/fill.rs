@@ -1,10 +1,11 @@
 //! `mab fill`: the one-clip interchange of PROTOCOL.md.
 
-use crate::filler::Filler;
+use crate::filler::{Filler, Models};
 use crate::npy;
 use clap::Args;
 use mab_motion::fill::{FillOptions, Filled};
 use mab_motion::{Mask, Positions};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -42,7 +43,12 @@ pub struct FillArgs {
 }
 
 pub fn run(args: &FillArgs) -> Result<(), String> {
-    let method = Filler::parse(&args.method, args.model.as_deref())?;
+    run_with(args, &mut Models::default(), &mut std::io::stdout().lock())
+}
+
+/// `run`, with the network's model from `models` and the summary for a person written to `out`.
+pub fn run_with(args: &FillArgs, models: &mut Models, out: &mut dyn Write) -> Result<(), String> {
+    let method = Filler::parse_with(&args.method, args.model.as_deref(), models)?;
     if !(args.fps.is_finite() && args.fps > 0.0) {
         return Err(format!("--fps must be a positive number, not {}", args.fps));
     }
@@ -73,8 +79,12 @@ pub fn run(args: &FillArgs) -> Result<(), String> {
     } else {
         method.fill(&positions, &mask, &opts, args.fps)?
     };
-    let out: Vec<f32> = filled.positions.data.iter().map(|v| *v as f32).collect();
-    npy::write_f32(&args.output, &[positions.frames, positions.points, 3], &out)?;
+    let values: Vec<f32> = filled.positions.data.iter().map(|v| *v as f32).collect();
+    npy::write_f32(
+        &args.output,
+        &[positions.frames, positions.points, 3],
+        &values,
+    )?;
     if let Some(path) = &args.filled {
         let m: Vec<u8> = filled.filled.data.iter().map(|b| *b as u8).collect();
         npy::write_u8(path, &[positions.frames, positions.points], &m)?;
@@ -84,7 +94,8 @@ pub fn run(args: &FillArgs) -> Result<(), String> {
         let never = (0..positions.points)
             .filter(|j| (0..positions.frames).all(|f| !mask.observed(f, *j)))
             .count();
-        println!(
+        let _ = writeln!(
+            out,
             "{}: filled {} of {} missing samples ({} markers x {} frames) with {}{}; wrote {}",
             args.input.display(),
             filled.filled.data.iter().filter(|b| **b).count(),

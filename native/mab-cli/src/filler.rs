@@ -5,7 +5,65 @@ use mab_model::infer::{InferOptions, LoadedModel};
 use mab_motion::fill::{self, FillOptions, Filled, Method};
 use mab_motion::masks::CMU_PARENTS;
 use mab_motion::{Mask, Positions};
-use std::path::Path;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::SystemTime;
+
+/// Models already loaded, so that `mab batch` reads each once for all its jobs. A model file
+/// is read again when its size or modification time changes (a model retrained during a run).
+#[derive(Default)]
+pub struct Models {
+    loaded: HashMap<Option<PathBuf>, Loaded>,
+}
+
+/// A loaded model and, for a file, the size and modification time it was read at.
+struct Loaded {
+    stamp: Option<(u64, SystemTime)>,
+    model: Arc<LoadedModel>,
+}
+
+impl Models {
+    /// The model file at `path`, or the embedded default model for `None`.
+    pub fn get(&mut self, path: Option<&Path>) -> Result<Arc<LoadedModel>, String> {
+        let stamp = match path {
+            Some(p) => {
+                let meta = std::fs::metadata(p).map_err(|e| format!("{}: {e}", p.display()))?;
+                Some((meta.len(), meta.modified().map_err(|e| e.to_string())?))
+            }
+            None => None,
+        };
+        let key = path.map(Path::to_path_buf);
+        if let Some(hit) = self.loaded.get(&key) {
+            if hit.stamp == stamp {
+                return Ok(hit.model.clone());
+            }
+        }
+        let model = Arc::new(load_model(path)?);
+        self.loaded.insert(
+            key,
+            Loaded {
+                stamp,
+                model: model.clone(),
+            },
+        );
+        Ok(model)
+    }
+}
+
+fn load_model(path: Option<&Path>) -> Result<LoadedModel, String> {
+    match path {
+        Some(path) => LoadedModel::load(path).map_err(|e| e.to_string()),
+        None => {
+            let bytes = mab_model::default_model_bytes().ok_or(
+                "this build has no embedded default model (it embeds \
+                 native/mab-model/weights/default.safetensors when that file exists at \
+                 build time); pass --model FILE",
+            )?;
+            LoadedModel::from_bytes(bytes).map_err(|e| format!("the embedded default model: {e}"))
+        }
+    }
+}
 
 pub enum Filler {
     /// A classical fill; with `keep_bones`, projected onto the take's bone lengths after it
@@ -13,7 +71,7 @@ pub enum Filler {
     Classical { method: Method, keep_bones: bool },
     /// The network; `raw` (`mab-raw`) is its own fill, without what `mab` adds to it (the
     /// prior past the network's reach, the bone-length projection).
-    Mab { model: Box<LoadedModel>, raw: bool },
+    Mab { model: Arc<LoadedModel>, raw: bool },
 }
 
 /// What the bone-length projection is called on a method's name.
@@ -23,6 +81,15 @@ impl Filler {
     /// `name` is linear, spline, pca or blend, each optionally with `+bones`, or mab or mab-raw;
     /// `model` is a model file for mab (default: the embedded one).
     pub fn parse(name: &str, model: Option<&Path>) -> Result<Filler, String> {
+        Filler::parse_with(name, model, &mut Models::default())
+    }
+
+    /// `parse`, taking the network's model from `models` (loading it there if it is not yet).
+    pub fn parse_with(
+        name: &str,
+        model: Option<&Path>,
+        models: &mut Models,
+    ) -> Result<Filler, String> {
         if name != "mab" && name != "mab-raw" {
             if model.is_some() {
                 return Err("--model only applies to --method mab".into());
@@ -36,20 +103,8 @@ impl Filler {
                 .map(|method| Filler::Classical { method, keep_bones })
                 .map_err(|e| format!("{e}, each optionally with {BONES}, or mab or mab-raw"));
         }
-        let loaded = match model {
-            Some(path) => LoadedModel::load(path).map_err(|e| e.to_string())?,
-            None => {
-                let bytes = mab_model::default_model_bytes().ok_or(
-                    "this build has no embedded default model (it embeds \
-                     native/mab-model/weights/default.safetensors when that file exists at \
-                     build time); pass --model FILE",
-                )?;
-                LoadedModel::from_bytes(bytes)
-                    .map_err(|e| format!("the embedded default model: {e}"))?
-            }
-        };
         Ok(Filler::Mab {
-            model: Box::new(loaded),
+            model: models.get(model)?,
             raw: name == "mab-raw",
         })
     }

@@ -2,6 +2,7 @@
 
 #![forbid(unsafe_code)]
 
+mod batch;
 mod bench;
 mod curve;
 mod fill;
@@ -44,6 +45,10 @@ enum Command {
     Train(train::TrainArgs),
     /// Draw a training run's learning curve (its log.csv) as an SVG.
     Curve(curve::CurveArgs),
+    /// Run many repair and fill jobs in one process (one per line of standard input, each the
+    /// arguments after `mab` as a JSON array of strings), loading each model once; one JSON
+    /// line per job comes back on standard output.
+    Batch,
 }
 
 fn main() -> ExitCode {
@@ -55,6 +60,7 @@ fn main() -> ExitCode {
         Command::Repair(args) => repair::run(&args),
         Command::Train(args) => train::run(&args),
         Command::Curve(args) => curve::run(&args),
+        Command::Batch => batch::run(),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

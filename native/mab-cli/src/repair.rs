@@ -3,7 +3,7 @@
 //! the same library code as the C ABI's `mab_repair` (`mab_motion::repair`, and for
 //! `--method mab` the network's windowed fill with the rig mapped by the same built-in rules).
 
-use crate::filler::Filler;
+use crate::filler::{Filler, Models};
 use clap::Args;
 use mab_motion::detect::{self, DetectOptions};
 use mab_motion::fill::FillOptions;
@@ -204,7 +204,12 @@ fn joint_map(skel: &Skeleton, method: &Filler, input: &Path) -> Result<rep::Join
 }
 
 pub fn run(args: &RepairArgs) -> Result<(), String> {
-    let method = Filler::parse(&args.method, args.model.as_deref())?;
+    run_with(args, &mut Models::default(), &mut std::io::stdout().lock())
+}
+
+/// `run`, with the network's model from `models` and the summary for a person written to `out`.
+pub fn run_with(args: &RepairArgs, models: &mut Models, out: &mut dyn Write) -> Result<(), String> {
+    let method = Filler::parse_with(&args.method, args.model.as_deref(), models)?;
     let edge = match args.edge.as_str() {
         "fill" => EdgePolicy::Fill,
         "leave" => EdgePolicy::Leave,
@@ -276,7 +281,6 @@ pub fn run(args: &RepairArgs) -> Result<(), String> {
     }
     // The summary is for a person; a reader that stops early (`| head`) is not an error, and
     // everything is already written.
-    let mut out = std::io::stdout().lock();
     let _ = writeln!(
         out,
         "{}: {} range(s), {changed} rotation(s) rewritten over {frames} frames; written to {}",
