@@ -18,7 +18,10 @@
  * Version 3: `mab_train_options` ends with `mask_variants`; fine-tuning's loss is in units of
  * the prior's own error (the progress callback's loss is 1 for the prior alone). Within
  * version 3 (no signature or layout changed): `MAB_METHOD_MAB` ends with the bone-length
- * projection, and its confidence is calibrated (`MAB_NETWORK_CONFIDENCE_SCALE_M`, new).
+ * projection, and its confidence is calibrated (`MAB_NETWORK_CONFIDENCE_SCALE_M`, new);
+ * `MAB_METHOD_BLEND` (value 4, new) and the method listing `mab_method_count` /
+ * `mab_method_at` with `mab_method_info` (new), from the one registry the command line, the
+ * add-on and the farm also read.
  */
 #define MAB_ABI_VERSION 3
 
@@ -121,7 +124,9 @@ typedef uint32_t mab_status;
 #endif // __cplusplus
 
 /**
- * Fill methods (values of `mab_fill_options.method`).
+ * Fill methods (values of `mab_fill_options.method`). The list, with names and descriptions
+ * for a menu, is also at run time: `mab_method_count`, `mab_method_at`. Both come from one
+ * registry (mab-model's `methods`), and a test holds these constants to it.
  */
 enum mab_method
 #if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
@@ -145,6 +150,10 @@ enum mab_method
      * observed frames measure (as `mab fill --method mab`); needs a model.
      */
     MAB_METHOD_MAB = 3,
+    /**
+     * The spline and the PCA fill mixed with weights measured on the take itself.
+     */
+    MAB_METHOD_BLEND = 4,
 };
 #ifndef __cplusplus
 #if __STDC_VERSION__ >= 202311L
@@ -301,6 +310,33 @@ typedef struct {
      */
     double score;
 } mab_range;
+
+/**
+ * One fill method, as `mab_method_at` describes it. The strings are the library's, UTF-8,
+ * NUL-terminated, valid for the life of the process: never free them.
+ */
+typedef struct {
+    /**
+     * Its `mab_method` value (`mab_fill_options.method`).
+     */
+    uint32_t value;
+    /**
+     * Its identifier: `"spline"`, `"mab"`, ... (as `mab --method` takes it).
+     */
+    const char *name;
+    /**
+     * Its name in a menu: `"Spline"`, `"MAB"`, ...
+     */
+    const char *label;
+    /**
+     * One line on what it does.
+     */
+    const char *description;
+    /**
+     * 1 when it needs a model (`MAB_STATUS_MODEL_REQUIRED` without one), else 0.
+     */
+    uint8_t needs_model;
+} mab_method_info;
 
 /**
  * Options of `mab_fill` and `mab_repair`; get the defaults from `mab_fill_options_default`
@@ -587,6 +623,18 @@ mab_status mab_ranges_get(const mab_ranges *ranges,
  * Frees detected ranges. NULL is ignored.
  */
 void mab_ranges_free(mab_ranges *ranges);
+
+/**
+ * How many fill methods this library offers (`mab_method_at` 0 to count − 1, in the order a
+ * menu should list them). Thread-safe; never fails.
+ */
+size_t mab_method_count(void);
+
+/**
+ * Fill method `index` (0 ≤ index < `mab_method_count()`) into `out`. NULL `out`:
+ * `MAB_STATUS_NULL_ARGUMENT`; an index past the end: `MAB_STATUS_INVALID_VALUE`. Thread-safe.
+ */
+mab_status mab_method_at(size_t index, mab_method_info *out, char *err, size_t err_len);
 
 /**
  * The default options: spline, edge fill, no gap limit, 8 confidence (dropout) passes, 120 fps.

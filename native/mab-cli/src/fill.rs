@@ -20,9 +20,8 @@ pub struct FillArgs {
     /// Where to write the filled positions (float32, (T, J, 3)).
     #[arg(long)]
     output: PathBuf,
-    /// linear, spline, pca or blend (each also as NAME+bones: then projected onto the
-    /// take's bone lengths), mab (the network, then that projection) or mab-raw (the network
-    /// alone).
+    /// A method of `mab methods` (a classical one also as NAME+bones: then projected onto the
+    /// take's bone lengths), or mab-raw (the network alone).
     #[arg(long, default_value = "spline")]
     method: String,
     /// A model file for --method mab (default: the embedded model).

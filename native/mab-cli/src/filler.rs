@@ -2,6 +2,7 @@
 //! (a model file, or the model embedded in the binary).
 
 use mab_model::infer::{InferOptions, LoadedModel};
+use mab_model::methods::{self, Kind};
 use mab_motion::fill::{self, FillOptions, Filled, Method};
 use mab_motion::masks::CMU_PARENTS;
 use mab_motion::{Mask, Positions};
@@ -68,7 +69,12 @@ fn load_model(path: Option<&Path>) -> Result<LoadedModel, String> {
 pub enum Filler {
     /// A classical fill; with `keep_bones`, projected onto the take's bone lengths after it
     /// (`NAME+bones`).
-    Classical { method: Method, keep_bones: bool },
+    Classical {
+        method: Method,
+        keep_bones: bool,
+        /// `method`'s name, with `+bones` when `keep_bones`.
+        name: String,
+    },
     /// The network; `raw` (`mab-raw`) is its own fill, without what `mab` adds to it (the
     /// prior past the network's reach, the bone-length projection).
     Mab { model: Arc<LoadedModel>, raw: bool },
@@ -78,7 +84,8 @@ pub enum Filler {
 const BONES: &str = "+bones";
 
 impl Filler {
-    /// `name` is linear, spline, pca or blend, each optionally with `+bones`, or mab or mab-raw;
+    /// `name` is a method of `mab_model::methods` (a classical one optionally with `+bones`), or
+    /// mab-raw;
     /// `model` is a model file for mab (default: the embedded one).
     pub fn parse(name: &str, model: Option<&Path>) -> Result<Filler, String> {
         Filler::parse_with(name, model, &mut Models::default())
@@ -90,40 +97,43 @@ impl Filler {
         model: Option<&Path>,
         models: &mut Models,
     ) -> Result<Filler, String> {
-        if name != "mab" && name != "mab-raw" {
-            if model.is_some() {
-                return Err("--model only applies to --method mab".into());
+        // mab-raw is the network without what `mab` adds to it: a variant for comparisons.
+        let (base, keep_bones) = match name.strip_suffix(BONES) {
+            Some(base) => (base, true),
+            None => (name, false),
+        };
+        let info = match base {
+            "mab-raw" if !keep_bones => methods::by_name("mab"),
+            _ => methods::by_name(base),
+        };
+        let unknown = || {
+            format!(
+                "unknown fill method {name:?}: {} (the classical ones also as NAME{BONES}), or mab-raw",
+                methods::names_list()
+            )
+        };
+        match info.map(|i| i.kind) {
+            Some(Kind::Classical(method)) => {
+                if model.is_some() {
+                    return Err("--model only applies to --method mab".into());
+                }
+                Ok(Filler::Classical {
+                    method,
+                    keep_bones,
+                    name: name.to_string(),
+                })
             }
-            let (base, keep_bones) = match name.strip_suffix(BONES) {
-                Some(base) => (base, true),
-                None => (name, false),
-            };
-            return base
-                .parse::<Method>()
-                .map(|method| Filler::Classical { method, keep_bones })
-                .map_err(|e| format!("{e}, each optionally with {BONES}, or mab or mab-raw"));
+            Some(Kind::Network) if !keep_bones => Ok(Filler::Mab {
+                model: models.get(model)?,
+                raw: base == "mab-raw",
+            }),
+            _ => Err(unknown()),
         }
-        Ok(Filler::Mab {
-            model: models.get(model)?,
-            raw: name == "mab-raw",
-        })
     }
 
-    pub fn name(&self) -> &'static str {
+    pub fn name(&self) -> &str {
         match self {
-            Filler::Classical {
-                method,
-                keep_bones: false,
-            } => method.name(),
-            Filler::Classical {
-                method,
-                keep_bones: true,
-            } => match method {
-                Method::Linear => "linear+bones",
-                Method::Spline => "spline+bones",
-                Method::Pca => "pca+bones",
-                Method::Blend => "blend+bones",
-            },
+            Filler::Classical { name, .. } => name,
             Filler::Mab { raw: false, .. } => "mab",
             Filler::Mab { raw: true, .. } => "mab-raw",
         }
@@ -148,7 +158,9 @@ impl Filler {
         fps: f64,
     ) -> Result<Filled, String> {
         match self {
-            Filler::Classical { method, keep_bones } => {
+            Filler::Classical {
+                method, keep_bones, ..
+            } => {
                 let mut out =
                     fill::fill(*method, positions, mask, opts).map_err(|e| e.to_string())?;
                 if *keep_bones {

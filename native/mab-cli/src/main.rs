@@ -49,6 +49,45 @@ enum Command {
     /// arguments after `mab` as a JSON array of strings), loading each model once; one JSON
     /// line per job comes back on standard output.
     Batch,
+    /// List the fill methods (name, what it does, whether it needs a model).
+    Methods {
+        /// As JSON: [{"name", "label", "description", "needs_model", "abi"}, ...].
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// `mab methods`: the registry (`mab_model::methods`) for a person or, with `--json`, for a
+/// script (the farm reads it).
+fn list_methods(json: bool) -> Result<(), String> {
+    use mab_model::methods::METHODS;
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let text = if json {
+        let list: Vec<serde_json::Value> = METHODS
+            .iter()
+            .map(|m| {
+                serde_json::json!({"name": m.name, "label": m.label,
+                    "description": m.description, "needs_model": m.needs_model(), "abi": m.abi})
+            })
+            .collect();
+        serde_json::to_string_pretty(&list).map_err(|e| e.to_string())? + "\n"
+    } else {
+        let mut t = String::new();
+        for m in METHODS {
+            let model = if m.needs_model() {
+                " (needs a model)"
+            } else {
+                ""
+            };
+            t.push_str(&format!("{:<8} {}{model}\n", m.name, m.description));
+        }
+        t + "Each classical one also as NAME+bones (projected onto the take's bone lengths); \
+             mab-raw is the network without that projection.\n"
+    };
+    // A reader that stops early (`| head`) is not an error.
+    let _ = out.write_all(text.as_bytes());
+    Ok(())
 }
 
 fn main() -> ExitCode {
@@ -61,6 +100,7 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(&args),
         Command::Curve(args) => curve::run(&args),
         Command::Batch => batch::run(),
+        Command::Methods { json } => list_methods(json),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

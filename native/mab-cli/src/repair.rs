@@ -35,10 +35,10 @@ pub struct RepairArgs {
     /// Write the report (ranges, per-bone length deviations, unmapped bones) as JSON here.
     #[arg(long)]
     report: Option<PathBuf>,
-    /// linear, spline, pca, blend (each also as NAME+bones, projected onto the take's bone
-    /// lengths), mab or mab-raw (the network, with and without that projection: the rig is
-    /// mapped onto the model's joints by the built-in rules, CMU ASF names or either cgspeed
-    /// BVH naming).
+    /// A method of `mab methods` (a classical one also as NAME+bones, projected onto the
+    /// take's bone lengths), or mab-raw (the network without that projection). For the network
+    /// the rig is mapped onto the model's joints by the built-in rules (CMU ASF names or either
+    /// cgspeed BVH naming).
     #[arg(long, default_value = "spline")]
     method: String,
     /// A model file for --method mab (default: the model embedded in this build).

@@ -3,14 +3,18 @@
 
 use crate::model::mab_model;
 use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Out, Res, Value};
+use ::mab_model::methods::{self, Kind};
 use ::mab_motion::fill::{self, FillOptions, Filled, Method};
 use ::mab_motion::repair::{open_gaps, EdgePolicy};
 use ::mab_motion::{Mask, Positions};
 use std::ffi::c_char;
 
-/// Fill methods (values of `mab_fill_options.method`).
+/// Fill methods (values of `mab_fill_options.method`). The list, with names and descriptions
+/// for a menu, is also at run time: `mab_method_count`, `mab_method_at`. Both come from one
+/// registry (mab-model's `methods`), and a test holds these constants to it.
 #[repr(u32)]
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
+#[allow(dead_code)] // the header's constants; calls read the value through the registry
 pub enum mab_method {
     /// Cubic spline per coordinate track.
     Spline = 0,
@@ -21,6 +25,8 @@ pub enum mab_method {
     /// The MAB network, its fill then projected onto the bone lengths that the take's
     /// observed frames measure (as `mab fill --method mab`); needs a model.
     Mab = 3,
+    /// The spline and the PCA fill mixed with weights measured on the take itself.
+    Blend = 4,
 }
 
 /// What happens to a gap that touches the first or last frame (`mab_fill_options.edge`).
@@ -84,7 +90,7 @@ impl Default for mab_fill_options {
 
 /// The options' checked form.
 pub(crate) struct Settings {
-    pub method: mab_method,
+    pub method: Kind,
     pub edge: EdgePolicy,
     pub max_gap: usize,
     pub passes: usize,
@@ -92,24 +98,18 @@ pub(crate) struct Settings {
 }
 
 pub(crate) fn settings(o: &mab_fill_options) -> Res<Settings> {
-    let methods = [
-        mab_method::Spline,
-        mab_method::Linear,
-        mab_method::Pca,
-        mab_method::Mab,
-    ];
-    let method = methods
-        .into_iter()
-        .find(|m| *m as u32 == o.method)
-        .ok_or_else(|| {
-            Fail::new(
-                mab_status::InvalidValue,
-                format!(
-                    "unknown fill method {} (0 spline, 1 linear, 2 pca, 3 mab)",
-                    o.method
-                ),
-            )
-        })?;
+    let method = methods::by_abi(o.method).map(|m| m.kind).ok_or_else(|| {
+        let mut by_value: Vec<_> = methods::METHODS.iter().collect();
+        by_value.sort_by_key(|m| m.abi);
+        let known: Vec<String> = by_value
+            .iter()
+            .map(|m| format!("{} {}", m.abi, m.name))
+            .collect();
+        Fail::new(
+            mab_status::InvalidValue,
+            format!("unknown fill method {} ({})", o.method, known.join(", ")),
+        )
+    })?;
     let edge = match [mab_edge::Fill, mab_edge::Leave]
         .into_iter()
         .find(|e| *e as u32 == o.edge)
@@ -129,7 +129,7 @@ pub(crate) fn settings(o: &mab_fill_options) -> Res<Settings> {
             format!("fps must be positive, not {}", o.fps),
         ));
     }
-    if method == mab_method::Mab && o.confidence_passes < 2 {
+    if method == Kind::Network && o.confidence_passes < 2 {
         return Err(Fail::new(
             mab_status::InvalidValue,
             format!(
@@ -195,14 +195,6 @@ pub(crate) fn observed_arrays(
     Ok((p, m))
 }
 
-fn classical(method: mab_method) -> Method {
-    match method {
-        mab_method::Linear => Method::Linear,
-        mab_method::Pca => Method::Pca,
-        _ => Method::Spline,
-    }
-}
-
 fn required(model: Option<&mab_model>) -> Res<&mab_model> {
     model.ok_or_else(|| {
         Fail::new(
@@ -229,21 +221,24 @@ fn network_filled(out: Positions, mask: &Mask) -> Res<Filled> {
 pub(crate) fn fill_once(
     model: Option<&mab_model>,
     s: &Settings,
-    method: mab_method,
+    method: Kind,
     positions: &Positions,
     mask: &Mask,
     parents: Option<&[Option<usize>]>,
 ) -> Res<Filled> {
-    let mut filled = if method == mab_method::Mab {
-        let model = required(model)?;
-        let out = ::mab_model::infer::fill(&model.loaded, positions, mask, s.fps)?;
-        network_filled(out, mask)?
-    } else {
-        let opts = FillOptions {
-            max_gap: 0,
-            parents: parents.map(|p| p.to_vec()),
-        };
-        fill::fill(classical(method), positions, mask, &opts)?
+    let mut filled = match method {
+        Kind::Network => {
+            let model = required(model)?;
+            let out = ::mab_model::infer::fill(&model.loaded, positions, mask, s.fps)?;
+            network_filled(out, mask)?
+        }
+        Kind::Classical(method) => {
+            let opts = FillOptions {
+                max_gap: 0,
+                parents: parents.map(|p| p.to_vec()),
+            };
+            fill::fill(method, positions, mask, &opts)?
+        }
     };
     open_gaps(&mut filled, mask, s.max_gap, s.edge);
     Ok(filled)
@@ -267,7 +262,7 @@ pub(crate) fn fill_with_spread(
             None,
         ));
     }
-    if s.method == mab_method::Mab {
+    if s.method == Kind::Network {
         let model = required(model)?;
         let (out, spread) = ::mab_model::infer::fill_with_spread(
             &model.loaded,
@@ -284,7 +279,8 @@ pub(crate) fn fill_with_spread(
     }
     let main = fill_once(model, s, s.method, positions, mask, parents)?;
     let mut others = Vec::new();
-    for m in [mab_method::Spline, mab_method::Linear, mab_method::Pca] {
+    // The classical spread: the three interpolating fills (and the method's own).
+    for m in [Method::Spline, Method::Linear, Method::Pca].map(Kind::Classical) {
         if m != s.method {
             others.push(fill_once(model, s, m, positions, mask, parents)?);
         }
@@ -331,6 +327,77 @@ pub(crate) fn parents_arg(
         });
     }
     Ok(Some(out))
+}
+
+/// One fill method, as `mab_method_at` describes it. The strings are the library's, UTF-8,
+/// NUL-terminated, valid for the life of the process: never free them.
+#[repr(C)]
+#[derive(Copy, Clone, Debug)]
+pub struct mab_method_info {
+    /// Its `mab_method` value (`mab_fill_options.method`).
+    pub value: u32,
+    /// Its identifier: `"spline"`, `"mab"`, ... (as `mab --method` takes it).
+    pub name: *const c_char,
+    /// Its name in a menu: `"Spline"`, `"MAB"`, ...
+    pub label: *const c_char,
+    /// One line on what it does.
+    pub description: *const c_char,
+    /// 1 when it needs a model (`MAB_STATUS_MODEL_REQUIRED` without one), else 0.
+    pub needs_model: u8,
+}
+
+/// The registry's strings as C strings, made once.
+fn method_strings() -> &'static [[std::ffi::CString; 3]] {
+    static STRINGS: std::sync::OnceLock<Vec<[std::ffi::CString; 3]>> = std::sync::OnceLock::new();
+    STRINGS.get_or_init(|| {
+        let c = |s: &str| std::ffi::CString::new(s).expect("registry strings hold no NUL");
+        methods::METHODS
+            .iter()
+            .map(|m| [c(m.name), c(m.label), c(m.description)])
+            .collect()
+    })
+}
+
+/// How many fill methods this library offers (`mab_method_at` 0 to count − 1, in the order a
+/// menu should list them). Thread-safe; never fails.
+#[no_mangle]
+pub extern "C" fn mab_method_count() -> usize {
+    methods::METHODS.len()
+}
+
+/// Fill method `index` (0 ≤ index < `mab_method_count()`) into `out`. NULL `out`:
+/// `MAB_STATUS_NULL_ARGUMENT`; an index past the end: `MAB_STATUS_INVALID_VALUE`. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_method_at(
+    index: usize,
+    out: *mut mab_method_info,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let out = unsafe { Value::new(out, "out") }?;
+        let (m, strings) = methods::METHODS
+            .iter()
+            .zip(method_strings())
+            .nth(index)
+            .ok_or_else(|| {
+                Fail::new(
+                    mab_status::InvalidValue,
+                    format!(
+                        "method index {index} is past the end ({} methods)",
+                        methods::METHODS.len()
+                    ),
+                )
+            })?;
+        out.put(mab_method_info {
+            value: m.abi,
+            name: strings[0].as_ptr(),
+            label: strings[1].as_ptr(),
+            description: strings[2].as_ptr(),
+            needs_model: m.needs_model() as u8,
+        });
+        Ok(())
+    })
 }
 
 /// The default options: spline, edge fill, no gap limit, 8 confidence (dropout) passes, 120 fps.
@@ -431,7 +498,7 @@ pub unsafe extern "C" fn mab_fill(
         op.write(filled.positions.data.iter().map(|v| *v as f32));
         of.write(filled.filled.data.iter().map(|f| *f as u8));
         if let (Some(oc), Some(spread)) = (oc, spread) {
-            let scale = if s.method == mab_method::Mab {
+            let scale = if s.method == Kind::Network {
                 MAB_NETWORK_CONFIDENCE_SCALE_M
             } else {
                 MAB_CONFIDENCE_SCALE_M

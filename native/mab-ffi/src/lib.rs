@@ -40,7 +40,10 @@ use std::panic::{self, AssertUnwindSafe};
 /// Version 3: `mab_train_options` ends with `mask_variants`; fine-tuning's loss is in units of
 /// the prior's own error (the progress callback's loss is 1 for the prior alone). Within
 /// version 3 (no signature or layout changed): `MAB_METHOD_MAB` ends with the bone-length
-/// projection, and its confidence is calibrated (`MAB_NETWORK_CONFIDENCE_SCALE_M`, new).
+/// projection, and its confidence is calibrated (`MAB_NETWORK_CONFIDENCE_SCALE_M`, new);
+/// `MAB_METHOD_BLEND` (value 4, new) and the method listing `mab_method_count` /
+/// `mab_method_at` with `mab_method_info` (new), from the one registry the command line, the
+/// add-on and the farm also read.
 pub const MAB_ABI_VERSION: u32 = 3;
 
 /// What a call did. The values are fixed forever; a retired value stays reserved.

@@ -1,13 +1,14 @@
 //! Repairing a motion: skeleton + rotations + mask → repaired rotations and a bone-length
 //! report, through mab-motion's repair (the code `mab repair` runs too).
 
-use crate::fill::{fill_once, mab_fill_options, mab_method, settings};
+use crate::fill::{fill_once, mab_fill_options, settings};
 use crate::model::mab_model;
 use crate::motion::{mab_skeleton, pose_from_arrays_into, push_pose_arrays};
 use crate::{
     guard, handle, input, mab_status, optional_input, product, put_string, Fail, Out, Res, Slot,
     Value,
 };
+use ::mab_model::methods::Kind;
 use ::mab_motion::kinematics::{Pose, PoseSource};
 use ::mab_motion::repair::{self, BoneReport, JointMap, RepairOptions};
 use ::mab_motion::{Mask, Skeleton};
@@ -147,12 +148,12 @@ fn builtin_map(
 fn resolve_map(
     skel: &::mab_motion::Skeleton,
     model: Option<&mab_model>,
-    method: mab_method,
+    method: Kind,
     map: Option<&[i32]>,
 ) -> Res<JointMap> {
     let (names, parents) = match (method, model) {
-        (mab_method::Mab, Some(_)) => filler_joints(model),
-        (mab_method::Mab, None) => {
+        (Kind::Network, Some(_)) => filler_joints(model),
+        (Kind::Network, None) => {
             return Err(Fail::new(
                 mab_status::ModelRequired,
                 "method MAB_METHOD_MAB needs a model; pass one",

@@ -19,6 +19,7 @@ pub mod dense;
 pub mod error;
 #[cfg(feature = "network")]
 pub mod infer;
+pub mod methods;
 pub mod modelfile;
 #[cfg(feature = "network")]
 pub mod network;

@@ -483,6 +483,8 @@ mab_status mab_detect(const float *positions, size_t positions_len, const uint8_
 mab_status mab_ranges_count(const mab_ranges *ranges, size_t *out, char *err, size_t err_len)
 mab_status mab_ranges_get(const mab_ranges *ranges, size_t index, mab_range *out, char *err, size_t err_len)
 void mab_ranges_free(mab_ranges *ranges)
+size_t mab_method_count(void)
+mab_status mab_method_at(size_t index, mab_method_info *out, char *err, size_t err_len)
 mab_status mab_fill_options_default(mab_fill_options *out)
 mab_status mab_fill(const mab_model *model, const float *positions, size_t positions_len, const uint8_t *mask, size_t mask_len, size_t frames, size_t points, const int32_t *parents, size_t parents_len, const mab_fill_options *options, float *out_positions, size_t out_positions_len, uint8_t *out_filled, size_t out_filled_len, float *out_confidence, size_t out_confidence_len, char *err, size_t err_len)
 mab_status mab_model_load_default(mab_model **out, char *err, size_t err_len)
@@ -1040,6 +1042,21 @@ fn small_null_pointers() {
             n.m("ranges", ranges.0),
             0,
             n.m("out", &mut r),
+            e,
+            el,
+        )
+    });
+    export!("mab_method_at", OK, [], |n, e, el| unsafe {
+        let mut info = MethodInfo {
+            value: 0,
+            name: null(),
+            label: null(),
+            description: null(),
+            needs_model: 0,
+        };
+        f!(mab_method_at: fn(usize, *mut MethodInfo, *mut c_char, usize) -> Status)(
+            0,
+            n.m("out", &mut info),
             e,
             el,
         )
@@ -1613,7 +1630,12 @@ fn small_null_pointers() {
         "`\"MAB_STATUS_UNKNOWN\"`",
         "",
     );
-    let no_pointer_args = ["mab_abi_version", "mab_version", "mab_status_name"];
+    let no_pointer_args = [
+        "mab_abi_version",
+        "mab_version",
+        "mab_status_name",
+        "mab_method_count",
+    ];
     for p in &exports {
         let n = p.name.as_str();
         assert!(

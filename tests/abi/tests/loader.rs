@@ -621,6 +621,106 @@ fn fill_ok(model: H, p: &[f32], m: &[u8], frames: usize, opts: &FillOptions) -> 
 }
 
 #[test]
+fn the_method_listing_is_the_registry_and_the_header() {
+    let count = f!(mab_method_count: fn() -> usize);
+    let at = f!(mab_method_at: fn(usize, *mut MethodInfo, *mut c_char, usize) -> Status);
+    let header = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../cbindings/mab.h"),
+    )
+    .unwrap();
+    let text = |p: *const c_char| unsafe { CStr::from_ptr(p) }.to_str().unwrap().to_string();
+    let n = unsafe { count() };
+    assert_eq!(n, mab_model::methods::METHODS.len());
+    let mut listed = Vec::new();
+    for (i, want) in mab_model::methods::METHODS.iter().enumerate() {
+        let mut info = MethodInfo {
+            value: 99,
+            name: null(),
+            label: null(),
+            description: null(),
+            needs_model: 9,
+        };
+        let mut e = Err::new();
+        assert_eq!(
+            unsafe { at(i, &mut info, e.p(), e.len()) },
+            OK,
+            "{}",
+            e.text()
+        );
+        let name = text(info.name);
+        assert_eq!(
+            (name.as_str(), text(info.label).as_str(), info.value),
+            (want.name, want.label, want.abi)
+        );
+        assert_eq!(text(info.description), want.description);
+        assert_eq!(info.needs_model == 1, want.needs_model());
+        assert!(info.needs_model <= 1);
+        // The header's constant for it has its value.
+        let constant = format!("MAB_METHOD_{} = {},", name.to_uppercase(), info.value);
+        assert!(header.contains(&constant), "mab.h lacks {constant}");
+        listed.push(format!("MAB_METHOD_{}", name.to_uppercase()));
+    }
+    // ... and the header has no constant the listing lacks.
+    let in_header: Vec<&str> = header
+        .lines()
+        .filter_map(|l| l.trim().strip_prefix("MAB_METHOD_"))
+        .filter_map(|l| l.split(' ').next())
+        .collect();
+    assert_eq!(in_header.len(), n, "{in_header:?}");
+    for c in in_header {
+        assert!(
+            listed.contains(&format!("MAB_METHOD_{c}")),
+            "{c} is not listed"
+        );
+    }
+    let mut info = MethodInfo {
+        value: 0,
+        name: null(),
+        label: null(),
+        description: null(),
+        needs_model: 0,
+    };
+    let mut e = Err::new();
+    assert_eq!(unsafe { at(n, &mut info, e.p(), e.len()) }, INVALID_VALUE);
+    assert!(e.text().contains("past the end"), "{}", e.text());
+    assert!(info.name.is_null(), "nothing written on failure");
+    assert_eq!(unsafe { at(0, null_mut(), e.p(), e.len()) }, NULL_ARGUMENT);
+    // An unknown method value is refused with the list.
+    let p = take(100);
+    let mask = gap_mask(100, 40..50);
+    let o = FillOptions {
+        method: 7,
+        ..fill_defaults()
+    };
+    let fill = f!(mab_fill: fn(H, *const f32, usize, *const u8, usize, usize, usize, *const i32, usize, *const FillOptions, *mut f32, usize, *mut u8, usize, *mut f32, usize, *mut c_char, usize) -> Status);
+    let mut out = vec![0f32; p.len()];
+    let s = unsafe {
+        fill(
+            null_mut(),
+            p.as_ptr(),
+            p.len(),
+            mask.as_ptr(),
+            mask.len(),
+            100,
+            31,
+            null(),
+            0,
+            &o,
+            out.as_mut_ptr(),
+            out.len(),
+            null_mut(),
+            0,
+            null_mut(),
+            0,
+            e.p(),
+            e.len(),
+        )
+    };
+    assert_eq!(s, INVALID_VALUE);
+    assert!(e.text().contains("4 blend"), "{}", e.text());
+}
+
+#[test]
 fn classical_fills_through_the_abi() {
     let frames = 1000;
     let truth = take(frames);
@@ -635,7 +735,8 @@ fn classical_fills_through_the_abi() {
     let opts = fill_defaults();
     assert_eq!(opts.method, 0);
     assert_eq!(opts.fps, 120.0);
-    for method in 0..3u32 {
+    // spline, linear, pca, blend
+    for method in [0, 1, 2, 4u32] {
         let o = FillOptions { method, ..opts };
         let r = fill_ok(null_mut(), &p, &mask, frames, &o);
         for (k, m) in mask.iter().enumerate() {

@@ -32,6 +32,16 @@ pub const INTERNAL_PANIC: Status = 14;
 // ---------------------------------------------------------------------------------------------
 // The header's structs, as the C caller sees them.
 
+/// `mab_method_info`.
+#[repr(C)]
+pub struct MethodInfo {
+    pub value: u32,
+    pub name: *const std::ffi::c_char,
+    pub label: *const std::ffi::c_char,
+    pub description: *const std::ffi::c_char,
+    pub needs_model: u8,
+}
+
 #[repr(C)]
 #[derive(Copy, Clone, Debug, Default)]
 pub struct FillOptions {
