@@ -1,10 +1,12 @@
 """Headless batch repair of mocap takes.
 
     blender -b --factory-startup --python-exit-code 1 --python addon/mab_repair/batch.py -- \
-        --input PATH [PATH ...] --output DIR [--detect] [--method default|mab|spline|linear] \
+        --input PATH [PATH ...] --output DIR [--detect] [--method default|NAME] \
         [--format blend|bvh] [--overwrite] --report report.json
     python addon/mab_repair/batch.py --input ...        (a Python with the bpy wheel)
 
+NAME is one of libmab's fill methods (mab, blend, pca, spline, linear in this build; the
+library lists them); default is MAB with a trained default model, else spline.
 PATHs are .bvh, .fbx, .blend or .amc files (an AMC take reads the NN.asf beside it, through
 libmab), or folders searched (recursively) for them. A take is
 each armature with an action; each is repaired (its stored ranges, plus detected ones with
@@ -38,6 +40,17 @@ class _Parser(argparse.ArgumentParser):
         raise Usage(message)
 
 
+def _method_names():
+    """'default' and the library's fill methods (its registry, through native.methods());
+    None (any name) when the library cannot be loaded: the run then stops on that, named."""
+    from mab_repair import native
+
+    try:
+        return ("default", *(m["name"] for m in native.methods()))
+    except native.LibraryError:
+        return None
+
+
 def parse_args(argv):
     p = _Parser(prog="batch.py", description="Repair occluded mocap takes headless.")
     p.add_argument("--input", nargs="+", required=True, metavar="PATH",
@@ -45,7 +58,9 @@ def parse_args(argv):
     p.add_argument("--output", required=True, metavar="DIR", help="where repaired takes go")
     p.add_argument("--report", required=True, metavar="FILE", help="the JSON report to write")
     p.add_argument("--detect", action="store_true", help="detect occluded ranges first")
-    p.add_argument("--method", default="default", choices=("default", "mab", "spline", "linear"))
+    p.add_argument("--method", default="default", choices=_method_names(),
+                   help="default (MAB with a trained default model, else spline) or one of "
+                        "the library's methods")
     p.add_argument("--model", metavar="FILE", help="model file for --method mab")
     p.add_argument("--max-gap", type=int, default=0, metavar="N",
                    help="leave gaps longer than N frames (0: no limit)")

@@ -140,13 +140,22 @@ c_u8p = ctypes.POINTER(ctypes.c_uint8)
 c_i32p = ctypes.POINTER(ctypes.c_int32)
 c_charp = ctypes.c_char_p
 
-METHOD = {"spline": 0, "linear": 1, "pca": 2, "mab": 3}
 EDGE_FILL = 0
 RANGE_KIND = {0: "spike", 1: "frozen", 2: "bone_length"}
 STATUS_NO_DEFAULT_MODEL = 9
 STATUS_BUFFER_TOO_SMALL = 10
 STATUS_CANCELLED = 11
 ERR_LEN = 4096
+
+
+class MethodInfoC(ctypes.Structure):
+    _fields_ = [
+        ("value", ctypes.c_uint32),
+        ("name", ctypes.c_char_p),
+        ("label", ctypes.c_char_p),
+        ("description", ctypes.c_char_p),
+        ("needs_model", ctypes.c_uint8),
+    ]
 
 
 class FillOptions(ctypes.Structure):
@@ -272,6 +281,8 @@ _VPP = ctypes.POINTER(ctypes.c_void_p)
 _SIGNATURES = {
     "mab_version": ([], ctypes.c_char_p),
     "mab_status_name": ([ctypes.c_uint32], ctypes.c_char_p),
+    "mab_method_count": ([], c_size),
+    "mab_method_at": ([c_size, ctypes.POINTER(MethodInfoC), *_ERR], ctypes.c_uint32),
     "mab_skeleton_new": (
         [ctypes.POINTER(ctypes.c_char_p), c_size, c_i32p, c_size, c_f32p, c_size, c_f32p, c_size,
          c_f32p, c_size, _VPP, *_ERR], ctypes.c_uint32),
@@ -613,6 +624,26 @@ class Trainer:
             pass
 
 
+def methods():
+    """The library's fill methods in the order a menu lists them, each a dict with name,
+    label, description, value (its mab_method) and needs_model: the one list the panel, the
+    batch's --method and repair() use (the library's registry). Raises LibraryError when the
+    library cannot be loaded."""
+    cached = _state.get("methods")
+    if cached is not None:
+        return cached
+    lib = library()
+    out = []
+    for i in range(lib.mab_method_count()):
+        info = MethodInfoC()
+        _call("mab_method_at", i, ctypes.byref(info))
+        out.append({"name": info.name.decode(), "label": info.label.decode(),
+                    "description": info.description.decode(), "value": info.value,
+                    "needs_model": bool(info.needs_model)})
+    _state["methods"] = out
+    return out
+
+
 def default_model_available():
     """True when the library embeds a trained default model (then MAB is the default)."""
     if not available():
@@ -632,16 +663,18 @@ def repair(skeleton, rotations, root_translations, mask, *, fps, method="spline"
     mask (T, J) 1 = trusted. joint_map: {model joint: rig point name} or None (the library's
     built-in rules)."""
     T = rotations.shape[0]
-    if method not in METHOD:
-        raise MabError(3, "MAB_STATUS_INVALID_VALUE", f"unknown method {method!r}")
+    known = {m["name"]: m for m in methods()}
+    if method not in known:
+        raise MabError(3, "MAB_STATUS_INVALID_VALUE",
+                       f"unknown method {method!r} (this libmab has {', '.join(known)})")
     opts = RepairOptions()
     library().mab_repair_options_default(ctypes.byref(opts))
-    opts.fill.method = METHOD[method]
+    opts.fill.method = known[method]["value"]
     opts.fill.edge = EDGE_FILL
     opts.fill.max_gap = int(max_gap)
     opts.fill.fps = float(fps)
     opts.mask_descendants = 1 if mask_descendants else 0
-    mdl = model(model_path) if method == "mab" else None
+    mdl = model(model_path) if known[method]["needs_model"] else None
     with Skeleton(skeleton) as skel:
         rot = _f32(rotations)
         tr = _f32(root_translations)

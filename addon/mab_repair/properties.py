@@ -20,12 +20,30 @@ RANGE_KINDS = (
     ("bone_length", "Bone length", "The bone's length jumps away from its rest length"),
 )
 
-METHODS = (
-    ("default", "Default", "MAB when the library has a trained default model, Spline until then"),
-    ("mab", "MAB", "The learned filler (the library's default model, or the model file below)"),
-    ("spline", "Spline", "Cubic spline through the frames around each gap"),
-    ("linear", "Linear", "Straight lines between the frames around each gap"),
-)
+# The menu's number of each method, kept from the menus of earlier add-on versions so that a
+# scene saved with them keeps its choice (Blender stores an enum's number); methods added
+# since take 16 + their mab_method value.
+_SAVED_NUMBER = {"default": 0, "mab": 1, "spline": 2, "linear": 3}
+
+
+def _method_items():
+    """'Default', then the library's methods (native.methods(): the library's one registry);
+    only 'Default' when the library cannot be loaded (a repair then says why)."""
+    from . import native
+
+    items = [("default", "Default",
+              "MAB when the library has a trained default model, Spline until then", 0)]
+    try:
+        listed = native.methods()
+    except native.LibraryError:
+        listed = []
+    for m in listed:
+        items.append((m["name"], m["label"], m["description"],
+                      _SAVED_NUMBER.get(m["name"], 16 + m["value"])))
+    return tuple(items)
+
+
+METHODS = _method_items()
 
 
 def resolve_method(method):

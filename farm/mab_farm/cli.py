@@ -19,7 +19,6 @@ from .task import _write_json_atomic, run_take
 
 EXIT_OK, EXIT_SETUP, EXIT_FAILED, EXIT_INTERRUPTED = 0, 1, 2, 130
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-METHODS = ("linear", "spline", "pca", "blend", "mab")
 # `--dashboard auto` serves the dashboard for runs of at least this many takes.
 DASHBOARD_TAKES = 50
 
@@ -41,9 +40,9 @@ def parse_args(argv):
                    help="folder searched recursively for .bvh, .amc (with NN.asf) and .blend")
     r.add_argument("--out", required=True, metavar="OUT_DIR",
                    help="where repaired takes go, mirroring INPUT_DIR's folders")
-    r.add_argument("--method", default="spline", choices=METHODS,
-                   help="filler (default spline, as `mab repair`); .blend takes take "
-                        "linear, spline or mab")
+    r.add_argument("--method", default="spline", metavar="NAME",
+                   help="filler: one of `mab methods` (mab, blend, pca, spline, linear in "
+                        "this build); default spline, as `mab repair`")
     g = r.add_mutually_exclusive_group()
     g.add_argument("--detect", action="store_true",
                    help="find the ranges with the detectors (the default for .bvh/.amc)")
@@ -109,12 +108,34 @@ def _which(path):
     return shutil.which(path)
 
 
-def resolve_tools(args):
+def _check_method(method, mab):
+    """`method` must be one of the binary's (`mab methods --json`: the library's one registry,
+    which libmab and so the add-on's batch share). A binary too old to list them is left to
+    refuse a bad name itself, per take."""
+    import json
+    import subprocess
+
+    try:
+        listed = subprocess.run([mab, "methods", "--json"], capture_output=True, text=True,
+                                timeout=60)
+        names = [m["name"] for m in json.loads(listed.stdout)] if listed.returncode == 0 else None
+    except (OSError, ValueError, subprocess.TimeoutExpired):
+        names = None
+    if names is not None and method not in names:
+        raise Usage(f"--method {method}: not a method of {mab} (it has {', '.join(names)})")
+
+
+def _mab_binary(args):
     mab = _which(args.mab or os.environ.get("MAB_BIN")
                  or os.path.join(REPO, "target", "release", "mab"))
     if not mab:
         raise Usage("no mab binary: build it (cargo build --release -p mab-cli), or give "
                     "--mab PATH or $MAB_BIN")
+    return mab
+
+
+def resolve_tools(args):
+    mab = _mab_binary(args)
     blender = _which(args.blender or os.environ.get("MAB_BLENDER") or "blender")
     libmab = os.environ.get("MAB_LIBRARY") or os.path.join(REPO, "target", "release",
                                                             "libmab.so")
@@ -289,6 +310,7 @@ def _import_distributed_meanwhile():
 
 def run(args):
     out_dir = os.path.abspath(args.out)
+    _check_method(args.method, _mab_binary(args))
     if args.dry_run:
         tools = resolve_tools(args)
         plans = planner.build(args, tools)

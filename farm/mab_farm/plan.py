@@ -171,9 +171,6 @@ def build(args, tools):
             key_parts["detect"] = bool(args.detect)
             key_parts["model"] = (model_hash if model_hash != "embedded"
                                   else "embedded:" + tools.get("libmab_hash", ""))
-            if args.method in ("pca", "blend"):
-                plan.update(action="refuse", reason=f"--method {args.method} is not offered "
-                            "for .blend takes by the add-on (use linear, spline or mab)")
         spec["key"] = take_key(key_parts)
         if out in claimed:
             plan.update(action="refuse", reason=f"{claimed[out]} writes {out} too")

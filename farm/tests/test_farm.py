@@ -385,3 +385,27 @@ def test_a_run_killed_outright_loses_only_takes_in_flight(tmp_path):
     for t in takes:
         assert (out / t).read_bytes() == wants[t], t
     assert no_temporaries(out) == []
+
+
+def test_methods_are_the_binarys(tmp_path):
+    """--method takes what `mab methods --json` lists (the library's one registry) and
+    refuses anything else before a run starts."""
+    env = farm_env()
+    inp = tmp_path / "shoot"
+    inp.mkdir()
+    os.symlink(data("cmu/bvh/39_05_1.bvh"), inp / "39_05_1.bvh")
+    listed = json.loads(subprocess.run([MAB, "methods", "--json"], capture_output=True,
+                                       text=True, check=True).stdout)
+    names = [m["name"] for m in listed]
+    assert {"mab", "blend", "pca", "spline", "linear"} <= set(names)
+    for m in names:
+        dry = subprocess.run(farm_cmd("repair", str(inp), "--out", str(tmp_path / "out"),
+                                      "--method", m, "--dry-run"),
+                             capture_output=True, text=True, env=env, timeout=120)
+        assert dry.returncode == 0 and "1 to run" in dry.stdout, dry.stdout + dry.stderr
+    bad = subprocess.run(farm_cmd("repair", str(inp), "--out", str(tmp_path / "out"),
+                                  "--method", "cubic"),
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert bad.returncode == 1, bad.stdout + bad.stderr
+    assert "--method cubic" in bad.stderr and "blend" in bad.stderr, bad.stderr
+    assert not (tmp_path / "out").exists()

@@ -40,3 +40,27 @@ def test_batch_default_method_says_what_it_used(tmp_path, lib):
     assert r["method"] == "default" and r["method_used"] == expected
     assert [t["method"] for t in r["takes"]] == [expected]
     assert ("no trained default model" in proc.stdout) == (expected == "spline")
+
+
+def test_the_menu_and_the_batch_offer_the_librarys_methods(tmp_path, lib):
+    listed = [m["name"] for m in native.methods()]
+    assert {"mab", "blend", "pca", "spline", "linear"} <= set(listed), listed
+    items = MAB_PG_settings.bl_rna.properties["method"].enum_items
+    assert [i.identifier for i in items] == ["default", *listed]
+    # A scene saved by an add-on with the four-item menu keeps its choice.
+    numbers = {i.identifier: i.value for i in items}
+    assert [numbers[n] for n in ("default", "mab", "spline", "linear")] == [0, 1, 2, 3]
+    assert len(set(numbers.values())) == len(numbers)
+    for m in listed:
+        args = batch.parse_args(["--input", "x", "--output", "y", "--report", "z",
+                                 "--method", m])
+        assert args.method == m
+    # The classical methods the old menu lacked repair a real take.
+    for method in ("blend", "pca"):
+        (tmp_path / method).mkdir()
+        obj, record = open_fixture("walk_08_01", tmp_path / method)
+        mark_truth_ranges(obj, record)
+        obj.mab.method = method
+        res = core.repair(bpy.context.scene, obj, keep_original=False,
+                          report=lambda lvl, msg: None)
+        assert res.method == method and res.frames_filled > 0, res
