@@ -868,6 +868,27 @@ impl InplaceOp1 for BiasAct<'_> {
     }
 }
 
+/// A batched product `a (N, m, k) × b (N, k, n)` with the batch split over the rayon
+/// threads: candle runs the batch of a product one matrix after another, and the attention's
+/// matrices (64 × 128 × 64 per window and head) are too small for one product to spread over
+/// threads by itself. Each matrix is computed exactly as in `a.matmul(b)`.
+fn par_bmm(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    let n = a.dim(0)?;
+    let parts = rayon::current_num_threads().min(n);
+    if parts <= 1 {
+        return a.matmul(b);
+    }
+    let chunk = n.div_ceil(parts);
+    let outs: Vec<Tensor> = (0..n.div_ceil(chunk))
+        .into_par_iter()
+        .map(|i| {
+            let (start, len) = (i * chunk, chunk.min(n - i * chunk));
+            a.narrow(0, start, len)?.matmul(&b.narrow(0, start, len)?)
+        })
+        .collect::<candle_core::Result<_>>()?;
+    Tensor::cat(&outs, 0)
+}
+
 /// Softmax over rows of `width`, in place (the attention scores).
 struct SoftmaxRows {
     width: usize,
@@ -1386,9 +1407,9 @@ impl NetOp {
         let v = split(wv, &hw.qkv_b[2 * dim..3 * dim], 1.0)?;
         let square = 2.0 * nf * (dim * dim) as f64;
         marks.mark("fwd attention q, k, v", 3.0 * square);
-        let p = q.matmul(&k.t()?)?;
+        let p = par_bmm(&q, &k.t()?)?;
         p.inplace_op1(&SoftmaxRows { width: t })?;
-        let o = p.matmul(&v)?;
+        let o = par_bmm(&p, &v)?;
         let core = 2.0 * 2.0 * nf * (t * dim) as f64;
         marks.mark("fwd attention scores, softmax, values", core);
         let om = read(&o, |o| {
@@ -1558,21 +1579,25 @@ impl NetOp {
         marks.mark("bwd attention output", 4.0 * nf * (dim * dim) as f64);
         let (nh, hd) = (cfg.attention_heads, cfg.head_dim);
         let scale = 1.0 / (hd as f32).sqrt();
+        // (N, D) rows `b·T + t` -> (B·heads, T, d), a window at a time.
         let d_o = read(&dom, |s| {
             let mut o = vec![0f32; n * dim];
-            for r in 0..n {
-                let (bi, ti) = (r / t, r % t);
-                for hh in 0..nh {
-                    let dst = ((bi * nh + hh) * t + ti) * hd;
-                    o[dst..dst + hd]
-                        .copy_from_slice(&s[r * dim + hh * hd..r * dim + (hh + 1) * hd]);
-                }
-            }
+            o.par_chunks_mut(t * dim)
+                .zip(s.par_chunks(t * dim))
+                .for_each(|(o, s)| {
+                    for ti in 0..t {
+                        for hh in 0..nh {
+                            let dst = (hh * t + ti) * hd;
+                            let src = ti * dim + hh * hd;
+                            o[dst..dst + hd].copy_from_slice(&s[src..src + hd]);
+                        }
+                    }
+                });
             o
         })?;
         let d_o = cpu_tensor(d_o, (b * nh, t, hd))?;
-        let dp = d_o.matmul(&tape.trunk.v.t()?)?;
-        let dv = tape.trunk.p.t()?.matmul(&d_o)?;
+        let dp = par_bmm(&d_o, &tape.trunk.v.t()?)?;
+        let dv = par_bmm(&tape.trunk.p.t()?, &d_o)?;
         let ds = read(&dp, |dp| {
             read(&tape.trunk.p, |p| {
                 let mut ds = vec![0f32; dp.len()];
@@ -1589,8 +1614,8 @@ impl NetOp {
             })
         })??;
         let ds = cpu_tensor(ds, (b * nh, t, t))?;
-        let dq = ds.matmul(&tape.trunk.k)?;
-        let dk = ds.t()?.matmul(&tape.trunk.q)?;
+        let dq = par_bmm(&ds, &tape.trunk.k)?;
+        let dk = par_bmm(&ds.t()?, &tape.trunk.q)?;
         marks.mark(
             "bwd attention scores, softmax, values",
             4.0 * 2.0 * nf * (t * dim) as f64,
@@ -1599,18 +1624,21 @@ impl NetOp {
             read(&dk, |dk| {
                 read(&dv, |dv| {
                     let mut out = vec![0f32; n * 3 * dim];
-                    for (r, row) in out.chunks_exact_mut(3 * dim).enumerate() {
-                        let (bi, ti) = (r / t, r % t);
-                        for hh in 0..nh {
-                            let src = ((bi * nh + hh) * t + ti) * hd;
-                            for e in 0..hd {
-                                let j = hh * hd + e;
-                                row[j] = dq[src + e] * scale;
-                                row[dim + j] = dk[src + e];
-                                row[2 * dim + j] = dv[src + e];
+                    out.par_chunks_mut(3 * dim)
+                        .enumerate()
+                        .with_min_len(t)
+                        .for_each(|(r, row)| {
+                            let (bi, ti) = (r / t, r % t);
+                            for hh in 0..nh {
+                                let src = ((bi * nh + hh) * t + ti) * hd;
+                                for e in 0..hd {
+                                    let j = hh * hd + e;
+                                    row[j] = dq[src + e] * scale;
+                                    row[dim + j] = dk[src + e];
+                                    row[2 * dim + j] = dv[src + e];
+                                }
                             }
-                        }
-                    }
+                        });
                     out
                 })
             })

@@ -685,39 +685,6 @@ fn the_method_listing_is_the_registry_and_the_header() {
     assert!(e.text().contains("past the end"), "{}", e.text());
     assert!(info.name.is_null(), "nothing written on failure");
     assert_eq!(unsafe { at(0, null_mut(), e.p(), e.len()) }, NULL_ARGUMENT);
-    // An unknown method value is refused with the list.
-    let p = take(100);
-    let mask = gap_mask(100, 40..50);
-    let o = FillOptions {
-        method: 7,
-        ..fill_defaults()
-    };
-    let fill = f!(mab_fill: fn(H, *const f32, usize, *const u8, usize, usize, usize, *const i32, usize, *const FillOptions, *mut f32, usize, *mut u8, usize, *mut f32, usize, *mut c_char, usize) -> Status);
-    let mut out = vec![0f32; p.len()];
-    let s = unsafe {
-        fill(
-            null_mut(),
-            p.as_ptr(),
-            p.len(),
-            mask.as_ptr(),
-            mask.len(),
-            100,
-            31,
-            null(),
-            0,
-            &o,
-            out.as_mut_ptr(),
-            out.len(),
-            null_mut(),
-            0,
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, INVALID_VALUE);
-    assert!(e.text().contains("4 blend"), "{}", e.text());
 }
 
 #[test]
@@ -1067,6 +1034,8 @@ fn fill_misuse() {
         ),
         INVALID_VALUE
     );
+    // The message lists the methods (the registry's, by value).
+    assert!(e.text().contains("3 mab, 4 blend"), "{}", e.text());
     let bad_edge = FillOptions { edge: 5, ..opts };
     assert_eq!(
         call(pp, pl, mp, ml, frames, &bad_edge, opp, opl, ofp, ofl, &mut e),
