@@ -161,8 +161,10 @@ impl Filler {
             Filler::Classical {
                 method, keep_bones, ..
             } => {
-                let mut out =
-                    fill::fill(*method, positions, mask, opts).map_err(|e| e.to_string())?;
+                let kind = Kind::Classical(*method);
+                let none = InferOptions::default();
+                let mut out = methods::fill(kind, None, positions, mask, opts, fps, &none)
+                    .map_err(|e| e.to_string())?;
                 if *keep_bones {
                     let parents = match &opts.parents {
                         Some(p) => p.clone(),
@@ -191,10 +193,16 @@ impl Filler {
                     prior_beyond_window: !*raw,
                     ..InferOptions::default()
                 };
-                let (out, _) =
-                    mab_model::infer::fill_with(model, positions, mask, fps, &opts_infer)
-                        .map_err(|e| e.to_string())?;
-                Ok(open_long_gaps(out, mask, opts.max_gap))
+                methods::fill(
+                    Kind::Network,
+                    Some(model),
+                    positions,
+                    mask,
+                    opts,
+                    fps,
+                    &opts_infer,
+                )
+                .map_err(|e| e.to_string())
             }
         }
     }
@@ -208,25 +216,4 @@ fn unfilled(filled: &Mask) -> Mask {
         *o = !*o;
     }
     m
-}
-
-/// The classical fillers' rule for the network's output: gaps longer than `max_gap` (when it
-/// is not 0) are left open (NaN, unmarked).
-fn open_long_gaps(mut positions: Positions, mask: &Mask, max_gap: usize) -> Filled {
-    let mut filled = mask.clone();
-    filled.data.fill(false);
-    for p in 0..mask.points {
-        for (first, last) in mask.gaps(p) {
-            let open = max_gap > 0 && last - first + 1 > max_gap;
-            for f in first..=last {
-                if open {
-                    let i = (f * positions.points + p) * 3;
-                    positions.data[i..i + 3].fill(f64::NAN);
-                } else {
-                    filled.set(f, p, true);
-                }
-            }
-        }
-    }
-    Filled { positions, filled }
 }

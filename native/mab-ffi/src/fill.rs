@@ -4,7 +4,7 @@
 use crate::model::mab_model;
 use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Out, Res, Value};
 use ::mab_model::methods::{self, Kind};
-use ::mab_motion::fill::{self, FillOptions, Filled, Method};
+use ::mab_motion::fill::{FillOptions, Filled, Method};
 use ::mab_motion::repair::{open_gaps, EdgePolicy};
 use ::mab_motion::{Mask, Positions};
 use std::ffi::c_char;
@@ -204,19 +204,6 @@ fn required(model: Option<&mab_model>) -> Res<&mab_model> {
     })
 }
 
-/// The network's output as a fill: it fills every missing entry.
-fn network_filled(out: Positions, mask: &Mask) -> Res<Filled> {
-    let filled = Mask::from_vec(
-        mask.frames,
-        mask.points,
-        mask.data.iter().map(|o| !o).collect(),
-    )?;
-    Ok(Filled {
-        positions: out,
-        filled,
-    })
-}
-
 /// One fill by `method`, with gaps reopened per the settings.
 pub(crate) fn fill_once(
     model: Option<&mab_model>,
@@ -226,20 +213,16 @@ pub(crate) fn fill_once(
     mask: &Mask,
     parents: Option<&[Option<usize>]>,
 ) -> Res<Filled> {
-    let mut filled = match method {
-        Kind::Network => {
-            let model = required(model)?;
-            let out = ::mab_model::infer::fill(&model.loaded, positions, mask, s.fps)?;
-            network_filled(out, mask)?
-        }
-        Kind::Classical(method) => {
-            let opts = FillOptions {
-                max_gap: 0,
-                parents: parents.map(|p| p.to_vec()),
-            };
-            fill::fill(method, positions, mask, &opts)?
-        }
+    let model = match method {
+        Kind::Network => Some(&required(model)?.loaded),
+        Kind::Classical(_) => None,
     };
+    let opts = FillOptions {
+        max_gap: 0,
+        parents: parents.map(|p| p.to_vec()),
+    };
+    let infer = ::mab_model::infer::InferOptions::default();
+    let mut filled = methods::fill(method, model, positions, mask, &opts, s.fps, &infer)?;
     open_gaps(&mut filled, mask, s.max_gap, s.edge);
     Ok(filled)
 }
@@ -273,7 +256,7 @@ pub(crate) fn fill_with_spread(
             s.passes,
             CONFIDENCE_SEED,
         )?;
-        let mut filled = network_filled(out, mask)?;
+        let mut filled = methods::network_filled(out, mask);
         open_gaps(&mut filled, mask, s.max_gap, s.edge);
         return Ok((filled, Some(spread)));
     }

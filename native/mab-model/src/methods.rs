@@ -7,6 +7,12 @@
 //! variant and dispatch arm) and one line here; a test fails while a `Method` has no line.
 
 use mab_motion::fill::Method;
+#[cfg(feature = "network")]
+use mab_motion::{
+    fill::{FillOptions, Filled},
+    repair::{open_gaps, EdgePolicy},
+    Mask, Positions,
+};
 
 /// How a method fills.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
@@ -94,6 +100,44 @@ pub fn names_list() -> String {
         Some((last, rest)) if !rest.is_empty() => format!("{} or {last}", rest.join(", ")),
         _ => names.join(""),
     }
+}
+
+/// Fills the missing entries of `positions` (captured at `fps`) by `kind`: the one dispatch
+/// the command line and the C ABI share. The network needs `model`, runs under `infer` and
+/// fills every missing entry; gaps longer than `opts.max_gap` (0 = no limit) are left open
+/// (NaN, unmarked) by every method.
+#[cfg(feature = "network")]
+pub fn fill(
+    kind: Kind,
+    model: Option<&crate::infer::LoadedModel>,
+    positions: &Positions,
+    mask: &Mask,
+    opts: &FillOptions,
+    fps: f64,
+    infer: &crate::infer::InferOptions,
+) -> crate::error::Result<Filled> {
+    match kind {
+        Kind::Classical(method) => Ok(mab_motion::fill::fill(method, positions, mask, opts)?),
+        Kind::Network => {
+            let model = model.ok_or_else(|| {
+                crate::error::Error::Invalid("the network (method mab) needs a model".into())
+            })?;
+            let (out, _) = crate::infer::fill_with(model, positions, mask, fps, infer)?;
+            let mut filled = network_filled(out, mask);
+            open_gaps(&mut filled, mask, opts.max_gap, EdgePolicy::Fill);
+            Ok(filled)
+        }
+    }
+}
+
+/// The network's output as a fill: it writes every missing entry.
+#[cfg(feature = "network")]
+pub fn network_filled(positions: Positions, mask: &Mask) -> Filled {
+    let mut filled = mask.clone();
+    for o in filled.data.iter_mut() {
+        *o = !*o;
+    }
+    Filled { positions, filled }
 }
 
 #[cfg(test)]
