@@ -2,7 +2,7 @@
 native/mab-model/examples/parity_dump.rs ran in candle, and compares every tensor.
 
 For each configuration in the dump (`default`, the shipped network; `small`):
-  * forward: the network written from `Mab::forward_reference` (src/network.rs, attention.rs,
+  * forward: the network written from `Mab::forward_reference` (src/network/mod.rs, attention.rs,
     bilstm.rs) as explicit tensor ops, on the dumped weights and batch, in float64;
   * loss: `train::loss` (src/train.rs) on the dumped constants (scale, centre, output gain,
     loss scales, bones, parents), float64;
@@ -64,13 +64,13 @@ def activation(cfg):
         return torch.tanh
     if isinstance(a, dict) and "leaky_relu" in a:
         slope = float(a["leaky_relu"]["slope"])
-        # network.rs: max(x, slope·x) for a slope in [0, 1] (the same function as LeakyReLU).
+        # network/mod.rs: max(x, slope·x) for a slope in [0, 1] (the same function as LeakyReLU).
         return lambda x: torch.maximum(x, x * slope)
     raise ValueError(f"unknown activation {a!r}")
 
 
 def sinusoidal(t, dim):
-    """network.rs's sinusoidal_values: sin in channel 2i, cos in 2i + 1, computed in f64 and
+    """network/mod.rs's sinusoidal_values: sin in channel 2i, cos in 2i + 1, computed in f64 and
     stored as f32 (the network's constant), returned as float64."""
     pe = np.zeros((t, dim), dtype=np.float64)
     for i in range(dim // 2):

@@ -1,7 +1,7 @@
 """The PyTorch half of bench/speed: the MAB network of native/mab-model (Config::default) built
 from stock PyTorch modules, timed on the same shapes as benches/torch_compare.rs.
 
-Layers, as src/config.rs and src/network.rs have them:
+Layers, as src/config.rs and src/network/ have them:
   [x | mask] (B, T, 186) -> Linear 256 -> LeakyReLU(0.01) -> Linear 512 -> LeakyReLU
     -> Linear 512 -> LeakyReLU -> + sinusoidal positions (T, 512)
     -> x + MultiheadAttention(512, 4 heads)(x, x, x)
