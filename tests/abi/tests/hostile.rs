@@ -1047,13 +1047,7 @@ fn small_null_pointers() {
         )
     });
     export!("mab_method_at", OK, [], |n, e, el| unsafe {
-        let mut info = MethodInfo {
-            value: 0,
-            name: null(),
-            label: null(),
-            description: null(),
-            needs_model: 0,
-        };
+        let mut info = MethodInfo::default();
         f!(mab_method_at: fn(usize, *mut MethodInfo, *mut c_char, usize) -> Status)(
             0,
             n.m("out", &mut info),

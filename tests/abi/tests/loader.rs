@@ -635,10 +635,8 @@ fn the_method_listing_is_the_registry_and_the_header() {
     for (i, want) in mab_model::methods::METHODS.iter().enumerate() {
         let mut info = MethodInfo {
             value: 99,
-            name: null(),
-            label: null(),
-            description: null(),
             needs_model: 9,
+            ..MethodInfo::default()
         };
         let mut e = Err::new();
         assert_eq!(
@@ -673,13 +671,7 @@ fn the_method_listing_is_the_registry_and_the_header() {
             "{c} is not listed"
         );
     }
-    let mut info = MethodInfo {
-        value: 0,
-        name: null(),
-        label: null(),
-        description: null(),
-        needs_model: 0,
-    };
+    let mut info = MethodInfo::default();
     let mut e = Err::new();
     assert_eq!(unsafe { at(n, &mut info, e.p(), e.len()) }, INVALID_VALUE);
     assert!(e.text().contains("past the end"), "{}", e.text());

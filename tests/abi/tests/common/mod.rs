@@ -42,6 +42,18 @@ pub struct MethodInfo {
     pub needs_model: u8,
 }
 
+impl Default for MethodInfo {
+    fn default() -> Self {
+        MethodInfo {
+            value: 0,
+            name: std::ptr::null(),
+            label: std::ptr::null(),
+            description: std::ptr::null(),
+            needs_model: 0,
+        }
+    }
+}
+
 #[repr(C)]
 #[derive(Copy, Clone, Debug, Default)]
 pub struct FillOptions {
