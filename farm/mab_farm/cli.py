@@ -275,7 +275,7 @@ def _start_client(args, takes):
     # the same run is only slower.)
     if getattr(distributed.utils, "_forkserver_preload_set", None) is False:
         distributed.utils._forkserver_preload_set = True
-    n = args.workers or os.cpu_count() or 1
+    n = _local_workers(args)
     # Ctrl-C in a terminal reaches the whole process group: the workers (and their tools)
     # start with SIGINT ignored, so the client alone handles it and closes the cluster in
     # order (a worker's tool then dies with its worker, see task._die_with_worker).
@@ -289,11 +289,14 @@ def _start_client(args, takes):
     return Client(cluster), cluster
 
 
+def _local_workers(args):
+    return args.workers or os.cpu_count() or 1
+
+
 def _local_tool_threads(args):
     """Threads for each local worker's tool: the cores shared among the workers (the tools
     would otherwise each start one thread per core and fight over them)."""
-    n = args.workers or os.cpu_count() or 1
-    return max(1, (os.cpu_count() or 1) // n)
+    return max(1, (os.cpu_count() or 1) // _local_workers(args))
 
 
 def _import_distributed_meanwhile():

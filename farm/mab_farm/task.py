@@ -20,6 +20,7 @@ import hashlib
 import json
 import os
 import re
+import select
 import shutil
 import socket
 import subprocess
@@ -157,11 +158,11 @@ class _BatchTool:
     parent-death signal); a tool that died, timed out or hung is replaced at the next take."""
 
     def __init__(self, mab, env):
-        self.mab, self.env = mab, env
         self.stderr = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(_die_with_worker([mab, "batch"]), stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=self.stderr, env=env)
         self.answered = 0
+        self.timed_out = False
 
     def alive(self):
         return self.proc.poll() is None
@@ -182,9 +183,7 @@ class _BatchTool:
 
     def run(self, args, timeout):
         """(answer dict or None, stderr text, why None): None when the tool ended or timed out
-        without answering."""
-        import select
-
+        (then `timed_out`, and the tool is closed) without answering."""
         try:
             self.proc.stdin.write((json.dumps(args) + "\n").encode())
             self.proc.stdin.flush()
@@ -199,6 +198,7 @@ class _BatchTool:
             ready, _, _ = select.select([fd], [], [], wait)
             if not ready:
                 self.close()
+                self.timed_out = True
                 return None, "", f"timed out after {timeout} s"
             chunk = os.read(fd, 1 << 16)
             if not chunk:
@@ -213,18 +213,27 @@ class _BatchTool:
 
 
 # Per worker thread (a worker may run several takes at once on a --scheduler's cluster):
-# the tool of each (binary, environment) it has used.
+# the tool of each (binary, extra environment) it has used.
 _TOOLS = threading.local()
 
 
-def _tool(mab, env):
+def _environment(extra):
+    """This process's environment with `extra` (a dict) set; None (inherit) without extra."""
+    if not extra:
+        return None
+    env = dict(os.environ)
+    env.update(extra)
+    return env
+
+
+def _tool(mab, extra):
     tools = _TOOLS.__dict__.setdefault("by_key", {})
-    key = (mab, json.dumps(env, sort_keys=True) if env else None)
+    key = (mab, tuple(sorted((extra or {}).items())))
     tool = tools.get(key)
     if tool is None or not tool.alive():
         if tool is not None:
             tool.close()
-        tool = tools[key] = _BatchTool(mab, env)
+        tool = tools[key] = _BatchTool(mab, _environment(extra))
     return tool
 
 
@@ -232,12 +241,13 @@ def _tool(mab, env):
 _NO_BATCH = set()
 
 
-def _run_batched(cmd, env, timeout, log_path):
-    """`cmd` (a `mab repair ...` command) run as one job of this thread's `mab batch`, logged
-    as `_run` logs a command: (exit status, stdout, stderr) as the command alone gives them."""
+def _run_batched(cmd, extra_env, timeout, log_path):
+    """`cmd` (a `mab repair ...` command) run as one job of this thread's `mab batch`, with
+    `extra_env` set, logged as `_run` logs a command: (exit status, stdout, stderr) as the
+    command alone gives them."""
     if cmd[0] in _NO_BATCH:
-        return _run(cmd, env, timeout, log_path)
-    tool = _tool(cmd[0], env)
+        return _run(cmd, _environment(extra_env), timeout, log_path)
+    tool = _tool(cmd[0], extra_env)
     first = tool.answered == 0
     _log(log_path, "$ " + " ".join(cmd) + f"   (as a job of mab batch, pid {tool.proc.pid}, "
                    f"job {tool.answered + 1})")
@@ -245,13 +255,13 @@ def _run_batched(cmd, env, timeout, log_path):
     if answer is None and first and "unrecognized subcommand" in stderr:
         _NO_BATCH.add(cmd[0])
         _log(log_path, f"{cmd[0]} has no `batch` command: running the take on its own")
-        return _run(cmd, env, timeout, log_path)
-    if answer is None and not why.startswith("timed out"):
+        return _run(cmd, _environment(extra_env), timeout, log_path)
+    if answer is None and not tool.timed_out:
         # The tool ended without answering: killed from outside, perhaps before the take was
         # even sent (a death not yet reaped looks alive), or by the take itself. Once more on
         # a fresh tool; a take that kills its tool fails the second time.
         _log(log_path, f"{why}\n--- stderr\n{stderr}--- once more, on a new tool")
-        tool = _tool(cmd[0], env)
+        tool = _tool(cmd[0], extra_env)
         _log(log_path, f"(mab batch, pid {tool.proc.pid}, job {tool.answered + 1})")
         answer, stderr, why = tool.run(cmd[1:], timeout)
     if answer is None:
@@ -285,12 +295,9 @@ def _repair_mab(spec, entry, log_path):
         cmd += ["--max-gap", str(spec["max_gap"])]
     if spec.get("edge"):
         cmd += ["--edge", spec["edge"]]
-    env = None
-    if spec.get("tool_env"):
-        env = dict(os.environ)
-        env.update(spec["tool_env"])
     try:
-        rc, stdout, stderr = _run_batched(cmd, env, spec.get("timeout"), log_path)
+        rc, stdout, stderr = _run_batched(cmd, spec.get("tool_env"), spec.get("timeout"),
+                                          log_path)
         if rc != 0:
             entry["error"] = _last_error_line(stderr, stdout)
             if os.path.exists(tmp_out):
@@ -328,9 +335,8 @@ def _repair_blend(spec, entry, log_path):
             cmd += ["--model", spec["model"]]
         if spec.get("max_gap"):
             cmd += ["--max-gap", str(spec["max_gap"])]
-        env = dict(os.environ)
-        env.update(spec.get("env_extra") or {})
-        env["BLENDER_USER_RESOURCES"] = os.path.join(work, "user")
+        env = _environment({**(spec.get("env_extra") or {}),
+                            "BLENDER_USER_RESOURCES": os.path.join(work, "user")})
         rc, stdout, stderr = _run(cmd, env, spec.get("timeout"), log_path)
         if not os.path.isfile(report):
             entry["error"] = "blender wrote no report: " + _last_error_line(stderr, stdout)

@@ -75,17 +75,16 @@ pub fn parse(bytes: &[u8]) -> Result<NpyArray, String> {
     if bytes.len() < 6 || &bytes[..6] != b"\x93NUMPY" {
         return Err("not a .npy file (bad magic)".into());
     }
-    let found = match as_type(bytes, NpyData::F32)? {
-        Some(a) => Some(a),
-        None => match as_type(bytes, NpyData::F64)? {
-            Some(a) => Some(a),
-            None => match as_type(bytes, NpyData::U8)? {
-                Some(a) => Some(a),
-                None => as_type(bytes, NpyData::Bool)?,
-            },
-        },
-    };
-    found.ok_or_else(|| {
+    if let Some(a) = as_type(bytes, NpyData::F32)? {
+        return Ok(a);
+    }
+    if let Some(a) = as_type(bytes, NpyData::F64)? {
+        return Ok(a);
+    }
+    if let Some(a) = as_type(bytes, NpyData::U8)? {
+        return Ok(a);
+    }
+    as_type(bytes, NpyData::Bool)?.ok_or_else(|| {
         "the dtype is not supported (use float32/float64 positions and uint8/bool masks)".into()
     })
 }
