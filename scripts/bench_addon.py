@@ -1,11 +1,13 @@
 """End-to-end repair benchmark of the Blender add-on: one 31-bone x 10,000-frame action.
 
     .venv-bpy50/bin/python scripts/bench_addon.py [--frames 10000] [--method default]
-        [--repeat 3] [--json OUT.json] [--addon DIR]
+        [--repeat 3] [--json OUT.json] [--addon DIR] [--installed-library]
     blender -b --factory-startup --python scripts/bench_addon.py -- [same options]
 
 --addon names the folder holding the mab_repair package to measure (default: this tree's
 addon/), so two versions of the add-on can be timed on the same machine at the same time.
+The library timed is this tree's release build (`cargo build --release -p mab-ffi` runs
+first), or MAB_LIBRARY when set; --installed-library times the one the add-on finds itself.
 
 The action is real CMU motion: the cgspeed BVH clips that share one skeleton (the
 MotionBuilder-named ones), imported with Blender's importer and laid end to end until the
@@ -22,6 +24,8 @@ import argparse
 import glob
 import json
 import os
+import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -33,6 +37,24 @@ ADDON = os.path.join(ROOT, "addon")
 if "--addon" in ARGV:
     ADDON = os.path.abspath(ARGV[ARGV.index("--addon") + 1])
 sys.path.insert(0, ADDON)
+
+
+def release_library():
+    """The library to time: MAB_LIBRARY when set, else this tree's release build, made up to
+    date first. The add-on's own lib/ copy is whatever built it last, often the test suite's
+    build with debug assertions and overflow checks (scripts/test_blender.sh), which runs the
+    network about twice as slowly: not what a user installs."""
+    if os.environ.get("MAB_LIBRARY") or "--installed-library" in ARGV:
+        return
+    if shutil.which("cargo") and os.path.exists(os.path.join(ROOT, "Cargo.toml")):
+        subprocess.run(["cargo", "build", "--release", "--quiet", "-p", "mab-ffi"],
+                       cwd=ROOT, check=True)
+    lib = os.path.join(ROOT, "target", "release", "libmab.so")
+    if os.path.exists(lib):
+        os.environ["MAB_LIBRARY"] = lib
+
+
+release_library()
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
@@ -110,6 +132,9 @@ def main(argv):
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--json")
     p.add_argument("--addon", help="folder holding the mab_repair package to measure")
+    p.add_argument("--installed-library", action="store_true",
+                   help="time the library the add-on finds itself (its lib/ copy) instead of "
+                        "this tree's release build")
     args = p.parse_args(argv)
     if not native.available():
         sys.exit(native.load_error())
@@ -118,7 +143,7 @@ def main(argv):
     t = time.perf_counter()
     obj = build_action(args.frames)
     print(f"built a {len(obj.data.bones)}-bone x {args.frames}-frame action in "
-          f"{time.perf_counter() - t:.1f} s", flush=True)
+          f"{time.perf_counter() - t:.1f} s; library {native.library_path()}", flush=True)
     runs = []
     original = obj.animation_data.action
     for i in range(args.repeat):
