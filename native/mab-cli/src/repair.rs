@@ -9,7 +9,7 @@ use mab_motion::detect::{self, DetectOptions};
 use mab_motion::fill::FillOptions;
 use mab_motion::kinematics::{self, Pose};
 use mab_motion::repair::{self as rep, EdgePolicy, RepairOptions};
-use mab_motion::skeleton::{Clip, PointKind, Skeleton, SourceFormat};
+use mab_motion::skeleton::{Clip, Skeleton, SourceFormat};
 use mab_motion::{bvh, io, Mask};
 use serde_json::{json, Value};
 use std::io::Write;
@@ -116,38 +116,21 @@ fn read_ranges(path: &Path, skel: &Skeleton, frames: usize) -> Result<Vec<Marked
     Ok(out)
 }
 
-/// Detected ranges, each on the bone whose rotation moves the suspicious point directly (an
-/// end point's own joint; a joint origin's parent).
+/// Detected ranges: `mab_motion::detect::detect_take` (the detection libmab's
+/// `mab_detect_poses` runs for the Blender add-on), every key of a take file present.
 fn detected(skel: &Skeleton, poses: &[Pose], fps: f64) -> Result<Vec<Marked>, String> {
-    let positions = kinematics::forward_poses(skel, poses).map_err(|e| e.to_string())?;
-    let points = skel.points();
-    let parents: Vec<Option<usize>> = points.iter().map(|p| p.parent).collect();
-    let found = detect::detect(&positions, None, &parents, fps, &DetectOptions::default())
+    let found = detect::detect_take(skel, poses, None, fps, &DetectOptions::default())
         .map_err(|e| e.to_string())?;
-    let mut out: Vec<Marked> = Vec::new();
-    for m in found.into_iter().filter_map(|r| {
-        let p = points.get(r.point)?;
-        let joint = match p.kind {
-            PointKind::End => p.joint,
-            PointKind::Origin => skel.joints[p.joint].parent.unwrap_or(p.joint),
-        };
-        Some(Marked {
-            bone: skel.joints[joint].name.clone(),
+    Ok(found
+        .into_iter()
+        .map(|r| Marked {
+            bone: skel.joints[r.joint].name.clone(),
             first: r.first,
             last: r.last,
             kind: r.kind.name().to_string(),
             score: r.score,
         })
-    }) {
-        // Two points moved by one bone (a joint origin and its End Site) give one range.
-        if !out
-            .iter()
-            .any(|o| o.bone == m.bone && o.first == m.first && o.last == m.last && o.kind == m.kind)
-        {
-            out.push(m);
-        }
-    }
-    Ok(out)
+        .collect())
 }
 
 /// Channel values of the repaired poses: frames and joints the repair did not touch keep the

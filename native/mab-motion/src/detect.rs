@@ -22,7 +22,13 @@
 //! one point and kind merge, and a range's score is the largest score inside it (z-score for
 //! spikes, the neighbours' mean speed over the point's for frozen points, the relative
 //! deviation for bone lengths).
+//!
+//! [`detect_take`] is the detection of a take in rotation form, the one use case that
+//! `mab repair --detect` and libmab's `mab_detect_poses` (the Blender add-on's Detect) share:
+//! positions by forward kinematics, the rules of which points count, and ranges on bones.
 
+use crate::kinematics::{self, Forward, Pose, PoseSource};
+use crate::skeleton::{PointKind, Skeleton};
 use crate::{Error, Mask, Positions, Result};
 use std::fmt;
 
@@ -193,6 +199,145 @@ pub fn detect(
             .then(a.last.cmp(&b.last))
     });
     Ok(out)
+}
+
+/// One suspicious range of a take, on the bone (joint) whose rotation moves the point that
+/// looks wrong: `joint` in frames `first..=last`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BoneRange {
+    pub joint: usize,
+    pub first: usize,
+    pub last: usize,
+    pub kind: Kind,
+    pub score: f64,
+}
+
+/// Points nearer their parent point than this at rest (metres) sit on it: the zeroed offsets
+/// of cgspeed files. Such a point repeats its parent and measures nothing of its own.
+const ON_PARENT: f64 = 1e-6;
+
+/// The joint whose rotation moves each of the skeleton's points: an end point's own joint, a
+/// joint origin's parent (the root's origin: the root, by its translation).
+pub fn moving_joints(skel: &Skeleton) -> Vec<usize> {
+    skel.points()
+        .iter()
+        .map(|p| match p.kind {
+            PointKind::End => p.joint,
+            PointKind::Origin => skel.joints[p.joint].parent.unwrap_or(p.joint),
+        })
+        .collect()
+}
+
+/// Which points of a take are measurements, `(frames, points)`: a point is read only in frames
+/// where the joint that moves it and every joint above that one are keyed (`keyed` is
+/// `(frames, joints)`, `true` = keyed; `None` = all keyed), and never when it sits on its
+/// parent point at rest.
+pub fn measured_points(skel: &Skeleton, keyed: Option<&Mask>, frames: usize) -> Result<Mask> {
+    let joints = skel.joints.len();
+    if let Some(k) = keyed {
+        if k.frames != frames || k.points != joints || k.data.len() != frames * joints {
+            return Err(Error::Shape(format!(
+                "key mask is {} frames x {} joints ({} values); the take has {frames} frames \
+                 x {joints} joints",
+                k.frames,
+                k.points,
+                k.data.len()
+            )));
+        }
+    }
+    let moved_by = moving_joints(skel);
+    let rest = kinematics::rest_point_lengths(skel)?;
+    let parents: Vec<Option<usize>> = skel.points().iter().map(|p| p.parent).collect();
+    let mut out = Mask::all_observed(frames, moved_by.len());
+    // Per frame, whether each joint and all joints above it are keyed (parents come first).
+    let mut chain = vec![true; joints];
+    for f in 0..frames {
+        for (j, joint) in skel.joints.iter().enumerate() {
+            let own = keyed.map_or(true, |k| k.observed(f, j));
+            chain[j] = own && joint.parent.map_or(true, |p| chain[p]);
+        }
+        for (p, &j) in moved_by.iter().enumerate() {
+            let on_parent = parents[p].is_some() && rest[p] < ON_PARENT;
+            out.set(f, p, chain[j] && !on_parent);
+        }
+    }
+    Ok(out)
+}
+
+/// The detectors on a take in rotation form: the skeleton's points by forward kinematics of
+/// `poses`, read only where [`measured_points`] says so (`keyed`: `(frames, joints)`, `true` =
+/// the joint has its key in that frame, `None` = every key there), each range reported on the
+/// joint that moves its point ([`moving_joints`]), and a range dropped where the same joint or
+/// one above it already has a range of the same kind over overlapping frames (a wrong forearm
+/// moves every point of the hand; two points moved by one bone give one range). Where ranges
+/// overlap, the one higher up the chain and then the earlier one is kept. Ranges come sorted
+/// by joint, then first frame, then kind.
+pub fn detect_take<P: PoseSource + ?Sized>(
+    skel: &Skeleton,
+    poses: &P,
+    keyed: Option<&Mask>,
+    fps: f64,
+    opts: &DetectOptions,
+) -> Result<Vec<BoneRange>> {
+    opts.validate()?;
+    let frames = poses.frames();
+    let measured = measured_points(skel, keyed, frames)?;
+    let mut fk = Forward::new(skel)?;
+    let mut positions = Positions::zeros(frames, fk.points());
+    let mut pose = Pose::rest(skel);
+    for f in 0..frames {
+        poses.pose_into(f, &mut pose)?;
+        fk.points_into(&pose, positions.frame_mut(f))
+            .map_err(|e| Error::Shape(format!("frame {f}: {e}")))?;
+    }
+    let points = skel.points();
+    let parents: Vec<Option<usize>> = points.iter().map(|p| p.parent).collect();
+    let moved_by = moving_joints(skel);
+    let found = detect(&positions, Some(&measured), &parents, fps, opts)?;
+    let mut depth = vec![0usize; skel.joints.len()];
+    for (j, joint) in skel.joints.iter().enumerate() {
+        depth[j] = joint.parent.map_or(0, |p| depth[p] + 1);
+    }
+    let mut ranges: Vec<BoneRange> = found
+        .into_iter()
+        .map(|r| BoneRange {
+            joint: moved_by[r.point],
+            first: r.first,
+            last: r.last,
+            kind: r.kind,
+            score: r.score,
+        })
+        .collect();
+    // Stable: among equal depth and first frame, the detector's order (point, kind) stays.
+    ranges.sort_by_key(|r| (depth[r.joint], r.first));
+    let mut kept: Vec<BoneRange> = Vec::new();
+    for r in ranges {
+        let shadowed = kept.iter().any(|k| {
+            k.kind == r.kind
+                && k.first <= r.last
+                && r.first <= k.last
+                && is_at_or_above(skel, k.joint, r.joint)
+        });
+        if !shadowed {
+            kept.push(r);
+        }
+    }
+    kept.sort_by(|a, b| {
+        (a.joint, a.first, a.kind as u8, a.last).cmp(&(b.joint, b.first, b.kind as u8, b.last))
+    });
+    Ok(kept)
+}
+
+/// Whether joint `upper` is `joint` or one of its ancestors.
+fn is_at_or_above(skel: &Skeleton, upper: usize, joint: usize) -> bool {
+    let mut at = Some(joint);
+    while let Some(j) = at {
+        if j == upper {
+            return true;
+        }
+        at = skel.joints[j].parent;
+    }
+    false
 }
 
 fn median(values: &mut [f64]) -> f64 {
