@@ -650,4 +650,97 @@ mod tests {
             "{r:?}"
         );
     }
+
+    fn cmu_take(file: &str) -> (Skeleton, Vec<Pose>, f64) {
+        let (skel, clip) =
+            crate::io::read_motion(&crate::cmu::data_dir().join(file), None).unwrap();
+        let poses = kinematics::poses_from_clip(&skel, &clip).unwrap();
+        (skel, poses, clip.fps)
+    }
+
+    /// A real walk with one bone turned 20 degrees for two frames: one range, on that bone
+    /// (not on the forearm, hand and fingers its turn moves too, nor twice for its two
+    /// points), and nothing on the clean take.
+    #[test]
+    fn take_ranges_sit_on_the_bone_that_moved() {
+        let (skel, mut poses, fps) = cmu_take("cmu/subjects/02/02_01.amc");
+        let opts = DetectOptions::default();
+        let clean = detect_take(&skel, poses.as_slice(), None, fps, &opts).unwrap();
+        assert!(clean.is_empty(), "{clean:?}");
+        let arm = skel.joint_index("lhumerus").unwrap();
+        for f in [200, 201] {
+            poses[f].rotations[arm] = glam::DQuat::from_rotation_x(0.35) * poses[f].rotations[arm];
+        }
+        let found = detect_take(&skel, poses.as_slice(), None, fps, &opts).unwrap();
+        assert!(
+            found.iter().any(|r| r.joint == arm
+                && r.kind == Kind::Spike
+                && r.first <= 200
+                && r.last >= 201),
+            "{found:?}"
+        );
+        // Without the rules, the plain detector flags the points below the arm as well.
+        let positions = kinematics::forward_poses(&skel, &poses).unwrap();
+        let parents: Vec<Option<usize>> = skel.points().iter().map(|p| p.parent).collect();
+        let raw = detect(&positions, None, &parents, fps, &opts).unwrap();
+        let moved_by = moving_joints(&skel);
+        let below: Vec<usize> = raw
+            .iter()
+            .filter(|r| r.kind == Kind::Spike && moved_by[r.point] != arm)
+            .map(|r| moved_by[r.point])
+            .collect();
+        assert!(!below.is_empty(), "{raw:?}");
+        for r in &found {
+            assert!(
+                !(r.kind == Kind::Spike
+                    && below.contains(&r.joint)
+                    && r.first <= 201
+                    && r.last >= 200),
+                "a range below the turned arm is kept: {r:?} of {found:?}"
+            );
+        }
+        // Where the arm (or a joint above it) has no keys, the points it moves are not read.
+        let mut keyed = Mask::all_observed(poses.len(), skel.joints.len());
+        let clavicle = skel.joints[arm].parent.unwrap();
+        for f in 190..=210 {
+            keyed.set(f, clavicle, false);
+        }
+        let unread = detect_take(&skel, poses.as_slice(), Some(&keyed), fps, &opts).unwrap();
+        assert!(
+            unread.iter().all(|r| r.last < 190 || r.first > 210),
+            "{unread:?}"
+        );
+    }
+
+    /// cgspeed's zeroed offsets: the points that sit on their parent are never read; an
+    /// unkeyed joint hides exactly the points it and the joints below it move.
+    #[test]
+    fn measured_points_follow_the_keys_and_the_rest_pose() {
+        let (skel, poses, _) = cmu_take("cmu/bvh/08_01_1.bvh");
+        let frames = poses.len();
+        let points = skel.points();
+        let rest = kinematics::rest_point_lengths(&skel).unwrap();
+        let on_parent: Vec<usize> = (0..points.len())
+            .filter(|&p| points[p].parent.is_some() && rest[p] < 1e-6)
+            .collect();
+        assert!(!on_parent.is_empty(), "08_01_1 has zeroed offsets");
+        let arm = skel.joint_index("LeftArm").unwrap();
+        let mut keyed = Mask::all_observed(frames, skel.joints.len());
+        keyed.set(5, arm, false);
+        let m = measured_points(&skel, Some(&keyed), frames).unwrap();
+        let moved_by = moving_joints(&skel);
+        for (p, point) in points.iter().enumerate() {
+            let under_arm = is_at_or_above(&skel, arm, moved_by[p]);
+            let counts = !on_parent.contains(&p);
+            assert_eq!(m.observed(4, p), counts, "{}", point.name);
+            assert_eq!(m.observed(5, p), counts && !under_arm, "{}", point.name);
+        }
+        // The forearm's origin is moved by the arm; the arm's own origin by the shoulder.
+        let forearm = points.iter().position(|p| p.name == "LeftForeArm").unwrap();
+        let arm_origin = points.iter().position(|p| p.name == "LeftArm").unwrap();
+        assert!(!m.observed(5, forearm) && m.observed(5, arm_origin));
+        let short = Mask::all_observed(frames - 1, skel.joints.len());
+        let e = measured_points(&skel, Some(&short), frames).unwrap_err();
+        assert!(e.to_string().contains("key mask"), "{e}");
+    }
 }
