@@ -325,6 +325,12 @@ fn profile(reps: usize) {
     let per = profiled(reps, || {
         std::hint::black_box(fill(&net, &x, &m, c, w, w * 3 / 4));
     });
+    if rayon::current_num_threads() > 1 {
+        println!(
+            "\n(the fill runs its groups of windows on the threads side by side: its sections \
+             are thread-ms, summed over the threads, and may add up to more than the call)"
+        );
+    }
     table(
         "fill of 1,000 frames, window 64 hop 48 (21 windows)",
         reps,

@@ -1,6 +1,10 @@
 //! Wall time per step of the fused network passes, for the speed benches (bench/speed): off
 //! unless [`enable`]d, when each pass's sections add their time and matmul FLOP to a table
 //! that [`take`] empties. Off, a section costs one relaxed atomic load.
+//!
+//! At two threads or more, inference runs its groups of windows in parallel (each a pass of
+//! its own, `network/fused.rs`), so a fill's sections add up the time of every thread: they
+//! are thread-milliseconds, and together they can exceed the call.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;

@@ -437,9 +437,79 @@ fn layers_flop(layers: &[(Tensor, Vec<f32>)], rows: usize) -> f64 {
 }
 
 impl NetOp {
+    /// Without a tape the windows of a batch are independent, so at more than one thread
+    /// inference runs them as groups of near-equal size (two per thread), each group's whole
+    /// pass a task on rayon's pool: each thread then runs its groups' products end to end, at
+    /// the one-thread kernels' efficiency, instead of every product being split between the
+    /// threads and joined again dozens of times per pass. A window's output does not depend
+    /// on the rows beside it in a product, so the grouping changes no bit of it (tested
+    /// below). The window ranges.
+    fn groups(&self) -> Vec<std::ops::Range<usize>> {
+        let threads = rayon::current_num_threads();
+        let parts = if self.record || threads < 2 {
+            1
+        } else {
+            (2 * threads).min(self.batch).max(1)
+        };
+        let (base, extra) = (self.batch / parts, self.batch % parts);
+        let mut start = 0;
+        (0..parts)
+            .map(|i| {
+                let len = base + usize::from(i < extra);
+                start += len;
+                start - len..start
+            })
+            .collect()
+    }
+
+    /// `f` on each group of windows ([`NetOp::groups`]) as an op of its own over that group's
+    /// rows of `x` and `m` (and of the dropout scales), in parallel; the outputs in order.
+    fn per_group<R: Send>(
+        &self,
+        x: &[f32],
+        m: &[f32],
+        f: impl Fn(&NetOp, &[f32], &[f32]) -> candle_core::Result<R> + Sync,
+    ) -> candle_core::Result<Vec<R>> {
+        let groups = self.groups();
+        if groups.len() == 1 {
+            return Ok(vec![f(self, x, m)?]);
+        }
+        let cfg = &self.net.cfg;
+        let t = self.time;
+        let (xw, c, hw) = (cfg.position_input(), cfg.channels(), cfg.lstm_output());
+        groups
+            .into_par_iter()
+            .map(|g| {
+                let drop = self
+                    .drop
+                    .as_ref()
+                    .map(|d| d[g.start * t * hw..g.end * t * hw].to_vec());
+                let op = NetOp::new(&self.net, g.len(), t, drop, false);
+                f(
+                    &op,
+                    &x[g.start * t * xw..g.end * t * xw],
+                    &m[g.start * t * c..g.end * t * c],
+                )
+            })
+            .collect()
+    }
+
     fn forward(&self, x: &[f32], m: &[f32]) -> candle_core::Result<(Vec<f32>, Option<NetTape>)> {
         let hw = self.net.host_weights(false)?;
-        let Trunk { kept, hl, lstm } = self.trunk(&hw, x, m)?;
+        if self.record {
+            return self.forward_with(&hw, x, m);
+        }
+        let outs = self.per_group(x, m, |op, x, m| Ok(op.forward_with(&hw, x, m)?.0))?;
+        Ok((outs.concat(), None))
+    }
+
+    fn forward_with(
+        &self,
+        hw: &HostWeights,
+        x: &[f32],
+        m: &[f32],
+    ) -> candle_core::Result<(Vec<f32>, Option<NetTape>)> {
+        let Trunk { kept, hl, lstm } = self.trunk(hw, x, m)?;
         let hl = match &self.drop {
             Some(mask) => hl.iter().zip(mask).map(|(a, b)| a * b).collect(),
             None => hl,
@@ -485,7 +555,9 @@ impl NetOp {
     ) -> candle_core::Result<Vec<Vec<f32>>> {
         let cfg = &self.net.cfg;
         let hw = self.net.host_weights(false)?;
-        let hl = self.trunk(&hw, x, m)?.hl;
+        let hl = self
+            .per_group(x, m, |op, x, m| Ok(op.trunk(&hw, x, m)?.hl))?
+            .concat();
         let (n, w, ow) = (self.batch * self.time, cfg.lstm_output(), cfg.output_dim());
         let picked = |r: usize| rows.is_none_or(|s| s.get(r).copied().unwrap_or(false));
         let Some(((w0, b0), rest)) = hw.dec.split_first() else {
@@ -1053,5 +1125,88 @@ impl CustomOp3 for NetOp {
             Some(cpu_tensor(dm, mask.shape().clone())?),
             Some(cpu_tensor(dw, flat.elem_count())?),
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::network::init_varmap;
+
+    fn values_of(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    /// Inference runs a batch as groups of windows ([`NetOp::groups`], at two threads or
+    /// more): the result must be the reference network's, and each window's output, bit for
+    /// bit, the one it gets on its own (one window, one group, 64 rows per product).
+    #[test]
+    fn grouped_inference_is_each_window_alone() {
+        let cfg = Config {
+            stacked: 1,
+            ..Config::default()
+        };
+        let (_vm, net) = init_varmap(&cfg, 3).unwrap();
+        let net = net.detached();
+        let (b, t) = (9, 64);
+        let mut rng = DropoutRng::new(5);
+        let (xw, c) = (cfg.position_input(), cfg.channels());
+        let x: Vec<f32> = (0..b * t * xw)
+            .map(|_| 2.0 * rng.next_f32() - 1.0)
+            .collect();
+        let m: Vec<f32> = (0..b * t * c)
+            .map(|_| (rng.next_f32() < 0.7) as u8 as f32)
+            .collect();
+        let xt = Tensor::from_slice(&x, (b, t, xw), &Device::Cpu).unwrap();
+        let mt = Tensor::from_slice(&m, (b, t, c), &Device::Cpu).unwrap();
+        let groups = NetOp::new(&net, b, t, None, false).groups();
+        assert_eq!(groups.iter().map(|g| g.len()).sum::<usize>(), b);
+        if rayon::current_num_threads() > 1 {
+            assert!(groups.len() > 1);
+        }
+        let all = values_of(&net.forward(&xt, &mt, None).unwrap());
+        let reference = values_of(&net.forward_reference(&xt, &mt, None).unwrap());
+        let worst = all
+            .iter()
+            .zip(&reference)
+            .map(|(a, r)| (a - r).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-5, "grouped output off the reference by {worst}");
+        let ow = cfg.output_dim();
+        for w in 0..b {
+            let one = values_of(
+                &net.forward(
+                    &xt.narrow(0, w, 1).unwrap(),
+                    &mt.narrow(0, w, 1).unwrap(),
+                    None,
+                )
+                .unwrap(),
+            );
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&all[w * t * ow..(w + 1) * t * ow]),
+                bits(&one),
+                "window {w}"
+            );
+        }
+        // One thread runs the batch as one group: the same bits again.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let single = pool.install(|| {
+            assert_eq!(NetOp::new(&net, b, t, None, false).groups().len(), 1);
+            values_of(&net.forward(&xt, &mt, None).unwrap())
+        });
+        assert!(
+            all.iter()
+                .zip(&single)
+                .all(|(a, s)| a.to_bits() == s.to_bits()),
+            "one thread and several give different bits"
+        );
+        // The dropout passes share the grouped trunk: pass 0 is the plain output.
+        let mut rngs = [DropoutRng::new(9)];
+        let passes = net.forward_passes(&xt, &mt, &mut rngs, None).unwrap();
+        assert_eq!(values_of(&passes[0]), all);
     }
 }
