@@ -575,30 +575,40 @@ impl NetOp {
         let keep = 1.0 / (1.0 - cfg.dropout);
         // The first layer's output (before bias and activation) for every pass, stacked: the
         // rows without dropout, then each pass's picked rows.
-        let mut stacked = z0.clone();
+        let rows_picked: Vec<usize> = (0..n).filter(|&r| picked(r)).collect();
+        let mut stacked = vec![0f32; (n + rngs.len() * rows_picked.len()) * d0];
+        stacked[..n * d0].copy_from_slice(&z0);
         let mut picks = Vec::new();
-        for (i, rng) in rngs.iter_mut().enumerate() {
+        for (i, (rng, block)) in rngs
+            .iter_mut()
+            .zip(stacked[n * d0..].chunks_mut(rows_picked.len().max(1) * d0))
+            .enumerate()
+        {
+            // The masks are drawn in order, pass by pass; the rows of a pass then take out
+            // their dropped columns in parallel.
             let drop = rng.dropout_values(n * w, cfg.dropout);
-            for r in (0..n).filter(|&r| picked(r)) {
-                let at = stacked.len();
-                stacked.extend_from_slice(&z0[r * d0..(r + 1) * d0]);
-                let out = &mut stacked[at..];
-                for (j, (h, d)) in hl[r * w..(r + 1) * w]
-                    .iter()
-                    .zip(&drop[r * w..(r + 1) * w])
-                    .enumerate()
-                {
-                    if *d == 0.0 {
-                        for (o, wj) in out.iter_mut().zip(&w0t[j * d0..(j + 1) * d0]) {
-                            *o -= h * wj;
+            block
+                .par_chunks_mut(d0)
+                .zip(rows_picked.par_iter())
+                .with_min_len(16)
+                .for_each(|(out, &r)| {
+                    out.copy_from_slice(&z0[r * d0..(r + 1) * d0]);
+                    for (j, (h, d)) in hl[r * w..(r + 1) * w]
+                        .iter()
+                        .zip(&drop[r * w..(r + 1) * w])
+                        .enumerate()
+                    {
+                        if *d == 0.0 {
+                            for (o, wj) in out.iter_mut().zip(&w0t[j * d0..(j + 1) * d0]) {
+                                *o -= h * wj;
+                            }
                         }
                     }
-                }
-                for o in out.iter_mut() {
-                    *o *= keep;
-                }
-                picks.push((i, r));
-            }
+                    for o in out.iter_mut() {
+                        *o *= keep;
+                    }
+                });
+            picks.extend(rows_picked.iter().map(|&r| (i, r)));
         }
         let total = stacked.len() / d0;
         let first = (!rest.is_empty()).then_some(cfg.activation);
