@@ -297,6 +297,10 @@ typedef struct {
  * One detected range: `point` in frames `first_frame..=last_frame` (0-based, inclusive).
  */
 typedef struct {
+    /**
+     * From `mab_detect`: the point. From `mab_detect_poses`: the joint whose rotation moves
+     * the point that looks wrong (the bone to repair).
+     */
     size_t point;
     size_t first_frame;
     size_t last_frame;
@@ -606,6 +610,44 @@ mab_status mab_detect(const float *positions,
                       size_t err_len);
 
 /**
+ * Finds suspicious ranges in a take given as poses, and reports each on the bone to repair:
+ * the detection of `mab repair --detect`.
+ *
+ * - `skeleton`: the rig; `rotations`, `translations`: its poses, the arrays of `mab_repair`
+ *   (`float[frames][joints][4]` `(w, x, y, z)` local to each joint's rest orientation,
+ *   `float[frames][3]` metres, the root's displacement from its rest offset).
+ * - `keyed`: `uint8_t[frames][joints]`, 1 = the joint has its key in that frame, 0 = it does
+ *   not (the pose there is an interpolation, not data); NULL = every key is there.
+ * - `fps` > 0; `options` NULL = `mab_detect_options_default`.
+ *
+ * The skeleton's points (`mab_skeleton_positions`) are judged as by `mab_detect`, with these
+ * rules: a point is read only in frames where the joint whose rotation moves it (an end
+ * point's own joint, a joint origin's parent) and every joint above that one are keyed; a
+ * point that sits on its parent point at rest (the zeroed offsets of cgspeed files) is never
+ * read; each range is reported on the joint that moves its point (`mab_range.point` holds
+ * that joint's index), and dropped where the same joint or one above it has a range of the
+ * same kind over overlapping frames (a wrong forearm moves the whole hand). On success `*out`
+ * receives the ranges, sorted by joint then first frame, which the caller frees with
+ * `mab_ranges_free`. NULL `skeleton`, `rotations`, `translations` or `out`:
+ * `MAB_STATUS_NULL_ARGUMENT`; zero frames or a length other than the shapes above:
+ * `MAB_STATUS_BAD_SHAPE`; a `keyed` value other than 0 or 1, a bad rotation or translation, a
+ * bad option or `fps`: `MAB_STATUS_INVALID_VALUE`. Thread-safe.
+ */
+mab_status mab_detect_poses(const mab_skeleton *skeleton,
+                            const float *rotations,
+                            size_t rotations_len,
+                            const float *translations,
+                            size_t translations_len,
+                            const uint8_t *keyed,
+                            size_t keyed_len,
+                            size_t frames,
+                            double fps,
+                            const mab_detect_options *options,
+                            mab_ranges **out,
+                            char *err,
+                            size_t err_len);
+
+/**
  * How many ranges were found.
  */
 mab_status mab_ranges_count(const mab_ranges *ranges, size_t *out, char *err, size_t err_len);
@@ -736,7 +778,9 @@ mab_status mab_model_get_info(const mab_model *model,
 
 /**
  * Copies the name of model joint `index` into `buf` (string convention of
- * `mab_skeleton_joint_name`). Thread-safe.
+ * `mab_skeleton_joint_name`). `model` NULL = CMU's 31 joints in PROTOCOL.md's order (the
+ * default model's, and the filler's joints that `mab_skeleton_map` and `mab_repair` take for
+ * a NULL model). An index past the last joint: `MAB_STATUS_UNKNOWN_JOINT`. Thread-safe.
  */
 mab_status mab_model_joint_name(const mab_model *model,
                                 size_t index,
@@ -943,6 +987,33 @@ mab_status mab_motion_positions(const mab_motion *motion,
                                 size_t positions_len,
                                 char *err,
                                 size_t err_len);
+
+/**
+ * World positions of the skeleton's measured points for poses given as arrays: the forward
+ * kinematics `mab_repair` and `mab_detect_poses` run, for a caller that needs the points
+ * themselves (to draw them, or to train on them).
+ *
+ * - `rotations`: `float[frames][joints][4]` `(w, x, y, z)` local to each joint's rest
+ *   orientation; `translations`: `float[frames][3]` metres, the root's displacement from its
+ *   rest offset (the arrays of `mab_repair` and `mab_motion_pose_arrays`).
+ * - `out_positions`: `float[frames][points][3]`, metres, in the skeleton's rest space
+ *   (`mab_skeleton_point_name` order of points).
+ *
+ * NULL `skeleton`, `rotations`, `translations` or `out_positions`: `MAB_STATUS_NULL_ARGUMENT`;
+ * zero frames or a length other than those shapes: `MAB_STATUS_BAD_SHAPE`; a translation that
+ * is NaN/Inf or a rotation that is not one (zero, NaN): `MAB_STATUS_INVALID_VALUE`, naming
+ * the frame. `out_positions` is written only on success. Thread-safe.
+ */
+mab_status mab_skeleton_positions(const mab_skeleton *skeleton,
+                                  const float *rotations,
+                                  size_t rotations_len,
+                                  const float *translations,
+                                  size_t translations_len,
+                                  size_t frames,
+                                  float *out_positions,
+                                  size_t out_positions_len,
+                                  char *err,
+                                  size_t err_len);
 
 /**
  * The default options: spline fill, no gap limit, edges filled, 120 fps, descendants masked.

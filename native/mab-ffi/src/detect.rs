@@ -1,7 +1,9 @@
-//! Detecting suspicious ranges in world positions (mab-motion's detectors).
+//! Detecting suspicious ranges: in world positions (mab-motion's detectors), or in a take's
+//! poses (`mab_motion::detect::detect_take`, what `mab repair --detect` runs).
 
 use crate::fill::parents_arg;
-use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Slot, Value};
+use crate::motion::{mab_skeleton, PoseArrays};
+use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Res, Slot, Value};
 use ::mab_motion::detect::{self, DetectOptions, Kind};
 use ::mab_motion::{Mask, Positions};
 use std::ffi::c_char;
@@ -67,6 +69,8 @@ impl Default for mab_detect_options {
 #[repr(C)]
 #[derive(Copy, Clone, Debug, Default, PartialEq)]
 pub struct mab_range {
+    /// From `mab_detect`: the point. From `mab_detect_poses`: the joint whose rotation moves
+    /// the point that looks wrong (the bone to repair).
     pub point: usize,
     pub first_frame: usize,
     pub last_frame: usize,
@@ -136,25 +140,9 @@ pub unsafe extern "C" fn mab_detect(
         let mask = match m {
             None => None,
             Some(m) => {
-                let mut mk = Mask::all_observed(frames, points);
-                for (k, v) in m.iter().enumerate() {
-                    match v {
-                        0 => {
-                            mk.data[k] = false;
-                            pos.data[3 * k..3 * k + 3].fill(0.0);
-                        }
-                        1 => {}
-                        v => {
-                            return Err(Fail::new(
-                                mab_status::InvalidValue,
-                                format!(
-                                    "mask of point {} in frame {} is {v}; it must be 0 or 1",
-                                    k % points,
-                                    k / points
-                                ),
-                            ))
-                        }
-                    }
+                let mk = zero_one_mask(m, frames, points, "mask", "point")?;
+                for (k, _) in mk.data.iter().enumerate().filter(|(_, o)| !**o) {
+                    pos.data[3 * k..3 * k + 3].fill(0.0);
                 }
                 Some(mk)
             }
@@ -172,36 +160,151 @@ pub unsafe extern "C" fn mab_detect(
                 ))
             }
         };
-        let opts = DetectOptions {
-            spikes: o.spikes != 0,
-            spike_threshold: o.spike_threshold,
-            frozen: o.frozen != 0,
-            frozen_speed: o.frozen_speed,
-            neighbour_speed: o.neighbour_speed,
-            frozen_min_frames: o.frozen_min_frames,
-            bone_lengths: o.bone_lengths != 0,
-            bone_relative: o.bone_relative,
-            bone_absolute: o.bone_absolute,
-            spike_min_jump: o.spike_min_jump,
-        };
-        let found = detect::detect(&pos, mask.as_ref(), &parents, fps, &opts)?;
+        let found = detect::detect(&pos, mask.as_ref(), &parents, fps, &detect_options(&o))?;
         let ranges = found
             .iter()
-            .map(|r| mab_range {
-                point: r.point,
-                first_frame: r.first,
-                last_frame: r.last,
-                kind: match r.kind {
-                    Kind::Spike => mab_range_kind::Spike,
-                    Kind::Frozen => mab_range_kind::Frozen,
-                    Kind::BoneLength => mab_range_kind::BoneLength,
-                } as u32,
-                score: r.score,
-            })
+            .map(|r| range(r.point, r.first, r.last, r.kind, r.score))
             .collect();
         slot.put(mab_ranges { ranges });
         Ok(())
     })
+}
+
+fn detect_options(o: &mab_detect_options) -> DetectOptions {
+    DetectOptions {
+        spikes: o.spikes != 0,
+        spike_threshold: o.spike_threshold,
+        frozen: o.frozen != 0,
+        frozen_speed: o.frozen_speed,
+        neighbour_speed: o.neighbour_speed,
+        frozen_min_frames: o.frozen_min_frames,
+        bone_lengths: o.bone_lengths != 0,
+        bone_relative: o.bone_relative,
+        bone_absolute: o.bone_absolute,
+        spike_min_jump: o.spike_min_jump,
+    }
+}
+
+fn range(index: usize, first: usize, last: usize, kind: Kind, score: f64) -> mab_range {
+    mab_range {
+        point: index,
+        first_frame: first,
+        last_frame: last,
+        kind: match kind {
+            Kind::Spike => mab_range_kind::Spike,
+            Kind::Frozen => mab_range_kind::Frozen,
+            Kind::BoneLength => mab_range_kind::BoneLength,
+        } as u32,
+        score,
+    }
+}
+
+/// Finds suspicious ranges in a take given as poses, and reports each on the bone to repair:
+/// the detection of `mab repair --detect`.
+///
+/// - `skeleton`: the rig; `rotations`, `translations`: its poses, the arrays of `mab_repair`
+///   (`float[frames][joints][4]` `(w, x, y, z)` local to each joint's rest orientation,
+///   `float[frames][3]` metres, the root's displacement from its rest offset).
+/// - `keyed`: `uint8_t[frames][joints]`, 1 = the joint has its key in that frame, 0 = it does
+///   not (the pose there is an interpolation, not data); NULL = every key is there.
+/// - `fps` > 0; `options` NULL = `mab_detect_options_default`.
+///
+/// The skeleton's points (`mab_skeleton_positions`) are judged as by `mab_detect`, with these
+/// rules: a point is read only in frames where the joint whose rotation moves it (an end
+/// point's own joint, a joint origin's parent) and every joint above that one are keyed; a
+/// point that sits on its parent point at rest (the zeroed offsets of cgspeed files) is never
+/// read; each range is reported on the joint that moves its point (`mab_range.point` holds
+/// that joint's index), and dropped where the same joint or one above it has a range of the
+/// same kind over overlapping frames (a wrong forearm moves the whole hand). On success `*out`
+/// receives the ranges, sorted by joint then first frame, which the caller frees with
+/// `mab_ranges_free`. NULL `skeleton`, `rotations`, `translations` or `out`:
+/// `MAB_STATUS_NULL_ARGUMENT`; zero frames or a length other than the shapes above:
+/// `MAB_STATUS_BAD_SHAPE`; a `keyed` value other than 0 or 1, a bad rotation or translation, a
+/// bad option or `fps`: `MAB_STATUS_INVALID_VALUE`. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_detect_poses(
+    skeleton: *const mab_skeleton,
+    rotations: *const f32,
+    rotations_len: usize,
+    translations: *const f32,
+    translations_len: usize,
+    keyed: *const u8,
+    keyed_len: usize,
+    frames: usize,
+    fps: f64,
+    options: *const mab_detect_options,
+    out: *mut *mut mab_ranges,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let slot = unsafe { Slot::new(out, "out") }?;
+        let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
+        let o = if options.is_null() {
+            mab_detect_options::default()
+        } else {
+            *unsafe { handle(options, "options") }?
+        };
+        let poses = unsafe {
+            PoseArrays::checked(
+                skel,
+                rotations,
+                rotations_len,
+                translations,
+                translations_len,
+                frames,
+            )
+        }?;
+        let joints = skel.joints.len();
+        let keys = unsafe {
+            optional_input(
+                keyed,
+                keyed_len,
+                product(&[frames, joints], "keyed")?,
+                "keyed",
+            )
+        }?;
+        let keys = match keys {
+            None => None,
+            Some(k) => Some(zero_one_mask(k, frames, joints, "keyed value", "joint")?),
+        };
+        let found = detect::detect_take(skel, &poses, keys.as_ref(), fps, &detect_options(&o))?;
+        let ranges = found
+            .iter()
+            .map(|r| range(r.joint, r.first, r.last, r.kind, r.score))
+            .collect();
+        slot.put(mab_ranges { ranges });
+        Ok(())
+    })
+}
+
+/// A `uint8_t[frames][columns]` array of 0 and 1 as a mask (1 = true); `what` names the
+/// array and `column` its second axis in errors.
+fn zero_one_mask(
+    values: &[u8],
+    frames: usize,
+    columns: usize,
+    what: &str,
+    column: &str,
+) -> Res<Mask> {
+    let mut mask = Mask::all_observed(frames, columns);
+    for (k, v) in values.iter().enumerate() {
+        match v {
+            0 => mask.data[k] = false,
+            1 => {}
+            v => {
+                return Err(Fail::new(
+                    mab_status::InvalidValue,
+                    format!(
+                        "{what} of {column} {} in frame {} is {v}; it must be 0 or 1",
+                        k % columns,
+                        k / columns
+                    ),
+                ))
+            }
+        }
+    }
+    Ok(mask)
 }
 
 /// How many ranges were found.

@@ -7,13 +7,15 @@ use ::mab_model::modelfile::{self, ModelFile};
 use candle_nn::VarMap;
 use std::ffi::c_char;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 /// A trained network with its joints, window, frame rate and statistics. Immutable once made:
 /// any number of threads may fill with one model at the same time.
 pub struct mab_model {
     pub(crate) file: ModelFile,
     pub(crate) vars: VarMap,
-    pub(crate) loaded: LoadedModel,
+    /// Shared with the fillers made from it (`mab_core::fill::Filler`).
+    pub(crate) loaded: Arc<LoadedModel>,
 }
 
 /// A model's description.
@@ -76,7 +78,7 @@ pub(crate) fn from_parts(
     mab: ::mab_model::network::Mab,
     vars: VarMap,
 ) -> Res<mab_model> {
-    let loaded = LoadedModel::from_parts(file.clone(), mab)?;
+    let loaded = Arc::new(LoadedModel::from_parts(file.clone(), mab)?);
     Ok(mab_model { file, vars, loaded })
 }
 
@@ -177,7 +179,9 @@ pub unsafe extern "C" fn mab_model_get_info(
 }
 
 /// Copies the name of model joint `index` into `buf` (string convention of
-/// `mab_skeleton_joint_name`). Thread-safe.
+/// `mab_skeleton_joint_name`). `model` NULL = CMU's 31 joints in PROTOCOL.md's order (the
+/// default model's, and the filler's joints that `mab_skeleton_map` and `mab_repair` take for
+/// a NULL model). An index past the last joint: `MAB_STATUS_UNKNOWN_JOINT`. Thread-safe.
 #[no_mangle]
 pub unsafe extern "C" fn mab_model_joint_name(
     model: *const mab_model,
@@ -189,14 +193,22 @@ pub unsafe extern "C" fn mab_model_joint_name(
     err_len: usize,
 ) -> mab_status {
     guard(err, err_len, || {
-        let m = unsafe { handle(model, "model") }?;
-        let name = m.file.joints.get(index).ok_or_else(|| {
+        let (name, joints, which) = if model.is_null() {
+            let cmu = ::mab_motion::masks::CMU_JOINTS;
+            (cmu.get(index).copied(), cmu.len(), "CMU's joint set has")
+        } else {
+            let m = unsafe { handle(model, "model") }?;
+            let joints = &m.file.joints;
+            (
+                joints.get(index).map(String::as_str),
+                joints.len(),
+                "the model has",
+            )
+        };
+        let name = name.ok_or_else(|| {
             Fail::new(
                 mab_status::UnknownJoint,
-                format!(
-                    "model joint {index} does not exist; the model has {}",
-                    m.file.joints.len()
-                ),
+                format!("model joint {index} does not exist; {which} {joints}"),
             )
         })?;
         unsafe { put_string(name, buf, buf_len, out_len, "the joint name") }

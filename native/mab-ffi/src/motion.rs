@@ -9,7 +9,7 @@ use crate::mab_status;
 use crate::{
     guard, handle, input, optional_input, product, put_string, text, Fail, Out, Res, Slot, Value,
 };
-use ::mab_motion::kinematics::{self, Pose};
+use ::mab_motion::kinematics::{self, Forward, Pose, PoseSource};
 use ::mab_motion::skeleton::{Axis, Channel, Joint, Skeleton, SourceFormat};
 use glam::{DQuat, DVec3};
 use std::ffi::c_char;
@@ -192,6 +192,72 @@ pub(crate) fn pose_from_arrays_into(
     }
     pose.root_translation = vec3(ts) / skel.metres_per_unit;
     Ok(())
+}
+
+/// The caller's pose arrays (`float[frames][joints][4]` rotations, `float[frames][3]`
+/// translations) as poses of `skel`, converted when a frame is read (the input is not copied).
+pub(crate) struct PoseArrays<'a> {
+    pub skel: &'a Skeleton,
+    pub rotations: &'a [f32],
+    pub translations: &'a [f32],
+    pub frames: usize,
+}
+
+impl<'a> PoseArrays<'a> {
+    /// The arrays behind `rotations` and `translations`, checked: their lengths for `frames`
+    /// frames of `skel`, finite translations, and a rotation in every entry (each frame is
+    /// converted once now, so that a bad value fails before any work, naming its frame).
+    pub unsafe fn checked(
+        skel: &'a Skeleton,
+        rotations: *const f32,
+        rotations_len: usize,
+        translations: *const f32,
+        translations_len: usize,
+        frames: usize,
+    ) -> Res<PoseArrays<'a>> {
+        if frames == 0 {
+            return Err(Fail::new(mab_status::BadShape, "frames must be at least 1"));
+        }
+        let joints = skel.joints.len();
+        let rotations = unsafe {
+            input(
+                rotations,
+                rotations_len,
+                product(&[frames, joints, 4], "rotations")?,
+                "rotations",
+            )
+        }?;
+        let translations = unsafe {
+            input(
+                translations,
+                translations_len,
+                product(&[frames, 3], "translations")?,
+                "translations",
+            )
+        }?;
+        finite(translations, "translations")?;
+        let mut pose = Pose::rest(skel);
+        for f in 0..frames {
+            pose_from_arrays_into(skel, rotations, translations, f, &mut pose)?;
+        }
+        Ok(PoseArrays {
+            skel,
+            rotations,
+            translations,
+            frames,
+        })
+    }
+}
+
+impl PoseSource for PoseArrays<'_> {
+    fn frames(&self) -> usize {
+        self.frames
+    }
+
+    fn pose_into(&self, f: usize, out: &mut Pose) -> ::mab_motion::Result<()> {
+        pose_from_arrays_into(self.skel, self.rotations, self.translations, f, out)
+            .map_err(|e| ::mab_motion::Error::Invalid(e.message))
+    }
 }
 
 /// ABI arrays from poses (the inverse of [`pose_from_arrays_into`]).
@@ -619,6 +685,67 @@ pub unsafe extern "C" fn mab_motion_positions(
         }?;
         let p = kinematics::forward_poses(&m.skel, &m.poses)?;
         o.write(p.data.iter().map(|v| *v as f32));
+        Ok(())
+    })
+}
+
+/// World positions of the skeleton's measured points for poses given as arrays: the forward
+/// kinematics `mab_repair` and `mab_detect_poses` run, for a caller that needs the points
+/// themselves (to draw them, or to train on them).
+///
+/// - `rotations`: `float[frames][joints][4]` `(w, x, y, z)` local to each joint's rest
+///   orientation; `translations`: `float[frames][3]` metres, the root's displacement from its
+///   rest offset (the arrays of `mab_repair` and `mab_motion_pose_arrays`).
+/// - `out_positions`: `float[frames][points][3]`, metres, in the skeleton's rest space
+///   (`mab_skeleton_point_name` order of points).
+///
+/// NULL `skeleton`, `rotations`, `translations` or `out_positions`: `MAB_STATUS_NULL_ARGUMENT`;
+/// zero frames or a length other than those shapes: `MAB_STATUS_BAD_SHAPE`; a translation that
+/// is NaN/Inf or a rotation that is not one (zero, NaN): `MAB_STATUS_INVALID_VALUE`, naming
+/// the frame. `out_positions` is written only on success. Thread-safe.
+#[no_mangle]
+pub unsafe extern "C" fn mab_skeleton_positions(
+    skeleton: *const mab_skeleton,
+    rotations: *const f32,
+    rotations_len: usize,
+    translations: *const f32,
+    translations_len: usize,
+    frames: usize,
+    out_positions: *mut f32,
+    out_positions_len: usize,
+    err: *mut c_char,
+    err_len: usize,
+) -> mab_status {
+    guard(err, err_len, || {
+        let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
+        let poses = unsafe {
+            PoseArrays::checked(
+                skel,
+                rotations,
+                rotations_len,
+                translations,
+                translations_len,
+                frames,
+            )
+        }?;
+        let mut fk = Forward::new(skel)?;
+        let out = unsafe {
+            Out::new(
+                out_positions,
+                out_positions_len,
+                product(&[frames, fk.points(), 3], "out_positions")?,
+                "out_positions",
+            )
+        }?;
+        let mut values = Vec::with_capacity(out_positions_len);
+        let mut frame = vec![0.0; 3 * fk.points()];
+        let mut pose = Pose::rest(skel);
+        for f in 0..frames {
+            poses.pose_into(f, &mut pose)?;
+            fk.points_into(&pose, &mut frame)?;
+            values.extend(frame.iter().map(|v| *v as f32));
+        }
+        out.write(values);
         Ok(())
     })
 }

@@ -270,8 +270,8 @@ pub fn measured_points(skel: &Skeleton, keyed: Option<&Mask>, frames: usize) -> 
 /// joint that moves its point ([`moving_joints`]), and a range dropped where the same joint or
 /// one above it already has a range of the same kind over overlapping frames (a wrong forearm
 /// moves every point of the hand; two points moved by one bone give one range). Where ranges
-/// overlap, the one higher up the chain and then the earlier one is kept. Ranges come sorted
-/// by joint, then first frame, then kind.
+/// overlap, the one higher up the chain is kept, then the earlier, the longer, the higher
+/// scored. Ranges come sorted by joint, then first frame, then kind.
 pub fn detect_take<P: PoseSource + ?Sized>(
     skel: &Skeleton,
     poses: &P,
@@ -308,8 +308,14 @@ pub fn detect_take<P: PoseSource + ?Sized>(
             score: r.score,
         })
         .collect();
-    // Stable: among equal depth and first frame, the detector's order (point, kind) stays.
-    ranges.sort_by_key(|r| (depth[r.joint], r.first));
+    // Higher up the chain first, then earlier, then longer, then higher scored: which range
+    // stands for overlapping ones does not depend on the order of the skeleton's points (a
+    // rig read from a file and the same rig in Blender list children differently).
+    ranges.sort_by(|a, b| {
+        (depth[a.joint], a.first, std::cmp::Reverse(a.last))
+            .cmp(&(depth[b.joint], b.first, std::cmp::Reverse(b.last)))
+            .then(b.score.total_cmp(&a.score))
+    });
     let mut kept: Vec<BoneRange> = Vec::new();
     for r in ranges {
         let shadowed = kept.iter().any(|k| {

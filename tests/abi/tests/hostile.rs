@@ -480,6 +480,7 @@ const char *mab_status_name(uint32_t status)
 mab_status mab_set_threads(size_t threads, char *err, size_t err_len)
 mab_status mab_detect_options_default(mab_detect_options *out)
 mab_status mab_detect(const float *positions, size_t positions_len, const uint8_t *mask, size_t mask_len, size_t frames, size_t points, const int32_t *parents, size_t parents_len, double fps, const mab_detect_options *options, mab_ranges **out, char *err, size_t err_len)
+mab_status mab_detect_poses(const mab_skeleton *skeleton, const float *rotations, size_t rotations_len, const float *translations, size_t translations_len, const uint8_t *keyed, size_t keyed_len, size_t frames, double fps, const mab_detect_options *options, mab_ranges **out, char *err, size_t err_len)
 mab_status mab_ranges_count(const mab_ranges *ranges, size_t *out, char *err, size_t err_len)
 mab_status mab_ranges_get(const mab_ranges *ranges, size_t index, mab_range *out, char *err, size_t err_len)
 void mab_ranges_free(mab_ranges *ranges)
@@ -509,6 +510,7 @@ mab_status mab_motion_get_info(const mab_motion *motion, mab_motion_info *out, c
 mab_status mab_motion_skeleton(const mab_motion *motion, mab_skeleton **out, char *err, size_t err_len)
 mab_status mab_motion_pose_arrays(const mab_motion *motion, float *rotations, size_t rotations_len, float *translations, size_t translations_len, char *err, size_t err_len)
 mab_status mab_motion_positions(const mab_motion *motion, float *positions, size_t positions_len, char *err, size_t err_len)
+mab_status mab_skeleton_positions(const mab_skeleton *skeleton, const float *rotations, size_t rotations_len, const float *translations, size_t translations_len, size_t frames, float *out_positions, size_t out_positions_len, char *err, size_t err_len)
 mab_status mab_repair_options_default(mab_repair_options *out)
 mab_status mab_repair(const mab_model *model, const mab_skeleton *skeleton, const float *rotations, size_t rotations_len, const float *translations, size_t translations_len, const uint8_t *mask, size_t mask_len, size_t frames, const int32_t *joint_map, size_t joint_map_len, const mab_repair_options *options, mab_repair_result **out, char *err, size_t err_len)
 mab_status mab_skeleton_map(const mab_model *model, const mab_skeleton *skeleton, int32_t *out_map, size_t out_map_len, char *err, size_t err_len)
@@ -687,6 +689,43 @@ fn repair_defaults() -> RepairOptions {
     let mut o = RepairOptions::default();
     assert_eq!(unsafe { d(&mut o) }, OK);
     o
+}
+
+type SkeletonPositionsFn = unsafe extern "C" fn(
+    H,
+    *const f32,
+    usize,
+    *const f32,
+    usize,
+    usize,
+    *mut f32,
+    usize,
+    *mut c_char,
+    usize,
+) -> Status;
+
+fn skeleton_positions_fn() -> SkeletonPositionsFn {
+    f!(mab_skeleton_positions: fn(H, *const f32, usize, *const f32, usize, usize, *mut f32, usize, *mut c_char, usize) -> Status)
+}
+
+type DetectPosesFn = unsafe extern "C" fn(
+    H,
+    *const f32,
+    usize,
+    *const f32,
+    usize,
+    *const u8,
+    usize,
+    usize,
+    f64,
+    *const DetectOptions,
+    *mut H,
+    *mut c_char,
+    usize,
+) -> Status;
+
+fn detect_poses_fn() -> DetectPosesFn {
+    f!(mab_detect_poses: fn(H, *const f32, usize, *const f32, usize, *const u8, usize, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status)
 }
 
 fn detect_defaults() -> DetectOptions {
@@ -1027,6 +1066,31 @@ fn small_null_pointers() {
             made(s, h, f!(mab_ranges_free: fn(H)))
         }
     );
+    export!(
+        "mab_detect_poses",
+        OK,
+        ["keyed", "options"],
+        |n, e, el| unsafe {
+            let mut h: H = null_mut();
+            let keyed = vec![1u8; take.frames * take.joints];
+            let s = detect_poses_fn()(
+                n.m("skeleton", take.skel.0),
+                n.c("rotations", take.rotations.as_ptr()),
+                take.rotations.len(),
+                n.c("translations", take.translations.as_ptr()),
+                take.translations.len(),
+                n.c("keyed", keyed.as_ptr()),
+                keyed.len(),
+                take.frames,
+                120.0,
+                n.c("options", &dopt),
+                n.m("out", &mut h),
+                e,
+                el,
+            );
+            made(s, h, f!(mab_ranges_free: fn(H)))
+        }
+    );
     export!("mab_ranges_count", OK, [], |n, e, el| unsafe {
         let mut k = 0usize;
         f!(mab_ranges_count: fn(H, *mut usize, *mut c_char, usize) -> Status)(
@@ -1134,19 +1198,24 @@ fn small_null_pointers() {
             el,
         )
     });
-    export!("mab_model_joint_name", OK, ["out_len"], |n, e, el| unsafe {
-        let mut buf = [0 as c_char; 64];
-        let mut len = 0usize;
-        f!(mab_model_joint_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
-            n.m("model", model_h),
-            3,
-            n.m("buf", buf.as_mut_ptr()),
-            64,
-            n.m("out_len", &mut len),
-            e,
-            el,
-        )
-    });
+    export!(
+        "mab_model_joint_name",
+        OK,
+        ["model", "out_len"],
+        |n, e, el| unsafe {
+            let mut buf = [0 as c_char; 64];
+            let mut len = 0usize;
+            f!(mab_model_joint_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
+                n.m("model", model_h),
+                3,
+                n.m("buf", buf.as_mut_ptr()),
+                64,
+                n.m("out_len", &mut len),
+                e,
+                el,
+            )
+        }
+    );
     export!("mab_model_parents", OK, [], |n, e, el| unsafe {
         let mut p = [0i32; 31];
         f!(mab_model_parents: fn(H, *mut i32, usize, *mut c_char, usize) -> Status)(
@@ -1348,6 +1417,21 @@ fn small_null_pointers() {
         f!(mab_motion_positions: fn(H, *mut f32, usize, *mut c_char, usize) -> Status)(
             n.m("motion", motion.0),
             n.m("positions", p.as_mut_ptr()),
+            p.len(),
+            e,
+            el,
+        )
+    });
+    export!("mab_skeleton_positions", OK, [], |n, e, el| unsafe {
+        let mut p = vec![0f32; take.frames * minfo.points * 3];
+        skeleton_positions_fn()(
+            n.m("skeleton", take.skel.0),
+            n.c("rotations", take.rotations.as_ptr()),
+            take.rotations.len(),
+            n.c("translations", take.translations.as_ptr()),
+            take.translations.len(),
+            take.frames,
+            n.m("out_positions", p.as_mut_ptr()),
             p.len(),
             e,
             el,
@@ -2204,6 +2288,7 @@ fn small_shapes_and_values() {
     detect_cases(&mut t, &mut e);
     repair_cases(&mut t, &mut e, model.0);
     skeleton_cases(&mut t, &mut e);
+    rig_cases(&mut t, &mut e);
     trainer_cases(&mut t, &mut e, model.0);
     string_cases(&mut t, &mut e, model.0);
     t.finish();
@@ -2658,6 +2743,149 @@ fn repair_cases(t: &mut Table, e: &mut Err, model: H) {
         )
     };
     t.expect("`mab_skeleton_map` (CMU joints): 32 slots", BAD_SHAPE, s, e);
+}
+
+/// `mab_skeleton_positions` and `mab_detect_poses` on CMU 02_01's arrays, bent out of shape.
+fn rig_cases(t: &mut Table, e: &mut Err) {
+    let take = repair_take(60);
+    let (frames, joints) = (take.frames, take.joints);
+    let points = 31;
+    let (r, tr) = (&take.rotations, &take.translations);
+    let positions = |r: &[f32], tr: &[f32], frames: usize, out_len: usize, e: &mut Err| {
+        let mut out = vec![7f32; out_len];
+        let s = unsafe {
+            skeleton_positions_fn()(
+                take.skel.0,
+                r.as_ptr(),
+                r.len(),
+                tr.as_ptr(),
+                tr.len(),
+                frames,
+                out.as_mut_ptr(),
+                out.len(),
+                e.p(),
+                e.len(),
+            )
+        };
+        if s != OK {
+            assert!(out.iter().all(|v| *v == 7.0), "outputs written on failure");
+        }
+        s
+    };
+    let n = frames * points * 3;
+    let s = positions(&[], &[], 0, 0, e);
+    t.expect("`mab_skeleton_positions`: zero frames", BAD_SHAPE, s, e);
+    let s = positions(&r[..joints * 4], &tr[..3], 1, points * 3, e);
+    t.expect("`mab_skeleton_positions`: one frame", OK, s, e);
+    let s = positions(&r[..r.len() - 4], tr, frames, n, e);
+    t.expect(
+        "`mab_skeleton_positions`: rotations one joint short",
+        BAD_SHAPE,
+        s,
+        e,
+    );
+    let s = positions(r, tr, frames, n - 3, e);
+    t.expect(
+        "`mab_skeleton_positions`: `out_positions` one point short",
+        BAD_SHAPE,
+        s,
+        e,
+    );
+    let mut zero = r.clone();
+    zero[(10 * joints + 5) * 4..(10 * joints + 6) * 4].fill(0.0);
+    let s = positions(&zero, tr, frames, n, e);
+    t.expect(
+        "`mab_skeleton_positions`: a zero quaternion",
+        INVALID_VALUE,
+        s,
+        e,
+    );
+    let mut inf = tr.clone();
+    inf[3 * 20 + 1] = f32::INFINITY;
+    let s = positions(r, &inf, frames, n, e);
+    t.expect(
+        "`mab_skeleton_positions`: Inf in a translation",
+        INVALID_VALUE,
+        s,
+        e,
+    );
+
+    let free = f!(mab_ranges_free: fn(H));
+    let detect = |r: &[f32],
+                  tr: &[f32],
+                  keyed: Option<&[u8]>,
+                  frames: usize,
+                  fps: f64,
+                  o: &DetectOptions,
+                  e: &mut Err| {
+        let mut h: H = null_mut();
+        let (kp, kl) = keyed.map_or((null(), 0), |k| (k.as_ptr(), k.len()));
+        let s = unsafe {
+            detect_poses_fn()(
+                take.skel.0,
+                r.as_ptr(),
+                r.len(),
+                tr.as_ptr(),
+                tr.len(),
+                kp,
+                kl,
+                frames,
+                fps,
+                o,
+                &mut h,
+                e.p(),
+                e.len(),
+            )
+        };
+        if s == OK {
+            unsafe { free(h) };
+        } else {
+            assert!(h.is_null());
+        }
+        s
+    };
+    let o = detect_defaults();
+    let keyed = vec![1u8; frames * joints];
+    let s = detect(&[], &[], None, 0, 120.0, &o, e);
+    t.expect("`mab_detect_poses`: zero frames", BAD_SHAPE, s, e);
+    let s = detect(&r[..joints * 4], &tr[..3], None, 1, 120.0, &o, e);
+    t.expect("`mab_detect_poses`: one frame", OK, s, e);
+    let s = detect(r, tr, Some(&keyed[..keyed.len() - 1]), frames, 120.0, &o, e);
+    t.expect(
+        "`mab_detect_poses`: `keyed` one entry short",
+        BAD_SHAPE,
+        s,
+        e,
+    );
+    let mut two = keyed.clone();
+    two[3 * joints + 7] = 2;
+    let s = detect(r, tr, Some(&two), frames, 120.0, &o, e);
+    t.expect(
+        "`mab_detect_poses`: a `keyed` value of 2",
+        INVALID_VALUE,
+        s,
+        e,
+    );
+    let none = vec![0u8; frames * joints];
+    let s = detect(r, tr, Some(&none), frames, 120.0, &o, e);
+    t.expect("`mab_detect_poses`: no joint keyed anywhere", OK, s, e);
+    let s = detect(r, tr, None, frames, 0.0, &o, e);
+    t.expect("`mab_detect_poses`: fps 0", INVALID_VALUE, s, e);
+    let bad = DetectOptions {
+        frozen_min_frames: 1,
+        ..o
+    };
+    let s = detect(r, tr, None, frames, 120.0, &bad, e);
+    t.expect(
+        "`mab_detect_poses`: `frozen_min_frames` 1",
+        INVALID_VALUE,
+        s,
+        e,
+    );
+    let mut nan = r.clone();
+    nan[(4 * joints + 2) * 4 + 1] = f32::NAN;
+    let s = detect(&nan, tr, None, frames, 120.0, &o, e);
+    t.expect("`mab_detect_poses`: NaN in a rotation", INVALID_VALUE, s, e);
 }
 
 fn skeleton_cases(t: &mut Table, e: &mut Err) {
