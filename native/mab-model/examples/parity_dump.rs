@@ -32,10 +32,14 @@ use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
 use mab_model::config::Config;
-use mab_model::data::{self, ClipData};
+use mab_model::data;
 use mab_model::network::{init_varmap, Adam};
-use mab_model::preprocess::{Layout, Normalisation, Prior};
+use mab_model::preprocess::Prior;
 use mab_model::train::{calibrate, loss, BatchTensors, LossSpace, ADAM_EPSILON};
+
+// The suites' shared set-up: the narrow network, a one-clip training set.
+#[path = "../tests/common/mod.rs"]
+mod common;
 
 const SEED: u64 = 1;
 const LAMBDA: f64 = 0.95;
@@ -50,13 +54,8 @@ fn configs() -> Vec<(&'static str, Config)> {
         ..Config::default()
     };
     let small = Config {
-        encoder_hidden: vec![128, 128],
-        attention_heads: 2,
-        head_dim: 64,
-        lstm_hidden: 64,
-        decoder_hidden: vec![128],
         dropout: 0.0,
-        ..Config::default()
+        ..common::narrow_config()
     };
     vec![("default", default), ("small", small)]
 }
@@ -67,20 +66,7 @@ fn main() -> AnyResult<()> {
         .map(PathBuf::from)
         .ok_or("usage: parity_dump OUT.safetensors")?;
     let device = Device::Cpu;
-    let dir = mab_motion::cmu::data_dir();
-    let positions = data::load_clip(&dir, "01_01", 120.0)?;
-    let clips = vec![ClipData {
-        name: "01_01".into(),
-        positions,
-    }];
-    let layout = Layout::cmu();
-    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let refs: Vec<&mab_motion::Positions> = clips.iter().map(|c| &c.positions).collect();
-    let mut norm = Normalisation::from_training(&layout, &joints, &refs)?;
-    norm.prior = Prior::LinearResidual;
+    let (clips, layout, mut norm) = common::one_clip_set("01_01", Prior::LinearResidual)?;
     // The loss's units and a fresh model's output scale, measured as train.rs does (there on
     // the first epoch's training windows; here on this clip's validation windows, as
     // tests/train_overfit.rs does).
@@ -155,38 +141,36 @@ fn main() -> AnyResult<()> {
             tensors.push((key(&format!("param/{name}")), var.as_tensor().copy()?));
         }
 
+        // The loss of an output, and its gradient of each variable stored as `<grads>/<name>`.
+        let backward = |out: &Tensor, grads: &str, tensors: &mut Vec<(String, Tensor)>| {
+            let (total, lp, lb, sq) = loss(out, &bt, &space, LAMBDA)?;
+            let store = total.backward()?;
+            for (name, var) in names.iter().zip(&vars) {
+                let g = store
+                    .get(var.as_tensor())
+                    .ok_or_else(|| format!("{tag}: no {grads} for {name}"))?;
+                tensors.push((key(&format!("{grads}/{name}")), g.copy()?));
+            }
+            AnyResult::Ok((scalars(&[&total, &lp, &lb, &sq])?, store))
+        };
+
         // The reference path first (before the step), for triage.
         let ref_out = mab.forward_reference(&bt.x, &bt.mask, None)?;
-        let (rt, rp, rb, rsq) = loss(&ref_out, &bt, &space, LAMBDA)?;
-        let ref_grads = rt.backward()?;
-        for (name, var) in names.iter().zip(&vars) {
-            let g = ref_grads
-                .get(var.as_tensor())
-                .ok_or_else(|| format!("{tag}: the reference path gives {name} no gradient"))?;
-            tensors.push((key(&format!("ref_grad/{name}")), g.copy()?));
-        }
+        let (ref_loss, ref_grads) = backward(&ref_out, "ref_grad", &mut tensors)?;
         tensors.push((key("ref_out"), ref_out.detach()));
-        tensors.push((key("ref_loss"), scalars(&[&rt, &rp, &rb, &rsq])?));
+        tensors.push((key("ref_loss"), ref_loss));
         drop(ref_grads);
 
         // The training path: train.rs's step.
         let mut adam = Adam::new(vars.clone(), LR);
         adam.eps = ADAM_EPSILON;
         let out = mab.forward(&bt.x, &bt.mask, None)?;
-        let (total, lp, lb, sq) = loss(&out, &bt, &space, LAMBDA)?;
-        let grads = total.backward()?;
-        for (name, var) in names.iter().zip(&vars) {
-            let g = grads
-                .get(var.as_tensor())
-                .ok_or_else(|| format!("{tag}: {name} has no gradient"))?;
-            tensors.push((key(&format!("grad/{name}")), g.copy()?));
-        }
+        let (losses, grads) = backward(&out, "grad", &mut tensors)?;
         adam.step(&grads)?;
         for (name, var) in names.iter().zip(&vars) {
             tensors.push((key(&format!("after/{name}")), var.as_tensor().copy()?));
         }
         tensors.push((key("out"), out.detach()));
-        let losses = scalars(&[&total, &lp, &lb, &sq])?;
         eprintln!(
             "{tag}: {} parameters in {} tensors; loss {:?} (total, Loss_p, Loss_b, sq m²)",
             vars.iter().map(|v| v.elem_count()).sum::<usize>(),

@@ -3,37 +3,21 @@
 //! the gap and moved by the seed.
 
 use mab_model::config::Config;
-use mab_model::data::load_clip;
 use mab_model::infer::{fill_with, fill_with_spread, InferOptions, LoadedModel};
-use mab_model::modelfile::ModelFile;
-use mab_model::network::init_varmap;
-use mab_model::preprocess::{Layout, Normalisation, Prior};
+use mab_model::preprocess::Prior;
 use mab_motion::fill::{fill, FillOptions, Method};
-use mab_motion::masks::{CMU_JOINTS, CMU_PARENTS};
-use mab_motion::{cmu, Mask, Positions};
+use mab_motion::masks::CMU_PARENTS;
+use mab_motion::{Mask, Positions};
+
+mod common;
+use common::{clip, seeded_model, tiny_config};
 
 fn model(dropout: f32) -> LoadedModel {
-    let cfg = Config {
-        encoder_hidden: vec![48, 32],
-        attention_heads: 2,
-        head_dim: 16,
-        lstm_hidden: 16,
-        decoder_hidden: vec![32],
-        window: 32,
+    seeded_model(Config {
         dropout,
-        ..Config::default()
-    };
-    let names: Vec<String> = CMU_JOINTS.iter().map(|s| s.to_string()).collect();
-    let train = clip("02_04");
-    let norm = Normalisation::from_training(&Layout::cmu(), &names, &[&train]).unwrap();
-    let (_, mab) = init_varmap(&cfg, 7).unwrap();
-    let mut file = ModelFile::new(cfg, names, CMU_PARENTS.to_vec());
-    file.normalisation = norm.to_json();
-    LoadedModel::from_parts(file, mab).unwrap()
-}
-
-fn clip(name: &str) -> Positions {
-    load_clip(&cmu::data_dir(), name, 120.0).expect("the shared CMU data")
+        ..tiny_config()
+    })
+    .0
 }
 
 #[test]

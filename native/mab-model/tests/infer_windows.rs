@@ -1,47 +1,20 @@
 //! Windowed inference on real CMU clips with a small seeded network: any length, observed
 //! entries bit-exact, bounded batches, resampling, and the errors bad input gives.
 
-use mab_model::config::Config;
-use mab_model::data::load_clip;
 use mab_model::infer::{fill, fill_with, window_starts, InferOptions, LoadedModel};
 use mab_model::modelfile::{self, ModelFile};
 use mab_model::network::init_varmap;
-use mab_model::preprocess::{Layout, Normalisation};
-use mab_motion::masks::{protocol_b, CMU_JOINTS, CMU_PARENTS};
-use mab_motion::{cmu, Mask, Positions};
+use mab_model::preprocess::Normalisation;
+use mab_motion::masks::protocol_b;
+use mab_motion::{Mask, Positions};
 
-fn tiny_config() -> Config {
-    Config {
-        encoder_hidden: vec![48, 32],
-        attention_heads: 2,
-        head_dim: 16,
-        lstm_hidden: 16,
-        decoder_hidden: vec![32],
-        window: 32,
-        ..Config::default()
-    }
-}
+mod common;
+use common::{clip, seeded_model, tiny_config};
 
-fn names() -> Vec<String> {
-    CMU_JOINTS.iter().map(|s| s.to_string()).collect()
-}
-
-fn clip(name: &str) -> Positions {
-    load_clip(&cmu::data_dir(), name, 120.0).expect("the shared CMU data")
-}
-
-/// A seeded, untrained network with normalisation statistics from a real clip, and its
-/// model file.
+/// A seeded, untrained network of [`tiny_config`] with normalisation statistics from a real
+/// clip, its model file and variables.
 fn model() -> (LoadedModel, ModelFile, candle_nn::VarMap) {
-    let cfg = tiny_config();
-    let train = clip("02_04");
-    let layout = Layout::cmu();
-    let norm = Normalisation::from_training(&layout, &names(), &[&train]).unwrap();
-    let (vm, mab) = init_varmap(&cfg, 7).unwrap();
-    let mut file = ModelFile::new(cfg.clone(), names(), CMU_PARENTS.to_vec());
-    file.normalisation = norm.to_json();
-    let loaded = LoadedModel::from_parts(file.clone(), mab).unwrap();
-    (loaded, file, vm)
+    seeded_model(tiny_config())
 }
 
 fn assert_observed_exact(input: &Positions, mask: &Mask, output: &Positions) {

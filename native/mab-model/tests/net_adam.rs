@@ -2,21 +2,13 @@
 
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
-use mab_model::config::Config;
 use mab_model::network::{init_varmap, Adam, DropoutRng};
+
+mod common;
 
 #[test]
 fn adam_matches_candle_adamw() {
-    let cfg = Config {
-        points: 3,
-        encoder_hidden: vec![10, 8],
-        attention_heads: 2,
-        head_dim: 4,
-        lstm_hidden: 5,
-        decoder_hidden: vec![7],
-        window: 6,
-        ..Config::default()
-    };
+    let cfg = common::sized(3, 6, common::widths(&[10, 8], 2, 4, 5, &[7]));
     let (vm1, net1) = init_varmap(&cfg, 1).unwrap();
     let (vm2, net2) = init_varmap(&cfg, 1).unwrap();
     let sorted = |vm: &candle_nn::VarMap| {
@@ -63,27 +55,16 @@ fn adam_matches_candle_adamw() {
     }
     let names: Vec<String> = sorted(&vm1).into_iter().map(|(k, _)| k).collect();
     for ((a, b), name) in vars1.iter().zip(&vars2).zip(&names) {
-        let d = (a.as_tensor() - b.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap();
-        let d = d.max(0).unwrap().to_scalar::<f32>().unwrap();
+        let d = common::max_abs(&(a.as_tensor() - b.as_tensor()).unwrap());
         // The same arithmetic, fused; only rounding may differ.
         assert!(d < 1e-6, "{name}: weights differ by {d}");
     }
     // The weights moved.
     let (vm0, _) = init_varmap(&cfg, 1).unwrap();
-    let moved = sorted(&vm0).iter().zip(&vars1).any(|((_, a), b)| {
-        let d = (a.as_tensor() - b.as_tensor())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap();
-        d.max(0).unwrap().to_scalar::<f32>().unwrap() > 1e-3
-    });
+    let moved = sorted(&vm0)
+        .iter()
+        .zip(&vars1)
+        .any(|((_, a), b)| common::max_abs(&(a.as_tensor() - b.as_tensor()).unwrap()) > 1e-3);
     assert!(moved);
 }
 
@@ -91,16 +72,7 @@ fn adam_matches_candle_adamw() {
 /// weights.
 #[test]
 fn training_steps_repeat_exactly() {
-    let cfg = Config {
-        points: 4,
-        encoder_hidden: vec![64, 32],
-        attention_heads: 2,
-        head_dim: 16,
-        lstm_hidden: 16,
-        decoder_hidden: vec![32],
-        window: 16,
-        ..Config::default()
-    };
+    let cfg = common::sized(4, 16, common::widths(&[64, 32], 2, 16, 16, &[32]));
     let run = || {
         let (vm, net) = init_varmap(&cfg, 3).unwrap();
         let mut opt = Adam::new(vm.all_vars(), 1e-3);

@@ -6,13 +6,8 @@ use candle_nn::{VarBuilder, VarMap};
 use mab_model::bilstm::BiLstm;
 use mab_model::network::DropoutRng;
 
-fn random(rng: &mut DropoutRng, shape: &[usize], scale: f32) -> Tensor {
-    let n: usize = shape.iter().product();
-    let v: Vec<f32> = (0..n)
-        .map(|_| (2.0 * rng.next_f32() - 1.0) * scale)
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
+mod common;
+use common::{max_abs, random};
 
 fn layer(input: usize, hidden: usize, seed: u64) -> (VarMap, BiLstm) {
     let vm = VarMap::new();
@@ -26,17 +21,6 @@ fn layer(input: usize, hidden: usize, seed: u64) -> (VarMap, BiLstm) {
     (vm, lstm)
 }
 
-fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
 fn check(b: usize, t: usize, input: usize, hidden: usize, seed: u64) {
     let (vm, lstm) = layer(input, hidden, seed);
     let mut rng = DropoutRng::new(seed + 1);
@@ -47,41 +31,15 @@ fn check(b: usize, t: usize, input: usize, hidden: usize, seed: u64) {
     let fast = lstm.forward(x.as_tensor()).unwrap();
     let slow = lstm.forward_reference(x.as_tensor()).unwrap();
     assert_eq!(fast.dims(), &[b, t, 2 * hidden]);
-    let diff = max_abs(&(&fast - &slow).unwrap());
-    assert!(diff < 1e-5, "outputs differ by {diff} (B={b} T={t})");
-    // Not a trivially small output: the check would pass on zeros otherwise.
-    assert!(max_abs(&slow) > 0.05);
+    common::assert_outputs_agree(&fast, &slow, &format!("B={b} T={t}"));
 
-    let g_fast = (&fast * &probe)
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    let g_slow = (&slow * &probe)
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    let mut vars: Vec<(String, Tensor)> = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let g_fast = common::gradients(&fast, &probe);
+    let g_slow = common::gradients(&slow, &probe);
+    let mut vars = common::sorted_variables(&vm);
     vars.push(("input".into(), x.as_tensor().clone()));
     assert_eq!(vars.len(), 9);
     for (name, var) in &vars {
-        let a = g_fast
-            .get(var)
-            .unwrap_or_else(|| panic!("no fast gradient for {name}"));
-        let r = g_slow
-            .get(var)
-            .unwrap_or_else(|| panic!("no reference gradient for {name}"));
-        assert_eq!(a.dims(), var.dims(), "{name}");
+        let (a, r) = common::gradient_pair(&g_fast, &g_slow, name, var);
         let scale = max_abs(r);
         if t == 1 && name.ends_with("w_hh") {
             // One frame: the recurrent weights only ever meet the zero initial state.

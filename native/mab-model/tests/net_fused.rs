@@ -6,24 +6,8 @@ use candle_core::{Device, Tensor, Var};
 use mab_model::config::{Activation, Config};
 use mab_model::network::{init_varmap, DropoutRng};
 
-fn random(rng: &mut DropoutRng, shape: &[usize], scale: f32) -> Tensor {
-    let n: usize = shape.iter().product();
-    let v: Vec<f32> = (0..n)
-        .map(|_| (2.0 * rng.next_f32() - 1.0) * scale)
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
-
-fn max_abs(t: &Tensor) -> f32 {
-    t.abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
+mod common;
+use common::{max_abs, random};
 
 fn check(cfg: &Config, b: usize, t: usize, seed: u64, dropout: bool) {
     let (vm, net) = init_varmap(cfg, seed).unwrap();
@@ -66,40 +50,16 @@ fn check(cfg: &Config, b: usize, t: usize, seed: u64, dropout: bool) {
                 .unwrap(),
         )
     };
-    let diff = max_abs(&(&o1 - &o2).unwrap());
-    assert!(diff < 1e-5, "outputs differ by {diff}");
-    assert!(max_abs(&o2) > 0.05);
+    let case = format!("B={b} T={t} dropout {dropout}");
+    common::assert_outputs_agree(&o1, &o2, &case);
 
-    let g1 = (&o1 * &probe)
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    let g2 = (&o2 * &probe)
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    let mut vars: Vec<(String, Tensor)> = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let g1 = common::gradients(&o1, &probe);
+    let g2 = common::gradients(&o2, &probe);
+    let mut vars = common::sorted_variables(&vm);
     vars.push(("x".into(), x.as_tensor().clone()));
     vars.push(("mask".into(), mask.as_tensor().clone()));
     for (name, var) in &vars {
-        let a = g1
-            .get(var)
-            .unwrap_or_else(|| panic!("no fused gradient for {name}"));
-        let r = g2
-            .get(var)
-            .unwrap_or_else(|| panic!("no reference gradient for {name}"));
-        assert_eq!(a.dims(), var.dims(), "{name}");
+        let (a, r) = common::gradient_pair(&g1, &g2, name, var);
         let scale = max_abs(r);
         // Softmax ignores a constant added to every key, so the key bias gets no gradient;
         // with one frame the recurrent weights only meet the zero initial state and the
@@ -118,16 +78,7 @@ fn check(cfg: &Config, b: usize, t: usize, seed: u64, dropout: bool) {
 }
 
 fn small() -> Config {
-    Config {
-        points: 3,
-        encoder_hidden: vec![10, 8],
-        attention_heads: 2,
-        head_dim: 4,
-        lstm_hidden: 5,
-        decoder_hidden: vec![9, 7],
-        window: 6,
-        ..Config::default()
-    }
+    common::sized(3, 6, common::widths(&[10, 8], 2, 4, 5, &[9, 7]))
 }
 
 #[test]
@@ -175,12 +126,7 @@ fn fused_matches_reference_one_frame() {
 fn fused_matches_reference_wider() {
     let cfg = Config {
         points: 5,
-        encoder_hidden: vec![32, 48],
-        attention_heads: 4,
-        head_dim: 12,
-        lstm_hidden: 24,
-        decoder_hidden: vec![40, 20],
-        ..Config::default()
+        ..common::widths(&[32, 48], 4, 12, 24, &[40, 20])
     };
     check(&cfg, 4, 20, 5, true);
 }

@@ -10,6 +10,8 @@ use candle_nn::VarBuilder;
 use mab_model::config::Config;
 use mab_model::network::{zeroed_varmap, Mab};
 
+mod common;
+
 struct Golden {
     cfg: Config,
     batch: usize,
@@ -90,14 +92,7 @@ fn compare(name: &str, y: &Tensor, g: &Golden) {
 fn weight_names_follow_the_module_tree() {
     let g = golden();
     let (vm, _) = zeroed_varmap(&g.cfg, &Device::Cpu).unwrap();
-    let mut ours: Vec<(String, Vec<usize>)> = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
-        .collect();
-    ours.sort();
+    let ours: Vec<(String, Vec<usize>)> = common::variable_shapes(&vm).into_iter().collect();
     assert_eq!(ours, g.tensors);
 }
 

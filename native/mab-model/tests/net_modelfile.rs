@@ -7,17 +7,10 @@ use mab_model::error::Error;
 use mab_model::modelfile::{self, ModelFile};
 use mab_model::network::{init_varmap, DropoutRng};
 
+mod common;
+
 fn small() -> Config {
-    Config {
-        points: 4,
-        encoder_hidden: vec![16, 12],
-        attention_heads: 3,
-        head_dim: 4,
-        lstm_hidden: 5,
-        decoder_hidden: vec![10],
-        window: 8,
-        ..Config::default()
-    }
+    common::sized(4, 8, common::widths(&[16, 12], 3, 4, 5, &[10]))
 }
 
 fn description(cfg: &Config) -> ModelFile {
@@ -30,15 +23,7 @@ fn description(cfg: &Config) -> ModelFile {
 }
 
 fn batch(cfg: &Config, seed: u64) -> (Tensor, Tensor) {
-    let mut rng = DropoutRng::new(seed);
-    let n = 2 * cfg.window * cfg.channels();
-    let m: Vec<f32> = (0..n)
-        .map(|_| (rng.next_f32() < 0.7) as u8 as f32)
-        .collect();
-    let x: Vec<f32> = (0..n)
-        .map(|i| m[i] * (2.0 * rng.next_f32() - 1.0))
-        .collect();
-    let shape = (2, cfg.window, cfg.channels());
+    let (x, m, shape) = common::random_batch(cfg, seed, 0.7);
     (
         Tensor::from_vec(x, shape, &Device::Cpu).unwrap(),
         Tensor::from_vec(m, shape, &Device::Cpu).unwrap(),

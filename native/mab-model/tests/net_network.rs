@@ -6,29 +6,14 @@ use mab_model::config::Config;
 use mab_model::error::Error;
 use mab_model::network::{init_varmap, reinit_io_layers, DropoutRng};
 
+mod common;
+
 fn small() -> Config {
-    Config {
-        points: 3,
-        encoder_hidden: vec![10, 8],
-        attention_heads: 2,
-        head_dim: 4,
-        lstm_hidden: 4,
-        decoder_hidden: vec![7],
-        window: 6,
-        ..Config::default()
-    }
+    common::sized(3, 6, common::widths(&[10, 8], 2, 4, 4, &[7]))
 }
 
 fn data(cfg: &Config, seed: u64) -> (Vec<f32>, Vec<f32>, (usize, usize, usize)) {
-    let mut rng = DropoutRng::new(seed);
-    let n = 2 * cfg.window * cfg.channels();
-    let m: Vec<f32> = (0..n)
-        .map(|_| (rng.next_f32() < 0.6) as u8 as f32)
-        .collect();
-    let x: Vec<f32> = (0..n)
-        .map(|i| m[i] * (2.0 * rng.next_f32() - 1.0))
-        .collect();
-    (x, m, (2, cfg.window, cfg.channels()))
+    common::random_batch(cfg, seed, 0.6)
 }
 
 fn t(v: Vec<f32>, shape: (usize, usize, usize)) -> Tensor {
@@ -204,13 +189,7 @@ fn configs_are_checked_and_round_trip() {
 fn expected_shapes_match_the_built_network() {
     for cfg in [small(), Config::default()] {
         let (vm, _) = mab_model::network::zeroed_varmap(&cfg, &Device::Cpu).unwrap();
-        let built: std::collections::BTreeMap<String, Vec<usize>> = vm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.dims().to_vec()))
-            .collect();
+        let built = common::variable_shapes(&vm);
         assert_eq!(built, mab_model::network::expected_shapes(&cfg));
     }
 }

@@ -7,29 +7,19 @@
 
 use candle_core::Device;
 use mab_model::config::Config;
-use mab_model::data::{self, ClipData};
+use mab_model::data;
 use mab_model::network::DropoutRng;
-use mab_model::preprocess::{Layout, Normalisation, Prior};
+use mab_model::preprocess::Prior;
 use mab_model::train::{
     adam_over, calibrate, fresh_network, loss, prior_output, train_step, BatchTensors, LossSpace,
 };
-use mab_motion::cmu;
+
+mod common;
+use common::one_clip_set;
 
 #[test]
 fn the_training_step_memorises_a_fixed_batch() {
-    let name = "01_01";
-    let positions = data::load_clip(&cmu::data_dir(), name, 120.0).unwrap();
-    let clips = vec![ClipData {
-        name: name.into(),
-        positions,
-    }];
-    let layout = Layout::cmu();
-    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let mut norm = Normalisation::from_training(&layout, &joints, &[&clips[0].positions]).unwrap();
-    norm.prior = Prior::Blend;
+    let (clips, layout, mut norm) = one_clip_set("01_01", Prior::Blend).unwrap();
     let cfg = Config {
         dropout: 0.0,
         ..Config::default()

@@ -6,19 +6,15 @@ use mab_model::preprocess::Prior;
 use mab_model::train::{train, TrainOptions};
 use mab_motion::cmu;
 
+mod common;
+use common::{env_or, narrow_config};
+
 fn run(prior: Prior, lr: f64, epochs: usize, steps: usize) -> (f64, Vec<f64>) {
     let dir =
         std::env::temp_dir().join(format!("mab-probe-{:?}-{lr}-{}", prior, std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let mut o = TrainOptions::new(cmu::data_dir(), dir.join("m.safetensors"), dir.join("ckpt"));
-    o.config = Config {
-        encoder_hidden: vec![128, 128],
-        attention_heads: 2,
-        head_dim: 64,
-        lstm_hidden: 64,
-        decoder_hidden: vec![128],
-        ..Config::default()
-    };
+    o.config = narrow_config();
     o.epochs = epochs;
     o.lr = lr;
     o.prior = prior;
@@ -34,10 +30,7 @@ fn run(prior: Prior, lr: f64, epochs: usize, steps: usize) -> (f64, Vec<f64>) {
 #[test]
 #[ignore]
 fn probe_learning_rate_with_linear_prior() {
-    let epochs: usize = std::env::var("PROBE_EPOCHS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(6);
+    let epochs: usize = env_or("PROBE_EPOCHS", 6);
     for lr in [1e-3, 3e-4, 1e-4] {
         let (init, rmse) = run(Prior::LinearResidual, lr, epochs, 14);
         eprintln!(
@@ -69,42 +62,23 @@ fn probe_fit_one_clip() {
             dir.join(format!("{prior:?}")),
         );
         o.config = Config {
-            encoder_hidden: vec![128, 128],
-            attention_heads: 2,
-            head_dim: 64,
-            lstm_hidden: 64,
-            decoder_hidden: vec![128],
-            dropout: std::env::var("PROBE_DROPOUT")
-                .ok()
-                .and_then(|s| s.parse().ok())
-                .unwrap_or(0.4),
-            ..Config::default()
+            dropout: env_or("PROBE_DROPOUT", 0.4),
+            ..narrow_config()
         };
-        o.epochs = std::env::var("PROBE_EPOCHS")
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(60);
+        o.epochs = env_or("PROBE_EPOCHS", 60);
         o.batch = 16;
-        o.lr = std::env::var("PROBE_LR")
-            .ok()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(1e-3);
+        o.lr = env_or("PROBE_LR", 1e-3);
         o.prior = prior;
         o.clips = Some(vec!["16_11".into(), "16_12".into()]);
         o.validation = vec!["16_13".into()];
         let r = train(&o, &mut |_| true).unwrap();
-        let tr: Vec<f64> = r
+        // A tenth of the epochs: the training loss and the validation RMSE.
+        let (tr, va): (Vec<f64>, Vec<f64>) = r
             .history
             .iter()
             .step_by(o.epochs / 10)
-            .map(|h| h.train_loss)
-            .collect();
-        let va: Vec<f64> = r
-            .history
-            .iter()
-            .step_by(o.epochs / 10)
-            .map(|h| h.val_rmse_mm)
-            .collect();
+            .map(|h| (h.train_loss, h.val_rmse_mm))
+            .unzip();
         eprintln!(
             "{prior:?}: steps/epoch {} initial {:.6} train {tr:.6?} val mm {va:.2?}",
             r.history[0].steps, r.initial_val_loss

@@ -12,13 +12,8 @@ use mab_model::preprocess::{Layout, Normalisation, Prior};
 use mab_model::train::{adam_over, calibrate, fresh_network, train_step, LossSpace};
 use mab_motion::cmu;
 
-/// The environment variable `name` parsed, or `default`.
-fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
-    std::env::var(name)
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(default)
-}
+mod common;
+use common::{cmu_names, env_or, narrow_config, one_clip_set};
 
 /// The prior named by `PRIOR` (zero, linear, linres, blend), or `default`.
 fn env_prior(default: Prior) -> Prior {
@@ -58,11 +53,7 @@ fn probe_cycle() {
         })
         .collect();
     let layout = Layout::cmu();
-    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let mut norm = Normalisation::from_training(&layout, &joints, &[&whole]).unwrap();
+    let mut norm = Normalisation::from_training(&layout, &cmu_names(), &[&whole]).unwrap();
     norm.prior = env_prior(Prior::Blend);
     let mut cache = Default::default();
     let ws: Vec<_> = (0..variants)
@@ -110,18 +101,7 @@ fn probe_cycle() {
 fn probe_activation_scale() {
     use candle_core::Tensor;
     let cfg = Config::default();
-    let whole = data::load_clip(&cmu::data_dir(), "01_01", 120.0).unwrap();
-    let clips = vec![ClipData {
-        name: "01_01".into(),
-        positions: whole.clone(),
-    }];
-    let layout = Layout::cmu();
-    let joints: Vec<String> = mab_motion::masks::CMU_JOINTS
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let mut norm = Normalisation::from_training(&layout, &joints, &[&whole]).unwrap();
-    norm.prior = Prior::LinearResidual;
+    let (clips, layout, norm) = one_clip_set("01_01", Prior::LinearResidual).unwrap();
     let w = data::validation_windows(&clips, &layout, &norm, cfg.window).unwrap();
     let b = w.gather(&[0, 1, 2, 3]);
     let (_vm, mab) = fresh_network(&cfg, 1, norm.prior).unwrap();
@@ -165,13 +145,8 @@ fn probe_small_network_full_data() {
     let dir = std::env::temp_dir().join(format!("mab-probe-small-{}", std::process::id()));
     let mut o = TrainOptions::new(cmu::data_dir(), dir.join("m.safetensors"), dir.join("ckpt"));
     o.config = Config {
-        encoder_hidden: vec![128, 128],
-        attention_heads: 2,
-        head_dim: 64,
-        lstm_hidden: 64,
-        decoder_hidden: vec![128],
         dropout: 0.0,
-        ..Config::default()
+        ..narrow_config()
     };
     o.prior = env_prior(Prior::LinearResidual);
     o.lr = lr;

@@ -9,15 +9,12 @@ use mab_model::infer::{fill, LoadedModel};
 use mab_model::train::{read_checkpoint, train, Init, TrainOptions};
 use mab_motion::cmu;
 
+mod common;
+
 fn tiny_config() -> Config {
     Config {
-        encoder_hidden: vec![64, 64],
-        attention_heads: 2,
-        head_dim: 32,
-        lstm_hidden: 32,
-        decoder_hidden: vec![64],
         window: 32,
-        ..Config::default()
+        ..common::widths(&[64, 64], 2, 32, 32, &[64])
     }
 }
 

@@ -12,36 +12,29 @@ use mab_model::preprocess::{
     clip_transform, decode_point, Layout, Normalisation, Prior, PriorFills,
 };
 use mab_model::train::{adam_over, filled, train_step, BatchTensors, LossScales, LossSpace};
-use mab_motion::masks::{self, Rng, CMU_JOINTS, CMU_PARENTS};
-use mab_motion::{cmu, Mask};
+use mab_motion::masks::{self, Rng, CMU_PARENTS};
+use mab_motion::Mask;
+
+mod common;
+use common::{clip, cmu_names, tiny_config};
 
 const WINDOW: usize = 32;
 
+/// [`tiny_config`] without dropout, stacking two fills.
 fn config() -> Config {
     Config {
-        encoder_hidden: vec![48, 32],
-        attention_heads: 2,
-        head_dim: 16,
-        lstm_hidden: 16,
-        decoder_hidden: vec![32],
         window: WINDOW,
         dropout: 0.0,
         stacked: 2,
-        ..Config::default()
+        ..tiny_config()
     }
-}
-
-fn names() -> Vec<String> {
-    CMU_JOINTS.iter().map(|s| s.to_string()).collect()
 }
 
 /// Clip 16_11's first 128 frames, and a blend-prior normalisation stacking spline and pca.
 fn setup() -> (ClipData, Normalisation, Layout) {
-    let positions = data::load_clip(&cmu::data_dir(), "16_11", 120.0)
-        .expect("the shared CMU data")
-        .slice_frames(0, 4 * WINDOW);
+    let positions = clip("16_11").slice_frames(0, 4 * WINDOW);
     let layout = Layout::cmu();
-    let mut norm = Normalisation::from_training(&layout, &names(), &[&positions]).unwrap();
+    let mut norm = Normalisation::from_training(&layout, &cmu_names(), &[&positions]).unwrap();
     norm.prior = Prior::Blend;
     norm.stacked = vec!["spline".into(), "pca".into()];
     norm.output_scale = vec![0.04; 93];
@@ -79,7 +72,7 @@ fn training_and_inference_fill_alike() {
         .to_vec1()
         .unwrap();
 
-    let mut file = ModelFile::new(cfg.clone(), names(), CMU_PARENTS.to_vec());
+    let mut file = ModelFile::new(cfg.clone(), cmu_names(), CMU_PARENTS.to_vec());
     file.normalisation = norm.to_json();
     let model = LoadedModel::from_parts(file.clone(), mab).unwrap();
     let mask = validation_mask(&clip);
