@@ -12,6 +12,9 @@ use mab_motion::{bvh, Skeleton};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod common;
+use common::data_dir;
+
 fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
@@ -33,27 +36,6 @@ fn bpy_python() -> Option<PathBuf> {
     }
     eprintln!("{why}: skipping the Blender cross-check");
     None
-}
-
-fn data_dir() -> Option<PathBuf> {
-    let dir = match std::env::var_os("MAB_DATA") {
-        Some(d) => PathBuf::from(d),
-        None => repo_root().join("../shared/data"),
-    };
-    if dir.join("cmu").is_dir() {
-        return Some(dir);
-    }
-    if std::env::var("MAB_ALLOW_NO_DATA").as_deref() == Ok("1") {
-        eprintln!(
-            "no data at {} (MAB_ALLOW_NO_DATA=1): skipping",
-            dir.display()
-        );
-        return None;
-    }
-    panic!(
-        "shared data not found at {}: set MAB_DATA, or MAB_ALLOW_NO_DATA=1 to skip",
-        dir.display()
-    );
 }
 
 /// Largest extent of the rest pose along any axis, file units.

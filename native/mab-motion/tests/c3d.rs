@@ -7,28 +7,14 @@ use mab_motion::Error;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 
+mod common;
+
 // ---------------------------------------------------------------------------------------------
 // Shared data
 
-/// The shared data's `c3d/` folder; a missing folder fails the test unless
-/// `MAB_ALLOW_NO_DATA=1`, in which case the test is skipped (returns `None`).
+/// The shared data's `c3d/` folder, as [`common::data_with`].
 fn c3d_dir() -> Option<PathBuf> {
-    let dir = mab_motion::cmu::data_dir().join("c3d");
-    if dir.is_dir() {
-        return Some(dir);
-    }
-    if std::env::var("MAB_ALLOW_NO_DATA").as_deref() == Ok("1") {
-        eprintln!(
-            "skipping: no shared C3D data at {} (MAB_ALLOW_NO_DATA=1)",
-            dir.display()
-        );
-        return None;
-    }
-    panic!(
-        "shared C3D data not found at {}: set MAB_DATA to the shared data folder, or \
-         MAB_ALLOW_NO_DATA=1 to skip tests that need it",
-        dir.display()
-    );
+    common::data_with("c3d").map(|d| d.join("c3d"))
 }
 
 fn read(dir: &Path, name: &str) -> C3d {
@@ -78,28 +64,11 @@ struct Expected {
 fn expected() -> Vec<Expected> {
     use C3dStorage::{Int, Real};
     use C3dUnits::{Metres as M, Millimetres as Mm};
-    let row = |file,
-               points,
-               labels_in_file,
-               frames,
-               rate,
-               units,
-               storage,
-               missing,
-               interior,
-               never_seen| {
-        Expected {
-            file,
-            points,
-            labels_in_file,
-            frames,
-            rate,
-            units,
-            storage,
-            missing,
-            interior,
-            never_seen,
-        }
+    // A row as the README writes it: file, points, labels in the file, frames, rate, units,
+    // storage, missing samples, interior missing samples, markers never seen.
+    #[rustfmt::skip]
+    let row = |file, points, labels_in_file, frames, rate, units, storage, missing, interior, never_seen| {
+        Expected { file, points, labels_in_file, frames, rate, units, storage, missing, interior, never_seen }
     };
     vec![
         row("02_01.c3d", 41, None, 343, 120.0, Mm, Real, 0, 0, 0),
@@ -208,10 +177,20 @@ fn every_shared_file_matches_the_data_readme() {
                 failures.push(format!("{name}: {what}"));
             }
         };
-        check(
-            c.points() == want.points,
-            format!("points {} != {}", c.points(), want.points),
-        );
+        // The counts and kinds that must be the README's exactly.
+        #[rustfmt::skip]
+        let exact = [
+            ("points", format!("{}", c.points()), format!("{}", want.points)),
+            ("frames", format!("{}", c.frames()), format!("{}", want.frames)),
+            ("units", format!("{:?}", c.units), format!("{:?}", want.units)),
+            ("storage", format!("{:?}", c.storage), format!("{:?}", want.storage)),
+            ("missing", format!("{}", g.missing), format!("{}", want.missing)),
+            ("interior", format!("{}", g.interior), format!("{}", want.interior)),
+            ("never seen", format!("{}", g.never_seen), format!("{}", want.never_seen)),
+        ];
+        for (what, got, expected) in exact {
+            check(got == expected, format!("{what} {got} != {expected}"));
+        }
         check(
             c.labels.len() == c.points(),
             format!("{} labels for {} points", c.labels.len(), c.points()),
@@ -231,32 +210,8 @@ fn every_shared_file_matches_the_data_readme() {
             );
         }
         check(
-            c.frames() == want.frames,
-            format!("frames {} != {}", c.frames(), want.frames),
-        );
-        check(
             (c.rate - want.rate).abs() < 0.01,
             format!("rate {} != {}", c.rate, want.rate),
-        );
-        check(
-            c.units == want.units,
-            format!("units {:?} != {:?}", c.units, want.units),
-        );
-        check(
-            c.storage == want.storage,
-            format!("storage {:?} != {:?}", c.storage, want.storage),
-        );
-        check(
-            g.missing == want.missing,
-            format!("missing {} != {}", g.missing, want.missing),
-        );
-        check(
-            g.interior == want.interior,
-            format!("interior {} != {}", g.interior, want.interior),
-        );
-        check(
-            g.never_seen == want.never_seen,
-            format!("never seen {} != {}", g.never_seen, want.never_seen),
         );
         check(
             c.residuals.len() == c.frames() * c.points(),

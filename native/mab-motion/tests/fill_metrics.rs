@@ -845,11 +845,7 @@ fn real_clip_layout_and_metrics_agree_with_the_skeleton() {
 fn pca_beats_the_interpolators_on_real_long_gaps() {
     // Validation clips only: walking-like, dance, and a long everyday take.
     let clips = ["05_02", "16_01", "49_02"];
-    let mut sums = [
-        ErrorSums::default(),
-        ErrorSums::default(),
-        ErrorSums::default(),
-    ];
+    let mut sums: [ErrorSums; 3] = Default::default();
     for clip in clips {
         assert!(!cmu::is_test_clip(clip));
         let Some((_, truth, lengths)) = load_cmu(clip) else {
@@ -978,11 +974,7 @@ fn blend_is_deterministic_and_tracks_the_better_parent_on_short_gaps() {
     // validation clips it is: 13.8 mm against 16.1 PCA and 19.7 spline); it must stay near the
     // better one and far from the worse.
     let clips = ["13_30", "16_11", "49_05", "127_07"];
-    let mut sums = [
-        ErrorSums::default(),
-        ErrorSums::default(),
-        ErrorSums::default(),
-    ];
+    let mut sums: [ErrorSums; 3] = Default::default();
     for clip in clips {
         assert!(!cmu::is_test_clip(clip));
         let Some((_, truth, lengths)) = load_cmu(clip) else {

@@ -39,6 +39,18 @@ const XYZ: [Channel; 3] = [
     Channel::Rotation(Axis::Z),
 ];
 
+/// A BVH root at the origin with six channels: position, then a ZXY rotation.
+fn bvh_root() -> Joint {
+    let channels: Vec<Channel> = POS.iter().chain(ZXY.iter()).copied().collect();
+    joint("Root", None, [0.0, 0.0, 0.0], &channels)
+}
+
+/// `j` with an End Site at `end` from its origin.
+fn with_end(mut j: Joint, end: [f64; 3]) -> Joint {
+    j.end = Some(DVec3::from(end));
+    j
+}
+
 fn bvh_skeleton(joints: Vec<Joint>) -> Skeleton {
     Skeleton {
         name: "hand".into(),
@@ -61,13 +73,10 @@ fn assert_points(got: &[DVec3], want: &[[f64; 3]]) {
 
 /// Root (6 channels, ZXY), A at (0,1,0), B at (0,1,0) with an End Site (1,0,0).
 fn bvh_chain() -> Skeleton {
-    let root_channels: Vec<Channel> = POS.iter().chain(ZXY.iter()).copied().collect();
-    let mut b = joint("B", Some(1), [0.0, 1.0, 0.0], &ZXY);
-    b.end = Some(DVec3::new(1.0, 0.0, 0.0));
     bvh_skeleton(vec![
-        joint("Root", None, [0.0, 0.0, 0.0], &root_channels),
+        bvh_root(),
         joint("A", Some(0), [0.0, 1.0, 0.0], &ZXY),
-        b,
+        with_end(joint("B", Some(1), [0.0, 1.0, 0.0], &ZXY), [1.0, 0.0, 0.0]),
     ])
 }
 
@@ -292,16 +301,14 @@ fn shape_errors_instead_of_panics() {
 /// A 4-joint chain with a branch: root with two children (so its rotation is fixed by two
 /// directions), one of which has a child.
 fn branching() -> Skeleton {
-    let root_channels: Vec<Channel> = POS.iter().chain(ZXY.iter()).copied().collect();
-    let mut l = joint("L", Some(1), [0.0, -2.0, 0.0], &ZXY);
-    l.end = Some(DVec3::new(0.0, 0.0, 1.0));
-    let mut r = joint("R", Some(0), [-1.0, 0.0, 0.5], &ZXY);
-    r.end = Some(DVec3::new(0.0, -3.0, 0.0));
     bvh_skeleton(vec![
-        joint("Root", None, [0.0, 0.0, 0.0], &root_channels),
+        bvh_root(),
         joint("U", Some(0), [1.0, 0.0, 0.0], &ZXY),
-        l,
-        r,
+        with_end(joint("L", Some(1), [0.0, -2.0, 0.0], &ZXY), [0.0, 0.0, 1.0]),
+        with_end(
+            joint("R", Some(0), [-1.0, 0.0, 0.5], &ZXY),
+            [0.0, -3.0, 0.0],
+        ),
     ])
 }
 
@@ -368,11 +375,10 @@ fn inverse_turns_a_single_bone_by_the_smallest_rotation() {
 #[test]
 fn coincident_joints_give_no_nan() {
     // cgspeed-style: joints on top of their parents and zero End Sites.
-    let root_channels: Vec<Channel> = POS.iter().chain(ZXY.iter()).copied().collect();
     let mut tip = joint("Tip", Some(2), [0.0, 0.0, 0.0], &ZXY);
     tip.end = Some(DVec3::ZERO);
     let skel = bvh_skeleton(vec![
-        joint("Root", None, [0.0, 0.0, 0.0], &root_channels),
+        bvh_root(),
         joint("Same", Some(0), [0.0, 0.0, 0.0], &ZXY),
         joint("Arm", Some(1), [0.0, 3.0, 0.0], &ZXY),
         tip,
@@ -534,52 +540,11 @@ fn max_distance(a: &Positions, b: &Positions) -> f64 {
 // ---------------------------------------------------------------------------------------------
 // Real data: the CMU clips and the BVH files of the shared data folder
 
+use common::{data_dir, files_with, CMU_ORDER};
 use mab_motion::{amc, asf, bvh, PointKind};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-/// `$MAB_DATA`, else `<repo>/../shared/data`; without it these tests fail unless
-/// `MAB_ALLOW_NO_DATA=1` says that is expected.
-fn data_dir() -> Option<PathBuf> {
-    let dir = match std::env::var_os("MAB_DATA") {
-        Some(d) => PathBuf::from(d),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
-    };
-    if dir.join("cmu").is_dir() {
-        return Some(dir);
-    }
-    if std::env::var("MAB_ALLOW_NO_DATA").as_deref() == Ok("1") {
-        eprintln!(
-            "no data at {} (MAB_ALLOW_NO_DATA=1): skipping",
-            dir.display()
-        );
-        return None;
-    }
-    panic!(
-        "shared data not found at {}: set MAB_DATA, or MAB_ALLOW_NO_DATA=1 to skip",
-        dir.display()
-    );
-}
-
-fn files_with(dir: &Path, ext: &str) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                todo.push(p);
-            } else if p
-                .extension()
-                .and_then(|e| e.to_str())
-                .is_some_and(|e| e.eq_ignore_ascii_case(ext))
-            {
-                out.push(p);
-            }
-        }
-    }
-    out.sort();
-    out
-}
+mod common;
 
 fn cmu_clip(dir: &Path, name: &str) -> (Skeleton, Clip) {
     let subject = name.split('_').next().unwrap();
@@ -926,43 +891,10 @@ fn repair_poses_restores_a_hidden_arm_on_real_clips() {
 #[test]
 fn cmu_points_follow_the_protocol_order() {
     let Some(dir) = data_dir() else { return };
-    let protocol = [
-        "root",
-        "lhipjoint",
-        "lfemur",
-        "ltibia",
-        "lfoot",
-        "ltoes",
-        "rhipjoint",
-        "rfemur",
-        "rtibia",
-        "rfoot",
-        "rtoes",
-        "lowerback",
-        "upperback",
-        "thorax",
-        "lowerneck",
-        "upperneck",
-        "head",
-        "lclavicle",
-        "lhumerus",
-        "lradius",
-        "lwrist",
-        "lhand",
-        "lfingers",
-        "lthumb",
-        "rclavicle",
-        "rhumerus",
-        "rradius",
-        "rwrist",
-        "rhand",
-        "rfingers",
-        "rthumb",
-    ];
     for asf_path in files_with(&dir.join("cmu/subjects"), "asf") {
         let skel = asf::read_asf(&asf_path).unwrap();
         let names: Vec<String> = skel.points().into_iter().map(|p| p.name).collect();
-        assert_eq!(names, protocol, "{}", asf_path.display());
+        assert_eq!(names, CMU_ORDER, "{}", asf_path.display());
         // A point's position is the root's or a bone's end: the femur's end is the knee, a
         // thigh's length below the hip.
         let lengths = rest_point_lengths(&skel).unwrap();

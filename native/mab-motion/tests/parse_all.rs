@@ -8,93 +8,14 @@
 use mab_motion::rotation::{compose_inner_first, compose_outer_first};
 use mab_motion::skeleton::{Axis, Channel, Clip, Skeleton, SourceFormat};
 use mab_motion::{amc, asf, bvh, io};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-fn data_dir() -> Option<PathBuf> {
-    let dir = match std::env::var_os("MAB_DATA") {
-        Some(d) => PathBuf::from(d),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
-    };
-    if dir.join("cmu").is_dir() {
-        return Some(dir);
-    }
-    if std::env::var("MAB_ALLOW_NO_DATA").as_deref() == Ok("1") {
-        eprintln!(
-            "no data at {} (MAB_ALLOW_NO_DATA=1): skipping",
-            dir.display()
-        );
-        return None;
-    }
-    panic!(
-        "shared data not found at {} (expected its cmu/ folder): set MAB_DATA to the data \
-         folder, or MAB_ALLOW_NO_DATA=1 to skip the tests that need it",
-        dir.display()
-    );
-}
-
-/// Every file under `dir` whose extension is `ext` in any case, sorted.
-fn files_with(dir: &Path, ext: &str) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        let Ok(entries) = std::fs::read_dir(&d) else {
-            continue;
-        };
-        for e in entries.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                todo.push(p);
-            } else if p
-                .extension()
-                .and_then(|x| x.to_str())
-                .is_some_and(|x| x.eq_ignore_ascii_case(ext))
-            {
-                out.push(p);
-            }
-        }
-    }
-    out.sort();
-    out
-}
+mod common;
+use common::{data_dir, files_with, CMU_ORDER};
 
 fn rel(dir: &Path, p: &Path) -> String {
     p.strip_prefix(dir).unwrap_or(p).display().to_string()
 }
-
-/// PROTOCOL.md's joint order of a CMU skeleton.
-const CMU_ORDER: [&str; 31] = [
-    "root",
-    "lhipjoint",
-    "lfemur",
-    "ltibia",
-    "lfoot",
-    "ltoes",
-    "rhipjoint",
-    "rfemur",
-    "rtibia",
-    "rfoot",
-    "rtoes",
-    "lowerback",
-    "upperback",
-    "thorax",
-    "lowerneck",
-    "upperneck",
-    "head",
-    "lclavicle",
-    "lhumerus",
-    "lradius",
-    "lwrist",
-    "lhand",
-    "lfingers",
-    "lthumb",
-    "rclavicle",
-    "rhumerus",
-    "rradius",
-    "rwrist",
-    "rhand",
-    "rfingers",
-    "rthumb",
-];
 
 /// Lines of an AMC text that are neither blank, comment nor header (frame numbers and bone
 /// lines), counted without the parser.
