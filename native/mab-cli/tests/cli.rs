@@ -75,13 +75,7 @@ fn fill_interchange_on_a_real_clip() {
     ] {
         let out = dir.join(format!("y-{method}.npy"));
         let filled = dir.join(format!("f-{method}.npy"));
-        let status = mab()
-            .args(["fill", "--method", method, "--input"])
-            .arg(&xp)
-            .arg("--mask")
-            .arg(&mp)
-            .arg("--output")
-            .arg(&out)
+        let status = fill_command(&["--method", method], &xp, &mp, &out)
             .arg("--filled")
             .arg(&filled)
             .status()
@@ -122,19 +116,7 @@ fn max_gap_leaves_long_gaps_open() {
     let dir = scratch("maxgap");
     let (xp, mp, _, mask, _) = real_inputs(&dir);
     let out = dir.join("y.npy");
-    let ok = mab()
-        .args(["fill", "--method", "spline", "--max-gap", "10", "--input"])
-        .arg(&xp)
-        .arg("--mask")
-        .arg(&mp)
-        .arg("--output")
-        .arg(&out)
-        .status()
-        .unwrap();
-    assert!(ok.success());
-    let npy::NpyData::F32(y) = npy::read(&out).unwrap().data else {
-        panic!("float32 expected")
-    };
+    let y = filled_positions(&["--method", "spline", "--max-gap", "10"], &xp, &mp, &out);
     // Protocol B's gaps are 40 frames: all of them stay NaN.
     for (i, observed) in mask.iter().enumerate() {
         assert_eq!(y[i * 3].is_nan(), !observed);
@@ -142,16 +124,26 @@ fn max_gap_leaves_long_gaps_open() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `mab fill ARGS --input X --mask M --output OUT`.
+fn fill_command(args: &[&str], x: &Path, m: &Path, out: &Path) -> Command {
+    let mut cmd = mab();
+    cmd.arg("fill").args(args).arg("--input").arg(x);
+    cmd.arg("--mask").arg(m).arg("--output").arg(out);
+    cmd
+}
+
+/// [`fill_command`], which must succeed: the positions it wrote (float32).
+fn filled_positions(args: &[&str], x: &Path, m: &Path, out: &Path) -> Vec<f32> {
+    let status = fill_command(args, x, m, out).status().unwrap();
+    assert!(status.success(), "mab fill {args:?} failed");
+    let npy::NpyData::F32(y) = npy::read(out).unwrap().data else {
+        panic!("float32 expected")
+    };
+    y
+}
+
 fn fill_error(args: &[&str], x: &Path, m: &Path, dir: &Path) -> String {
-    let out = mab()
-        .arg("fill")
-        .args(args)
-        .arg("--input")
-        .arg(x)
-        .arg("--mask")
-        .arg(m)
-        .arg("--output")
-        .arg(dir.join("never.npy"))
+    let out = fill_command(args, x, m, &dir.join("never.npy"))
         .output()
         .unwrap();
     assert!(!out.status.success(), "expected failure for {args:?}");
@@ -209,24 +201,23 @@ fn bench_gives_its_model_to_mab_only() {
 fn fill_rejects_bad_input_with_a_reason() {
     let dir = scratch("bad");
     let (xp, mp, _, _, _) = real_inputs(&dir);
-    let e = fill_error(
-        &["--method", "mab", "--model", "/nonexistent/m.safetensors"],
-        &xp,
-        &mp,
-        &dir,
-    );
-    assert!(e.contains("/nonexistent/m.safetensors"), "{e}");
-    let e = fill_error(
-        &["--method", "spline", "--model", "m.safetensors"],
-        &xp,
-        &mp,
-        &dir,
-    );
-    assert!(e.contains("--model"), "{e}");
-    let e = fill_error(&["--method", "cubic"], &xp, &mp, &dir);
-    assert!(e.contains("cubic"), "{e}");
-    let e = fill_error(&["--method", "cubic+bones"], &xp, &mp, &dir);
-    assert!(e.contains("cubic") && e.contains("+bones"), "{e}");
+    // Bad method arguments, and what the one-line reason must name.
+    #[rustfmt::skip]
+    let cases: [(&[&str], &[&str]); 4] = [
+        (&["--method", "mab", "--model", "/nonexistent/m.safetensors"], &["/nonexistent/m.safetensors"]),
+        (&["--method", "spline", "--model", "m.safetensors"], &["--model"]),
+        (&["--method", "cubic"], &["cubic"]),
+        (&["--method", "cubic+bones"], &["cubic", "+bones"]),
+    ];
+    for (args, says) in cases {
+        let e = fill_error(args, &xp, &mp, &dir);
+        for s in says {
+            assert!(
+                e.contains(s),
+                "{args:?}: the reason {e:?} does not name {s:?}"
+            );
+        }
+    }
 
     // Mask of the wrong shape.
     let small = dir.join("small.npy");
@@ -272,19 +263,7 @@ fn fill_of_other_joint_counts_needs_no_skeleton_for_interpolators() {
     let (x, mk, out) = (dir.join("x.npy"), dir.join("m.npy"), dir.join("y.npy"));
     npy::write_f32(&x, &[frames, 2, 3], &v).unwrap();
     npy::write_u8(&mk, &[frames, 2], &m).unwrap();
-    let ok = mab()
-        .args(["fill", "--method", "linear", "--input"])
-        .arg(&x)
-        .arg("--mask")
-        .arg(&mk)
-        .arg("--output")
-        .arg(&out)
-        .status()
-        .unwrap();
-    assert!(ok.success());
-    let npy::NpyData::F32(y) = npy::read(&out).unwrap().data else {
-        panic!()
-    };
+    let y = filled_positions(&["--method", "linear"], &x, &mk, &out);
     for (a, b) in y.iter().zip(&v) {
         assert!((a - b).abs() < 1e-5, "{a} vs {b}");
     }
