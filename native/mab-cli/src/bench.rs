@@ -2,7 +2,7 @@
 //! the same masks, printed as the paper's Tables 1–3 are laid out (one column per category ×
 //! setting, one row per method).
 
-use crate::filler::Filler;
+use crate::filler::{self, Filler};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mab_motion::fill::FillOptions;
@@ -75,7 +75,7 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
         .map(|m| {
             // --model is the file for mab; the classical methods beside it take none.
             let m = m.trim();
-            Filler::parse(
+            filler::parse(
                 m,
                 args.model
                     .as_deref()

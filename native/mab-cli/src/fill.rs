@@ -1,6 +1,6 @@
 //! `mab fill`: the one-clip interchange of PROTOCOL.md.
 
-use crate::filler::{Filler, Models};
+use crate::filler::{self, Filler, Models};
 use crate::npy;
 use clap::Args;
 use mab_motion::fill::{FillOptions, Filled};
@@ -47,7 +47,7 @@ pub fn run(args: &FillArgs) -> Result<(), String> {
 
 /// `run`, with the network's model from `models` and the summary for a person written to `out`.
 pub fn run_with(args: &FillArgs, models: &mut Models, out: &mut dyn Write) -> Result<(), String> {
-    let method = Filler::parse_with(&args.method, args.model.as_deref(), models)?;
+    let method = filler::parse_with(&args.method, args.model.as_deref(), models)?;
     if !(args.fps.is_finite() && args.fps > 0.0) {
         return Err(format!("--fps must be a positive number, not {}", args.fps));
     }
@@ -76,7 +76,9 @@ pub fn run_with(args: &FillArgs, models: &mut Models, out: &mut dyn Write) -> Re
     let filled = if is_c3d {
         fill_markers(&method, &positions, &mask, &opts, args.fps)?
     } else {
-        method.fill(&positions, &mask, &opts, args.fps)?
+        method
+            .fill(&positions, &mask, &opts, args.fps)
+            .map_err(|e| e.to_string())?
     };
     let values: Vec<f32> = filled.positions.data.iter().map(|v| *v as f32).collect();
     npy::write_f32(
@@ -141,7 +143,9 @@ fn fill_markers(
             sub_mask.set(f, k, mask.observed(f, *j));
         }
     }
-    let done = method.fill(&sub, &sub_mask, opts, fps)?;
+    let done = method
+        .fill(&sub, &sub_mask, opts, fps)
+        .map_err(|e| e.to_string())?;
     let mut out = Filled {
         positions: Positions::from_vec(frames, points, vec![f64::NAN; frames * points * 3])
             .map_err(|e| e.to_string())?,

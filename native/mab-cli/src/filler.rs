@@ -1,11 +1,11 @@
-//! The fill methods the commands offer: the classical ones of mab-motion and the MAB network
-//! (a model file, or the model embedded in the binary).
+//! The fill methods the commands offer, by name: the classical ones of mab-motion (also as
+//! `NAME+bones`) and the MAB network (a model file, or the model embedded in the binary; also
+//! as `mab-raw`), parsed into `mab_core::fill::Filler`; and the models already loaded.
 
-use mab_model::infer::{InferOptions, LoadedModel};
+pub use mab_core::fill::Filler;
+use mab_core::fill::BONES;
+use mab_model::infer::LoadedModel;
 use mab_model::methods::{self, Kind};
-use mab_motion::fill::{self, FillOptions, Filled, Method};
-use mab_motion::masks::CMU_PARENTS;
-use mab_motion::{Mask, Positions};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -66,154 +66,40 @@ fn load_model(path: Option<&Path>) -> Result<LoadedModel, String> {
     }
 }
 
-pub enum Filler {
-    /// A classical fill; with `keep_bones`, projected onto the take's bone lengths after it
-    /// (`NAME+bones`).
-    Classical {
-        method: Method,
-        keep_bones: bool,
-        /// `method`'s name, with `+bones` when `keep_bones`.
-        name: String,
-    },
-    /// The network; `raw` (`mab-raw`) is its own fill, without what `mab` adds to it (the
-    /// prior past the network's reach, the bone-length projection).
-    Mab { model: Arc<LoadedModel>, raw: bool },
+/// `name` is a method of `mab_model::methods` (a classical one optionally with `+bones`), or
+/// mab-raw; `model` is a model file for mab (default: the embedded one).
+pub fn parse(name: &str, model: Option<&Path>) -> Result<Filler, String> {
+    parse_with(name, model, &mut Models::default())
 }
 
-/// What the bone-length projection is called on a method's name.
-const BONES: &str = "+bones";
-
-impl Filler {
-    /// `name` is a method of `mab_model::methods` (a classical one optionally with `+bones`), or
-    /// mab-raw;
-    /// `model` is a model file for mab (default: the embedded one).
-    pub fn parse(name: &str, model: Option<&Path>) -> Result<Filler, String> {
-        Filler::parse_with(name, model, &mut Models::default())
-    }
-
-    /// `parse`, taking the network's model from `models` (loading it there if it is not yet).
-    pub fn parse_with(
-        name: &str,
-        model: Option<&Path>,
-        models: &mut Models,
-    ) -> Result<Filler, String> {
-        // mab-raw is the network without what `mab` adds to it: a variant for comparisons.
-        let (base, keep_bones) = match name.strip_suffix(BONES) {
-            Some(base) => (base, true),
-            None => (name, false),
-        };
-        let info = match base {
-            "mab-raw" if !keep_bones => methods::by_name("mab"),
-            _ => methods::by_name(base),
-        };
-        let unknown = || {
-            format!(
-                "unknown fill method {name:?}: {} (the classical ones also as NAME{BONES}), or mab-raw",
-                methods::names_list()
-            )
-        };
-        match info.map(|i| i.kind) {
-            Some(Kind::Classical(method)) => {
-                if model.is_some() {
-                    return Err("--model only applies to --method mab".into());
-                }
-                Ok(Filler::Classical {
-                    method,
-                    keep_bones,
-                    name: name.to_string(),
-                })
+/// `parse`, taking the network's model from `models` (loading it there if it is not yet).
+pub fn parse_with(name: &str, model: Option<&Path>, models: &mut Models) -> Result<Filler, String> {
+    // mab-raw is the network without what `mab` adds to it: a variant for comparisons.
+    let (base, keep_bones) = match name.strip_suffix(BONES) {
+        Some(base) => (base, true),
+        None => (name, false),
+    };
+    let info = match base {
+        "mab-raw" if !keep_bones => methods::by_name("mab"),
+        _ => methods::by_name(base),
+    };
+    let unknown = || {
+        format!(
+            "unknown fill method {name:?}: {} (the classical ones also as NAME{BONES}), or mab-raw",
+            methods::names_list()
+        )
+    };
+    match info.map(|i| i.kind) {
+        Some(Kind::Classical(method)) => {
+            if model.is_some() {
+                return Err("--model only applies to --method mab".into());
             }
-            Some(Kind::Network) if !keep_bones => Ok(Filler::Mab {
-                model: models.get(model)?,
-                raw: base == "mab-raw",
-            }),
-            _ => Err(unknown()),
+            Ok(Filler::classical(method, keep_bones))
         }
+        Some(Kind::Network) if !keep_bones => Ok(Filler::Mab {
+            model: models.get(model)?,
+            raw: base == "mab-raw",
+        }),
+        _ => Err(unknown()),
     }
-
-    pub fn name(&self) -> &str {
-        match self {
-            Filler::Classical { name, .. } => name,
-            Filler::Mab { raw: false, .. } => "mab",
-            Filler::Mab { raw: true, .. } => "mab-raw",
-        }
-    }
-
-    /// The network's model, for `mab` and `mab-raw`.
-    pub fn model(&self) -> Option<&LoadedModel> {
-        match self {
-            Filler::Mab { model, .. } => Some(model),
-            Filler::Classical { .. } => None,
-        }
-    }
-
-    /// Fills the missing entries of `positions` captured at `fps`. The network needs its own
-    /// joints (CMU's 31 points for the default model) in its order; a classical fill with
-    /// `+bones` needs `opts.parents`, or CMU's 31 points.
-    pub fn fill(
-        &self,
-        positions: &Positions,
-        mask: &Mask,
-        opts: &FillOptions,
-        fps: f64,
-    ) -> Result<Filled, String> {
-        match self {
-            Filler::Classical {
-                method, keep_bones, ..
-            } => {
-                let kind = Kind::Classical(*method);
-                let none = InferOptions::default();
-                let mut out = methods::fill(kind, None, positions, mask, opts, fps, &none)
-                    .map_err(|e| e.to_string())?;
-                if *keep_bones {
-                    let parents = match &opts.parents {
-                        Some(p) => p.clone(),
-                        None if positions.points == CMU_PARENTS.len() => CMU_PARENTS.to_vec(),
-                        None => {
-                            return Err(format!(
-                                "{}: the bone-length projection needs a skeleton, and these \
-                                 {} points have none",
-                                self.name(),
-                                positions.points
-                            ))
-                        }
-                    };
-                    // Gaps left open (NaN) stay open: only what the fill wrote moves.
-                    let movable = unfilled(&out.filled);
-                    fill::bones::keep_observed_lengths(&mut out.positions, &movable, &parents)
-                        .map_err(|e| e.to_string())?;
-                }
-                Ok(out)
-            }
-            Filler::Mab { model, raw } => {
-                // mab-raw is the network alone: neither the projection nor the prior past
-                // the network's reach.
-                let opts_infer = InferOptions {
-                    keep_bone_lengths: !*raw,
-                    prior_beyond_window: !*raw,
-                    ..InferOptions::default()
-                };
-                methods::fill(
-                    Kind::Network,
-                    Some(model),
-                    positions,
-                    mask,
-                    opts,
-                    fps,
-                    &opts_infer,
-                )
-                .map_err(|e| e.to_string())
-            }
-        }
-    }
-}
-
-/// A mask for the projection that marks missing only what the fill wrote: observed entries
-/// and gaps left open (NaN) stay as they are.
-fn unfilled(filled: &Mask) -> Mask {
-    let mut m = filled.clone();
-    for o in m.data.iter_mut() {
-        *o = !*o;
-    }
-    m
 }

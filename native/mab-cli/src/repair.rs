@@ -1,12 +1,13 @@
 //! `mab repair`: the repair of DESIGN.md on a take file, with no Blender: the masked bones'
-//! rotations over the given (or detected) ranges are rebuilt from filled positions, through
-//! the same library code as the C ABI's `mab_repair` (`mab_motion::repair`, and for
-//! `--method mab` the network's windowed fill with the rig mapped by the same built-in rules).
+//! rotations over the given (or detected) ranges are rebuilt from filled positions. The repair
+//! is `mab_core::repair::Repair`, the one the C ABI's `mab_repair` runs (for `--method mab`
+//! the network's windowed fill, the rig mapped by the same built-in rules); this module reads
+//! the take and its ranges and writes the repaired take and the report.
 
-use crate::filler::{Filler, Models};
+use crate::filler::{self, Models};
 use clap::Args;
+use mab_core::repair::Repair;
 use mab_motion::detect::{self, DetectOptions};
-use mab_motion::fill::FillOptions;
 use mab_motion::kinematics::{self, Pose};
 use mab_motion::repair::{self as rep, EdgePolicy, RepairOptions};
 use mab_motion::skeleton::{Clip, Skeleton, SourceFormat};
@@ -167,32 +168,13 @@ fn repaired_clip(
     Ok(out)
 }
 
-/// The filler's joints on this rig: the rig's own points for the classical methods; for the
-/// network the model's joints, placed by `mab_motion::repair::map_joints` as libmab's
-/// `mab_repair` does without a caller map.
-fn joint_map(skel: &Skeleton, method: &Filler, input: &Path) -> Result<rep::JointMap, String> {
-    let Some(model) = method.model() else {
-        return rep::map_identity(skel).map_err(|e| e.to_string());
-    };
-    let map = rep::map_joints(skel, &model.joints, &model.parents).map_err(|e| e.to_string())?;
-    if map.mapped() == 0 {
-        return Err(format!(
-            "{}: none of the model's {} joints maps onto this take's points by the built-in \
-             rules (CMU ASF names, cgspeed BVH names, point names); use a classical method",
-            input.display(),
-            model.joints.len()
-        ));
-    }
-    Ok(map)
-}
-
 pub fn run(args: &RepairArgs) -> Result<(), String> {
     run_with(args, &mut Models::default(), &mut std::io::stdout().lock())
 }
 
 /// `run`, with the network's model from `models` and the summary for a person written to `out`.
 pub fn run_with(args: &RepairArgs, models: &mut Models, out: &mut dyn Write) -> Result<(), String> {
-    let method = Filler::parse_with(&args.method, args.model.as_deref(), models)?;
+    let method = filler::parse_with(&args.method, args.model.as_deref(), models)?;
     let edge = match args.edge.as_str() {
         "fill" => EdgePolicy::Fill,
         "leave" => EdgePolicy::Leave,
@@ -219,22 +201,19 @@ pub fn run_with(args: &RepairArgs, models: &mut Models, out: &mut dyn Write) -> 
             }
         }
     }
-    let map = joint_map(&skel, &method, &args.input)?;
     let opts = RepairOptions {
         mask_descendants: !args.no_descendants,
         max_gap: args.max_gap,
         edge,
     };
-    let fill_opts = FillOptions {
-        max_gap: 0,
-        parents: Some(map.parents.clone()),
-    };
-    let mut filler = |p: &mab_motion::Positions, m: &Mask| {
-        method
-            .fill(p, m, &fill_opts, clip.fps)
-            .map_err(mab_motion::Error::Invalid)
-    };
-    let outcome = rep::repair(&skel, &poses, &trusted, &map, &opts, &mut filler)
+    let repair = Repair::new(&skel, &method, None, opts, clip.fps).map_err(|e| match e {
+        mab_core::Error::NothingMapped { .. } => {
+            format!("{}: {e}; use a classical method", args.input.display())
+        }
+        e => e.to_string(),
+    })?;
+    let outcome = repair
+        .run(&skel, &poses, &trusted)
         .map_err(|e| format!("{}: {e}", args.input.display()))?;
     let out_clip = repaired_clip(&skel, &clip, &outcome.poses, &outcome.report.changed)?;
     bvh::write_bvh_file(&args.output, &skel, &out_clip).map_err(|e| e.to_string())?;

@@ -1,9 +1,10 @@
 //! `mab train`: trains (or fine-tunes) the MAB network on CMU clips, with a progress bar,
-//! per-epoch checkpoints and resume. The work is `mab_model::train::train`.
+//! per-epoch checkpoints and resume. The work is `mab_core::train::train` (mab-model's
+//! training loop, the one the C ABI's fine-tuning runs too).
 
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use mab_model::train::{self, Init, TrainOptions};
+use mab_core::train::{self, Init, TrainOptions};
 use std::io::IsTerminal;
 use std::path::PathBuf;
 

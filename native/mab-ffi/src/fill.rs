@@ -3,6 +3,7 @@
 
 use crate::model::mab_model;
 use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Out, Res, Value};
+use ::mab_core::fill::Filler;
 use ::mab_model::methods::{self, Kind};
 use ::mab_motion::fill::{FillOptions, Filled, Method};
 use ::mab_motion::repair::{open_gaps, EdgePolicy};
@@ -195,13 +196,9 @@ pub(crate) fn observed_arrays(
     Ok((p, m))
 }
 
-fn required(model: Option<&mab_model>) -> Res<&mab_model> {
-    model.ok_or_else(|| {
-        Fail::new(
-            mab_status::ModelRequired,
-            "method MAB_METHOD_MAB needs a model; pass one",
-        )
-    })
+/// The filler of `method`, with `model`'s network for `MAB_METHOD_MAB`.
+pub(crate) fn filler(model: Option<&mab_model>, method: Kind) -> Res<Filler> {
+    Ok(Filler::of_kind(method, model.map(|m| m.loaded.clone()))?)
 }
 
 /// One fill by `method`, with gaps reopened per the settings.
@@ -213,16 +210,11 @@ pub(crate) fn fill_once(
     mask: &Mask,
     parents: Option<&[Option<usize>]>,
 ) -> Res<Filled> {
-    let model = match method {
-        Kind::Network => Some(&required(model)?.loaded),
-        Kind::Classical(_) => None,
-    };
     let opts = FillOptions {
         max_gap: 0,
         parents: parents.map(|p| p.to_vec()),
     };
-    let infer = ::mab_model::infer::InferOptions::default();
-    let mut filled = methods::fill(method, model, positions, mask, &opts, s.fps, &infer)?;
+    let mut filled = filler(model, method)?.fill(positions, mask, &opts, s.fps)?;
     open_gaps(&mut filled, mask, s.max_gap, s.edge);
     Ok(filled)
 }
@@ -245,10 +237,9 @@ pub(crate) fn fill_with_spread(
             None,
         ));
     }
-    if s.method == Kind::Network {
-        let model = required(model)?;
+    if let Some(network) = filler(model, s.method)?.model() {
         let (out, spread) = ::mab_model::infer::fill_with_spread(
-            &model.loaded,
+            network,
             positions,
             mask,
             s.fps,

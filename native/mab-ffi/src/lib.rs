@@ -163,6 +163,27 @@ impl From<::mab_model::error::Error> for Fail {
     }
 }
 
+impl From<::mab_core::Error> for Fail {
+    fn from(e: ::mab_core::Error) -> Fail {
+        use ::mab_core::Error as E;
+        let status = match e {
+            E::Motion(m) => return Fail::from(m),
+            E::Model(m) => return Fail::from(m),
+            E::ModelRequired(_) => mab_status::ModelRequired,
+            // Only the built-in rules map nothing: a caller can pass its own map instead.
+            E::NothingMapped { .. } => {
+                return Fail::new(mab_status::UnknownJoint, format!("{e}; pass a joint map"))
+            }
+            E::UnknownJoint(_) => mab_status::UnknownJoint,
+            E::Shape(_) => mab_status::BadShape,
+            E::Invalid(_) => mab_status::InvalidValue,
+            E::NothingObserved(_) => mab_status::NothingObserved,
+            E::Cancelled(_) => mab_status::Cancelled,
+        };
+        Fail::new(status, e.to_string())
+    }
+}
+
 /// Copies `message` into the caller's buffer (if any), cut to fit at a character boundary.
 fn write_message(err: *mut c_char, err_len: usize, message: &str) {
     if err.is_null() || err_len == 0 {

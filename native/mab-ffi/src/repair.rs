@@ -1,17 +1,17 @@
 //! Repairing a motion: skeleton + rotations + mask → repaired rotations and a bone-length
 //! report, through mab-motion's repair (the code `mab repair` runs too).
 
-use crate::fill::{fill_once, mab_fill_options, settings};
+use crate::fill::{filler, mab_fill_options, settings};
 use crate::model::mab_model;
-use crate::motion::{mab_skeleton, pose_from_arrays_into, push_pose_arrays};
+use crate::motion::{mab_skeleton, pose_from_arrays_into, push_pose_arrays, PoseArrays};
 use crate::{
     guard, handle, input, mab_status, optional_input, product, put_string, Fail, Out, Res, Slot,
     Value,
 };
-use ::mab_model::methods::Kind;
+use ::mab_core::repair::{builtin_map, filler_joints, Repair};
 use ::mab_motion::kinematics::{Pose, PoseSource};
 use ::mab_motion::repair::{self, BoneReport, JointMap, RepairOptions};
-use ::mab_motion::{Mask, Skeleton};
+use ::mab_motion::Mask;
 use std::ffi::c_char;
 
 /// Options of `mab_repair`; get the defaults from `mab_repair_options_default`.
@@ -85,26 +85,6 @@ pub struct mab_repair_result {
     joints: usize,
 }
 
-/// The caller's arrays as poses, converted when the repair reads a frame (the input is then
-/// not copied; `mab_repair` checks every frame before the repair starts).
-struct ArrayPoses<'a> {
-    skel: &'a Skeleton,
-    rotations: &'a [f32],
-    translations: &'a [f32],
-    frames: usize,
-}
-
-impl PoseSource for ArrayPoses<'_> {
-    fn frames(&self) -> usize {
-        self.frames
-    }
-
-    fn pose_into(&self, f: usize, out: &mut Pose) -> ::mab_motion::Result<()> {
-        pose_from_arrays_into(self.skel, self.rotations, self.translations, f, out)
-            .map_err(|e| ::mab_motion::Error::Invalid(e.message))
-    }
-}
-
 /// The default options: spline fill, no gap limit, edges filled, 120 fps, descendants masked.
 #[no_mangle]
 pub unsafe extern "C" fn mab_repair_options_default(out: *mut mab_repair_options) -> mab_status {
@@ -112,92 +92,6 @@ pub unsafe extern "C" fn mab_repair_options_default(out: *mut mab_repair_options
         unsafe { Value::new(out, "out") }?.put(mab_repair_options::default());
         Ok(())
     })
-}
-
-/// The filler's joints, names and parents: the model's, or CMU's 31 without a model (the
-/// joints of the default model).
-fn filler_joints(model: Option<&mab_model>) -> (Vec<String>, Vec<Option<usize>>) {
-    match model {
-        Some(m) => (m.file.joints.clone(), m.file.parents.clone()),
-        None => repair::cmu_model_joints(),
-    }
-}
-
-/// The built-in rules' map of the rig's points onto the filler's joints (what `mab_repair`
-/// uses without a caller map, and what `mab_skeleton_map` reports); one that maps nothing is
-/// `MAB_STATUS_UNKNOWN_JOINT`.
-fn builtin_map(
-    skel: &::mab_motion::Skeleton,
-    names: &[String],
-    parents: &[Option<usize>],
-) -> Res<JointMap> {
-    let m = repair::map_joints(skel, names, parents)?;
-    if m.mapped() == 0 {
-        return Err(Fail::new(
-            mab_status::UnknownJoint,
-            format!(
-                "none of the model's {} joints maps onto this rig's points by the built-in \
-                 rules (CMU ASF names, cgspeed BVH names, point names); pass a joint map",
-                names.len()
-            ),
-        ));
-    }
-    Ok(m)
-}
-
-fn resolve_map(
-    skel: &::mab_motion::Skeleton,
-    model: Option<&mab_model>,
-    method: Kind,
-    map: Option<&[i32]>,
-) -> Res<JointMap> {
-    let (names, parents) = match (method, model) {
-        (Kind::Network, Some(_)) => filler_joints(model),
-        (Kind::Network, None) => {
-            return Err(Fail::new(
-                mab_status::ModelRequired,
-                "method MAB_METHOD_MAB needs a model; pass one",
-            ))
-        }
-        _ if map.is_some() => filler_joints(None),
-        _ => return Ok(repair::map_identity(skel)?),
-    };
-    let points = skel.points().len();
-    match map {
-        None => builtin_map(skel, &names, &parents),
-        Some(map) => {
-            if map.len() != names.len() {
-                return Err(Fail::new(
-                    mab_status::BadShape,
-                    format!(
-                        "joint_map has {} entries; the model has {} joints",
-                        map.len(),
-                        names.len()
-                    ),
-                ));
-            }
-            let mut indices = Vec::with_capacity(map.len());
-            for (m, p) in map.iter().enumerate() {
-                indices.push(match *p {
-                    -1 => None,
-                    p if p >= 0 && (p as usize) < points => Some(p as usize),
-                    p => {
-                        return Err(Fail::new(
-                            mab_status::UnknownJoint,
-                            format!("joint_map[{m}] ({}) is {p}; the rig has points 0..{points} (-1 = none)", names[m]),
-                        ))
-                    }
-                });
-            }
-            if indices.iter().all(Option::is_none) {
-                return Err(Fail::new(
-                    mab_status::UnknownJoint,
-                    "joint_map maps none of the filler's joints onto the rig (every entry -1)",
-                ));
-            }
-            Ok(repair::map_from_indices(skel, &indices, &names, &parents)?)
-        }
-    }
 }
 
 /// Repairs the masked ranges of a motion.
@@ -293,7 +187,7 @@ pub unsafe extern "C" fn mab_repair(
             }
         }
         crate::motion::finite(translations, "translations")?;
-        let source = ArrayPoses {
+        let source = PoseArrays {
             skel,
             rotations,
             translations,
@@ -305,22 +199,13 @@ pub unsafe extern "C" fn mab_repair(
             pose_from_arrays_into(skel, rotations, translations, f, &mut pose)?;
         }
         let map = unsafe { optional_input(joint_map, joint_map_len, joint_map_len, "joint_map") }?;
-        let map = resolve_map(skel, model, s.method, map)?;
-        let parents = map.parents.clone();
-        let ropts = RepairOptions {
+        let filler = filler(model, s.method)?;
+        let options = RepairOptions {
             mask_descendants: opts.mask_descendants != 0,
             max_gap: s.max_gap,
             edge: s.edge,
         };
-        // The filler's own failure (with its status) wins over the repair's wrapping of it.
-        let mut filler_fail: Option<Fail> = None;
-        let mut filler = |p: &::mab_motion::Positions, m: &Mask| {
-            fill_once(model, &s, s.method, p, m, Some(&parents)).map_err(|f| {
-                let e = ::mab_motion::Error::Invalid(f.message.clone());
-                filler_fail = Some(f);
-                e
-            })
-        };
+        let repair = Repair::new(skel, &filler, map, options, s.fps)?;
         // The result's arrays are written as the repair hands out its frames, each frame it
         // does not hand out converted from the input on the way. Reserved now, they take no
         // memory until written, which is after the filler has given its arrays back.
@@ -340,25 +225,12 @@ pub unsafe extern "C" fn mab_repair(
             }
             Ok(())
         };
-        let result = repair::repair_with(
-            skel,
-            &source,
-            &trusted,
-            &map,
-            &ropts,
-            &mut filler,
-            &mut |f, repaired| {
-                copy_through(&mut next, f, &mut rotations_out, &mut translations_out)?;
-                push_pose_arrays(skel, &repaired, &mut rotations_out, &mut translations_out);
-                next = f + 1;
-                Ok(())
-            },
-        );
-        let report = match (result, filler_fail) {
-            (Ok(o), _) => o,
-            (Err(_), Some(f)) => return Err(f),
-            (Err(e), None) => return Err(Fail::from(e)),
-        };
+        let report = repair.run_with(skel, &source, &trusted, &mut |f, repaired| {
+            copy_through(&mut next, f, &mut rotations_out, &mut translations_out)?;
+            push_pose_arrays(skel, &repaired, &mut rotations_out, &mut translations_out);
+            next = f + 1;
+            Ok(())
+        })?;
         copy_through(&mut next, frames, &mut rotations_out, &mut translations_out)?;
         if rotations_out.len() != frames * joints * 4 || translations_out.len() != frames * 3 {
             return Err(Fail::new(
@@ -419,7 +291,7 @@ pub unsafe extern "C" fn mab_skeleton_map(
         } else {
             Some(unsafe { handle(model, "model") }?)
         };
-        let (names, parents) = filler_joints(model);
+        let (names, parents) = filler_joints(model.map(|m| &*m.loaded));
         let out = unsafe { Out::new(out_map, out_map_len, names.len(), "out_map") }?;
         let map = builtin_map(skel, &names, &parents)?;
         out.write(

@@ -1,27 +1,12 @@
-//! Fine-tuning: a trainer made from a model and the caller's clips.
-//!
-//! The trainer works on a copy of the model's weights, so the source model is never changed
-//! (a cancelled run leaves nothing behind). Clips come with a validity mask; training needs
-//! ground truth for every entry (it masks windows itself, as in training from scratch), so
-//! each clip is cut into its runs of fully valid frames and runs shorter than a window are
-//! dropped. With another joint set than the model's, the encoder's first and the decoder's
-//! last layer are made anew for that set (seeded), every other layer is kept, and the
-//! normalisation statistics are computed from the clips with the layout the caller names.
+//! Fine-tuning: a trainer made from a model and the caller's clips. The work is
+//! `mab_core::train::FineTune` (the training loop `mab train` runs too); this module reads
+//! the caller's pointers and options, calls its progress function and returns statuses.
 
 use crate::fill::{observed_arrays, parents_arg};
 use crate::model::{from_parts, mab_model, note_model_use};
 use crate::{guard, handle, handle_mut, input, mab_status, product, text, Fail, Res, Slot, Value};
-use ::mab_model::data::{self, stream_seed, ClipData};
-use ::mab_model::modelfile::ModelFile;
-use ::mab_model::network::Adam;
-use ::mab_model::network::{self, DropoutRng};
-use ::mab_model::preprocess::{Layout, Normalisation};
-use ::mab_model::train::{calibrate, train_step, LossSpace};
-use ::mab_motion::masks::Rng;
-use candle_core::{Device, Tensor};
-use candle_nn::VarMap;
+use ::mab_core::train::{FineTune, FineTuneOptions, LayoutNames};
 use std::ffi::{c_char, c_void};
-use std::time::Instant;
 
 /// Fine-tuning settings; get the defaults from `mab_train_options_default`.
 #[repr(C)]
@@ -82,16 +67,7 @@ pub type mab_progress_fn =
 /// A fine-tuning run being prepared: the starting weights (a copy), the joints and the clips.
 /// Use it from one thread at a time.
 pub struct mab_trainer {
-    file: ModelFile,
-    vars: VarMap,
-    joints: Vec<String>,
-    layout: Layout,
-    /// The clips' joint set is not the model's: new first and last layers, new statistics.
-    new_set: bool,
-    opts: mab_train_options,
-    clips: Vec<ClipData>,
-    /// Frames given, before cutting out invalid frames and short runs.
-    frames_given: usize,
+    tune: FineTune,
 }
 
 /// Counts of a trainer's data.
@@ -105,44 +81,6 @@ pub struct mab_trainer_info {
     pub joints: usize,
     /// 1 when the joint set differs from the model's (first and last layers made anew).
     pub new_joint_set: u8,
-}
-
-fn copy_vars(src: &VarMap) -> Res<Vec<(String, Tensor)>> {
-    let data = src
-        .data()
-        .lock()
-        .map_err(|_| Fail::new(mab_status::Internal, "the model's variable map is poisoned"))?;
-    let mut out = Vec::with_capacity(data.len());
-    for (name, var) in data.iter() {
-        // A real copy: the trainer must never write into the source model's storage.
-        let t = var
-            .as_tensor()
-            .copy()
-            .map_err(|e| Fail::new(mab_status::Internal, e.to_string()))?;
-        out.push((name.clone(), t));
-    }
-    Ok(out)
-}
-
-fn vars_from(
-    cfg: &::mab_model::config::Config,
-    tensors: &[(String, Tensor)],
-    seed: u64,
-) -> Res<(VarMap, network::Mab)> {
-    let (vm, mab) = network::init_varmap(cfg, seed)?;
-    {
-        let data = vm
-            .data()
-            .lock()
-            .map_err(|_| Fail::new(mab_status::Internal, "variable map lock poisoned"))?;
-        for (name, t) in tensors {
-            if let Some(var) = data.get(name) {
-                var.set(t)
-                    .map_err(|e| Fail::new(mab_status::Internal, format!("{name}: {e}")))?;
-            }
-        }
-    }
-    Ok((vm, mab))
 }
 
 /// The default fine-tuning settings.
@@ -198,56 +136,43 @@ pub unsafe extern "C" fn mab_trainer_new(
             let p = parents_arg(Some(p), joints)?.unwrap_or_default();
             (names, p)
         };
-        if names.is_empty() {
-            return Err(Fail::new(
-                mab_status::BadShape,
-                "a joint set needs at least one joint",
-            ));
-        }
-        let same = names == m.file.joints && parent_list == m.file.parents;
-        let layout = if same {
-            m.loaded.layout.clone()
+        let names_of_layout = if !FineTune::needs_layout(&m.file, &names, &parent_list)? {
+            None
         } else {
             let l = unsafe { handle(layout, "layout") }?;
             let get = |p: *const c_char, what: &str| -> Res<String> {
                 Ok(unsafe { text(p, what) }?.to_string())
             };
-            let root = get(l.root, "layout.root")?;
-            let ls = get(l.left_shoulder, "layout.left_shoulder")?;
-            let rs = get(l.right_shoulder, "layout.right_shoulder")?;
-            let head = get(l.head, "layout.head")?;
-            let feet = vec![
-                get(l.left_foot, "layout.left_foot")?,
-                get(l.right_foot, "layout.right_foot")?,
-            ];
-            Layout::from_names(&names, &parent_list, &root, [&ls, &rs], &head, &feet)
-                .map_err(|e| Fail::new(mab_status::UnknownJoint, e.to_string()))?
+            Some(LayoutNames {
+                root: get(l.root, "layout.root")?,
+                left_shoulder: get(l.left_shoulder, "layout.left_shoulder")?,
+                right_shoulder: get(l.right_shoulder, "layout.right_shoulder")?,
+                head: get(l.head, "layout.head")?,
+                feet: [
+                    get(l.left_foot, "layout.left_foot")?,
+                    get(l.right_foot, "layout.right_foot")?,
+                ],
+            })
         };
-        let tensors = copy_vars(&m.vars)?;
-        let (vars, file) = if same {
-            let (vm, _) = vars_from(&m.file.config, &tensors, opts.seed)?;
-            (vm, m.file.clone())
-        } else {
-            let (old, _) = vars_from(&m.file.config, &tensors, opts.seed)?;
-            let (cfg, vm, _) =
-                network::reinit_io_layers(&old, &m.file.config, names.len(), opts.seed)?;
-            let mut file = ModelFile::new(cfg, names.clone(), parent_list.clone());
-            file.training = m.file.training.clone();
-            // The source's statistics until a run computes the new set's: the run keeps their
-            // prior, on whose inputs the kept layers were trained.
-            file.normalisation = m.file.normalisation.clone();
-            (vm, file)
-        };
-        slot.put(mab_trainer {
-            file,
-            vars,
-            joints: names,
-            layout,
-            new_set: !same,
-            opts,
-            clips: Vec::new(),
-            frames_given: 0,
-        });
+        let tune = FineTune::new(
+            &m.file,
+            &m.vars,
+            &m.loaded.layout,
+            names,
+            parent_list,
+            names_of_layout.as_ref(),
+            FineTuneOptions {
+                epochs: opts.epochs,
+                batch: opts.batch,
+                lr: opts.learning_rate,
+                lambda: opts.lambda,
+                seed: opts.seed,
+                max_steps_per_epoch: (opts.max_steps_per_epoch > 0)
+                    .then_some(opts.max_steps_per_epoch),
+                mask_variants: (opts.mask_variants > 0).then_some(opts.mask_variants as u64),
+            },
+        )?;
+        slot.put(mab_trainer { tune });
         Ok(())
     })
 }
@@ -296,7 +221,7 @@ pub unsafe extern "C" fn mab_trainer_add_clip(
 ) -> mab_status {
     guard(err, err_len, || {
         let t = unsafe { handle_mut(trainer, "trainer") }?;
-        let joints = t.joints.len();
+        let joints = t.tune.joints();
         if frames == 0 {
             return Err(Fail::new(mab_status::BadShape, "frames must be at least 1"));
         }
@@ -315,29 +240,8 @@ pub unsafe extern "C" fn mab_trainer_add_clip(
             )
         }?;
         let m = unsafe { input(mask, mask_len, product(&[frames, joints], "mask")?, "mask") }?;
-        let (pos, mk) = observed_arrays(p, m, frames, joints)?;
-        let window = t.file.config.window;
-        let model_fps = t.file.config.fps as f64;
-        let index = t.clips.len();
-        let mut f = 0;
-        while f < frames {
-            if !(0..joints).all(|j| mk.observed(f, j)) {
-                f += 1;
-                continue;
-            }
-            let start = f;
-            while f < frames && (0..joints).all(|j| mk.observed(f, j)) {
-                f += 1;
-            }
-            let run = data::resample(&pos.slice_frames(start, f), fps, model_fps);
-            if run.frames >= window {
-                t.clips.push(ClipData {
-                    name: format!("clip{index}:{start}-{}", f - 1),
-                    positions: run,
-                });
-            }
-        }
-        t.frames_given += frames;
+        let (pos, valid) = observed_arrays(p, m, frames, joints)?;
+        t.tune.add_clip(&pos, &valid, fps)?;
         Ok(())
     })
 }
@@ -353,12 +257,13 @@ pub unsafe extern "C" fn mab_trainer_get_info(
     guard(err, err_len, || {
         let t = unsafe { handle(trainer, "trainer") }?;
         let o = unsafe { Value::new(out, "out") }?;
+        let i = t.tune.info();
         o.put(mab_trainer_info {
-            clips: t.clips.len(),
-            frames_given: t.frames_given,
-            frames_used: t.clips.iter().map(|c| c.positions.frames).sum(),
-            joints: t.joints.len(),
-            new_joint_set: t.new_set as u8,
+            clips: i.clips,
+            frames_given: i.frames_given,
+            frames_used: i.frames_used,
+            joints: i.joints,
+            new_joint_set: i.new_joint_set as u8,
         });
         Ok(())
     })
@@ -389,123 +294,8 @@ pub unsafe extern "C" fn mab_trainer_run(
                 None => true,
             }
         };
-        let model = run(t, &mut callback)?;
-        slot.put(model);
+        let (file, mab, vars) = t.tune.run(&mut callback)?;
+        slot.put(from_parts(file, mab, vars)?);
         Ok(())
     })
-}
-
-fn run(t: &mab_trainer, callback: &mut dyn FnMut(usize, usize, f64) -> bool) -> Res<mab_model> {
-    if t.clips.is_empty() {
-        return Err(Fail::new(
-            mab_status::NothingObserved,
-            format!(
-                "no clip has a run of fully valid frames at least a window ({} frames at {} fps) long",
-                t.file.config.window, t.file.config.fps
-            ),
-        ));
-    }
-    let started = Instant::now();
-    let o = &t.opts;
-    let cfg = t.file.config.clone();
-    // Fresh copies each run, so a run never starts from a cancelled run's weights.
-    let tensors = copy_vars(&t.vars)?;
-    let (vm, mab) = vars_from(&cfg, &tensors, o.seed)?;
-    let norm = if t.new_set {
-        let refs: Vec<&::mab_motion::Positions> = t.clips.iter().map(|c| &c.positions).collect();
-        let mut fresh = Normalisation::from_training(&t.layout, &t.joints, &refs)?;
-        // The kept layers were trained on this prior's inputs.
-        fresh.prior = Normalisation::from_json(&t.file.normalisation)?.prior;
-        fresh
-    } else {
-        Normalisation::from_json(&t.file.normalisation)?
-    };
-    let mut norm = norm;
-    let mut cache = match o.mask_variants {
-        0 => data::MaskCache::default(),
-        n => data::MaskCache::cycling(n as u64),
-    };
-    // The loss's units from the first epoch's windows (and, for a new joint set, whose last
-    // layer is new, its output scale).
-    let first = data::epoch_windows(
-        &t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, 0,
-    )?;
-    let scales = calibrate(&first, &t.layout, &mut norm, t.new_set);
-    // Epoch 0 trains on these windows.
-    let mut first = Some(first);
-    let space = LossSpace::new(&t.layout, &norm, scales, &Device::Cpu)?;
-    let vars = {
-        let data = vm
-            .data()
-            .lock()
-            .map_err(|_| Fail::new(mab_status::Internal, "variable map lock poisoned"))?;
-        let mut names: Vec<&String> = data.keys().collect();
-        names.sort();
-        names.iter().map(|n| data[*n].clone()).collect()
-    };
-    let mut adam = Adam::new(vars, o.learning_rate);
-    adam.eps = ::mab_model::train::ADAM_EPSILON;
-    let mut history = Vec::new();
-    for epoch in 0..o.epochs {
-        let windows = match first.take().filter(|_| epoch == 0) {
-            Some(w) => w,
-            None => data::epoch_windows(
-                &t.clips, &mut cache, &t.layout, &norm, cfg.window, o.seed, epoch,
-            )?,
-        };
-        if windows.is_empty() {
-            return Err(Fail::new(
-                mab_status::NothingObserved,
-                "no training windows could be cut from the clips",
-            ));
-        }
-        let mut rng = Rng::new(stream_seed(o.seed, 3, epoch as u64));
-        let order = data::shuffled(windows.len(), &mut rng);
-        let mut steps = order.len().div_ceil(o.batch);
-        if o.max_steps_per_epoch > 0 {
-            steps = steps.min(o.max_steps_per_epoch);
-        }
-        let mut dropout = DropoutRng::new(stream_seed(o.seed, 2, epoch as u64));
-        let mut sum = 0.0;
-        for (s, chunk) in order.chunks(o.batch).take(steps).enumerate() {
-            let b = windows.gather(chunk);
-            let l = train_step(&mab, &mut adam, &space, &b, o.lambda, Some(&mut dropout))?.total;
-            if !l.is_finite() {
-                return Err(Fail::new(
-                    mab_status::InvalidValue,
-                    format!("the training loss became {l} at epoch {}, step {}; try a lower learning rate", epoch + 1, s + 1),
-                ));
-            }
-            sum += l;
-            if !callback(epoch, s + 1, l) {
-                return Err(Fail::new(
-                    mab_status::Cancelled,
-                    format!(
-                        "cancelled by the progress callback at epoch {}, step {}",
-                        epoch + 1,
-                        s + 1
-                    ),
-                ));
-            }
-        }
-        history.push(serde_json::json!({"epoch": epoch + 1, "steps": steps, "train_loss": sum / steps.max(1) as f64}));
-    }
-    let mut file = t.file.clone();
-    file.normalisation = norm.to_json();
-    file.training = serde_json::json!({
-        "init": "fine-tuned through the C ABI",
-        "previous": t.file.training,
-        "new_joint_set": t.new_set,
-        "clips": t.clips.len(),
-        "frames": t.clips.iter().map(|c| c.positions.frames).sum::<usize>(),
-        "epochs": o.epochs,
-        "batch": o.batch,
-        "lr": o.learning_rate,
-        "lambda": o.lambda,
-        "seed": o.seed,
-        "history": history,
-        "loss_scales": scales,
-        "wall_seconds": started.elapsed().as_secs_f64(),
-    });
-    from_parts(file, mab, vm)
 }

@@ -932,8 +932,8 @@ fn write_log(dir: &Path, history: &[EpochRecord]) -> Result<()> {
     std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))
 }
 
-/// Where training starts from.
-struct Start {
+/// Where a run of [`train_loop`] starts from: a checkpoint, a model, or seeded weights.
+pub struct Start {
     cfg: Config,
     norm: Normalisation,
     vm: VarMap,
@@ -944,6 +944,63 @@ struct Start {
     /// The model's output scale is to be measured on the first windows: a seeded model, or
     /// one switched to another prior ([`TrainOptions::switch_prior`]).
     new_output_scale: bool,
+}
+
+impl Start {
+    /// A fine-tuning run from a model: `file`'s configuration, `weights` copied (the source
+    /// is never written). With `new_set` (another joint set than the one the statistics were
+    /// measured on), the normalisation is measured on the set's training clips, keeping
+    /// `file`'s prior (the kept layers were trained on its inputs), and the output scale on
+    /// the first windows; otherwise `file`'s normalisation is kept as it is.
+    pub fn from_weights(
+        file: &ModelFile,
+        weights: &VarMap,
+        seed: u64,
+        new_set: Option<&TrainingSet>,
+        record: &str,
+    ) -> Result<Start> {
+        let (vm, mab) = copy_network(&file.config, weights, seed)?;
+        let stored = Normalisation::from_json(&file.normalisation)?;
+        let norm = match new_set {
+            Some(set) => {
+                let clips: Vec<&mab_motion::Positions> =
+                    set.train.iter().map(|c| &c.positions).collect();
+                let mut fresh = Normalisation::from_training(set.layout, set.joints, &clips)?;
+                fresh.prior = stored.prior;
+                fresh
+            }
+            None => stored,
+        };
+        Ok(Start {
+            cfg: file.config.clone(),
+            norm,
+            vm,
+            mab,
+            adam: None,
+            meta: None,
+            init_record: record.to_string(),
+            new_output_scale: new_set.is_some(),
+        })
+    }
+}
+
+/// A network of `cfg` holding a copy of `weights` (variables of `cfg`'s network that
+/// `weights` lacks keep their seeded values): the copy never shares storage with the source.
+pub fn copy_network(cfg: &Config, weights: &VarMap, seed: u64) -> Result<(VarMap, Mab)> {
+    let tensors = var_tensors(weights)?;
+    let (vm, mab) = init_varmap(cfg, seed)?;
+    {
+        let data = vm
+            .data()
+            .lock()
+            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        for (name, t) in &tensors {
+            if let Some(var) = data.get(name) {
+                var.set(t)?;
+            }
+        }
+    }
+    Ok((vm, mab))
 }
 
 fn model_start(
@@ -1065,14 +1122,30 @@ fn model_start(
     }
 }
 
-/// Trains a model (see the module docs). `progress` is called after every step and after each
-/// epoch's validation; returning `false` cancels (the last checkpoint stays, no model file is
-/// written).
-pub fn train(
-    opts: &TrainOptions,
-    progress: &mut dyn FnMut(Progress) -> bool,
-) -> Result<TrainReport> {
-    let started = Instant::now();
+/// What a run trains and validates on: clips at the network's frame rate, their joints and
+/// the preprocessing's layout. `mab train` reads CMU's clips from the data folder; the C
+/// ABI's fine-tuning hands its caller's clips.
+#[derive(Clone, Copy)]
+pub struct TrainingSet<'a> {
+    pub layout: &'a Layout,
+    pub joints: &'a [String],
+    pub train: &'a [ClipData],
+    pub validation: &'a [ClipData],
+}
+
+/// A finished (or cancelled) run of [`train_loop`]: the network with the weights to ship
+/// (the best validation epoch's; the last epoch's without validation clips), what it was
+/// trained with, and the report.
+pub struct Trained {
+    pub config: Config,
+    pub normalisation: Normalisation,
+    pub vars: VarMap,
+    pub mab: Mab,
+    pub loss_scales: LossScales,
+    pub report: TrainReport,
+}
+
+fn check_options(opts: &TrainOptions) -> Result<()> {
     if opts.batch == 0 {
         return Err(Error::Invalid("batch must be at least 1".into()));
     }
@@ -1082,6 +1155,18 @@ pub fn train(
             opts.lambda
         )));
     }
+    Ok(())
+}
+
+/// Trains a model on CMU's clips (see the module docs) and writes the model file.
+/// `progress` is called after every step and after each epoch's validation; returning
+/// `false` cancels (the last checkpoint stays, no model file is written).
+pub fn train(
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(Progress) -> bool,
+) -> Result<TrainReport> {
+    let started = Instant::now();
+    check_options(opts)?;
     std::fs::create_dir_all(&opts.checkpoint_dir)
         .map_err(|e| Error::io(&opts.checkpoint_dir, e))?;
     let layout = Layout::cmu();
@@ -1105,6 +1190,77 @@ pub fn train(
         .collect();
     dataset.train.extend(played);
     let start = model_start(opts, &layout, &joints, &dataset.train)?;
+    let init_record = start.init_record.clone();
+    let set = TrainingSet {
+        layout: &layout,
+        joints: &joints,
+        train: &dataset.train,
+        validation: &dataset.validation,
+    };
+    let trained = train_loop(
+        opts,
+        &set,
+        start,
+        Some(&opts.checkpoint_dir),
+        started,
+        progress,
+    )?;
+    let mut report = trained.report;
+    if report.cancelled {
+        return Ok(report);
+    }
+    // The model file: the best validation epoch's weights, with the training record.
+    let history = &report.history;
+    let record = serde_json::json!({
+        "data": opts.data.display().to_string(),
+        "init": init_record,
+        "epochs": history.len(),
+        "batch": opts.batch,
+        "lr": opts.lr,
+        "warmup": opts.warmup,
+        "lambda": opts.lambda,
+        "seed": opts.seed,
+        "best_epoch": report.best_epoch,
+        "history": history,
+        "train_clips": dataset.train.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        "validation_clips": dataset.validation.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
+        "loss": "lambda * Loss_p + (1 - lambda) * Loss_b; Loss_p: mean squared error over missing coordinates, Loss_b: mean squared bone-length error over bones with a missing end; both in the height-scaled facing frame, each divided by the prior's own value on the first epoch's training windows (loss_scales)",
+        "loss_scales": trained.loss_scales,
+        "optimizer": format!("Adam (beta 0.9, 0.999, eps {ADAM_EPSILON:e}, no weight decay)"),
+    });
+    let mut file = ModelFile::new(trained.config, joints.clone(), layout.parents.clone());
+    file.normalisation = trained.normalisation.to_json();
+    file.training = record;
+    if opts.f16 {
+        modelfile::save_f16(&opts.out, &file, &trained.vars)?;
+    } else {
+        modelfile::save(&opts.out, &file, &trained.vars)?;
+    }
+    report.out = Some(opts.out.clone());
+    report.wall_seconds = started.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// The training loop, the one `mab train` ([`train`]) and the C ABI's fine-tuning run: from
+/// `start` over `set`, under `opts`' epochs, batch, learning rate, λ, seed, step cap, warm-up,
+/// gradient clipping, mask variants and family, and time limit (`opts`' data, clip lists,
+/// mirror, speeds, output file and initialisation are [`train`]'s, not read here).
+///
+/// With `checkpoints`, every epoch rounds the state to the checkpoint's precision and writes
+/// the checkpoint, the best epoch's weights and the log there (what a resume continues
+/// from); without, nothing is written and the weights stay f32. `progress` is called after
+/// every step (`validation_loss: None`) and after each epoch's validation; returning `false`
+/// cancels: the report says `cancelled` and the weights are where the run stopped.
+pub fn train_loop(
+    opts: &TrainOptions,
+    set: &TrainingSet,
+    start: Start,
+    checkpoints: Option<&Path>,
+    started: Instant,
+    progress: &mut dyn FnMut(Progress) -> bool,
+) -> Result<Trained> {
+    check_options(opts)?;
+    let layout = set.layout;
     let Start {
         cfg,
         norm,
@@ -1112,12 +1268,13 @@ pub fn train(
         mab,
         adam: adam_state,
         meta,
-        init_record,
+        init_record: _,
         new_output_scale,
     } = start;
     if cfg.points != layout.points() {
         return Err(Error::Config(format!(
-            "training reads the 31 CMU points; the model has {}",
+            "the training clips have {} points; the model has {}",
+            layout.points(),
             cfg.points
         )));
     }
@@ -1130,25 +1287,19 @@ pub fn train(
     // the same on every start of the run.
     let mut norm = norm;
     let cut = |cache: &mut data::MaskCache, norm: &Normalisation, epoch: usize| {
-        data::epoch_windows(
-            &dataset.train,
-            cache,
-            &layout,
-            norm,
-            cfg.window,
-            opts.seed,
-            epoch,
-        )
+        data::epoch_windows(set.train, cache, layout, norm, cfg.window, opts.seed, epoch)
     };
     let first = cut(&mut cache, &norm, 0)?;
-    let scales = calibrate(&first, &layout, &mut norm, new_output_scale);
+    let scales = calibrate(&first, layout, &mut norm, new_output_scale);
     // Epoch 0 trains on these windows (a resumed run starts later and drops them).
     let mut first = Some(first);
-    let space = LossSpace::new(&layout, &norm, scales, &device)?;
+    let space = LossSpace::new(layout, &norm, scales, &device)?;
     let (mut adam, adam_names) = adam_over(&vm, opts.lr)?;
     adam.max_grad_norm = opts.max_grad_norm;
     let mut history = Vec::new();
     let mut best: Option<(usize, f64)> = None;
+    // Without a checkpoint folder, the best epoch's weights when they are not the last's.
+    let mut best_weights: Option<Vec<(String, Tensor)>> = None;
     let mut first_epoch = 0;
     if let (Some((t, tensors)), Some(meta)) = (adam_state, &meta) {
         adam.step = t as u64;
@@ -1174,8 +1325,7 @@ pub fn train(
         best = meta.best_epoch.zip(meta.best_val_loss);
         first_epoch = meta.epoch;
     }
-    let val =
-        data::validation_windows_of(&dataset.validation, &layout, &norm, cfg.window, opts.masks)?;
+    let val = data::validation_windows_of(set.validation, layout, &norm, cfg.window, opts.masks)?;
     let val_prior_rmse = if val.is_empty() {
         f64::NAN
     } else {
@@ -1193,14 +1343,14 @@ pub fn train(
         out: None,
         wall_seconds: 0.0,
         mean_step_seconds: 0.0,
-        train_clips: dataset.train.len(),
-        validation_clips: dataset.validation.len(),
+        train_clips: set.train.len(),
+        validation_clips: set.validation.len(),
         validation_windows: val.len(),
         initial_val_loss,
     };
     let (mut step_time, mut step_count) = (0.0, 0usize);
     let mut dropout = DropoutRng::new(stream_seed(opts.seed, 2, first_epoch as u64));
-    for epoch in first_epoch..opts.epochs {
+    'epochs: for epoch in first_epoch..opts.epochs {
         if opts
             .max_seconds
             .is_some_and(|m| started.elapsed().as_secs_f64() >= m)
@@ -1213,8 +1363,8 @@ pub fn train(
             None => cut(&mut cache, &norm, epoch)?,
         };
         if windows.is_empty() {
-            return Err(Error::Invalid(format!(
-                "no training windows of {} frames",
+            return Err(Error::NothingObserved(format!(
+                "no training windows of {} frames could be cut from the clips",
                 cfg.window
             )));
         }
@@ -1244,7 +1394,7 @@ pub fn train(
             }
             if !l.is_finite() {
                 return Err(Error::Invalid(format!(
-                    "the training loss became {l} at epoch {}, step {}",
+                    "the training loss became {l} at epoch {}, step {}; try a lower learning rate",
                     epoch + 1,
                     s + 1
                 )));
@@ -1269,16 +1419,14 @@ pub fn train(
             });
             if !go_on {
                 report.cancelled = true;
-                report.history = history;
-                report.best_epoch = best.map(|b| b.0);
-                report.wall_seconds = started.elapsed().as_secs_f64();
-                report.mean_step_seconds = step_time / step_count.max(1) as f64;
-                return Ok(report);
+                break 'epochs;
             }
         }
-        // The checkpoint's precision first, so that the figures below are those of the weights
-        // the checkpoint and the model file hold.
-        round_state(&vm, &mut adam)?;
+        if checkpoints.is_some() {
+            // The checkpoint's precision first, so that the figures below are those of the
+            // weights the checkpoint and the model file hold.
+            round_state(&vm, &mut adam)?;
+        }
         let (vl, vp, vb, rmse, moved) = if val.is_empty() {
             (f64::NAN, f64::NAN, f64::NAN, f64::NAN, f64::NAN)
         } else {
@@ -1314,35 +1462,43 @@ pub fn train(
         // validation clips).
         if best.is_none_or(|(_, b)| vl < b || vl.is_nan()) {
             best = Some((epoch + 1, vl));
-            let half: Vec<(String, Tensor)> = var_tensors(&vm)?
-                .into_iter()
-                .map(|(k, t)| Ok((k, t.to_dtype(DType::F16)?)))
-                .collect::<Result<_>>()?;
-            write_safetensors(&opts.checkpoint_dir.join(BEST), &half, None)?;
+            match checkpoints {
+                Some(dir) => {
+                    let half: Vec<(String, Tensor)> = var_tensors(&vm)?
+                        .into_iter()
+                        .map(|(k, t)| Ok((k, t.to_dtype(DType::F16)?)))
+                        .collect::<Result<_>>()?;
+                    write_safetensors(&dir.join(BEST), &half, None)?;
+                }
+                None if !val.is_empty() => best_weights = Some(var_tensors(&vm)?),
+                None => {}
+            }
         }
-        let meta = CheckpointMeta {
-            version: 1,
-            epoch: epoch + 1,
-            adam_t: adam.step as usize,
-            seed: opts.seed,
-            lr: opts.lr,
-            lambda: opts.lambda,
-            batch: opts.batch,
-            config: cfg.clone(),
-            normalisation: norm.to_json(),
-            history: history.clone(),
-            best_epoch: best.map(|b| b.0),
-            best_val_loss: best.map(|b| b.1),
-            dropout_state: dropout.state(),
-            train_clips: dataset.train.iter().map(|c| c.name.clone()).collect(),
-            validation_clips: dataset.validation.iter().map(|c| c.name.clone()).collect(),
-            loss_scales: Some(scales),
-            masks: Some(opts.masks.name().to_string()),
-            mirror: opts.mirror,
-            speeds: opts.speeds.clone(),
-        };
-        save_checkpoint(&opts.checkpoint_dir, &vm, &adam, &adam_names, &meta)?;
-        write_log(&opts.checkpoint_dir, &history)?;
+        if let Some(dir) = checkpoints {
+            let meta = CheckpointMeta {
+                version: 1,
+                epoch: epoch + 1,
+                adam_t: adam.step as usize,
+                seed: opts.seed,
+                lr: opts.lr,
+                lambda: opts.lambda,
+                batch: opts.batch,
+                config: cfg.clone(),
+                normalisation: norm.to_json(),
+                history: history.clone(),
+                best_epoch: best.map(|b| b.0),
+                best_val_loss: best.map(|b| b.1),
+                dropout_state: dropout.state(),
+                train_clips: set.train.iter().map(|c| c.name.clone()).collect(),
+                validation_clips: set.validation.iter().map(|c| c.name.clone()).collect(),
+                loss_scales: Some(scales),
+                masks: Some(opts.masks.name().to_string()),
+                mirror: opts.mirror,
+                speeds: opts.speeds.clone(),
+            };
+            save_checkpoint(dir, &vm, &adam, &adam_names, &meta)?;
+            write_log(dir, &history)?;
+        }
         let go_on = progress(Progress {
             epoch,
             epochs: opts.epochs,
@@ -1356,51 +1512,38 @@ pub fn train(
         });
         if !go_on {
             report.cancelled = true;
-            report.history = history;
-            report.best_epoch = best.map(|b| b.0);
-            report.wall_seconds = started.elapsed().as_secs_f64();
-            report.mean_step_seconds = step_time / step_count.max(1) as f64;
-            return Ok(report);
+            break;
         }
     }
     let _ = dropout;
-    // The model file: the best validation epoch's weights, with the training record.
-    let best_path = opts.checkpoint_dir.join(BEST);
-    if best_path.exists() {
-        let tensors = candle_core::safetensors::load(&best_path, &Device::Cpu)?;
-        set_vars(&vm, &tensors, "")?;
-    }
-    let record = serde_json::json!({
-        "data": opts.data.display().to_string(),
-        "init": init_record,
-        "epochs": history.len(),
-        "batch": opts.batch,
-        "lr": opts.lr,
-        "warmup": opts.warmup,
-        "lambda": opts.lambda,
-        "seed": opts.seed,
-        "best_epoch": best.map(|b| b.0),
-        "history": history,
-        "train_clips": dataset.train.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
-        "validation_clips": dataset.validation.iter().map(|c| c.name.clone()).collect::<Vec<_>>(),
-        "loss": "lambda * Loss_p + (1 - lambda) * Loss_b; Loss_p: mean squared error over missing coordinates, Loss_b: mean squared bone-length error over bones with a missing end; both in the height-scaled facing frame, each divided by the prior's own value on the first epoch's training windows (loss_scales)",
-        "loss_scales": scales,
-        "optimizer": format!("Adam (beta 0.9, 0.999, eps {ADAM_EPSILON:e}, no weight decay)"),
-    });
-    let mut file = ModelFile::new(cfg.clone(), joints.clone(), layout.parents.clone());
-    file.normalisation = norm.to_json();
-    file.training = record;
-    if opts.f16 {
-        modelfile::save_f16(&opts.out, &file, &vm)?;
-    } else {
-        modelfile::save(&opts.out, &file, &vm)?;
+    if !report.cancelled {
+        // The best validation epoch's weights.
+        let stored = match checkpoints {
+            Some(dir) => {
+                let best_path = dir.join(BEST);
+                match best_path.exists() {
+                    true => Some(candle_core::safetensors::load(&best_path, &Device::Cpu)?),
+                    false => None,
+                }
+            }
+            None => best_weights.map(|w| w.into_iter().collect()),
+        };
+        if let Some(tensors) = stored {
+            set_vars(&vm, &tensors, "")?;
+        }
     }
     report.history = history;
     report.best_epoch = best.map(|b| b.0);
-    report.out = Some(opts.out.clone());
     report.wall_seconds = started.elapsed().as_secs_f64();
     report.mean_step_seconds = step_time / step_count.max(1) as f64;
-    Ok(report)
+    Ok(Trained {
+        config: cfg,
+        normalisation: norm,
+        vars: vm,
+        mab,
+        loss_scales: scales,
+        report,
+    })
 }
 
 /// How much of its seeded initial scale the decoder's last layer keeps in a fresh network over
