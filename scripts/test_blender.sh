@@ -7,6 +7,7 @@
 # Environment:
 #   MAB_DATA              real data (default <repo>/../shared/data)
 #   MAB_LIBRARY           libmab to test against (default: built here, see MAB_CARGO_PROFILE)
+#   MAB_BIN               the mab binary to compare Detect with (default: built here likewise)
 #   MAB_CARGO_PROFILE     cargo profile to build libmab with (default test-release, which the
 #                         workspace tests already built; `release` for the shipped one)
 #   MAB_BLENDER_VERSIONS  which to run, any of "50 42 34 window" (default all)
@@ -21,6 +22,11 @@ profile="${MAB_CARGO_PROFILE:-test-release}"
 if [ -z "${MAB_LIBRARY:-}" ]; then
     cargo build --profile "$profile" -p mab-ffi
     export MAB_LIBRARY="$root/target/$profile/libmab.so"
+fi
+# The mab binary: test_detect.py holds the add-on's Detect to `mab repair --detect`.
+if [ -z "${MAB_BIN:-}" ]; then
+    cargo build --profile "$profile" -p mab-cli
+    export MAB_BIN="$root/target/$profile/mab"
 fi
 # The zips as a user installs them (test_package.py installs them in each Blender).
 export MAB_ADDON_DIST="$root/target/addon-test"

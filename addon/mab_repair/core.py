@@ -13,7 +13,6 @@ import numpy as np
 import bpy
 
 from . import keyio, native, rig, rotations
-from .cmu import CMU_JOINTS
 from .properties import resolve_method
 
 # Blender's armature space is z up; the library works y up (DESIGN.md): (x, y, z) -> (x, z, -y),
@@ -82,10 +81,11 @@ def ensure_units(scene, obj, skel=None, force=False):
     s.units_found = True
 
 
-# Bone names of CMU-derived rigs (ASF bones, both cgspeed BVH schemes). Only the unit guess
-# reads them: a rig named like this is in CMU's units unless its scene says otherwise. Which
-# bone stands for which model joint is the library's business (its built-in maps).
-_CMU_NAMES = frozenset(CMU_JOINTS) | frozenset((
+# Bone names of cgspeed's BVH conversions of CMU (both schemes). Only the unit guess reads
+# them, with CMU's ASF bone names from the library: a rig named like this is in CMU's units
+# unless its scene says otherwise. Which bone stands for which model joint is the library's
+# business (its built-in maps).
+_CGSPEED_NAMES = frozenset((
     "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "RHipJoint",
     "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase", "LowerBack", "Spine", "Spine1", "Neck",
     "Neck1", "Head", "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftFingerBase",
@@ -98,7 +98,11 @@ _CMU_NAMES = frozenset(CMU_JOINTS) | frozenset((
 
 
 def cmu_like(skel):
-    return sum(n in _CMU_NAMES for n in skel.names) >= 0.8 * len(skel.names)
+    try:
+        names = _CGSPEED_NAMES | frozenset(native.cmu_joints())
+    except (native.LibraryError, native.MabError):
+        names = _CGSPEED_NAMES  # without libmab only the units can be guessed anyway
+    return sum(n in names for n in skel.names) >= 0.8 * len(skel.names)
 
 
 def abi_skeleton(skel, metres_per_unit):
@@ -129,13 +133,13 @@ def abi_skeleton(skel, metres_per_unit):
 
 def root_translation_to_abi(skel, locations, metres_per_unit):
     """Root location channels -> the root's displacement from rest, metres, y up."""
-    d = rotations.rotate(skel.orientations[0], locations[:, 0])
+    d = rotations.rotate(skel.root_orientation, locations[:, 0])
     return rotations.rotate(Z_UP_TO_Y_UP, d) * metres_per_unit
 
 
 def root_translation_from_abi(skel, translation, metres_per_unit):
     d = rotations.rotate(rotations.conjugate(Z_UP_TO_Y_UP), translation / metres_per_unit)
-    return rotations.rotate(rotations.conjugate(skel.orientations[0]), d)
+    return rotations.rotate(rotations.conjugate(skel.root_orientation), d)
 
 
 def _bone_index(take):
@@ -201,34 +205,10 @@ def ranges_json(obj, take=None, only=None):
 
 def point_positions(skel, take, skeleton_handle, metres_per_unit):
     """World positions (T, P, 3), metres, y up, of the library skeleton's points (each joint's
-    origin, then its end if it has one), and for each point the bone whose rotation moves it."""
-    world_q, heads = rig.forward(skel, take.rotations, take.locations)
-    tails = rig.tails(skel, world_q, heads)
-    index = {n: j for j, n in enumerate(skel.names)}
-    cols = []
-    point_bone = []
-    for name in skeleton_handle.point_names:
-        if name in index:
-            j = index[name]
-            cols.append(heads[:, j])
-            p = skel.parents[j]
-            point_bone.append(j if p < 0 else p)
-        elif name.endswith("_end") and name[:-4] in index:
-            j = index[name[:-4]]
-            cols.append(tails[:, j])
-            point_bone.append(j)
-        else:
-            raise RepairError(f"libmab names a point {name!r} this armature does not have")
-    pos = np.stack(cols, axis=1)
-    pos = rotations.rotate(Z_UP_TO_Y_UP, pos) * metres_per_unit
-    return pos, point_bone
-
-
-def _depths(parents):
-    d = []
-    for p in parents:
-        d.append(0 if p < 0 else d[p] + 1)
-    return d
+    origin, then its end if it has one), by libmab's forward kinematics of the take's keys."""
+    return native.skeleton_positions(
+        skeleton_handle, take.rotations,
+        root_translation_to_abi(skel, take.locations, metres_per_unit))
 
 
 def _ancestors(parents, j):
@@ -241,59 +221,24 @@ def _ancestors(parents, j):
 
 
 def library_detect(scene, obj, take, skel, *, use_spikes, use_frozen, use_bone_length):
-    """Spikes, frozen joints and bone-length jumps through libmab, as (bone, first, last,
-    kind, score) with take-frame indices. A point is read only where the keys that move it are
-    all there; a range is reported on the bone whose rotation moves the point, and dropped when
-    an ancestor bone has the same kind of range over the same frames (one wrong forearm moves
-    every point of the hand)."""
+    """Spikes, frozen joints and bone-length jumps through libmab's take detection (the one
+    `mab repair --detect` runs), as (bone, first, last, kind, score) with take-frame indices.
+    The library reads a point only where the keys that move it are all there, reports a range
+    on the bone whose rotation moves the point, and drops one under a range of the same kind on
+    that bone or one above it (one wrong forearm moves every point of the hand)."""
     s = obj.mab
     ensure_units(scene, obj, skel)
     mpu = s.metres_per_unit
-    data = abi_skeleton(skel, mpu)
-    with native.Skeleton(data) as handle:
-        pos, point_bone = point_positions(skel, take, handle, mpu)
-        parents = handle.point_parents
-    T, P = pos.shape[:2]
-    # Missing anywhere up the chain: the point's position is Blender's interpolation, not data.
-    chain = take.missing_mask()
-    for j, p in enumerate(skel.parents):
-        if p >= 0:
-            chain[:, j] |= chain[:, p]
-    mask = np.ones((T, P), dtype=np.uint8)
-    for k in range(P):
-        mask[:, k] = ~chain[:, point_bone[k]]
-        if parents[k] >= 0:
-            rest_gap = np.linalg.norm(pos[:, k] - pos[:, parents[k]], axis=-1)
-            # A point that sits on its parent (cgspeed's zeroed offsets) is no measurement.
-            if np.median(rest_gap) < 1e-6:
-                mask[:, k] = 0
-    found = native.detect_positions(
-        pos, mask, parents, s.fps,
-        native.DetectOptions(
-            spikes=use_spikes, spike_threshold=s.spike_threshold,
-            frozen=use_frozen, frozen_min_frames=s.frozen_frames, frozen_speed=s.frozen_speed,
-            bone_lengths=use_bone_length, bone_relative=s.bone_length_threshold,
-        ),
-    )
-    by_bone = [(point_bone[k], a, b, kind, score) for k, a, b, kind, score in found]
-    return _suppress_descendants(skel.parents, by_bone)
-
-
-def _suppress_descendants(parents, ranges):
-    depth = _depths(parents)
-    ranges = sorted(ranges, key=lambda r: (depth[r[0]], r[1]))
-    kept = []
-    for r in ranges:
-        j, a, b, kind, score = r
-        anc = set(_ancestors(parents, j)) | {j}
-        shadow = False
-        for k in kept:
-            if k[3] == kind and k[0] in anc and k[1] <= b and a <= k[2]:
-                shadow = True
-                break
-        if not shadow:
-            kept.append(r)
-    return kept
+    with native.Skeleton(abi_skeleton(skel, mpu)) as handle:
+        return native.detect_poses(
+            handle, take.rotations, root_translation_to_abi(skel, take.locations, mpu),
+            ~take.missing_mask(), s.fps,
+            native.DetectOptions(
+                spikes=use_spikes, spike_threshold=s.spike_threshold,
+                frozen=use_frozen, frozen_min_frames=s.frozen_frames, frozen_speed=s.frozen_speed,
+                bone_lengths=use_bone_length, bone_relative=s.bone_length_threshold,
+            ),
+        )
 
 
 def detect(scene, obj, *, use_missing=True, use_spikes=True, use_frozen=True,

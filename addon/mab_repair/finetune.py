@@ -29,7 +29,7 @@ def _frame_valid(obj, take, skel, ranges):
 
 
 def _model_positions(obj, take, skel, handle, joint_points, mpu):
-    pos, _ = core.point_positions(skel, take, handle, mpu)
+    pos = core.point_positions(skel, take, handle, mpu)
     return np.ascontiguousarray(pos[:, joint_points], dtype=np.float32)
 
 

@@ -18,7 +18,8 @@ import numpy as np
 
 LIBRARY_NAMES = {"linux": "libmab.so", "darwin": "libmab.dylib", "win32": "mab.dll"}
 # The ABI version this module was written against (cbindings/mab.h): 2 adds
-# mab_skeleton_map, the automatic bone mapping the panel shows.
+# mab_skeleton_map, the automatic bone mapping the panel shows; within 3, the add-on needs
+# mab_skeleton_positions and mab_detect_poses (its kinematics and Detect are the library's).
 EXPECTED_ABI_VERSION = 3
 
 _state = {"lib": None, "error": None, "path": None, "tried": None}
@@ -142,6 +143,7 @@ c_charp = ctypes.c_char_p
 
 EDGE_FILL = 0
 RANGE_KIND = {0: "spike", 1: "frozen", 2: "bone_length"}
+STATUS_UNKNOWN_JOINT = 5
 STATUS_NO_DEFAULT_MODEL = 9
 STATUS_BUFFER_TOO_SMALL = 10
 STATUS_CANCELLED = 11
@@ -292,6 +294,8 @@ _SIGNATURES = {
     "mab_skeleton_point_name": ([_VP, c_size, ctypes.c_char_p, c_size, ctypes.POINTER(c_size),
                                  *_ERR], ctypes.c_uint32),
     "mab_skeleton_parents": ([_VP, c_i32p, c_size, c_i32p, c_size, *_ERR], ctypes.c_uint32),
+    "mab_skeleton_positions": (
+        [_VP, c_f32p, c_size, c_f32p, c_size, c_size, c_f32p, c_size, *_ERR], ctypes.c_uint32),
     "mab_repair_options_default": ([ctypes.POINTER(RepairOptions)], ctypes.c_uint32),
     "mab_repair": (
         [_VP, _VP, c_f32p, c_size, c_f32p, c_size, c_u8p, c_size, c_size, c_i32p, c_size,
@@ -308,8 +312,8 @@ _SIGNATURES = {
     "mab_repair_result_report_json": (
         [_VP, ctypes.c_char_p, c_size, ctypes.POINTER(c_size), *_ERR], ctypes.c_uint32),
     "mab_detect_options_default": ([ctypes.POINTER(DetectOptionsC)], ctypes.c_uint32),
-    "mab_detect": (
-        [c_f32p, c_size, c_u8p, c_size, c_size, c_size, c_i32p, c_size, ctypes.c_double,
+    "mab_detect_poses": (
+        [_VP, c_f32p, c_size, c_f32p, c_size, c_u8p, c_size, c_size, ctypes.c_double,
          ctypes.POINTER(DetectOptionsC), _VPP, *_ERR], ctypes.c_uint32),
     "mab_ranges_count": ([_VP, ctypes.POINTER(c_size), *_ERR], ctypes.c_uint32),
     "mab_ranges_get": ([_VP, c_size, ctypes.POINTER(Range), *_ERR], ctypes.c_uint32),
@@ -511,11 +515,25 @@ def model_info(handle):
 def model_joints(handle):
     """The model's joint names, in its order (None: CMU's 31, what a NULL model stands for)."""
     if handle is None:
-        from .cmu import CMU_JOINTS
-
-        return list(CMU_JOINTS)
+        return list(cmu_joints())
     n = model_info(handle)["joints"]
     return [_string("mab_model_joint_name", handle, i) for i in range(n)]
+
+
+def cmu_joints():
+    """CMU's 31 joints in PROTOCOL.md's order, as the library names them (mab_model_joint_name
+    without a model: the filler's joints of a NULL model), read once."""
+    if "cmu_joints" not in _state:
+        names = []
+        while True:
+            try:
+                names.append(_string("mab_model_joint_name", None, len(names)))
+            except MabError as exc:
+                if exc.status != STATUS_UNKNOWN_JOINT or not names:
+                    raise
+                break
+        _state["cmu_joints"] = tuple(names)
+    return _state["cmu_joints"]
 
 
 def save_model(handle, path):
@@ -696,9 +714,7 @@ def _joint_map_indices(skel, joint_map, joints=None):
     """{model joint: rig point name} -> int32[model joints]: for each of the filler's joints
     (`joints`, default CMU's 31) the rig point (mab_skeleton_point_name order) or -1."""
     if joints is None:
-        from .cmu import CMU_JOINTS
-
-        joints = list(CMU_JOINTS)
+        joints = list(cmu_joints())
     index = {n: i for i, n in enumerate(skel.point_names)}
     out = np.full(len(joints), -1, dtype=np.int32)
     for joint, point in joint_map.items():
@@ -752,21 +768,46 @@ class DetectOptions:
         self.values = kw
 
 
-def detect_positions(positions, mask, parents, fps, options):
-    """mab_detect: positions (T, P, 3) metres, mask (T, P) 1 = observed, parents (P,)."""
-    T, P = positions.shape[:2]
+def _detect_options(options):
     opts = DetectOptionsC()
     library().mab_detect_options_default(ctypes.byref(opts))
     for k, v in options.values.items():
-        if isinstance(getattr(opts, k), int) and k in ("spikes", "frozen", "bone_lengths"):
+        if k in ("spikes", "frozen", "bone_lengths"):
             v = 1 if v else 0
         setattr(opts, k, v)
-    pos = _f32(positions)
-    mk = _u8(mask)
-    par = _i32(parents)
+    return opts
+
+
+def detect_poses(skel, rotations, root_translations, keyed, fps, options):
+    """mab_detect_poses, the take detection of `mab repair --detect`: rotations (T, J, 4),
+    root_translations (T, 3) metres, keyed (T, J) 1 = the bone has its key there (None = all);
+    ranges as (joint, first, last, kind, score), each on the bone to repair."""
+    T = rotations.shape[0]
+    opts = _detect_options(options)
+    rot = _f32(rotations)
+    tr = _f32(root_translations)
+    ky = _u8(keyed) if keyed is not None else (None, None, 0)
     handle = ctypes.c_void_p()
-    _call("mab_detect", pos[1], pos[2], mk[1], mk[2], T, P, par[1], par[2], float(fps),
-          ctypes.byref(opts), ctypes.byref(handle))
+    _call("mab_detect_poses", skel.handle, rot[1], rot[2], tr[1], tr[2], ky[1], ky[2], T,
+          float(fps), ctypes.byref(opts), ctypes.byref(handle))
+    return _ranges(handle)
+
+
+def skeleton_positions(skel, rotations, root_translations):
+    """mab_skeleton_positions: the skeleton's points (T, P, 3), metres, in the ABI's rest space
+    (y up), by the library's forward kinematics of rotations (T, J, 4) and root_translations
+    (T, 3) metres."""
+    T = rotations.shape[0]
+    rot = _f32(rotations)
+    tr = _f32(root_translations)
+    out = np.empty((T, skel.points, 3), dtype=np.float32)
+    _call("mab_skeleton_positions", skel.handle, rot[1], rot[2], tr[1], tr[2], T,
+          out.ctypes.data_as(c_f32p), out.size)
+    return out
+
+
+def _ranges(handle):
+    """The ranges of a mab_ranges handle as tuples; frees it."""
     try:
         n = c_size()
         _call("mab_ranges_count", handle, ctypes.byref(n))

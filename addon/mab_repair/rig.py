@@ -1,10 +1,10 @@
-"""An armature's rest skeleton, forward kinematics on take arrays, and unit/rate detection.
+"""An armature's rest skeleton and unit/rate detection (the kinematics is libmab's).
 
 Blender's pose is, for a bone j with parent p,
     pose_j = pose_p @ rest_p^-1 @ rest_j @ basis_j,  basis_j = T(location_j) @ R(rotation_j)
-with rest_j the bone's `matrix_local` in armature space. The skeleton handed to the library is
-that chain split per bone: a rest offset (translation of rest_p^-1 @ rest_j, in the parent's
-rest frame) and a rest orientation (its rotation); the local rotation is the pose rotation.
+with rest_j the bone's `matrix_local` in armature space. The skeleton handed to the library
+(core.abi_skeleton) is that chain split per bone: a rest offset and a rest orientation
+(`matrix_local`'s rotation); the local rotation is the pose rotation.
 """
 
 import numpy as np
@@ -25,22 +25,9 @@ class Skeleton:
         bones = obj.data.bones
         self.names = list(names)
         self.parents = list(parents)
-        J = len(names)
         self.rest = np.stack([np.array(bones[n].matrix_local, dtype=np.float64) for n in names])
-        self.lengths = np.array([bones[n].length for n in names], dtype=np.float64)
-        # Rest matrices are rigid: the inverse is the transpose and a turned translation, for
-        # every bone at once.
-        inv = np.zeros((J, 4, 4))
-        rt = np.transpose(self.rest[:, :3, :3], (0, 2, 1))
-        inv[:, :3, :3] = rt
-        inv[:, :3, 3] = -np.einsum("jab,jb->ja", rt, self.rest[:, :3, 3])
-        inv[:, 3, 3] = 1.0
-        rel = np.empty((J, 4, 4))
-        for j, p in enumerate(self.parents):
-            rel[j] = self.rest[j] if p < 0 else inv[p] @ self.rest[j]
-        self.rel = rel
-        self.offsets = rel[:, :3, 3].copy()
-        self.orientations = rotations.from_matrix(rel[:, :3, :3])
+        # The root's rest orientation: its location channels are taken in it.
+        self.root_orientation = rotations.from_matrix(self.rest[0, :3, :3])
         self.heads = self.rest[:, :3, 3].copy()
         self.tails = np.stack([np.array(bones[n].tail_local, dtype=np.float64) for n in names])
 
@@ -67,33 +54,6 @@ class Skeleton:
         """Standing height of the rest pose along armature z, in Blender units."""
         pts = np.concatenate((self.heads, self.tails))
         return float(pts[:, 2].max() - pts[:, 2].min())
-
-
-def forward(skel, local_rotations, locations):
-    """World (armature-space) rotations (T, J, 4) and head positions (T, J, 3)."""
-    T, J = local_rotations.shape[:2]
-    world_q = np.empty((T, J, 4))
-    heads = np.empty((T, J, 3))
-    for j, p in enumerate(skel.parents):
-        rel_q = skel.orientations[j]
-        # The head moves by the bone's location channels, taken in its own rest frame.
-        offset = skel.offsets[j] + rotations.rotate(rel_q, locations[:, j])
-        if p < 0:
-            heads[:, j] = offset
-            world_q[:, j] = rotations.multiply(rel_q, local_rotations[:, j])
-        else:
-            heads[:, j] = heads[:, p] + rotations.rotate(world_q[:, p], offset)
-            world_q[:, j] = rotations.multiply(
-                world_q[:, p], rotations.multiply(rel_q, local_rotations[:, j])
-            )
-    return world_q, heads
-
-
-def tails(skel, world_q, heads):
-    """Tail positions (T, J, 3): the bone's y axis scaled by its length."""
-    y = np.zeros(world_q.shape[:-1] + (3,))
-    y[..., 1] = skel.lengths
-    return heads + rotations.rotate(world_q, y)
 
 
 def scene_metres_per_unit(scene, obj):

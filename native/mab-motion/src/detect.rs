@@ -253,8 +253,8 @@ pub fn measured_points(skel: &Skeleton, keyed: Option<&Mask>, frames: usize) -> 
     let mut chain = vec![true; joints];
     for f in 0..frames {
         for (j, joint) in skel.joints.iter().enumerate() {
-            let own = keyed.map_or(true, |k| k.observed(f, j));
-            chain[j] = own && joint.parent.map_or(true, |p| chain[p]);
+            let own = keyed.is_none_or(|k| k.observed(f, j));
+            chain[j] = own && joint.parent.is_none_or(|p| chain[p]);
         }
         for (p, &j) in moved_by.iter().enumerate() {
             let on_parent = parents[p].is_some() && rest[p] < ON_PARENT;
@@ -264,14 +264,23 @@ pub fn measured_points(skel: &Skeleton, keyed: Option<&Mask>, frames: usize) -> 
     Ok(out)
 }
 
-/// The detectors on a take in rotation form: the skeleton's points by forward kinematics of
-/// `poses`, read only where [`measured_points`] says so (`keyed`: `(frames, joints)`, `true` =
-/// the joint has its key in that frame, `None` = every key there), each range reported on the
-/// joint that moves its point ([`moving_joints`]), and a range dropped where the same joint or
-/// one above it already has a range of the same kind over overlapping frames (a wrong forearm
-/// moves every point of the hand; two points moved by one bone give one range). Where ranges
-/// overlap, the one higher up the chain is kept, then the earlier, the longer, the higher
-/// scored. Ranges come sorted by joint, then first frame, then kind.
+/// The detection of a take in rotation form (what `mab repair --detect` and the Blender
+/// add-on's Detect run):
+/// - held keys (with `opts.frozen`): a joint whose rotation repeats bit for bit from one keyed
+///   frame to the next for at least `opts.frozen_min_frames` frames is [`Kind::Frozen`] there,
+///   scored by its length (captured motion never repeats a float for long: noise alone moves
+///   it; a solver holding its last good value does). A joint that holds for 90% of the take or
+///   more is unanimated rather than frozen and is left out;
+/// - the detectors of [`detect`] on the skeleton's points by forward kinematics of `poses`,
+///   read only where [`measured_points`] says so (`keyed`: `(frames, joints)`, `true` = the
+///   joint has its key in that frame, `None` = every key there), each range reported on the
+///   joint that moves its point ([`moving_joints`]). Such a range is dropped where the same
+///   joint or one above it holds its keys over overlapping frames (the edges of a held value
+///   jolt every point below), or has a range of the same kind (a wrong forearm moves every
+///   point of the hand; two points moved by one bone give one range). Where these overlap, the
+///   one higher up the chain is kept, then the earlier, the longer, the higher scored.
+///
+/// Ranges come sorted by joint, then first frame, then kind.
 pub fn detect_take<P: PoseSource + ?Sized>(
     skel: &Skeleton,
     poses: &P,
@@ -284,11 +293,49 @@ pub fn detect_take<P: PoseSource + ?Sized>(
     let measured = measured_points(skel, keyed, frames)?;
     let mut fk = Forward::new(skel)?;
     let mut positions = Positions::zeros(frames, fk.points());
-    let mut pose = Pose::rest(skel);
+    let joints = skel.joints.len();
+    let is_keyed = |f: usize, j: usize| keyed.is_none_or(|k| k.observed(f, j));
+    // Per joint, per step f-1 -> f (index f-1): both frames keyed and the rotation unchanged.
+    let mut held = vec![vec![false; frames.saturating_sub(1)]; joints];
+    let (mut pose, mut previous) = (Pose::rest(skel), Pose::rest(skel));
     for f in 0..frames {
         poses.pose_into(f, &mut pose)?;
         fk.points_into(&pose, positions.frame_mut(f))
             .map_err(|e| Error::Shape(format!("frame {f}: {e}")))?;
+        if f > 0 {
+            for (j, steps) in held.iter_mut().enumerate() {
+                steps[f - 1] = is_keyed(f - 1, j)
+                    && is_keyed(f, j)
+                    && pose.rotations[j] == previous.rotations[j];
+            }
+        }
+        std::mem::swap(&mut pose, &mut previous);
+    }
+    let mut holds: Vec<BoneRange> = Vec::new();
+    if opts.frozen {
+        for (j, steps) in held.iter().enumerate() {
+            let count = steps.iter().filter(|h| **h).count();
+            if count as f64 >= 0.9 * steps.len().max(1) as f64 {
+                continue;
+            }
+            // A run of held steps `first..=last` covers frames `first..=last + 1`.
+            let mut runs = Vec::new();
+            let scores: Vec<Option<f64>> = steps.iter().map(|h| h.then_some(0.0)).collect();
+            push_runs(
+                j,
+                Kind::Frozen,
+                &scores,
+                opts.frozen_min_frames - 1,
+                &mut runs,
+            );
+            holds.extend(runs.into_iter().map(|r| BoneRange {
+                joint: j,
+                first: r.first,
+                last: r.last + 1,
+                kind: Kind::Frozen,
+                score: (r.last + 2 - r.first) as f64,
+            }));
+        }
     }
     let points = skel.points();
     let parents: Vec<Option<usize>> = points.iter().map(|p| p.parent).collect();
@@ -316,18 +363,20 @@ pub fn detect_take<P: PoseSource + ?Sized>(
             .cmp(&(depth[b.joint], b.first, std::cmp::Reverse(b.last)))
             .then(b.score.total_cmp(&a.score))
     });
+    let overlap = |a: &BoneRange, b: &BoneRange| a.first <= b.last && b.first <= a.last;
     let mut kept: Vec<BoneRange> = Vec::new();
     for r in ranges {
-        let shadowed = kept.iter().any(|k| {
-            k.kind == r.kind
-                && k.first <= r.last
-                && r.first <= k.last
-                && is_at_or_above(skel, k.joint, r.joint)
-        });
+        let shadowed = holds
+            .iter()
+            .any(|h| overlap(h, &r) && is_at_or_above(skel, h.joint, r.joint))
+            || kept.iter().any(|k| {
+                k.kind == r.kind && overlap(k, &r) && is_at_or_above(skel, k.joint, r.joint)
+            });
         if !shadowed {
             kept.push(r);
         }
     }
+    kept.extend(holds);
     kept.sort_by(|a, b| {
         (a.joint, a.first, a.kind as u8, a.last).cmp(&(b.joint, b.first, b.kind as u8, b.last))
     });
@@ -748,5 +797,60 @@ mod tests {
         let short = Mask::all_observed(frames - 1, skel.joints.len());
         let e = measured_points(&skel, Some(&short), frames).unwrap_err();
         assert!(e.to_string().contains("key mask"), "{e}");
+    }
+
+    /// A rotation held bit for bit is a frozen range on its joint, measured in keyed frames
+    /// only; a joint that never moves is not frozen; the points' own ranges under a hold are
+    /// not reported again.
+    #[test]
+    fn held_keys_are_frozen_ranges() {
+        let (skel, mut poses, fps) = cmu_take("cmu/subjects/02/02_01.amc");
+        let opts = DetectOptions::default();
+        let arm = skel.joint_index("lhumerus").unwrap();
+        let still = poses[100].rotations[arm];
+        for pose in &mut poses[100..120] {
+            pose.rotations[arm] = still;
+        }
+        let found = detect_take(&skel, poses.as_slice(), None, fps, &opts).unwrap();
+        let on_arm: Vec<&BoneRange> = found.iter().filter(|r| r.joint == arm).collect();
+        assert_eq!(on_arm.len(), 1, "{found:?}");
+        assert_eq!(
+            (on_arm[0].first, on_arm[0].last, on_arm[0].kind),
+            (100, 119, Kind::Frozen)
+        );
+        assert_eq!(on_arm[0].score, 20.0);
+        let below_arm = |r: &BoneRange| r.joint != arm && is_at_or_above(&skel, arm, r.joint);
+        assert!(
+            !found
+                .iter()
+                .any(|r| below_arm(r) && r.first <= 121 && r.last >= 98),
+            "{found:?}"
+        );
+        // Only with the frozen detector on.
+        let off = DetectOptions {
+            frozen: false,
+            ..DetectOptions::default()
+        };
+        let without = detect_take(&skel, poses.as_slice(), None, fps, &off).unwrap();
+        assert!(
+            !without.iter().any(|r| r.kind == Kind::Frozen),
+            "{without:?}"
+        );
+        // A missing key splits the hold: 100..=109 and 111..=119 (both at least 8 frames).
+        let mut keyed = Mask::all_observed(poses.len(), skel.joints.len());
+        keyed.set(110, arm, false);
+        let split = detect_take(&skel, poses.as_slice(), Some(&keyed), fps, &opts).unwrap();
+        let held: Vec<(usize, usize)> = split
+            .iter()
+            .filter(|r| r.joint == arm && r.kind == Kind::Frozen)
+            .map(|r| (r.first, r.last))
+            .collect();
+        assert_eq!(held, [(100, 109), (111, 119)]);
+        // Held over the whole take: unanimated, not frozen.
+        for pose in &mut poses {
+            pose.rotations[arm] = still;
+        }
+        let fixed = detect_take(&skel, poses.as_slice(), None, fps, &opts).unwrap();
+        assert!(!fixed.iter().any(|r| r.joint == arm), "{fixed:?}");
     }
 }

@@ -104,12 +104,23 @@ def mark_truth_ranges(obj, record):
         core.add_range(obj, r["bone"], r["scene_frame_start"], r["scene_frame_end"], "manual")
 
 
-def positions(obj, action):
-    """Bone heads (T, J, 3) in armature units for `action` on obj's rig, and the take."""
-    take = keyio.Take(obj, action)
+def bone_heads(obj, take):
+    """Bone heads (T, J, 3) in armature units (z up) of a take on obj's rig, by libmab's
+    forward kinematics of its keys (mab_skeleton_positions): each bone's origin point."""
+    from mab_repair import core, rotations
+
     skel = rig.Skeleton(obj, take.names, take.parents)
-    _, heads = rig.forward(skel, take.rotations, take.locations)
-    return heads, take, skel
+    with native.Skeleton(core.abi_skeleton(skel, 1.0)) as handle:
+        pos = core.point_positions(skel, take, handle, 1.0).astype(np.float64)
+        origins = [handle.point_names.index(n) for n in take.names]
+    return rotations.rotate(rotations.conjugate(core.Z_UP_TO_Y_UP), pos[:, origins])
+
+
+def positions(obj, action):
+    """Bone heads (T, J, 3) in armature units for `action` on obj's rig (bone_heads), the take
+    and its rest skeleton."""
+    take = keyio.Take(obj, action)
+    return bone_heads(obj, take), take, rig.Skeleton(obj, take.names, take.parents)
 
 
 def curve_arrays(obj, action):

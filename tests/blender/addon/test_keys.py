@@ -5,12 +5,14 @@ import bpy
 import numpy as np
 import pytest
 
-from conftest import FIXTURE_NAMES, curve_arrays, import_clip, open_fixture, positions, require_data
-from mab_repair import compat, keyio, rig, rotations
+from conftest import (FIXTURE_NAMES, bone_heads, curve_arrays, import_clip, open_fixture,
+                      positions, require_data)
+from mab_repair import compat, keyio, rotations
 
 
 @pytest.mark.parametrize("name", FIXTURE_NAMES)
-def test_take_forward_kinematics_matches_blender(name, tmp_path):
+def test_take_forward_kinematics_matches_blender(name, tmp_path, lib):
+    """libmab's forward kinematics of the keys read from the curves is Blender's own pose."""
     obj, record = open_fixture(name, tmp_path)
     heads, take, skel = positions(obj, obj.animation_data.action)
     scene = bpy.context.scene
@@ -54,7 +56,7 @@ def _truth_into_ranges(obj, record):
     return take, truth, write, before
 
 
-def test_written_keys_restore_the_truth_and_nothing_else_moves(tmp_path):
+def test_written_keys_restore_the_truth_and_nothing_else_moves(tmp_path, lib):
     obj, record = open_fixture("walk_08_01", tmp_path)
     take, truth, write, before = _truth_into_ranges(obj, record)
     after = curve_arrays(obj, obj.animation_data.action)
@@ -78,10 +80,7 @@ def test_written_keys_restore_the_truth_and_nothing_else_moves(tmp_path):
     assert again.keyed.all()
     q = rotations.align_signs(again.rotations, truth.rotations)
     assert np.abs(q - truth.rotations)[write].max() < 1e-5
-    skel = rig.Skeleton(obj, again.names, again.parents)
-    _, h1 = rig.forward(skel, again.rotations, again.locations)
-    _, h0 = rig.forward(skel, truth.rotations, truth.locations)
-    assert np.abs(h1 - h0).max() < 1e-3
+    assert np.abs(bone_heads(obj, again) - bone_heads(obj, truth)).max() < 1e-3
 
 
 def test_written_keys_continue_euler_curves_without_jumps(tmp_path):

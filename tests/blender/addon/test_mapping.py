@@ -8,7 +8,6 @@ import pytest
 
 from conftest import FIXTURE_NAMES, curve_arrays, mark_truth_ranges, open_fixture
 from mab_repair import core, native
-from mab_repair.cmu import CMU_JOINTS
 
 
 @pytest.mark.parametrize("name", FIXTURE_NAMES)
@@ -16,7 +15,9 @@ def test_automatic_map_covers_the_cmu_rigs(name, tmp_path, lib):
     obj, _ = open_fixture(name, tmp_path)
     mapped, unmapped = core.refresh_mapping(obj)
     s = obj.mab
-    assert [m.joint for m in s.bone_map] == list(CMU_JOINTS)
+    cmu = native.cmu_joints()
+    assert len(cmu) == 31 and cmu[:3] == ("root", "lhipjoint", "lfemur") and cmu[-1] == "rthumb"
+    assert [m.joint for m in s.bone_map] == list(cmu)
     points = {p.name for p in s.rig_points}
     placed = [m for m in s.bone_map if m.point]
     # Each mapped joint on its own point of this rig.
@@ -29,7 +30,7 @@ def test_automatic_map_covers_the_cmu_rigs(name, tmp_path, lib):
     else:
         # Blender's BVH import drops End Sites: the joints at the tips have no point here.
         assert missing <= {"ltoes", "rtoes", "head", "lfingers", "lthumb", "rfingers", "rthumb"}
-        assert mapped >= len(CMU_JOINTS) - 7
+        assert mapped >= len(native.cmu_joints()) - 7
 
 
 def test_unedited_map_repairs_exactly_as_the_built_in_rules(tmp_path, lib):
@@ -72,7 +73,7 @@ def test_edited_map_is_stored_used_and_unmapped_bones_left_untouched(tmp_path, l
     s = obj.mab
     assert s.use_edited_map
     kept = {m.joint: m.point for m in s.bone_map}
-    assert all(kept[j] == "" for j in dropped) and len(kept) == len(CMU_JOINTS)
+    assert all(kept[j] == "" for j in dropped) and len(kept) == len(native.cmu_joints())
     # The automatic choice is kept beside each edit.
     assert all(m.auto_point == dropped[m.joint] for m in s.bone_map if m.joint in dropped)
     core.add_range(obj, "LeftForeArm", 41, 80)

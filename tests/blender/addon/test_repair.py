@@ -47,7 +47,9 @@ def test_repair_beats_the_corruption_and_linear_interpolation(name, method, tmp_
     repaired, _, _ = positions(obj, obj.animation_data.action)
     hidden = _affected(take, skel, record)
     # Joints that sit on their parent (zero offsets) carry no position of their own.
-    moving = np.linalg.norm(skel.offsets, axis=-1) > 1e-6
+    parents = np.array(skel.parents)
+    offsets = np.where((parents < 0)[:, None], skel.heads, skel.heads - skel.heads[parents])
+    moving = np.linalg.norm(offsets, axis=-1) > 1e-6
     sel = hidden & moving[None, :]
     err = lambda p: float(np.linalg.norm(p - truth, axis=-1)[sel].mean())  # noqa: E731
     linear = _linear_positions(truth, record, take, skel)
