@@ -72,7 +72,6 @@ impl Drop for Skel {
 
 #[test]
 fn skeletons_from_arrays_and_their_misuse() {
-    let new = skeleton_new();
     let counts =
         f!(mab_skeleton_counts: fn(H, *mut usize, *mut usize, *mut c_char, usize) -> Status);
     let joint_name = f!(mab_skeleton_joint_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
@@ -90,22 +89,14 @@ fn skeletons_from_arrays_and_their_misuse() {
     let mut e = Err::new();
     let mut h: H = null_mut();
     unsafe {
-        let s = new(
-            name_ptrs.as_ptr(),
-            3,
-            parents.as_ptr(),
-            3,
-            offsets.as_ptr(),
-            9,
-            rots.as_ptr(),
-            12,
-            ends.as_ptr(),
-            9,
-            &mut h,
-            e.p(),
-            e.len(),
-        );
-        assert_eq!(s, OK, "{}", e.text());
+        let full = SkeletonCall {
+            rotations: rots.as_ptr(),
+            rotations_len: 12,
+            ends: ends.as_ptr(),
+            ends_len: 9,
+            ..SkeletonCall::new(&name_ptrs, &parents, &offsets, &mut h)
+        };
+        assert_ok(full.run(&mut e), &e);
         let skel = Skel(h);
         let (mut j, mut p) = (0usize, 0usize);
         assert_eq!(counts(skel.0, &mut j, &mut p, e.p(), e.len()), OK);
@@ -130,82 +121,55 @@ fn skeletons_from_arrays_and_their_misuse() {
         assert!(e.text().contains("needs 6 bytes"), "{}", e.text());
         assert!(buf.iter().all(|b| *b == 0x7f), "nothing written on failure");
         let mut buf = [0 as c_char; 6];
-        assert_eq!(
-            joint_name(skel.0, 1, buf.as_mut_ptr(), 6, null_mut(), e.p(), e.len()),
-            OK
-        );
+        let b6 = buf.as_mut_ptr();
+        let nul: *mut usize = null_mut();
+        assert_eq!(joint_name(skel.0, 1, b6, 6, nul, e.p(), e.len()), OK);
         assert_eq!(CStr::from_ptr(buf.as_ptr()).to_str().unwrap(), "thigh");
-        assert_eq!(
-            joint_name(skel.0, 3, buf.as_mut_ptr(), 6, null_mut(), e.p(), e.len()),
-            UNKNOWN_JOINT
-        );
-        assert_eq!(
-            joint_name(skel.0, 0, null_mut(), 0, null_mut(), e.p(), e.len()),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            joint_name(skel.0, 0, null_mut(), 4, &mut len, e.p(), e.len()),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            joint_name(
+        let ln: *mut usize = &mut len;
+        for (case, sk, joint, buffer, size, length, want) in [
+            ("joint past the end", skel.0, 3, b6, 6, nul, UNKNOWN_JOINT),
+            (
+                "no buffer, no length",
+                skel.0,
+                0,
                 null_mut(),
                 0,
-                buf.as_mut_ptr(),
-                6,
-                null_mut(),
-                e.p(),
-                e.len()
+                nul,
+                NULL_ARGUMENT,
             ),
-            NULL_ARGUMENT
-        );
+            (
+                "NULL buffer of size 4",
+                skel.0,
+                0,
+                null_mut(),
+                4,
+                ln,
+                NULL_ARGUMENT,
+            ),
+            ("NULL skeleton", null_mut(), 0, b6, 6, nul, NULL_ARGUMENT),
+        ] {
+            let s = joint_name(sk, joint, buffer, size, length, e.p(), e.len());
+            assert_eq!(s, want, "{case}: {}", e.text());
+        }
         let mut big = [0 as c_char; 32];
-        assert_eq!(
-            point_name(skel.0, 3, big.as_mut_ptr(), 32, null_mut(), e.p(), e.len()),
-            OK
-        );
+        let b32 = big.as_mut_ptr();
+        assert_eq!(point_name(skel.0, 3, b32, 32, nul, e.p(), e.len()), OK);
         assert_eq!(CStr::from_ptr(big.as_ptr()).to_str().unwrap(), "shin_end");
-        assert_eq!(
-            point_name(skel.0, 4, big.as_mut_ptr(), 32, null_mut(), e.p(), e.len()),
-            UNKNOWN_JOINT
-        );
+        let s = point_name(skel.0, 4, b32, 32, nul, e.p(), e.len());
+        assert_eq!(s, UNKNOWN_JOINT, "point past the end");
         let mut jp = [9i32; 3];
         let mut pp = [9i32; 4];
-        assert_eq!(
-            parents_of(
-                skel.0,
-                jp.as_mut_ptr(),
-                3,
-                pp.as_mut_ptr(),
-                4,
-                e.p(),
-                e.len()
-            ),
-            OK
-        );
+        let (jpp, ppp) = (jp.as_mut_ptr(), pp.as_mut_ptr());
+        assert_eq!(parents_of(skel.0, jpp, 3, ppp, 4, e.p(), e.len()), OK);
         assert_eq!(jp, [-1, 0, 1]);
         assert_eq!(pp, [-1, 0, 1, 2]);
-        assert_eq!(
-            parents_of(skel.0, jp.as_mut_ptr(), 2, null_mut(), 0, e.p(), e.len()),
-            BAD_SHAPE
-        );
+        let s = parents_of(skel.0, jpp, 2, null_mut(), 0, e.p(), e.len());
+        assert_eq!(s, BAD_SHAPE, "joint parents of length 2");
         let mut o = [0f32; 9];
         let mut r = [0f32; 12];
         let mut en = [0f32; 9];
-        assert_eq!(
-            rest(
-                skel.0,
-                o.as_mut_ptr(),
-                9,
-                r.as_mut_ptr(),
-                12,
-                en.as_mut_ptr(),
-                9,
-                e.p(),
-                e.len()
-            ),
-            OK
-        );
+        let (op, rp, enp) = (o.as_mut_ptr(), r.as_mut_ptr(), en.as_mut_ptr());
+        assert_eq!(rest(skel.0, op, 9, rp, 12, enp, 9, e.p(), e.len()), OK);
         assert_eq!(o, offsets);
         assert!(
             (r[4] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6
@@ -213,199 +177,41 @@ fn skeletons_from_arrays_and_their_misuse() {
             "normalised rest quaternion {r:?}"
         );
         assert_eq!(en, ends);
-        assert_eq!(
-            rest(
-                skel.0,
-                o.as_mut_ptr(),
-                8,
-                null_mut(),
-                0,
-                null_mut(),
-                0,
-                e.p(),
-                e.len()
-            ),
-            BAD_SHAPE
-        );
+        let s = rest(skel.0, op, 8, null_mut(), 0, null_mut(), 0, e.p(), e.len());
+        assert_eq!(s, BAD_SHAPE, "offsets of length 8");
 
         // Misuse of mab_skeleton_new.
         let mut h2: H = null_mut();
-        let call = |names: *const *const c_char,
-                    parents: *const i32,
-                    pl: usize,
-                    offsets: *const f32,
-                    ol: usize,
-                    out: *mut H,
-                    e: &mut Err| {
-            new(
-                names,
-                3,
-                parents,
-                pl,
-                offsets,
-                ol,
-                null(),
-                0,
-                null(),
-                0,
-                out,
-                e.p(),
-                e.len(),
-            )
-        };
-        assert_eq!(
-            call(
-                null(),
-                parents.as_ptr(),
-                3,
-                offsets.as_ptr(),
-                9,
-                &mut h2,
-                &mut e
-            ),
-            NULL_ARGUMENT
-        );
-        assert!(e.text().contains("names"), "{}", e.text());
-        assert_eq!(
-            call(
-                name_ptrs.as_ptr(),
-                null(),
-                3,
-                offsets.as_ptr(),
-                9,
-                &mut h2,
-                &mut e
-            ),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            call(
-                name_ptrs.as_ptr(),
-                parents.as_ptr(),
-                3,
-                null(),
-                9,
-                &mut h2,
-                &mut e
-            ),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            call(
-                name_ptrs.as_ptr(),
-                parents.as_ptr(),
-                3,
-                offsets.as_ptr(),
-                9,
-                null_mut(),
-                &mut e
-            ),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            call(
-                name_ptrs.as_ptr(),
-                parents.as_ptr(),
-                2,
-                offsets.as_ptr(),
-                9,
-                &mut h2,
-                &mut e
-            ),
-            BAD_SHAPE
-        );
-        assert_eq!(
-            call(
-                name_ptrs.as_ptr(),
-                parents.as_ptr(),
-                3,
-                offsets.as_ptr(),
-                8,
-                &mut h2,
-                &mut e
-            ),
-            BAD_SHAPE
-        );
         let mut nan = offsets;
         nan[4] = f32::NAN;
-        assert_eq!(
-            call(
-                name_ptrs.as_ptr(),
-                parents.as_ptr(),
-                3,
-                nan.as_ptr(),
-                9,
-                &mut h2,
-                &mut e
-            ),
-            INVALID_VALUE
-        );
-        assert!(e.text().contains("offsets[4]"), "{}", e.text());
         let bad_parents = [-1i32, 2, 0];
-        assert_eq!(
-            call(
-                name_ptrs.as_ptr(),
-                bad_parents.as_ptr(),
-                3,
-                offsets.as_ptr(),
-                9,
-                &mut h2,
-                &mut e
-            ),
-            INVALID_VALUE
-        );
         let dup = [c("a"), c("b"), c("a")];
         let dup_ptrs: Vec<*const c_char> = dup.iter().map(|n| n.as_ptr()).collect();
-        assert_eq!(
-            call(
-                dup_ptrs.as_ptr(),
-                parents.as_ptr(),
-                3,
-                offsets.as_ptr(),
-                9,
-                &mut h2,
-                &mut e
-            ),
-            INVALID_VALUE
-        );
         let with_null = [names[0].as_ptr(), null(), names[2].as_ptr()];
-        assert_eq!(
-            call(
-                with_null.as_ptr(),
-                parents.as_ptr(),
-                3,
-                offsets.as_ptr(),
-                9,
-                &mut h2,
-                &mut e
-            ),
-            NULL_ARGUMENT
-        );
-        assert!(e.text().contains("names[1]"), "{}", e.text());
         let zero_q = [0f32; 12];
-        let s = new(
-            name_ptrs.as_ptr(),
-            3,
-            parents.as_ptr(),
-            3,
-            offsets.as_ptr(),
-            9,
-            zero_q.as_ptr(),
-            12,
-            null(),
-            0,
-            &mut h2,
-            e.p(),
-            e.len(),
+        #[rustfmt::skip]
+        let cases: &[Case<SkeletonCall>] = &[
+            ("NULL names", &|a| a.names = null(), NULL_ARGUMENT, "names"),
+            ("a name twice", &|a| a.names = dup_ptrs.as_ptr(), INVALID_VALUE, ""),
+            ("a NULL name", &|a| a.names = with_null.as_ptr(), NULL_ARGUMENT, "names[1]"),
+            ("NULL parents", &|a| a.parents = null(), NULL_ARGUMENT, ""),
+            ("2 parents", &|a| a.parents_len = 2, BAD_SHAPE, ""),
+            ("parent after child", &|a| a.parents = bad_parents.as_ptr(), INVALID_VALUE, ""),
+            ("NULL offsets", &|a| a.offsets = null(), NULL_ARGUMENT, ""),
+            ("8 offsets", &|a| a.offsets_len = 8, BAD_SHAPE, ""),
+            ("NaN offset", &|a| a.offsets = nan.as_ptr(), INVALID_VALUE, "offsets[4]"),
+            ("zero rest rotations", &|a| (a.rotations, a.rotations_len) = (zero_q.as_ptr(), 12), INVALID_VALUE, ""),
+            ("NULL out", &|a| a.out = null_mut(), NULL_ARGUMENT, ""),
+        ];
+        check_cases(
+            SkeletonCall::new(&name_ptrs, &parents, &offsets, &mut h2),
+            cases,
         );
-        assert_eq!(s, INVALID_VALUE);
         assert!(h2.is_null(), "no handle on failure");
         // Freeing NULL is harmless.
         f!(mab_skeleton_free: fn(H))(null_mut());
     }
 }
-
-// ---------------------------------------------------------------------------------------------
 // Motions
 
 struct Motion(H);
@@ -423,7 +229,7 @@ fn read_motion(path: &Path) -> Motion {
     let mut h: H = null_mut();
     let mut e = Err::new();
     let s = unsafe { read(p.as_ptr(), null(), &mut h, e.p(), e.len()) };
-    assert_eq!(s, OK, "{}", e.text());
+    assert_ok(s, &e);
     Motion(h)
 }
 
@@ -457,7 +263,7 @@ fn pose_arrays(m: &Motion, info: &MotionInfo) -> (Vec<f32>, Vec<f32>) {
             e.len(),
         )
     };
-    assert_eq!(s, OK, "{}", e.text());
+    assert_ok(s, &e);
     (r, t)
 }
 
@@ -580,6 +386,14 @@ fn gap_mask(frames: usize, gap: std::ops::Range<usize>) -> Vec<u8> {
     m
 }
 
+/// The defaults with the network as the method.
+fn network_options() -> FillOptions {
+    FillOptions {
+        method: 3,
+        ..fill_defaults()
+    }
+}
+
 struct Filled {
     positions: Vec<f32>,
     filled: Vec<u8>,
@@ -587,36 +401,24 @@ struct Filled {
 }
 
 fn fill_ok(model: H, p: &[f32], m: &[u8], frames: usize, opts: &FillOptions) -> Filled {
-    let fill = fill_fn();
     let mut out = Filled {
         positions: vec![0.0; p.len()],
         filled: vec![0; m.len()],
         confidence: vec![0.0; m.len()],
     };
     let mut e = Err::new();
-    let s = unsafe {
-        fill(
-            model,
-            p.as_ptr(),
-            p.len(),
-            m.as_ptr(),
-            m.len(),
-            frames,
-            31,
-            null(),
-            0,
-            opts,
-            out.positions.as_mut_ptr(),
-            out.positions.len(),
-            out.filled.as_mut_ptr(),
-            out.filled.len(),
-            out.confidence.as_mut_ptr(),
-            out.confidence.len(),
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK, "{}", e.text());
+    let call = FillCall::new(
+        model,
+        p,
+        m,
+        frames,
+        opts,
+        &mut out.positions,
+        &mut out.filled,
+    )
+    .with_confidence(&mut out.confidence);
+    let s = unsafe { call.run(&mut e) };
+    assert_ok(s, &e);
     out
 }
 
@@ -639,12 +441,7 @@ fn the_method_listing_is_the_registry_and_the_header() {
             ..MethodInfo::default()
         };
         let mut e = Err::new();
-        assert_eq!(
-            unsafe { at(i, &mut info, e.p(), e.len()) },
-            OK,
-            "{}",
-            e.text()
-        );
+        assert_ok(unsafe { at(i, &mut info, e.p(), e.len()) }, &e);
         let name = text(info.name);
         assert_eq!(
             (name.as_str(), text(info.label).as_str(), info.value),
@@ -748,7 +545,6 @@ fn classical_fills_through_the_abi() {
 
 #[test]
 fn fill_misuse() {
-    let fill = fill_fn();
     let frames = 50;
     let p = take(frames);
     let m = gap_mask(frames, 20..30);
@@ -757,357 +553,67 @@ fn fill_misuse() {
     let mut of = vec![7u8; m.len()];
     let mut oc = vec![7f32; m.len()];
     let mut e = Err::new();
-    let mut call = |p: *const f32,
-                    pl: usize,
-                    m: *const u8,
-                    ml: usize,
-                    frames: usize,
-                    o: *const FillOptions,
-                    op_: *mut f32,
-                    opl: usize,
-                    of_: *mut u8,
-                    ofl: usize,
-                    e: &mut Err| unsafe {
-        fill(
-            null_mut(),
-            p,
-            pl,
-            m,
-            ml,
-            frames,
-            31,
-            null(),
-            0,
-            o,
-            op_,
-            opl,
-            of_,
-            ofl,
-            oc.as_mut_ptr(),
-            oc.len(),
-            e.p(),
-            e.len(),
-        )
-    };
-    let (pp, pl, mp, ml) = (p.as_ptr(), p.len(), m.as_ptr(), m.len());
-    let (opp, opl, ofp, ofl) = (op.as_mut_ptr(), op.len(), of.as_mut_ptr(), of.len());
-    assert_eq!(
-        call(
-            null(),
-            pl,
-            mp,
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
-    assert!(e.text().contains("positions is NULL"), "{}", e.text());
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            null(),
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            mp,
-            ml,
-            frames,
-            &opts,
-            null_mut(),
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            mp,
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl,
-            null_mut(),
-            ofl,
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
+    let good =
+        FillCall::new(null_mut(), &p, &m, frames, &opts, &mut op, &mut of).with_confidence(&mut oc);
     // NULL options mean the defaults.
-    assert_eq!(
-        call(pp, pl, mp, ml, frames, null(), opp, opl, ofp, ofl, &mut e),
-        OK,
-        "{}",
-        e.text()
-    );
+    let defaults = FillCall {
+        options: null(),
+        ..good
+    };
+    assert_ok(unsafe { defaults.run(&mut e) }, &e);
     op.fill(7.0);
     of.fill(7);
-    let (opp, ofp) = (op.as_mut_ptr(), of.as_mut_ptr());
-    assert_eq!(
-        call(
-            pp,
-            pl - 1,
-            mp,
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        BAD_SHAPE
-    );
-    assert!(e.text().contains("positions has"), "{}", e.text());
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            mp,
-            ml + 1,
-            frames,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        BAD_SHAPE
-    );
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            mp,
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl - 3,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        BAD_SHAPE
-    );
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            mp,
-            ml,
-            frames + 1,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        BAD_SHAPE
-    );
-    assert_eq!(
-        call(pp, 0, mp, 0, 0, &opts, opp, 0, ofp, 0, &mut e),
-        BAD_SHAPE
-    );
+    let (pl, ml, opl) = (p.len(), m.len(), op.len());
     // NaN in an observed entry names frame and point.
     let mut nan = p.clone();
     nan[3 * (3 * 31 + 5) + 1] = f32::NAN;
-    assert_eq!(
-        call(
-            nan.as_ptr(),
-            pl,
-            mp,
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        INVALID_VALUE
-    );
-    assert!(e.text().contains("point 5 in frame 3"), "{}", e.text());
     let mut inf = p.clone();
     inf[0] = f32::INFINITY;
-    assert_eq!(
-        call(
-            inf.as_ptr(),
-            pl,
-            mp,
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        INVALID_VALUE
-    );
-    // All missing.
-    let none = vec![0u8; m.len()];
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            none.as_ptr(),
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        NOTHING_OBSERVED
-    );
+    let none = vec![0u8; ml];
     let mut two = m.clone();
     two[7] = 2;
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            two.as_ptr(),
-            ml,
-            frames,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        INVALID_VALUE
-    );
     let bad_method = FillOptions { method: 9, ..opts };
-    assert_eq!(
-        call(
-            pp,
-            pl,
-            mp,
-            ml,
-            frames,
-            &bad_method,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            &mut e
-        ),
-        INVALID_VALUE
-    );
-    // The message lists the methods (the registry's, by value).
-    assert!(e.text().contains("3 mab, 4 blend"), "{}", e.text());
     let bad_edge = FillOptions { edge: 5, ..opts };
-    assert_eq!(
-        call(pp, pl, mp, ml, frames, &bad_edge, opp, opl, ofp, ofl, &mut e),
-        INVALID_VALUE
-    );
     let bad_fps = FillOptions {
         fps: f64::NAN,
         ..opts
     };
-    assert_eq!(
-        call(pp, pl, mp, ml, frames, &bad_fps, opp, opl, ofp, ofl, &mut e),
-        INVALID_VALUE
-    );
     let mab = FillOptions { method: 3, ..opts };
-    assert_eq!(
-        call(pp, pl, mp, ml, frames, &mab, opp, opl, ofp, ofl, &mut e),
-        MODEL_REQUIRED
-    );
+    let mut bytes = vec![0u8; 4 * opl + 1];
+    let odd = unsafe { bytes.as_mut_ptr().add(1) } as *mut f32;
+    let short_parents = [-1i32; 30];
+    let mut far_parents = [0i32; 31];
+    far_parents[0] = -1;
+    far_parents[4] = 99;
+    #[rustfmt::skip]
+    let cases: &[Case<FillCall>] = &[
+        ("NULL positions", &|a| a.positions = null(), NULL_ARGUMENT, "positions is NULL"),
+        ("short positions", &|a| a.positions_len = pl - 1, BAD_SHAPE, "positions has"),
+        ("observed NaN", &|a| a.positions = nan.as_ptr(), INVALID_VALUE, "point 5 in frame 3"),
+        ("NULL mask", &|a| a.mask = null(), NULL_ARGUMENT, ""),
+        ("long mask", &|a| a.mask_len = ml + 1, BAD_SHAPE, ""),
+        ("observed infinity", &|a| a.positions = inf.as_ptr(), INVALID_VALUE, ""),
+        ("all missing", &|a| a.mask = none.as_ptr(), NOTHING_OBSERVED, ""),
+        ("NULL out", &|a| a.out = null_mut(), NULL_ARGUMENT, ""),
+        ("short out", &|a| a.out_len = opl - 3, BAD_SHAPE, ""),
+        ("mask value 2", &|a| a.mask = two.as_ptr(), INVALID_VALUE, ""),
+        ("misaligned out", &|a| a.out = odd, INVALID_VALUE, ""),
+        ("NULL filled", &|a| a.filled = null_mut(), NULL_ARGUMENT, ""),
+        ("a frame too many", &|a| a.frames = frames + 1, BAD_SHAPE, ""),
+        ("no frames", &|a| (a.positions_len, a.mask_len, a.frames, a.out_len, a.filled_len) = (0, 0, 0, 0, 0), BAD_SHAPE, ""),
+        // The message lists the methods (the registry's, by value).
+        ("method 9", &|a| a.options = &bad_method, INVALID_VALUE, "3 mab, 4 blend"),
+        ("edge 5", &|a| a.options = &bad_edge, INVALID_VALUE, ""),
+        ("NaN fps", &|a| a.options = &bad_fps, INVALID_VALUE, ""),
+        ("mab without a model", &|a| a.options = &mab, MODEL_REQUIRED, ""),
+        ("30 parents", &|a| (a.parents, a.parents_len) = (short_parents.as_ptr(), 30), BAD_SHAPE, ""),
+        ("parent 99", &|a| (a.parents, a.parents_len) = (far_parents.as_ptr(), 31), INVALID_VALUE, ""),
+    ];
+    unsafe { check_cases(good, cases) };
     assert!(
         op.iter().all(|v| *v == 7.0) && of.iter().all(|v| *v == 7),
         "outputs untouched by failures"
     );
-    // Misaligned output.
-    let mut bytes = vec![0u8; 4 * opl + 1];
-    let odd = unsafe { bytes.as_mut_ptr().add(1) } as *mut f32;
-    assert_eq!(
-        call(pp, pl, mp, ml, frames, &opts, odd, opl, ofp, ofl, &mut e),
-        INVALID_VALUE
-    );
-    // Parents: wrong length, out of range.
-    let parents = [-1i32; 30];
-    let s = unsafe {
-        fill(
-            null_mut(),
-            pp,
-            pl,
-            mp,
-            ml,
-            frames,
-            31,
-            parents.as_ptr(),
-            30,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, BAD_SHAPE);
-    let mut parents = [0i32; 31];
-    parents[0] = -1;
-    parents[4] = 99;
-    let s = unsafe {
-        fill(
-            null_mut(),
-            pp,
-            pl,
-            mp,
-            ml,
-            frames,
-            31,
-            parents.as_ptr(),
-            31,
-            &opts,
-            opp,
-            opl,
-            ofp,
-            ofl,
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, INVALID_VALUE);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1121,63 +627,111 @@ impl Drop for Result_ {
     }
 }
 
+/// A take read through the ABI with its skeleton and pose arrays.
+struct PoseTake {
+    info: MotionInfo,
+    skel: Skel,
+    rot: Vec<f32>,
+    tr: Vec<f32>,
+}
+
+fn pose_take(file: &str) -> PoseTake {
+    let m = read_motion(&data().join(file));
+    let info = motion_info(&m);
+    let skel = motion_skeleton(&m);
+    let (rot, tr) = pose_arrays(&m, &info);
+    PoseTake {
+        info,
+        skel,
+        rot,
+        tr,
+    }
+}
+
+impl PoseTake {
+    /// A joint mask with `joint` missing over `frames`, everything else observed.
+    fn gap(&self, joint: usize, frames: std::ops::Range<usize>) -> Vec<u8> {
+        let joints = self.info.joints;
+        let mut mask = vec![1u8; self.info.frames * joints];
+        for f in frames {
+            mask[f * joints + joint] = 0;
+        }
+        mask
+    }
+
+    /// `mab_repair` of this take under `mask` (default options), the result into `out`.
+    fn repair(&self, model: H, mask: &[u8], out: &mut H) -> RepairCall {
+        let (rot, tr, frames) = (&self.rot, &self.tr, self.info.frames);
+        RepairCall::new(model, self.skel.0, rot, tr, mask, frames, out)
+    }
+}
+
+fn repair_defaults() -> RepairOptions {
+    let defaults = f!(mab_repair_options_default: fn(*mut RepairOptions) -> Status);
+    let mut opts = RepairOptions::default();
+    assert_eq!(unsafe { defaults(&mut opts) }, OK);
+    assert_eq!(unsafe { defaults(null_mut()) }, NULL_ARGUMENT);
+    opts
+}
+
+type ResultArraysFn = unsafe extern "C" fn(
+    H,
+    *mut f32,
+    usize,
+    *mut f32,
+    usize,
+    *mut u8,
+    usize,
+    *mut c_char,
+    usize,
+) -> Status;
+
+fn result_arrays_fn() -> ResultArraysFn {
+    f!(mab_repair_result_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut u8, usize, *mut c_char, usize) -> Status)
+}
+
+/// The result's report, read by the string convention.
+fn report_json(r: &Result_) -> String {
+    let json = f!(mab_repair_result_report_json: fn(H, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
+    string_by_length(|buf, size, len| unsafe { json(r.0, buf, size, len, null_mut(), 0) })
+}
+
 #[test]
 fn repair_through_the_abi() {
-    let repair = repair_fn();
     let counts =
         f!(mab_repair_result_counts: fn(H, *mut RepairCounts, *mut c_char, usize) -> Status);
-    let arrays = f!(mab_repair_result_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut u8, usize, *mut c_char, usize) -> Status);
+    let arrays = result_arrays_fn();
     let bone =
         f!(mab_repair_result_bone: fn(H, usize, *mut BoneReport, *mut c_char, usize) -> Status);
     let bone_name = f!(mab_repair_result_bone_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
     let unmapped_name = f!(mab_repair_result_unmapped_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
     let json = f!(mab_repair_result_report_json: fn(H, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
-    let defaults = f!(mab_repair_options_default: fn(*mut RepairOptions) -> Status);
-    let mut opts = RepairOptions::default();
-    assert_eq!(unsafe { defaults(&mut opts) }, OK);
+    let opts = repair_defaults();
     assert_eq!(opts.mask_descendants, 1);
-    assert_eq!(unsafe { defaults(null_mut()) }, NULL_ARGUMENT);
 
     for file in [
         "cmu/subjects/02/02_01.amc",
         "cmu/bvh/08_01_1.bvh",
         "cmu/bvh/131_01.bvh",
     ] {
-        let m = read_motion(&data().join(file));
-        let info = motion_info(&m);
-        let skel = motion_skeleton(&m);
-        let (rot, tr) = pose_arrays(&m, &info);
-        let names: Vec<String> = (0..info.joints).map(|j| joint_name(&skel, j)).collect();
+        let take = pose_take(file);
+        let (info, rot, tr) = (take.info, &take.rot, &take.tr);
+        let names: Vec<String> = (0..info.joints)
+            .map(|j| joint_name(&take.skel, j))
+            .collect();
         // The left elbow's bone (ASF lhumerus / BVH LeftArm, LeftShoulder in 3dsMax names).
         let arm = ["lhumerus", "LeftArm", "LeftShoulder"]
             .iter()
             .find_map(|n| names.iter().position(|x| x == n))
             .unwrap();
-        let mut mask = vec![1u8; info.frames * info.joints];
-        for f in 100..140 {
-            mask[f * info.joints + arm] = 0;
-        }
+        let mask = take.gap(arm, 100..140);
         let mut h: H = null_mut();
         let mut e = Err::new();
-        let s = unsafe {
-            repair(
-                null_mut(),
-                skel.0,
-                rot.as_ptr(),
-                rot.len(),
-                tr.as_ptr(),
-                tr.len(),
-                mask.as_ptr(),
-                mask.len(),
-                info.frames,
-                null(),
-                0,
-                &opts,
-                &mut h,
-                e.p(),
-                e.len(),
-            )
+        let call = RepairCall {
+            options: &opts,
+            ..take.repair(null_mut(), &mask, &mut h)
         };
+        let s = unsafe { call.run(&mut e) };
         assert_eq!(s, OK, "{file}: {}", e.text());
         let r = Result_(h);
         let mut cn = RepairCounts::default();
@@ -1190,22 +744,10 @@ fn repair_through_the_abi() {
         let mut rr = vec![0f32; rot.len()];
         let mut tt = vec![0f32; tr.len()];
         let mut ch = vec![0u8; mask.len()];
-        assert_eq!(
-            unsafe {
-                arrays(
-                    r.0,
-                    rr.as_mut_ptr(),
-                    rr.len(),
-                    tt.as_mut_ptr(),
-                    tt.len(),
-                    ch.as_mut_ptr(),
-                    ch.len(),
-                    e.p(),
-                    e.len(),
-                )
-            },
-            OK
-        );
+        let (rrp, ttp, chp) = (rr.as_mut_ptr(), tt.as_mut_ptr(), ch.as_mut_ptr());
+        let (rl, tl, cl) = (rr.len(), tt.len(), ch.len());
+        let s = unsafe { arrays(r.0, rrp, rl, ttp, tl, chp, cl, e.p(), e.len()) };
+        assert_eq!(s, OK, "{file}: {}", e.text());
         for f in 0..info.frames {
             for j in 0..info.joints {
                 let k = f * info.joints + j;
@@ -1226,121 +768,100 @@ fn repair_through_the_abi() {
             }
         }
         assert!((100..140).any(|f| ch[f * info.joints + arm] == 1));
-        assert_eq!(tt, tr, "{file}: the root was not masked");
+        assert_eq!(&tt, tr, "{file}: the root was not masked");
         let mut b = BoneReport::default();
         assert_eq!(unsafe { bone(r.0, 0, &mut b, e.p(), e.len()) }, OK);
         assert!(
             b.frames_filled > 0 && b.max_mm >= b.mean_mm && b.reference_mm > 0.0,
             "{b:?}"
         );
-        assert_eq!(
-            unsafe { bone(r.0, cn.bones, &mut b, e.p(), e.len()) },
-            UNKNOWN_JOINT
-        );
         let mut buf = [0 as c_char; 64];
-        assert_eq!(
-            unsafe { bone_name(r.0, 0, buf.as_mut_ptr(), 64, null_mut(), e.p(), e.len()) },
-            OK
-        );
-        assert_eq!(
-            unsafe {
-                unmapped_name(
-                    r.0,
-                    cn.unmapped,
-                    buf.as_mut_ptr(),
-                    64,
-                    null_mut(),
-                    e.p(),
-                    e.len(),
-                )
-            },
-            UNKNOWN_JOINT
-        );
-        let mut len = 0usize;
-        assert_eq!(
-            unsafe { json(r.0, null_mut(), 0, &mut len, e.p(), e.len()) },
-            OK
-        );
-        let mut text = vec![0 as c_char; len + 1];
-        assert_eq!(
-            unsafe {
-                json(
-                    r.0,
-                    text.as_mut_ptr(),
-                    text.len(),
-                    null_mut(),
-                    e.p(),
-                    e.len(),
-                )
-            },
-            OK
-        );
-        let report = unsafe { CStr::from_ptr(text.as_ptr()) }
-            .to_str()
-            .unwrap()
-            .to_string();
+        let b64 = buf.as_mut_ptr();
+        let s = unsafe { bone_name(r.0, 0, b64, 64, null_mut(), e.p(), e.len()) };
+        assert_eq!(s, OK, "{file}: {}", e.text());
+        let report = report_json(&r);
         assert!(
             report.contains("\"bones\"") && report.contains("\"joint_map\":\"rig-points\""),
             "{report}"
         );
-        // NULL handles.
-        assert_eq!(
-            unsafe { counts(null_mut(), &mut cn, e.p(), e.len()) },
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            unsafe { counts(r.0, null_mut(), e.p(), e.len()) },
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            unsafe {
-                arrays(
-                    null_mut(),
-                    null_mut(),
-                    0,
-                    null_mut(),
-                    0,
-                    null_mut(),
-                    0,
-                    e.p(),
-                    e.len(),
-                )
-            },
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            unsafe {
-                arrays(
-                    r.0,
-                    rr.as_mut_ptr(),
-                    3,
-                    null_mut(),
-                    0,
-                    null_mut(),
-                    0,
-                    e.p(),
-                    e.len(),
-                )
-            },
-            BAD_SHAPE
-        );
-        assert_eq!(
-            unsafe { bone(null_mut(), 0, &mut b, e.p(), e.len()) },
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            unsafe { json(null_mut(), null_mut(), 0, &mut len, e.p(), e.len()) },
-            NULL_ARGUMENT
-        );
+        // Past the end, NULL handles and short buffers.
+        let mut len = 0usize;
+        for (case, s, want) in unsafe {
+            [
+                (
+                    "bone past the end",
+                    bone(r.0, cn.bones, &mut b, e.p(), e.len()),
+                    UNKNOWN_JOINT,
+                ),
+                (
+                    "unmapped past the end",
+                    unmapped_name(r.0, cn.unmapped, b64, 64, null_mut(), e.p(), e.len()),
+                    UNKNOWN_JOINT,
+                ),
+                (
+                    "counts of NULL",
+                    counts(null_mut(), &mut cn, e.p(), e.len()),
+                    NULL_ARGUMENT,
+                ),
+                (
+                    "counts into NULL",
+                    counts(r.0, null_mut(), e.p(), e.len()),
+                    NULL_ARGUMENT,
+                ),
+                (
+                    "arrays of NULL",
+                    arrays(
+                        null_mut(),
+                        null_mut(),
+                        0,
+                        null_mut(),
+                        0,
+                        null_mut(),
+                        0,
+                        e.p(),
+                        e.len(),
+                    ),
+                    NULL_ARGUMENT,
+                ),
+                (
+                    "rotations of length 3",
+                    arrays(r.0, rrp, 3, null_mut(), 0, null_mut(), 0, e.p(), e.len()),
+                    BAD_SHAPE,
+                ),
+                (
+                    "bone of NULL",
+                    bone(null_mut(), 0, &mut b, e.p(), e.len()),
+                    NULL_ARGUMENT,
+                ),
+                (
+                    "json of NULL",
+                    json(null_mut(), null_mut(), 0, &mut len, e.p(), e.len()),
+                    NULL_ARGUMENT,
+                ),
+            ]
+        } {
+            assert_eq!(s, want, "{file}: {case}");
+        }
     }
 }
 
-fn joint_name(s: &Skel, j: usize) -> String {
-    let name = f!(mab_skeleton_joint_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
+/// The name of joint or point `j` of `s` by `get` (`mab_skeleton_joint_name` or `_point_name`).
+fn skeleton_name(get: &str, s: &Skel, j: usize) -> String {
+    type NameFn = unsafe extern "C" fn(
+        H,
+        usize,
+        *mut c_char,
+        usize,
+        *mut usize,
+        *mut c_char,
+        usize,
+    ) -> Status;
+    let name: NameFn = sym(&format!("{get}\0"));
     let mut buf = [0 as c_char; 128];
     assert_eq!(
         unsafe { name(s.0, j, buf.as_mut_ptr(), 128, null_mut(), null_mut(), 0) },
-        OK
+        OK,
+        "{get} {j}"
     );
     unsafe { CStr::from_ptr(buf.as_ptr()) }
         .to_str()
@@ -1348,74 +869,23 @@ fn joint_name(s: &Skel, j: usize) -> String {
         .to_string()
 }
 
+fn joint_name(s: &Skel, j: usize) -> String {
+    skeleton_name("mab_skeleton_joint_name", s, j)
+}
+
+fn point_name(s: &Skel, p: usize) -> String {
+    skeleton_name("mab_skeleton_point_name", s, p)
+}
+
 #[test]
 fn repair_misuse() {
-    let repair = repair_fn();
-    let m = read_motion(&data().join("cmu/subjects/02/02_01.amc"));
-    let info = motion_info(&m);
-    let skel = motion_skeleton(&m);
-    let (rot, tr) = pose_arrays(&m, &info);
-    let mask = vec![1u8; info.frames * info.joints];
+    let take = pose_take("cmu/subjects/02/02_01.amc");
+    let mask = take.gap(0, 0..0);
     let mut e = Err::new();
     let mut h: H = null_mut();
-    let call = |sk: H,
-                r: *const f32,
-                rl: usize,
-                t: *const f32,
-                tl: usize,
-                mk: *const u8,
-                ml: usize,
-                map: *const i32,
-                mapl: usize,
-                o: *const RepairOptions,
-                out: *mut H,
-                e: &mut Err| unsafe {
-        repair(
-            null_mut(),
-            sk,
-            r,
-            rl,
-            t,
-            tl,
-            mk,
-            ml,
-            info.frames,
-            map,
-            mapl,
-            o,
-            out,
-            e.p(),
-            e.len(),
-        )
-    };
-    let (rp, rl, tp, tl, mp, ml) = (
-        rot.as_ptr(),
-        rot.len(),
-        tr.as_ptr(),
-        tr.len(),
-        mask.as_ptr(),
-        mask.len(),
-    );
+    let good = take.repair(null_mut(), &mask, &mut h);
     // Nothing masked: nothing changes.
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            mp,
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h,
-            &mut e
-        ),
-        OK,
-        "{}",
-        e.text()
-    );
+    assert_ok(unsafe { good.run(&mut e) }, &e);
     let r = Result_(h);
     let counts =
         f!(mab_repair_result_counts: fn(H, *mut RepairCounts, *mut c_char, usize) -> Status);
@@ -1423,273 +893,51 @@ fn repair_misuse() {
     assert_eq!(unsafe { counts(r.0, &mut cn, null_mut(), 0) }, OK);
     assert_eq!((cn.changed, cn.filled, cn.bones), (0, 0, 0));
     let mut h2: H = null_mut();
-    assert_eq!(
-        call(
-            null_mut(),
-            rp,
-            rl,
-            tp,
-            tl,
-            mp,
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
-    assert_eq!(
-        call(
-            skel.0,
-            null(),
-            rl,
-            tp,
-            tl,
-            mp,
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            null(),
-            tl,
-            mp,
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            null(),
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            mp,
-            ml,
-            null(),
-            0,
-            null(),
-            null_mut(),
-            &mut e
-        ),
-        NULL_ARGUMENT
-    );
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl - 4,
-            tp,
-            tl,
-            mp,
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        BAD_SHAPE
-    );
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl + 3,
-            mp,
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        BAD_SHAPE
-    );
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            mp,
-            ml - 1,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        BAD_SHAPE
-    );
-    let mut nan = rot.clone();
+    let good = RepairCall {
+        out: &mut h2,
+        ..good
+    };
+    let (rl, tl, ml) = (take.rot.len(), take.tr.len(), mask.len());
+    let mut nan = take.rot.clone();
     nan[4 * 5 + 2] = f32::NAN;
-    assert_eq!(
-        call(
-            skel.0,
-            nan.as_ptr(),
-            rl,
-            tp,
-            tl,
-            mp,
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        INVALID_VALUE
-    );
-    assert!(e.text().contains("frame 0"), "{}", e.text());
     let zero = vec![0u8; ml];
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            zero.as_ptr(),
-            ml,
-            null(),
-            0,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        NOTHING_OBSERVED,
-        "{}",
-        e.text()
-    );
-    let mut gap = mask.clone();
-    for f in 10..20 {
-        gap[f * info.joints + 19] = 0;
-    }
+    let gap = take.gap(19, 10..20);
     // A caller map against CMU's 31 joints: wrong length, out of range.
     let short = [0i32; 30];
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            gap.as_ptr(),
-            ml,
-            short.as_ptr(),
-            30,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        BAD_SHAPE
-    );
     let mut far: Vec<i32> = (0..31).collect();
     far[3] = 500;
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            gap.as_ptr(),
-            ml,
-            far.as_ptr(),
-            31,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        UNKNOWN_JOINT
-    );
-    // An identity map (the ASF points are CMU's joints) works.
-    let id: Vec<i32> = (0..31).collect();
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            gap.as_ptr(),
-            ml,
-            id.as_ptr(),
-            31,
-            null(),
-            &mut h2,
-            &mut e
-        ),
-        OK,
-        "{}",
-        e.text()
-    );
-    let r2 = Result_(h2);
-    drop(r2);
     let mab = RepairOptions {
-        fill: FillOptions {
-            method: 3,
-            ..fill_defaults()
-        },
+        fill: network_options(),
         mask_descendants: 1,
     };
-    let mut h3: H = null_mut();
-    assert_eq!(
-        call(
-            skel.0,
-            rp,
-            rl,
-            tp,
-            tl,
-            gap.as_ptr(),
-            ml,
-            null(),
-            0,
-            &mab,
-            &mut h3,
-            &mut e
-        ),
-        MODEL_REQUIRED
-    );
-    assert!(h3.is_null());
+    #[rustfmt::skip]
+    let cases: &[Case<RepairCall>] = &[
+        ("NULL skeleton", &|a| a.skeleton = null_mut(), NULL_ARGUMENT, ""),
+        ("NULL rotations", &|a| a.rotations = null(), NULL_ARGUMENT, ""),
+        ("NULL translations", &|a| a.translations = null(), NULL_ARGUMENT, ""),
+        ("NULL mask", &|a| a.mask = null(), NULL_ARGUMENT, ""),
+        ("NULL out", &|a| a.out = null_mut(), NULL_ARGUMENT, ""),
+        ("short rotations", &|a| a.rotations_len = rl - 4, BAD_SHAPE, ""),
+        ("long translations", &|a| a.translations_len = tl + 3, BAD_SHAPE, ""),
+        ("short mask", &|a| a.mask_len = ml - 1, BAD_SHAPE, ""),
+        ("NaN rotation", &|a| a.rotations = nan.as_ptr(), INVALID_VALUE, "frame 0"),
+        ("nothing observed", &|a| a.mask = zero.as_ptr(), NOTHING_OBSERVED, ""),
+        ("joint map of 30", &|a| (a.mask, a.joint_map, a.joint_map_len) = (gap.as_ptr(), short.as_ptr(), 30), BAD_SHAPE, ""),
+        ("joint map to point 500", &|a| (a.mask, a.joint_map, a.joint_map_len) = (gap.as_ptr(), far.as_ptr(), 31), UNKNOWN_JOINT, ""),
+        ("mab without a model", &|a| (a.mask, a.options) = (gap.as_ptr(), &mab), MODEL_REQUIRED, ""),
+    ];
+    unsafe { check_cases(good, cases) };
+    assert!(h2.is_null(), "no result on failure");
+    // An identity map (the ASF points are CMU's joints) works.
+    let id: Vec<i32> = (0..31).collect();
+    let mapped = RepairCall {
+        mask: gap.as_ptr(),
+        joint_map: id.as_ptr(),
+        joint_map_len: 31,
+        ..good
+    };
+    assert_ok(unsafe { mapped.run(&mut e) }, &e);
+    drop(Result_(h2));
     unsafe { f!(mab_repair_result_free: fn(H))(null_mut()) };
 }
 
@@ -1702,26 +950,13 @@ fn skeleton_map_fn() -> SkeletonMapFn {
     f!(mab_skeleton_map: fn(H, H, *mut i32, usize, *mut c_char, usize) -> Status)
 }
 
-fn point_name(s: &Skel, p: usize) -> String {
-    let name = f!(mab_skeleton_point_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
-    let mut buf = [0 as c_char; 128];
-    assert_eq!(
-        unsafe { name(s.0, p, buf.as_mut_ptr(), 128, null_mut(), null_mut(), 0) },
-        OK
-    );
-    unsafe { CStr::from_ptr(buf.as_ptr()) }
-        .to_str()
-        .unwrap()
-        .to_string()
-}
-
 /// The built-in map of `skel` onto `model`'s joints (NULL = CMU's 31), as rig point names.
 fn mapped_names(model: H, skel: &Skel) -> (Vec<i32>, Vec<Option<String>>) {
     let map = skeleton_map_fn();
     let mut out = vec![-7i32; 31];
     let mut e = Err::new();
     let s = unsafe { map(model, skel.0, out.as_mut_ptr(), out.len(), e.p(), e.len()) };
-    assert_eq!(s, OK, "{}", e.text());
+    assert_ok(s, &e);
     let names = out
         .iter()
         .map(|&p| (p >= 0).then(|| point_name(skel, p as usize)))
@@ -1790,94 +1025,38 @@ fn skeleton_map_on_asf_and_both_cgspeed_namings() {
 #[test]
 fn skeleton_map_is_the_map_repair_uses() {
     let model = load_model(tiny_model_file());
-    let arrays = f!(mab_repair_result_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut u8, usize, *mut c_char, usize) -> Status);
-    let json = f!(mab_repair_result_report_json: fn(H, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
-    let mut opts = RepairOptions::default();
-    assert_eq!(
-        unsafe { f!(mab_repair_options_default: fn(*mut RepairOptions) -> Status)(&mut opts) },
-        OK
-    );
+    let arrays = result_arrays_fn();
+    let mut opts = repair_defaults();
     opts.fill.method = 3;
     for (file, bone) in [
         ("cmu/subjects/02/02_01.amc", "lhumerus"),
         ("cmu/bvh/08_01_1.bvh", "LeftArm"),
         ("cmu/bvh/131_01.bvh", "LeftShoulder"),
     ] {
-        let m = read_motion(&data().join(file));
-        let info = motion_info(&m);
-        let skel = motion_skeleton(&m);
-        let (rot, tr) = pose_arrays(&m, &info);
-        let arm = (0..info.joints)
-            .find(|&j| joint_name(&skel, j) == bone)
+        let take = pose_take(file);
+        let arm = (0..take.info.joints)
+            .find(|&j| joint_name(&take.skel, j) == bone)
             .unwrap();
-        let mut mask = vec![1u8; info.frames * info.joints];
-        for f in 60..100 {
-            mask[f * info.joints + arm] = 0;
-        }
-        let (map, _) = mapped_names(model.0, &skel);
+        let mask = take.gap(arm, 60..100);
+        let (map, _) = mapped_names(model.0, &take.skel);
         let run = |joint_map: Option<&[i32]>| -> (Vec<f32>, String) {
             let mut h: H = null_mut();
             let mut e = Err::new();
             let (jm, jl) = joint_map.map_or((null(), 0), |m| (m.as_ptr(), m.len()));
-            let s = unsafe {
-                repair_fn()(
-                    model.0,
-                    skel.0,
-                    rot.as_ptr(),
-                    rot.len(),
-                    tr.as_ptr(),
-                    tr.len(),
-                    mask.as_ptr(),
-                    mask.len(),
-                    info.frames,
-                    jm,
-                    jl,
-                    &opts,
-                    &mut h,
-                    e.p(),
-                    e.len(),
-                )
+            let call = RepairCall {
+                options: &opts,
+                joint_map: jm,
+                joint_map_len: jl,
+                ..take.repair(model.0, &mask, &mut h)
             };
+            let s = unsafe { call.run(&mut e) };
             assert_eq!(s, OK, "{file}: {}", e.text());
             let r = Result_(h);
-            let mut out = vec![0f32; rot.len()];
-            let s = unsafe {
-                arrays(
-                    r.0,
-                    out.as_mut_ptr(),
-                    out.len(),
-                    null_mut(),
-                    0,
-                    null_mut(),
-                    0,
-                    e.p(),
-                    e.len(),
-                )
-            };
-            assert_eq!(s, OK);
-            let mut len = 0usize;
-            assert_eq!(
-                unsafe { json(r.0, null_mut(), 0, &mut len, null_mut(), 0) },
-                OK
-            );
-            let mut text = vec![0 as c_char; len + 1];
-            assert_eq!(
-                unsafe {
-                    json(
-                        r.0,
-                        text.as_mut_ptr(),
-                        text.len(),
-                        null_mut(),
-                        null_mut(),
-                        0,
-                    )
-                },
-                OK
-            );
-            let text = unsafe { CStr::from_ptr(text.as_ptr()) }
-                .to_string_lossy()
-                .into_owned();
-            (out, text)
+            let mut out = vec![0f32; take.rot.len()];
+            let (op, ol) = (out.as_mut_ptr(), out.len());
+            let s = unsafe { arrays(r.0, op, ol, null_mut(), 0, null_mut(), 0, e.p(), e.len()) };
+            assert_eq!(s, OK, "{file}: {}", e.text());
+            (out, report_json(&r))
         };
         let (builtin, report) = run(None);
         let (caller, caller_report) = run(Some(&map));
@@ -1887,11 +1066,11 @@ fn skeleton_map_is_the_map_repair_uses() {
         );
         assert!(!report.contains("\"joint_map\":\"caller\""), "{report}");
         assert_eq!(
-            builtin.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            caller.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            bits(&builtin),
+            bits(&caller),
             "{file}: the built-in map and mab_skeleton_map's differ"
         );
-        assert_ne!(builtin, rot, "{file}: nothing was repaired");
+        assert_ne!(builtin, take.rot, "{file}: nothing was repaired");
     }
 }
 
@@ -1930,22 +1109,8 @@ fn skeleton_map_misuse() {
         let parents = [-1i32, 0];
         let offsets = [0.0f32, 1.0, 0.0, 0.0, -0.5, 0.0];
         let mut h: H = null_mut();
-        let s = skeleton_new()(
-            ptrs.as_ptr(),
-            2,
-            parents.as_ptr(),
-            2,
-            offsets.as_ptr(),
-            6,
-            null(),
-            0,
-            null(),
-            0,
-            &mut h,
-            e.p(),
-            e.len(),
-        );
-        assert_eq!(s, OK, "{}", e.text());
+        let s = SkeletonCall::new(&ptrs, &parents, &offsets, &mut h).run(&mut e);
+        assert_ok(s, &e);
         let foreign = Skel(h);
         for model in [null_mut(), model.0] {
             assert_eq!(
@@ -1968,7 +1133,6 @@ fn skeleton_map_misuse() {
 
 #[test]
 fn detect_through_the_abi() {
-    let detect = f!(mab_detect: fn(*const f32, usize, *const u8, usize, usize, usize, *const i32, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status);
     let count = f!(mab_ranges_count: fn(H, *mut usize, *mut c_char, usize) -> Status);
     let get = f!(mab_ranges_get: fn(H, usize, *mut Range, *mut c_char, usize) -> Status);
     let free = f!(mab_ranges_free: fn(H));
@@ -1983,22 +1147,8 @@ fn detect_through_the_abi() {
     let mut h: H = null_mut();
     let mut e = Err::new();
     unsafe {
-        let s = detect(
-            p.as_ptr(),
-            p.len(),
-            null(),
-            0,
-            frames,
-            31,
-            null(),
-            0,
-            120.0,
-            &o,
-            &mut h,
-            e.p(),
-            e.len(),
-        );
-        assert_eq!(s, OK, "{}", e.text());
+        let s = DetectCall::new(&p, frames, &o, &mut h).run(&mut e);
+        assert_ok(s, &e);
         let mut n = 0usize;
         assert_eq!(count(h, &mut n, e.p(), e.len()), OK);
         let ranges: Vec<Range> = (0..n)
@@ -2022,175 +1172,41 @@ fn detect_through_the_abi() {
         free(h);
         free(null_mut());
         let mut h2: H = null_mut();
-        assert_eq!(
-            detect(
-                null(),
-                0,
-                null(),
-                0,
-                frames,
-                31,
-                null(),
-                0,
-                120.0,
-                &o,
-                &mut h2,
-                e.p(),
-                e.len()
-            ),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            detect(
-                p.as_ptr(),
-                p.len(),
-                null(),
-                0,
-                frames,
-                31,
-                null(),
-                0,
-                120.0,
-                &o,
-                null_mut(),
-                e.p(),
-                e.len()
-            ),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            detect(
-                p.as_ptr(),
-                p.len() - 1,
-                null(),
-                0,
-                frames,
-                31,
-                null(),
-                0,
-                120.0,
-                &o,
-                &mut h2,
-                e.p(),
-                e.len()
-            ),
-            BAD_SHAPE
-        );
-        assert_eq!(
-            detect(
-                p.as_ptr(),
-                30 * 3 * frames,
-                null(),
-                0,
-                frames,
-                30,
-                null(),
-                0,
-                120.0,
-                &o,
-                &mut h2,
-                e.p(),
-                e.len()
-            ),
-            NULL_ARGUMENT,
-            "30 points need parents"
-        );
-        assert_eq!(
-            detect(
-                p.as_ptr(),
-                p.len(),
-                null(),
-                0,
-                frames,
-                31,
-                null(),
-                0,
-                0.0,
-                &o,
-                &mut h2,
-                e.p(),
-                e.len()
-            ),
-            INVALID_VALUE
-        );
         let bad = DetectOptions {
             spike_threshold: f64::NAN,
             ..o
         };
-        assert_eq!(
-            detect(
-                p.as_ptr(),
-                p.len(),
-                null(),
-                0,
-                frames,
-                31,
-                null(),
-                0,
-                120.0,
-                &bad,
-                &mut h2,
-                e.p(),
-                e.len()
-            ),
-            INVALID_VALUE
-        );
         // A NaN under the mask is not read; an observed one is an error.
         let mut nan = p.clone();
         nan[3 * (50 * 31 + 7)] = f32::NAN;
-        assert_eq!(
-            detect(
-                nan.as_ptr(),
-                p.len(),
-                null(),
-                0,
-                frames,
-                31,
-                null(),
-                0,
-                120.0,
-                &o,
-                &mut h2,
-                e.p(),
-                e.len()
-            ),
-            INVALID_VALUE
-        );
+        let good = DetectCall::new(&p, frames, &o, &mut h2);
+        #[rustfmt::skip]
+        let cases: &[Case<DetectCall>] = &[
+            ("NULL positions", &|a| (a.positions, a.positions_len) = (null(), 0), NULL_ARGUMENT, ""),
+            ("NULL out", &|a| a.out = null_mut(), NULL_ARGUMENT, ""),
+            ("short positions", &|a| a.positions_len -= 1, BAD_SHAPE, ""),
+            ("30 points need parents", &|a| (a.positions_len, a.points) = (30 * 3 * frames, 30), NULL_ARGUMENT, ""),
+            ("fps 0", &|a| a.fps = 0.0, INVALID_VALUE, ""),
+            ("NaN spike threshold", &|a| a.options = &bad, INVALID_VALUE, ""),
+            ("observed NaN", &|a| a.positions = nan.as_ptr(), INVALID_VALUE, ""),
+        ];
+        check_cases(good, cases);
         let mut mask = vec![1u8; frames * 31];
         mask[50 * 31 + 7] = 0;
-        let s = detect(
-            nan.as_ptr(),
-            p.len(),
-            mask.as_ptr(),
-            mask.len(),
-            frames,
-            31,
-            null(),
-            0,
-            120.0,
-            &o,
-            &mut h2,
-            e.p(),
-            e.len(),
-        );
-        assert_eq!(s, OK, "{}", e.text());
+        let masked = DetectCall {
+            positions: nan.as_ptr(),
+            mask: mask.as_ptr(),
+            mask_len: mask.len(),
+            ..good
+        };
+        assert_ok(masked.run(&mut e), &e);
         free(h2);
         let none = vec![0u8; frames * 31];
-        let s = detect(
-            nan.as_ptr(),
-            p.len(),
-            none.as_ptr(),
-            none.len(),
-            frames,
-            31,
-            null(),
-            0,
-            120.0,
-            &o,
-            &mut h2,
-            e.p(),
-            e.len(),
-        );
+        let nothing = DetectCall {
+            mask: none.as_ptr(),
+            ..masked
+        };
+        let s = nothing.run(&mut e);
         assert_eq!(s, OK, "an all-missing take has nothing suspicious");
         let mut n = 9usize;
         assert_eq!(count(h2, &mut n, e.p(), e.len()), OK);
@@ -2230,12 +1246,7 @@ fn load_model(path: &Path) -> Model {
     let p = c(path.to_str().unwrap());
     let mut h: H = null_mut();
     let mut e = Err::new();
-    assert_eq!(
-        unsafe { load(p.as_ptr(), &mut h, e.p(), e.len()) },
-        OK,
-        "{}",
-        e.text()
-    );
+    assert_ok(unsafe { load(p.as_ptr(), &mut h, e.p(), e.len()) }, &e);
     Model(h)
 }
 
@@ -2293,14 +1304,12 @@ fn models_load_describe_save() {
         let out =
             std::env::temp_dir().join(format!("mab-abi-saved-{}.safetensors", std::process::id()));
         let outc = c(out.to_str().unwrap());
-        assert_eq!(save(m.0, outc.as_ptr(), e.p(), e.len()), OK, "{}", e.text());
+        assert_ok(save(m.0, outc.as_ptr(), e.p(), e.len()), &e);
         let bytes = std::fs::read(&out).unwrap();
         let mut h2: H = null_mut();
-        assert_eq!(
+        assert_ok(
             load_bytes(bytes.as_ptr(), bytes.len(), &mut h2, e.p(), e.len()),
-            OK,
-            "{}",
-            e.text()
+            &e,
         );
         let m2 = Model(h2);
         let mut i2 = ModelInfo::default();
@@ -2356,16 +1365,25 @@ fn models_load_describe_save() {
     }
 }
 
+/// The tiny model, the first `frames` frames of the long take with [`gap_mask`]'s gaps (the arm
+/// over `gap`), and the fill options of the network.
+fn network_case(
+    frames: usize,
+    gap: std::ops::Range<usize>,
+) -> (Model, Vec<f32>, Vec<u8>, FillOptions) {
+    let model = load_model(tiny_model_file());
+    (
+        model,
+        take(frames),
+        gap_mask(frames, gap),
+        network_options(),
+    )
+}
+
 #[test]
 fn network_fill_and_eight_threads_agree() {
-    let m = load_model(tiny_model_file());
     let frames = 300;
-    let p = take(frames);
-    let mask = gap_mask(frames, 100..140);
-    let opts = FillOptions {
-        method: 3,
-        ..fill_defaults()
-    };
+    let (m, p, mask, opts) = network_case(frames, 100..140);
     let single = fill_ok(m.0, &p, &mask, frames, &opts);
     for (k, o) in mask.iter().enumerate() {
         assert_eq!(single.filled[k], 1 - o);
@@ -2389,106 +1407,57 @@ fn network_fill_and_eight_threads_agree() {
         jobs.into_iter().map(|j| j.join().unwrap()).collect()
     });
     for r in &results {
-        assert_eq!(
-            r.positions.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            single
-                .positions
-                .iter()
-                .map(|v| v.to_bits())
-                .collect::<Vec<_>>()
-        );
+        assert_eq!(bits(&r.positions), bits(&single.positions));
         assert_eq!(r.confidence, single.confidence);
         assert_eq!(r.filled, single.filled);
     }
     // The wrong joint count for the model.
-    let fill = fill_fn();
     let mut e = Err::new();
     let mut out = vec![0f32; frames * 30 * 3];
     let mut of = vec![0u8; frames * 30];
-    let s = unsafe {
-        fill(
-            m.0,
-            p.as_ptr(),
-            frames * 30 * 3,
-            mask.as_ptr(),
-            frames * 30,
-            frames,
-            30,
-            null(),
-            0,
-            &opts,
-            out.as_mut_ptr(),
-            out.len(),
-            of.as_mut_ptr(),
-            of.len(),
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        )
-    };
+    let thirty = FillCall::new(
+        m.0,
+        &p[..frames * 90],
+        &mask[..frames * 30],
+        frames,
+        &opts,
+        &mut out,
+        &mut of,
+    );
+    assert_eq!(thirty.points, 30);
+    let s = unsafe { thirty.run(&mut e) };
     assert_eq!(s, BAD_SHAPE, "{}", e.text());
     let bad = FillOptions {
         confidence_passes: 1,
         ..opts
     };
-    let s = unsafe {
-        fill(
-            m.0,
-            p.as_ptr(),
-            p.len(),
-            mask.as_ptr(),
-            mask.len(),
-            frames,
-            31,
-            null(),
-            0,
-            &bad,
-            out.as_mut_ptr(),
-            p.len().min(out.len()),
-            of.as_mut_ptr(),
-            of.len(),
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        )
+    let one_pass = FillCall {
+        positions_len: p.len(),
+        mask_len: mask.len(),
+        points: 31,
+        out_len: p.len().min(out.len()),
+        options: &bad,
+        ..thirty
     };
-    assert!(s == INVALID_VALUE || s == BAD_SHAPE);
+    let s = unsafe { one_pass.run(&mut e) };
+    assert!(
+        s == INVALID_VALUE || s == BAD_SHAPE,
+        "one confidence pass: {s}"
+    );
     // Repair with the network maps the ASF rig by name.
-    let motion = read_motion(&data().join("cmu/subjects/02/02_01.amc"));
-    let info = motion_info(&motion);
-    let skel = motion_skeleton(&motion);
-    let (rot, tr) = pose_arrays(&motion, &info);
-    let mut jm = vec![1u8; info.frames * info.joints];
-    for f in 50..80 {
-        jm[f * info.joints + 19] = 0;
-    }
+    let take = pose_take("cmu/subjects/02/02_01.amc");
+    let jm = take.gap(19, 50..80);
     let ro = RepairOptions {
         fill: opts,
         mask_descendants: 1,
     };
     let mut h: H = null_mut();
-    let s = unsafe {
-        repair_fn()(
-            m.0,
-            skel.0,
-            rot.as_ptr(),
-            rot.len(),
-            tr.as_ptr(),
-            tr.len(),
-            jm.as_ptr(),
-            jm.len(),
-            info.frames,
-            null(),
-            0,
-            &ro,
-            &mut h,
-            e.p(),
-            e.len(),
-        )
+    let call = RepairCall {
+        options: &ro,
+        ..take.repair(m.0, &jm, &mut h)
     };
-    assert_eq!(s, OK, "{}", e.text());
+    let s = unsafe { call.run(&mut e) };
+    assert_ok(s, &e);
     drop(Result_(h));
 }
 
@@ -2497,53 +1466,20 @@ fn network_fill_and_eight_threads_agree() {
 /// model without dropout cannot give it.
 #[test]
 fn network_confidence_from_dropout_passes() {
-    let m = load_model(tiny_model_file());
     let frames = 200;
-    let p = take(frames);
-    let mask = gap_mask(frames, 80..130);
-    let opts = FillOptions {
-        method: 3,
-        ..fill_defaults()
-    };
+    let (m, p, mask, opts) = network_case(frames, 80..130);
     assert_eq!(opts.confidence_passes, 8);
     let with = fill_ok(m.0, &p, &mask, frames, &opts);
     let again = fill_ok(m.0, &p, &mask, frames, &opts);
     assert_eq!(with.confidence, again.confidence);
     // Without the confidence output: the same positions, bit for bit.
-    let fill = fill_fn();
     let mut plain = vec![0f32; p.len()];
     let mut filled = vec![0u8; mask.len()];
     let mut e = Err::new();
-    let s = unsafe {
-        fill(
-            m.0,
-            p.as_ptr(),
-            p.len(),
-            mask.as_ptr(),
-            mask.len(),
-            frames,
-            31,
-            null(),
-            0,
-            &opts,
-            plain.as_mut_ptr(),
-            plain.len(),
-            filled.as_mut_ptr(),
-            filled.len(),
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK, "{}", e.text());
-    assert_eq!(
-        plain.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-        with.positions
-            .iter()
-            .map(|v| v.to_bits())
-            .collect::<Vec<_>>()
-    );
+    let plain_call = FillCall::new(m.0, &p, &mask, frames, &opts, &mut plain, &mut filled);
+    let s = unsafe { plain_call.run(&mut e) };
+    assert_ok(s, &e);
+    assert_eq!(bits(&plain), bits(&with.positions));
     let mut gap = Vec::new();
     for (k, o) in mask.iter().enumerate() {
         if *o == 1 {
@@ -2573,54 +1509,13 @@ fn network_confidence_from_dropout_passes() {
     let rigid = load_model(&small_model_file(Some(0.0), "nodropout"));
     let mut out = vec![0f32; p.len()];
     let mut conf = vec![0f32; mask.len()];
-    let s = unsafe {
-        fill(
-            rigid.0,
-            p.as_ptr(),
-            p.len(),
-            mask.as_ptr(),
-            mask.len(),
-            frames,
-            31,
-            null(),
-            0,
-            &opts,
-            out.as_mut_ptr(),
-            out.len(),
-            filled.as_mut_ptr(),
-            filled.len(),
-            conf.as_mut_ptr(),
-            conf.len(),
-            e.p(),
-            e.len(),
-        )
-    };
+    let rigid_call = FillCall::new(rigid.0, &p, &mask, frames, &opts, &mut out, &mut filled);
+    let s = unsafe { rigid_call.with_confidence(&mut conf).run(&mut e) };
     assert_eq!(s, INVALID_VALUE, "{}", e.text());
     assert!(e.text().contains("no dropout"), "{}", e.text());
     assert!(out.iter().all(|v| *v == 0.0), "written on failure");
-    let s = unsafe {
-        fill(
-            rigid.0,
-            p.as_ptr(),
-            p.len(),
-            mask.as_ptr(),
-            mask.len(),
-            frames,
-            31,
-            null(),
-            0,
-            &opts,
-            out.as_mut_ptr(),
-            out.len(),
-            filled.as_mut_ptr(),
-            filled.len(),
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK, "{}", e.text());
+    let s = unsafe { rigid_call.run(&mut e) };
+    assert_ok(s, &e);
     assert!(out.iter().all(|v| v.is_finite()));
 }
 
@@ -2644,10 +1539,16 @@ unsafe extern "C" fn count_steps(user: *mut c_void, _epoch: usize, step: usize, 
     true
 }
 
+/// `mab_trainer_run` with `progress` told each step, and the steps it saw.
+fn run_trainer(t: H, progress: Progress, out: &mut H, e: &mut Err) -> (Status, Vec<(usize, f64)>) {
+    let mut seen: Vec<(usize, f64)> = Vec::new();
+    let user = &mut seen as *mut _ as *mut c_void;
+    let s = unsafe { run_fn()(t, progress, user, out, e.p(), e.len()) };
+    (s, seen)
+}
+
 #[test]
 fn fine_tuning_cancel_and_finish() {
-    let new = trainer_new_fn();
-    let add = add_clip_fn();
     let run = run_fn();
     let info = f!(mab_trainer_get_info: fn(H, *mut TrainerInfo, *mut c_char, usize) -> Status);
     let free = f!(mab_trainer_free: fn(H));
@@ -2657,57 +1558,22 @@ fn fine_tuning_cancel_and_finish() {
     assert_eq!((o.epochs, o.batch), (1, 96));
     o.batch = 4;
     o.max_steps_per_epoch = 3;
-    let source = load_model(tiny_model_file());
     let frames = 400;
-    let p = take(frames);
-    let test_mask = gap_mask(frames, 200..230);
-    let fill_opts = FillOptions {
-        method: 3,
-        ..fill_defaults()
-    };
+    let (source, p, test_mask, fill_opts) = network_case(frames, 200..230);
     let before = fill_ok(source.0, &p, &test_mask, frames, &fill_opts);
 
     let mut e = Err::new();
     let mut t: H = null_mut();
     unsafe {
-        assert_eq!(
-            new(
-                source.0,
-                null(),
-                0,
-                null(),
-                0,
-                null(),
-                &o,
-                &mut t,
-                e.p(),
-                e.len()
-            ),
-            OK,
-            "{}",
-            e.text()
-        );
+        let s = TrainerCall::new(source.0, &o, &mut t).run(&mut e);
+        assert_ok(s, &e);
         // A clip with a few invalid frames: the runs around them are used.
         let mut valid = vec![1u8; frames * 31];
         for j in 0..31 {
             valid[150 * 31 + j] = 0;
         }
-        assert_eq!(
-            add(
-                t,
-                p.as_ptr(),
-                p.len(),
-                valid.as_ptr(),
-                valid.len(),
-                frames,
-                120.0,
-                e.p(),
-                e.len()
-            ),
-            OK,
-            "{}",
-            e.text()
-        );
+        let clip = AddClipCall::new(t, &p, &valid, frames);
+        assert_ok(clip.run(&mut e), &e);
         let mut ti = TrainerInfo::default();
         assert_eq!(info(t, &mut ti, e.p(), e.len()), OK);
         assert_eq!(
@@ -2715,44 +1581,17 @@ fn fine_tuning_cancel_and_finish() {
             (2, 400, 399, 0)
         );
         // Cancelled at the second step: no model, the source unchanged.
-        let mut seen: Vec<(usize, f64)> = Vec::new();
         let mut out: H = null_mut();
-        let s = run(
-            t,
-            Some(stop_at_second_step),
-            &mut seen as *mut _ as *mut c_void,
-            &mut out,
-            e.p(),
-            e.len(),
-        );
+        let (s, seen) = run_trainer(t, Some(stop_at_second_step), &mut out, &mut e);
         assert_eq!(s, CANCELLED, "{}", e.text());
         assert!(out.is_null());
         assert_eq!(seen.len(), 2);
         assert!(seen.iter().all(|(_, l)| l.is_finite()));
         let after = fill_ok(source.0, &p, &test_mask, frames, &fill_opts);
-        assert_eq!(
-            after
-                .positions
-                .iter()
-                .map(|v| v.to_bits())
-                .collect::<Vec<_>>(),
-            before
-                .positions
-                .iter()
-                .map(|v| v.to_bits())
-                .collect::<Vec<_>>()
-        );
+        assert_eq!(bits(&after.positions), bits(&before.positions));
         // A full run gives a model that fills and saves.
-        let mut seen: Vec<(usize, f64)> = Vec::new();
-        let s = run(
-            t,
-            Some(count_steps),
-            &mut seen as *mut _ as *mut c_void,
-            &mut out,
-            e.p(),
-            e.len(),
-        );
-        assert_eq!(s, OK, "{}", e.text());
+        let (s, seen) = run_trainer(t, Some(count_steps), &mut out, &mut e);
+        assert_ok(s, &e);
         assert_eq!(seen.iter().map(|s| s.0).collect::<Vec<_>>(), vec![1, 2, 3]);
         let tuned = Model(out);
         let changed = fill_ok(tuned.0, &p, &test_mask, frames, &fill_opts);
@@ -2768,93 +1607,19 @@ fn fine_tuning_cancel_and_finish() {
         );
         drop(Model(out2));
         // Misuse.
-        assert_eq!(
-            add(
-                t,
-                p.as_ptr(),
-                p.len() - 1,
-                valid.as_ptr(),
-                valid.len(),
-                frames,
-                120.0,
-                e.p(),
-                e.len()
-            ),
-            BAD_SHAPE
-        );
         let mut nan = p.clone();
         nan[9] = f32::NAN;
-        assert_eq!(
-            add(
-                t,
-                nan.as_ptr(),
-                p.len(),
-                valid.as_ptr(),
-                valid.len(),
-                frames,
-                120.0,
-                e.p(),
-                e.len()
-            ),
-            INVALID_VALUE
-        );
         let none = vec![0u8; frames * 31];
-        assert_eq!(
-            add(
-                t,
-                p.as_ptr(),
-                p.len(),
-                none.as_ptr(),
-                none.len(),
-                frames,
-                120.0,
-                e.p(),
-                e.len()
-            ),
-            NOTHING_OBSERVED
-        );
-        assert_eq!(
-            add(
-                t,
-                p.as_ptr(),
-                p.len(),
-                valid.as_ptr(),
-                valid.len(),
-                frames,
-                0.0,
-                e.p(),
-                e.len()
-            ),
-            INVALID_VALUE
-        );
-        assert_eq!(
-            add(
-                null_mut(),
-                p.as_ptr(),
-                p.len(),
-                valid.as_ptr(),
-                valid.len(),
-                frames,
-                120.0,
-                e.p(),
-                e.len()
-            ),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            add(
-                t,
-                null(),
-                p.len(),
-                valid.as_ptr(),
-                valid.len(),
-                frames,
-                120.0,
-                e.p(),
-                e.len()
-            ),
-            NULL_ARGUMENT
-        );
+        #[rustfmt::skip]
+        let cases: &[Case<AddClipCall>] = &[
+            ("short positions", &|a| a.positions_len -= 1, BAD_SHAPE, ""),
+            ("NaN position", &|a| a.positions = nan.as_ptr(), INVALID_VALUE, ""),
+            ("nothing valid", &|a| a.valid = none.as_ptr(), NOTHING_OBSERVED, ""),
+            ("fps 0", &|a| a.fps = 0.0, INVALID_VALUE, ""),
+            ("NULL trainer", &|a| a.trainer = null_mut(), NULL_ARGUMENT, ""),
+            ("NULL positions", &|a| a.positions = null(), NULL_ARGUMENT, ""),
+        ];
+        check_cases(clip, cases);
         assert_eq!(
             run(null_mut(), None, null_mut(), &mut out2, e.p(), e.len()),
             NULL_ARGUMENT
@@ -2869,91 +1634,26 @@ fn fine_tuning_cancel_and_finish() {
 
         // An empty trainer has nothing to train on.
         let mut t2: H = null_mut();
-        assert_eq!(
-            new(
-                source.0,
-                null(),
-                0,
-                null(),
-                0,
-                null(),
-                &o,
-                &mut t2,
-                e.p(),
-                e.len()
-            ),
-            OK
-        );
+        let empty = TrainerCall::new(source.0, &o, &mut t2);
+        assert_ok(empty.run(&mut e), &e);
         assert_eq!(
             run(t2, None, null_mut(), &mut out2, e.p(), e.len()),
             NOTHING_OBSERVED
         );
         free(t2);
-        let bad = TrainOptions { batch: 0, ..o };
-        assert_eq!(
-            new(
-                source.0,
-                null(),
-                0,
-                null(),
-                0,
-                null(),
-                &bad,
-                &mut t2,
-                e.p(),
-                e.len()
-            ),
-            INVALID_VALUE
-        );
-        let bad = TrainOptions {
+        let batch_0 = TrainOptions { batch: 0, ..o };
+        let nan_rate = TrainOptions {
             learning_rate: f64::NAN,
             ..o
         };
-        assert_eq!(
-            new(
-                source.0,
-                null(),
-                0,
-                null(),
-                0,
-                null(),
-                &bad,
-                &mut t2,
-                e.p(),
-                e.len()
-            ),
-            INVALID_VALUE
-        );
-        assert_eq!(
-            new(
-                null_mut(),
-                null(),
-                0,
-                null(),
-                0,
-                null(),
-                &o,
-                &mut t2,
-                e.p(),
-                e.len()
-            ),
-            NULL_ARGUMENT
-        );
-        assert_eq!(
-            new(
-                source.0,
-                null(),
-                0,
-                null(),
-                0,
-                null(),
-                &o,
-                null_mut(),
-                e.p(),
-                e.len()
-            ),
-            NULL_ARGUMENT
-        );
+        #[rustfmt::skip]
+        let cases: &[Case<TrainerCall>] = &[
+            ("batch 0", &|a| a.options = &batch_0, INVALID_VALUE, ""),
+            ("NaN learning rate", &|a| a.options = &nan_rate, INVALID_VALUE, ""),
+            ("NULL source", &|a| a.source = null_mut(), NULL_ARGUMENT, ""),
+            ("NULL out", &|a| a.out = null_mut(), NULL_ARGUMENT, ""),
+        ];
+        check_cases(empty, cases);
     }
 }
 
@@ -2961,8 +1661,6 @@ fn fine_tuning_cancel_and_finish() {
 /// statistics from the clips, and the layout names checked.
 #[test]
 fn fine_tuning_a_new_joint_set() {
-    let new = trainer_new_fn();
-    let add = add_clip_fn();
     let run = run_fn();
     let info = f!(mab_trainer_get_info: fn(H, *mut TrainerInfo, *mut c_char, usize) -> Status);
     let free = f!(mab_trainer_free: fn(H));
@@ -3021,86 +1719,37 @@ fn fine_tuning_a_new_joint_set() {
     let mut e = Err::new();
     let mut t: H = null_mut();
     unsafe {
-        assert_eq!(
-            new(
-                source.0,
-                ptrs.as_ptr(),
-                keep.len(),
-                parents.as_ptr(),
-                parents.len(),
-                null(),
-                &o,
-                &mut t,
-                e.p(),
-                e.len()
-            ),
-            NULL_ARGUMENT,
-            "a new set needs its layout"
-        );
+        let tuning = TrainerCall {
+            joint_names: ptrs.as_ptr(),
+            joints: keep.len(),
+            parents: parents.as_ptr(),
+            parents_len: parents.len(),
+            ..TrainerCall::new(source.0, &o, &mut t)
+        };
+        let lthumb = c("lthumb");
         let wrong = LayoutNames {
             head: lf.as_ptr(),
-            left_shoulder: c("lthumb").into_raw(),
+            left_shoulder: lthumb.as_ptr(),
             ..layout
         };
-        assert_eq!(
-            new(
-                source.0,
-                ptrs.as_ptr(),
-                keep.len(),
-                parents.as_ptr(),
-                parents.len(),
-                &wrong,
-                &o,
-                &mut t,
-                e.p(),
-                e.len()
-            ),
-            UNKNOWN_JOINT
-        );
-        drop(CString::from_raw(wrong.left_shoulder as *mut c_char));
-        assert_eq!(
-            new(
-                source.0,
-                ptrs.as_ptr(),
-                keep.len(),
-                parents.as_ptr(),
-                parents.len(),
-                &layout,
-                &o,
-                &mut t,
-                e.p(),
-                e.len()
-            ),
-            OK,
-            "{}",
-            e.text()
-        );
-        assert_eq!(
-            add(
-                t,
-                p.as_ptr(),
-                p.len(),
-                valid.as_ptr(),
-                valid.len(),
-                frames,
-                120.0,
-                e.p(),
-                e.len()
-            ),
-            OK,
-            "{}",
-            e.text()
-        );
+        #[rustfmt::skip]
+        let cases: &[Case<TrainerCall>] = &[
+            ("a new set needs its layout", &|_| {}, NULL_ARGUMENT, ""),
+            ("a layout of unknown joints", &|a| a.layout = &wrong, UNKNOWN_JOINT, ""),
+        ];
+        check_cases(tuning, cases);
+        let with_layout = TrainerCall {
+            layout: &layout,
+            ..tuning
+        };
+        assert_ok(with_layout.run(&mut e), &e);
+        let clip = AddClipCall::new(t, &p, &valid, frames);
+        assert_ok(clip.run(&mut e), &e);
         let mut ti = TrainerInfo::default();
         assert_eq!(info(t, &mut ti, e.p(), e.len()), OK);
         assert_eq!((ti.joints, ti.new_joint_set), (25, 1));
         let mut out: H = null_mut();
-        assert_eq!(
-            run(t, None, null_mut(), &mut out, e.p(), e.len()),
-            OK,
-            "{}",
-            e.text()
-        );
+        assert_ok(run(t, None, null_mut(), &mut out, e.p(), e.len()), &e);
         let tuned = Model(out);
         let mut mi = ModelInfo::default();
         assert_eq!(model_info(tuned.0, &mut mi, e.p(), e.len()), OK);
@@ -3110,34 +1759,11 @@ fn fine_tuning_a_new_joint_set() {
         for f in 100..120 {
             mask[f * 25 + 17] = 0;
         }
-        let fill = fill_fn();
         let mut op = vec![0f32; p.len()];
         let mut of = vec![0u8; mask.len()];
-        let fo = FillOptions {
-            method: 3,
-            ..fill_defaults()
-        };
-        let s = fill(
-            tuned.0,
-            p.as_ptr(),
-            p.len(),
-            mask.as_ptr(),
-            mask.len(),
-            frames,
-            25,
-            null(),
-            0,
-            &fo,
-            op.as_mut_ptr(),
-            op.len(),
-            of.as_mut_ptr(),
-            of.len(),
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        );
-        assert_eq!(s, OK, "{}", e.text());
+        let fo = network_options();
+        let s = FillCall::new(tuned.0, &p, &mask, frames, &fo, &mut op, &mut of).run(&mut e);
+        assert_ok(s, &e);
         assert_eq!(of.iter().filter(|v| **v == 1).count(), 20);
         free(t);
     }
@@ -3151,49 +1777,30 @@ fn measure_throughput() {
     let frames = 1000;
     let p = take(frames);
     let mask = gap_mask(frames, 400..460);
-    let fill = fill_fn();
+    let mut e = Err::new();
+    // Seconds per `mab_fill` of the clip by `model` with `o`, over `n` runs.
+    let time_fill = |model: H, o: &FillOptions, confidence: bool, n: usize| -> f64 {
+        let mut op = vec![0f32; p.len()];
+        let mut of = vec![0u8; mask.len()];
+        let mut oc = vec![0f32; mask.len()];
+        let mut call = FillCall::new(model, &p, &mask, frames, o, &mut op, &mut of);
+        if confidence {
+            call = call.with_confidence(&mut oc);
+        }
+        let mut e = Err::new();
+        let t0 = std::time::Instant::now();
+        for _ in 0..n {
+            assert_ok(unsafe { call.run(&mut e) }, &e);
+        }
+        t0.elapsed().as_secs_f64() / n as f64
+    };
     for (name, method) in [("spline", 0u32), ("linear", 1), ("pca", 2)] {
         let o = FillOptions {
             method,
             ..fill_defaults()
         };
         for confidence in [false, true] {
-            let mut op = vec![0f32; p.len()];
-            let mut of = vec![0u8; mask.len()];
-            let mut oc = vec![0f32; mask.len()];
-            let (cp, cl) = if confidence {
-                (oc.as_mut_ptr(), oc.len())
-            } else {
-                (null_mut(), 0)
-            };
-            let n = 10;
-            let t0 = std::time::Instant::now();
-            for _ in 0..n {
-                let s = unsafe {
-                    fill(
-                        null_mut(),
-                        p.as_ptr(),
-                        p.len(),
-                        mask.as_ptr(),
-                        mask.len(),
-                        frames,
-                        31,
-                        null(),
-                        0,
-                        &o,
-                        op.as_mut_ptr(),
-                        op.len(),
-                        of.as_mut_ptr(),
-                        of.len(),
-                        cp,
-                        cl,
-                        null_mut(),
-                        0,
-                    )
-                };
-                assert_eq!(s, OK);
-            }
-            let dt = t0.elapsed().as_secs_f64() / n as f64;
+            let dt = time_fill(null_mut(), &o, confidence, 10);
             println!("fill {name} (confidence {confidence}): {:.0} frames/s ({:.1} ms per 1000-frame clip)", frames as f64 / dt, dt * 1e3);
         }
     }
@@ -3210,43 +1817,8 @@ fn measure_throughput() {
             confidence_passes: passes.max(2),
             ..fill_defaults()
         };
-        let mut op = vec![0f32; p.len()];
-        let mut of = vec![0u8; mask.len()];
-        let mut oc = vec![0f32; mask.len()];
-        let (cp, cl) = if passes > 0 {
-            (oc.as_mut_ptr(), oc.len())
-        } else {
-            (null_mut(), 0)
-        };
         // Each confidence pass is a whole fill: fewer repeats keep the run short.
-        let n = if passes > 0 { 2 } else { 5 };
-        let t0 = std::time::Instant::now();
-        for _ in 0..n {
-            let s = unsafe {
-                fill(
-                    m.0,
-                    p.as_ptr(),
-                    p.len(),
-                    mask.as_ptr(),
-                    mask.len(),
-                    frames,
-                    31,
-                    null(),
-                    0,
-                    &o,
-                    op.as_mut_ptr(),
-                    op.len(),
-                    of.as_mut_ptr(),
-                    of.len(),
-                    cp,
-                    cl,
-                    null_mut(),
-                    0,
-                )
-            };
-            assert_eq!(s, OK);
-        }
-        let dt = t0.elapsed().as_secs_f64() / n as f64;
+        let dt = time_fill(m.0, &o, passes > 0, if passes > 0 { 2 } else { 5 });
         println!(
             "fill mab ({}, confidence passes {passes}): {:.0} frames/s ({:.1} ms per 1000-frame clip)",
             path.display(),
@@ -3255,9 +1827,6 @@ fn measure_throughput() {
         );
     }
     // One fine-tune epoch over 36,000 frames (five minutes at 120 fps) of training clips.
-    let new = trainer_new_fn();
-    let add = add_clip_fn();
-    let run = run_fn();
     let o = TrainOptions {
         epochs: 1,
         batch: 96,
@@ -3268,26 +1837,10 @@ fn measure_throughput() {
         mask_variants: 0,
     };
     let mut t: H = null_mut();
-    let mut e = Err::new();
     let mut total = 0;
     unsafe {
-        assert_eq!(
-            new(
-                m.0,
-                null(),
-                0,
-                null(),
-                0,
-                null(),
-                &o,
-                &mut t,
-                e.p(),
-                e.len()
-            ),
-            OK,
-            "{}",
-            e.text()
-        );
+        let s = TrainerCall::new(m.0, &o, &mut t).run(&mut e);
+        assert_ok(s, &e);
         let clips = cmu::all_clips(&data()).unwrap();
         for clip in clips.iter().filter(|c| !cmu::is_test_clip(c)) {
             if total >= 36_000 {
@@ -3304,36 +1857,14 @@ fn measure_throughput() {
             let n = pos.frames.min(36_000 - total);
             let v: Vec<f32> = pos.data[..n * 93].iter().map(|x| *x as f32).collect();
             let valid = vec![1u8; n * 31];
-            assert_eq!(
-                add(
-                    t,
-                    v.as_ptr(),
-                    v.len(),
-                    valid.as_ptr(),
-                    valid.len(),
-                    n,
-                    120.0,
-                    e.p(),
-                    e.len()
-                ),
-                OK,
-                "{}",
-                e.text()
-            );
+            let s = AddClipCall::new(t, &v, &valid, n).run(&mut e);
+            assert_eq!(s, OK, "{clip}: {}", e.text());
             total += n;
         }
-        let mut steps: Vec<(usize, f64)> = Vec::new();
         let mut out: H = null_mut();
         let t0 = std::time::Instant::now();
-        let s = run(
-            t,
-            Some(count_steps),
-            &mut steps as *mut _ as *mut c_void,
-            &mut out,
-            e.p(),
-            e.len(),
-        );
-        assert_eq!(s, OK, "{}", e.text());
+        let (s, steps) = run_trainer(t, Some(count_steps), &mut out, &mut e);
+        assert_ok(s, &e);
         println!(
             "fine-tune: one epoch over {total} frames, {} steps of batch 96: {:.1} s",
             steps.len(),
@@ -3395,51 +1926,34 @@ fn c_example_and_header() {
         );
         String::from_utf8_lossy(&out.stdout).into_owned()
     };
-    let c_probe = dir.join("probe.c");
-    std::fs::write(
-        &c_probe,
-        "#include \"mab.h\"\nint main(void) { return (int)mab_abi_version() - MAB_ABI_VERSION; }\n",
-    )
-    .unwrap();
-    run(std::process::Command::new("cc")
-        .args([
+    // `compiler` in `standard` with every warning an error, against the committed header.
+    let strict = |compiler: &str, standard: &str| {
+        let mut cmd = std::process::Command::new(compiler);
+        cmd.args([standard, "-Wall", "-Wextra", "-Werror", "-pedantic", "-I"])
+            .arg(root.join("cbindings"));
+        cmd
+    };
+    for (compiler, standard, file, text) in [
+        (
+            "cc",
             "-std=c11",
-            "-Wall",
-            "-Wextra",
-            "-Werror",
-            "-pedantic",
-            "-fsyntax-only",
-            "-I",
-        ])
-        .arg(root.join("cbindings"))
-        .arg(&c_probe));
-    let cpp_probe = dir.join("probe.cpp");
-    std::fs::write(&cpp_probe, "#include \"mab.h\"\nint main() { mab_status s = MAB_STATUS_OK; return static_cast<int>(s); }\n").unwrap();
-    run(std::process::Command::new("c++")
-        .args([
+            "probe.c",
+            "#include \"mab.h\"\nint main(void) { return (int)mab_abi_version() - MAB_ABI_VERSION; }\n",
+        ),
+        (
+            "c++",
             "-std=c++17",
-            "-Wall",
-            "-Wextra",
-            "-Werror",
-            "-pedantic",
-            "-fsyntax-only",
-            "-I",
-        ])
-        .arg(root.join("cbindings"))
-        .arg(&cpp_probe));
+            "probe.cpp",
+            "#include \"mab.h\"\nint main() { mab_status s = MAB_STATUS_OK; return static_cast<int>(s); }\n",
+        ),
+    ] {
+        let probe = dir.join(file);
+        std::fs::write(&probe, text).unwrap();
+        run(strict(compiler, standard).arg("-fsyntax-only").arg(&probe));
+    }
     let exe = dir.join("example");
-    run(std::process::Command::new("cc")
-        .args([
-            "-std=c11",
-            "-Wall",
-            "-Wextra",
-            "-Werror",
-            "-pedantic",
-            "-O1",
-            "-g",
-            "-I",
-        ])
-        .arg(root.join("cbindings"))
+    run(strict("cc", "-std=c11")
+        .args(["-O1", "-g"])
         .arg(root.join("cbindings/example.c"))
         .arg("-o")
         .arg(&exe)

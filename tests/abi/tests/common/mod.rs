@@ -239,6 +239,12 @@ impl Err {
     }
 }
 
+/// Asserts that a call returned OK, showing its message when it did not.
+#[track_caller]
+pub fn assert_ok(status: Status, e: &Err) {
+    assert_eq!(status, OK, "{}", e.text());
+}
+
 pub fn c(s: &str) -> CString {
     CString::new(s).unwrap()
 }
@@ -303,104 +309,453 @@ pub fn seeded_model_bytes(cfg: mab_model::config::Config, seed: u64) -> Vec<u8> 
 // ---------------------------------------------------------------------------------------------
 // Functions both suites hold by value: their long signatures, once.
 
-pub type SkeletonNew = unsafe extern "C" fn(
-    *const *const c_char,
-    usize,
-    *const i32,
-    usize,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
+#[rustfmt::skip]
+pub type SkeletonNew = unsafe extern "C" fn(*const *const c_char, usize, *const i32, usize, *const f32, usize, *const f32, usize, *const f32, usize, *mut H, *mut c_char, usize) -> Status;
 
 pub fn skeleton_new() -> SkeletonNew {
-    f!(mab_skeleton_new: fn(*const *const c_char, usize, *const i32, usize, *const f32, usize, *const f32, usize, *const f32, usize, *mut H, *mut c_char, usize) -> Status)
+    sym("mab_skeleton_new\0")
 }
 
-pub type FillFn = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    usize,
-    *const i32,
-    usize,
-    *const FillOptions,
-    *mut f32,
-    usize,
-    *mut u8,
-    usize,
-    *mut f32,
-    usize,
-    *mut c_char,
-    usize,
-) -> Status;
+#[rustfmt::skip]
+pub type FillFn = unsafe extern "C" fn(H, *const f32, usize, *const u8, usize, usize, usize, *const i32, usize, *const FillOptions, *mut f32, usize, *mut u8, usize, *mut f32, usize, *mut c_char, usize) -> Status;
 
 pub fn fill_fn() -> FillFn {
-    f!(mab_fill: fn(H, *const f32, usize, *const u8, usize, usize, usize, *const i32, usize, *const FillOptions, *mut f32, usize, *mut u8, usize, *mut f32, usize, *mut c_char, usize) -> Status)
+    sym("mab_fill\0")
 }
 
-pub type RepairFn = unsafe extern "C" fn(
-    H,
-    H,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    *const i32,
-    usize,
-    *const RepairOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
+#[rustfmt::skip]
+pub type RepairFn = unsafe extern "C" fn(H, H, *const f32, usize, *const f32, usize, *const u8, usize, usize, *const i32, usize, *const RepairOptions, *mut H, *mut c_char, usize) -> Status;
 
 pub fn repair_fn() -> RepairFn {
-    f!(mab_repair: fn(H, H, *const f32, usize, *const f32, usize, *const u8, usize, usize, *const i32, usize, *const RepairOptions, *mut H, *mut c_char, usize) -> Status)
+    sym("mab_repair\0")
 }
 
-pub type TrainerNew = unsafe extern "C" fn(
-    H,
-    *const *const c_char,
-    usize,
-    *const i32,
-    usize,
-    *const LayoutNames,
-    *const TrainOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-pub type AddClip = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    f64,
-    *mut c_char,
-    usize,
-) -> Status;
+#[rustfmt::skip]
+pub type TrainerNew = unsafe extern "C" fn(H, *const *const c_char, usize, *const i32, usize, *const LayoutNames, *const TrainOptions, *mut H, *mut c_char, usize) -> Status;
+#[rustfmt::skip]
+pub type AddClip = unsafe extern "C" fn(H, *const f32, usize, *const u8, usize, usize, f64, *mut c_char, usize) -> Status;
 pub type Run = unsafe extern "C" fn(H, Progress, *mut c_void, *mut H, *mut c_char, usize) -> Status;
 
 pub fn trainer_new_fn() -> TrainerNew {
-    f!(mab_trainer_new: fn(H, *const *const c_char, usize, *const i32, usize, *const LayoutNames, *const TrainOptions, *mut H, *mut c_char, usize) -> Status)
+    sym("mab_trainer_new\0")
 }
 pub fn add_clip_fn() -> AddClip {
-    f!(mab_trainer_add_clip: fn(H, *const f32, usize, *const u8, usize, usize, f64, *mut c_char, usize) -> Status)
+    sym("mab_trainer_add_clip\0")
 }
 pub fn run_fn() -> Run {
-    f!(mab_trainer_run: fn(H, Progress, *mut c_void, *mut H, *mut c_char, usize) -> Status)
+    sym("mab_trainer_run\0")
+}
+
+// ---------------------------------------------------------------------------------------------
+// Calls as values: the arguments of a long call as fields, so that a table of misuse cases
+// can spoil one field each and the good call stays written once.
+
+/// One misuse case: its name, how it spoils the good arguments, the status the call must
+/// return and a piece of the message it must leave ("" when the status alone is checked).
+pub type Case<'a, A> = (&'a str, &'a dyn Fn(&mut A), Status, &'a str);
+
+/// A call held as its arguments, which a case can spoil one by one.
+pub trait AbiCall: Copy {
+    /// Calls the library with these arguments, its message into `e`.
+    ///
+    /// # Safety
+    /// Each pointer is valid for its length, unless the library is meant to refuse it.
+    unsafe fn run(&self, e: &mut Err) -> Status;
+}
+
+/// Calls the library with `good` spoiled by each case in turn and checks the status and
+/// message, naming the case when either is wrong.
+///
+/// # Safety
+/// As [`AbiCall::run`], for every case.
+#[track_caller]
+pub unsafe fn check_cases<A: AbiCall>(good: A, cases: &[Case<A>]) {
+    let mut e = Err::new();
+    for (name, spoil, want, says) in cases {
+        let mut args = good;
+        spoil(&mut args);
+        let got = args.run(&mut e);
+        assert_eq!(got, *want, "{name}: status {got} ({})", e.text());
+        assert!(
+            e.text().contains(says),
+            "{name}: the message {:?} does not say {says:?}",
+            e.text()
+        );
+    }
+}
+
+/// The arguments of one `mab_fill`.
+#[derive(Clone, Copy)]
+pub struct FillCall {
+    pub model: H,
+    pub positions: *const f32,
+    pub positions_len: usize,
+    pub mask: *const u8,
+    pub mask_len: usize,
+    pub frames: usize,
+    pub points: usize,
+    pub parents: *const i32,
+    pub parents_len: usize,
+    pub options: *const FillOptions,
+    pub out: *mut f32,
+    pub out_len: usize,
+    pub filled: *mut u8,
+    pub filled_len: usize,
+    pub confidence: *mut f32,
+    pub confidence_len: usize,
+}
+
+impl FillCall {
+    /// `positions` `(frames, points, 3)` with `mask` `(frames, points)` (points from the mask's
+    /// length) into `out` and `filled`: no parents, no confidence.
+    pub fn new(
+        model: H,
+        positions: &[f32],
+        mask: &[u8],
+        frames: usize,
+        options: &FillOptions,
+        out: &mut [f32],
+        filled: &mut [u8],
+    ) -> FillCall {
+        FillCall {
+            model,
+            positions: positions.as_ptr(),
+            positions_len: positions.len(),
+            mask: mask.as_ptr(),
+            mask_len: mask.len(),
+            frames,
+            points: mask.len().checked_div(frames).unwrap_or(0),
+            parents: std::ptr::null(),
+            parents_len: 0,
+            options,
+            out: out.as_mut_ptr(),
+            out_len: out.len(),
+            filled: filled.as_mut_ptr(),
+            filled_len: filled.len(),
+            confidence: std::ptr::null_mut(),
+            confidence_len: 0,
+        }
+    }
+
+    /// The same call, asking for the confidence too.
+    pub fn with_confidence(self, confidence: &mut [f32]) -> FillCall {
+        FillCall {
+            confidence: confidence.as_mut_ptr(),
+            confidence_len: confidence.len(),
+            ..self
+        }
+    }
+}
+
+impl AbiCall for FillCall {
+    unsafe fn run(&self, e: &mut Err) -> Status {
+        fill_fn()(
+            self.model,
+            self.positions,
+            self.positions_len,
+            self.mask,
+            self.mask_len,
+            self.frames,
+            self.points,
+            self.parents,
+            self.parents_len,
+            self.options,
+            self.out,
+            self.out_len,
+            self.filled,
+            self.filled_len,
+            self.confidence,
+            self.confidence_len,
+            e.p(),
+            e.len(),
+        )
+    }
+}
+
+/// The arguments of one `mab_repair`.
+#[derive(Clone, Copy)]
+pub struct RepairCall {
+    pub model: H,
+    pub skeleton: H,
+    pub rotations: *const f32,
+    pub rotations_len: usize,
+    pub translations: *const f32,
+    pub translations_len: usize,
+    pub mask: *const u8,
+    pub mask_len: usize,
+    pub frames: usize,
+    pub joint_map: *const i32,
+    pub joint_map_len: usize,
+    pub options: *const RepairOptions,
+    pub out: *mut H,
+}
+
+impl RepairCall {
+    /// The pose arrays of `skeleton` over `frames` with the joint mask `mask`: the built-in
+    /// joint map, the default options, the result into `out`.
+    pub fn new(
+        model: H,
+        skeleton: H,
+        rotations: &[f32],
+        translations: &[f32],
+        mask: &[u8],
+        frames: usize,
+        out: &mut H,
+    ) -> RepairCall {
+        RepairCall {
+            model,
+            skeleton,
+            rotations: rotations.as_ptr(),
+            rotations_len: rotations.len(),
+            translations: translations.as_ptr(),
+            translations_len: translations.len(),
+            mask: mask.as_ptr(),
+            mask_len: mask.len(),
+            frames,
+            joint_map: std::ptr::null(),
+            joint_map_len: 0,
+            options: std::ptr::null(),
+            out,
+        }
+    }
+}
+
+impl AbiCall for RepairCall {
+    unsafe fn run(&self, e: &mut Err) -> Status {
+        repair_fn()(
+            self.model,
+            self.skeleton,
+            self.rotations,
+            self.rotations_len,
+            self.translations,
+            self.translations_len,
+            self.mask,
+            self.mask_len,
+            self.frames,
+            self.joint_map,
+            self.joint_map_len,
+            self.options,
+            self.out,
+            e.p(),
+            e.len(),
+        )
+    }
+}
+
+/// The arguments of one `mab_trainer_new`.
+#[derive(Clone, Copy)]
+pub struct TrainerCall {
+    pub source: H,
+    pub joint_names: *const *const c_char,
+    pub joints: usize,
+    pub parents: *const i32,
+    pub parents_len: usize,
+    pub layout: *const LayoutNames,
+    pub options: *const TrainOptions,
+    pub out: *mut H,
+}
+
+impl TrainerCall {
+    /// A trainer on `source`'s own joint set.
+    pub fn new(source: H, options: &TrainOptions, out: &mut H) -> TrainerCall {
+        TrainerCall {
+            source,
+            joint_names: std::ptr::null(),
+            joints: 0,
+            parents: std::ptr::null(),
+            parents_len: 0,
+            layout: std::ptr::null(),
+            options,
+            out,
+        }
+    }
+}
+
+impl AbiCall for TrainerCall {
+    unsafe fn run(&self, e: &mut Err) -> Status {
+        trainer_new_fn()(
+            self.source,
+            self.joint_names,
+            self.joints,
+            self.parents,
+            self.parents_len,
+            self.layout,
+            self.options,
+            self.out,
+            e.p(),
+            e.len(),
+        )
+    }
+}
+
+/// The arguments of one `mab_trainer_add_clip`.
+#[derive(Clone, Copy)]
+pub struct AddClipCall {
+    pub trainer: H,
+    pub positions: *const f32,
+    pub positions_len: usize,
+    pub valid: *const u8,
+    pub valid_len: usize,
+    pub frames: usize,
+    pub fps: f64,
+}
+
+impl AddClipCall {
+    /// `positions` `(frames, joints, 3)` with its valid frames and joints, at 120 fps.
+    pub fn new(trainer: H, positions: &[f32], valid: &[u8], frames: usize) -> AddClipCall {
+        AddClipCall {
+            trainer,
+            positions: positions.as_ptr(),
+            positions_len: positions.len(),
+            valid: valid.as_ptr(),
+            valid_len: valid.len(),
+            frames,
+            fps: 120.0,
+        }
+    }
+}
+
+impl AbiCall for AddClipCall {
+    unsafe fn run(&self, e: &mut Err) -> Status {
+        add_clip_fn()(
+            self.trainer,
+            self.positions,
+            self.positions_len,
+            self.valid,
+            self.valid_len,
+            self.frames,
+            self.fps,
+            e.p(),
+            e.len(),
+        )
+    }
+}
+
+/// A text by the string convention: the length asked for first (`get` with a NULL buffer),
+/// then read into a buffer of that length and its NUL.
+pub fn string_by_length(get: impl Fn(*mut c_char, usize, *mut usize) -> Status) -> String {
+    let mut len = 0usize;
+    assert_eq!(get(std::ptr::null_mut(), 0, &mut len), OK, "length query");
+    let mut buf = vec![0 as c_char; len + 1];
+    assert_eq!(get(buf.as_mut_ptr(), buf.len(), std::ptr::null_mut()), OK);
+    unsafe { CStr::from_ptr(buf.as_ptr()) }
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// The bit patterns of `v`, for comparisons that must be exact (NaN included).
+pub fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// The arguments of one `mab_skeleton_new`.
+#[derive(Clone, Copy)]
+pub struct SkeletonCall {
+    pub names: *const *const c_char,
+    pub joints: usize,
+    pub parents: *const i32,
+    pub parents_len: usize,
+    pub offsets: *const f32,
+    pub offsets_len: usize,
+    pub rotations: *const f32,
+    pub rotations_len: usize,
+    pub ends: *const f32,
+    pub ends_len: usize,
+    pub out: *mut H,
+}
+
+impl SkeletonCall {
+    /// Joints named `names` with their parents and offsets: no rest rotations, no ends.
+    pub fn new(names: &[*const c_char], parents: &[i32], offsets: &[f32], out: &mut H) -> Self {
+        SkeletonCall {
+            names: names.as_ptr(),
+            joints: names.len(),
+            parents: parents.as_ptr(),
+            parents_len: parents.len(),
+            offsets: offsets.as_ptr(),
+            offsets_len: offsets.len(),
+            rotations: std::ptr::null(),
+            rotations_len: 0,
+            ends: std::ptr::null(),
+            ends_len: 0,
+            out,
+        }
+    }
+}
+
+impl AbiCall for SkeletonCall {
+    unsafe fn run(&self, e: &mut Err) -> Status {
+        skeleton_new()(
+            self.names,
+            self.joints,
+            self.parents,
+            self.parents_len,
+            self.offsets,
+            self.offsets_len,
+            self.rotations,
+            self.rotations_len,
+            self.ends,
+            self.ends_len,
+            self.out,
+            e.p(),
+            e.len(),
+        )
+    }
+}
+
+/// The arguments of one `mab_detect`.
+#[derive(Clone, Copy)]
+pub struct DetectCall {
+    pub positions: *const f32,
+    pub positions_len: usize,
+    pub mask: *const u8,
+    pub mask_len: usize,
+    pub frames: usize,
+    pub points: usize,
+    pub parents: *const i32,
+    pub parents_len: usize,
+    pub fps: f64,
+    pub options: *const DetectOptions,
+    pub out: *mut H,
+}
+
+impl DetectCall {
+    /// `positions` `(frames, 31, 3)` (CMU's joints, whose parents the library knows), all
+    /// observed, at 120 fps.
+    pub fn new(positions: &[f32], frames: usize, options: &DetectOptions, out: &mut H) -> Self {
+        DetectCall {
+            positions: positions.as_ptr(),
+            positions_len: positions.len(),
+            mask: std::ptr::null(),
+            mask_len: 0,
+            frames,
+            points: 31,
+            parents: std::ptr::null(),
+            parents_len: 0,
+            fps: 120.0,
+            options,
+            out,
+        }
+    }
+}
+
+impl AbiCall for DetectCall {
+    unsafe fn run(&self, e: &mut Err) -> Status {
+        let detect = f!(mab_detect: fn(*const f32, usize, *const u8, usize, usize, usize, *const i32, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status);
+        detect(
+            self.positions,
+            self.positions_len,
+            self.mask,
+            self.mask_len,
+            self.frames,
+            self.points,
+            self.parents,
+            self.parents_len,
+            self.fps,
+            self.options,
+            self.out,
+            e.p(),
+            e.len(),
+        )
+    }
 }
