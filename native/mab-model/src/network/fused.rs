@@ -11,6 +11,7 @@
 // ---------------------------------------------------------------------------------------------
 
 use super::*;
+use std::ops::Range;
 
 pub(super) fn cpu_tensor(v: Vec<f32>, shape: impl Into<Shape>) -> candle_core::Result<Tensor> {
     Tensor::from_vec(v, shape, &Device::Cpu)
@@ -306,7 +307,8 @@ pub(super) struct NetOp {
     time: usize,
     drop: Option<Vec<f32>>,
     record: bool,
-    saved: Mutex<Option<NetTape>>,
+    /// Each group's tape ([`NetOp::groups`]), for the backward pass.
+    saved: Mutex<Option<Vec<NetTape>>>,
 }
 
 impl NetOp {
@@ -436,21 +438,31 @@ fn layers_flop(layers: &[(Tensor, Vec<f32>)], rows: usize) -> f64 {
         .sum()
 }
 
+/// How many groups a training pass splits its batch into (see [`NetOp::groups`]): a fixed
+/// number, so that the gradients, summed over the groups, do not depend on the thread count.
+const TRAINING_GROUPS: usize = 2;
+
 impl NetOp {
-    /// Without a tape the windows of a batch are independent, so at more than one thread
-    /// inference runs them as groups of near-equal size (two per thread), each group's whole
-    /// pass a task on rayon's pool: each thread then runs its groups' products end to end, at
-    /// the one-thread kernels' efficiency, instead of every product being split between the
-    /// threads and joined again dozens of times per pass. A window's output does not depend
-    /// on the rows beside it in a product, so the grouping changes no bit of it (tested
-    /// below). The window ranges.
-    fn groups(&self) -> Vec<std::ops::Range<usize>> {
+    /// The windows of a batch are independent until the loss, so a pass runs them as groups
+    /// of near-equal size, each group's whole pass (and, in training, its backward pass) a
+    /// task on rayon's pool: each thread then runs its groups' products end to end, at the
+    /// one-thread kernels' efficiency, instead of every product being split between the
+    /// threads and joined again dozens of times per pass. Inference at two threads or more
+    /// makes two groups per thread: a window's output does not depend on the rows beside it in
+    /// a product, so that grouping changes no bit of it (tested below). Training makes
+    /// [`TRAINING_GROUPS`] groups at any thread count and adds their weight gradients in
+    /// group order. The window ranges.
+    fn groups(&self) -> Vec<Range<usize>> {
         let threads = rayon::current_num_threads();
-        let parts = if self.record || threads < 2 {
+        let parts = if self.record {
+            TRAINING_GROUPS
+        } else if threads < 2 {
             1
         } else {
-            (2 * threads).min(self.batch).max(1)
-        };
+            2 * threads
+        }
+        .min(self.batch)
+        .max(1);
         let (base, extra) = (self.batch / parts, self.batch % parts);
         let mut start = 0;
         (0..parts)
@@ -462,45 +474,48 @@ impl NetOp {
             .collect()
     }
 
-    /// `f` on each group of windows ([`NetOp::groups`]) as an op of its own over that group's
-    /// rows of `x` and `m` (and of the dropout scales), in parallel; the outputs in order.
+    /// The values of windows `g` in a buffer of `width` values per frame.
+    fn rows(&self, g: &Range<usize>, width: usize) -> Range<usize> {
+        g.start * self.time * width..g.end * self.time * width
+    }
+
+    /// `f(op, index, windows)` for each group of windows ([`NetOp::groups`]), `op` the op of
+    /// that group alone (its dropout scales cut from this op's), in parallel; the results in
+    /// group order.
     fn per_group<R: Send>(
         &self,
-        x: &[f32],
-        m: &[f32],
-        f: impl Fn(&NetOp, &[f32], &[f32]) -> candle_core::Result<R> + Sync,
+        f: impl Fn(&NetOp, usize, &Range<usize>) -> candle_core::Result<R> + Sync,
     ) -> candle_core::Result<Vec<R>> {
         let groups = self.groups();
         if groups.len() == 1 {
-            return Ok(vec![f(self, x, m)?]);
+            return Ok(vec![f(self, 0, &groups[0])?]);
         }
-        let cfg = &self.net.cfg;
-        let t = self.time;
-        let (xw, c, hw) = (cfg.position_input(), cfg.channels(), cfg.lstm_output());
+        let width = self.net.cfg.lstm_output();
         groups
             .into_par_iter()
-            .map(|g| {
-                let drop = self
-                    .drop
-                    .as_ref()
-                    .map(|d| d[g.start * t * hw..g.end * t * hw].to_vec());
-                let op = NetOp::new(&self.net, g.len(), t, drop, false);
-                f(
-                    &op,
-                    &x[g.start * t * xw..g.end * t * xw],
-                    &m[g.start * t * c..g.end * t * c],
-                )
+            .enumerate()
+            .map(|(i, g)| {
+                let drop = self.drop.as_ref().map(|d| d[self.rows(&g, width)].to_vec());
+                let op = NetOp::new(&self.net, g.len(), self.time, drop, self.record);
+                f(&op, i, &g)
             })
             .collect()
     }
 
-    fn forward(&self, x: &[f32], m: &[f32]) -> candle_core::Result<(Vec<f32>, Option<NetTape>)> {
+    /// The output, and in training each group's tape.
+    fn forward(&self, x: &[f32], m: &[f32]) -> candle_core::Result<(Vec<f32>, Vec<NetTape>)> {
         let hw = self.net.host_weights(false)?;
-        if self.record {
-            return self.forward_with(&hw, x, m);
+        let (xw, c) = (self.net.cfg.position_input(), self.net.cfg.channels());
+        let parts = self.per_group(|op, _, g| {
+            op.forward_with(&hw, &x[self.rows(g, xw)], &m[self.rows(g, c)])
+        })?;
+        let mut out = Vec::with_capacity(x.len() / xw * self.net.cfg.output_dim());
+        let mut tapes = Vec::new();
+        for (o, tape) in parts {
+            out.extend_from_slice(&o);
+            tapes.extend(tape);
         }
-        let outs = self.per_group(x, m, |op, x, m| Ok(op.forward_with(&hw, x, m)?.0))?;
-        Ok((outs.concat(), None))
+        Ok((out, tapes))
     }
 
     fn forward_with(
@@ -555,8 +570,9 @@ impl NetOp {
     ) -> candle_core::Result<Vec<Vec<f32>>> {
         let cfg = &self.net.cfg;
         let hw = self.net.host_weights(false)?;
+        let (xw, c) = (cfg.position_input(), cfg.channels());
         let hl = self
-            .per_group(x, m, |op, x, m| Ok(op.trunk(&hw, x, m)?.hl))?
+            .per_group(|op, _, g| Ok(op.trunk(&hw, &x[self.rows(g, xw)], &m[self.rows(g, c)])?.hl))?
             .concat();
         let (n, w, ow) = (self.batch * self.time, cfg.lstm_output(), cfg.output_dim());
         let picked = |r: usize| rows.is_none_or(|s| s.get(r).copied().unwrap_or(false));
@@ -1095,10 +1111,10 @@ impl CustomOp3 for NetOp {
         // The whole pass runs on one of rayon's workers: its joins and parallel loops then
         // start from inside the pool instead of each waking a worker from outside (dozens of
         // thread hand-overs per call, which cost most at one thread).
-        let (out, tape) = rayon::scope(|_| self.forward(x, m))?;
-        if let Some(tape) = tape {
+        let (out, tapes) = rayon::scope(|_| self.forward(x, m))?;
+        if self.record {
             if let Ok(mut slot) = self.saved.lock() {
-                *slot = Some(tape);
+                *slot = Some(tapes);
             }
         }
         Ok((
@@ -1119,10 +1135,37 @@ impl CustomOp3 for NetOp {
             .saved
             .lock()
             .map_err(|_| candle_core::Error::Msg("mab: saved state poisoned".into()))?;
-        let tape = slot.as_ref().ok_or_else(|| {
+        let tapes = slot.as_ref().ok_or_else(|| {
             candle_core::Error::Msg("mab: backward without a recorded forward".into())
         })?;
-        let (dx, dm, dw) = self.backward(tape, &values(x)?, &values(mask)?, &values(grad_res)?)?;
+        let (xv, mv, gv) = (values(x)?, values(mask)?, values(grad_res)?);
+        let cfg = &self.net.cfg;
+        let (xw, c, ow) = (cfg.position_input(), cfg.channels(), cfg.output_dim());
+        let parts = rayon::scope(|_| {
+            self.per_group(|op, i, g| {
+                let tape = tapes.get(i).ok_or_else(|| {
+                    candle_core::Error::Msg("mab: a group without its tape".into())
+                })?;
+                op.backward(
+                    tape,
+                    &xv[self.rows(g, xw)],
+                    &mv[self.rows(g, c)],
+                    &gv[self.rows(g, ow)],
+                )
+            })
+        })?;
+        let (mut dx, mut dm, mut dw) = (Vec::new(), Vec::new(), Vec::new());
+        for (gx, gm, gw) in parts {
+            dx.extend_from_slice(&gx);
+            dm.extend_from_slice(&gm);
+            if dw.is_empty() {
+                dw = gw;
+            } else {
+                for (a, b) in dw.iter_mut().zip(&gw) {
+                    *a += b;
+                }
+            }
+        }
         if dw.len() != flat.elem_count() {
             return Err(candle_core::Error::Msg(format!(
                 "mab: {} weight gradients for {} weights",
