@@ -57,23 +57,20 @@ fn main() {
     let take = long.slice_frames(0, long.frames.min(1000));
     for setting in [Setting::Random { rate: 0.3 }, Setting::LongGap { gap: 80 }] {
         let mask = setting.mask(name, take.frames, take.points).expect("mask");
-        let time = |f: &dyn Fn()| -> f64 {
-            let t: Vec<f64> = (0..5)
-                .map(|_| {
-                    let t0 = Instant::now();
-                    f();
-                    t0.elapsed().as_secs_f64() * 1e3
-                })
-                .collect();
-            median(t)
-        };
-        let plain = time(&|| {
+        // The two alternate, call by call, so that a change in the machine's load falls on
+        // both alike; each figure is the median of its calls.
+        let (mut plain, mut spread) = (Vec::new(), Vec::new());
+        let ms = |t0: Instant| t0.elapsed().as_secs_f64() * 1e3;
+        for _ in 0..7 {
+            let t0 = Instant::now();
             infer::fill_with(&model, &take, &mask, 120.0, &opts).expect("fill");
-        });
-        let spread = time(&|| {
+            plain.push(ms(t0));
+            let t0 = Instant::now();
             infer::fill_with_spread(&model, &take, &mask, 120.0, &opts, passes, SEED)
                 .expect("spread");
-        });
+            spread.push(ms(t0));
+        }
+        let (plain, spread) = (median(plain), median(spread));
         println!(
             "{name} frames 0..{} {} {}: fill {plain:.1} ms, with confidence ({passes} passes) \
              {spread:.1} ms, ratio {:.2}",
