@@ -5,14 +5,12 @@
 use crate::filler::{self, Filler};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use mab_motion::fill::FillOptions;
+use mab_core::bench;
+use mab_motion::cmu;
 use mab_motion::masks::{Protocol, Setting};
-use mab_motion::metrics::{self, ErrorSums};
-use mab_motion::{amc, asf, cmu, kinematics, Positions};
+use mab_motion::metrics::ErrorSums;
 use serde::Serialize;
-use std::collections::HashMap;
 use std::path::PathBuf;
-use std::time::Instant;
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -37,15 +35,6 @@ pub struct BenchArgs {
     /// Also write every figure to this JSON file.
     #[arg(long)]
     json: Option<PathBuf>,
-}
-
-/// A test clip as the protocols see it: 31 world points per frame, blank frames dropped.
-struct TestClip {
-    name: String,
-    category: &'static str,
-    truth: Positions,
-    parents: Vec<Option<usize>>,
-    bone_lengths: Vec<f64>,
 }
 
 #[derive(Serialize)]
@@ -83,14 +72,8 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
             )
         })
         .collect::<Result<Vec<_>, String>>()?;
-    let validation: [(&'static str, &[&'static str]); 1] =
-        [("validation", &mab_model::data::VALIDATION_CLIPS)];
-    let split: &[(&str, &[&str])] = match args.split.as_str() {
-        "test" => &cmu::TEST_SPLIT,
-        "validation" => &validation,
-        other => return Err(format!("unknown split {other:?} (test or validation)")),
-    };
-    let clips = load_clips(&data, split)?;
+    let split = bench::split(&args.split).map_err(|e| e.to_string())?;
+    let clips = bench::load_clips(&data, split).map_err(|e| e.to_string())?;
 
     let settings: Vec<Setting> = protocols.iter().flat_map(|p| p.settings()).collect();
     let bar = ProgressBar::new((clips.len() * settings.len() * methods.len()) as u64);
@@ -99,42 +82,11 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
             .map_err(|e| e.to_string())?
             .progress_chars("=> "),
     );
-    // (setting name, category, method) → pooled sums and seconds spent filling.
-    let mut pooled: HashMap<(String, &str, &str), (ErrorSums, f64)> = HashMap::new();
-    for clip in &clips {
-        for setting in &settings {
-            let mask = setting
-                .mask(&clip.name, clip.truth.frames, clip.truth.points)
-                .map_err(|e| e.to_string())?;
-            let opts = FillOptions {
-                max_gap: 0,
-                parents: Some(clip.parents.clone()),
-            };
-            for method in &methods {
-                let name = method.name();
-                bar.set_message(format!("{} {} {}", clip.name, setting, name));
-                let start = Instant::now();
-                let filled = method
-                    .fill(&clip.truth, &mask, &opts, cmu::CMU_FPS)
-                    .map_err(|e| format!("{} {setting} {name}: {e}", clip.name))?;
-                let seconds = start.elapsed().as_secs_f64();
-                let sums = metrics::evaluate(
-                    &clip.truth,
-                    &filled.positions,
-                    &mask,
-                    &clip.parents,
-                    &clip.bone_lengths,
-                )
-                .map_err(|e| format!("{} {setting} {name}: {e}", clip.name))?;
-                let entry = pooled
-                    .entry((key(setting), clip.category, name))
-                    .or_default();
-                entry.0.add(&sums);
-                entry.1 += seconds;
-                bar.inc(1);
-            }
-        }
-    }
+    let pooled = bench::run(&clips, &settings, &methods, &mut |step| {
+        bar.set_position(step.done as u64);
+        bar.set_message(format!("{} {} {}", step.clip, step.setting, step.method));
+    })
+    .map_err(|e| e.to_string())?;
     bar.finish_and_clear();
 
     let mut rows = Vec::new();
@@ -170,8 +122,8 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
             for method in methods.iter().map(Filler::name) {
                 let cells: Vec<String> = columns
                     .iter()
-                    .map(|(cat, s)| match pooled.get(&(key(s), *cat, method)) {
-                        Some((sums, _)) => format_figure(metric(sums), title),
+                    .map(|(cat, s)| match pooled.get(s, cat, method) {
+                        Some(p) => format_figure(metric(&p.sums), title),
                         None => "-".into(),
                     })
                     .collect();
@@ -180,7 +132,7 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
         }
         for (cat, s) in &columns {
             for method in methods.iter().map(Filler::name) {
-                if let Some((sums, seconds)) = pooled.get(&(key(s), *cat, method)) {
+                if let Some(bench::Pooled { sums, seconds }) = pooled.get(s, cat, method) {
                     rows.push(Row {
                         protocol: protocol.to_string(),
                         setting: s.name(),
@@ -212,11 +164,6 @@ pub fn run(args: &BenchArgs) -> Result<(), String> {
 /// One figure drawn from pooled sums.
 type Metric = fn(&ErrorSums) -> f64;
 
-/// Settings are keyed by protocol and name (a setting holds an f64, so it is not `Ord`).
-fn key(s: &Setting) -> String {
-    format!("{}:{}", s.protocol(), s.name())
-}
-
 fn short(category: &str) -> &str {
     match category {
         "walking" => "walk",
@@ -232,38 +179,4 @@ fn format_figure(v: f64, title: &str) -> String {
     } else {
         format!("{v:.1}")
     }
-}
-
-fn load_clips(
-    data: &std::path::Path,
-    split: &[(&'static str, &[&str])],
-) -> Result<Vec<TestClip>, String> {
-    let mut out = Vec::new();
-    for (category, names) in split {
-        let category: &'static str = category;
-        for name in names.iter() {
-            let (asf_path, amc_path) = cmu::clip_paths(data, name);
-            let skel = asf::read_asf(&asf_path).map_err(|e| e.to_string())?;
-            let clip = amc::read_amc(&amc_path, &skel)
-                .map_err(|e| e.to_string())?
-                .without_blank_frames();
-            let truth = kinematics::forward(&skel, &clip).map_err(|e| e.to_string())?;
-            let points = skel.points();
-            if points.len() != 31 {
-                return Err(format!(
-                    "{}: expected the 31 CMU points, found {}",
-                    asf_path.display(),
-                    points.len()
-                ));
-            }
-            out.push(TestClip {
-                name: name.to_string(),
-                category,
-                truth,
-                parents: points.iter().map(|p| p.parent).collect(),
-                bone_lengths: kinematics::rest_point_lengths(&skel).map_err(|e| e.to_string())?,
-            });
-        }
-    }
-    Ok(out)
 }

@@ -6,8 +6,8 @@
 
 use crate::filler::{self, Models};
 use clap::Args;
+use mab_core::detect::{self, DetectOptions};
 use mab_core::repair::Repair;
-use mab_motion::detect::{self, DetectOptions};
 use mab_motion::kinematics::{self, Pose};
 use mab_motion::repair::{self as rep, EdgePolicy, RepairOptions};
 use mab_motion::skeleton::{Clip, Skeleton, SourceFormat};
@@ -117,7 +117,7 @@ fn read_ranges(path: &Path, skel: &Skeleton, frames: usize) -> Result<Vec<Marked
     Ok(out)
 }
 
-/// Detected ranges: `mab_motion::detect::detect_take` (the detection libmab's
+/// Detected ranges: `mab_core::detect::detect_take` (the detection libmab's
 /// `mab_detect_poses` runs for the Blender add-on), every key of a take file present.
 fn detected(skel: &Skeleton, poses: &[Pose], fps: f64) -> Result<Vec<Marked>, String> {
     let found = detect::detect_take(skel, poses, None, fps, &DetectOptions::default())

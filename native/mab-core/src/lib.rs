@@ -1,14 +1,18 @@
 //! The use cases of mab, each implemented once: filling with a method made ready ([`fill`]:
 //! the classical fillers and the network over `mab_model::methods::fill`, the one dispatch),
+//! the detection of a take's suspicious ranges ([`detect`]: mab-motion's detection on bones),
 //! the repair of a take ([`repair`]: the filler's joints, the joint map, mab-motion's repair),
-//! and training and fine-tuning ([`train`]: mab-model's one training loop). `mab` (mab-cli)
-//! and libmab (mab-ffi) are adapters over them: they parse arguments or pointers, report
-//! progress and write output, and hold no algorithm of their own.
+//! training and fine-tuning ([`train`]: mab-model's one training loop), and the benchmark
+//! ([`bench`]: a split's clips, filled and scored under PROTOCOL.md's settings). `mab`
+//! (mab-cli) and libmab (mab-ffi) are adapters over them: they parse arguments or pointers,
+//! report progress and write output, and hold no algorithm of their own.
 //!
 //! The data path: files → mab-motion → mab-model → mab-core → { mab-cli, mab-ffi }.
 
 #![forbid(unsafe_code)]
 
+pub mod bench;
+pub mod detect;
 pub mod fill;
 pub mod repair;
 pub mod train;
