@@ -131,18 +131,8 @@ fn fill_markers(
                 .into(),
         );
     }
-    let seen: Vec<usize> = (0..positions.points)
-        .filter(|j| (0..positions.frames).any(|f| mask.observed(f, *j)))
-        .collect();
+    let (seen, sub, sub_mask) = mab_motion::positions::seen_points(positions, mask);
     let (frames, points) = (positions.frames, positions.points);
-    let mut sub = Positions::zeros(frames, seen.len());
-    let mut sub_mask = Mask::all_observed(frames, seen.len());
-    for f in 0..frames {
-        for (k, j) in seen.iter().enumerate() {
-            sub.set(f, k, positions.get(f, *j));
-            sub_mask.set(f, k, mask.observed(f, *j));
-        }
-    }
     let done = method
         .fill(&sub, &sub_mask, opts, fps)
         .map_err(|e| e.to_string())?;

@@ -168,6 +168,15 @@ fn repaired_clip(
     Ok(out)
 }
 
+/// The take in BVH form: an ASF/AMC take is repaired and written as its BVH equivalent (same
+/// joints and points).
+fn as_bvh(skel: Skeleton, clip: Clip) -> mab_motion::Result<(Skeleton, Clip)> {
+    match skel.source {
+        SourceFormat::Asf => bvh::from_asf(&skel, &clip),
+        _ => Ok((skel, clip)),
+    }
+}
+
 pub fn run(args: &RepairArgs) -> Result<(), String> {
     run_with(args, &mut Models::default(), &mut std::io::stdout().lock())
 }
@@ -182,12 +191,7 @@ pub fn run_with(args: &RepairArgs, models: &mut Models, out: &mut dyn Write) -> 
     };
     let (skel, clip) =
         io::read_motion(&args.input, args.asf.as_deref()).map_err(|e| e.to_string())?;
-    // An ASF/AMC take is repaired and written as its BVH equivalent (same joints and points).
-    let (skel, clip) = if skel.source == SourceFormat::Asf {
-        bvh::from_asf(&skel, &clip).map_err(|e| e.to_string())?
-    } else {
-        (skel, clip)
-    };
+    let (skel, clip) = as_bvh(skel, clip).map_err(|e| e.to_string())?;
     let poses = kinematics::poses_from_clip(&skel, &clip).map_err(|e| e.to_string())?;
     let marked = match &args.ranges {
         Some(path) => read_ranges(path, &skel, clip.frames)?,
@@ -291,15 +295,30 @@ mod tests {
         d.join(name)
     }
 
+    /// A ranges file `name` marking `bone` over frames `first..=last`, with `more` (further
+    /// fields of the range, each with its leading comma).
+    fn ranges_file(name: &str, bone: &str, first: usize, last: usize, more: &str) -> PathBuf {
+        let path = temp(name);
+        let range =
+            format!(r#"{{"bone": "{bone}", "frame_start": {first}, "frame_end": {last}{more}}}"#);
+        std::fs::write(&path, format!(r#"{{"ranges": [{range}]}}"#)).unwrap();
+        path
+    }
+
+    fn read_json(path: &Path) -> Value {
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+    }
+
+    /// Whether every value of `a` is within `tolerance` of `b`'s.
+    fn near(a: &[f64], b: &[f64], tolerance: f64) -> bool {
+        a.iter().zip(b).all(|(x, y)| (x - y).abs() < tolerance)
+    }
+
     #[test]
     fn ranges_repair_only_their_frames_and_bones() {
         let input = mab_motion::cmu::data_dir().join("cmu/bvh/08_01_1.bvh");
-        let ranges = temp("ranges.json");
-        std::fs::write(
-            &ranges,
-            r#"{"ranges": [{"bone": "LeftForeArm", "frame_start": 50, "frame_end": 89, "kind": "manual", "score": 1}]}"#,
-        )
-        .unwrap();
+        let more = r#", "kind": "manual", "score": 1"#;
+        let ranges = ranges_file("ranges.json", "LeftForeArm", 50, 89, more);
         let (out, report) = (temp("out.bvh"), temp("report.json"));
         run(&args(
             input.clone(),
@@ -317,10 +336,7 @@ mod tests {
         for f in 0..before.frames {
             for (j, joint) in skel.joints.iter().enumerate() {
                 let r = offsets[j]..offsets[j] + joint.channels.len();
-                let same = before.frame(f)[r.clone()]
-                    .iter()
-                    .zip(&after.frame(f)[r])
-                    .all(|(a, b)| (a - b).abs() < 1e-4);
+                let same = near(&before.frame(f)[r.clone()], &after.frame(f)[r], 1e-4);
                 if !(50..90).contains(&f) {
                     assert!(
                         same,
@@ -333,7 +349,7 @@ mod tests {
             }
         }
         assert!(moved, "the masked forearm was rewritten");
-        let doc: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        let doc = read_json(&report);
         assert_eq!(doc["ranges"][0]["bone"], "LeftForeArm");
         // The range covers frames 50..=89; the forearm's rewrite is inside it.
         let frames = doc["frames_rewritten"].as_u64().unwrap();
@@ -354,7 +370,7 @@ mod tests {
         let (skel, clip) = bvh::read_bvh(&out).unwrap();
         assert_eq!(skel.joints.len(), 31);
         assert_eq!(clip.frames, 343);
-        let doc: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        let doc = read_json(&report);
         assert!(doc["ranges"].is_array());
     }
 
@@ -363,44 +379,26 @@ mod tests {
         let input = mab_motion::cmu::data_dir().join("cmu/bvh/08_01_1.bvh");
         let (out, report) = (temp("bad.bvh"), temp("bad.json"));
         let ranges = temp("bad-ranges.json");
-        std::fs::write(
-            &ranges,
-            r#"{"ranges": [{"bone": "Tail", "frame_start": 1, "frame_end": 2}]}"#,
-        )
-        .unwrap();
-        let e = run(&args(
-            input.clone(),
-            Some(ranges.clone()),
-            out.clone(),
-            report.clone(),
-        ))
-        .unwrap_err();
-        assert!(
-            e.contains("unknown bone \"Tail\"") && e.contains("LeftForeArm"),
-            "{e}"
-        );
-        std::fs::write(
-            &ranges,
-            r#"{"ranges": [{"bone": "Head", "frame_start": 10, "frame_end": 9999}]}"#,
-        )
-        .unwrap();
-        let e = run(&args(
-            input.clone(),
-            Some(ranges.clone()),
-            out.clone(),
-            report.clone(),
-        ))
-        .unwrap_err();
-        assert!(e.contains("9999") && e.contains("ranges[0]"), "{e}");
-        std::fs::write(&ranges, "not json").unwrap();
-        let e = run(&args(
-            input.clone(),
-            Some(ranges.clone()),
-            out.clone(),
-            report.clone(),
-        ))
-        .unwrap_err();
-        assert!(e.contains("not JSON"), "{e}");
+        // Bad range files, and what the error must name.
+        #[rustfmt::skip]
+        let cases: [(&str, &[&str]); 3] = [
+            (r#"{"ranges": [{"bone": "Tail", "frame_start": 1, "frame_end": 2}]}"#, &["unknown bone \"Tail\"", "LeftForeArm"]),
+            (r#"{"ranges": [{"bone": "Head", "frame_start": 10, "frame_end": 9999}]}"#, &["9999", "ranges[0]"]),
+            ("not json", &["not JSON"]),
+        ];
+        for (text, says) in cases {
+            std::fs::write(&ranges, text).unwrap();
+            let a = args(
+                input.clone(),
+                Some(ranges.clone()),
+                out.clone(),
+                report.clone(),
+            );
+            let e = run(&a).unwrap_err();
+            for s in says {
+                assert!(e.contains(s), "{text}: the error {e:?} does not name {s:?}");
+            }
+        }
         let mut a = args(input, Some(ranges), out, report);
         a.method = "mab".into();
         a.model = Some(temp("no-such-model.safetensors"));
@@ -456,31 +454,19 @@ mod tests {
             ("cmu/subjects/02/02_01.amc", "lradius", "cmu-bone-names"),
         ] {
             let input = mab_motion::cmu::data_dir().join(file);
-            let ranges = temp(&format!("mab-ranges-{bone}.json"));
-            std::fs::write(
-                &ranges,
-                format!(
-                    r#"{{"ranges": [{{"bone": "{bone}", "frame_start": 40, "frame_end": 79}}]}}"#
-                ),
-            )
-            .unwrap();
+            let ranges = ranges_file(&format!("mab-ranges-{bone}.json"), bone, 40, 79, "");
             let (out, report) = (temp("mab-out.bvh"), temp("mab-report.json"));
             let mut a = args(input.clone(), Some(ranges), out.clone(), report.clone());
             a.method = "mab".into();
             a.model = Some(model.clone());
             run(&a).unwrap_or_else(|e| panic!("{file}: {e}"));
-            let doc: Value =
-                serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+            let doc = read_json(&report);
             assert_eq!(doc["method"], "mab", "{file}");
             assert_eq!(doc["repair"]["joint_map"], scheme, "{file}");
             assert_eq!(doc["repair"]["mapped_joints"], 31, "{file}");
             let (skel, after) = bvh::read_bvh(&out).unwrap();
             let (before_skel, before) = io::read_motion(&input, None).unwrap();
-            let (_, before) = if before_skel.source == SourceFormat::Asf {
-                bvh::from_asf(&before_skel, &before).unwrap()
-            } else {
-                (before_skel, before)
-            };
+            let (_, before) = as_bvh(before_skel, before).unwrap();
             assert_eq!(before.frames, after.frames, "{file}");
             let offsets = skel.channel_offsets();
             let j = skel.joint_index(bone).unwrap();
@@ -493,11 +479,7 @@ mod tests {
             });
             assert!(moved, "{file}: the masked {bone} was not rewritten");
             for f in (0..40).chain(80..before.frames) {
-                let same = before
-                    .frame(f)
-                    .iter()
-                    .zip(after.frame(f))
-                    .all(|(x, y)| (x - y).abs() < 1e-4);
+                let same = near(before.frame(f), after.frame(f), 1e-4);
                 assert!(same, "{file}: frame {f} changed outside the range");
             }
         }
@@ -506,12 +488,7 @@ mod tests {
     #[test]
     fn the_embedded_model_or_a_clear_error() {
         let input = mab_motion::cmu::data_dir().join("cmu/bvh/08_01_1.bvh");
-        let ranges = temp("emb-ranges.json");
-        std::fs::write(
-            &ranges,
-            r#"{"ranges": [{"bone": "LeftForeArm", "frame_start": 50, "frame_end": 59}]}"#,
-        )
-        .unwrap();
+        let ranges = ranges_file("emb-ranges.json", "LeftForeArm", 50, 59, "");
         let mut a = args(input, Some(ranges), temp("emb.bvh"), temp("emb.json"));
         a.method = "mab".into();
         match mab_model::default_model_bytes() {

@@ -67,6 +67,17 @@ struct RootSpec {
 /// Parses the text of an `.asf` file; `file` names it in errors.
 pub fn parse_asf(text: &str, file: &Path) -> Result<Skeleton> {
     let err = |line: usize, msg: String| Error::parse(file, line, msg);
+    // Refuses what comes on `line` (`what` says it) while a bone block is still open.
+    let no_open_bone = |open: &Option<Bone>, line: usize, what: &str, expected: &str| match open {
+        Some(b) => Err(err(
+            line,
+            format!(
+                "{what} inside the bone block begun at line {}{expected}",
+                b.begin_line
+            ),
+        )),
+        None => Ok(()),
+    };
     let mut section = Section::None;
     let mut seen_sections: HashMap<String, usize> = HashMap::new();
     let mut units_length: Option<f64> = None;
@@ -86,17 +97,8 @@ pub fn parse_asf(text: &str, file: &Path) -> Result<Skeleton> {
         let Some(&first) = toks.first() else { continue };
 
         if let Some(keyword) = first.strip_prefix(':') {
-            if let Some(b) = &open_bone {
-                return Err(err(
-                    ln,
-                    format!(
-                        "section {} starts inside the bone block begun at line {} \
-                         (expected `end`)",
-                        quote(first),
-                        b.begin_line
-                    ),
-                ));
-            }
+            let what = format!("section {} starts", quote(first));
+            no_open_bone(&open_bone, ln, &what, " (expected `end`)")?;
             if section == Section::Hierarchy && hierarchy_state == 1 {
                 return Err(err(
                     ln,
@@ -216,15 +218,7 @@ pub fn parse_asf(text: &str, file: &Path) -> Result<Skeleton> {
             }
             Section::Bonedata => {
                 if key == "begin" {
-                    if let Some(b) = &open_bone {
-                        return Err(err(
-                            ln,
-                            format!(
-                                "`begin` inside the bone block begun at line {} (expected `end`)",
-                                b.begin_line
-                            ),
-                        ));
-                    }
+                    no_open_bone(&open_bone, ln, "`begin`", " (expected `end`)")?;
                     open_bone = Some(Bone {
                         begin_line: ln,
                         ..Bone::default()
@@ -331,15 +325,7 @@ pub fn parse_asf(text: &str, file: &Path) -> Result<Skeleton> {
     }
 
     let eof = text::last_line_number(text);
-    if let Some(b) = &open_bone {
-        return Err(err(
-            eof,
-            format!(
-                "unexpected end of file inside the bone block begun at line {}",
-                b.begin_line
-            ),
-        ));
-    }
+    no_open_bone(&open_bone, eof, "unexpected end of file", "")?;
     let Some(root) = root else {
         return Err(err(eof, "unexpected end of file: no :root section".into()));
     };
@@ -431,33 +417,18 @@ fn parse_axis_order(s: &str, file: &Path, line: usize) -> Result<[Axis; 3]> {
 
 /// `:root order TX TY TZ RX RY RZ`.
 fn parse_root_order(args: &[&str], file: &Path, line: usize) -> Result<Vec<Channel>> {
-    let mut out = Vec::with_capacity(args.len());
-    for a in args {
+    let out = parse_channels(args, file, line, "root channel", |a| {
         let mut cs = a.chars();
         let (kind, axis) = (cs.next(), cs.next().and_then(parse_axis));
-        let ch = match (kind.map(|k| k.to_ascii_uppercase()), axis, cs.next()) {
-            (Some('T'), Some(ax), None) => Channel::Translation(ax),
-            (Some('R'), Some(ax), None) => Channel::Rotation(ax),
-            _ => {
-                return Err(Error::parse(
-                    file,
-                    line,
-                    format!(
-                        "expected a root channel TX TY TZ RX RY or RZ, found {}",
-                        quote(a)
-                    ),
-                ))
-            }
-        };
-        if out.contains(&ch) {
-            return Err(Error::parse(
-                file,
-                line,
-                format!("root channel {} listed twice", quote(a)),
-            ));
+        match (kind.map(|k| k.to_ascii_uppercase()), axis, cs.next()) {
+            (Some('T'), Some(ax), None) => Ok(Channel::Translation(ax)),
+            (Some('R'), Some(ax), None) => Ok(Channel::Rotation(ax)),
+            _ => Err(format!(
+                "expected a root channel TX TY TZ RX RY or RZ, found {}",
+                quote(a)
+            )),
         }
-        out.push(ch);
-    }
+    })?;
     if out.is_empty() {
         return Err(Error::parse(
             file,
@@ -470,39 +441,40 @@ fn parse_root_order(args: &[&str], file: &Path, line: usize) -> Result<Vec<Chann
 
 /// A bone's `dof rx ry rz`.
 fn parse_dof(args: &[&str], file: &Path, line: usize) -> Result<Vec<Channel>> {
+    parse_channels(args, file, line, "degree of freedom", |a| {
+        match a.to_ascii_lowercase().as_str() {
+            "rx" => Ok(Channel::Rotation(Axis::X)),
+            "ry" => Ok(Channel::Rotation(Axis::Y)),
+            "rz" => Ok(Channel::Rotation(Axis::Z)),
+            "tx" | "ty" | "tz" | "l" => Err(format!(
+                "bone degree of freedom {} is not supported (only rx, ry, rz)",
+                quote(a)
+            )),
+            _ => Err(format!(
+                "expected a degree of freedom rx, ry or rz, found {}",
+                quote(a)
+            )),
+        }
+    })
+}
+
+/// The channels named by `args` on line `line`, each read by `channel` (which says why a
+/// word is not one); a channel may be listed once (`what` names it in that error).
+fn parse_channels(
+    args: &[&str],
+    file: &Path,
+    line: usize,
+    what: &str,
+    channel: impl Fn(&str) -> std::result::Result<Channel, String>,
+) -> Result<Vec<Channel>> {
     let mut out = Vec::with_capacity(args.len());
     for a in args {
-        let lower = a.to_ascii_lowercase();
-        let ch = match lower.as_str() {
-            "rx" => Channel::Rotation(Axis::X),
-            "ry" => Channel::Rotation(Axis::Y),
-            "rz" => Channel::Rotation(Axis::Z),
-            "tx" | "ty" | "tz" | "l" => {
-                return Err(Error::parse(
-                    file,
-                    line,
-                    format!(
-                        "bone degree of freedom {} is not supported (only rx, ry, rz)",
-                        quote(a)
-                    ),
-                ))
-            }
-            _ => {
-                return Err(Error::parse(
-                    file,
-                    line,
-                    format!(
-                        "expected a degree of freedom rx, ry or rz, found {}",
-                        quote(a)
-                    ),
-                ))
-            }
-        };
+        let ch = channel(a).map_err(|msg| Error::parse(file, line, msg))?;
         if out.contains(&ch) {
             return Err(Error::parse(
                 file,
                 line,
-                format!("degree of freedom {} listed twice", quote(a)),
+                format!("{what} {} listed twice", quote(a)),
             ));
         }
         out.push(ch);

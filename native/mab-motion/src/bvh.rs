@@ -93,6 +93,24 @@ struct Open {
     begin_line: usize,
 }
 
+/// The open joint that a `keyword` line (OFFSET, CHANNELS) belongs to, marked as having it
+/// (`seen` picks the joint's flag for that keyword): each comes once per joint, inside ROOT.
+fn claim(
+    stack: &mut [Open],
+    keyword: &str,
+    seen: fn(&mut Open) -> &mut bool,
+) -> std::result::Result<usize, String> {
+    let Some(open) = stack.last_mut() else {
+        return Err(format!("{keyword} outside of ROOT"));
+    };
+    let flag = seen(open);
+    if *flag {
+        return Err(format!("a second {keyword} for one joint"));
+    }
+    *flag = true;
+    Ok(open.joint)
+}
+
 /// Parses the text of a `.bvh` file; `file` names it in errors.
 pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
     let err = |line: usize, msg: String| Error::parse(file, line, msg);
@@ -251,24 +269,12 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
             }
             joints[joint].end = Some(end);
         } else if kw.eq_ignore_ascii_case("OFFSET") {
-            let Some(open) = stack.last_mut() else {
-                return Err(err(t.line, "OFFSET outside of ROOT".into()));
-            };
-            if open.offset_seen {
-                return Err(err(t.line, "a second OFFSET for one joint".into()));
-            }
-            open.offset_seen = true;
-            let joint = open.joint;
+            let joint = claim(&mut stack, "OFFSET", |o| &mut o.offset_seen)
+                .map_err(|msg| err(t.line, msg))?;
             joints[joint].offset = read_offset(&mut words, t, file)?;
         } else if kw.eq_ignore_ascii_case("CHANNELS") {
-            let Some(open) = stack.last_mut() else {
-                return Err(err(t.line, "CHANNELS outside of ROOT".into()));
-            };
-            if open.channels_seen {
-                return Err(err(t.line, "a second CHANNELS for one joint".into()));
-            }
-            open.channels_seen = true;
-            let joint = open.joint;
+            let joint = claim(&mut stack, "CHANNELS", |o| &mut o.channels_seen)
+                .map_err(|msg| err(t.line, msg))?;
             joints[joint].channels = read_channels(&mut words, t, file)?;
         } else if kw == "}" {
             let Some(open) = stack.pop() else {
@@ -352,18 +358,23 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
         }
         None
     };
-    let Some((ln, toks)) = next_line(&mut last_line) else {
-        return Err(err(
-            last_line,
-            "unexpected end of file: expected `Frames: N`".into(),
-        ));
+    // The next line, which must be the header `form` (`KEY: value`): its line and value.
+    let mut header = |key: &str, form: &str| -> Result<(usize, String)> {
+        let Some((ln, toks)) = next_line(&mut last_line) else {
+            return Err(err(
+                last_line,
+                format!("unexpected end of file: expected `{form}`"),
+            ));
+        };
+        let value = header_value(&toks, key).ok_or_else(|| {
+            err(
+                ln,
+                format!("expected `{form}`, found {}", quote(&toks.join(" "))),
+            )
+        })?;
+        Ok((ln, value))
     };
-    let frames_tok = header_value(&toks, "Frames").ok_or_else(|| {
-        err(
-            ln,
-            format!("expected `Frames: N`, found {}", quote(&toks.join(" "))),
-        )
-    })?;
+    let (ln, frames_tok) = header("Frames", "Frames: N")?;
     let declared: usize = frames_tok.parse().map_err(|_| {
         err(
             ln,
@@ -373,18 +384,7 @@ pub fn parse_bvh(text: &str, file: &Path) -> Result<(Skeleton, Clip)> {
             ),
         )
     })?;
-    let Some((ln, toks)) = next_line(&mut last_line) else {
-        return Err(err(
-            last_line,
-            "unexpected end of file: expected `Frame Time: t`".into(),
-        ));
-    };
-    let time_tok = header_value(&toks, "Frame Time").ok_or_else(|| {
-        err(
-            ln,
-            format!("expected `Frame Time: t`, found {}", quote(&toks.join(" "))),
-        )
-    })?;
+    let (ln, time_tok) = header("Frame Time", "Frame Time: t")?;
     let frame_time = number(&time_tok, file, ln, "the frame time in seconds")?;
     if frame_time <= 0.0 {
         return Err(err(

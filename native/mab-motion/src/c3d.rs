@@ -359,27 +359,40 @@ impl Parameter<'_> {
         self.dims.iter().product()
     }
 
-    /// The first element as a non-negative integer (`u16` for 16-bit integers: counts above
-    /// 32767 are written unsigned by most programs).
-    fn first_count(&self, input: &Input, processor: C3dProcessor) -> Result<u64> {
+    /// The first element, decoded by `decode` from the parameter's kind (1 a byte, 2 a 16-bit
+    /// integer, 4 a float) and bytes; an empty or text parameter is refused, and so is what
+    /// `decode` refuses (it says why).
+    fn first<T>(
+        &self,
+        input: &Input,
+        decode: impl FnOnce(i8, &[u8]) -> Result<T, String>,
+    ) -> Result<T> {
         let bad =
             |what: &str| input.err(self.offset, format!("parameter {} {what}", self.full_name));
         if self.element_count() == 0 {
             return Err(bad("has no value"));
         }
-        match self.kind {
-            1 => Ok(u64::from(self.data[0])),
-            2 => Ok(u64::from(processor.u16([self.data[0], self.data[1]]))),
-            4 => {
-                let v = processor.f32([self.data[0], self.data[1], self.data[2], self.data[3]]);
+        if !matches!(self.kind, 1 | 2 | 4) {
+            return Err(bad("should be a number, found text"));
+        }
+        decode(self.kind, self.data).map_err(|what| bad(&what))
+    }
+
+    /// The first element as a non-negative integer (`u16` for 16-bit integers: counts above
+    /// 32767 are written unsigned by most programs).
+    fn first_count(&self, input: &Input, processor: C3dProcessor) -> Result<u64> {
+        self.first(input, |kind, d| match kind {
+            1 => Ok(u64::from(d[0])),
+            2 => Ok(u64::from(processor.u16([d[0], d[1]]))),
+            _ => {
+                let v = processor.f32([d[0], d[1], d[2], d[3]]);
                 if v.is_finite() && v >= 0.0 && v.fract() == 0.0 && v <= u32::MAX as f32 {
                     Ok(v as u64)
                 } else {
-                    Err(bad(&format!("should be a count, found {v}")))
+                    Err(format!("should be a count, found {v}"))
                 }
             }
-            _ => Err(bad("should be a number, found text")),
-        }
+        })
     }
 
     /// Every element as 16-bit unsigned words (for TRIAL's two-word frame numbers).
@@ -398,22 +411,11 @@ impl Parameter<'_> {
     }
 
     fn first_float(&self, input: &Input, processor: C3dProcessor) -> Result<f64> {
-        let bad =
-            |what: &str| input.err(self.offset, format!("parameter {} {what}", self.full_name));
-        if self.element_count() == 0 {
-            return Err(bad("has no value"));
-        }
-        match self.kind {
-            1 => Ok(f64::from(self.data[0])),
-            2 => Ok(f64::from(processor.i16([self.data[0], self.data[1]]))),
-            4 => Ok(f64::from(processor.f32([
-                self.data[0],
-                self.data[1],
-                self.data[2],
-                self.data[3],
-            ]))),
-            _ => Err(bad("should be a number, found text")),
-        }
+        self.first(input, |kind, d| match kind {
+            1 => Ok(f64::from(d[0])),
+            2 => Ok(f64::from(processor.i16([d[0], d[1]]))),
+            _ => Ok(f64::from(processor.f32([d[0], d[1], d[2], d[3]]))),
+        })
     }
 
     /// A character parameter as strings: dims `[width, n1, n2, ...]` hold `n1 * n2 * ...`

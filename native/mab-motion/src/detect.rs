@@ -30,7 +30,6 @@
 use crate::kinematics::{self, Forward, Pose, PoseSource};
 use crate::skeleton::{PointKind, Skeleton};
 use crate::{Error, Mask, Positions, Result};
-use std::fmt;
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
 pub enum Kind {
@@ -39,22 +38,14 @@ pub enum Kind {
     BoneLength,
 }
 
-impl Kind {
+named_enum!(
     /// The name used in DESIGN.md's JSON range form.
-    pub fn name(self) -> &'static str {
-        match self {
-            Kind::Spike => "spike",
-            Kind::Frozen => "frozen",
-            Kind::BoneLength => "bone_length",
-        }
+    Kind {
+        Spike => "spike",
+        Frozen => "frozen",
+        BoneLength => "bone_length",
     }
-}
-
-impl fmt::Display for Kind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
+);
 
 /// Thresholds; the defaults are what the tests on CMU takes were tuned against.
 #[derive(Clone, Debug, PartialEq)]
@@ -395,16 +386,11 @@ fn is_at_or_above(skel: &Skeleton, upper: usize, joint: usize) -> bool {
     false
 }
 
+/// The median of `values` (sorted in place), 0 for none.
 fn median(values: &mut [f64]) -> f64 {
-    if values.is_empty() {
-        return 0.0;
-    }
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    if n % 2 == 1 {
-        values[n / 2]
-    } else {
-        0.5 * (values[n / 2 - 1] + values[n / 2])
+    match values.is_empty() {
+        true => 0.0,
+        false => crate::metrics::median(values),
     }
 }
 

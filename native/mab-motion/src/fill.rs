@@ -26,8 +26,6 @@ mod spline;
 
 use crate::masks::CMU_PARENTS;
 use crate::{Error, Mask, Positions, Result};
-use std::fmt;
-use std::str::FromStr;
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
 pub enum Method {
@@ -39,38 +37,12 @@ pub enum Method {
     Blend,
 }
 
-impl Method {
-    pub const ALL: [Method; 4] = [Method::Linear, Method::Spline, Method::Pca, Method::Blend];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Linear => "linear",
-            Method::Spline => "spline",
-            Method::Pca => "pca",
-            Method::Blend => "blend",
-        }
-    }
-}
-
-impl fmt::Display for Method {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for Method {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        Method::ALL
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| {
-                Error::Invalid(format!(
-                    "unknown fill method {s:?} (linear, spline, pca or blend)"
-                ))
-            })
-    }
-}
+named_enum!(Method parse "fill method" {
+    Linear => "linear",
+    Spline => "spline",
+    Pca => "pca",
+    Blend => "blend",
+});
 
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct FillOptions {

@@ -267,13 +267,14 @@ pub enum HardCase {
     Dense,
 }
 
+named_enum!(HardCase parse "hard case" {
+    Limb => "limb",
+    Root => "root",
+    Edges => "edges",
+    Dense => "dense",
+});
+
 impl HardCase {
-    pub const ALL: [HardCase; 4] = [
-        HardCase::Limb,
-        HardCase::Root,
-        HardCase::Edges,
-        HardCase::Dense,
-    ];
     pub const LIMB_FRAMES: usize = 60;
     pub const ROOT_FRAMES: usize = 30;
     pub const EDGE_FRAMES: usize = 30;
@@ -282,35 +283,6 @@ impl HardCase {
     /// (elbow to fingertips), left leg, right leg (knee to toes).
     pub const LIMBS: [[usize; 6]; 2] = [[18, 19, 20, 21, 22, 23], [25, 26, 27, 28, 29, 30]];
     pub const LEGS: [[usize; 4]; 2] = [[2, 3, 4, 5], [7, 8, 9, 10]];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            HardCase::Limb => "limb",
-            HardCase::Root => "root",
-            HardCase::Edges => "edges",
-            HardCase::Dense => "dense",
-        }
-    }
-}
-
-impl fmt::Display for HardCase {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for HardCase {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        HardCase::ALL
-            .into_iter()
-            .find(|c| c.name() == s)
-            .ok_or_else(|| {
-                Error::Invalid(format!(
-                    "unknown hard case {s:?} (limb, root, edges or dense)"
-                ))
-            })
-    }
 }
 
 /// Protocol C: one mask of `case` for a clip of `frames` frames of the 31 CMU joints.
@@ -374,18 +346,16 @@ pub enum Protocol {
     C,
 }
 
-impl Protocol {
-    pub const ALL: [Protocol; 3] = [Protocol::A, Protocol::B, Protocol::C];
-
+named_enum!(
     /// `"A"`, `"B"` or `"C"`; part of the mask seed.
-    pub fn name(self) -> &'static str {
-        match self {
-            Protocol::A => "A",
-            Protocol::B => "B",
-            Protocol::C => "C",
-        }
+    Protocol {
+        A => "A",
+        B => "B",
+        C => "C",
     }
+);
 
+impl Protocol {
     pub fn description(self) -> &'static str {
         match self {
             Protocol::A => "random missing joints (10-frame blocks)",
@@ -412,12 +382,6 @@ impl Protocol {
     /// Whether the protocol only exists for the CMU 31-joint layout.
     pub fn needs_cmu_layout(self) -> bool {
         self == Protocol::C
-    }
-}
-
-impl fmt::Display for Protocol {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
     }
 }
 

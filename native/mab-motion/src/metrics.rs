@@ -182,7 +182,8 @@ pub fn evaluate(
     Ok(sums)
 }
 
-fn median(values: &mut [f64]) -> f64 {
+/// The median of `values` (sorted in place), NaN for none.
+pub(crate) fn median(values: &mut [f64]) -> f64 {
     if values.is_empty() {
         return f64::NAN;
     }

@@ -185,6 +185,24 @@ impl Mask {
     }
 }
 
+/// The points that `mask` observes in some frame, in order, with `positions` and `mask` cut
+/// down to those points (for fills that cannot place a point never seen).
+pub fn seen_points(positions: &Positions, mask: &Mask) -> (Vec<usize>, Positions, Mask) {
+    let frames = positions.frames;
+    let seen: Vec<usize> = (0..positions.points)
+        .filter(|p| (0..frames).any(|f| mask.observed(f, *p)))
+        .collect();
+    let mut sub = Positions::zeros(frames, seen.len());
+    let mut sub_mask = Mask::all_observed(frames, seen.len());
+    for f in 0..frames {
+        for (q, p) in seen.iter().enumerate() {
+            sub.set(f, q, positions.get(f, *p));
+            sub_mask.set(f, q, mask.observed(f, *p));
+        }
+    }
+    (seen, sub, sub_mask)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -836,6 +836,38 @@ mod tests {
         (skel, poses, names, map)
     }
 
+    /// Every joint of `skel` trusted in every one of `frames` frames but those of `hidden`:
+    /// `(joint, frames)`.
+    fn trusted_but(
+        skel: &Skeleton,
+        frames: usize,
+        hidden: &[(usize, std::ops::Range<usize>)],
+    ) -> Mask {
+        let mut trusted = Mask::all_observed(frames, skel.joints.len());
+        for (j, range) in hidden {
+            for f in range.clone() {
+                trusted.set(f, *j, false);
+            }
+        }
+        trusted
+    }
+
+    /// `repair` with the default options.
+    fn repair_default(
+        skel: &Skeleton,
+        poses: &[Pose],
+        trusted: &Mask,
+        map: &JointMap,
+        filler: &mut dyn FnMut(&Positions, &Mask) -> Result<Filled>,
+    ) -> Result<RepairOutcome> {
+        repair(skel, poses, trusted, map, &RepairOptions::default(), filler)
+    }
+
+    /// The spline fill with the default options.
+    fn spline(p: &Positions, m: &Mask) -> Result<Filled> {
+        fill(Method::Spline, p, m, &FillOptions::default())
+    }
+
     #[test]
     fn both_cgspeed_schemes_and_asf_map_every_cmu_joint() {
         let (names, parents) = cmu_model_joints();
@@ -909,25 +941,14 @@ mod tests {
     fn repair_restores_a_masked_arm_and_reports_bones() {
         let (skel, poses, names, map) = walk_02_01();
         let frames = poses.len();
-        let mut trusted = Mask::all_observed(frames, skel.joints.len());
         let lradius = skel.joint_index("lradius").unwrap();
-        for f in 100..130 {
-            trusted.set(f, lradius, false);
-        }
+        let trusted = trusted_but(&skel, frames, &[(lradius, 100..130)]);
         let mut calls = 0;
         let mut filler = |p: &Positions, m: &Mask| {
             calls += 1;
-            fill(Method::Spline, p, m, &FillOptions::default())
+            spline(p, m)
         };
-        let out = repair(
-            &skel,
-            &poses,
-            &trusted,
-            &map,
-            &RepairOptions::default(),
-            &mut filler,
-        )
-        .unwrap();
+        let out = repair_default(&skel, &poses, &trusted, &map, &mut filler).unwrap();
         assert_eq!(calls, 1);
         // Only the masked range changed.
         for f in 0..frames {
@@ -968,28 +989,17 @@ mod tests {
     fn repair_with_hands_out_only_frames_with_hidden_points_in_order() {
         let (skel, poses, _, map) = walk_02_01();
         let frames = poses.len();
-        let mut trusted = Mask::all_observed(frames, skel.joints.len());
         let (lhumerus, rtibia) = (
             skel.joint_index("lhumerus").unwrap(),
             skel.joint_index("rtibia").unwrap(),
         );
-        for f in (0..20).chain(150..190) {
-            trusted.set(f, lhumerus, false);
-        }
-        for f in 170..frames {
-            trusted.set(f, rtibia, false);
-        }
-        let mut filler =
-            |p: &Positions, m: &Mask| fill(Method::Spline, p, m, &FillOptions::default());
-        let whole = repair(
-            &skel,
-            &poses,
-            &trusted,
-            &map,
-            &RepairOptions::default(),
-            &mut filler,
-        )
-        .unwrap();
+        let hidden = [
+            (lhumerus, 0..20),
+            (lhumerus, 150..190),
+            (rtibia, 170..frames),
+        ];
+        let trusted = trusted_but(&skel, frames, &hidden);
+        let whole = repair_default(&skel, &poses, &trusted, &map, &mut spline).unwrap();
         let mut handed = Vec::new();
         let mut merged = poses.clone();
         let report = repair_with(
@@ -998,7 +1008,7 @@ mod tests {
             &trusted,
             &map,
             &RepairOptions::default(),
-            &mut filler,
+            &mut spline,
             &mut |f, pose| {
                 handed.push(f);
                 merged[f] = pose;
@@ -1021,28 +1031,12 @@ mod tests {
         let (skel, clip) = bvh::read_bvh(&d.join("cmu/bvh/08_01_1.bvh")).unwrap();
         let poses = kinematics::poses_from_clip(&skel, &clip).unwrap();
         let map = map_joints(&skel, &names, &parents).unwrap();
-        let trusted = Mask::all_observed(poses.len(), skel.joints.len());
+        let trusted = trusted_but(&skel, poses.len(), &[]);
         let mut filler = |_: &Positions, _: &Mask| -> Result<Filled> { panic!("not called") };
-        let out = repair(
-            &skel,
-            &poses,
-            &trusted,
-            &map,
-            &RepairOptions::default(),
-            &mut filler,
-        )
-        .unwrap();
+        let out = repair_default(&skel, &poses, &trusted, &map, &mut filler).unwrap();
         assert_eq!(out.poses, poses);
-        let short = Mask::all_observed(poses.len() - 1, skel.joints.len());
-        assert!(repair(
-            &skel,
-            &poses,
-            &short,
-            &map,
-            &RepairOptions::default(),
-            &mut filler
-        )
-        .is_err());
+        let short = trusted_but(&skel, poses.len() - 1, &[]);
+        assert!(repair_default(&skel, &poses, &short, &map, &mut filler).is_err());
         // Everything masked: nothing for the filler to go on.
         let none = Mask::from_vec(
             poses.len(),
@@ -1050,15 +1044,7 @@ mod tests {
             vec![false; poses.len() * skel.joints.len()],
         )
         .unwrap();
-        let e = repair(
-            &skel,
-            &poses,
-            &none,
-            &map,
-            &RepairOptions::default(),
-            &mut filler,
-        )
-        .unwrap_err();
+        let e = repair_default(&skel, &poses, &none, &map, &mut filler).unwrap_err();
         assert!(e.to_string().contains("nothing is observed"), "{e}");
     }
 

@@ -29,19 +29,25 @@ pub fn compose_inner_first(axes: &[Axis], angles: &[f64]) -> DQuat {
 /// Panics if the axes are not three distinct ones (callers build them from known channel
 /// layouts).
 pub fn decompose_outer_first(q: DQuat, axes: [Axis; 3]) -> [f64; 3] {
-    use Axis::*;
-    let order = match axes {
-        [X, Y, Z] => EulerRot::XYZ,
-        [X, Z, Y] => EulerRot::XZY,
-        [Y, X, Z] => EulerRot::YXZ,
-        [Y, Z, X] => EulerRot::YZX,
-        [Z, X, Y] => EulerRot::ZXY,
-        [Z, Y, X] => EulerRot::ZYX,
-        _ => panic!("decompose_outer_first needs three distinct axes, got {axes:?}"),
+    let Some(&(_, order)) = TAIT_BRYAN.iter().find(|(a, _)| *a == axes) else {
+        panic!("decompose_outer_first needs three distinct axes, got {axes:?}")
     };
     let (a, b, c) = q.to_euler(order);
     [a, b, c]
 }
+
+/// The six orders of three distinct axes, first listed outermost, with glam's name for each.
+pub(crate) const TAIT_BRYAN: [([Axis; 3], EulerRot); 6] = {
+    use Axis::*;
+    [
+        ([X, Y, Z], EulerRot::XYZ),
+        ([X, Z, Y], EulerRot::XZY),
+        ([Y, X, Z], EulerRot::YXZ),
+        ([Y, Z, X], EulerRot::YZX),
+        ([Z, X, Y], EulerRot::ZXY),
+        ([Z, Y, X], EulerRot::ZYX),
+    ]
+};
 
 #[cfg(test)]
 mod tests {
@@ -61,16 +67,7 @@ mod tests {
 
     #[test]
     fn decompose_round_trips_every_order() {
-        use Axis::*;
-        let orders = [
-            [X, Y, Z],
-            [X, Z, Y],
-            [Y, X, Z],
-            [Y, Z, X],
-            [Z, X, Y],
-            [Z, Y, X],
-        ];
-        for axes in orders {
+        for (axes, _) in TAIT_BRYAN {
             let angles = [0.4, -0.9, 2.0];
             let q = compose_outer_first(&axes, &angles);
             let back = decompose_outer_first(q, axes);

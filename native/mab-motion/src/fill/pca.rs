@@ -173,20 +173,10 @@ impl Model {
 /// ancestors afterwards.
 pub(crate) fn refine(work: &mut Positions, mask: &Mask, opts: &PcaOptions) {
     let (frames, points) = (work.frames, work.points);
-    let seen: Vec<usize> = (0..points)
-        .filter(|p| (0..frames).any(|f| mask.observed(f, *p)))
-        .collect();
-    if seen.len() == points {
+    if (0..points).all(|p| (0..frames).any(|f| mask.observed(f, p))) {
         return refine_seen(work, mask, opts);
     }
-    let mut sub = Positions::zeros(frames, seen.len());
-    let mut sub_mask = Mask::all_observed(frames, seen.len());
-    for f in 0..frames {
-        for (q, p) in seen.iter().enumerate() {
-            sub.set(f, q, work.get(f, *p));
-            sub_mask.set(f, q, mask.observed(f, *p));
-        }
-    }
+    let (seen, mut sub, sub_mask) = crate::positions::seen_points(work, mask);
     refine_seen(&mut sub, &sub_mask, opts);
     for f in 0..frames {
         for (q, p) in seen.iter().enumerate() {

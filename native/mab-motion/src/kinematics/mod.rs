@@ -527,16 +527,8 @@ mod tests {
 
     #[test]
     fn both_tait_bryan_solutions_are_the_same_rotation() {
-        use Axis::*;
         let pi = std::f64::consts::PI;
-        for axes in [
-            [X, Y, Z],
-            [X, Z, Y],
-            [Y, X, Z],
-            [Y, Z, X],
-            [Z, X, Y],
-            [Z, Y, X],
-        ] {
+        for (axes, _) in crate::rotation::TAIT_BRYAN {
             let q = crate::rotation::compose_outer_first(&axes, &[0.3, 1.1, -2.2]);
             let [a, b, c] = decompose_outer_first(q, axes);
             let other = crate::rotation::compose_outer_first(&axes, &[a + pi, pi - b, c + pi]);
