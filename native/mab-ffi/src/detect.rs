@@ -1,11 +1,14 @@
 //! Detecting suspicious ranges: in world positions (mab-motion's detectors), or in a take's
 //! poses (`mab_motion::detect::detect_take`, what `mab repair --detect` runs).
 
-use crate::fill::parents_arg;
+use crate::fill::parents_input;
 use crate::motion::{mab_skeleton, PoseArrays};
-use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Res, Slot, Value};
+use crate::{
+    get, guard, handle, input, item, mab_status, optional_input, options_or_default, product,
+    put_default, some_frames_and_points, zero_one_mask, Fail, Slot,
+};
 use ::mab_motion::detect::{self, DetectOptions, Kind};
-use ::mab_motion::{Mask, Positions};
+use ::mab_motion::Positions;
 use std::ffi::c_char;
 
 /// Kinds of detected range (`mab_range.kind`).
@@ -89,10 +92,7 @@ pub struct mab_ranges {
 /// The default thresholds (every detector on).
 #[no_mangle]
 pub unsafe extern "C" fn mab_detect_options_default(out: *mut mab_detect_options) -> mab_status {
-    guard(std::ptr::null_mut(), 0, || {
-        unsafe { Value::new(out, "out") }?.put(mab_detect_options::default());
-        Ok(())
-    })
+    unsafe { put_default(out) }
 }
 
 /// Finds suspicious ranges in world positions.
@@ -121,19 +121,10 @@ pub unsafe extern "C" fn mab_detect(
 ) -> mab_status {
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
-        if frames == 0 || points == 0 {
-            return Err(Fail::new(
-                mab_status::BadShape,
-                format!("frames ({frames}) and points ({points}) must both be at least 1"),
-            ));
-        }
+        some_frames_and_points(frames, points)?;
         let n3 = product(&[frames, points, 3], "positions")?;
         let n = product(&[frames, points], "mask")?;
-        let o = if options.is_null() {
-            mab_detect_options::default()
-        } else {
-            *unsafe { handle(options, "options") }?
-        };
+        let o: mab_detect_options = unsafe { options_or_default(options) }?;
         let p = unsafe { input(positions, positions_len, n3, "positions") }?;
         let m = unsafe { optional_input(mask, mask_len, n, "mask") }?;
         let mut pos = Positions::from_vec(frames, points, p.iter().map(|v| *v as f64).collect())?;
@@ -147,8 +138,7 @@ pub unsafe extern "C" fn mab_detect(
                 Some(mk)
             }
         };
-        let parents = unsafe { optional_input(parents, parents_len, points, "parents") }?;
-        let parents = match parents_arg(parents, points)? {
+        let parents = match unsafe { parents_input(parents, parents_len, points) }? {
             Some(p) => p,
             None if points == 31 => ::mab_motion::masks::CMU_PARENTS.to_vec(),
             None => {
@@ -240,13 +230,9 @@ pub unsafe extern "C" fn mab_detect_poses(
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
         let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
-        let o = if options.is_null() {
-            mab_detect_options::default()
-        } else {
-            *unsafe { handle(options, "options") }?
-        };
+        let o: mab_detect_options = unsafe { options_or_default(options) }?;
         let poses = unsafe {
-            PoseArrays::checked(
+            PoseArrays::new(
                 skel,
                 rotations,
                 rotations_len,
@@ -255,19 +241,11 @@ pub unsafe extern "C" fn mab_detect_poses(
                 frames,
             )
         }?;
+        poses.check_values()?;
         let joints = skel.joints.len();
-        let keys = unsafe {
-            optional_input(
-                keyed,
-                keyed_len,
-                product(&[frames, joints], "keyed")?,
-                "keyed",
-            )
-        }?;
-        let keys = match keys {
-            None => None,
-            Some(k) => Some(zero_one_mask(k, frames, joints, "keyed value", "joint")?),
-        };
+        let keys = unsafe { optional_input(keyed, keyed_len, [frames, joints], "keyed") }?
+            .map(|k| zero_one_mask(k, frames, joints, "keyed value", "joint"))
+            .transpose()?;
         let found = detect::detect_take(skel, &poses, keys.as_ref(), fps, &detect_options(&o))?;
         let ranges = found
             .iter()
@@ -278,35 +256,6 @@ pub unsafe extern "C" fn mab_detect_poses(
     })
 }
 
-/// A `uint8_t[frames][columns]` array of 0 and 1 as a mask (1 = true); `what` names the
-/// array and `column` its second axis in errors.
-fn zero_one_mask(
-    values: &[u8],
-    frames: usize,
-    columns: usize,
-    what: &str,
-    column: &str,
-) -> Res<Mask> {
-    let mut mask = Mask::all_observed(frames, columns);
-    for (k, v) in values.iter().enumerate() {
-        match v {
-            0 => mask.data[k] = false,
-            1 => {}
-            v => {
-                return Err(Fail::new(
-                    mab_status::InvalidValue,
-                    format!(
-                        "{what} of {column} {} in frame {} is {v}; it must be 0 or 1",
-                        k % columns,
-                        k / columns
-                    ),
-                ))
-            }
-        }
-    }
-    Ok(mask)
-}
-
 /// How many ranges were found.
 #[no_mangle]
 pub unsafe extern "C" fn mab_ranges_count(
@@ -315,11 +264,7 @@ pub unsafe extern "C" fn mab_ranges_count(
     err: *mut c_char,
     err_len: usize,
 ) -> mab_status {
-    guard(err, err_len, || {
-        let r = unsafe { handle(ranges, "ranges") }?;
-        unsafe { Value::new(out, "out") }?.put(r.ranges.len());
-        Ok(())
-    })
+    unsafe { get(ranges, "ranges", out, err, err_len, |r| Ok(r.ranges.len())) }
 }
 
 /// Range `index` (0 ≤ index < count); past the end: `MAB_STATUS_BAD_SHAPE`.
@@ -331,18 +276,11 @@ pub unsafe extern "C" fn mab_ranges_get(
     err: *mut c_char,
     err_len: usize,
 ) -> mab_status {
-    guard(err, err_len, || {
-        let r = unsafe { handle(ranges, "ranges") }?;
-        let o = unsafe { Value::new(out, "out") }?;
-        let v = r.ranges.get(index).ok_or_else(|| {
-            Fail::new(
-                mab_status::BadShape,
-                format!("range {index} does not exist; there are {}", r.ranges.len()),
-            )
-        })?;
-        o.put(*v);
-        Ok(())
-    })
+    unsafe {
+        get(ranges, "ranges", out, err, err_len, |r| {
+            item(&r.ranges, index, "range", mab_status::BadShape).copied()
+        })
+    }
 }
 
 /// Frees detected ranges. NULL is ignored.

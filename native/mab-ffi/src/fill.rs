@@ -2,7 +2,10 @@
 //! gap, the edge policy and an optional confidence per sample.
 
 use crate::model::mab_model;
-use crate::{guard, handle, input, mab_status, optional_input, product, Fail, Out, Res, Value};
+use crate::{
+    guard, input, mab_status, optional_handle, optional_input, options_or_default, positive_fps,
+    product, put_default, some_frames_and_points, Fail, Out, Res, Value,
+};
 use ::mab_core::fill::Filler;
 use ::mab_model::methods::{self, Kind};
 use ::mab_motion::fill::{FillOptions, Filled, Method};
@@ -124,12 +127,7 @@ pub(crate) fn settings(o: &mab_fill_options) -> Res<Settings> {
             ))
         }
     };
-    if !(o.fps.is_finite() && o.fps > 0.0) {
-        return Err(Fail::new(
-            mab_status::InvalidValue,
-            format!("fps must be positive, not {}", o.fps),
-        ));
-    }
+    positive_fps(o.fps)?;
     if method == Kind::Network && o.confidence_passes < 2 {
         return Err(Fail::new(
             mab_status::InvalidValue,
@@ -278,6 +276,19 @@ pub(crate) fn fill_with_spread(
     Ok((main, Some(spread)))
 }
 
+/// An optional `int32_t[points]` parents argument, checked as by [`parents_arg`].
+pub(crate) unsafe fn parents_input(
+    parents: *const i32,
+    parents_len: usize,
+    points: usize,
+) -> Res<Option<Vec<Option<usize>>>> {
+    parents_arg(
+        unsafe { optional_input(parents, parents_len, points, "parents") }?,
+        points,
+    )
+}
+
+/// Parent indices as the ABI takes them (-1 for a root, else another point's index).
 pub(crate) fn parents_arg(
     parents: Option<&[i32]>,
     points: usize,
@@ -378,10 +389,7 @@ pub unsafe extern "C" fn mab_method_at(
 /// NULL `out`: `MAB_STATUS_NULL_ARGUMENT`. Thread-safe.
 #[no_mangle]
 pub unsafe extern "C" fn mab_fill_options_default(out: *mut mab_fill_options) -> mab_status {
-    guard(std::ptr::null_mut(), 0, || {
-        unsafe { Value::new(out, "out") }?.put(mab_fill_options::default());
-        Ok(())
-    })
+    unsafe { put_default(out) }
 }
 
 /// Fills the missing entries of a position array.
@@ -438,25 +446,11 @@ pub unsafe extern "C" fn mab_fill(
     err_len: usize,
 ) -> mab_status {
     guard(err, err_len, || {
-        if frames == 0 || points == 0 {
-            return Err(Fail::new(
-                mab_status::BadShape,
-                format!("frames ({frames}) and points ({points}) must both be at least 1"),
-            ));
-        }
+        some_frames_and_points(frames, points)?;
         let n3 = product(&[frames, points, 3], "positions")?;
         let n = product(&[frames, points], "mask")?;
-        let model = if model.is_null() {
-            None
-        } else {
-            Some(unsafe { handle(model, "model") }?)
-        };
-        let opts = if options.is_null() {
-            mab_fill_options::default()
-        } else {
-            *unsafe { handle(options, "options") }?
-        };
-        let s = settings(&opts)?;
+        let model = unsafe { optional_handle(model, "model") }?;
+        let s = settings(&unsafe { options_or_default(options) }?)?;
         let op = unsafe { Out::new(out_positions, out_positions_len, n3, "out_positions") }?;
         let of = unsafe { Out::new(out_filled, out_filled_len, n, "out_filled") }?;
         let oc = unsafe { Out::optional(out_confidence, out_confidence_len, n, "out_confidence") }?;
@@ -465,13 +459,12 @@ pub unsafe extern "C" fn mab_fill(
             let mask = unsafe { input(mask, mask_len, n, "mask") }?;
             observed_arrays(positions, mask, frames, points)?
         };
-        let parents = unsafe { optional_input(parents, parents_len, points, "parents") }?;
-        let parents = parents_arg(parents, points)?;
+        let parents = unsafe { parents_input(parents, parents_len, points) }?;
         let (filled, spread) =
-            fill_with_spread(model, &s, &p, &m, parents.as_deref(), oc.is_some())?;
+            fill_with_spread(model, &s, &p, &m, parents.as_deref(), oc.wanted())?;
         op.write(filled.positions.data.iter().map(|v| *v as f32));
         of.write(filled.filled.data.iter().map(|f| *f as u8));
-        if let (Some(oc), Some(spread)) = (oc, spread) {
+        if let Some(spread) = spread {
             let scale = if s.method == Kind::Network {
                 MAB_NETWORK_CONFIDENCE_SCALE_M
             } else {

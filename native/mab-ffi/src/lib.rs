@@ -238,19 +238,49 @@ pub(crate) fn product(dims: &[usize], what: &str) -> Res<usize> {
         })
 }
 
-fn check_pointer<T>(p: *const T, len: usize, expected: usize, name: &str) -> Res<()> {
+/// How many elements an array argument must have: a count, or the dimensions of its shape
+/// (`[frames, joints, 4]`), multiplied without overflow.
+pub(crate) trait Count {
+    fn count(self, name: &str) -> Res<usize>;
+}
+
+impl Count for usize {
+    fn count(self, _: &str) -> Res<usize> {
+        Ok(self)
+    }
+}
+
+impl<const N: usize> Count for [usize; N] {
+    fn count(self, name: &str) -> Res<usize> {
+        product(&self, name)
+    }
+}
+
+/// `MAB_STATUS_NULL_ARGUMENT` naming `name` when `p` is NULL.
+fn non_null<T>(p: *const T, name: &str) -> Res<()> {
     if p.is_null() {
         return Err(Fail::new(
             mab_status::NullArgument,
             format!("{name} is NULL"),
         ));
     }
+    Ok(())
+}
+
+/// `MAB_STATUS_INVALID_VALUE` when `p` is not aligned for `T`; `what` is what it points to.
+fn aligned<T>(p: *const T, name: &str, what: &str) -> Res<()> {
     if !p.is_aligned() {
         return Err(Fail::new(
             mab_status::InvalidValue,
-            format!("{name} is not aligned for its element type"),
+            format!("{name} is not aligned for its {what}"),
         ));
     }
+    Ok(())
+}
+
+fn check_pointer<T>(p: *const T, len: usize, expected: usize, name: &str) -> Res<()> {
+    non_null(p, name)?;
+    aligned(p, name, "element type")?;
     if len != expected {
         return Err(Fail::new(
             mab_status::BadShape,
@@ -264,54 +294,62 @@ fn check_pointer<T>(p: *const T, len: usize, expected: usize, name: &str) -> Res
 pub(crate) unsafe fn input<'a, T>(
     p: *const T,
     len: usize,
-    expected: usize,
+    expected: impl Count,
     name: &str,
 ) -> Res<&'a [T]> {
-    check_pointer(p, len, expected, name)?;
+    check_pointer(p, len, expected.count(name)?, name)?;
     // SAFETY: non-NULL, aligned, and the caller promises `len` readable elements.
     Ok(unsafe { std::slice::from_raw_parts(p, len) })
 }
 
-/// An optional input array: NULL gives `None`, otherwise as [`input`].
+/// An optional input array: NULL gives `None`, otherwise as [`input`]. The expected length is
+/// worked out (and can fail) either way.
 pub(crate) unsafe fn optional_input<'a, T>(
     p: *const T,
     len: usize,
-    expected: usize,
+    expected: impl Count,
     name: &str,
 ) -> Res<Option<&'a [T]>> {
+    let expected = expected.count(name)?;
     if p.is_null() {
         return Ok(None);
     }
     unsafe { input(p, len, expected, name) }.map(Some)
 }
 
-/// An output array, checked now and written later by [`Out::write`].
+/// An output array, checked now and written later by [`Out::write`]. Made by
+/// [`Out::optional`] from a NULL pointer it is not wanted, and writing it does nothing.
 pub(crate) struct Out<T> {
     p: *mut T,
     len: usize,
 }
 
 impl<T: Copy> Out<T> {
-    pub unsafe fn new(p: *mut T, len: usize, expected: usize, name: &str) -> Res<Out<T>> {
-        check_pointer(p as *const T, len, expected, name)?;
+    pub unsafe fn new(p: *mut T, len: usize, expected: impl Count, name: &str) -> Res<Out<T>> {
+        check_pointer(p as *const T, len, expected.count(name)?, name)?;
         Ok(Out { p, len })
     }
 
-    /// NULL is allowed and means "not wanted".
-    pub unsafe fn optional(
-        p: *mut T,
-        len: usize,
-        expected: usize,
-        name: &str,
-    ) -> Res<Option<Out<T>>> {
+    /// NULL is allowed and means "not wanted"; the expected length is worked out either way.
+    pub unsafe fn optional(p: *mut T, len: usize, expected: impl Count, name: &str) -> Res<Out<T>> {
+        let expected = expected.count(name)?;
         if p.is_null() {
-            return Ok(None);
+            return Ok(Out { p, len: 0 });
         }
-        unsafe { Out::new(p, len, expected, name) }.map(Some)
+        unsafe { Out::new(p, len, expected, name) }
     }
 
-    /// Writes `values` (exactly the checked length; anything else is a library bug).
+    /// Whether the caller asked for this output.
+    pub fn wanted(&self) -> bool {
+        !self.p.is_null()
+    }
+
+    /// Writes `values` (exactly the checked length; anything else is a library bug), or
+    /// nothing when the output is not wanted.
     pub fn write(self, values: impl IntoIterator<Item = T>) {
+        if !self.wanted() {
+            return;
+        }
         // SAFETY: checked in `new`; inputs were copied out before any output is written.
         let out = unsafe { std::slice::from_raw_parts_mut(self.p, self.len) };
         let mut n = 0;
@@ -325,23 +363,28 @@ impl<T: Copy> Out<T> {
 
 /// A handle argument.
 pub(crate) unsafe fn handle<'a, T>(p: *const T, name: &str) -> Res<&'a T> {
-    if p.is_null() {
-        return Err(Fail::new(
-            mab_status::NullArgument,
-            format!("{name} is NULL"),
-        ));
-    }
+    non_null(p, name)?;
     // SAFETY: a non-NULL handle the library gave out and the caller has not freed.
     Ok(unsafe { &*p })
 }
 
-pub(crate) unsafe fn handle_mut<'a, T>(p: *mut T, name: &str) -> Res<&'a mut T> {
+/// An optional handle argument: NULL gives `None`.
+pub(crate) unsafe fn optional_handle<'a, T>(p: *const T, name: &str) -> Res<Option<&'a T>> {
     if p.is_null() {
-        return Err(Fail::new(
-            mab_status::NullArgument,
-            format!("{name} is NULL"),
-        ));
+        return Ok(None);
     }
+    unsafe { handle(p, name) }.map(Some)
+}
+
+/// An options argument (named `options`): NULL gives the defaults, otherwise a copy.
+pub(crate) unsafe fn options_or_default<T: Copy + Default>(p: *const T) -> Res<T> {
+    Ok(unsafe { optional_handle(p, "options") }?
+        .copied()
+        .unwrap_or_default())
+}
+
+pub(crate) unsafe fn handle_mut<'a, T>(p: *mut T, name: &str) -> Res<&'a mut T> {
+    non_null(p, name)?;
     // SAFETY: as `handle`; the caller uses a mutable handle from one thread at a time.
     Ok(unsafe { &mut *p })
 }
@@ -351,12 +394,7 @@ pub(crate) struct Slot<T>(*mut *mut T);
 
 impl<T> Slot<T> {
     pub unsafe fn new(p: *mut *mut T, name: &str) -> Res<Slot<T>> {
-        if p.is_null() {
-            return Err(Fail::new(
-                mab_status::NullArgument,
-                format!("{name} is NULL"),
-            ));
-        }
+        non_null(p, name)?;
         Ok(Slot(p))
     }
 
@@ -371,25 +409,66 @@ pub(crate) struct Value<T>(*mut T);
 
 impl<T> Value<T> {
     pub unsafe fn new(p: *mut T, name: &str) -> Res<Value<T>> {
-        if p.is_null() {
-            return Err(Fail::new(
-                mab_status::NullArgument,
-                format!("{name} is NULL"),
-            ));
-        }
-        if !p.is_aligned() {
-            return Err(Fail::new(
-                mab_status::InvalidValue,
-                format!("{name} is not aligned for its type"),
-            ));
-        }
+        non_null(p, name)?;
+        aligned(p, name, "type")?;
         Ok(Value(p))
+    }
+
+    /// NULL is allowed and means "not wanted".
+    pub unsafe fn optional(p: *mut T, name: &str) -> Res<Option<Value<T>>> {
+        if p.is_null() {
+            return Ok(None);
+        }
+        unsafe { Value::new(p, name) }.map(Some)
     }
 
     pub fn put(self, value: T) {
         // SAFETY: checked non-NULL and aligned.
         unsafe { self.0.write(value) };
     }
+}
+
+/// The body of every `mab_*_options_default`: the defaults into `*out` (NULL:
+/// `MAB_STATUS_NULL_ARGUMENT`); there is no message buffer.
+pub(crate) unsafe fn put_default<T: Default>(out: *mut T) -> mab_status {
+    guard(std::ptr::null_mut(), 0, || {
+        unsafe { Value::new(out, "out") }?.put(T::default());
+        Ok(())
+    })
+}
+
+/// The body of a getter that reads a handle and writes one value: `value(handle)` into
+/// `*out`, the handle checked first (named `name`), then `out`.
+pub(crate) unsafe fn get<H, T>(
+    h: *const H,
+    name: &str,
+    out: *mut T,
+    err: *mut c_char,
+    err_len: usize,
+    value: impl FnOnce(&H) -> Res<T>,
+) -> mab_status {
+    guard(err, err_len, || {
+        let h = unsafe { handle(h, name) }?;
+        let out = unsafe { Value::new(out, "out") }?;
+        out.put(value(h)?);
+        Ok(())
+    })
+}
+
+/// Entry `index` of a handle's list; past the end: `status`, the message naming `what` (e.g.
+/// "joint 40 does not exist; there are 31").
+pub(crate) fn item<'a, T>(
+    items: &'a [T],
+    index: usize,
+    what: &str,
+    status: mab_status,
+) -> Res<&'a T> {
+    items.get(index).ok_or_else(|| {
+        Fail::new(
+            status,
+            format!("{what} {index} does not exist; there are {}", items.len()),
+        )
+    })
 }
 
 /// Drops a handle the library gave out; NULL is ignored, a panic in a destructor is swallowed
@@ -403,12 +482,7 @@ pub(crate) unsafe fn free_handle<T>(p: *mut T) {
 
 /// A NUL-terminated UTF-8 string argument.
 pub(crate) unsafe fn text<'a>(p: *const c_char, name: &str) -> Res<&'a str> {
-    if p.is_null() {
-        return Err(Fail::new(
-            mab_status::NullArgument,
-            format!("{name} is NULL"),
-        ));
-    }
+    non_null(p, name)?;
     // SAFETY: the caller promises a NUL-terminated string.
     unsafe { CStr::from_ptr(p) }.to_str().map_err(|e| {
         Fail::new(
@@ -416,6 +490,83 @@ pub(crate) unsafe fn text<'a>(p: *const c_char, name: &str) -> Res<&'a str> {
             format!("{name} is not UTF-8: {e}"),
         )
     })
+}
+
+/// An optional string argument: NULL gives `None`, otherwise as [`text`].
+pub(crate) unsafe fn optional_text<'a>(p: *const c_char, name: &str) -> Res<Option<&'a str>> {
+    if p.is_null() {
+        return Ok(None);
+    }
+    unsafe { text(p, name) }.map(Some)
+}
+
+/// `count` strings (an array of `count` NUL-terminated UTF-8 strings named `name`), copied.
+pub(crate) unsafe fn texts(p: *const *const c_char, count: usize, name: &str) -> Res<Vec<String>> {
+    let ptrs = unsafe { input(p, count, count, name) }?;
+    let mut owned = Vec::with_capacity(count);
+    for (i, p) in ptrs.iter().enumerate() {
+        owned.push(unsafe { text(*p, &format!("{name}[{i}]")) }?.to_string());
+    }
+    Ok(owned)
+}
+
+/// A `uint8_t[frames][columns]` array of 0 and 1 as a mask (1 = true); `what` names the
+/// array and `column` its second axis in errors.
+pub(crate) fn zero_one_mask(
+    values: &[u8],
+    frames: usize,
+    columns: usize,
+    what: &str,
+    column: &str,
+) -> Res<::mab_motion::Mask> {
+    let mut mask = ::mab_motion::Mask::all_observed(frames, columns);
+    for (k, v) in values.iter().enumerate() {
+        match v {
+            0 => mask.data[k] = false,
+            1 => {}
+            v => {
+                return Err(Fail::new(
+                    mab_status::InvalidValue,
+                    format!(
+                        "{what} of {column} {} in frame {} is {v}; it must be 0 or 1",
+                        k % columns,
+                        k / columns
+                    ),
+                ))
+            }
+        }
+    }
+    Ok(mask)
+}
+
+/// `MAB_STATUS_BAD_SHAPE` unless there is at least one frame.
+pub(crate) fn some_frames(frames: usize) -> Res<()> {
+    if frames == 0 {
+        return Err(Fail::new(mab_status::BadShape, "frames must be at least 1"));
+    }
+    Ok(())
+}
+
+/// `MAB_STATUS_BAD_SHAPE` unless there is at least one frame and one point.
+pub(crate) fn some_frames_and_points(frames: usize, points: usize) -> Res<()> {
+    if frames == 0 || points == 0 {
+        return Err(Fail::new(
+            mab_status::BadShape,
+            format!("frames ({frames}) and points ({points}) must both be at least 1"),
+        ));
+    }
+    Ok(())
+}
+
+/// `MAB_STATUS_INVALID_VALUE` unless `fps` is finite and positive.
+pub(crate) fn positive_fps(fps: f64) -> Res<()> {
+    if !(fps.is_finite() && fps > 0.0) {
+        return Err(Fail::new(
+            mab_status::InvalidValue,
+            format!("fps must be positive, not {fps}"),
+        ));
+    }
+    Ok(())
 }
 
 /// The string-output convention: `buf == NULL && buf_len == 0` asks for the length only;
@@ -428,11 +579,7 @@ pub(crate) unsafe fn put_string(
     out_len: *mut usize,
     name: &str,
 ) -> Res<()> {
-    let out_len = if out_len.is_null() {
-        None
-    } else {
-        Some(unsafe { Value::new(out_len, "out_len") }?)
-    };
+    let out_len = unsafe { Value::optional(out_len, "out_len") }?;
     if buf.is_null() {
         if buf_len != 0 {
             return Err(Fail::new(
@@ -440,28 +587,27 @@ pub(crate) unsafe fn put_string(
                 format!("{name}: buf is NULL but buf_len is {buf_len}"),
             ));
         }
-        if let Some(o) = out_len {
-            o.put(value.len());
-            return Ok(());
+        if out_len.is_none() {
+            return Err(Fail::new(
+                mab_status::NullArgument,
+                format!("{name}: buf and out_len are both NULL"),
+            ));
         }
-        return Err(Fail::new(
-            mab_status::NullArgument,
-            format!("{name}: buf and out_len are both NULL"),
-        ));
-    }
-    if value.len() + 1 > buf_len {
-        return Err(Fail::new(
-            mab_status::BufferTooSmall,
-            format!(
-                "{name} needs {} bytes (with the NUL); the buffer has {buf_len}",
-                value.len() + 1
-            ),
-        ));
-    }
-    // SAFETY: the caller promises `buf_len` bytes; we write `value.len() + 1`.
-    unsafe {
-        std::ptr::copy_nonoverlapping(value.as_ptr(), buf as *mut u8, value.len());
-        *buf.add(value.len()) = 0;
+    } else {
+        if value.len() + 1 > buf_len {
+            return Err(Fail::new(
+                mab_status::BufferTooSmall,
+                format!(
+                    "{name} needs {} bytes (with the NUL); the buffer has {buf_len}",
+                    value.len() + 1
+                ),
+            ));
+        }
+        // SAFETY: the caller promises `buf_len` bytes; we write `value.len() + 1`.
+        unsafe {
+            std::ptr::copy_nonoverlapping(value.as_ptr(), buf as *mut u8, value.len());
+            *buf.add(value.len()) = 0;
+        }
     }
     if let Some(o) = out_len {
         o.put(value.len());

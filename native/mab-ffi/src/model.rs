@@ -1,7 +1,8 @@
 //! Model handles: the embedded default, a file, a byte buffer; description and saving; the
 //! thread count.
 
-use crate::{guard, handle, input, mab_status, put_string, text, Fail, Out, Res, Slot, Value};
+use crate::motion::parent_index;
+use crate::{get, guard, handle, input, mab_status, put_string, text, Fail, Out, Res, Slot};
 use ::mab_model::infer::LoadedModel;
 use ::mab_model::modelfile::{self, ModelFile};
 use candle_nn::VarMap;
@@ -73,13 +74,23 @@ pub(crate) fn set_threads(threads: usize) -> Res<()> {
     Ok(())
 }
 
-pub(crate) fn from_parts(
-    file: ModelFile,
-    mab: ::mab_model::network::Mab,
-    vars: VarMap,
-) -> Res<mab_model> {
+/// What loading or training a model gives: its file record, network and weights.
+pub(crate) type Parts = (ModelFile, ::mab_model::network::Mab, VarMap);
+
+pub(crate) fn from_parts((file, mab, vars): Parts) -> Res<mab_model> {
     let loaded = Arc::new(LoadedModel::from_parts(file.clone(), mab)?);
     Ok(mab_model { file, vars, loaded })
+}
+
+/// The end of every call that loads a model: the thread count is fixed from now on, then
+/// `load` runs and its model goes into `slot`.
+fn load_into(
+    slot: Slot<mab_model>,
+    load: impl FnOnce() -> ::mab_model::error::Result<Parts>,
+) -> Res<()> {
+    note_model_use();
+    slot.put(from_parts(load()?)?);
+    Ok(())
 }
 
 /// Loads the model embedded in the library. This build may embed none: then the call returns
@@ -102,10 +113,7 @@ pub unsafe extern "C" fn mab_model_load_default(
                  a model file at build time); load a model file or use a classical method",
             )
         })?;
-        note_model_use();
-        let (file, mab, vars) = modelfile::load_bytes(bytes)?;
-        slot.put(from_parts(file, mab, vars)?);
-        Ok(())
+        load_into(slot, || modelfile::load_bytes(bytes))
     })
 }
 
@@ -123,10 +131,7 @@ pub unsafe extern "C" fn mab_model_load_file(
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
         let path = unsafe { text(path, "path") }?;
-        note_model_use();
-        let (file, mab, vars) = modelfile::load(path)?;
-        slot.put(from_parts(file, mab, vars)?);
-        Ok(())
+        load_into(slot, || modelfile::load(path))
     })
 }
 
@@ -143,10 +148,7 @@ pub unsafe extern "C" fn mab_model_load_bytes(
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
         let bytes = unsafe { input(bytes, len, len, "bytes") }?;
-        note_model_use();
-        let (file, mab, vars) = modelfile::load_bytes(bytes)?;
-        slot.put(from_parts(file, mab, vars)?);
-        Ok(())
+        load_into(slot, || modelfile::load_bytes(bytes))
     })
 }
 
@@ -164,18 +166,16 @@ pub unsafe extern "C" fn mab_model_get_info(
     err: *mut c_char,
     err_len: usize,
 ) -> mab_status {
-    guard(err, err_len, || {
-        let m = unsafe { handle(model, "model") }?;
-        let o = unsafe { Value::new(out, "out") }?;
-        let parameters = m.vars.all_vars().iter().map(|v| v.elem_count()).sum();
-        o.put(mab_model_info {
-            joints: m.file.joints.len(),
-            window: m.file.config.window,
-            fps: m.file.config.fps as f64,
-            parameters,
-        });
-        Ok(())
-    })
+    unsafe {
+        get(model, "model", out, err, err_len, |m| {
+            Ok(mab_model_info {
+                joints: m.file.joints.len(),
+                window: m.file.config.window,
+                fps: m.file.config.fps as f64,
+                parameters: m.vars.all_vars().iter().map(|v| v.elem_count()).sum(),
+            })
+        })
+    }
 }
 
 /// Copies the name of model joint `index` into `buf` (string convention of
@@ -228,7 +228,7 @@ pub unsafe extern "C" fn mab_model_parents(
     guard(err, err_len, || {
         let m = unsafe { handle(model, "model") }?;
         let o = unsafe { Out::new(parents, parents_len, m.file.parents.len(), "parents") }?;
-        o.write(m.file.parents.iter().map(|p| p.map_or(-1, |p| p as i32)));
+        o.write(m.file.parents.iter().map(|p| parent_index(*p)));
         Ok(())
     })
 }

@@ -7,7 +7,8 @@
 
 use crate::mab_status;
 use crate::{
-    guard, handle, input, optional_input, product, put_string, text, Fail, Out, Res, Slot, Value,
+    get, guard, handle, input, item, optional_input, optional_text, put_string, some_frames, text,
+    texts, Fail, Out, Res, Slot, Value,
 };
 use ::mab_motion::kinematics::{self, Forward, Pose, PoseSource};
 use ::mab_motion::skeleton::{Axis, Channel, Joint, Skeleton, SourceFormat};
@@ -72,6 +73,11 @@ pub(crate) fn quat(wxyz: &[f32], what: impl Fn() -> String) -> Res<DQuat> {
         ));
     }
     Ok(q / n)
+}
+
+/// A parent index as the ABI writes it: -1 for a root.
+pub(crate) fn parent_index(parent: Option<usize>) -> i32 {
+    parent.map_or(-1, |p| p as i32)
 }
 
 fn vec3(v: &[f32]) -> DVec3 {
@@ -204,10 +210,9 @@ pub(crate) struct PoseArrays<'a> {
 }
 
 impl<'a> PoseArrays<'a> {
-    /// The arrays behind `rotations` and `translations`, checked: their lengths for `frames`
-    /// frames of `skel`, finite translations, and a rotation in every entry (each frame is
-    /// converted once now, so that a bad value fails before any work, naming its frame).
-    pub unsafe fn checked(
+    /// The arrays behind `rotations` and `translations`, their lengths checked for `frames`
+    /// (at least 1) frames of `skel`; the values are checked by [`PoseArrays::check_values`].
+    pub unsafe fn new(
         skel: &'a Skeleton,
         rotations: *const f32,
         rotations_len: usize,
@@ -215,37 +220,29 @@ impl<'a> PoseArrays<'a> {
         translations_len: usize,
         frames: usize,
     ) -> Res<PoseArrays<'a>> {
-        if frames == 0 {
-            return Err(Fail::new(mab_status::BadShape, "frames must be at least 1"));
-        }
+        some_frames(frames)?;
         let joints = skel.joints.len();
-        let rotations = unsafe {
-            input(
-                rotations,
-                rotations_len,
-                product(&[frames, joints, 4], "rotations")?,
-                "rotations",
-            )
-        }?;
-        let translations = unsafe {
-            input(
-                translations,
-                translations_len,
-                product(&[frames, 3], "translations")?,
-                "translations",
-            )
-        }?;
-        finite(translations, "translations")?;
-        let mut pose = Pose::rest(skel);
-        for f in 0..frames {
-            pose_from_arrays_into(skel, rotations, translations, f, &mut pose)?;
-        }
+        let rotations =
+            unsafe { input(rotations, rotations_len, [frames, joints, 4], "rotations") }?;
+        let translations =
+            unsafe { input(translations, translations_len, [frames, 3], "translations") }?;
         Ok(PoseArrays {
             skel,
             rotations,
             translations,
             frames,
         })
+    }
+
+    /// Finite translations and a rotation in every entry: each frame is converted once now, so
+    /// that a bad value fails before any work, naming its frame.
+    pub fn check_values(&self) -> Res<()> {
+        finite(self.translations, "translations")?;
+        let mut pose = Pose::rest(self.skel);
+        for f in 0..self.frames {
+            pose_from_arrays_into(self.skel, self.rotations, self.translations, f, &mut pose)?;
+        }
+        Ok(())
     }
 }
 
@@ -324,24 +321,19 @@ pub unsafe extern "C" fn mab_skeleton_new(
 ) -> mab_status {
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
-        let name_ptrs = unsafe { input(names, joints, joints, "names") }?;
-        let mut owned = Vec::with_capacity(joints);
-        for (i, p) in name_ptrs.iter().enumerate() {
-            owned.push(unsafe { text(*p, &format!("names[{i}]")) }?.to_string());
-        }
+        let names = unsafe { texts(names, joints, "names") }?;
         let parents = unsafe { input(parents, parents_len, joints, "parents") }?;
-        let expected = product(&[joints, 3], "offsets")?;
-        let offsets = unsafe { input(offsets, offsets_len, expected, "offsets") }?;
+        let offsets = unsafe { input(offsets, offsets_len, [joints, 3], "offsets") }?;
         let rest = unsafe {
             optional_input(
                 rest_orientations,
                 rest_orientations_len,
-                product(&[joints, 4], "rest_orientations")?,
+                [joints, 4],
                 "rest_orientations",
             )
         }?;
-        let ends = unsafe { optional_input(ends, ends_len, expected, "ends") }?;
-        let skel = build_skeleton(&owned, parents, offsets, rest, ends)?;
+        let ends = unsafe { optional_input(ends, ends_len, [joints, 3], "ends") }?;
+        let skel = build_skeleton(&names, parents, offsets, rest, ends)?;
         slot.put(mab_skeleton { skel });
         Ok(())
     })
@@ -366,16 +358,8 @@ pub unsafe extern "C" fn mab_skeleton_counts(
 ) -> mab_status {
     guard(err, err_len, || {
         let s = unsafe { handle(skeleton, "skeleton") }?;
-        let j = if joints.is_null() {
-            None
-        } else {
-            Some(unsafe { Value::new(joints, "joints") }?)
-        };
-        let p = if points.is_null() {
-            None
-        } else {
-            Some(unsafe { Value::new(points, "points") }?)
-        };
+        let j = unsafe { Value::optional(joints, "joints") }?;
+        let p = unsafe { Value::optional(points, "points") }?;
         if let Some(j) = j {
             j.put(s.skel.joints.len());
         }
@@ -384,13 +368,6 @@ pub unsafe extern "C" fn mab_skeleton_counts(
         }
         Ok(())
     })
-}
-
-fn index_error(what: &str, index: usize, count: usize) -> Fail {
-    Fail::new(
-        mab_status::UnknownJoint,
-        format!("{what} {index} does not exist; there are {count}"),
-    )
 }
 
 /// Copies joint `index`'s name into `buf` (string convention: `buf == NULL && buf_len == 0`
@@ -410,11 +387,7 @@ pub unsafe extern "C" fn mab_skeleton_joint_name(
 ) -> mab_status {
     guard(err, err_len, || {
         let s = unsafe { handle(skeleton, "skeleton") }?;
-        let j = s
-            .skel
-            .joints
-            .get(index)
-            .ok_or_else(|| index_error("joint", index, s.skel.joints.len()))?;
+        let j = item(&s.skel.joints, index, "joint", mab_status::UnknownJoint)?;
         unsafe { put_string(&j.name, buf, buf_len, out_len, "the joint name") }
     })
 }
@@ -436,9 +409,7 @@ pub unsafe extern "C" fn mab_skeleton_point_name(
     guard(err, err_len, || {
         let s = unsafe { handle(skeleton, "skeleton") }?;
         let points = s.skel.points();
-        let p = points
-            .get(index)
-            .ok_or_else(|| index_error("point", index, points.len()))?;
+        let p = item(&points, index, "point", mab_status::UnknownJoint)?;
         unsafe { put_string(&p.name, buf, buf_len, out_len, "the point name") }
     })
 }
@@ -468,17 +439,8 @@ pub unsafe extern "C" fn mab_skeleton_parents(
                 "point_parents",
             )
         }?;
-        if let Some(a) = a {
-            a.write(
-                s.skel
-                    .joints
-                    .iter()
-                    .map(|j| j.parent.map_or(-1, |p| p as i32)),
-            );
-        }
-        if let Some(b) = b {
-            b.write(points.iter().map(|p| p.parent.map_or(-1, |p| p as i32)));
-        }
+        a.write(s.skel.joints.iter().map(|j| parent_index(j.parent)));
+        b.write(points.iter().map(|p| parent_index(p.parent)));
         Ok(())
     })
 }
@@ -513,27 +475,18 @@ pub unsafe extern "C" fn mab_skeleton_rest(
         }?;
         let e = unsafe { Out::optional(ends, ends_len, 3 * n, "ends") }?;
         let joints = &s.skel.joints;
-        if let Some(o) = o {
-            o.write(
-                joints
-                    .iter()
-                    .flat_map(|j| (j.offset * m).to_array().map(|v| v as f32)),
-            );
-        }
-        if let Some(r) = r {
-            r.write(
-                joints
-                    .iter()
-                    .flat_map(|j| [j.axis.w, j.axis.x, j.axis.y, j.axis.z].map(|v| v as f32)),
-            );
-        }
-        if let Some(e) = e {
-            e.write(joints.iter().flat_map(|j| {
-                (j.end.unwrap_or(DVec3::ZERO) * m)
-                    .to_array()
-                    .map(|v| v as f32)
-            }));
-        }
+        let metres = |v: DVec3| (v * m).to_array().map(|v| v as f32);
+        o.write(joints.iter().flat_map(|j| metres(j.offset)));
+        r.write(
+            joints
+                .iter()
+                .flat_map(|j| [j.axis.w, j.axis.x, j.axis.y, j.axis.z].map(|v| v as f32)),
+        );
+        e.write(
+            joints
+                .iter()
+                .flat_map(|j| metres(j.end.unwrap_or(DVec3::ZERO))),
+        );
         Ok(())
     })
 }
@@ -555,11 +508,7 @@ pub unsafe extern "C" fn mab_motion_read(
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
         let path = unsafe { text(path, "path") }?;
-        let asf = if asf_path.is_null() {
-            None
-        } else {
-            Some(unsafe { text(asf_path, "asf_path") }?)
-        };
+        let asf = unsafe { optional_text(asf_path, "asf_path") }?;
         let (skel, clip) = ::mab_motion::io::read_motion(Path::new(path), asf.map(Path::new))?;
         let poses = kinematics::poses_from_clip(&skel, &clip)?;
         slot.put(mab_motion {
@@ -585,17 +534,16 @@ pub unsafe extern "C" fn mab_motion_get_info(
     err: *mut c_char,
     err_len: usize,
 ) -> mab_status {
-    guard(err, err_len, || {
-        let m = unsafe { handle(motion, "motion") }?;
-        let o = unsafe { Value::new(out, "out") }?;
-        o.put(mab_motion_info {
-            frames: m.poses.len(),
-            joints: m.skel.joints.len(),
-            points: m.skel.points().len(),
-            fps: m.fps,
-        });
-        Ok(())
-    })
+    unsafe {
+        get(motion, "motion", out, err, err_len, |m| {
+            Ok(mab_motion_info {
+                frames: m.poses.len(),
+                joints: m.skel.joints.len(),
+                points: m.skel.points().len(),
+                fps: m.fps,
+            })
+        })
+    }
 }
 
 /// A new handle to a copy of the motion's skeleton (the caller frees it with
@@ -634,30 +582,14 @@ pub unsafe extern "C" fn mab_motion_pose_arrays(
 ) -> mab_status {
     guard(err, err_len, || {
         let m = unsafe { handle(motion, "motion") }?;
-        let frames = m.poses.len();
-        let r = unsafe {
-            Out::optional(
-                rotations,
-                rotations_len,
-                product(&[frames, m.skel.joints.len(), 4], "rotations")?,
-                "rotations",
-            )
-        }?;
-        let t = unsafe {
-            Out::optional(
-                translations,
-                translations_len,
-                product(&[frames, 3], "translations")?,
-                "translations",
-            )
-        }?;
+        let (frames, joints) = (m.poses.len(), m.skel.joints.len());
+        let r =
+            unsafe { Out::optional(rotations, rotations_len, [frames, joints, 4], "rotations") }?;
+        let t =
+            unsafe { Out::optional(translations, translations_len, [frames, 3], "translations") }?;
         let (rv, tv) = arrays_from_poses(&m.skel, &m.poses);
-        if let Some(r) = r {
-            r.write(rv);
-        }
-        if let Some(t) = t {
-            t.write(tv);
-        }
+        r.write(rv);
+        t.write(tv);
         Ok(())
     })
 }
@@ -679,7 +611,7 @@ pub unsafe extern "C" fn mab_motion_positions(
             Out::new(
                 positions,
                 positions_len,
-                product(&[m.poses.len(), points, 3], "positions")?,
+                [m.poses.len(), points, 3],
                 "positions",
             )
         }?;
@@ -719,7 +651,7 @@ pub unsafe extern "C" fn mab_skeleton_positions(
     guard(err, err_len, || {
         let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
         let poses = unsafe {
-            PoseArrays::checked(
+            PoseArrays::new(
                 skel,
                 rotations,
                 rotations_len,
@@ -728,12 +660,13 @@ pub unsafe extern "C" fn mab_skeleton_positions(
                 frames,
             )
         }?;
+        poses.check_values()?;
         let mut fk = Forward::new(skel)?;
         let out = unsafe {
             Out::new(
                 out_positions,
                 out_positions_len,
-                product(&[frames, fk.points(), 3], "out_positions")?,
+                [frames, fk.points(), 3],
                 "out_positions",
             )
         }?;

@@ -3,10 +3,10 @@
 
 use crate::fill::{filler, mab_fill_options, settings};
 use crate::model::mab_model;
-use crate::motion::{mab_skeleton, pose_from_arrays_into, push_pose_arrays, PoseArrays};
+use crate::motion::{mab_skeleton, push_pose_arrays, PoseArrays};
 use crate::{
-    guard, handle, input, mab_status, optional_input, product, put_string, Fail, Out, Res, Slot,
-    Value,
+    get, guard, handle, input, item, mab_status, optional_handle, optional_input,
+    options_or_default, put_default, put_string, zero_one_mask, Fail, Out, Res, Slot,
 };
 use ::mab_core::repair::{builtin_map, filler_joints, Repair};
 use ::mab_motion::kinematics::{Pose, PoseSource};
@@ -88,10 +88,7 @@ pub struct mab_repair_result {
 /// The default options: spline fill, no gap limit, edges filled, 120 fps, descendants masked.
 #[no_mangle]
 pub unsafe extern "C" fn mab_repair_options_default(out: *mut mab_repair_options) -> mab_status {
-    guard(std::ptr::null_mut(), 0, || {
-        unsafe { Value::new(out, "out") }?.put(mab_repair_options::default());
-        Ok(())
-    })
+    unsafe { put_default(out) }
 }
 
 /// Repairs the masked ranges of a motion.
@@ -137,67 +134,24 @@ pub unsafe extern "C" fn mab_repair(
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
         let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
-        let model = if model.is_null() {
-            None
-        } else {
-            Some(unsafe { handle(model, "model") }?)
-        };
-        let opts = if options.is_null() {
-            mab_repair_options::default()
-        } else {
-            *unsafe { handle(options, "options") }?
-        };
+        let model = unsafe { optional_handle(model, "model") }?;
+        let opts: mab_repair_options = unsafe { options_or_default(options) }?;
         let s = settings(&opts.fill)?;
         let joints = skel.joints.len();
-        if frames == 0 {
-            return Err(Fail::new(mab_status::BadShape, "frames must be at least 1"));
-        }
-        let rotations = unsafe {
-            input(
+        let source = unsafe {
+            PoseArrays::new(
+                skel,
                 rotations,
                 rotations_len,
-                product(&[frames, joints, 4], "rotations")?,
-                "rotations",
-            )
-        }?;
-        let translations = unsafe {
-            input(
                 translations,
                 translations_len,
-                product(&[frames, 3], "translations")?,
-                "translations",
+                frames,
             )
         }?;
-        let mask = unsafe { input(mask, mask_len, product(&[frames, joints], "mask")?, "mask") }?;
-        let mut trusted = Mask::all_observed(frames, joints);
-        for (k, v) in mask.iter().enumerate() {
-            match v {
-                0 => trusted.data[k] = false,
-                1 => {}
-                v => {
-                    return Err(Fail::new(
-                        mab_status::InvalidValue,
-                        format!(
-                            "mask of joint {} in frame {} is {v}; it must be 0 or 1",
-                            k % joints,
-                            k / joints
-                        ),
-                    ))
-                }
-            }
-        }
-        crate::motion::finite(translations, "translations")?;
-        let source = PoseArrays {
-            skel,
-            rotations,
-            translations,
-            frames,
-        };
-        // Every frame checked now, so that a bad value fails before any work, naming its frame.
+        let mask = unsafe { input(mask, mask_len, [frames, joints], "mask") }?;
+        let trusted = zero_one_mask(mask, frames, joints, "mask", "joint")?;
+        source.check_values()?;
         let mut pose = Pose::rest(skel);
-        for f in 0..frames {
-            pose_from_arrays_into(skel, rotations, translations, f, &mut pose)?;
-        }
         let map = unsafe { optional_input(joint_map, joint_map_len, joint_map_len, "joint_map") }?;
         let filler = filler(model, s.method)?;
         let options = RepairOptions {
@@ -286,11 +240,7 @@ pub unsafe extern "C" fn mab_skeleton_map(
 ) -> mab_status {
     guard(err, err_len, || {
         let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
-        let model = if model.is_null() {
-            None
-        } else {
-            Some(unsafe { handle(model, "model") }?)
-        };
+        let model = unsafe { optional_handle(model, "model") }?;
         let (names, parents) = filler_joints(model.map(|m| &*m.loaded));
         let out = unsafe { Out::new(out_map, out_map_len, names.len(), "out_map") }?;
         let map = builtin_map(skel, &names, &parents)?;
@@ -317,19 +267,18 @@ pub unsafe extern "C" fn mab_repair_result_counts(
     err: *mut c_char,
     err_len: usize,
 ) -> mab_status {
-    guard(err, err_len, || {
-        let r = unsafe { handle(result, "result") }?;
-        let o = unsafe { Value::new(out, "out") }?;
-        o.put(mab_repair_counts {
-            frames: r.frames,
-            joints: r.joints,
-            bones: r.bones.len(),
-            unmapped: r.unmapped.len(),
-            changed: r.changed.data.iter().filter(|c| **c).count(),
-            filled: r.filled_samples,
-        });
-        Ok(())
-    })
+    unsafe {
+        get(result, "result", out, err, err_len, |r| {
+            Ok(mab_repair_counts {
+                frames: r.frames,
+                joints: r.joints,
+                bones: r.bones.len(),
+                unmapped: r.unmapped.len(),
+                changed: r.changed.data.iter().filter(|c| **c).count(),
+                filled: r.filled_samples,
+            })
+        })
+    }
 }
 
 /// The repaired motion in `mab_repair`'s input form: `rotations` `float[frames][joints][4]`,
@@ -362,29 +311,15 @@ pub unsafe extern "C" fn mab_repair_result_pose_arrays(
             )
         }?;
         let co = unsafe { Out::optional(changed, changed_len, r.changed.data.len(), "changed") }?;
-        if let Some(o) = ro {
-            o.write(r.rotations.iter().copied());
-        }
-        if let Some(o) = to {
-            o.write(r.translations.iter().copied());
-        }
-        if let Some(o) = co {
-            o.write(r.changed.data.iter().map(|c| *c as u8));
-        }
+        ro.write(r.rotations.iter().copied());
+        to.write(r.translations.iter().copied());
+        co.write(r.changed.data.iter().map(|c| *c as u8));
         Ok(())
     })
 }
 
 fn bone(r: &mab_repair_result, index: usize) -> Res<&BoneReport> {
-    r.bones.get(index).ok_or_else(|| {
-        Fail::new(
-            mab_status::UnknownJoint,
-            format!(
-                "report entry {index} does not exist; there are {}",
-                r.bones.len()
-            ),
-        )
-    })
+    item(&r.bones, index, "report entry", mab_status::UnknownJoint)
 }
 
 /// Report entry `index` (0 ≤ index < `bones` of `mab_repair_result_counts`). Thread-safe.
@@ -396,21 +331,20 @@ pub unsafe extern "C" fn mab_repair_result_bone(
     err: *mut c_char,
     err_len: usize,
 ) -> mab_status {
-    guard(err, err_len, || {
-        let r = unsafe { handle(result, "result") }?;
-        let o = unsafe { Value::new(out, "out") }?;
-        let b = bone(r, index)?;
-        o.put(mab_bone_report {
-            joint: b.joint,
-            frames_filled: b.frames_filled,
-            reference_mm: b.reference_m * 1000.0,
-            mean_mm: b.mean_mm,
-            max_mm: b.max_mm,
-            mean_percent: b.mean_percent,
-            max_percent: b.max_percent,
-        });
-        Ok(())
-    })
+    unsafe {
+        get(result, "result", out, err, err_len, |r| {
+            let b = bone(r, index)?;
+            Ok(mab_bone_report {
+                joint: b.joint,
+                frames_filled: b.frames_filled,
+                reference_mm: b.reference_m * 1000.0,
+                mean_mm: b.mean_mm,
+                max_mm: b.max_mm,
+                mean_percent: b.mean_percent,
+                max_percent: b.max_percent,
+            })
+        })
+    }
 }
 
 /// The name of report entry `index`'s bone (its end joint), by the string convention of
@@ -446,15 +380,12 @@ pub unsafe extern "C" fn mab_repair_result_unmapped_name(
 ) -> mab_status {
     guard(err, err_len, || {
         let r = unsafe { handle(result, "result") }?;
-        let name = r.unmapped.get(index).ok_or_else(|| {
-            Fail::new(
-                mab_status::UnknownJoint,
-                format!(
-                    "unmapped entry {index} does not exist; there are {}",
-                    r.unmapped.len()
-                ),
-            )
-        })?;
+        let name = item(
+            &r.unmapped,
+            index,
+            "unmapped entry",
+            mab_status::UnknownJoint,
+        )?;
         unsafe { put_string(name, buf, buf_len, out_len, "the joint name") }
     })
 }

@@ -4,7 +4,10 @@
 
 use crate::fill::{observed_arrays, parents_arg};
 use crate::model::{from_parts, mab_model, note_model_use};
-use crate::{guard, handle, handle_mut, input, mab_status, product, text, Fail, Res, Slot, Value};
+use crate::{
+    get, guard, handle, handle_mut, input, mab_status, options_or_default, positive_fps,
+    put_default, some_frames, text, texts, Fail, Res, Slot,
+};
 use ::mab_core::train::{FineTune, FineTuneOptions, LayoutNames};
 use std::ffi::{c_char, c_void};
 
@@ -86,10 +89,7 @@ pub struct mab_trainer_info {
 /// The default fine-tuning settings.
 #[no_mangle]
 pub unsafe extern "C" fn mab_train_options_default(out: *mut mab_train_options) -> mab_status {
-    guard(std::ptr::null_mut(), 0, || {
-        unsafe { Value::new(out, "out") }?.put(mab_train_options::default());
-        Ok(())
-    })
+    unsafe { put_default(out) }
 }
 
 /// Makes a trainer that starts from `model`'s weights (copied: `model` is never changed and
@@ -117,21 +117,13 @@ pub unsafe extern "C" fn mab_trainer_new(
     guard(err, err_len, || {
         let slot = unsafe { Slot::new(out, "out") }?;
         let m = unsafe { handle(model, "model") }?;
-        let opts = if options.is_null() {
-            mab_train_options::default()
-        } else {
-            *unsafe { handle(options, "options") }?
-        };
+        let opts: mab_train_options = unsafe { options_or_default(options) }?;
         check_options(&opts)?;
         note_model_use();
         let (names, parent_list) = if joint_names.is_null() && parents.is_null() {
             (m.file.joints.clone(), m.file.parents.clone())
         } else {
-            let ptrs = unsafe { input(joint_names, joints, joints, "joint_names") }?;
-            let mut names = Vec::with_capacity(joints);
-            for (i, p) in ptrs.iter().enumerate() {
-                names.push(unsafe { text(*p, &format!("joint_names[{i}]")) }?.to_string());
-            }
+            let names = unsafe { texts(joint_names, joints, "joint_names") }?;
             let p = unsafe { input(parents, parents_len, joints, "parents") }?;
             let p = parents_arg(Some(p), joints)?.unwrap_or_default();
             (names, p)
@@ -222,24 +214,10 @@ pub unsafe extern "C" fn mab_trainer_add_clip(
     guard(err, err_len, || {
         let t = unsafe { handle_mut(trainer, "trainer") }?;
         let joints = t.tune.joints();
-        if frames == 0 {
-            return Err(Fail::new(mab_status::BadShape, "frames must be at least 1"));
-        }
-        if !(fps.is_finite() && fps > 0.0) {
-            return Err(Fail::new(
-                mab_status::InvalidValue,
-                format!("fps must be positive, not {fps}"),
-            ));
-        }
-        let p = unsafe {
-            input(
-                positions,
-                positions_len,
-                product(&[frames, joints, 3], "positions")?,
-                "positions",
-            )
-        }?;
-        let m = unsafe { input(mask, mask_len, product(&[frames, joints], "mask")?, "mask") }?;
+        some_frames(frames)?;
+        positive_fps(fps)?;
+        let p = unsafe { input(positions, positions_len, [frames, joints, 3], "positions") }?;
+        let m = unsafe { input(mask, mask_len, [frames, joints], "mask") }?;
         let (pos, valid) = observed_arrays(p, m, frames, joints)?;
         t.tune.add_clip(&pos, &valid, fps)?;
         Ok(())
@@ -254,19 +232,18 @@ pub unsafe extern "C" fn mab_trainer_get_info(
     err: *mut c_char,
     err_len: usize,
 ) -> mab_status {
-    guard(err, err_len, || {
-        let t = unsafe { handle(trainer, "trainer") }?;
-        let o = unsafe { Value::new(out, "out") }?;
-        let i = t.tune.info();
-        o.put(mab_trainer_info {
-            clips: i.clips,
-            frames_given: i.frames_given,
-            frames_used: i.frames_used,
-            joints: i.joints,
-            new_joint_set: i.new_joint_set as u8,
-        });
-        Ok(())
-    })
+    unsafe {
+        get(trainer, "trainer", out, err, err_len, |t| {
+            let i = t.tune.info();
+            Ok(mab_trainer_info {
+                clips: i.clips,
+                frames_given: i.frames_given,
+                frames_used: i.frames_used,
+                joints: i.joints,
+                new_joint_set: i.new_joint_set as u8,
+            })
+        })
+    }
 }
 
 /// Runs the fine-tuning and, on success, puts the trained model in `*out` (a new handle the
@@ -294,8 +271,7 @@ pub unsafe extern "C" fn mab_trainer_run(
                 None => true,
             }
         };
-        let (file, mab, vars) = t.tune.run(&mut callback)?;
-        slot.put(from_parts(file, mab, vars)?);
+        slot.put(from_parts(t.tune.run(&mut callback)?)?);
         Ok(())
     })
 }
