@@ -150,127 +150,41 @@ STATUS_CANCELLED = 11
 ERR_LEN = 4096
 
 
-class MethodInfoC(ctypes.Structure):
-    _fields_ = [
-        ("value", ctypes.c_uint32),
-        ("name", ctypes.c_char_p),
-        ("label", ctypes.c_char_p),
-        ("description", ctypes.c_char_p),
-        ("needs_model", ctypes.c_uint8),
-    ]
+# The header's field types by short name, for the struct table below.
+_C_TYPES = {"u8": ctypes.c_uint8, "u32": ctypes.c_uint32, "u64": ctypes.c_uint64,
+            "size": c_size, "f64": ctypes.c_double, "str": ctypes.c_char_p}
 
 
-class FillOptions(ctypes.Structure):
-    _fields_ = [
-        ("method", ctypes.c_uint32),
-        ("edge", ctypes.c_uint32),
-        ("max_gap", c_size),
-        ("confidence_passes", ctypes.c_uint32),
-        ("fps", ctypes.c_double),
-    ]
+def _struct(name, fields):
+    """A ctypes.Structure `name` with `fields`, "field:type ..." in the header's order (a
+    type is a _C_TYPES name or a struct made earlier)."""
+    layout = [(field, _C_TYPES[kind]) for field, kind in (f.split(":") for f in fields.split())]
+    cls = type(name, (ctypes.Structure,), {"_fields_": layout})
+    _C_TYPES[name] = cls
+    return cls
 
 
-class RepairOptions(ctypes.Structure):
-    _fields_ = [("fill", FillOptions), ("mask_descendants", ctypes.c_uint8)]
-
-
-class BoneReport(ctypes.Structure):
-    _fields_ = [
-        ("joint", c_size),
-        ("frames_filled", c_size),
-        ("reference_mm", ctypes.c_double),
-        ("mean_mm", ctypes.c_double),
-        ("max_mm", ctypes.c_double),
-        ("mean_percent", ctypes.c_double),
-        ("max_percent", ctypes.c_double),
-    ]
-
-
-class RepairCounts(ctypes.Structure):
-    _fields_ = [
-        ("frames", c_size),
-        ("joints", c_size),
-        ("bones", c_size),
-        ("unmapped", c_size),
-        ("changed", c_size),
-        ("filled", c_size),
-    ]
-
-
-class DetectOptionsC(ctypes.Structure):
-    _fields_ = [
-        ("spikes", ctypes.c_uint8),
-        ("frozen", ctypes.c_uint8),
-        ("bone_lengths", ctypes.c_uint8),
-        ("spike_threshold", ctypes.c_double),
-        ("frozen_speed", ctypes.c_double),
-        ("neighbour_speed", ctypes.c_double),
-        ("frozen_min_frames", c_size),
-        ("bone_relative", ctypes.c_double),
-        ("bone_absolute", ctypes.c_double),
-        ("spike_min_jump", ctypes.c_double),
-    ]
-
-
-class Range(ctypes.Structure):
-    _fields_ = [
-        ("point", c_size),
-        ("first_frame", c_size),
-        ("last_frame", c_size),
-        ("kind", ctypes.c_uint32),
-        ("score", ctypes.c_double),
-    ]
-
-
-class ModelInfo(ctypes.Structure):
-    _fields_ = [
-        ("joints", c_size),
-        ("window", c_size),
-        ("fps", ctypes.c_double),
-        ("parameters", c_size),
-    ]
-
-
-class MotionInfo(ctypes.Structure):
-    _fields_ = [
-        ("frames", c_size),
-        ("joints", c_size),
-        ("points", c_size),
-        ("fps", ctypes.c_double),
-    ]
-
-
-class TrainOptions(ctypes.Structure):
-    _fields_ = [
-        ("epochs", c_size),
-        ("batch", c_size),
-        ("learning_rate", ctypes.c_double),
-        ("lambda", ctypes.c_double),
-        ("seed", ctypes.c_uint64),
-        ("max_steps_per_epoch", c_size),
-        ("mask_variants", c_size),
-    ]
-
-
-class LayoutNames(ctypes.Structure):
-    _fields_ = [
-        ("root", ctypes.c_char_p),
-        ("left_shoulder", ctypes.c_char_p),
-        ("right_shoulder", ctypes.c_char_p),
-        ("head", ctypes.c_char_p),
-        ("left_foot", ctypes.c_char_p),
-        ("right_foot", ctypes.c_char_p),
-    ]
-
-
-class TrainerInfo(ctypes.Structure):
-    _fields_ = [
-        ("clips", c_size),
-        ("frames_given", c_size),
-        ("frames_used", c_size),
-        ("joints", c_size),
-        ("new_joint_set", ctypes.c_uint8),
-    ]
+MethodInfoC = _struct("MethodInfoC", "value:u32 name:str label:str description:str needs_model:u8")
+FillOptions = _struct("FillOptions",
+                      "method:u32 edge:u32 max_gap:size confidence_passes:u32 fps:f64")
+RepairOptions = _struct("RepairOptions", "fill:FillOptions mask_descendants:u8")
+BoneReport = _struct("BoneReport", "joint:size frames_filled:size reference_mm:f64 mean_mm:f64 "
+                                   "max_mm:f64 mean_percent:f64 max_percent:f64")
+RepairCounts = _struct("RepairCounts",
+                       "frames:size joints:size bones:size unmapped:size changed:size filled:size")
+DetectOptionsC = _struct(
+    "DetectOptionsC", "spikes:u8 frozen:u8 bone_lengths:u8 spike_threshold:f64 frozen_speed:f64 "
+    "neighbour_speed:f64 frozen_min_frames:size bone_relative:f64 bone_absolute:f64 "
+    "spike_min_jump:f64")
+Range = _struct("Range", "point:size first_frame:size last_frame:size kind:u32 score:f64")
+ModelInfo = _struct("ModelInfo", "joints:size window:size fps:f64 parameters:size")
+MotionInfo = _struct("MotionInfo", "frames:size joints:size points:size fps:f64")
+TrainOptions = _struct("TrainOptions", "epochs:size batch:size learning_rate:f64 lambda:f64 "
+                                       "seed:u64 max_steps_per_epoch:size mask_variants:size")
+LayoutNames = _struct("LayoutNames", "root:str left_shoulder:str right_shoulder:str head:str "
+                                     "left_foot:str right_foot:str")
+TrainerInfo = _struct("TrainerInfo", "clips:size frames_given:size frames_used:size joints:size "
+                                     "new_joint_set:u8")
 
 
 # bool (*)(void *user, size_t epoch, size_t step, double loss): false cancels the run.

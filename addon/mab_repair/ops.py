@@ -7,6 +7,9 @@ from bpy.props import BoolProperty, EnumProperty
 
 from . import compat, core, finetune, native
 
+# What a library call raises for the user to read (the rest are bugs, see _unexpected).
+_USER_ERRORS = (core.RepairError, native.MabError, native.LibraryError)
+
 
 def _armature(context):
     obj = context.active_object
@@ -37,20 +40,92 @@ def _reporter(op):
     return report
 
 
-class MAB_OT_range_add(bpy.types.Operator):
+def _library_call(op, call, errors=_USER_ERRORS, need_library=True):
+    """call() with libmab loaded: (True, its value), or (False, None) once the reason (no
+    library, or one of `errors`) is reported as an error. Other exceptions pass."""
+    if need_library and not native.available():
+        op.report({"ERROR"}, native.load_error())
+        return False, None
+    try:
+        return True, call()
+    except errors as exc:
+        op.report({"ERROR"}, str(exc))
+        return False, None
+
+
+class _Op:
+    """What the operators share: one undo step each; poll wants an armature (with an action
+    when need_action)."""
+
+    bl_options = {"REGISTER", "UNDO"}
+    need_action = False
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_armature(cls, context, need_action=cls.need_action)
+
+
+class _LibraryOp(_Op):
+    """An operator around one library call (`run`): user errors reported, bugs as bugs."""
+
+    def need_library(self, obj):
+        return True
+
+    def execute(self, context):
+        obj = _armature(context)
+        try:
+            ok, _ = _library_call(self, lambda: self.run(context, obj),
+                                  need_library=self.need_library(obj))
+        except Exception as exc:
+            return _unexpected(self, exc)
+        return {"FINISHED"} if ok else {"CANCELLED"}
+
+
+class _ListOp(_Op):
+    """An operator on the armature's list `items` (a collection of obj.mab): poll wants it
+    not empty, saying `empty_message` when there is one; with `index` (the list's active
+    index property) it wants an active entry instead."""
+
+    items = ""
+    index = None
+    empty_message = None
+
+    @classmethod
+    def poll(cls, context):
+        obj = _armature(context)
+        entries = getattr(obj.mab, cls.items) if obj is not None else ()
+        if cls.index is not None:
+            return obj is not None and 0 <= getattr(obj.mab, cls.index) < len(entries)
+        if not len(entries):
+            if cls.empty_message:
+                cls.poll_message_set(cls.empty_message)
+            return False
+        return True
+
+    @classmethod
+    def active(cls, context):
+        s = _armature(context).mab
+        return getattr(s, cls.items)[getattr(s, cls.index)]
+
+
+def _remove_active(s, items, index, floor):
+    """Remove the active entry of s.<items>; the next one becomes active (at least `floor`)."""
+    entries = getattr(s, items)
+    i = getattr(s, index)
+    if 0 <= i < len(entries):
+        entries.remove(i)
+        setattr(s, index, max(min(i, len(entries) - 1), floor))
+
+
+class MAB_OT_range_add(_Op, bpy.types.Operator):
     """Mark the selected bones occluded over the preview range (or the scene range)"""
 
     bl_idname = "mab.range_add"
     bl_label = "Add Range"
-    bl_options = {"REGISTER", "UNDO"}
 
     use_preview: BoolProperty(
         name="Use preview range", description="Use the preview range when it is on", default=True,
     )
-
-    @classmethod
-    def poll(cls, context):
-        return _poll_armature(cls, context, need_action=False)
 
     def execute(self, context):
         obj = _armature(context)
@@ -71,65 +146,43 @@ class MAB_OT_range_add(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class MAB_OT_range_remove(bpy.types.Operator):
-    """Remove the active occluded range"""
-
-    bl_idname = "mab.range_remove"
-    bl_label = "Remove Range"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context):
-        obj = _armature(context)
-        if obj is None or not len(obj.mab.ranges):
-            cls.poll_message_set("No range to remove")
-            return False
-        return True
+def _list_operator(name, doc, label, apply, **poll):
+    """An operator (class `name`, idname mab.<name's tail>) that does apply(obj.mab) to a
+    list of the armature; `poll` sets _ListOp's items and empty_message or index."""
 
     def execute(self, context):
-        s = _armature(context).mab
-        i = s.active_range
-        if 0 <= i < len(s.ranges):
-            s.ranges.remove(i)
-            s.active_range = min(i, len(s.ranges) - 1)
+        apply(_armature(context).mab)
         return {"FINISHED"}
 
-
-class MAB_OT_range_clear(bpy.types.Operator):
-    """Remove every occluded range of this armature"""
-
-    bl_idname = "mab.range_clear"
-    bl_label = "Clear Ranges"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context):
-        obj = _armature(context)
-        if obj is None or not len(obj.mab.ranges):
-            cls.poll_message_set("No ranges")
-            return False
-        return True
-
-    def execute(self, context):
-        _armature(context).mab.ranges.clear()
-        return {"FINISHED"}
+    attrs = {"__doc__": doc, "bl_idname": "mab." + name[len("MAB_OT_"):], "bl_label": label,
+             "execute": execute, **poll}
+    return type(name, (_ListOp, bpy.types.Operator), attrs)
 
 
-class MAB_OT_range_view(bpy.types.Operator):
+MAB_OT_range_remove = _list_operator(
+    "MAB_OT_range_remove", "Remove the active occluded range", "Remove Range",
+    lambda s: _remove_active(s, "ranges", "active_range", floor=-1),
+    items="ranges", empty_message="No range to remove")
+MAB_OT_range_clear = _list_operator(
+    "MAB_OT_range_clear", "Remove every occluded range of this armature", "Clear Ranges",
+    lambda s: s.ranges.clear(), items="ranges", empty_message="No ranges")
+MAB_OT_finetune_action_remove = _list_operator(
+    "MAB_OT_finetune_action_remove", "Remove the active action from the fine-tuning list",
+    "Remove Action",
+    lambda s: _remove_active(s, "finetune_actions", "active_finetune_action", floor=0),
+    items="finetune_actions")
+
+
+class MAB_OT_range_view(_ListOp, bpy.types.Operator):
     """Select the range's bone and set the preview range to it"""
 
     bl_idname = "mab.range_view"
     bl_label = "Show Range"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context):
-        obj = _armature(context)
-        return obj is not None and 0 <= obj.mab.active_range < len(obj.mab.ranges)
+    items, index = "ranges", "active_range"
 
     def execute(self, context):
         obj = _armature(context)
-        r = obj.mab.ranges[obj.mab.active_range]
+        r = self.active(context)
         scene = context.scene
         scene.use_preview_range = True
         scene.frame_preview_start = r.frame_start
@@ -142,16 +195,11 @@ class MAB_OT_range_view(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class MAB_OT_units_detect(bpy.types.Operator):
+class MAB_OT_units_detect(_Op, bpy.types.Operator):
     """Find metres per unit and the capture rate again (overwrites your corrections)"""
 
     bl_idname = "mab.units_detect"
     bl_label = "Detect Units"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context):
-        return _poll_armature(cls, context, need_action=False)
 
     def execute(self, context):
         obj = _armature(context)
@@ -162,60 +210,44 @@ class MAB_OT_units_detect(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class MAB_OT_detect(bpy.types.Operator):
+class MAB_OT_detect(_LibraryOp, bpy.types.Operator):
     """Propose occluded ranges: missing keys, spikes, frozen joints, bone-length jumps"""
 
     bl_idname = "mab.detect"
     bl_label = "Detect"
-    bl_options = {"REGISTER", "UNDO"}
+    need_action = True
 
-    @classmethod
-    def poll(cls, context):
-        return _poll_armature(cls, context)
-
-    def execute(self, context):
-        obj = _armature(context)
+    def need_library(self, obj):
         s = obj.mab
-        needs_lib = s.use_detect_spikes or s.use_detect_frozen or s.use_detect_bone_length
-        if needs_lib and not native.available():
-            self.report({"ERROR"}, native.load_error())
-            return {"CANCELLED"}
-        try:
-            core.detect(
-                context.scene, obj,
-                use_missing=s.use_detect_missing, use_spikes=s.use_detect_spikes,
-                use_frozen=s.use_detect_frozen, use_bone_length=s.use_detect_bone_length,
-                report=_reporter(self),
-            )
-        except (core.RepairError, native.MabError, native.LibraryError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        except Exception as exc:
-            return _unexpected(self, exc)
-        return {"FINISHED"}
+        return s.use_detect_spikes or s.use_detect_frozen or s.use_detect_bone_length
+
+    def run(self, context, obj):
+        s = obj.mab
+        core.detect(
+            context.scene, obj,
+            use_missing=s.use_detect_missing, use_spikes=s.use_detect_spikes,
+            use_frozen=s.use_detect_frozen, use_bone_length=s.use_detect_bone_length,
+            report=_reporter(self),
+        )
 
 
-class MAB_OT_repair(bpy.types.Operator):
+class MAB_OT_repair(_LibraryOp, bpy.types.Operator):
     """Fill the occluded ranges and write the repaired keys (one undo step)"""
 
     bl_idname = "mab.repair"
     bl_label = "Repair"
-    bl_options = {"REGISTER", "UNDO"}
+    need_action = True
 
     @classmethod
     def poll(cls, context):
-        if not _poll_armature(cls, context):
+        if not super().poll(context):
             return False
         if not len(_armature(context).mab.ranges):
             cls.poll_message_set("Mark or detect occluded ranges first")
             return False
         return True
 
-    def execute(self, context):
-        obj = _armature(context)
-        if not native.available():
-            self.report({"ERROR"}, native.load_error())
-            return {"CANCELLED"}
+    def run(self, context, obj):
         wm = context.window_manager
         wm.progress_begin(0, 100)
         try:
@@ -224,67 +256,39 @@ class MAB_OT_repair(bpy.types.Operator):
                 progress=lambda f: wm.progress_update(int(100 * f)),
                 report=_reporter(self),
             )
-        except (core.RepairError, native.MabError, native.LibraryError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        except Exception as exc:
-            return _unexpected(self, exc)
         finally:
             wm.progress_end()
-        return {"FINISHED"}
 
 
-class MAB_OT_mapping_refresh(bpy.types.Operator):
+class MAB_OT_mapping_refresh(_LibraryOp, bpy.types.Operator):
     """Map the model's joints to this rig with the library's built-in rules (keeps your edits)"""
 
     bl_idname = "mab.mapping_refresh"
     bl_label = "Map Automatically"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context):
-        return _poll_armature(cls, context, need_action=False)
-
-    def execute(self, context):
-        obj = _armature(context)
-        if not native.available():
-            self.report({"ERROR"}, native.load_error())
-            return {"CANCELLED"}
-        try:
-            mapped, unmapped = core.refresh_mapping(obj, context.scene)
-        except (core.RepairError, native.MabError, native.LibraryError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        except Exception as exc:
-            return _unexpected(self, exc)
+    def run(self, context, obj):
+        mapped, unmapped = core.refresh_mapping(obj, context.scene)
         joints = len(obj.mab.bone_map)
         self.report({"INFO"}, f"{mapped} of {joints} model joints mapped"
                               + (f"; unmapped bones (left untouched): {', '.join(unmapped)}"
                                  if unmapped else ""))
-        return {"FINISHED"}
 
 
-class MAB_OT_mapping_reset(bpy.types.Operator):
+class MAB_OT_mapping_reset(_ListOp, bpy.types.Operator):
     """Undo your edits of the active map entry (back to the automatic choice)"""
 
     bl_idname = "mab.mapping_reset"
     bl_label = "Reset Entry"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context):
-        obj = _armature(context)
-        return obj is not None and 0 <= obj.mab.active_map < len(obj.mab.bone_map)
+    items, index = "bone_map", "active_map"
 
     def execute(self, context):
-        obj = _armature(context)
-        m = obj.mab.bone_map[obj.mab.active_map]
+        m = self.active(context)
         m.point = m.auto_point
-        core.mapping_summary(obj)
+        core.mapping_summary(_armature(context))
         return {"FINISHED"}
 
 
-class MAB_OT_finetune(bpy.types.Operator):
+class MAB_OT_finetune(_Op, bpy.types.Operator):
     """Fine-tune the model on clean motion in the background (Esc or Cancel stops it; the
     scene and the earlier model stay as they were)"""
 
@@ -298,7 +302,7 @@ class MAB_OT_finetune(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not _poll_armature(cls, context, need_action=False):
+        if not super().poll(context):
             return False
         job = finetune.current["job"]
         if job is not None and job.running:
@@ -307,16 +311,9 @@ class MAB_OT_finetune(bpy.types.Operator):
         return True
 
     def _start(self, context):
-        obj = _armature(context)
-        if not native.available():
-            self.report({"ERROR"}, native.load_error())
-            return None
-        try:
-            return finetune.start(context.scene, obj)
-        except (finetune.FineTuneError, core.RepairError, native.MabError,
-                native.LibraryError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return None
+        _, job = _library_call(self, lambda: finetune.start(context.scene, _armature(context)),
+                               errors=(finetune.FineTuneError, *_USER_ERRORS))
+        return job
 
     def invoke(self, context, event):
         try:
@@ -396,16 +393,11 @@ class MAB_OT_finetune_cancel(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class MAB_OT_finetune_action_add(bpy.types.Operator):
+class MAB_OT_finetune_action_add(_Op, bpy.types.Operator):
     """Add a clean action to fine-tune on (the active action when none is listed)"""
 
     bl_idname = "mab.finetune_action_add"
     bl_label = "Add Action"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context):
-        return _poll_armature(cls, context, need_action=False)
 
     def execute(self, context):
         s = _armature(context).mab
@@ -416,40 +408,14 @@ class MAB_OT_finetune_action_add(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class MAB_OT_finetune_action_remove(bpy.types.Operator):
-    """Remove the active action from the fine-tuning list"""
-
-    bl_idname = "mab.finetune_action_remove"
-    bl_label = "Remove Action"
-    bl_options = {"REGISTER", "UNDO"}
-
-    @classmethod
-    def poll(cls, context):
-        obj = _armature(context)
-        return obj is not None and len(obj.mab.finetune_actions) > 0
-
-    def execute(self, context):
-        s = _armature(context).mab
-        i = s.active_finetune_action
-        if 0 <= i < len(s.finetune_actions):
-            s.finetune_actions.remove(i)
-            s.active_finetune_action = max(min(i, len(s.finetune_actions) - 1), 0)
-        return {"FINISHED"}
-
-
-class MAB_OT_range_select_all(bpy.types.Operator):
+class MAB_OT_range_select_all(_ListOp, bpy.types.Operator):
     """Tick or untick every range"""
 
     bl_idname = "mab.range_select_all"
     bl_label = "Select All Ranges"
-    bl_options = {"REGISTER", "UNDO"}
+    items = "ranges"
 
     action: EnumProperty(items=(("SELECT", "Select", ""), ("DESELECT", "Deselect", "")))
-
-    @classmethod
-    def poll(cls, context):
-        obj = _armature(context)
-        return obj is not None and len(obj.mab.ranges) > 0
 
     def execute(self, context):
         for r in _armature(context).mab.ranges:

@@ -19,10 +19,9 @@ if "--" in sys.argv:
 else:
     args = sys.argv[1:]
 code = int(pytest.main(args))
-bpy = sys.modules.get("bpy")
-binary = getattr(getattr(bpy, "app", None), "binary_path", "") or ""
-if bpy is not None and not os.path.basename(binary).startswith("blender"):
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
-sys.exit(code)
+# The exit of the add-on's batch.py, which skips the bpy wheel's teardown likewise.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..",
+                                "addon"))
+from mab_repair.batch import _exit  # noqa: E402
+
+_exit(code)
