@@ -144,6 +144,15 @@ def forward_explicit(p, x, mask, cfg):
     return mask * x + (1.0 - mask) * pred
 
 
+# The BiLSTM's weights: (the VarMap's name, torch's nn.LSTM attribute), both directions.
+LSTM_NAMES = tuple(
+    (f"bilstm.{d}.{ours}", theirs + suffix)
+    for suffix, d in (("", "fwd"), ("_reverse", "bwd"))
+    for ours, theirs in (("w_ih", "weight_ih_l0"), ("w_hh", "weight_hh_l0"),
+                         ("b_ih", "bias_ih_l0"), ("b_hh", "bias_hh_l0"))
+)
+
+
 class Stock(nn.Module):
     """The same network from stock PyTorch modules (as bench/speed/mab_torch.py builds it, for
     any configuration), with the dumped weights mapped onto them."""
@@ -171,14 +180,8 @@ class Stock(nn.Module):
             a.in_proj_bias.copy_(torch.cat([p[f"attention.{n}_proj.bias"] for n in "qkv"], 0))
             a.out_proj.weight.copy_(p["attention.out_proj.weight"])
             a.out_proj.bias.copy_(p["attention.out_proj.bias"])
-            for suffix, d in (("", "fwd"), ("_reverse", "bwd")):
-                for ours, theirs in (
-                    ("w_ih", "weight_ih_l0"),
-                    ("w_hh", "weight_hh_l0"),
-                    ("b_ih", "bias_ih_l0"),
-                    ("b_hh", "bias_hh_l0"),
-                ):
-                    getattr(self.bilstm, theirs + suffix).copy_(p[f"bilstm.{d}.{ours}"])
+            for ours, theirs in LSTM_NAMES:
+                getattr(self.bilstm, theirs).copy_(p[ours])
             for i, l in enumerate(self.decoder):
                 l.weight.copy_(p[f"decoder.fc{i}.weight"])
                 l.bias.copy_(p[f"decoder.fc{i}.bias"])
@@ -215,14 +218,8 @@ class Stock(nn.Module):
             g[f"attention.{n}_proj.bias"] = a.in_proj_bias.grad[j * dim : (j + 1) * dim]
         g["attention.out_proj.weight"] = a.out_proj.weight.grad
         g["attention.out_proj.bias"] = a.out_proj.bias.grad
-        for suffix, d in (("", "fwd"), ("_reverse", "bwd")):
-            for ours, theirs in (
-                ("w_ih", "weight_ih_l0"),
-                ("w_hh", "weight_hh_l0"),
-                ("b_ih", "bias_ih_l0"),
-                ("b_hh", "bias_hh_l0"),
-            ):
-                g[f"bilstm.{d}.{ours}"] = getattr(self.bilstm, theirs + suffix).grad
+        for ours, theirs in LSTM_NAMES:
+            g[ours] = getattr(self.bilstm, theirs).grad
         for i, l in enumerate(self.decoder):
             g[f"decoder.fc{i}.weight"], g[f"decoder.fc{i}.bias"] = l.weight.grad, l.bias.grad
         return g
