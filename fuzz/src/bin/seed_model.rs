@@ -3,8 +3,8 @@
 //! weights are a seeded pattern, written by `modelfile::encode` (no candle), so the seeds are
 //! the same bytes on every run.
 
-use mab_model::config::{expected_shapes, Config};
-use mab_model::modelfile::{self, ModelFile, PlainTensor, Precision, Weights};
+use mab_model::config::Config;
+use mab_model::modelfile::{self, ModelFile, Precision};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -35,23 +35,8 @@ fn main() {
         window: 4,
         ..Config::default()
     };
-    // xorshift64 from a fixed seed, values in [-1, 1).
-    let mut s: u64 = 0x6D61_622D_6675_7A7A;
-    let weights: Weights = expected_shapes(&cfg)
-        .into_iter()
-        .map(|(name, shape)| {
-            let n = shape.iter().product();
-            let values = (0..n)
-                .map(|_| {
-                    s ^= s << 13;
-                    s ^= s >> 7;
-                    s ^= s << 17;
-                    (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-                })
-                .collect();
-            (name, PlainTensor { shape, values })
-        })
-        .collect();
+    // A fixed generator state: the same seed bytes on every run.
+    let weights = modelfile::pattern_weights(&cfg, 0x6D61_622D_6675_7A7A);
     let mut mf = ModelFile::new(cfg, vec!["a".into(), "b".into()], vec![None, Some(0)]);
     mf.normalisation = serde_json::json!({"scale": 0.5});
     for (name, precision) in [("small_f32", Precision::F32), ("small_f16", Precision::F16)] {

@@ -6,92 +6,11 @@
 
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
 use mab_model::config::Config;
 use mab_model::network::{init_varmap, Adam, DropoutRng};
 
-fn random(rng: &mut DropoutRng, shape: &[usize]) -> Tensor {
-    let n: usize = shape.iter().product();
-    let v: Vec<f32> = (0..n).map(|_| 2.0 * rng.next_f32() - 1.0).collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
-
-fn mask(rng: &mut DropoutRng, shape: &[usize]) -> Tensor {
-    let n: usize = shape.iter().product();
-    let v: Vec<f32> = (0..n)
-        .map(|_| if rng.next_f32() < 0.7 { 1.0 } else { 0.0 })
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
-
-/// CPU seconds (user + system) this process has used, from /proc (Linux; 0 elsewhere). On a
-/// shared machine wall time swings with other load; CPU time much less.
-fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    // Fields after the command name (which is in parentheses and may hold spaces).
-    let Some(rest) = stat.rsplit(')').next() else {
-        return 0.0;
-    };
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name.
-    (ticks(11) + ticks(12)) / 100.0
-}
-
-/// Large-matmul throughput in the same run, as the ceiling to hold the network against.
-fn matmul_ceiling() -> f64 {
-    let mut rng = DropoutRng::new(9);
-    let n = 2048;
-    let a = random(&mut rng, &[n, n]);
-    let b = random(&mut rng, &[n, n]);
-    let mut best = f64::MAX;
-    for _ in 0..5 {
-        let t0 = Instant::now();
-        let c = a.matmul(&b).unwrap();
-        let _ = c.sum_all().unwrap().to_scalar::<f32>().unwrap();
-        best = best.min(t0.elapsed().as_secs_f64());
-    }
-    2.0 * (n * n * n) as f64 / best / 1e9
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
-}
-
-/// Multiply-adds × 2 per frame of the forward pass (matmuls only).
-fn forward_flop(cfg: &Config) -> f64 {
-    let mut macs = 0usize;
-    let mut w = cfg.input_dim();
-    for &h in &cfg.encoder_hidden {
-        macs += w * h;
-        w = h;
-    }
-    let d = cfg.model_dim();
-    macs += 4 * d * d + 2 * cfg.window * d;
-    let h = cfg.lstm_hidden;
-    macs += 2 * (4 * h * d + 4 * h * h);
-    w = 2 * h;
-    for &o in cfg.decoder_hidden.iter().chain([cfg.output_dim()].iter()) {
-        macs += w * o;
-        w = o;
-    }
-    2.0 * macs as f64
-}
-
-/// CPU nanoseconds of all this process's threads, from /proc/self/task/*/schedstat (Linux; 0
-/// elsewhere): finer than the clock ticks of /proc/self/stat, for timing single matmuls.
-fn cpu_nanos() -> u64 {
-    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
-        return 0;
-    };
-    dir.flatten()
-        .filter_map(|e| std::fs::read_to_string(e.path().join("schedstat")).ok())
-        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
-        .sum()
-}
+mod common;
+use common::{batch, cpu_nanos, cpu_seconds, forward_flop, matmul_ceiling, median, mse, random};
 
 /// CPU-time GFLOP/s of the matmul shapes one forward pass over `n` rows runs, each with the
 /// weight as a transposed view (what the network does) and pre-transposed.
@@ -155,9 +74,7 @@ fn main() {
     println!("matmul ceiling (2048^3, best of 5): {ceiling:.0} GFLOP/s");
 
     if only.is_empty() || only == "infer" || only == "infer-ab" {
-        let shape = [16, 64, c];
-        let m = mask(&mut rng, &shape);
-        let x = (random(&mut rng, &shape) * &m).unwrap();
+        let (x, m, _) = batch(&mut rng, &[16, 64, c]);
         let net = mab.detached();
         let (mut fused, mut reference) = (Vec::new(), Vec::new());
         let mut cpu = 0.0;
@@ -200,10 +117,7 @@ fn main() {
     if only == "train-ab" {
         // Fused op against the candle-ops reference (custom BiLSTM op + candle autograd),
         // alternating so both see the same load.
-        let shape = [96, 64, c];
-        let m = mask(&mut rng, &shape);
-        let target = random(&mut rng, &shape);
-        let x = (&target * &m).unwrap();
+        let (x, m, target) = batch(&mut rng, &[96, 64, c]);
         let mut drop = DropoutRng::new(3);
         let (mut fused, mut reference) = (Vec::new(), Vec::new());
         let (mut cf, mut cr) = (0.0, 0.0);
@@ -216,7 +130,7 @@ fn main() {
                 } else {
                     mab.forward_reference(&x, &m, Some(&mut drop)).unwrap()
                 };
-                let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
+                let loss = mse(&y, &target);
                 let _ = loss.backward().unwrap();
                 if i >= 1 {
                     let (t, c) = (t0.elapsed().as_secs_f64(), cpu_seconds() - c0);
@@ -242,10 +156,7 @@ fn main() {
     }
 
     if only.is_empty() || only == "train" {
-        let shape = [96, 64, c];
-        let m = mask(&mut rng, &shape);
-        let target = random(&mut rng, &shape);
-        let x = (&target * &m).unwrap();
+        let (x, m, target) = batch(&mut rng, &[96, 64, c]);
         let mut opt = Adam::new(vm.all_vars(), 1e-3);
         let mut drop = DropoutRng::new(3);
         let mut times = Vec::new();
@@ -255,7 +166,7 @@ fn main() {
             let c0 = cpu_seconds();
             let t0 = Instant::now();
             let y = mab.forward(&x, &m, Some(&mut drop)).unwrap();
-            let loss = (&y - &target).unwrap().sqr().unwrap().mean_all().unwrap();
+            let loss = mse(&y, &target);
             let _ = loss.to_scalar::<f32>().unwrap();
             let t1 = Instant::now();
             let grads = loss.backward().unwrap();

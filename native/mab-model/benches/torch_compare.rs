@@ -19,23 +19,19 @@
 
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use mab_model::config::Config;
-use mab_model::infer::window_starts;
+use mab_model::infer::{fade, window_starts};
 use mab_model::network::{init_varmap, Adam, DropoutRng, Mab};
+
+mod common;
+use common::{
+    batch, cpu_nanos, cpu_seconds, forward_flop, matmul_ceiling, median, mse, observed, tensor,
+    uniform,
+};
 
 const FRAMES: usize = 1000;
 const MAX_BATCH: usize = 64;
-
-fn uniform(rng: &mut DropoutRng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| 2.0 * rng.next_f32() - 1.0).collect()
-}
-
-fn observed(rng: &mut DropoutRng, n: usize) -> Vec<f32> {
-    (0..n)
-        .map(|_| if rng.next_f32() < 0.7 { 1.0 } else { 0.0 })
-        .collect()
-}
 
 /// The fills' clip: `FRAMES` frames of uniform values, 70% observed (zero where missing).
 fn clip(rng: &mut DropoutRng, c: usize) -> (Vec<f32>, Vec<f32>) {
@@ -48,18 +44,10 @@ fn clip(rng: &mut DropoutRng, c: usize) -> (Vec<f32>, Vec<f32>) {
     (x, m)
 }
 
-/// The training step's batch of 96 windows: input, mask (70% observed) and target.
-fn training_batch(rng: &mut DropoutRng, w: usize, c: usize) -> (Tensor, Tensor, Tensor) {
-    let n = 96 * w * c;
-    let mask = Tensor::from_vec(observed(rng, n), (96, w, c), &Device::Cpu).unwrap();
-    let target = Tensor::from_vec(uniform(rng, n), (96, w, c), &Device::Cpu).unwrap();
-    ((&target * &mask).unwrap(), mask, target)
-}
-
 /// One training step: forward with dropout, plain MSE against `target`, backward, Adam.
 fn train_step(mab: &Mab, opt: &mut Adam, drop: &mut DropoutRng, [x, mask, target]: [&Tensor; 3]) {
     let y = mab.forward(x, mask, Some(drop)).unwrap();
-    let loss = (&y - target).unwrap().sqr().unwrap().mean_all().unwrap();
+    let loss = mse(&y, target);
     let grads = loss.backward().unwrap();
     opt.step(&grads).unwrap();
 }
@@ -74,89 +62,6 @@ fn profiled(calls: usize, mut f: impl FnMut()) -> f64 {
     let per = t0.elapsed().as_secs_f64() / calls as f64;
     mab_model::profile::enable(false);
     per
-}
-
-/// CPU seconds (user + system, all threads) this process has used, from /proc (Linux; 0
-/// elsewhere): on a loaded machine wall time swings with the other load, CPU time much less.
-fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    // The fields after the command name, which is in parentheses and may hold spaces.
-    let Some(rest) = stat.rsplit(')').next() else {
-        return 0.0;
-    };
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    // utime and stime, fields 14 and 15 of the line, are 12 and 13 after the name.
-    (ticks(11) + ticks(12)) / 100.0
-}
-
-/// CPU nanoseconds of all this process's threads (/proc/self/task/*/schedstat; 0 elsewhere):
-/// fine enough to time one call, whose least over the repetitions is the figure least
-/// disturbed by other load.
-fn cpu_nanos() -> u64 {
-    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
-        return 0;
-    };
-    dir.flatten()
-        .filter_map(|e| std::fs::read_to_string(e.path().join("schedstat")).ok())
-        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
-        .sum()
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
-
-fn matmul_ceiling() -> f64 {
-    let mut rng = DropoutRng::new(9);
-    let n = 2048;
-    let a = Tensor::from_vec(uniform(&mut rng, n * n), (n, n), &Device::Cpu).unwrap();
-    let b = Tensor::from_vec(uniform(&mut rng, n * n), (n, n), &Device::Cpu).unwrap();
-    let mut best = f64::MAX;
-    for _ in 0..5 {
-        let t0 = Instant::now();
-        let c = a.matmul(&b).unwrap();
-        let _ = c.sum_all().unwrap().to_scalar::<f32>().unwrap();
-        best = best.min(t0.elapsed().as_secs_f64());
-    }
-    2.0 * (n * n * n) as f64 / best / 1e9
-}
-
-/// Matmul FLOP per frame of the forward pass (the same count as benches/net_speed.rs and the
-/// PyTorch side).
-fn forward_flop(cfg: &Config) -> f64 {
-    let mut macs = 0usize;
-    let mut w = cfg.input_dim();
-    for &h in &cfg.encoder_hidden {
-        macs += w * h;
-        w = h;
-    }
-    let d = cfg.model_dim();
-    macs += 4 * d * d + 2 * cfg.window * d;
-    let h = cfg.lstm_hidden;
-    macs += 2 * (4 * h * d + 4 * h * h);
-    w = 2 * h;
-    for &o in cfg.decoder_hidden.iter().chain([cfg.output_dim()].iter()) {
-        macs += w * o;
-        w = o;
-    }
-    2.0 * macs as f64
-}
-
-/// src/infer.rs's cross-fade weight (a raised-cosine ramp over the overlaps, never 0).
-fn fade(k: usize, window: usize, overlap: usize) -> f64 {
-    if overlap == 0 {
-        return 1.0;
-    }
-    let from_edge = (k.min(window - 1 - k) as f64 + 0.5) / overlap as f64;
-    if from_edge >= 1.0 {
-        1.0
-    } else {
-        0.5 - 0.5 * (std::f64::consts::PI * from_edge).cos()
-    }
 }
 
 /// Cuts the clip into windows, runs them through the network in batches and blends them
@@ -176,8 +81,8 @@ fn fill(net: &Mab, x: &[f32], m: &[f32], c: usize, window: usize, hop: usize) ->
             bx.extend_from_slice(&x[s * c..(s + window) * c]);
             bm.extend_from_slice(&m[s * c..(s + window) * c]);
         }
-        let xt = Tensor::from_vec(bx, (n, window, c), &Device::Cpu).unwrap();
-        let mt = Tensor::from_vec(bm, (n, window, c), &Device::Cpu).unwrap();
+        let xt = tensor(bx, &[n, window, c]);
+        let mt = tensor(bm, &[n, window, c]);
         let y = net
             .forward(&xt, &mt, None)
             .unwrap()
@@ -254,7 +159,7 @@ fn main() {
         return;
     }
 
-    let (xin, mask, target) = training_batch(&mut rng, w, c);
+    let (xin, mask, target) = batch(&mut rng, &[96, w, c]);
     let mut opt = Adam::new(vm.all_vars(), 1e-3);
     let mut drop = DropoutRng::new(3);
     let steps = (reps / 2).max(3);
@@ -337,7 +242,7 @@ fn profile(reps: usize) {
         per,
     );
 
-    let (xin, mask, target) = training_batch(&mut rng, w, c);
+    let (xin, mask, target) = batch(&mut rng, &[96, w, c]);
     let mut opt = Adam::new(vm.all_vars(), 1e-3);
     let mut drop = DropoutRng::new(3);
     let batch = [&xin, &mask, &target];

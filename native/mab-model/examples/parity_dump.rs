@@ -89,7 +89,7 @@ fn main() -> AnyResult<()> {
         }
         let b = windows.gather(&BATCH);
         let bt = BatchTensors::new(&b, &space, &device)?;
-        let (n, t, c) = (b.size, b.window, b.channels);
+        let (n, t, c) = (b.len(), b.window, b.channels);
 
         // The loss's inputs, independent of LossSpace's private fields.
         tensors.push((key("x"), bt.x.clone()));

@@ -167,13 +167,18 @@ pub fn resample(positions: &Positions, from: f64, to: f64) -> Positions {
     }
     let duration = (positions.frames - 1) as f64 / from;
     let frames = (duration * to + 1e-9).floor() as usize + 1;
+    resample_to(positions, from, to, frames)
+}
+
+/// Samples a clip at `from` fps onto `frames` frames at `to` fps (linear, held at the end).
+pub fn resample_to(positions: &Positions, from: f64, to: f64, frames: usize) -> Positions {
     let n = positions.points * 3;
     let mut out = Positions::zeros(frames, positions.points);
     for f in 0..frames {
         let t = f as f64 * from / to;
         let i = (t.floor() as usize).min(positions.frames - 1);
         let j = (i + 1).min(positions.frames - 1);
-        let w = t - i as f64;
+        let w = (t - i as f64).clamp(0.0, 1.0);
         let (a, b) = (positions.frame(i), positions.frame(j));
         let dst = &mut out.data[f * n..(f + 1) * n];
         for k in 0..n {
@@ -361,21 +366,22 @@ impl Windows {
         Ok(())
     }
 
-    /// Copies windows `indices` into batch buffers `(x, mask, target, bones)`.
+    /// Copies windows `indices` into a batch of their own.
     pub fn gather(&self, indices: &[usize]) -> Batch {
         let per = self.window * self.channels;
+        let n = indices.len();
         let mut b = Batch {
-            size: indices.len(),
             window: self.window,
             channels: self.channels,
             points: self.points,
-            x: Vec::with_capacity(indices.len() * per),
-            mask: Vec::with_capacity(indices.len() * per),
-            target: Vec::with_capacity(indices.len() * per),
-            bones: Vec::with_capacity(indices.len() * self.points),
-            metres_per_unit: Vec::with_capacity(indices.len()),
+            x: Vec::with_capacity(n * per),
+            mask: Vec::with_capacity(n * per),
+            target: Vec::with_capacity(n * per),
+            bones: Vec::with_capacity(n * self.points),
+            metres_per_unit: Vec::with_capacity(n),
+            clip: Vec::with_capacity(n),
             stacked: self.stacked,
-            extra: Vec::with_capacity(indices.len() * per * self.stacked),
+            extra: Vec::with_capacity(n * per * self.stacked),
         };
         let per_extra = per * self.stacked;
         for &i in indices {
@@ -386,6 +392,7 @@ impl Windows {
             b.bones
                 .extend_from_slice(&self.bones[i * self.points..(i + 1) * self.points]);
             b.metres_per_unit.push(self.metres_per_unit[i]);
+            b.clip.push(self.clip[i]);
             b.extra
                 .extend_from_slice(&self.extra[i * per_extra..(i + 1) * per_extra]);
         }
@@ -393,21 +400,8 @@ impl Windows {
     }
 }
 
-/// One batch of windows (see [`Windows`] for the fields).
-#[derive(Clone, Debug)]
-pub struct Batch {
-    pub size: usize,
-    pub window: usize,
-    pub channels: usize,
-    pub points: usize,
-    pub x: Vec<f32>,
-    pub mask: Vec<f32>,
-    pub target: Vec<f32>,
-    pub bones: Vec<f32>,
-    pub metres_per_unit: Vec<f32>,
-    pub stacked: usize,
-    pub extra: Vec<f32>,
-}
+/// One batch of windows, gathered from a [`Windows`] by [`Windows::gather`].
+pub type Batch = Windows;
 
 /// splitmix-style mixing of a seed with a stream number, so each epoch (and each purpose)
 /// draws from a generator of its own that depends on nothing else.

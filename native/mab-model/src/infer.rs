@@ -378,7 +378,7 @@ impl<'a> Prepared<'a> {
             }
         }
         let mut out = match self.at_rate {
-            Some(_) => resample_to(
+            Some(_) => crate::data::resample_to(
                 &filled,
                 model.config.fps as f64,
                 self.fps,
@@ -454,7 +454,7 @@ pub fn window_starts(frames: usize, window: usize, hop: usize) -> Vec<usize> {
 
 /// The cross-fade weight of slot `k` of a window: a raised-cosine ramp over the first and
 /// last `overlap` slots, 1 in between; never 0.
-fn fade(k: usize, window: usize, overlap: usize) -> f64 {
+pub fn fade(k: usize, window: usize, overlap: usize) -> f64 {
     if overlap == 0 {
         return 1.0;
     }
@@ -664,23 +664,4 @@ pub fn resample_masked(
         }
     }
     (out, m)
-}
-
-/// Samples a complete clip at `from` fps onto `frames` frames at `to` fps (linear, held at
-/// the end).
-fn resample_to(positions: &Positions, from: f64, to: f64, frames: usize) -> Positions {
-    let n = positions.points * 3;
-    let mut out = Positions::zeros(frames, positions.points);
-    for f in 0..frames {
-        let t = f as f64 * from / to;
-        let i = (t.floor() as usize).min(positions.frames - 1);
-        let j = (i + 1).min(positions.frames - 1);
-        let w = (t - i as f64).clamp(0.0, 1.0);
-        let (a, b) = (positions.frame(i), positions.frame(j));
-        let dst = &mut out.data[f * n..(f + 1) * n];
-        for k in 0..n {
-            dst[k] = a[k] + (b[k] - a[k]) * w;
-        }
-    }
-    out
 }

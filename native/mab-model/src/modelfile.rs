@@ -35,7 +35,7 @@ use safetensors::tensor::{Dtype, SafeTensors};
 use crate::config::{expected_shapes, Config};
 use crate::error::{Error, Result};
 #[cfg(feature = "network")]
-use crate::network::{zeroed_varmap, Mab};
+use crate::network::{locked_vars, zeroed_varmap, Mab};
 
 const FORMAT: &str = "mab-model/1";
 
@@ -231,6 +231,27 @@ pub struct PlainTensor {
 
 /// A model's weights by tensor name (the names and shapes [`expected_shapes`] gives).
 pub type Weights = BTreeMap<String, PlainTensor>;
+
+/// Every tensor `cfg` calls for, filled with values in [-1, 1) from an xorshift64 generator
+/// started at `state` (which must not be 0): distinct values, so a mixed-up tensor shows, and
+/// the same on every run. For tests and the fuzzer's seed files; no candle needed.
+pub fn pattern_weights(cfg: &Config, mut state: u64) -> Weights {
+    expected_shapes(cfg)
+        .into_iter()
+        .map(|(name, shape)| {
+            let n = shape.iter().product();
+            let values = (0..n)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+                })
+                .collect();
+            (name, PlainTensor { shape, values })
+        })
+        .collect()
+}
 
 /// The model file as bytes, from plain weights. `weights` must hold exactly the tensors the
 /// configuration calls for, each with its shape and as many finite values (within f16's range
@@ -488,10 +509,7 @@ pub fn reseal(bytes: &[u8]) -> Result<Vec<u8>> {
 /// Every tensor of a variable map as plain weights, widened to f32 on the CPU.
 #[cfg(feature = "network")]
 pub fn weights_of(vars: &VarMap) -> Result<Weights> {
-    let data = vars
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let data = locked_vars(vars)?;
     let mut out = Weights::new();
     for (name, var) in data.iter() {
         let values = var
@@ -521,10 +539,7 @@ pub fn varmap_from_weights(
 ) -> Result<(VarMap, Mab)> {
     let (vm, mab) = zeroed_varmap(cfg, device)?;
     {
-        let data = vm
-            .data()
-            .lock()
-            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        let data = locked_vars(&vm)?;
         for (name, var) in data.iter() {
             let t = weights
                 .remove(name)
@@ -633,22 +648,7 @@ mod tests {
 
     /// Distinct values in [-1, 1) from a seeded generator, so a mixed-up tensor shows.
     fn weights(cfg: &Config, seed: u64) -> Weights {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        expected_shapes(cfg)
-            .into_iter()
-            .map(|(name, shape)| {
-                let n = shape.iter().product();
-                let values = (0..n)
-                    .map(|_| {
-                        s ^= s << 13;
-                        s ^= s >> 7;
-                        s ^= s << 17;
-                        (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-                    })
-                    .collect();
-                (name, PlainTensor { shape, values })
-            })
-            .collect()
+        pattern_weights(cfg, seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)
     }
 
     fn corrupt(bytes: &[u8], what: &str) -> String {

@@ -45,7 +45,7 @@ use crate::config::Config;
 use crate::data::{self, stream_seed, Batch, ClipData, Windows};
 use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
-use crate::network::{init_varmap, io_layer_prefixes, Adam, DropoutRng, Mab};
+use crate::network::{init_varmap, io_layer_prefixes, locked_vars, Adam, DropoutRng, Mab};
 use crate::preprocess::{Layout, Normalisation, Prior};
 
 /// Where the starting weights come from.
@@ -349,10 +349,7 @@ pub const ADAM_EPSILON: f64 = 1e-12;
 /// The network's [`Adam`] over every variable of `vm`, in name order, with the names (the
 /// checkpoint keys of its moments), with [`ADAM_EPSILON`].
 pub fn adam_over(vm: &VarMap, lr: f64) -> Result<(Adam, Vec<String>)> {
-    let data = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let data = locked_vars(vm)?;
     let mut names: Vec<String> = data.keys().cloned().collect();
     names.sort();
     let vars = names.iter().map(|n| data[n].clone()).collect();
@@ -536,7 +533,7 @@ pub struct BatchTensors {
 
 impl BatchTensors {
     pub fn new(b: &Batch, space: &LossSpace, device: &Device) -> Result<BatchTensors> {
-        let (n, t, c) = (b.size, b.window, b.channels);
+        let (n, t, c) = (b.len(), b.window, b.channels);
         let nb = space.child_list.len();
         let missing = b.mask.iter().filter(|m| **m == 0.0).count() as f64;
         let mut bone_weight = vec![0f32; n * t * nb];
@@ -751,10 +748,7 @@ pub fn checkpoint_path(dir: &Path) -> PathBuf {
 }
 
 fn var_tensors(vm: &VarMap) -> Result<Vec<(String, Tensor)>> {
-    let data = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let data = locked_vars(vm)?;
     let mut v = Vec::with_capacity(data.len());
     for (k, var) in data.iter() {
         v.push((k.clone(), var.as_tensor().copy()?));
@@ -784,10 +778,7 @@ fn write_safetensors(
 /// stopped; the checkpoint stays at 2 bytes a value (about 21 MB for the paper's network).
 fn round_state(vm: &VarMap, adam: &mut Adam) -> Result<()> {
     {
-        let data = vm
-            .data()
-            .lock()
-            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        let data = locked_vars(vm)?;
         for var in data.values() {
             let t = var.as_tensor().to_dtype(DType::F16)?.to_dtype(DType::F32)?;
             var.set(&t)?;
@@ -848,10 +839,7 @@ pub fn read_checkpoint(path: &Path) -> Result<(CheckpointMeta, HashMap<String, T
 }
 
 fn set_vars(vm: &VarMap, tensors: &HashMap<String, Tensor>, prefix: &str) -> Result<()> {
-    let data = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let data = locked_vars(vm)?;
     for (name, var) in data.iter() {
         let t = tensors
             .get(&format!("{prefix}{name}"))
@@ -990,10 +978,7 @@ pub fn copy_network(cfg: &Config, weights: &VarMap, seed: u64) -> Result<(VarMap
     let tensors = var_tensors(weights)?;
     let (vm, mab) = init_varmap(cfg, seed)?;
     {
-        let data = vm
-            .data()
-            .lock()
-            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        let data = locked_vars(&vm)?;
         for (name, t) in &tensors {
             if let Some(var) = data.get(name) {
                 var.set(t)?;
@@ -1560,10 +1545,7 @@ pub const RESIDUAL_OUTPUT_SCALE: f64 = 0.05;
 /// fresh network over a residual prior starts close to the prior (see the constant).
 fn shrink_output_layer(vm: &VarMap, cfg: &Config) -> Result<()> {
     let [_, last] = io_layer_prefixes(cfg);
-    let data = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let data = locked_vars(vm)?;
     for (name, var) in data.iter() {
         if name.starts_with(&last) {
             let scaled = if name.ends_with("bias") {

@@ -18,6 +18,12 @@ use mab_motion::fill::{fill, FillOptions, Method};
 use mab_motion::masks::{Rng, CMU_PARENTS};
 use mab_motion::{amc, asf, cmu, kinematics, Mask, Positions};
 
+// The process CPU-time reader the mab-model benches use.
+#[path = "../../mab-model/benches/common/cpu_time.rs"]
+#[allow(dead_code)]
+mod cpu_time;
+use cpu_time::cpu_seconds;
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let frames: usize = args.first().map_or(Ok(10_000), |a| a.parse())?;
@@ -122,17 +128,4 @@ fn run(
         );
     }
     Ok(())
-}
-
-/// User + system seconds of this process, all threads (/proc; 0 elsewhere), in 10 ms ticks.
-fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
-        return 0.0;
-    };
-    let Some(rest) = stat.rsplit(')').next() else {
-        return 0.0;
-    };
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    (ticks(11) + ticks(12)) / 100.0
 }

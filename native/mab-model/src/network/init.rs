@@ -3,6 +3,16 @@
 
 use super::*;
 
+/// The variables of `vm` by name, locked for the caller (a poisoned lock is an
+/// [`Error::Invalid`]).
+pub fn locked_vars(
+    vm: &VarMap,
+) -> Result<std::sync::MutexGuard<'_, std::collections::HashMap<String, candle_core::Var>>> {
+    vm.data()
+        .lock()
+        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))
+}
+
 /// Builds the network on a fresh `VarMap` with all weights zero (loading fills them in).
 pub fn zeroed_varmap(cfg: &Config, device: &Device) -> Result<(VarMap, Mab)> {
     cfg.validate()?;
@@ -68,10 +78,7 @@ pub fn initial_tensor(
 }
 
 fn reseed_vars(vm: &VarMap, cfg: &Config, seed: u64, pick: impl Fn(&str) -> bool) -> Result<()> {
-    let data = vm
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+    let data = locked_vars(vm)?;
     for (name, var) in data.iter() {
         if pick(name) {
             let t = initial_tensor(name, var.dims(), cfg, seed, var.device())?;
@@ -103,10 +110,7 @@ pub fn reinit_io_layers(
     let mut cfg = old_cfg.clone();
     cfg.points = points;
     let device = {
-        let data = old
-            .data()
-            .lock()
-            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        let data = locked_vars(old)?;
         data.values()
             .next()
             .map(|v| v.device().clone())
@@ -115,14 +119,8 @@ pub fn reinit_io_layers(
     let (vm, mab) = init_varmap_on(&cfg, seed, &device)?;
     let io = io_layer_prefixes(&cfg);
     {
-        let src = old
-            .data()
-            .lock()
-            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
-        let dst = vm
-            .data()
-            .lock()
-            .map_err(|_| Error::Invalid("variable map lock poisoned".into()))?;
+        let src = locked_vars(old)?;
+        let dst = locked_vars(&vm)?;
         for (name, var) in dst.iter() {
             if io.iter().any(|p| name.starts_with(p.as_str())) {
                 continue;
