@@ -3,7 +3,6 @@
 //! weights are a seeded pattern, written by `modelfile::encode` (no candle), so the seeds are
 //! the same bytes on every run.
 
-use mab_model::config::Config;
 use mab_model::modelfile::{self, ModelFile, Precision};
 
 fn main() {
@@ -25,19 +24,11 @@ fn main() {
         panic!("usage: seed_model DIR | seed_model --reseal IN OUT");
     };
     std::fs::create_dir_all(dir).expect("create the seed folder");
-    let cfg = Config {
-        points: 2,
-        encoder_hidden: vec![4],
-        attention_heads: 2,
-        head_dim: 2,
-        lstm_hidden: 2,
-        decoder_hidden: vec![4],
-        window: 4,
-        ..Config::default()
-    };
+    let cfg = modelfile::small_config();
     // A fixed generator state: the same seed bytes on every run.
     let weights = modelfile::pattern_weights(&cfg, 0x6D61_622D_6675_7A7A);
-    let mut mf = ModelFile::new(cfg, vec!["a".into(), "b".into()], vec![None, Some(0)]);
+    let joints = vec!["a".into(), "b".into(), "c".into()];
+    let mut mf = ModelFile::new(cfg, joints, vec![None, Some(0), Some(1)]);
     mf.normalisation = serde_json::json!({"scale": 0.5});
     for (name, precision) in [("small_f32", Precision::F32), ("small_f16", Precision::F16)] {
         let bytes = modelfile::encode(&mf, &weights, precision).expect("encode a seed");

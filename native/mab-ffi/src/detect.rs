@@ -1,5 +1,5 @@
 //! Detecting suspicious ranges: in world positions (mab-motion's detectors), or in a take's
-//! poses (`mab_motion::detect::detect_take`, what `mab repair --detect` runs).
+//! poses (mab-core's `detect::detect_take`, what `mab repair --detect` runs).
 
 use crate::fill::parents_input;
 use crate::motion::{mab_skeleton, PoseArrays};
@@ -246,7 +246,8 @@ pub unsafe extern "C" fn mab_detect_poses(
         let keys = unsafe { optional_input(keyed, keyed_len, [frames, joints], "keyed") }?
             .map(|k| zero_one_mask(k, frames, joints, "keyed value", "joint"))
             .transpose()?;
-        let found = detect::detect_take(skel, &poses, keys.as_ref(), fps, &detect_options(&o))?;
+        let found =
+            ::mab_core::detect::detect_take(skel, &poses, keys.as_ref(), fps, &detect_options(&o))?;
         let ranges = found
             .iter()
             .map(|r| range(r.joint, r.first, r.last, r.kind, r.score))

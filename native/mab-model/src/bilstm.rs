@@ -12,7 +12,7 @@
 //! - [`BiLstm::forward_reference`]: the textbook step loop in candle ops, differentiated by
 //!   candle's autograd. Slow; kept so tests can check the custom op against it.
 
-use std::sync::Mutex;
+use std::sync::{Mutex, MutexGuard};
 
 use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Tensor};
 use candle_nn::VarBuilder;
@@ -134,7 +134,7 @@ impl BiLstm {
             time: t,
             hidden: h,
             record,
-            saved: Mutex::new(None),
+            saved: SavedTape::new("bilstm"),
         };
         let out = if record {
             gx.apply_op3(&w_hh, &bias, op)?
@@ -214,11 +214,68 @@ pub(crate) struct Projection<'a> {
     pub offset: usize,
 }
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+/// A custom op's f32 input as a slice, without copying; `what` (the op and the input) names it
+/// in the error when it is not contiguous.
+pub(crate) fn contiguous<'a>(
+    s: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
     let data = s.as_slice::<f32>()?;
     l.contiguous_offsets()
         .and_then(|(a, b)| data.get(a..b))
-        .ok_or_else(|| candle_core::Error::Msg(format!("bilstm: {what} is not contiguous")))
+        .ok_or_else(|| candle_core::Error::Msg(format!("{what} is not contiguous")))
+}
+
+/// What a custom op's forward pass keeps for its backward pass (the BiLSTM's gates, the fused
+/// network's tapes), named by the op for its errors.
+pub(crate) struct SavedTape<T> {
+    op: &'static str,
+    slot: Mutex<Option<T>>,
+}
+
+/// The recorded tape, locked while the backward pass reads it.
+pub(crate) struct Recorded<'a, T>(MutexGuard<'a, Option<T>>);
+
+impl<T> std::ops::Deref for Recorded<'_, T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        // `SavedTape::recorded` hands out only a slot that holds a tape.
+        self.0.as_ref().expect("a recorded tape")
+    }
+}
+
+impl<T> SavedTape<T> {
+    pub(crate) fn new(op: &'static str) -> Self {
+        SavedTape {
+            op,
+            slot: Mutex::new(None),
+        }
+    }
+
+    /// Keeps `tape` for the backward pass (under a poisoned lock it is dropped, and the
+    /// backward pass says so).
+    pub(crate) fn keep(&self, tape: T) {
+        if let Ok(mut slot) = self.slot.lock() {
+            *slot = Some(tape);
+        }
+    }
+
+    /// The tape the forward pass kept; an error when the lock is poisoned or no forward pass
+    /// recorded one.
+    pub(crate) fn recorded(&self) -> candle_core::Result<Recorded<'_, T>> {
+        let op = self.op;
+        let slot = self
+            .slot
+            .lock()
+            .map_err(|_| candle_core::Error::Msg(format!("{op}: saved state poisoned")))?;
+        if slot.is_none() {
+            return Err(candle_core::Error::Msg(format!(
+                "{op}: backward without a recorded forward"
+            )));
+        }
+        Ok(Recorded(slot))
+    }
 }
 
 /// `e^x` to about 2e-7 relative, in plain arithmetic so the gate loops vectorise (a libm call
@@ -294,11 +351,7 @@ fn forward_step(
     rec: Option<&[f32]>,
     buf: DirBufs<'_>,
 ) {
-    let Dims {
-        batch,
-        time,
-        hidden: h,
-    } = d;
+    let (batch, time, h) = (d.batch, d.time, d.hidden);
     let g4 = 4 * h;
     let ti = frame_of(dir, s, time);
     let zeros = vec![0f32; h];
@@ -371,11 +424,7 @@ fn backward_step(
     saved: (&[f32], &[f32], &[f32]),
     dgates: &mut [f32],
 ) {
-    let Dims {
-        batch,
-        time,
-        hidden: h,
-    } = d;
+    let (batch, time, h) = (d.batch, d.time, d.hidden);
     let g4 = 4 * h;
     let (gates, cells, tanh_c) = saved;
     let ti = frame_of(dir, s, time);
@@ -610,7 +659,7 @@ struct BiLstmOp {
     time: usize,
     hidden: usize,
     record: bool,
-    saved: Mutex<Option<LstmTape>>,
+    saved: SavedTape<LstmTape>,
 }
 
 impl BiLstmOp {
@@ -640,9 +689,9 @@ impl CustomOp3 for BiLstmOp {
         let d = self.dims();
         let (bsz, t, h) = (d.batch, d.time, d.hidden);
         let g4 = 4 * h;
-        let gx = contiguous(s1, l1, "gx")?;
-        let whh = contiguous(s2, l2, "w_hh")?;
-        let bias = contiguous(s3, l3, "bias")?;
+        let gx = contiguous(s1, l1, "bilstm: gx")?;
+        let whh = contiguous(s2, l2, "bilstm: w_hh")?;
+        let bias = contiguous(s3, l3, "bilstm: bias")?;
         if gx.len() != bsz * t * 2 * g4 || whh.len() != 2 * g4 * h || bias.len() != 2 * g4 {
             return Err(candle_core::Error::Msg(format!(
                 "bilstm: buffer sizes {}, {}, {} do not fit B={bsz} T={t} H={h}",
@@ -662,9 +711,7 @@ impl CustomOp3 for BiLstmOp {
         let (b0, b1) = bias.split_at(g4);
         let (out, tape) = lstm_forward(d, [proj(0), proj(g4)], [b0, b1], &whh_t, self.record)?;
         if let Some(tape) = tape {
-            if let Ok(mut slot) = self.saved.lock() {
-                *slot = Some(tape);
-            }
+            self.saved.keep(tape);
         }
         Ok((CpuStorage::F32(out), Shape::from((bsz, t, 2 * h))))
     }
@@ -680,19 +727,13 @@ impl CustomOp3 for BiLstmOp {
         let d = self.dims();
         let (bsz, t, h) = (d.batch, d.time, d.hidden);
         let g4 = 4 * h;
-        let slot = self
-            .saved
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("bilstm: saved state poisoned".into()))?;
-        let tape = slot.as_ref().ok_or_else(|| {
-            candle_core::Error::Msg("bilstm: backward without a recorded forward".into())
-        })?;
+        let tape = self.saved.recorded()?;
         let grad_out = grad_res
             .to_device(&Device::Cpu)?
             .flatten_all()?
             .to_vec1::<f32>()?;
         let whh = w_hh.detach().to_device(&Device::Cpu)?.contiguous()?;
-        let (dgx, dbias, dwhh) = lstm_backward(d, tape, &grad_out, &whh)?;
+        let (dgx, dbias, dwhh) = lstm_backward(d, &tape, &grad_out, &whh)?;
         // Interleave the directions back into the op's input layout.
         let mut both = vec![0f32; bsz * t * 2 * g4];
         for (r, row) in both.chunks_exact_mut(2 * g4).enumerate() {

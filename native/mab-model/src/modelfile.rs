@@ -35,7 +35,7 @@ use safetensors::tensor::{Dtype, SafeTensors};
 use crate::config::{expected_shapes, Config};
 use crate::error::{Error, Result};
 #[cfg(feature = "network")]
-use crate::network::{locked_vars, zeroed_varmap, Mab};
+use crate::network::{locked_vars, same_dims, zeroed_varmap, Mab};
 
 const FORMAT: &str = "mab-model/1";
 
@@ -232,6 +232,22 @@ pub struct PlainTensor {
 /// A model's weights by tensor name (the names and shapes [`expected_shapes`] gives).
 pub type Weights = BTreeMap<String, PlainTensor>;
 
+/// A configuration small enough that its model file is a few kilobytes (3 points, windows of
+/// 4 frames, 3 attention heads of 2, every layer a few units wide): for the byte layer's tests
+/// and the fuzzer's seed files.
+pub fn small_config() -> Config {
+    Config {
+        points: 3,
+        encoder_hidden: vec![8, 6],
+        attention_heads: 3,
+        head_dim: 2,
+        lstm_hidden: 4,
+        decoder_hidden: vec![5],
+        window: 4,
+        ..Config::default()
+    }
+}
+
 /// Every tensor `cfg` calls for, filled with values in [-1, 1) from an xorshift64 generator
 /// started at `state` (which must not be 0): distinct values, so a mixed-up tensor shows, and
 /// the same on every run. For tests and the fuzzer's seed files; no candle needed.
@@ -333,6 +349,16 @@ pub fn encode(mf: &ModelFile, weights: &Weights, precision: Precision) -> Result
     container(&meta, &stored)
 }
 
+/// The `__metadata__` string map of a safetensors header, copied (a file without one is not a
+/// mab model).
+fn metadata_map(header: &safetensors::tensor::Metadata) -> Result<BTreeMap<String, String>> {
+    let map = header
+        .metadata()
+        .as_ref()
+        .ok_or_else(|| Error::ModelFile("no __metadata__ (not a mab model)".into()))?;
+    Ok(map.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+}
+
 /// Decodes and validates a model file's bytes into its description and plain weights, with no
 /// tensor library (the loader's byte handling: [`load_bytes_on`] calls it, and it is what the
 /// `modelfile` fuzz target runs). Every problem is an [`Error::ModelFile`] saying what is
@@ -346,13 +372,7 @@ pub fn decode(bytes: &[u8]) -> Result<(ModelFile, Weights)> {
         ))
     })?;
     let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("safetensors: {e}")))?;
-    let meta: BTreeMap<String, String> = header
-        .metadata()
-        .as_ref()
-        .ok_or_else(|| bad("no __metadata__ (not a mab model)".into()))?
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let meta = metadata_map(&header)?;
     let field = |k: &str| -> Result<&String> {
         meta.get(k)
             .ok_or_else(|| bad(format!("metadata has no `{k}` entry")))
@@ -462,13 +482,7 @@ pub fn reseal(bytes: &[u8]) -> Result<Vec<u8>> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("safetensors: {e}")))?;
     let (n, header) =
         SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("safetensors: {e}")))?;
-    let meta: BTreeMap<String, String> = header
-        .metadata()
-        .as_ref()
-        .ok_or_else(|| bad("no __metadata__".into()))?
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+    let meta = metadata_map(&header)?;
     let mut names = st.names();
     names.sort_unstable();
     let mut views = Vec::with_capacity(names.len());
@@ -544,13 +558,7 @@ pub fn varmap_from_weights(
             let t = weights
                 .remove(name)
                 .ok_or_else(|| Error::Shape(format!("the weights have no tensor {name}")))?;
-            if t.shape != var.dims() {
-                return Err(Error::Shape(format!(
-                    "{name} has shape {:?}, the network's is {:?}",
-                    t.shape,
-                    var.dims()
-                )));
-            }
+            same_dims(name, "the weights", &t.shape, var.dims())?;
             var.set(&Tensor::from_vec(t.values, t.shape, device)?)?;
         }
     }
@@ -626,16 +634,7 @@ mod tests {
     use super::*;
 
     fn small() -> Config {
-        Config {
-            points: 3,
-            encoder_hidden: vec![8, 6],
-            attention_heads: 3,
-            head_dim: 2,
-            lstm_hidden: 4,
-            decoder_hidden: vec![5],
-            window: 4,
-            ..Config::default()
-        }
+        small_config()
     }
 
     fn description(cfg: &Config) -> ModelFile {

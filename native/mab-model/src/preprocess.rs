@@ -421,21 +421,17 @@ impl Normalisation {
 /// so this is not a given).
 pub fn check_arrays(positions: &Positions, mask: &Mask) -> Result<()> {
     mask.check_shape(positions)?;
-    if positions.data.len() != positions.frames * positions.points * 3 {
-        return Err(Error::Shape(format!(
-            "{} position values for {} frames x {} points x 3",
-            positions.data.len(),
-            positions.frames,
-            positions.points
-        )));
-    }
-    if mask.data.len() != mask.frames * mask.points {
-        return Err(Error::Shape(format!(
-            "{} mask values for {} frames x {} points",
-            mask.data.len(),
-            mask.frames,
-            mask.points
-        )));
+    // Past `check_shape` the two share frames and points.
+    let (frames, points) = (positions.frames, positions.points);
+    for (len, per_point, what, per) in [
+        (positions.data.len(), 3, "position values", " x 3"),
+        (mask.data.len(), 1, "mask values", ""),
+    ] {
+        if len != frames * points * per_point {
+            return Err(Error::Shape(format!(
+                "{len} {what} for {frames} frames x {points} points{per}"
+            )));
+        }
     }
     Ok(())
 }

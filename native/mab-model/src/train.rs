@@ -45,7 +45,9 @@ use crate::config::Config;
 use crate::data::{self, stream_seed, Batch, ClipData, Windows};
 use crate::error::{Error, Result};
 use crate::modelfile::{self, ModelFile};
-use crate::network::{init_varmap, io_layer_prefixes, locked_vars, Adam, DropoutRng, Mab};
+use crate::network::{
+    init_varmap, io_layer_prefixes, locked_vars, same_dims, Adam, DropoutRng, Mab,
+};
 use crate::preprocess::{Layout, Normalisation, Prior};
 
 /// Where the starting weights come from.
@@ -173,6 +175,16 @@ pub struct Progress {
     pub validation_rmse_mm: Option<(f64, f64)>,
     pub step_seconds: f64,
     pub elapsed_seconds: f64,
+}
+
+impl Progress {
+    /// The step as a line of a training log: `epoch E step S/N loss L (T s/step)`, the epoch
+    /// counted from 1.
+    pub fn step_line(&self) -> String {
+        let (epoch, step, steps) = (self.epoch + 1, self.step, self.steps);
+        let (loss, seconds) = (self.loss, self.step_seconds);
+        format!("epoch {epoch} step {step}/{steps} loss {loss:.6} ({seconds:.2} s/step)")
+    }
 }
 
 /// One epoch of the log.
@@ -844,13 +856,7 @@ fn set_vars(vm: &VarMap, tensors: &HashMap<String, Tensor>, prefix: &str) -> Res
         let t = tensors
             .get(&format!("{prefix}{name}"))
             .ok_or_else(|| Error::Invalid(format!("checkpoint lacks {prefix}{name}")))?;
-        if t.dims() != var.dims() {
-            return Err(Error::Shape(format!(
-                "{name}: checkpoint {:?}, network {:?}",
-                t.dims(),
-                var.dims()
-            )));
-        }
+        same_dims(name, "the checkpoint", t.dims(), var.dims())?;
         var.set(&t.to_dtype(DType::F32)?)?;
     }
     Ok(())
@@ -935,6 +941,27 @@ pub struct Start {
 }
 
 impl Start {
+    /// A start with no optimiser moments and no checkpoint: a seeded network or one from a
+    /// model (everything but a resume).
+    fn new(
+        cfg: Config,
+        norm: Normalisation,
+        (vm, mab): (VarMap, Mab),
+        init_record: String,
+        new_output_scale: bool,
+    ) -> Start {
+        Start {
+            cfg,
+            norm,
+            vm,
+            mab,
+            adam: None,
+            meta: None,
+            init_record,
+            new_output_scale,
+        }
+    }
+
     /// A fine-tuning run from a model: `file`'s configuration, `weights` copied (the source
     /// is never written). With `new_set` (another joint set than the one the statistics were
     /// measured on), the normalisation is measured on the set's training clips, keeping
@@ -959,16 +986,13 @@ impl Start {
             }
             None => stored,
         };
-        Ok(Start {
-            cfg: file.config.clone(),
+        Ok(Start::new(
+            file.config.clone(),
             norm,
-            vm,
-            mab,
-            adam: None,
-            meta: None,
-            init_record: record.to_string(),
-            new_output_scale: new_set.is_some(),
-        })
+            (vm, mab),
+            record.to_string(),
+            new_set.is_some(),
+        ))
     }
 }
 
@@ -1064,16 +1088,13 @@ fn model_start(
                     shrink_output_layer(&vm, &file.config)?;
                 }
             }
-            Ok(Start {
-                cfg: file.config.clone(),
+            Ok(Start::new(
+                file.config.clone(),
                 norm,
-                vm,
-                mab,
-                adam: None,
-                meta: None,
-                init_record: record,
-                new_output_scale: switched,
-            })
+                (vm, mab),
+                record,
+                switched,
+            ))
         }
         None => {
             let clips: Vec<&mab_motion::Positions> = train.iter().map(|c| &c.positions).collect();
@@ -1093,16 +1114,13 @@ fn model_start(
                 ..opts.config.clone()
             };
             let (vm, mab) = fresh_network(&cfg, opts.seed, opts.prior)?;
-            Ok(Start {
+            Ok(Start::new(
                 cfg,
                 norm,
-                vm,
-                mab,
-                adam: None,
-                meta: None,
-                init_record: format!("seeded ({})", opts.seed),
-                new_output_scale: true,
-            })
+                (vm, mab),
+                format!("seeded ({})", opts.seed),
+                true,
+            ))
         }
     }
 }

@@ -173,14 +173,7 @@ fn full_run() {
                 p.elapsed_seconds
             );
         } else if p.step % 10 == 0 {
-            eprintln!(
-                "epoch {} step {}/{} loss {:.6} ({:.2} s/step)",
-                p.epoch + 1,
-                p.step,
-                p.steps,
-                p.loss,
-                p.step_seconds
-            );
+            eprintln!("{}", p.step_line());
         }
         true
     })

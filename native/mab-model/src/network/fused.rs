@@ -308,7 +308,7 @@ pub(super) struct NetOp {
     drop: Option<Vec<f32>>,
     record: bool,
     /// Each group's tape ([`NetOp::groups`]), for the backward pass.
-    saved: Mutex<Option<Vec<NetTape>>>,
+    saved: SavedTape<Vec<NetTape>>,
 }
 
 impl NetOp {
@@ -327,7 +327,7 @@ impl NetOp {
             time,
             drop,
             record,
-            saved: Mutex::new(None),
+            saved: SavedTape::new("mab"),
         }
     }
 }
@@ -1089,14 +1089,8 @@ impl CustomOp3 for NetOp {
         _s3: &CpuStorage,
         _l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        fn slice<'s>(s: &'s CpuStorage, l: &Layout) -> candle_core::Result<&'s [f32]> {
-            let data = s.as_slice::<f32>()?;
-            l.contiguous_offsets()
-                .and_then(|(a, b)| data.get(a..b))
-                .ok_or_else(|| candle_core::Error::Msg("mab: input not contiguous".into()))
-        }
-        let x = slice(s1, l1)?;
-        let m = slice(s2, l2)?;
+        let x = contiguous(s1, l1, "mab: the positions")?;
+        let m = contiguous(s2, l2, "mab: the mask")?;
         let c = self.net.cfg.channels();
         let rows = self.batch * self.time;
         if x.len() != rows * self.net.cfg.position_input() || m.len() != rows * c {
@@ -1113,9 +1107,7 @@ impl CustomOp3 for NetOp {
         // thread hand-overs per call, which cost most at one thread).
         let (out, tapes) = rayon::scope(|_| self.forward(x, m))?;
         if self.record {
-            if let Ok(mut slot) = self.saved.lock() {
-                *slot = Some(tapes);
-            }
+            self.saved.keep(tapes);
         }
         Ok((
             CpuStorage::F32(out),
@@ -1131,13 +1123,7 @@ impl CustomOp3 for NetOp {
         _res: &Tensor,
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let slot = self
-            .saved
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("mab: saved state poisoned".into()))?;
-        let tapes = slot.as_ref().ok_or_else(|| {
-            candle_core::Error::Msg("mab: backward without a recorded forward".into())
-        })?;
+        let tapes = self.saved.recorded()?;
         let (xv, mv, gv) = (values(x)?, values(mask)?, values(grad_res)?);
         let cfg = &self.net.cfg;
         let (xw, c, ow) = (cfg.position_input(), cfg.channels(), cfg.output_dim());

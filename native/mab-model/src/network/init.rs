@@ -13,6 +13,17 @@ pub fn locked_vars(
         .map_err(|_| Error::Invalid("variable map lock poisoned".into()))
 }
 
+/// Checks that tensor `name` as `source` (a model file, a checkpoint, the old model) holds it
+/// has the dims `want` of the network's variable; else a shape error saying both.
+pub fn same_dims(name: &str, source: &str, got: &[usize], want: &[usize]) -> Result<()> {
+    if got == want {
+        return Ok(());
+    }
+    Err(Error::Shape(format!(
+        "{name} is {got:?} in {source}, {want:?} in the network"
+    )))
+}
+
 /// Builds the network on a fresh `VarMap` with all weights zero (loading fills them in).
 pub fn zeroed_varmap(cfg: &Config, device: &Device) -> Result<(VarMap, Mab)> {
     cfg.validate()?;
@@ -128,13 +139,7 @@ pub fn reinit_io_layers(
             let from = src
                 .get(name)
                 .ok_or_else(|| Error::Shape(format!("the old model has no tensor {name}")))?;
-            if from.dims() != var.dims() {
-                return Err(Error::Shape(format!(
-                    "{name}: old shape {:?}, new {:?}",
-                    from.dims(),
-                    var.dims()
-                )));
-            }
+            same_dims(name, "the old model", from.dims(), var.dims())?;
             var.set(from.as_tensor())?;
         }
     }

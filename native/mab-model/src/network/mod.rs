@@ -29,8 +29,6 @@
 //! repeats bit for bit (no reduction depends on how rayon splits work). [`Adam`] is plain Adam in
 //! one pass per tensor. For inference call [`Mab::detached`] once: its forward records no graph.
 
-use std::sync::Mutex;
-
 use candle_core::{
     CpuStorage, CustomOp3, DType, Device, InplaceOp1, Layout, Shape, Storage, Tensor,
 };
@@ -41,7 +39,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::attention::SelfAttention;
 use crate::bilstm::{
-    fast_exp, lstm_backward, lstm_forward, BiLstm, Dims, LstmDirection, LstmTape, Projection,
+    contiguous, fast_exp, lstm_backward, lstm_forward, BiLstm, Dims, LstmDirection, LstmTape,
+    Projection, SavedTape,
 };
 // Lives in config (it needs no tensors, so the candle-free model-file decoder uses it too).
 pub use crate::config::expected_shapes;
