@@ -136,6 +136,29 @@ impl Table {
         });
     }
 
+    /// Records a row for each case: `good` spoiled by it and called by `run` must return the
+    /// case's status, with a message that holds the case's piece of text.
+    #[track_caller]
+    fn rows<A: Copy>(
+        &mut self,
+        e: &mut Err,
+        good: A,
+        run: &mut dyn FnMut(A, &mut Err) -> Status,
+        cases: &[Case<A>],
+    ) {
+        for (case, spoil, want, says) in cases {
+            let mut a = good;
+            spoil(&mut a);
+            let got = run(a, e);
+            self.expect(*case, *want, got, e);
+            assert!(
+                e.text().contains(says),
+                "{case}: the message {:?} does not say {says:?}",
+                e.text()
+            );
+        }
+    }
+
     /// A row whose status column is free text (a void function, an aggregate of many calls).
     fn note(&mut self, case: impl Into<String>, status: impl Into<String>, message: &str) {
         self.rows.push(Row {
@@ -581,71 +604,9 @@ fn amc_path() -> PathBuf {
     data().join("cmu/subjects/02/02_01.amc")
 }
 
-fn read_motion(path: &Path) -> Owned {
-    let read =
-        f!(mab_motion_read: fn(*const c_char, *const c_char, *mut H, *mut c_char, usize) -> Status);
-    let p = cpath(path);
-    let mut h: H = null_mut();
-    let mut e = Err::new();
-    let s = unsafe { read(p.as_ptr(), null(), &mut h, e.p(), e.len()) };
-    assert_eq!(s, OK, "{}", e.text());
-    Owned(h, f!(mab_motion_free: fn(H)))
-}
-
-fn motion_info(m: H) -> MotionInfo {
-    let get = f!(mab_motion_get_info: fn(H, *mut MotionInfo, *mut c_char, usize) -> Status);
-    let mut i = MotionInfo::default();
-    assert_eq!(unsafe { get(m, &mut i, null_mut(), 0) }, OK);
-    i
-}
-
-fn motion_skeleton(m: H) -> Owned {
-    let sk = f!(mab_motion_skeleton: fn(H, *mut H, *mut c_char, usize) -> Status);
-    let mut h: H = null_mut();
-    assert_eq!(unsafe { sk(m, &mut h, null_mut(), 0) }, OK);
-    Owned(h, f!(mab_skeleton_free: fn(H)))
-}
-
 /// The first `frames` frames of CMU 02_01 in `mab_repair`'s form, with its skeleton.
-struct Take {
-    _motion: Owned,
-    skel: Owned,
-    frames: usize,
-    joints: usize,
-    rotations: Vec<f32>,
-    translations: Vec<f32>,
-}
-
-fn repair_take(frames: usize) -> Take {
-    let m = read_motion(&amc_path());
-    let info = motion_info(m.0);
-    assert!(info.frames >= frames);
-    let arrays = f!(mab_motion_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut c_char, usize) -> Status);
-    let mut r = vec![0f32; info.frames * info.joints * 4];
-    let mut t = vec![0f32; info.frames * 3];
-    let s = unsafe {
-        arrays(
-            m.0,
-            r.as_mut_ptr(),
-            r.len(),
-            t.as_mut_ptr(),
-            t.len(),
-            null_mut(),
-            0,
-        )
-    };
-    assert_eq!(s, OK);
-    r.truncate(frames * info.joints * 4);
-    t.truncate(frames * 3);
-    let skel = motion_skeleton(m.0);
-    Take {
-        _motion: m,
-        skel,
-        frames,
-        joints: info.joints,
-        rotations: r,
-        translations: t,
-    }
+fn repair_take(frames: usize) -> AbiTake {
+    abi_take(&amc_path()).first(frames)
 }
 
 /// Positions `(frames, 31, 3)` of CMU 14_06 (a long take), repeated to reach `frames`.
@@ -666,6 +627,13 @@ fn positions(frames: usize) -> Vec<f32> {
     out
 }
 
+/// The first `points` points of each frame of `p` (`(frames, 31, 3)`).
+fn first_points(p: &[f32], points: usize) -> Vec<f32> {
+    p.chunks(93)
+        .flat_map(|f| f[..3 * points].to_vec())
+        .collect()
+}
+
 /// All observed but a left-arm gap (points 18..=20) over the middle third.
 fn gap_mask(frames: usize, points: usize) -> Vec<u8> {
     let mut m = vec![1u8; frames * points];
@@ -678,76 +646,24 @@ fn gap_mask(frames: usize, points: usize) -> Vec<u8> {
 }
 
 fn fill_defaults() -> FillOptions {
-    let d = f!(mab_fill_options_default: fn(*mut FillOptions) -> Status);
-    let mut o = FillOptions::default();
-    assert_eq!(unsafe { d(&mut o) }, OK);
-    o
+    defaults("mab_fill_options_default")
 }
 
 fn repair_defaults() -> RepairOptions {
-    let d = f!(mab_repair_options_default: fn(*mut RepairOptions) -> Status);
-    let mut o = RepairOptions::default();
-    assert_eq!(unsafe { d(&mut o) }, OK);
-    o
-}
-
-type SkeletonPositionsFn = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    usize,
-    *mut f32,
-    usize,
-    *mut c_char,
-    usize,
-) -> Status;
-
-fn skeleton_positions_fn() -> SkeletonPositionsFn {
-    f!(mab_skeleton_positions: fn(H, *const f32, usize, *const f32, usize, usize, *mut f32, usize, *mut c_char, usize) -> Status)
-}
-
-type DetectPosesFn = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    f64,
-    *const DetectOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-
-fn detect_poses_fn() -> DetectPosesFn {
-    f!(mab_detect_poses: fn(H, *const f32, usize, *const f32, usize, *const u8, usize, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status)
+    defaults("mab_repair_options_default")
 }
 
 fn detect_defaults() -> DetectOptions {
-    let d = f!(mab_detect_options_default: fn(*mut DetectOptions) -> Status);
-    let mut o = DetectOptions::default();
-    assert_eq!(unsafe { d(&mut o) }, OK);
-    o
-}
-
-fn train_defaults() -> TrainOptions {
-    let d = f!(mab_train_options_default: fn(*mut TrainOptions) -> Status);
-    let mut o = TrainOptions::default();
-    assert_eq!(unsafe { d(&mut o) }, OK);
-    o
+    defaults("mab_detect_options_default")
 }
 
 /// A mask over a take: the left arm (rig joints 18..=20) occluded over the middle third.
-fn repair_mask(t: &Take) -> Vec<u8> {
-    let mut m = vec![1u8; t.frames * t.joints];
-    for f in t.frames / 3..2 * t.frames / 3 {
+fn repair_mask(t: &AbiTake) -> Vec<u8> {
+    let (frames, joints) = (t.info.frames, t.info.joints);
+    let mut m = vec![1u8; frames * joints];
+    for f in frames / 3..2 * frames / 3 {
         for j in 18..=20 {
-            m[f * t.joints + j] = 0;
+            m[f * joints + j] = 0;
         }
     }
     m
@@ -759,7 +675,7 @@ fn quick_train(epochs: usize, steps: usize) -> TrainOptions {
         epochs,
         batch: 4,
         max_steps_per_epoch: steps,
-        ..train_defaults()
+        ..defaults("mab_train_options_default")
     }
 }
 
@@ -767,65 +683,62 @@ fn quick_train(epochs: usize, steps: usize) -> TrainOptions {
 fn trainer(model: H, o: &TrainOptions) -> Owned {
     let mut e = Err::new();
     let mut t: H = null_mut();
-    let s = unsafe {
-        trainer_new_fn()(
-            model,
-            null(),
-            0,
-            null(),
-            0,
-            null(),
-            o,
-            &mut t,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK, "{}", e.text());
+    assert_ok(
+        unsafe { TrainerCall::new(model, o, &mut t).run(&mut e) },
+        &e,
+    );
     let t = Owned(t, f!(mab_trainer_free: fn(H)));
-    let p = positions(900);
-    let v = vec![1u8; 900 * 31];
-    let s = unsafe {
-        add_clip_fn()(
-            t.0,
-            p.as_ptr(),
-            p.len(),
-            v.as_ptr(),
-            v.len(),
-            900,
-            120.0,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK, "{}", e.text());
+    let (p, v) = (positions(900), vec![1u8; 900 * 31]);
+    assert_ok(
+        unsafe { AddClipCall::new(t.0, &p, &v, 900).run(&mut e) },
+        &e,
+    );
     t
+}
+
+/// The handle a call made in `h`, freed by `free`, or, when the call failed, none.
+fn made(s: Status, h: H, free: &str) -> Status {
+    if s == OK {
+        unsafe { sym::<unsafe extern "C" fn(H)>(&format!("{free}\0"))(h) };
+    } else {
+        assert!(h.is_null(), "a handle on failure");
+    }
+    s
 }
 
 // ---------------------------------------------------------------------------------------------
 // NULL for every pointer argument of every export
 
-/// Which parameter a call should pass as NULL ("" = none).
-struct Nul<'a>(&'a str);
+/// One call of an export in the NULL cases: the parameter it passes as NULL ("" = none) and
+/// the message buffer it passes.
+struct Probe<'a> {
+    nul: &'a str,
+    err: *mut c_char,
+    err_len: usize,
+}
 
-impl Nul<'_> {
+impl Probe<'_> {
     fn c<T>(&self, name: &str, p: *const T) -> *const T {
-        if self.0 == name {
+        if self.nul == name {
             null()
         } else {
             p
         }
     }
     fn m<T>(&self, name: &str, p: *mut T) -> *mut T {
-        if self.0 == name {
+        if self.nul == name {
             null_mut()
         } else {
             p
         }
     }
+    /// A held call, with the parameter this probe names NULL.
+    fn call<A: AbiCall>(&self, a: A) -> Status {
+        unsafe { a.without(self.nul).call(self.err, self.err_len) }
+    }
 }
 
-type Call<'a> = Box<dyn Fn(&Nul, *mut c_char, usize) -> Status + 'a>;
+type Call<'a> = Box<dyn Fn(&Probe) -> Status + 'a>;
 
 /// One export: the status of its valid call, the pointers it documents as optional (NULL =
 /// "not wanted" or "the default": `MAB_STATUS_OK`), and the call.
@@ -836,12 +749,101 @@ struct Export<'a> {
     call: Call<'a>,
 }
 
-/// Frees `h` when a call made one.
-fn made(s: Status, h: H, free: unsafe extern "C" fn(H)) -> Status {
-    if s == OK {
-        unsafe { free(h) };
+/// A function of the library by name, of the C signature `T`.
+fn export_fn<T: Copy>(export: &str) -> T {
+    sym(&format!("{export}\0"))
+}
+
+/// The exports `export(handle, out, err, err_len)` that write one `T` (a count or a struct):
+/// the valid call on `h`, its parameter named `handle`.
+fn get_into<T: Default>(p: &Probe, export: &str, handle: &str, h: H) -> Status {
+    let f: unsafe extern "C" fn(H, *mut T, *mut c_char, usize) -> Status = export_fn(export);
+    let mut out = T::default();
+    unsafe { f(p.m(handle, h), p.m("out", &mut out), p.err, p.err_len) }
+}
+
+/// As [`get_into`] for item `index`: `export(handle, index, out, err, err_len)`.
+fn get_at<T: Default>(p: &Probe, export: &str, handle: &str, h: H, index: usize) -> Status {
+    let f: unsafe extern "C" fn(H, usize, *mut T, *mut c_char, usize) -> Status = export_fn(export);
+    let mut out = T::default();
+    unsafe {
+        f(
+            p.m(handle, h),
+            index,
+            p.m("out", &mut out),
+            p.err,
+            p.err_len,
+        )
     }
-    s
+}
+
+/// The string exports `export(handle, index, buf, buf_len, out_len, err, err_len)`: name
+/// `index` of `h` into a 64-byte buffer.
+fn name_at(p: &Probe, export: &str, handle: &str, h: H, index: usize) -> Status {
+    type F = unsafe extern "C" fn(
+        H,
+        usize,
+        *mut c_char,
+        usize,
+        *mut usize,
+        *mut c_char,
+        usize,
+    ) -> Status;
+    let mut buf = [0 as c_char; 64];
+    let mut len = 0usize;
+    let (b, l) = (p.m("buf", buf.as_mut_ptr()), p.m("out_len", &mut len));
+    unsafe { export_fn::<F>(export)(p.m(handle, h), index, b, 64, l, p.err, p.err_len) }
+}
+
+/// The JSON exports `export(handle, buf, buf_len, out_len, err, err_len)`, into 64 KiB.
+fn json_of(p: &Probe, export: &str, handle: &str, h: H) -> Status {
+    type F = unsafe extern "C" fn(H, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status;
+    let mut buf = vec![0 as c_char; 1 << 16];
+    let mut len = 0usize;
+    let (b, l) = (p.m("buf", buf.as_mut_ptr()), p.m("out_len", &mut len));
+    unsafe { export_fn::<F>(export)(p.m(handle, h), b, buf.len(), l, p.err, p.err_len) }
+}
+
+/// The exports `export(handle, out_1, len_1, ..., err, err_len)` that write one to three
+/// arrays, each `(parameter, elements)`: into zeroed buffers (`u32`s, room and alignment for
+/// any element type of theirs; the C signature takes them as `void *`, as a C caller's cast).
+fn arrays_of(p: &Probe, export: &str, handle: &str, h: H, arrays: &[(&str, usize)]) -> Status {
+    type V = *mut c_void;
+    let mut bufs: Vec<Vec<u32>> = arrays.iter().map(|(_, n)| vec![0u32; *n]).collect();
+    let o: Vec<(V, usize)> = (arrays.iter().zip(&mut bufs))
+        .map(|((name, n), b)| (p.m(name, b.as_mut_ptr() as V), *n))
+        .collect();
+    let (h, e, el) = (p.m(handle, h), p.err, p.err_len);
+    unsafe {
+        match o[..] {
+            [(a, al)] => {
+                export_fn::<unsafe extern "C" fn(H, V, usize, *mut c_char, usize) -> Status>(export)(
+                    h, a, al, e, el,
+                )
+            }
+            [(a, al), (b, bl)] => export_fn::<
+                unsafe extern "C" fn(H, V, usize, V, usize, *mut c_char, usize) -> Status,
+            >(export)(h, a, al, b, bl, e, el),
+            [(a, al), (b, bl), (c, cl)] => export_fn::<
+                unsafe extern "C" fn(H, V, usize, V, usize, V, usize, *mut c_char, usize) -> Status,
+            >(export)(h, a, al, b, bl, c, cl, e, el),
+            _ => unreachable!("one to three arrays"),
+        }
+    }
+}
+
+/// The `*_options_default` exports, which take no message buffer.
+fn default_into<T: Default>(p: &Probe, export: &str) -> Status {
+    let mut out = T::default();
+    unsafe { export_fn::<unsafe extern "C" fn(*mut T) -> Status>(export)(p.m("out", &mut out)) }
+}
+
+/// A held call that makes a handle (`make` builds it around the handle's slot), with the
+/// parameter the probe names NULL; a handle made is freed by `free`.
+fn making<A: AbiCall>(p: &Probe, make: impl Fn(*mut H) -> A, free: &str) -> Status {
+    let mut h: H = null_mut();
+    let s = p.call(make(&mut h));
+    made(s, h, free)
 }
 
 #[test]
@@ -876,9 +878,10 @@ fn small_null_pointers() {
 
     let model = tiny_model();
     let motion = read_motion(&amc_path());
-    let skel = motion_skeleton(motion.0);
-    let minfo = motion_info(motion.0);
+    let skel = motion_skeleton(&motion);
+    let minfo = motion_info(&motion);
     let take = repair_take(90);
+    let (frames, joints) = (take.info.frames, take.info.joints);
     let rmask = repair_mask(&take);
     let p50 = positions(50);
     let m50 = gap_mask(50, 31);
@@ -896,55 +899,37 @@ fn small_null_pointers() {
         let mut spiked = positions(200);
         spiked[3 * (100 * 31 + 20)] += 0.06;
         let mut h: H = null_mut();
-        let s = unsafe {
-            f!(mab_detect: fn(*const f32, usize, *const u8, usize, usize, usize, *const i32, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status)(
-                spiked.as_ptr(),
-                spiked.len(),
-                null(),
-                0,
-                200,
-                31,
-                null(),
-                0,
-                120.0,
-                null(),
-                &mut h,
-                null_mut(),
-                0,
-            )
+        let detect = DetectCall {
+            options: null(),
+            ..DetectCall::new(&spiked, 200, &dopt, &mut h)
         };
-        assert_eq!(s, OK);
+        assert_eq!(unsafe { detect.call(null_mut(), 0) }, OK);
         let r = Owned(h, f!(mab_ranges_free: fn(H)));
-        let mut k = 0usize;
-        let count = f!(mab_ranges_count: fn(H, *mut usize, *mut c_char, usize) -> Status);
-        assert_eq!(unsafe { count(r.0, &mut k, null_mut(), 0) }, OK);
-        assert!(k > 0, "the spike is found");
+        assert!(!ranges_of(r.0).is_empty(), "the spike is found");
         r
     };
-    let result = {
+    let repaired = |model: H, mask: &[u8], map: Option<&[i32]>, o: Option<&RepairOptions>| {
         let mut h: H = null_mut();
-        let s = unsafe {
-            repair_fn()(
-                null_mut(),
+        let (joint_map, joint_map_len) = opt(map);
+        let call = RepairCall {
+            joint_map,
+            joint_map_len,
+            options: o.map_or(null(), |o| o),
+            ..RepairCall::new(
+                model,
                 take.skel.0,
-                take.rotations.as_ptr(),
-                take.rotations.len(),
-                take.translations.as_ptr(),
-                take.translations.len(),
-                rmask.as_ptr(),
-                rmask.len(),
-                take.frames,
-                null(),
-                0,
-                null(),
+                &take.rotations,
+                &take.translations,
+                mask,
+                frames,
                 &mut h,
-                null_mut(),
-                0,
             )
         };
-        assert_eq!(s, OK);
+        let mut e = Err::new();
+        assert_ok(unsafe { call.run(&mut e) }, &e);
         Owned(h, f!(mab_repair_result_free: fn(H)))
     };
+    let result = repaired(null_mut(), &rmask, None, None);
     // A result with an unmapped rig joint: the network's map leaves out the left hand, which
     // is masked, so no mapped point pins it.
     let unmapped = {
@@ -955,35 +940,11 @@ fn small_null_pointers() {
             fill: FillOptions { method: 3, ..fo },
             ..ro
         };
-        let mut m = vec![1u8; take.frames * take.joints];
+        let mut m = vec![1u8; frames * joints];
         for f in 30..60 {
-            for j in 18..take.joints {
-                m[f * take.joints + j] = 0;
-            }
+            m[f * joints + 18..(f + 1) * joints].fill(0);
         }
-        let mut h: H = null_mut();
-        let mut e = Err::new();
-        let s = unsafe {
-            repair_fn()(
-                model.0,
-                take.skel.0,
-                take.rotations.as_ptr(),
-                take.rotations.len(),
-                take.translations.as_ptr(),
-                take.translations.len(),
-                m.as_ptr(),
-                m.len(),
-                take.frames,
-                map.as_ptr(),
-                map.len(),
-                &o,
-                &mut h,
-                e.p(),
-                e.len(),
-            )
-        };
-        assert_eq!(s, OK, "{}", e.text());
-        let r = Owned(h, f!(mab_repair_result_free: fn(H)));
+        let r = repaired(model.0, &m, Some(&map), Some(&o));
         let mut rc = RepairCounts::default();
         let counts =
             f!(mab_repair_result_counts: fn(H, *mut RepairCounts, *mut c_char, usize) -> Status);
@@ -997,7 +958,7 @@ fn small_null_pointers() {
         .iter()
         .map(|p| p.map_or(-1, |p| p as i32))
         .collect();
-    let layout_names = [
+    let cmu_layout = [
         c("root"),
         c("lclavicle"),
         c("rclavicle"),
@@ -1005,22 +966,86 @@ fn small_null_pointers() {
         c("lfoot"),
         c("rfoot"),
     ];
-    let layout = LayoutNames {
-        root: layout_names[0].as_ptr(),
-        left_shoulder: layout_names[1].as_ptr(),
-        right_shoulder: layout_names[2].as_ptr(),
-        head: layout_names[3].as_ptr(),
-        left_foot: layout_names[4].as_ptr(),
-        right_foot: layout_names[5].as_ptr(),
-    };
-    let sk_names = [c("hips"), c("thigh"), c("shin")];
-    let sk_ptrs: Vec<*const c_char> = sk_names.iter().map(|n| n.as_ptr()).collect();
-    let sk_parents = [-1i32, 0, 1];
-    let sk_offsets = [0.0f32, 1.0, 0.0, 0.1, 0.0, 0.0, 0.0, -0.4, 0.0];
-    let sk_rots = [
+    let layout = layout_names(&cmu_layout);
+    let leg = Leg::new();
+    let leg_ptrs = leg.name_ptrs();
+    let leg_rots = [
         1.0f32, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
     ];
-    let sk_ends = [0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -0.4, 0.0];
+    // The valid calls of the long exports, held as their arguments; their outputs live here.
+    let mut op = vec![0f32; p50.len()];
+    let mut of = vec![0u8; m50.len()];
+    let mut oc = vec![0f32; m50.len()];
+    let fill = FillCall {
+        parents: cmu_parents.as_ptr(),
+        parents_len: 31,
+        ..FillCall::new(model.0, &p50, &m50, 50, &fo, &mut op, &mut of).with_confidence(&mut oc)
+    };
+    let detect = |out: *mut H| DetectCall {
+        mask: m50.as_ptr(),
+        mask_len: m50.len(),
+        parents: cmu_parents.as_ptr(),
+        parents_len: 31,
+        ..DetectCall::new(&p50, 50, &dopt, out)
+    };
+    let keyed = vec![1u8; frames * joints];
+    let detect_poses = |out: *mut H| DetectPosesCall {
+        keyed: keyed.as_ptr(),
+        keyed_len: keyed.len(),
+        options: &dopt,
+        ..DetectPosesCall::new(
+            take.skel.0,
+            &take.rotations,
+            &take.translations,
+            frames,
+            120.0,
+            out,
+        )
+    };
+    let mut skeleton_out = vec![0f32; frames * minfo.points * 3];
+    let skeleton_positions = PositionsCall::new(
+        take.skel.0,
+        &take.rotations,
+        &take.translations,
+        frames,
+        &mut skeleton_out,
+    );
+    let identity: Vec<i32> = (0..31).collect();
+    let repair = |out: *mut H| RepairCall {
+        joint_map: identity.as_ptr(),
+        joint_map_len: 31,
+        options: &ro,
+        ..RepairCall::new(
+            model.0,
+            take.skel.0,
+            &take.rotations,
+            &take.translations,
+            &rmask,
+            frames,
+            out,
+        )
+    };
+    let skeleton_new = |out: *mut H| SkeletonCall {
+        rest_orientations: leg_rots.as_ptr(),
+        rest_orientations_len: 12,
+        ends: leg.ends.as_ptr(),
+        ends_len: 9,
+        ..SkeletonCall::new(&leg_ptrs, &leg.parents, &leg.offsets, out)
+    };
+    // The model's own joint set, given explicitly, so that names and parents are read.
+    let trainer_new = |out: *mut H| TrainerCall {
+        joint_names: name_ptrs.as_ptr(),
+        joints: 31,
+        parents: cmu_parents.as_ptr(),
+        parents_len: 31,
+        layout: &layout,
+        ..TrainerCall::new(model.0, &to, out)
+    };
+    let valid50 = vec![1u8; 50 * 31];
+    let add_clip = AddClipCall::new(tr.0, &p50, &valid50, 50);
+    let mut steps: Vec<(usize, f64)> = Vec::new();
+    let user = &mut steps as *mut Vec<(usize, f64)> as *mut c_void;
+    let run = |out: *mut H| RunCall::new(tr.0, Some(record_steps), user, out);
 
     let model_h = model.0;
     let mut list: Vec<Export> = Vec::new();
@@ -1029,628 +1054,278 @@ fn small_null_pointers() {
             list.push(Export { name: $name, base: $base, optional: &[$($opt),*], call: Box::new($call) })
         };
     }
-    export!(
-        "mab_set_threads",
-        crate::INVALID_VALUE,
-        [],
-        |_n, e, el| unsafe {
-            // 0 threads is always refused, whether or not the pools have started.
-            f!(mab_set_threads: fn(usize, *mut c_char, usize) -> Status)(0, e, el)
-        }
-    );
-    export!("mab_detect_options_default", OK, [], |n, _e, _el| unsafe {
-        let mut o = DetectOptions::default();
-        f!(mab_detect_options_default: fn(*mut DetectOptions) -> Status)(n.m("out", &mut o))
+    // 0 threads is always refused, whether or not the pools have started.
+    export!("mab_set_threads", INVALID_VALUE, [], |p| unsafe {
+        f!(mab_set_threads: fn(usize, *mut c_char, usize) -> Status)(0, p.err, p.err_len)
     });
-    export!(
-        "mab_detect",
-        OK,
-        ["mask", "parents", "options"],
-        |n, e, el| unsafe {
-            let mut h: H = null_mut();
-            let s = f!(mab_detect: fn(*const f32, usize, *const u8, usize, usize, usize, *const i32, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status)(
-                n.c("positions", p50.as_ptr()),
-                p50.len(),
-                n.c("mask", m50.as_ptr()),
-                m50.len(),
-                50,
-                31,
-                n.c("parents", cmu_parents.as_ptr()),
-                31,
-                120.0,
-                n.c("options", &dopt),
-                n.m("out", &mut h),
-                e,
-                el,
-            );
-            made(s, h, f!(mab_ranges_free: fn(H)))
-        }
-    );
-    export!(
-        "mab_detect_poses",
-        OK,
-        ["keyed", "options"],
-        |n, e, el| unsafe {
-            let mut h: H = null_mut();
-            let keyed = vec![1u8; take.frames * take.joints];
-            let s = detect_poses_fn()(
-                n.m("skeleton", take.skel.0),
-                n.c("rotations", take.rotations.as_ptr()),
-                take.rotations.len(),
-                n.c("translations", take.translations.as_ptr()),
-                take.translations.len(),
-                n.c("keyed", keyed.as_ptr()),
-                keyed.len(),
-                take.frames,
-                120.0,
-                n.c("options", &dopt),
-                n.m("out", &mut h),
-                e,
-                el,
-            );
-            made(s, h, f!(mab_ranges_free: fn(H)))
-        }
-    );
-    export!("mab_ranges_count", OK, [], |n, e, el| unsafe {
-        let mut k = 0usize;
-        f!(mab_ranges_count: fn(H, *mut usize, *mut c_char, usize) -> Status)(
-            n.m("ranges", ranges.0),
-            n.m("out", &mut k),
-            e,
-            el,
-        )
+    export!("mab_detect_options_default", OK, [], |p| {
+        default_into::<DetectOptions>(p, "mab_detect_options_default")
     });
-    export!("mab_ranges_get", OK, [], |n, e, el| unsafe {
-        let mut r = Range::default();
-        f!(mab_ranges_get: fn(H, usize, *mut Range, *mut c_char, usize) -> Status)(
-            n.m("ranges", ranges.0),
-            0,
-            n.m("out", &mut r),
-            e,
-            el,
-        )
+    export!("mab_detect", OK, ["mask", "parents", "options"], |p| {
+        making(p, detect, "mab_ranges_free")
     });
-    export!("mab_method_at", OK, [], |n, e, el| unsafe {
+    export!("mab_detect_poses", OK, ["keyed", "options"], |p| {
+        making(p, detect_poses, "mab_ranges_free")
+    });
+    export!("mab_ranges_count", OK, [], |p| {
+        get_into::<usize>(p, "mab_ranges_count", "ranges", ranges.0)
+    });
+    export!("mab_ranges_get", OK, [], |p| {
+        get_at::<Range>(p, "mab_ranges_get", "ranges", ranges.0, 0)
+    });
+    export!("mab_method_at", OK, [], |p| unsafe {
         let mut info = MethodInfo::default();
         f!(mab_method_at: fn(usize, *mut MethodInfo, *mut c_char, usize) -> Status)(
             0,
-            n.m("out", &mut info),
-            e,
-            el,
+            p.m("out", &mut info),
+            p.err,
+            p.err_len,
         )
     });
-    export!("mab_fill_options_default", OK, [], |n, _e, _el| unsafe {
-        let mut o = FillOptions::default();
-        f!(mab_fill_options_default: fn(*mut FillOptions) -> Status)(n.m("out", &mut o))
+    export!("mab_fill_options_default", OK, [], |p| {
+        default_into::<FillOptions>(p, "mab_fill_options_default")
     });
     export!(
         "mab_fill",
         OK,
         ["model", "parents", "options", "out_confidence"],
-        |n, e, el| unsafe {
-            let mut op = vec![0f32; p50.len()];
-            let mut of = vec![0u8; m50.len()];
-            let mut oc = vec![0f32; m50.len()];
-            fill_fn()(
-                n.m("model", model_h),
-                n.c("positions", p50.as_ptr()),
-                p50.len(),
-                n.c("mask", m50.as_ptr()),
-                m50.len(),
-                50,
-                31,
-                n.c("parents", cmu_parents.as_ptr()),
-                31,
-                n.c("options", &fo),
-                n.m("out_positions", op.as_mut_ptr()),
-                op.len(),
-                n.m("out_filled", of.as_mut_ptr()),
-                of.len(),
-                n.m("out_confidence", oc.as_mut_ptr()),
-                oc.len(),
-                e,
-                el,
-            )
-        }
+        |p| p.call(fill)
     );
-    export!("mab_model_load_default", OK, [], |n, e, el| unsafe {
+    export!("mab_model_load_default", OK, [], |p| unsafe {
         let mut h: H = null_mut();
         let s = f!(mab_model_load_default: fn(*mut H, *mut c_char, usize) -> Status)(
-            n.m("out", &mut h),
-            e,
-            el,
+            p.m("out", &mut h),
+            p.err,
+            p.err_len,
         );
         // Until a default model is embedded its valid call is NO_DEFAULT_MODEL.
         if s == NO_DEFAULT_MODEL {
             OK
         } else {
-            made(s, h, model_free())
+            made(s, h, "mab_model_free")
         }
     });
-    export!("mab_model_load_file", OK, [], |n, e, el| unsafe {
+    export!("mab_model_load_file", OK, [], |p| unsafe {
         let mut h: H = null_mut();
-        let p = cpath(tiny_model_file());
-        let s = f!(mab_model_load_file: fn(*const c_char, *mut H, *mut c_char, usize) -> Status)(
-            n.c("path", p.as_ptr()),
-            n.m("out", &mut h),
-            e,
-            el,
-        );
-        made(s, h, model_free())
+        let path = cpath(tiny_model_file());
+        let load = f!(mab_model_load_file: fn(*const c_char, *mut H, *mut c_char, usize) -> Status);
+        made(
+            load(
+                p.c("path", path.as_ptr()),
+                p.m("out", &mut h),
+                p.err,
+                p.err_len,
+            ),
+            h,
+            "mab_model_free",
+        )
     });
-    export!("mab_model_load_bytes", OK, [], |n, e, el| unsafe {
+    export!("mab_model_load_bytes", OK, [], |p| unsafe {
         let mut h: H = null_mut();
-        let s = f!(mab_model_load_bytes: fn(*const u8, usize, *mut H, *mut c_char, usize) -> Status)(
-            n.c("bytes", model_bytes.as_ptr()),
+        let load =
+            f!(mab_model_load_bytes: fn(*const u8, usize, *mut H, *mut c_char, usize) -> Status);
+        let s = load(
+            p.c("bytes", model_bytes.as_ptr()),
             model_bytes.len(),
-            n.m("out", &mut h),
-            e,
-            el,
+            p.m("out", &mut h),
+            p.err,
+            p.err_len,
         );
-        made(s, h, model_free())
+        made(s, h, "mab_model_free")
     });
-    export!("mab_model_get_info", OK, [], |n, e, el| unsafe {
-        let mut i = ModelInfo::default();
-        f!(mab_model_get_info: fn(H, *mut ModelInfo, *mut c_char, usize) -> Status)(
-            n.m("model", model_h),
-            n.m("out", &mut i),
-            e,
-            el,
+    export!("mab_model_get_info", OK, [], |p| {
+        get_into::<ModelInfo>(p, "mab_model_get_info", "model", model_h)
+    });
+    export!("mab_model_joint_name", OK, ["model", "out_len"], |p| {
+        name_at(p, "mab_model_joint_name", "model", model_h, 3)
+    });
+    export!("mab_model_parents", OK, [], |p| {
+        arrays_of(p, "mab_model_parents", "model", model_h, &[("parents", 31)])
+    });
+    export!("mab_model_training_json", OK, ["out_len"], |p| {
+        json_of(p, "mab_model_training_json", "model", model_h)
+    });
+    export!("mab_model_save", OK, [], |p| unsafe {
+        let save = f!(mab_model_save: fn(H, *const c_char, *mut c_char, usize) -> Status);
+        save(
+            p.m("model", model_h),
+            p.c("path", saved.as_ptr()),
+            p.err,
+            p.err_len,
         )
     });
-    export!(
-        "mab_model_joint_name",
-        OK,
-        ["model", "out_len"],
-        |n, e, el| unsafe {
-            let mut buf = [0 as c_char; 64];
-            let mut len = 0usize;
-            f!(mab_model_joint_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
-                n.m("model", model_h),
-                3,
-                n.m("buf", buf.as_mut_ptr()),
-                64,
-                n.m("out_len", &mut len),
-                e,
-                el,
-            )
-        }
-    );
-    export!("mab_model_parents", OK, [], |n, e, el| unsafe {
-        let mut p = [0i32; 31];
-        f!(mab_model_parents: fn(H, *mut i32, usize, *mut c_char, usize) -> Status)(
-            n.m("model", model_h),
-            n.m("parents", p.as_mut_ptr()),
-            31,
-            e,
-            el,
-        )
+    export!("mab_skeleton_new", OK, ["rest_orientations", "ends"], |p| {
+        making(p, skeleton_new, "mab_skeleton_free")
     });
-    export!(
-        "mab_model_training_json",
-        OK,
-        ["out_len"],
-        |n, e, el| unsafe {
-            let mut buf = vec![0 as c_char; 1 << 16];
-            let mut len = 0usize;
-            f!(mab_model_training_json: fn(H, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
-                n.m("model", model_h),
-                n.m("buf", buf.as_mut_ptr()),
-                buf.len(),
-                n.m("out_len", &mut len),
-                e,
-                el,
-            )
-        }
-    );
-    export!("mab_model_save", OK, [], |n, e, el| unsafe {
-        f!(mab_model_save: fn(H, *const c_char, *mut c_char, usize) -> Status)(
-            n.m("model", model_h),
-            n.c("path", saved.as_ptr()),
-            e,
-            el,
-        )
-    });
-    export!(
-        "mab_skeleton_new",
-        OK,
-        ["rest_orientations", "ends"],
-        |n, e, el| unsafe {
-            let mut h: H = null_mut();
-            let s = f!(mab_skeleton_new: fn(*const *const c_char, usize, *const i32, usize, *const f32, usize, *const f32, usize, *const f32, usize, *mut H, *mut c_char, usize) -> Status)(
-                n.c("names", sk_ptrs.as_ptr()),
-                3,
-                n.c("parents", sk_parents.as_ptr()),
-                3,
-                n.c("offsets", sk_offsets.as_ptr()),
-                9,
-                n.c("rest_orientations", sk_rots.as_ptr()),
-                12,
-                n.c("ends", sk_ends.as_ptr()),
-                9,
-                n.m("out", &mut h),
-                e,
-                el,
-            );
-            made(s, h, f!(mab_skeleton_free: fn(H)))
-        }
-    );
     export!(
         "mab_skeleton_counts",
         OK,
         ["joints", "points"],
-        |n, e, el| unsafe {
-            let (mut j, mut p) = (0usize, 0usize);
-            f!(mab_skeleton_counts: fn(H, *mut usize, *mut usize, *mut c_char, usize) -> Status)(
-                n.m("skeleton", skel.0),
-                n.m("joints", &mut j),
-                n.m("points", &mut p),
-                e,
-                el,
+        |p| unsafe {
+            let (mut j, mut k) = (0usize, 0usize);
+            let counts = f!(mab_skeleton_counts: fn(H, *mut usize, *mut usize, *mut c_char, usize) -> Status);
+            counts(
+                p.m("skeleton", skel.0),
+                p.m("joints", &mut j),
+                p.m("points", &mut k),
+                p.err,
+                p.err_len,
             )
         }
     );
-    export!(
-        "mab_skeleton_joint_name",
-        OK,
-        ["out_len"],
-        |n, e, el| unsafe {
-            let mut buf = [0 as c_char; 64];
-            let mut len = 0usize;
-            f!(mab_skeleton_joint_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
-                n.m("skeleton", skel.0),
-                1,
-                n.m("buf", buf.as_mut_ptr()),
-                64,
-                n.m("out_len", &mut len),
-                e,
-                el,
-            )
-        }
-    );
-    export!(
-        "mab_skeleton_point_name",
-        OK,
-        ["out_len"],
-        |n, e, el| unsafe {
-            let mut buf = [0 as c_char; 64];
-            let mut len = 0usize;
-            f!(mab_skeleton_point_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
-                n.m("skeleton", skel.0),
-                1,
-                n.m("buf", buf.as_mut_ptr()),
-                64,
-                n.m("out_len", &mut len),
-                e,
-                el,
-            )
-        }
-    );
+    export!("mab_skeleton_joint_name", OK, ["out_len"], |p| {
+        name_at(p, "mab_skeleton_joint_name", "skeleton", skel.0, 1)
+    });
+    export!("mab_skeleton_point_name", OK, ["out_len"], |p| {
+        name_at(p, "mab_skeleton_point_name", "skeleton", skel.0, 1)
+    });
     export!(
         "mab_skeleton_parents",
         OK,
         ["parents", "point_parents"],
-        |n, e, el| unsafe {
-            let mut jp = vec![0i32; minfo.joints];
-            let mut pp = vec![0i32; minfo.points];
-            f!(mab_skeleton_parents: fn(H, *mut i32, usize, *mut i32, usize, *mut c_char, usize) -> Status)(
-                n.m("skeleton", skel.0),
-                n.m("parents", jp.as_mut_ptr()),
-                jp.len(),
-                n.m("point_parents", pp.as_mut_ptr()),
-                pp.len(),
-                e,
-                el,
-            )
+        |p| {
+            let arrays = [("parents", minfo.joints), ("point_parents", minfo.points)];
+            arrays_of(p, "mab_skeleton_parents", "skeleton", skel.0, &arrays)
         }
     );
     export!(
         "mab_skeleton_rest",
         OK,
         ["offsets", "rest_orientations", "ends"],
-        |n, e, el| unsafe {
+        |p| {
             let j = minfo.joints;
-            let (mut o, mut r, mut en) = (vec![0f32; j * 3], vec![0f32; j * 4], vec![0f32; j * 3]);
-            f!(mab_skeleton_rest: fn(H, *mut f32, usize, *mut f32, usize, *mut f32, usize, *mut c_char, usize) -> Status)(
-                n.m("skeleton", skel.0),
-                n.m("offsets", o.as_mut_ptr()),
-                o.len(),
-                n.m("rest_orientations", r.as_mut_ptr()),
-                r.len(),
-                n.m("ends", en.as_mut_ptr()),
-                en.len(),
-                e,
-                el,
-            )
+            let arrays = [
+                ("offsets", j * 3),
+                ("rest_orientations", j * 4),
+                ("ends", j * 3),
+            ];
+            arrays_of(p, "mab_skeleton_rest", "skeleton", skel.0, &arrays)
         }
     );
-    export!("mab_motion_read", OK, ["asf_path"], |n, e, el| unsafe {
+    export!("mab_motion_read", OK, ["asf_path"], |p| unsafe {
         let mut h: H = null_mut();
-        let s = f!(mab_motion_read: fn(*const c_char, *const c_char, *mut H, *mut c_char, usize) -> Status)(
-            n.c("path", amc.as_ptr()),
-            n.c("asf_path", asf.as_ptr()),
-            n.m("out", &mut h),
-            e,
-            el,
+        let read = f!(mab_motion_read: fn(*const c_char, *const c_char, *mut H, *mut c_char, usize) -> Status);
+        let s = read(
+            p.c("path", amc.as_ptr()),
+            p.c("asf_path", asf.as_ptr()),
+            p.m("out", &mut h),
+            p.err,
+            p.err_len,
         );
-        made(s, h, f!(mab_motion_free: fn(H)))
+        made(s, h, "mab_motion_free")
     });
-    export!("mab_motion_get_info", OK, [], |n, e, el| unsafe {
-        let mut i = MotionInfo::default();
-        f!(mab_motion_get_info: fn(H, *mut MotionInfo, *mut c_char, usize) -> Status)(
-            n.m("motion", motion.0),
-            n.m("out", &mut i),
-            e,
-            el,
+    export!("mab_motion_get_info", OK, [], |p| {
+        get_into::<MotionInfo>(p, "mab_motion_get_info", "motion", motion.0)
+    });
+    export!("mab_motion_skeleton", OK, [], |p| unsafe {
+        let mut h: H = null_mut();
+        let sk = f!(mab_motion_skeleton: fn(H, *mut H, *mut c_char, usize) -> Status);
+        made(
+            sk(
+                p.m("motion", motion.0),
+                p.m("out", &mut h),
+                p.err,
+                p.err_len,
+            ),
+            h,
+            "mab_skeleton_free",
         )
-    });
-    export!("mab_motion_skeleton", OK, [], |n, e, el| unsafe {
-        let mut h: H = null_mut();
-        let s = f!(mab_motion_skeleton: fn(H, *mut H, *mut c_char, usize) -> Status)(
-            n.m("motion", motion.0),
-            n.m("out", &mut h),
-            e,
-            el,
-        );
-        made(s, h, f!(mab_skeleton_free: fn(H)))
     });
     export!(
         "mab_motion_pose_arrays",
         OK,
         ["rotations", "translations"],
-        |n, e, el| unsafe {
-            let mut r = vec![0f32; minfo.frames * minfo.joints * 4];
-            let mut t = vec![0f32; minfo.frames * 3];
-            f!(mab_motion_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut c_char, usize) -> Status)(
-                n.m("motion", motion.0),
-                n.m("rotations", r.as_mut_ptr()),
-                r.len(),
-                n.m("translations", t.as_mut_ptr()),
-                t.len(),
-                e,
-                el,
-            )
+        |p| {
+            let (f, j) = (minfo.frames, minfo.joints);
+            let arrays = [("rotations", f * j * 4), ("translations", f * 3)];
+            arrays_of(p, "mab_motion_pose_arrays", "motion", motion.0, &arrays)
         }
     );
-    export!("mab_motion_positions", OK, [], |n, e, el| unsafe {
-        let mut p = vec![0f32; minfo.frames * minfo.points * 3];
-        f!(mab_motion_positions: fn(H, *mut f32, usize, *mut c_char, usize) -> Status)(
-            n.m("motion", motion.0),
-            n.m("positions", p.as_mut_ptr()),
-            p.len(),
-            e,
-            el,
-        )
+    export!("mab_motion_positions", OK, [], |p| {
+        let arrays = [("positions", minfo.frames * minfo.points * 3)];
+        arrays_of(p, "mab_motion_positions", "motion", motion.0, &arrays)
     });
-    export!("mab_skeleton_positions", OK, [], |n, e, el| unsafe {
-        let mut p = vec![0f32; take.frames * minfo.points * 3];
-        skeleton_positions_fn()(
-            n.m("skeleton", take.skel.0),
-            n.c("rotations", take.rotations.as_ptr()),
-            take.rotations.len(),
-            n.c("translations", take.translations.as_ptr()),
-            take.translations.len(),
-            take.frames,
-            n.m("out_positions", p.as_mut_ptr()),
-            p.len(),
-            e,
-            el,
-        )
+    export!("mab_skeleton_positions", OK, [], |p| p
+        .call(skeleton_positions));
+    export!("mab_repair_options_default", OK, [], |p| {
+        default_into::<RepairOptions>(p, "mab_repair_options_default")
     });
-    export!("mab_repair_options_default", OK, [], |n, _e, _el| unsafe {
-        let mut o = RepairOptions::default();
-        f!(mab_repair_options_default: fn(*mut RepairOptions) -> Status)(n.m("out", &mut o))
+    export!("mab_repair", OK, ["model", "joint_map", "options"], |p| {
+        making(p, repair, "mab_repair_result_free")
     });
-    export!(
-        "mab_repair",
-        OK,
-        ["model", "joint_map", "options"],
-        |n, e, el| unsafe {
-            let mut h: H = null_mut();
-            let map: Vec<i32> = (0..31).collect();
-            let s = repair_fn()(
-                n.m("model", model_h),
-                n.m("skeleton", take.skel.0),
-                n.c("rotations", take.rotations.as_ptr()),
-                take.rotations.len(),
-                n.c("translations", take.translations.as_ptr()),
-                take.translations.len(),
-                n.c("mask", rmask.as_ptr()),
-                rmask.len(),
-                take.frames,
-                n.c("joint_map", map.as_ptr()),
-                31,
-                n.c("options", &ro),
-                n.m("out", &mut h),
-                e,
-                el,
-            );
-            made(s, h, f!(mab_repair_result_free: fn(H)))
-        }
-    );
-    export!("mab_skeleton_map", OK, ["model"], |n, e, el| unsafe {
+    export!("mab_skeleton_map", OK, ["model"], |p| unsafe {
         let mut map = [0i32; 31];
-        f!(mab_skeleton_map: fn(H, H, *mut i32, usize, *mut c_char, usize) -> Status)(
-            n.m("model", model_h),
-            n.m("skeleton", skel.0),
-            n.m("out_map", map.as_mut_ptr()),
+        let map_fn = f!(mab_skeleton_map: fn(H, H, *mut i32, usize, *mut c_char, usize) -> Status);
+        map_fn(
+            p.m("model", model_h),
+            p.m("skeleton", skel.0),
+            p.m("out_map", map.as_mut_ptr()),
             31,
-            e,
-            el,
+            p.err,
+            p.err_len,
         )
     });
-    export!("mab_repair_result_counts", OK, [], |n, e, el| unsafe {
-        let mut c = RepairCounts::default();
-        f!(mab_repair_result_counts: fn(H, *mut RepairCounts, *mut c_char, usize) -> Status)(
-            n.m("result", result.0),
-            n.m("out", &mut c),
-            e,
-            el,
-        )
+    export!("mab_repair_result_counts", OK, [], |p| {
+        get_into::<RepairCounts>(p, "mab_repair_result_counts", "result", result.0)
     });
     export!(
         "mab_repair_result_pose_arrays",
         OK,
         ["rotations", "translations", "changed"],
-        |n, e, el| unsafe {
-            let mut r = vec![0f32; take.rotations.len()];
-            let mut t = vec![0f32; take.translations.len()];
-            let mut ch = vec![0u8; rmask.len()];
-            f!(mab_repair_result_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut u8, usize, *mut c_char, usize) -> Status)(
-                n.m("result", result.0),
-                n.m("rotations", r.as_mut_ptr()),
-                r.len(),
-                n.m("translations", t.as_mut_ptr()),
-                t.len(),
-                n.m("changed", ch.as_mut_ptr()),
-                ch.len(),
-                e,
-                el,
+        |p| {
+            let (r, t, c) = (take.rotations.len(), take.translations.len(), rmask.len());
+            let arrays = [("rotations", r), ("translations", t), ("changed", c)];
+            arrays_of(
+                p,
+                "mab_repair_result_pose_arrays",
+                "result",
+                result.0,
+                &arrays,
             )
         }
     );
-    export!("mab_repair_result_bone", OK, [], |n, e, el| unsafe {
-        let mut b = BoneReport::default();
-        f!(mab_repair_result_bone: fn(H, usize, *mut BoneReport, *mut c_char, usize) -> Status)(
-            n.m("result", result.0),
+    export!("mab_repair_result_bone", OK, [], |p| {
+        get_at::<BoneReport>(p, "mab_repair_result_bone", "result", result.0, 0)
+    });
+    export!("mab_repair_result_bone_name", OK, ["out_len"], |p| {
+        name_at(p, "mab_repair_result_bone_name", "result", result.0, 0)
+    });
+    export!("mab_repair_result_unmapped_name", OK, ["out_len"], |p| {
+        name_at(
+            p,
+            "mab_repair_result_unmapped_name",
+            "result",
+            unmapped.0,
             0,
-            n.m("out", &mut b),
-            e,
-            el,
         )
     });
-    export!(
-        "mab_repair_result_bone_name",
-        OK,
-        ["out_len"],
-        |n, e, el| unsafe {
-            let mut buf = [0 as c_char; 64];
-            let mut len = 0usize;
-            f!(mab_repair_result_bone_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
-                n.m("result", result.0),
-                0,
-                n.m("buf", buf.as_mut_ptr()),
-                64,
-                n.m("out_len", &mut len),
-                e,
-                el,
-            )
-        }
-    );
-    export!(
-        "mab_repair_result_unmapped_name",
-        OK,
-        ["out_len"],
-        |n, e, el| unsafe {
-            let mut buf = [0 as c_char; 64];
-            let mut len = 0usize;
-            f!(mab_repair_result_unmapped_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
-                n.m("result", unmapped.0),
-                0,
-                n.m("buf", buf.as_mut_ptr()),
-                64,
-                n.m("out_len", &mut len),
-                e,
-                el,
-            )
-        }
-    );
-    export!(
-        "mab_repair_result_report_json",
-        OK,
-        ["out_len"],
-        |n, e, el| unsafe {
-            let mut buf = vec![0 as c_char; 1 << 16];
-            let mut len = 0usize;
-            f!(mab_repair_result_report_json: fn(H, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status)(
-                n.m("result", result.0),
-                n.m("buf", buf.as_mut_ptr()),
-                buf.len(),
-                n.m("out_len", &mut len),
-                e,
-                el,
-            )
-        }
-    );
-    export!("mab_train_options_default", OK, [], |n, _e, _el| unsafe {
-        let mut o = TrainOptions::default();
-        f!(mab_train_options_default: fn(*mut TrainOptions) -> Status)(n.m("out", &mut o))
+    export!("mab_repair_result_report_json", OK, ["out_len"], |p| {
+        json_of(p, "mab_repair_result_report_json", "result", result.0)
     });
-    export!(
-        "mab_trainer_new",
-        OK,
-        ["layout", "options"],
-        |n, e, el| unsafe {
-            // The model's own joint set, given explicitly, so that names and parents are read.
-            let mut h: H = null_mut();
-            let s = trainer_new_fn()(
-                n.m("model", model_h),
-                n.c("joint_names", name_ptrs.as_ptr()),
-                31,
-                n.c("parents", cmu_parents.as_ptr()),
-                31,
-                n.c("layout", &layout),
-                n.c("options", &to),
-                n.m("out", &mut h),
-                e,
-                el,
-            );
-            made(s, h, f!(mab_trainer_free: fn(H)))
-        }
-    );
-    export!("mab_trainer_add_clip", OK, [], |n, e, el| unsafe {
-        let v = vec![1u8; 50 * 31];
-        add_clip_fn()(
-            n.m("trainer", tr.0),
-            n.c("positions", p50.as_ptr()),
-            p50.len(),
-            n.c("mask", v.as_ptr()),
-            v.len(),
-            50,
-            120.0,
-            e,
-            el,
-        )
+    export!("mab_train_options_default", OK, [], |p| {
+        default_into::<TrainOptions>(p, "mab_train_options_default")
     });
-    export!("mab_trainer_get_info", OK, [], |n, e, el| unsafe {
-        let mut i = TrainerInfo::default();
-        f!(mab_trainer_get_info: fn(H, *mut TrainerInfo, *mut c_char, usize) -> Status)(
-            n.m("trainer", tr.0),
-            n.m("out", &mut i),
-            e,
-            el,
-        )
+    export!("mab_trainer_new", OK, ["layout", "options"], |p| {
+        making(p, trainer_new, "mab_trainer_free")
     });
-    export!(
-        "mab_trainer_run",
-        OK,
-        ["progress", "user"],
-        |n, e, el| unsafe {
-            let mut steps: Vec<(usize, f64)> = Vec::new();
-            let mut h: H = null_mut();
-            let progress: Progress = if n.0 == "progress" {
-                None
-            } else {
-                Some(record_steps)
-            };
-            let s = run_fn()(
-                n.m("trainer", tr.0),
-                progress,
-                n.m("user", &mut steps as *mut _ as *mut c_void),
-                n.m("out", &mut h),
-                e,
-                el,
-            );
-            made(s, h, model_free())
-        }
-    );
+    export!("mab_trainer_add_clip", OK, [], |p| p.call(add_clip));
+    export!("mab_trainer_get_info", OK, [], |p| {
+        get_into::<TrainerInfo>(p, "mab_trainer_get_info", "trainer", tr.0)
+    });
+    export!("mab_trainer_run", OK, ["progress", "user"], |p| {
+        making(p, run, "mab_model_free")
+    });
 
     let mut table = Table::new("null", "NULL for every pointer argument");
     let mut err_rows = 0;
     for x in &list {
         let proto = in_header[x.name];
         let mut e = Err::new();
-        let base = (x.call)(&Nul(""), e.p(), e.len());
+        let base = (x.call)(&Probe {
+            nul: "",
+            err: e.p(),
+            err_len: e.len(),
+        });
         assert_eq!(
             base,
             x.base,
@@ -1665,7 +1340,11 @@ fn small_null_pointers() {
             }
             if param == "err" {
                 // No message buffer: the same status, nothing written anywhere.
-                let s = (x.call)(&Nul(""), null_mut(), 1024);
+                let s = (x.call)(&Probe {
+                    nul: "",
+                    err: null_mut(),
+                    err_len: 1024,
+                });
                 assert_eq!(s, x.base, "{}: err = NULL", x.name);
                 err_rows += 1;
                 continue;
@@ -1675,7 +1354,11 @@ fn small_null_pointers() {
             } else {
                 NULL_ARGUMENT
             };
-            let s = (x.call)(&Nul(param), e.p(), e.len());
+            let s = (x.call)(&Probe {
+                nul: param,
+                err: e.p(),
+                err_len: e.len(),
+            });
             let has_err = proto.params.iter().any(|(n, _)| n == "err");
             table.expect_from(
                 format!("`{}`: `{param}` = NULL", x.name),
@@ -1749,55 +1432,62 @@ unsafe extern "C" fn record_steps(
 // Shapes and values: empty, one frame, NaN/Inf, nothing observed, lengths that disagree,
 // joint counts the model does not know.
 
-/// `mab_fill` on caller-made arrays, returning the status; outputs sized by `points`.
-struct FillCase<'a> {
-    model: H,
-    p: &'a [f32],
-    m: &'a [u8],
-    frames: usize,
-    points: usize,
-    parents: Option<&'a [i32]>,
-    o: FillOptions,
-    out_len: Option<usize>,
+/// Output buffers for `mab_fill` cases, large enough for any of them: filled with 7 before
+/// each call, which must leave them so when it fails.
+struct FillOut {
+    positions: Vec<f32>,
+    filled: Vec<u8>,
+    confidence: Vec<f32>,
 }
 
-impl FillCase<'_> {
-    fn run(&self, e: &mut Err) -> (Status, Vec<f32>, Vec<u8>) {
-        let n = self.out_len.unwrap_or(self.p.len());
-        let mut op = vec![7f32; n];
-        let mut of = vec![7u8; n / 3];
-        let mut oc = vec![7f32; n / 3];
-        let (pp, pl) = self.parents.map_or((null(), 0), |p| (p.as_ptr(), p.len()));
-        let s = unsafe {
-            fill_fn()(
-                self.model,
-                self.p.as_ptr(),
-                self.p.len(),
-                self.m.as_ptr(),
-                self.m.len(),
-                self.frames,
-                self.points,
-                pp,
-                pl,
-                &self.o,
-                op.as_mut_ptr(),
-                op.len(),
-                of.as_mut_ptr(),
-                of.len(),
-                oc.as_mut_ptr(),
-                oc.len(),
-                e.p(),
-                e.len(),
-            )
+impl FillOut {
+    /// Room for `frames` × `points`.
+    fn new(frames: usize, points: usize) -> FillOut {
+        let n = frames * points;
+        FillOut {
+            positions: vec![7.0; 3 * n],
+            filled: vec![7; n],
+            confidence: vec![7.0; n],
+        }
+    }
+
+    /// The valid fill of `p` `(frames, 31, 3)` under `m` into the first entries of these
+    /// buffers, with the confidence.
+    fn call(&mut self, model: H, p: &[f32], m: &[u8], frames: usize, o: &FillOptions) -> FillCall {
+        let (positions, filled) = (&mut self.positions[..p.len()], &mut self.filled[..m.len()]);
+        FillCall::new(model, p, m, frames, o, positions, filled)
+            .with_confidence(&mut self.confidence[..m.len()])
+    }
+
+    /// Runs `a` (its outputs these buffers, at `a`'s lengths).
+    fn run(&mut self, a: FillCall, e: &mut Err) -> Status {
+        self.positions.fill(7.0);
+        self.filled.fill(7);
+        self.confidence.fill(7.0);
+        let a = FillCall {
+            out_positions: self.positions.as_mut_ptr(),
+            out_filled: self.filled.as_mut_ptr(),
+            out_confidence: if a.out_confidence.is_null() {
+                null_mut()
+            } else {
+                self.confidence.as_mut_ptr()
+            },
+            ..a
         };
+        let s = unsafe { a.run(e) };
         if s != OK {
             assert!(
-                op.iter().all(|v| *v == 7.0) && of.iter().all(|v| *v == 7),
+                self.positions.iter().all(|v| *v == 7.0) && self.filled.iter().all(|v| *v == 7),
                 "outputs written on failure"
             );
         }
-        (s, op, of)
+        s
     }
+}
+
+/// Sets the three output lengths of a fill for `n` position values.
+fn fill_outputs(a: &mut FillCall, n: usize) {
+    (a.out_positions_len, a.out_filled_len, a.out_confidence_len) = (n, n / 3, n / 3);
 }
 
 #[test]
@@ -1808,314 +1498,68 @@ fn small_shapes_and_values() {
     let fo = fill_defaults();
     let p = positions(60);
     let m = gap_mask(60, 31);
-    let base = FillCase {
-        model: null_mut(),
-        p: &p,
-        m: &m,
-        frames: 60,
-        points: 31,
-        parents: None,
-        o: fo,
-        out_len: None,
-    };
-    let (s, out, filled) = base.run(&mut e);
-    assert_eq!(s, OK, "{}", e.text());
-    assert!(out.iter().all(|v| v.is_finite()));
-    assert_eq!(filled.iter().filter(|f| **f == 1).count(), 20 * 3);
-
-    // Empty and tiny arrays.
-    let empty: [f32; 0] = [];
-    let none: [u8; 0] = [];
-    let s = FillCase {
-        p: &empty,
-        m: &none,
-        frames: 0,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect("`mab_fill`: zero frames (empty arrays)", BAD_SHAPE, s, &e);
-    let s = FillCase {
-        p: &empty,
-        m: &none,
-        points: 0,
-        frames: 60,
-        parents: Some(&[]),
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect("`mab_fill`: zero points", BAD_SHAPE, s, &e);
-    let one = &p[..93];
-    let s = FillCase {
-        p: one,
-        m: &m[..31],
-        frames: 1,
-        ..base
-    }
-    .run(&mut e);
-    t.expect("`mab_fill`: one frame, all observed", OK, s.0, &e);
-    assert_eq!(&s.1[..], one, "copied as it was");
-    let mut one_gap = vec![1u8; 31];
+    let mut out = FillOut::new(60, 32);
+    let base = out.call(null_mut(), &p, &m, 60, &fo);
+    assert_eq!(out.run(base, &mut e), OK, "{}", e.text());
+    let base_out = out.positions[..p.len()].to_vec();
+    assert!(base_out.iter().all(|v| v.is_finite()));
+    assert_eq!(
+        out.filled[..m.len()].iter().filter(|f| **f == 1).count(),
+        20 * 3
+    );
+    let (pl, ml) = (p.len(), m.len());
+    let net = FillOptions { method: 3, ..fo };
+    let (linear, pca) = (
+        FillOptions { method: 1, ..fo },
+        FillOptions { method: 2, ..fo },
+    );
+    let networked = |a: &mut FillCall| (a.model, a.options) = (model.0, &net);
+    // One frame: the first of the clip, and a mask with one point missing.
+    let mut one_gap = [1u8; 31];
     one_gap[20] = 0;
-    let s = FillCase {
-        p: one,
-        m: &one_gap,
-        frames: 1,
-        ..base
-    }
-    .run(&mut e);
-    t.expect(
-        "`mab_fill`: one frame, one point missing (spline)",
-        OK,
-        s.0,
-        &e,
-    );
-    assert_eq!(s.2[20], 1);
-    assert!(
-        s.1[60..63].iter().all(|v| v.is_finite()),
-        "filled from its parent"
-    );
-    for (name, method) in [("linear", 1u32), ("pca", 2)] {
-        let o = FillOptions { method, ..fo };
-        let s = FillCase {
-            p: one,
-            m: &one_gap,
-            frames: 1,
-            o,
-            ..base
-        }
-        .run(&mut e)
-        .0;
-        t.expect(
-            format!("`mab_fill`: one frame, one point missing ({name})"),
-            OK,
-            s,
-            &e,
-        );
-    }
-    let o = FillOptions { method: 3, ..fo };
-    let s = FillCase {
-        model: model.0,
-        p: one,
-        m: &one_gap,
-        frames: 1,
-        o,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect(
-        "`mab_fill`: one frame, one point missing (network)",
-        OK,
-        s,
-        &e,
-    );
-
-    // Non-finite values.
-    for (what, v) in [
-        ("NaN", f32::NAN),
-        ("+Inf", f32::INFINITY),
-        ("-Inf", f32::NEG_INFINITY),
-    ] {
+    let one_frame = |a: &mut FillCall| {
+        (a.positions_len, a.mask_len, a.frames) = (93, 31, 1);
+        fill_outputs(a, 93);
+    };
+    let one_missing = |a: &mut FillCall| {
+        one_frame(a);
+        a.mask = one_gap.as_ptr();
+    };
+    let spoil = |v: f32| {
         let mut bad = p.clone();
         bad[3 * (5 * 31 + 2) + 1] = v;
-        let s = FillCase { p: &bad, ..base }.run(&mut e).0;
-        t.expect(
-            format!("`mab_fill`: {what} in an observed entry"),
-            INVALID_VALUE,
-            s,
-            &e,
-        );
-        assert!(e.text().contains("frame 5"), "{}", e.text());
-    }
+        bad
+    };
+    let (nan, inf, neg_inf) = (
+        spoil(f32::NAN),
+        spoil(f32::INFINITY),
+        spoil(f32::NEG_INFINITY),
+    );
+    let mut net_nan = p.clone();
+    net_nan[7] = f32::NAN;
     let mut hidden = p.clone();
     for (k, seen) in m.iter().enumerate() {
         if *seen == 0 {
             hidden[3 * k..3 * k + 3].copy_from_slice(&[f32::NAN, f32::INFINITY, -f32::INFINITY]);
         }
     }
-    let s = FillCase { p: &hidden, ..base }.run(&mut e);
-    t.expect(
-        "`mab_fill`: NaN and Inf under the mask (not read)",
-        OK,
-        s.0,
-        &e,
-    );
-    assert_eq!(s.1, out, "garbage under the mask does not change the fill");
-    let mut bad = p.clone();
-    bad[7] = f32::NAN;
-    let o = FillOptions { method: 3, ..fo };
-    let s = FillCase {
-        model: model.0,
-        p: &bad,
-        o,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect(
-        "`mab_fill` (network): NaN in an observed entry",
-        INVALID_VALUE,
-        s,
-        &e,
-    );
-
-    // Masks.
-    let nothing = vec![0u8; m.len()];
-    for (name, method) in [("spline", 0u32), ("linear", 1), ("pca", 2)] {
-        let o = FillOptions { method, ..fo };
-        let s = FillCase {
-            m: &nothing,
-            o,
-            ..base
-        }
-        .run(&mut e)
-        .0;
-        t.expect(
-            format!("`mab_fill` ({name}): all-missing mask"),
-            NOTHING_OBSERVED,
-            s,
-            &e,
-        );
-    }
-    let o = FillOptions { method: 3, ..fo };
-    let s = FillCase {
-        model: model.0,
-        m: &nothing,
-        o,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect(
-        "`mab_fill` (network): all-missing mask",
-        NOTHING_OBSERVED,
-        s,
-        &e,
-    );
+    let nothing = vec![0u8; ml];
     let mut two = m.clone();
     two[40] = 2;
-    let s = FillCase { m: &two, ..base }.run(&mut e).0;
-    t.expect("`mab_fill`: a mask value of 2", INVALID_VALUE, s, &e);
     let mut ff = m.clone();
     ff[41] = 255;
-    let s = FillCase { m: &ff, ..base }.run(&mut e).0;
-    t.expect("`mab_fill`: a mask value of 255", INVALID_VALUE, s, &e);
     // A point missing in every frame of a rig without parents: nothing to take it from.
-    let p5 = &positions(60)
-        .chunks(93)
-        .flat_map(|f| f[..15].to_vec())
-        .collect::<Vec<f32>>();
+    let p5 = first_points(&p, 5);
     let mut m5 = vec![1u8; 60 * 5];
     for f in 0..60 {
         m5[f * 5 + 4] = 0;
     }
-    let s = FillCase {
-        p: p5,
-        m: &m5,
-        points: 5,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect(
-        "`mab_fill`: a point missing in every frame, 5 points, no parents",
-        INVALID_VALUE,
-        s,
-        &e,
-    );
-
-    // Lengths that do not match.
-    let s = FillCase {
-        p: &p[..p.len() - 1],
-        out_len: Some(p.len()),
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect("`mab_fill`: positions one element short", BAD_SHAPE, s, &e);
-    let s = FillCase {
-        m: &m[..m.len() - 1],
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect("`mab_fill`: mask one element short", BAD_SHAPE, s, &e);
-    let s = FillCase { frames: 61, ..base }.run(&mut e).0;
-    t.expect(
-        "`mab_fill`: `frames` one more than the arrays hold",
-        BAD_SHAPE,
-        s,
-        &e,
-    );
-    let s = FillCase {
-        out_len: Some(p.len() + 3),
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect("`mab_fill`: outputs one point too long", BAD_SHAPE, s, &e);
-    let s = FillCase {
-        parents: Some(&[-1; 30]),
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect("`mab_fill`: 30 parents for 31 points", BAD_SHAPE, s, &e);
-    let s = FillCase {
-        frames: usize::MAX / 2,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect(
-        "`mab_fill`: `frames` = SIZE_MAX/2 (the product overflows)",
-        BAD_SHAPE,
-        s,
-        &e,
-    );
-    let s = FillCase {
-        points: usize::MAX / 4,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect("`mab_fill`: `points` = SIZE_MAX/4", BAD_SHAPE, s, &e);
-    let mut cyc = vec![0i32; 31];
-    cyc[0] = 1;
-    cyc[1] = 0;
-    let s = FillCase {
-        parents: Some(&cyc),
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect(
-        "`mab_fill`: parents that form a cycle",
-        INVALID_VALUE,
-        s,
-        &e,
-    );
-
-    // Joint counts the model does not know.
-    let o = FillOptions { method: 3, ..fo };
-    let s = FillCase {
-        model: model.0,
-        p: p5,
-        m: &vec![1u8; 300],
-        points: 5,
-        o,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect(
-        "`mab_fill` (network, 31-joint model): 5 points",
-        BAD_SHAPE,
-        s,
-        &e,
-    );
+    let five = |a: &mut FillCall, mask: &[u8]| {
+        (a.positions, a.positions_len, a.mask, a.mask_len, a.points) =
+            (p5.as_ptr(), p5.len(), mask.as_ptr(), 300, 5);
+        fill_outputs(a, p5.len());
+    };
+    let all5 = vec![1u8; 300];
     let p32: Vec<f32> = p
         .chunks(93)
         .flat_map(|f| {
@@ -2124,123 +1568,108 @@ fn small_shapes_and_values() {
             v
         })
         .collect();
-    let s = FillCase {
-        model: model.0,
-        p: &p32,
-        m: &vec![1u8; 60 * 32],
-        points: 32,
-        o,
-        ..base
-    }
-    .run(&mut e)
-    .0;
-    t.expect(
-        "`mab_fill` (network, 31-joint model): 32 points",
-        BAD_SHAPE,
-        s,
-        &e,
-    );
-    let s = FillCase { o, ..base }.run(&mut e).0;
-    t.expect(
-        "`mab_fill`: `MAB_METHOD_MAB` without a model",
-        MODEL_REQUIRED,
-        s,
-        &e,
-    );
-
-    // Options.
-    for (what, o) in [
-        ("method 9", FillOptions { method: 9, ..fo }),
-        ("edge 5", FillOptions { edge: 5, ..fo }),
-        ("fps 0", FillOptions { fps: 0.0, ..fo }),
-        ("fps -120", FillOptions { fps: -120.0, ..fo }),
-        (
-            "fps NaN",
-            FillOptions {
-                fps: f64::NAN,
-                ..fo
-            },
-        ),
-        (
-            "fps +Inf",
-            FillOptions {
-                fps: f64::INFINITY,
-                ..fo
-            },
-        ),
-    ] {
-        let s = FillCase { o, ..base }.run(&mut e).0;
-        t.expect(
-            format!("`mab_fill`: options with {what}"),
-            INVALID_VALUE,
-            s,
-            &e,
-        );
-    }
-    let o = FillOptions {
-        max_gap: usize::MAX,
-        ..fo
+    let all32 = vec![1u8; 60 * 32];
+    let short_parents = [-1i32; 30];
+    let mut cyc = [0i32; 31];
+    cyc[0] = 1;
+    cyc[1] = 0;
+    let with = |f: fn(&mut FillOptions)| {
+        let mut o = fo;
+        f(&mut o);
+        o
     };
-    let s = FillCase { o, ..base }.run(&mut e).0;
-    t.expect("`mab_fill`: `max_gap` = SIZE_MAX", OK, s, &e);
-    // Misaligned input.
-    let mut raw = vec![0u8; p.len() * 4 + 4];
+    let m9 = with(|o| o.method = 9);
+    let e5 = with(|o| o.edge = 5);
+    let fps0 = with(|o| o.fps = 0.0);
+    let fps_neg = with(|o| o.fps = -120.0);
+    let fps_nan = with(|o| o.fps = f64::NAN);
+    let fps_inf = with(|o| o.fps = f64::INFINITY);
+    let no_max = with(|o| o.max_gap = usize::MAX);
+    let spline = with(|o| o.method = 0);
+    let mut raw = vec![0u8; pl * 4 + 4];
     let odd = unsafe { raw.as_mut_ptr().add(1) } as *const f32;
-    let mut op = vec![0f32; p.len()];
-    let mut of = vec![0u8; m.len()];
-    let s = unsafe {
-        fill_fn()(
-            null_mut(),
-            odd,
-            p.len(),
-            m.as_ptr(),
-            m.len(),
-            60,
-            31,
-            null(),
-            0,
-            &fo,
-            op.as_mut_ptr(),
-            op.len(),
-            of.as_mut_ptr(),
-            of.len(),
-            null_mut(),
-            0,
-            e.p(),
-            e.len(),
-        )
-    };
-    t.expect(
-        "`mab_fill`: positions not aligned to 4 bytes",
-        INVALID_VALUE,
-        s,
-        &e,
+    // Empty and tiny arrays.
+    #[rustfmt::skip]
+    t.rows(&mut e, base, &mut |a, e| out.run(a, e), &[
+        ("`mab_fill`: zero frames (empty arrays)", &|a| { (a.positions_len, a.mask_len, a.frames) = (0, 0, 0); fill_outputs(a, 0) }, BAD_SHAPE, ""),
+        ("`mab_fill`: zero points", &|a| { (a.positions_len, a.mask_len, a.points, a.parents) = (0, 0, 0, short_parents.as_ptr()); fill_outputs(a, 0) }, BAD_SHAPE, ""),
+        ("`mab_fill`: one frame, all observed", &one_frame, OK, ""),
+    ]);
+    assert_eq!(&out.positions[..93], &p[..93], "copied as it was");
+    #[rustfmt::skip]
+    t.rows(&mut e, base, &mut |a, e| out.run(a, e), &[
+        ("`mab_fill`: one frame, one point missing (spline)", &one_missing, OK, ""),
+    ]);
+    assert_eq!(out.filled[20], 1);
+    assert!(
+        out.positions[60..63].iter().all(|v| v.is_finite()),
+        "filled from its parent"
     );
+    // Non-finite values.
+    #[rustfmt::skip]
+    t.rows(&mut e, base, &mut |a, e| out.run(a, e), &[
+        ("`mab_fill`: one frame, one point missing (linear)", &|a| { one_missing(a); a.options = &linear }, OK, ""),
+        ("`mab_fill`: one frame, one point missing (pca)", &|a| { one_missing(a); a.options = &pca }, OK, ""),
+        ("`mab_fill`: one frame, one point missing (network)", &|a| { one_missing(a); networked(a) }, OK, ""),
+        ("`mab_fill`: NaN in an observed entry", &|a| a.positions = nan.as_ptr(), INVALID_VALUE, "frame 5"),
+        ("`mab_fill`: +Inf in an observed entry", &|a| a.positions = inf.as_ptr(), INVALID_VALUE, "frame 5"),
+        ("`mab_fill`: -Inf in an observed entry", &|a| a.positions = neg_inf.as_ptr(), INVALID_VALUE, "frame 5"),
+        ("`mab_fill`: NaN and Inf under the mask (not read)", &|a| a.positions = hidden.as_ptr(), OK, ""),
+    ]);
+    assert_eq!(
+        &out.positions[..pl],
+        &base_out[..],
+        "garbage under the mask does not change the fill"
+    );
+    #[rustfmt::skip]
+    t.rows(&mut e, base, &mut |a, e| out.run(a, e), &[
+        ("`mab_fill` (network): NaN in an observed entry", &|a| { networked(a); a.positions = net_nan.as_ptr() }, INVALID_VALUE, ""),
+        // Masks.
+        ("`mab_fill` (spline): all-missing mask", &|a| (a.mask, a.options) = (nothing.as_ptr(), &spline), NOTHING_OBSERVED, ""),
+        ("`mab_fill` (linear): all-missing mask", &|a| (a.mask, a.options) = (nothing.as_ptr(), &linear), NOTHING_OBSERVED, ""),
+        ("`mab_fill` (pca): all-missing mask", &|a| (a.mask, a.options) = (nothing.as_ptr(), &pca), NOTHING_OBSERVED, ""),
+        ("`mab_fill` (network): all-missing mask", &|a| { networked(a); a.mask = nothing.as_ptr() }, NOTHING_OBSERVED, ""),
+        ("`mab_fill`: a mask value of 2", &|a| a.mask = two.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_fill`: a mask value of 255", &|a| a.mask = ff.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_fill`: a point missing in every frame, 5 points, no parents", &|a| five(a, &m5), INVALID_VALUE, ""),
+        // Lengths that do not match.
+        ("`mab_fill`: positions one element short", &|a| a.positions_len = pl - 1, BAD_SHAPE, ""),
+        ("`mab_fill`: mask one element short", &|a| a.mask_len = ml - 1, BAD_SHAPE, ""),
+        ("`mab_fill`: `frames` one more than the arrays hold", &|a| a.frames = 61, BAD_SHAPE, ""),
+        ("`mab_fill`: outputs one point too long", &|a| fill_outputs(a, pl + 3), BAD_SHAPE, ""),
+        ("`mab_fill`: 30 parents for 31 points", &|a| (a.parents, a.parents_len) = (short_parents.as_ptr(), 30), BAD_SHAPE, ""),
+        ("`mab_fill`: `frames` = SIZE_MAX/2 (the product overflows)", &|a| a.frames = usize::MAX / 2, BAD_SHAPE, ""),
+        ("`mab_fill`: `points` = SIZE_MAX/4", &|a| a.points = usize::MAX / 4, BAD_SHAPE, ""),
+        ("`mab_fill`: parents that form a cycle", &|a| (a.parents, a.parents_len) = (cyc.as_ptr(), 31), INVALID_VALUE, ""),
+        // Joint counts the model does not know.
+        ("`mab_fill` (network, 31-joint model): 5 points", &|a| { networked(a); five(a, &all5) }, BAD_SHAPE, ""),
+        ("`mab_fill` (network, 31-joint model): 32 points", &|a| {
+            networked(a);
+            (a.positions, a.positions_len, a.mask, a.mask_len, a.points) = (p32.as_ptr(), p32.len(), all32.as_ptr(), all32.len(), 32);
+            fill_outputs(a, p32.len());
+        }, BAD_SHAPE, ""),
+        ("`mab_fill`: `MAB_METHOD_MAB` without a model", &|a| a.options = &net, MODEL_REQUIRED, ""),
+        // Options.
+        ("`mab_fill`: options with method 9", &|a| a.options = &m9, INVALID_VALUE, ""),
+        ("`mab_fill`: options with edge 5", &|a| a.options = &e5, INVALID_VALUE, ""),
+        ("`mab_fill`: options with fps 0", &|a| a.options = &fps0, INVALID_VALUE, ""),
+        ("`mab_fill`: options with fps -120", &|a| a.options = &fps_neg, INVALID_VALUE, ""),
+        ("`mab_fill`: options with fps NaN", &|a| a.options = &fps_nan, INVALID_VALUE, ""),
+        ("`mab_fill`: options with fps +Inf", &|a| a.options = &fps_inf, INVALID_VALUE, ""),
+        ("`mab_fill`: `max_gap` = SIZE_MAX", &|a| a.options = &no_max, OK, ""),
+        // Misaligned input (and no confidence asked for).
+        ("`mab_fill`: positions not aligned to 4 bytes", &|a| (a.positions, a.out_confidence, a.out_confidence_len) = (odd, null_mut(), 0), INVALID_VALUE, ""),
+    ]);
 
-    // Message buffers.
-    let mut tiny = [0x55 as c_char; 1];
-    let s = unsafe {
-        fill_fn()(
-            null_mut(),
-            p.as_ptr(),
-            p.len() - 1,
-            m.as_ptr(),
-            m.len(),
-            60,
-            31,
-            null(),
-            0,
-            &fo,
-            op.as_mut_ptr(),
-            op.len(),
-            of.as_mut_ptr(),
-            of.len(),
-            null_mut(),
-            0,
-            tiny.as_mut_ptr(),
-            1,
-        )
+    // Message buffers: a failing call (positions one short) with a 1-byte and a 0-byte one.
+    let short = FillCall {
+        positions_len: pl - 1,
+        out_confidence: null_mut(),
+        out_confidence_len: 0,
+        ..base
     };
+    let mut tiny = [0x55 as c_char; 1];
+    let s = unsafe { short.call(tiny.as_mut_ptr(), 1) };
     assert_eq!(
         (s, tiny[0]),
         (BAD_SHAPE, 0),
@@ -2252,28 +1681,7 @@ fn small_shapes_and_values() {
         "",
     );
     let mut untouched = [0x55 as c_char; 8];
-    let s = unsafe {
-        fill_fn()(
-            null_mut(),
-            p.as_ptr(),
-            p.len() - 1,
-            m.as_ptr(),
-            m.len(),
-            60,
-            31,
-            null(),
-            0,
-            &fo,
-            op.as_mut_ptr(),
-            op.len(),
-            of.as_mut_ptr(),
-            of.len(),
-            null_mut(),
-            0,
-            untouched.as_mut_ptr(),
-            0,
-        )
-    };
+    let s = unsafe { short.call(untouched.as_mut_ptr(), 0) };
     assert_eq!(s, BAD_SHAPE);
     assert!(
         untouched.iter().all(|c| *c == 0x55),
@@ -2294,309 +1702,92 @@ fn small_shapes_and_values() {
     t.finish();
 }
 
-type DetectFn = unsafe extern "C" fn(
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    usize,
-    *const i32,
-    usize,
-    f64,
-    *const DetectOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
+/// Runs a held call whose handle goes to `*out`: one made is freed by `free`; a failing call
+/// may leave none.
+fn run_making<A: AbiCall>(a: A, out: *mut H, free: &str, e: &mut Err) -> Status {
+    unsafe {
+        *out = null_mut();
+        let s = a.run(e);
+        made(s, *out, free)
+    }
+}
 
 fn detect_cases(t: &mut Table, e: &mut Err) {
-    let detect: DetectFn = f!(mab_detect: fn(*const f32, usize, *const u8, usize, usize, usize, *const i32, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status);
-    let free = f!(mab_ranges_free: fn(H));
     let o = detect_defaults();
     let p = positions(120);
-    let run = |p: &[f32],
-               m: Option<&[u8]>,
-               frames: usize,
-               points: usize,
-               parents: Option<&[i32]>,
-               fps: f64,
-               o: &DetectOptions,
-               e: &mut Err| {
-        let mut h: H = null_mut();
-        let (mp, ml) = m.map_or((null(), 0), |m| (m.as_ptr(), m.len()));
-        let (pp, pl) = parents.map_or((null(), 0), |p| (p.as_ptr(), p.len()));
-        let s = unsafe {
-            detect(
-                p.as_ptr(),
-                p.len(),
-                mp,
-                ml,
-                frames,
-                points,
-                pp,
-                pl,
-                fps,
-                o,
-                &mut h,
-                e.p(),
-                e.len(),
-            )
-        };
-        if s == OK {
-            unsafe { free(h) };
-        } else {
-            assert!(h.is_null());
-        }
-        s
-    };
-    let s = run(&[], None, 0, 31, None, 120.0, &o, e);
-    t.expect("`mab_detect`: zero frames", BAD_SHAPE, s, e);
-    let s = run(&p[..93], None, 1, 31, None, 120.0, &o, e);
-    t.expect("`mab_detect`: one frame", OK, s, e);
-    let s = run(&p[..93 * 4], None, 4, 31, None, 120.0, &o, e);
-    t.expect(
-        "`mab_detect`: four frames (shorter than the spike stencil)",
-        OK,
-        s,
-        e,
-    );
+    let mut h: H = null_mut();
+    let out: *mut H = &mut h;
+    let base = DetectCall::new(&p, 120, &o, out);
+    let four = (93 * 4, 4);
     let mut nan = p.clone();
     nan[100] = f32::NAN;
-    let s = run(&nan, None, 120, 31, None, 120.0, &o, e);
-    t.expect(
-        "`mab_detect`: NaN in an observed entry",
-        INVALID_VALUE,
-        s,
-        e,
-    );
     let mut inf = p.clone();
     inf[200] = f32::INFINITY;
-    let s = run(&inf, None, 120, 31, None, 120.0, &o, e);
-    t.expect(
-        "`mab_detect`: Inf in an observed entry",
-        INVALID_VALUE,
-        s,
-        e,
-    );
     let nothing = vec![0u8; 120 * 31];
-    let s = run(&p, Some(&nothing), 120, 31, None, 120.0, &o, e);
-    t.expect("`mab_detect`: all-missing mask", OK, s, e);
-    let s = run(&p, Some(&nothing[..100]), 120, 31, None, 120.0, &o, e);
-    t.expect(
-        "`mab_detect`: mask length 100 for 120 × 31",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let s = run(&p[..p.len() - 3], None, 120, 31, None, 120.0, &o, e);
-    t.expect("`mab_detect`: positions one point short", BAD_SHAPE, s, e);
-    let s = run(&p, None, 120, 31, None, 0.0, &o, e);
-    t.expect("`mab_detect`: fps 0", INVALID_VALUE, s, e);
-    let s = run(&p, None, 120, 31, None, f64::NAN, &o, e);
-    t.expect("`mab_detect`: fps NaN", INVALID_VALUE, s, e);
-    let p5: Vec<f32> = p.chunks(93).flat_map(|f| f[..15].to_vec()).collect();
-    let s = run(&p5, None, 120, 5, None, 120.0, &o, e);
-    t.expect("`mab_detect`: 5 points and no parents", NULL_ARGUMENT, s, e);
-    let s = run(&p5, None, 120, 5, Some(&[-1, 0, 1, 2, 9]), 120.0, &o, e);
-    t.expect(
-        "`mab_detect`: a parent index out of range",
-        INVALID_VALUE,
-        s,
-        e,
-    );
-    let s = run(&p5, None, 120, 5, Some(&[-1, 0, 1]), 120.0, &o, e);
-    t.expect("`mab_detect`: 3 parents for 5 points", BAD_SHAPE, s, e);
-    let s = run(
-        &p,
-        None,
-        120,
-        31,
-        None,
-        120.0,
-        &DetectOptions {
-            frozen_min_frames: 1,
-            ..o
-        },
-        e,
-    );
-    t.expect("`mab_detect`: `frozen_min_frames` 1", INVALID_VALUE, s, e);
-    let s = run(
-        &p,
-        None,
-        120,
-        31,
-        None,
-        120.0,
-        &DetectOptions {
-            spike_threshold: f64::NAN,
-            ..o
-        },
-        e,
-    );
-    t.expect("`mab_detect`: `spike_threshold` NaN", INVALID_VALUE, s, e);
-    let s = run(&p, None, usize::MAX / 2, 31, None, 120.0, &o, e);
-    t.expect("`mab_detect`: `frames` = SIZE_MAX/2", BAD_SHAPE, s, e);
+    let p5 = first_points(&p, 5);
+    let five =
+        |a: &mut DetectCall| (a.positions, a.positions_len, a.points) = (p5.as_ptr(), p5.len(), 5);
+    let (far, short) = ([-1i32, 0, 1, 2, 9], [-1i32, 0, 1]);
+    let frozen1 = DetectOptions {
+        frozen_min_frames: 1,
+        ..o
+    };
+    let spike_nan = DetectOptions {
+        spike_threshold: f64::NAN,
+        ..o
+    };
+    #[rustfmt::skip]
+    t.rows(e, base, &mut |a, e| run_making(a, out, "mab_ranges_free", e), &[
+        ("`mab_detect`: zero frames", &|a| (a.positions_len, a.frames) = (0, 0), BAD_SHAPE, ""),
+        ("`mab_detect`: one frame", &|a| (a.positions_len, a.frames) = (93, 1), OK, ""),
+        ("`mab_detect`: four frames (shorter than the spike stencil)", &|a| (a.positions_len, a.frames) = four, OK, ""),
+        ("`mab_detect`: NaN in an observed entry", &|a| a.positions = nan.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_detect`: Inf in an observed entry", &|a| a.positions = inf.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_detect`: all-missing mask", &|a| (a.mask, a.mask_len) = (nothing.as_ptr(), nothing.len()), OK, ""),
+        ("`mab_detect`: mask length 100 for 120 × 31", &|a| (a.mask, a.mask_len) = (nothing.as_ptr(), 100), BAD_SHAPE, ""),
+        ("`mab_detect`: positions one point short", &|a| a.positions_len -= 3, BAD_SHAPE, ""),
+        ("`mab_detect`: fps 0", &|a| a.fps = 0.0, INVALID_VALUE, ""),
+        ("`mab_detect`: fps NaN", &|a| a.fps = f64::NAN, INVALID_VALUE, ""),
+        ("`mab_detect`: 5 points and no parents", &five, NULL_ARGUMENT, ""),
+        ("`mab_detect`: a parent index out of range", &|a| { five(a); (a.parents, a.parents_len) = (far.as_ptr(), 5) }, INVALID_VALUE, ""),
+        ("`mab_detect`: 3 parents for 5 points", &|a| { five(a); (a.parents, a.parents_len) = (short.as_ptr(), 3) }, BAD_SHAPE, ""),
+        ("`mab_detect`: `frozen_min_frames` 1", &|a| a.options = &frozen1, INVALID_VALUE, ""),
+        ("`mab_detect`: `spike_threshold` NaN", &|a| a.options = &spike_nan, INVALID_VALUE, ""),
+        ("`mab_detect`: `frames` = SIZE_MAX/2", &|a| a.frames = usize::MAX / 2, BAD_SHAPE, ""),
+    ]);
     let get = f!(mab_ranges_get: fn(H, usize, *mut Range, *mut c_char, usize) -> Status);
-    let mut h: H = null_mut();
-    assert_eq!(
-        unsafe {
-            detect(
-                p.as_ptr(),
-                p.len(),
-                null(),
-                0,
-                120,
-                31,
-                null(),
-                0,
-                120.0,
-                &o,
-                &mut h,
-                e.p(),
-                e.len(),
-            )
-        },
-        OK
-    );
+    assert_ok(unsafe { base.run(e) }, e);
+    let ranges = Owned(h, f!(mab_ranges_free: fn(H)));
     let mut r = Range::default();
-    let s = unsafe { get(h, usize::MAX, &mut r, e.p(), e.len()) };
+    let s = unsafe { get(ranges.0, usize::MAX, &mut r, e.p(), e.len()) };
     t.expect("`mab_ranges_get`: index SIZE_MAX", BAD_SHAPE, s, e);
-    unsafe { free(h) };
-}
-
-struct RepairCase<'a> {
-    model: H,
-    skel: H,
-    r: &'a [f32],
-    tr: &'a [f32],
-    m: &'a [u8],
-    frames: usize,
-    map: Option<&'a [i32]>,
-    o: RepairOptions,
-}
-
-impl RepairCase<'_> {
-    fn run(&self, e: &mut Err) -> Status {
-        let mut h: H = null_mut();
-        let (mp, ml) = self.map.map_or((null(), 0), |m| (m.as_ptr(), m.len()));
-        let s = unsafe {
-            repair_fn()(
-                self.model,
-                self.skel,
-                self.r.as_ptr(),
-                self.r.len(),
-                self.tr.as_ptr(),
-                self.tr.len(),
-                self.m.as_ptr(),
-                self.m.len(),
-                self.frames,
-                mp,
-                ml,
-                &self.o,
-                &mut h,
-                e.p(),
-                e.len(),
-            )
-        };
-        if s == OK {
-            unsafe { f!(mab_repair_result_free: fn(H))(h) };
-        } else {
-            assert!(h.is_null(), "no result on failure");
-        }
-        s
-    }
 }
 
 fn repair_cases(t: &mut Table, e: &mut Err, model: H) {
     let take = repair_take(90);
     let mask = repair_mask(&take);
     let ro = repair_defaults();
-    let base = RepairCase {
-        model: null_mut(),
-        skel: take.skel.0,
-        r: &take.rotations,
-        tr: &take.translations,
-        m: &mask,
-        frames: take.frames,
-        map: None,
-        o: ro,
+    let (r, tr) = (&take.rotations, &take.translations);
+    let (j, frames) = (take.info.joints, take.info.frames);
+    let mut h: H = null_mut();
+    let out: *mut H = &mut h;
+    let base = RepairCall {
+        options: &ro,
+        ..RepairCall::new(null_mut(), take.skel.0, r, tr, &mask, frames, &mut h)
     };
-    assert_eq!(base.run(e), OK, "{}", e.text());
-    let j = take.joints;
-    let s = RepairCase {
-        r: &[],
-        tr: &[],
-        m: &[],
-        frames: 0,
-        ..base
-    }
-    .run(e);
-    t.expect("`mab_repair`: zero frames", BAD_SHAPE, s, e);
+    let free = "mab_repair_result_free";
+    assert_eq!(run_making(base, out, free, e), OK, "{}", e.text());
     let mut m1 = vec![1u8; j];
     m1[19] = 0;
-    let s = RepairCase {
-        r: &take.rotations[..j * 4],
-        tr: &take.translations[..3],
-        m: &m1,
-        frames: 1,
-        ..base
-    }
-    .run(e);
-    t.expect("`mab_repair`: one frame, one joint masked", OK, s, e);
-    let mut nan = take.rotations.clone();
+    let mut nan = r.clone();
     nan[4 * (10 * j + 3)] = f32::NAN;
-    let s = RepairCase { r: &nan, ..base }.run(e);
-    t.expect("`mab_repair`: NaN in a rotation", INVALID_VALUE, s, e);
-    let mut inf = take.translations.clone();
+    let mut inf = tr.clone();
     inf[1] = f32::INFINITY;
-    let s = RepairCase { tr: &inf, ..base }.run(e);
-    t.expect("`mab_repair`: Inf in a translation", INVALID_VALUE, s, e);
-    let mut zero = take.rotations.clone();
+    let mut zero = r.clone();
     zero[4 * (10 * j + 3)..4 * (10 * j + 4)].fill(0.0);
-    let s = RepairCase { r: &zero, ..base }.run(e);
-    t.expect("`mab_repair`: a zero quaternion", INVALID_VALUE, s, e);
     let all = vec![0u8; mask.len()];
-    let s = RepairCase { m: &all, ..base }.run(e);
-    t.expect(
-        "`mab_repair`: every joint masked in every frame",
-        NOTHING_OBSERVED,
-        s,
-        e,
-    );
     let mut two = mask.clone();
     two[5] = 2;
-    let s = RepairCase { m: &two, ..base }.run(e);
-    t.expect("`mab_repair`: a mask value of 2", INVALID_VALUE, s, e);
-    let s = RepairCase {
-        r: &take.rotations[..take.rotations.len() - 4],
-        ..base
-    }
-    .run(e);
-    t.expect("`mab_repair`: rotations one joint short", BAD_SHAPE, s, e);
-    let s = RepairCase {
-        tr: &take.translations[..3],
-        ..base
-    }
-    .run(e);
-    t.expect(
-        "`mab_repair`: translations for one frame of 90",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let s = RepairCase {
-        m: &mask[..mask.len() - 1],
-        ..base
-    }
-    .run(e);
-    t.expect("`mab_repair`: mask one element short", BAD_SHAPE, s, e);
-    let s = RepairCase {
-        frames: usize::MAX / 3,
-        ..base
-    }
-    .run(e);
-    t.expect("`mab_repair`: `frames` = SIZE_MAX/3", BAD_SHAPE, s, e);
     let net = RepairOptions {
         fill: FillOptions {
             method: 3,
@@ -2604,56 +1795,6 @@ fn repair_cases(t: &mut Table, e: &mut Err, model: H) {
         },
         ..ro
     };
-    let s = RepairCase { o: net, ..base }.run(e);
-    t.expect(
-        "`mab_repair`: `MAB_METHOD_MAB` without a model",
-        MODEL_REQUIRED,
-        s,
-        e,
-    );
-    let short: Vec<i32> = (0..30).collect();
-    let s = RepairCase {
-        model,
-        o: net,
-        map: Some(&short),
-        ..base
-    }
-    .run(e);
-    t.expect(
-        "`mab_repair` (network): a joint map of 30 for a 31-joint model",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let mut far: Vec<i32> = (0..31).collect();
-    far[4] = 1000;
-    let s = RepairCase {
-        model,
-        o: net,
-        map: Some(&far),
-        ..base
-    }
-    .run(e);
-    t.expect(
-        "`mab_repair` (network): a joint map entry past the rig's points",
-        UNKNOWN_JOINT,
-        s,
-        e,
-    );
-    let nowhere = vec![-1i32; 31];
-    let s = RepairCase {
-        model,
-        o: net,
-        map: Some(&nowhere),
-        ..base
-    }
-    .run(e);
-    t.expect(
-        "`mab_repair` (network): a caller joint map of all -1",
-        UNKNOWN_JOINT,
-        s,
-        e,
-    );
     let bad = RepairOptions {
         fill: FillOptions {
             fps: -1.0,
@@ -2661,627 +1802,300 @@ fn repair_cases(t: &mut Table, e: &mut Err, model: H) {
         },
         ..ro
     };
-    let s = RepairCase { o: bad, ..base }.run(e);
-    t.expect("`mab_repair`: fps -1", INVALID_VALUE, s, e);
+    let networked = |a: &mut RepairCall| (a.model, a.options) = (model, &net);
+    let short: Vec<i32> = (0..30).collect();
+    let mut far: Vec<i32> = (0..31).collect();
+    far[4] = 1000;
+    let nowhere = [-1i32; 31];
+    #[rustfmt::skip]
+    t.rows(e, base, &mut |a, e| run_making(a, out, free, e), &[
+        ("`mab_repair`: zero frames", &|a| (a.rotations_len, a.translations_len, a.mask_len, a.frames) = (0, 0, 0, 0), BAD_SHAPE, ""),
+        ("`mab_repair`: one frame, one joint masked", &|a| (a.rotations_len, a.translations_len, a.mask, a.mask_len, a.frames) = (j * 4, 3, m1.as_ptr(), j, 1), OK, ""),
+        ("`mab_repair`: NaN in a rotation", &|a| a.rotations = nan.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_repair`: Inf in a translation", &|a| a.translations = inf.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_repair`: a zero quaternion", &|a| a.rotations = zero.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_repair`: every joint masked in every frame", &|a| a.mask = all.as_ptr(), NOTHING_OBSERVED, ""),
+        ("`mab_repair`: a mask value of 2", &|a| a.mask = two.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_repair`: rotations one joint short", &|a| a.rotations_len -= 4, BAD_SHAPE, ""),
+        ("`mab_repair`: translations for one frame of 90", &|a| a.translations_len = 3, BAD_SHAPE, ""),
+        ("`mab_repair`: mask one element short", &|a| a.mask_len -= 1, BAD_SHAPE, ""),
+        ("`mab_repair`: `frames` = SIZE_MAX/3", &|a| a.frames = usize::MAX / 3, BAD_SHAPE, ""),
+        ("`mab_repair`: `MAB_METHOD_MAB` without a model", &|a| a.options = &net, MODEL_REQUIRED, ""),
+        ("`mab_repair` (network): a joint map of 30 for a 31-joint model", &|a| { networked(a); (a.joint_map, a.joint_map_len) = (short.as_ptr(), 30) }, BAD_SHAPE, ""),
+        ("`mab_repair` (network): a joint map entry past the rig's points", &|a| { networked(a); (a.joint_map, a.joint_map_len) = (far.as_ptr(), 31) }, UNKNOWN_JOINT, ""),
+        ("`mab_repair` (network): a caller joint map of all -1", &|a| { networked(a); (a.joint_map, a.joint_map_len) = (nowhere.as_ptr(), 31) }, UNKNOWN_JOINT, ""),
+        ("`mab_repair`: fps -1", &|a| a.options = &bad, INVALID_VALUE, ""),
+    ]);
 
     // A rig the model does not know: three joints named nothing like CMU's.
     let names = [c("a"), c("b"), c("c")];
     let ptrs: Vec<*const c_char> = names.iter().map(|n| n.as_ptr()).collect();
     let offsets = [0.0f32, 1.0, 0.0, 0.0, 0.3, 0.0, 0.0, 0.3, 0.0];
     let mut sk: H = null_mut();
-    let s = unsafe {
-        f!(mab_skeleton_new: fn(*const *const c_char, usize, *const i32, usize, *const f32, usize, *const f32, usize, *const f32, usize, *mut H, *mut c_char, usize) -> Status)(
-            ptrs.as_ptr(),
-            3,
-            [-1i32, 0, 1].as_ptr(),
-            3,
-            offsets.as_ptr(),
-            9,
-            null(),
-            0,
-            null(),
-            0,
-            &mut sk,
-            e.p(),
-            e.len(),
-        )
-    };
+    let s = unsafe { SkeletonCall::new(&ptrs, &[-1, 0, 1], &offsets, &mut sk).run(e) };
     assert_eq!(s, OK, "{}", e.text());
-    let sk = Owned(sk, f!(mab_skeleton_free: fn(H)));
+    let sk = Skel(sk);
     let r3: Vec<f32> = (0..30 * 3).flat_map(|_| [1.0f32, 0.0, 0.0, 0.0]).collect();
     let tr3 = vec![0f32; 30 * 3];
     let mut m3 = vec![1u8; 30 * 3];
     m3[10 * 3 + 2] = 0;
-    let small = RepairCase {
-        model: null_mut(),
-        skel: sk.0,
-        r: &r3,
-        tr: &tr3,
-        m: &m3,
-        frames: 30,
-        map: None,
-        o: ro,
+    let small = RepairCall {
+        options: &ro,
+        ..RepairCall::new(null_mut(), sk.0, &r3, &tr3, &m3, 30, &mut h)
     };
-    assert_eq!(small.run(e), OK, "{}", e.text());
-    let s = RepairCase {
-        model,
-        o: net,
-        ..small
-    }
-    .run(e);
-    t.expect(
-        "`mab_repair` (network): a 3-joint rig the built-in maps do not know",
-        UNKNOWN_JOINT,
-        s,
-        e,
-    );
+    assert_eq!(run_making(small, out, free, e), OK, "{}", e.text());
+    #[rustfmt::skip]
+    t.rows(e, small, &mut |a, e| run_making(a, out, free, e), &[
+        ("`mab_repair` (network): a 3-joint rig the built-in maps do not know", &networked, UNKNOWN_JOINT, ""),
+    ]);
     let map_fn = f!(mab_skeleton_map: fn(H, H, *mut i32, usize, *mut c_char, usize) -> Status);
     let mut map = [7i32; 32];
-    let s = unsafe { map_fn(model, sk.0, map.as_mut_ptr(), 31, e.p(), e.len()) };
+    let mut map_of = |model: H, skel: &Skel, slots: usize, e: &mut Err| unsafe {
+        map_fn(model, skel.0, map.as_mut_ptr(), slots, e.p(), e.len())
+    };
+    let s = map_of(model, &sk, 31, e);
     t.expect(
         "`mab_skeleton_map`: a 3-joint rig the built-in maps do not know",
         UNKNOWN_JOINT,
         s,
         e,
     );
-    assert!(map.iter().all(|m| *m == 7), "nothing written on failure");
-    let s = unsafe { map_fn(model, take.skel.0, map.as_mut_ptr(), 30, e.p(), e.len()) };
+    let s = map_of(model, &take.skel, 30, e);
     t.expect(
         "`mab_skeleton_map`: 30 slots for a 31-joint model",
         BAD_SHAPE,
         s,
         e,
     );
-    let s = unsafe {
-        map_fn(
-            null_mut(),
-            take.skel.0,
-            map.as_mut_ptr(),
-            32,
-            e.p(),
-            e.len(),
-        )
-    };
+    let s = map_of(null_mut(), &take.skel, 32, e);
     t.expect("`mab_skeleton_map` (CMU joints): 32 slots", BAD_SHAPE, s, e);
+    assert!(map.iter().all(|m| *m == 7), "nothing written on failure");
 }
 
 /// `mab_skeleton_positions` and `mab_detect_poses` on CMU 02_01's arrays, bent out of shape.
 fn rig_cases(t: &mut Table, e: &mut Err) {
     let take = repair_take(60);
-    let (frames, joints) = (take.frames, take.joints);
-    let points = 31;
+    let (frames, joints) = (take.info.frames, take.info.joints);
     let (r, tr) = (&take.rotations, &take.translations);
-    let positions = |r: &[f32], tr: &[f32], frames: usize, out_len: usize, e: &mut Err| {
-        let mut out = vec![7f32; out_len];
-        let s = unsafe {
-            skeleton_positions_fn()(
-                take.skel.0,
-                r.as_ptr(),
-                r.len(),
-                tr.as_ptr(),
-                tr.len(),
-                frames,
-                out.as_mut_ptr(),
-                out.len(),
-                e.p(),
-                e.len(),
-            )
-        };
-        if s != OK {
-            assert!(out.iter().all(|v| *v == 7.0), "outputs written on failure");
-        }
-        s
-    };
-    let n = frames * points * 3;
-    let s = positions(&[], &[], 0, 0, e);
-    t.expect("`mab_skeleton_positions`: zero frames", BAD_SHAPE, s, e);
-    let s = positions(&r[..joints * 4], &tr[..3], 1, points * 3, e);
-    t.expect("`mab_skeleton_positions`: one frame", OK, s, e);
-    let s = positions(&r[..r.len() - 4], tr, frames, n, e);
-    t.expect(
-        "`mab_skeleton_positions`: rotations one joint short",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let s = positions(r, tr, frames, n - 3, e);
-    t.expect(
-        "`mab_skeleton_positions`: `out_positions` one point short",
-        BAD_SHAPE,
-        s,
-        e,
-    );
+    let n = frames * 31 * 3;
+    let mut out = vec![7f32; n];
+    let positions = PositionsCall::new(take.skel.0, r, tr, frames, &mut out);
     let mut zero = r.clone();
     zero[(10 * joints + 5) * 4..(10 * joints + 6) * 4].fill(0.0);
-    let s = positions(&zero, tr, frames, n, e);
-    t.expect(
-        "`mab_skeleton_positions`: a zero quaternion",
-        INVALID_VALUE,
-        s,
-        e,
-    );
     let mut inf = tr.clone();
     inf[3 * 20 + 1] = f32::INFINITY;
-    let s = positions(r, &inf, frames, n, e);
-    t.expect(
-        "`mab_skeleton_positions`: Inf in a translation",
-        INVALID_VALUE,
-        s,
-        e,
-    );
-
-    let free = f!(mab_ranges_free: fn(H));
-    let detect = |r: &[f32],
-                  tr: &[f32],
-                  keyed: Option<&[u8]>,
-                  frames: usize,
-                  fps: f64,
-                  o: &DetectOptions,
-                  e: &mut Err| {
-        let mut h: H = null_mut();
-        let (kp, kl) = keyed.map_or((null(), 0), |k| (k.as_ptr(), k.len()));
-        let s = unsafe {
-            detect_poses_fn()(
-                take.skel.0,
-                r.as_ptr(),
-                r.len(),
-                tr.as_ptr(),
-                tr.len(),
-                kp,
-                kl,
-                frames,
-                fps,
-                o,
-                &mut h,
-                e.p(),
-                e.len(),
-            )
-        };
-        if s == OK {
-            unsafe { free(h) };
-        } else {
-            assert!(h.is_null());
-        }
-        s
+    let one = |a: &mut PositionsCall| {
+        (
+            a.rotations_len,
+            a.translations_len,
+            a.frames,
+            a.out_positions_len,
+        ) = (joints * 4, 3, 1, 93)
     };
+    #[rustfmt::skip]
+    t.rows(e, positions, &mut |a, e| {
+        out.fill(7.0);
+        let s = unsafe { a.run(e) };
+        assert!(s == OK || out.iter().all(|v| *v == 7.0), "outputs written on failure");
+        s
+    }, &[
+        ("`mab_skeleton_positions`: zero frames", &|a| (a.rotations_len, a.translations_len, a.frames, a.out_positions_len) = (0, 0, 0, 0), BAD_SHAPE, ""),
+        ("`mab_skeleton_positions`: one frame", &one, OK, ""),
+        ("`mab_skeleton_positions`: rotations one joint short", &|a| a.rotations_len -= 4, BAD_SHAPE, ""),
+        ("`mab_skeleton_positions`: `out_positions` one point short", &|a| a.out_positions_len -= 3, BAD_SHAPE, ""),
+        ("`mab_skeleton_positions`: a zero quaternion", &|a| a.rotations = zero.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_skeleton_positions`: Inf in a translation", &|a| a.translations = inf.as_ptr(), INVALID_VALUE, ""),
+    ]);
+
     let o = detect_defaults();
+    let mut h: H = null_mut();
+    let ranges: *mut H = &mut h;
+    let detect = DetectPosesCall {
+        options: &o,
+        ..DetectPosesCall::new(take.skel.0, r, tr, frames, 120.0, &mut h)
+    };
     let keyed = vec![1u8; frames * joints];
-    let s = detect(&[], &[], None, 0, 120.0, &o, e);
-    t.expect("`mab_detect_poses`: zero frames", BAD_SHAPE, s, e);
-    let s = detect(&r[..joints * 4], &tr[..3], None, 1, 120.0, &o, e);
-    t.expect("`mab_detect_poses`: one frame", OK, s, e);
-    let s = detect(r, tr, Some(&keyed[..keyed.len() - 1]), frames, 120.0, &o, e);
-    t.expect(
-        "`mab_detect_poses`: `keyed` one entry short",
-        BAD_SHAPE,
-        s,
-        e,
-    );
     let mut two = keyed.clone();
     two[3 * joints + 7] = 2;
-    let s = detect(r, tr, Some(&two), frames, 120.0, &o, e);
-    t.expect(
-        "`mab_detect_poses`: a `keyed` value of 2",
-        INVALID_VALUE,
-        s,
-        e,
-    );
     let none = vec![0u8; frames * joints];
-    let s = detect(r, tr, Some(&none), frames, 120.0, &o, e);
-    t.expect("`mab_detect_poses`: no joint keyed anywhere", OK, s, e);
-    let s = detect(r, tr, None, frames, 0.0, &o, e);
-    t.expect("`mab_detect_poses`: fps 0", INVALID_VALUE, s, e);
     let bad = DetectOptions {
         frozen_min_frames: 1,
         ..o
     };
-    let s = detect(r, tr, None, frames, 120.0, &bad, e);
-    t.expect(
-        "`mab_detect_poses`: `frozen_min_frames` 1",
-        INVALID_VALUE,
-        s,
-        e,
-    );
     let mut nan = r.clone();
     nan[(4 * joints + 2) * 4 + 1] = f32::NAN;
-    let s = detect(&nan, tr, None, frames, 120.0, &o, e);
-    t.expect("`mab_detect_poses`: NaN in a rotation", INVALID_VALUE, s, e);
+    #[rustfmt::skip]
+    t.rows(e, detect, &mut |a, e| run_making(a, ranges, "mab_ranges_free", e), &[
+        ("`mab_detect_poses`: zero frames", &|a| (a.rotations_len, a.translations_len, a.frames) = (0, 0, 0), BAD_SHAPE, ""),
+        ("`mab_detect_poses`: one frame", &|a| (a.rotations_len, a.translations_len, a.frames) = (joints * 4, 3, 1), OK, ""),
+        ("`mab_detect_poses`: `keyed` one entry short", &|a| (a.keyed, a.keyed_len) = (keyed.as_ptr(), keyed.len() - 1), BAD_SHAPE, ""),
+        ("`mab_detect_poses`: a `keyed` value of 2", &|a| (a.keyed, a.keyed_len) = (two.as_ptr(), two.len()), INVALID_VALUE, ""),
+        ("`mab_detect_poses`: no joint keyed anywhere", &|a| (a.keyed, a.keyed_len) = (none.as_ptr(), none.len()), OK, ""),
+        ("`mab_detect_poses`: fps 0", &|a| a.fps = 0.0, INVALID_VALUE, ""),
+        ("`mab_detect_poses`: `frozen_min_frames` 1", &|a| a.options = &bad, INVALID_VALUE, ""),
+        ("`mab_detect_poses`: NaN in a rotation", &|a| a.rotations = nan.as_ptr(), INVALID_VALUE, ""),
+    ]);
 }
 
 fn skeleton_cases(t: &mut Table, e: &mut Err) {
-    let new: SkeletonNew = f!(mab_skeleton_new: fn(*const *const c_char, usize, *const i32, usize, *const f32, usize, *const f32, usize, *const f32, usize, *mut H, *mut c_char, usize) -> Status);
-    let free = f!(mab_skeleton_free: fn(H));
-    let call =
-        |names: &[&[u8]], parents: &[i32], offsets: &[f32], rots: Option<&[f32]>, e: &mut Err| {
-            let owned: Vec<Vec<u8>> = names.iter().map(|n| [*n, b"\0"].concat()).collect();
-            let ptrs: Vec<*const c_char> =
-                owned.iter().map(|n| n.as_ptr() as *const c_char).collect();
-            let (rp, rl) = rots.map_or((null(), 0), |r| (r.as_ptr(), r.len()));
-            let mut h: H = null_mut();
-            let s = unsafe {
-                new(
-                    ptrs.as_ptr(),
-                    names.len(),
-                    parents.as_ptr(),
-                    parents.len(),
-                    offsets.as_ptr(),
-                    offsets.len(),
-                    rp,
-                    rl,
-                    null(),
-                    0,
-                    &mut h,
-                    e.p(),
-                    e.len(),
-                )
-            };
-            if s == OK {
-                unsafe { free(h) };
-            }
-            s
-        };
-    let off = [0.0f32, 1.0, 0.0, 0.1, 0.0, 0.0, 0.0, -0.4, 0.0];
-    let abc: [&[u8]; 3] = [b"hips", b"thigh", b"shin"];
-    assert_eq!(call(&abc, &[-1, 0, 1], &off, None, e), OK, "{}", e.text());
-    let s = call(&[], &[], &[], None, e);
-    t.expect("`mab_skeleton_new`: zero joints", BAD_SHAPE, s, e);
-    let s = call(&abc[..1], &[-1], &off[..3], None, e);
-    t.expect("`mab_skeleton_new`: one joint", OK, s, e);
-    let s = call(&[b"hips", b"hips", b"shin"], &[-1, 0, 1], &off, None, e);
-    t.expect("`mab_skeleton_new`: a repeated name", INVALID_VALUE, s, e);
-    let s = call(&[b"hips", b"", b"shin"], &[-1, 0, 1], &off, None, e);
-    t.expect("`mab_skeleton_new`: an empty name", INVALID_VALUE, s, e);
-    let s = call(&[b"hips", b"\xff\xfe", b"shin"], &[-1, 0, 1], &off, None, e);
-    t.expect(
-        "`mab_skeleton_new`: a name that is not UTF-8",
-        INVALID_VALUE,
-        s,
-        e,
+    let leg = Leg::new();
+    let legs = leg.name_ptrs();
+    // Names as C arrays: byte strings with their NUL.
+    let owned =
+        |names: &[&[u8]]| -> Vec<Vec<u8>> { names.iter().map(|n| [*n, b"\0"].concat()).collect() };
+    let ptrs = |names: &[Vec<u8>]| -> Vec<*const c_char> {
+        names.iter().map(|n| n.as_ptr() as *const c_char).collect()
+    };
+    let (twice, empty, not_utf8) = (
+        owned(&[b"hips", b"hips", b"shin"]),
+        owned(&[b"hips", b"", b"shin"]),
+        owned(&[b"hips", b"\xff\xfe", b"shin"]),
     );
-    let s = call(&abc, &[-1, 2, 1], &off, None, e);
-    t.expect(
-        "`mab_skeleton_new`: a parent after its child",
-        INVALID_VALUE,
-        s,
-        e,
-    );
-    let s = call(&abc, &[0, 0, 1], &off, None, e);
-    t.expect(
-        "`mab_skeleton_new`: a root whose parent is not -1",
-        INVALID_VALUE,
-        s,
-        e,
-    );
-    let s = call(&abc, &[-1, 0, -7], &off, None, e);
-    t.expect("`mab_skeleton_new`: parent -7", INVALID_VALUE, s, e);
-    let mut nan = off;
+    let (twice, empty, not_utf8) = (ptrs(&twice), ptrs(&empty), ptrs(&not_utf8));
+    let mut h: H = null_mut();
+    let out: *mut H = &mut h;
+    let base = SkeletonCall::new(&legs, &leg.parents, &leg.offsets, &mut h);
+    let free = "mab_skeleton_free";
+    assert_eq!(run_making(base, out, free, e), OK, "{}", e.text());
+    let mut nan = leg.offsets;
     nan[4] = f32::NAN;
-    let s = call(&abc, &[-1, 0, 1], &nan, None, e);
-    t.expect("`mab_skeleton_new`: NaN in an offset", INVALID_VALUE, s, e);
     let rots = [
         1.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
     ];
-    let s = call(&abc, &[-1, 0, 1], &off, Some(&rots), e);
-    t.expect(
-        "`mab_skeleton_new`: a zero rest quaternion",
-        INVALID_VALUE,
-        s,
-        e,
-    );
-    let s = call(&abc, &[-1, 0, 1], &off[..8], None, e);
-    t.expect(
-        "`mab_skeleton_new`: offsets one element short",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let s = call(&abc, &[-1, 0], &off, None, e);
-    t.expect(
-        "`mab_skeleton_new`: 2 parents for 3 joints",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let s = call(&abc, &[-1, 0, 1], &off, Some(&rots[..8]), e);
-    t.expect(
-        "`mab_skeleton_new`: rest orientations for 2 of 3 joints",
-        BAD_SHAPE,
-        s,
-        e,
-    );
+    let (after, rooted, minus7) = ([-1i32, 2, 1], [0i32, 0, 1], [-1i32, 0, -7]);
+    #[rustfmt::skip]
+    t.rows(e, base, &mut |a, e| run_making(a, out, free, e), &[
+        ("`mab_skeleton_new`: zero joints", &|a| (a.joints, a.parents_len, a.offsets_len) = (0, 0, 0), BAD_SHAPE, ""),
+        ("`mab_skeleton_new`: one joint", &|a| (a.joints, a.parents_len, a.offsets_len) = (1, 1, 3), OK, ""),
+        ("`mab_skeleton_new`: a repeated name", &|a| a.names = twice.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_skeleton_new`: an empty name", &|a| a.names = empty.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_skeleton_new`: a name that is not UTF-8", &|a| a.names = not_utf8.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_skeleton_new`: a parent after its child", &|a| a.parents = after.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_skeleton_new`: a root whose parent is not -1", &|a| a.parents = rooted.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_skeleton_new`: parent -7", &|a| a.parents = minus7.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_skeleton_new`: NaN in an offset", &|a| a.offsets = nan.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_skeleton_new`: a zero rest quaternion", &|a| (a.rest_orientations, a.rest_orientations_len) = (rots.as_ptr(), 12), INVALID_VALUE, ""),
+        ("`mab_skeleton_new`: offsets one element short", &|a| a.offsets_len = 8, BAD_SHAPE, ""),
+        ("`mab_skeleton_new`: 2 parents for 3 joints", &|a| a.parents_len = 2, BAD_SHAPE, ""),
+        ("`mab_skeleton_new`: rest orientations for 2 of 3 joints", &|a| (a.rest_orientations, a.rest_orientations_len) = (rots.as_ptr(), 8), BAD_SHAPE, ""),
+    ]);
 }
 
 fn trainer_cases(t: &mut Table, e: &mut Err, model: H) {
-    let new = trainer_new_fn();
-    let add = add_clip_fn();
-    let run = run_fn();
-    let free = f!(mab_trainer_free: fn(H));
     let o = quick_train(1, 1);
     let tr = trainer(model, &o);
     let p = positions(100);
     let v = vec![1u8; 100 * 31];
-    let add_to = |p: &[f32], v: &[u8], frames: usize, fps: f64, e: &mut Err| unsafe {
-        add(
-            tr.0,
-            p.as_ptr(),
-            p.len(),
-            v.as_ptr(),
-            v.len(),
-            frames,
-            fps,
-            e.p(),
-            e.len(),
-        )
-    };
-    let s = add_to(&[], &[], 0, 120.0, e);
-    t.expect("`mab_trainer_add_clip`: zero frames", BAD_SHAPE, s, e);
-    let s = add_to(&p[..93], &v[..31], 1, 120.0, e);
-    t.expect(
-        "`mab_trainer_add_clip`: one frame (kept, too short to use)",
-        OK,
-        s,
-        e,
-    );
+    let clip = AddClipCall::new(tr.0, &p, &v, 100);
     let mut nan = p.clone();
     nan[50] = f32::NAN;
-    let s = add_to(&nan, &v, 100, 120.0, e);
-    t.expect(
-        "`mab_trainer_add_clip`: NaN in a valid entry",
-        INVALID_VALUE,
-        s,
-        e,
-    );
-    let s = add_to(&p, &vec![0u8; v.len()], 100, 120.0, e);
-    t.expect(
-        "`mab_trainer_add_clip`: all-missing mask",
-        NOTHING_OBSERVED,
-        s,
-        e,
-    );
-    let s = add_to(&p, &v[..v.len() - 31], 100, 120.0, e);
-    t.expect(
-        "`mab_trainer_add_clip`: mask for 99 of 100 frames",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let p5: Vec<f32> = p.chunks(93).flat_map(|f| f[..15].to_vec()).collect();
-    let s = add_to(&p5, &vec![1u8; 500], 100, 120.0, e);
-    t.expect(
-        "`mab_trainer_add_clip`: 5 joints for a 31-joint trainer",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let s = add_to(&p, &v, 100, f64::INFINITY, e);
-    t.expect("`mab_trainer_add_clip`: fps +Inf", INVALID_VALUE, s, e);
-    let s = add_to(&p, &v, usize::MAX / 2, 120.0, e);
-    t.expect(
-        "`mab_trainer_add_clip`: `frames` = SIZE_MAX/2",
-        BAD_SHAPE,
-        s,
-        e,
-    );
+    let none = vec![0u8; v.len()];
+    let p5 = first_points(&p, 5);
+    #[rustfmt::skip]
+    t.rows(e, clip, &mut |a, e| unsafe { a.run(e) }, &[
+        ("`mab_trainer_add_clip`: zero frames", &|a| (a.positions_len, a.mask_len, a.frames) = (0, 0, 0), BAD_SHAPE, ""),
+        ("`mab_trainer_add_clip`: one frame (kept, too short to use)", &|a| (a.positions_len, a.mask_len, a.frames) = (93, 31, 1), OK, ""),
+        ("`mab_trainer_add_clip`: NaN in a valid entry", &|a| a.positions = nan.as_ptr(), INVALID_VALUE, ""),
+        ("`mab_trainer_add_clip`: all-missing mask", &|a| a.mask = none.as_ptr(), NOTHING_OBSERVED, ""),
+        ("`mab_trainer_add_clip`: mask for 99 of 100 frames", &|a| a.mask_len -= 31, BAD_SHAPE, ""),
+        ("`mab_trainer_add_clip`: 5 joints for a 31-joint trainer", &|a| (a.positions, a.positions_len, a.mask_len) = (p5.as_ptr(), p5.len(), 500), BAD_SHAPE, ""),
+        ("`mab_trainer_add_clip`: fps +Inf", &|a| a.fps = f64::INFINITY, INVALID_VALUE, ""),
+        ("`mab_trainer_add_clip`: `frames` = SIZE_MAX/2", &|a| a.frames = usize::MAX / 2, BAD_SHAPE, ""),
+    ]);
 
     // Trainers that cannot be made, or have nothing to train on.
     let mut h: H = null_mut();
+    let out: *mut H = &mut h;
     let names = [c("a"), c("b")];
     let ptrs: Vec<*const c_char> = names.iter().map(|n| n.as_ptr()).collect();
-    let s = unsafe {
-        new(
-            model,
-            ptrs.as_ptr(),
-            0,
-            [-1i32].as_ptr(),
-            0,
-            null(),
-            &o,
-            &mut h,
-            e.p(),
-            e.len(),
-        )
-    };
-    t.expect(
-        "`mab_trainer_new`: a joint set of zero joints",
-        BAD_SHAPE,
-        s,
-        e,
-    );
-    let s = unsafe {
-        new(
-            model,
-            ptrs.as_ptr(),
-            2,
-            [-1i32].as_ptr(),
-            1,
-            null(),
-            &o,
-            &mut h,
-            e.p(),
-            e.len(),
-        )
-    };
-    t.expect("`mab_trainer_new`: 1 parent for 2 joints", BAD_SHAPE, s, e);
-    let s = unsafe {
-        new(
-            model,
-            ptrs.as_ptr(),
-            2,
-            [-1i32, 0].as_ptr(),
-            2,
-            null(),
-            &o,
-            &mut h,
-            e.p(),
-            e.len(),
-        )
-    };
-    t.expect(
-        "`mab_trainer_new`: a new 2-joint set without a layout",
-        NULL_ARGUMENT,
-        s,
-        e,
-    );
+    let (root, two) = ([-1i32], [-1i32, 0]);
     let ln = [c("a"), c("b"), c("b"), c("nohead"), c("b"), c("b")];
-    let layout = LayoutNames {
-        root: ln[0].as_ptr(),
-        left_shoulder: ln[1].as_ptr(),
-        right_shoulder: ln[2].as_ptr(),
-        head: ln[3].as_ptr(),
-        left_foot: ln[4].as_ptr(),
-        right_foot: ln[5].as_ptr(),
+    let layout = layout_names(&ln);
+    let new_set = |a: &mut TrainerCall, joints: usize, parents: &[i32]| {
+        (a.joint_names, a.joints, a.parents, a.parents_len) =
+            (ptrs.as_ptr(), joints, parents.as_ptr(), parents.len());
     };
-    let s = unsafe {
-        new(
-            model,
-            ptrs.as_ptr(),
-            2,
-            [-1i32, 0].as_ptr(),
-            2,
-            &layout,
-            &o,
-            &mut h,
-            e.p(),
-            e.len(),
-        )
+    let with = |f: fn(&mut TrainOptions)| {
+        let mut bad = o;
+        f(&mut bad);
+        bad
     };
-    t.expect(
-        "`mab_trainer_new`: a layout naming a joint the set lacks",
-        UNKNOWN_JOINT,
-        s,
-        e,
-    );
-    for (what, bad) in [
-        ("epochs 0", TrainOptions { epochs: 0, ..o }),
-        ("batch 0", TrainOptions { batch: 0, ..o }),
-        (
-            "learning rate -1",
-            TrainOptions {
-                learning_rate: -1.0,
-                ..o
-            },
-        ),
-        (
-            "learning rate NaN",
-            TrainOptions {
-                learning_rate: f64::NAN,
-                ..o
-            },
-        ),
-        ("lambda 1.5", TrainOptions { lambda: 1.5, ..o }),
-    ] {
-        let s = unsafe {
-            new(
-                model,
-                null(),
-                0,
-                null(),
-                0,
-                null(),
-                &bad,
-                &mut h,
-                e.p(),
-                e.len(),
-            )
-        };
-        t.expect(format!("`mab_trainer_new`: {what}"), INVALID_VALUE, s, e);
-    }
-    assert!(h.is_null());
-    let s = unsafe {
-        new(
-            model,
-            null(),
-            0,
-            null(),
-            0,
-            null(),
-            &o,
-            &mut h,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK);
-    let empty = Owned(h, free);
-    let mut out: H = null_mut();
-    let s = unsafe { run(empty.0, None, null_mut(), &mut out, e.p(), e.len()) };
+    let epochs0 = with(|o| o.epochs = 0);
+    let batch0 = with(|o| o.batch = 0);
+    let rate_neg = with(|o| o.learning_rate = -1.0);
+    let rate_nan = with(|o| o.learning_rate = f64::NAN);
+    let lambda = with(|o| o.lambda = 1.5);
+    let free = "mab_trainer_free";
+    #[rustfmt::skip]
+    t.rows(e, TrainerCall::new(model, &o, &mut h), &mut |a, e| run_making(a, out, free, e), &[
+        ("`mab_trainer_new`: a joint set of zero joints", &|a| { new_set(a, 0, &root); a.parents_len = 0 }, BAD_SHAPE, ""),
+        ("`mab_trainer_new`: 1 parent for 2 joints", &|a| new_set(a, 2, &root), BAD_SHAPE, ""),
+        ("`mab_trainer_new`: a new 2-joint set without a layout", &|a| new_set(a, 2, &two), NULL_ARGUMENT, ""),
+        ("`mab_trainer_new`: a layout naming a joint the set lacks", &|a| { new_set(a, 2, &two); a.layout = &layout }, UNKNOWN_JOINT, ""),
+        ("`mab_trainer_new`: epochs 0", &|a| a.options = &epochs0, INVALID_VALUE, ""),
+        ("`mab_trainer_new`: batch 0", &|a| a.options = &batch0, INVALID_VALUE, ""),
+        ("`mab_trainer_new`: learning rate -1", &|a| a.options = &rate_neg, INVALID_VALUE, ""),
+        ("`mab_trainer_new`: learning rate NaN", &|a| a.options = &rate_nan, INVALID_VALUE, ""),
+        ("`mab_trainer_new`: lambda 1.5", &|a| a.options = &lambda, INVALID_VALUE, ""),
+    ]);
+    assert_ok(unsafe { TrainerCall::new(model, &o, &mut h).run(e) }, e);
+    let empty = Owned(h, f!(mab_trainer_free: fn(H)));
+    let mut trained: H = null_mut();
+    let run = RunCall::new(empty.0, None, null_mut(), &mut trained);
+    let s = unsafe { run.run(e) };
     t.expect("`mab_trainer_run`: no clips", NOTHING_OBSERVED, s, e);
     let short = positions(20);
-    let s = unsafe {
-        add(
-            empty.0,
-            short.as_ptr(),
-            short.len(),
-            v.as_ptr(),
-            20 * 31,
-            20,
-            120.0,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK);
-    let s = unsafe { run(empty.0, None, null_mut(), &mut out, e.p(), e.len()) };
+    assert_ok(
+        unsafe { AddClipCall::new(empty.0, &short, &v[..20 * 31], 20).run(e) },
+        e,
+    );
+    let s = unsafe { run.run(e) };
     t.expect(
         "`mab_trainer_run`: only a 20-frame clip (shorter than the 32-frame window)",
         NOTHING_OBSERVED,
         s,
         e,
     );
-    assert!(out.is_null());
+    assert!(trained.is_null());
+}
+
+abi_calls! {
+    /// The arguments of one `mab_model_joint_name`.
+    JointNameCall = mab_model_joint_name {
+        model: H, index: usize,
+        buf: *mut c_char, buf_len: usize,
+        out_len: *mut usize,
+    }
 }
 
 fn string_cases(t: &mut Table, e: &mut Err, model: H) {
-    let name = f!(mab_model_joint_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
     let mut len = 0usize;
     let mut buf = [0x55 as c_char; 8];
-    let s = unsafe { name(model, 0, null_mut(), 0, &mut len, e.p(), e.len()) };
-    t.expect(
-        "`mab_model_joint_name`: `buf` NULL, `buf_len` 0 (length query)",
-        OK,
-        s,
-        e,
-    );
-    assert_eq!(len, 4, "root");
-    let s = unsafe { name(model, 0, buf.as_mut_ptr(), 4, &mut len, e.p(), e.len()) };
-    t.expect(
-        "`mab_model_joint_name`: a buffer one byte short of the NUL",
-        BUFFER_TOO_SMALL,
-        s,
-        e,
-    );
-    assert!(buf.iter().all(|b| *b == 0x55), "nothing written");
-    let s = unsafe { name(model, 0, null_mut(), 0, null_mut(), e.p(), e.len()) };
-    t.expect(
-        "`mab_model_joint_name`: `buf` and `out_len` both NULL",
-        NULL_ARGUMENT,
-        s,
-        e,
-    );
-    let s = unsafe { name(model, 31, buf.as_mut_ptr(), 8, null_mut(), e.p(), e.len()) };
-    t.expect(
-        "`mab_model_joint_name`: index 31 of 31",
-        UNKNOWN_JOINT,
-        s,
-        e,
-    );
-    let s = unsafe {
-        name(
-            model,
-            usize::MAX,
-            buf.as_mut_ptr(),
-            8,
-            null_mut(),
-            e.p(),
-            e.len(),
-        )
+    let query = JointNameCall {
+        model,
+        index: 0,
+        buf: null_mut(),
+        buf_len: 0,
+        out_len: &mut len,
     };
-    t.expect(
-        "`mab_model_joint_name`: index SIZE_MAX",
-        UNKNOWN_JOINT,
-        s,
-        e,
-    );
+    let mut run = |a: JointNameCall, e: &mut Err| unsafe { a.run(e) };
+    #[rustfmt::skip]
+    t.rows(e, query, &mut run, &[
+        ("`mab_model_joint_name`: `buf` NULL, `buf_len` 0 (length query)", &|_| {}, OK, ""),
+    ]);
+    assert_eq!(len, 4, "root");
+    let bp = buf.as_mut_ptr();
+    #[rustfmt::skip]
+    t.rows(e, query, &mut run, &[
+        ("`mab_model_joint_name`: a buffer one byte short of the NUL", &|a| (a.buf, a.buf_len) = (bp, 4), BUFFER_TOO_SMALL, ""),
+    ]);
+    assert!(buf.iter().all(|b| *b == 0x55), "nothing written");
+    #[rustfmt::skip]
+    t.rows(e, query, &mut run, &[
+        ("`mab_model_joint_name`: `buf` and `out_len` both NULL", &|a| a.out_len = null_mut(), NULL_ARGUMENT, ""),
+        ("`mab_model_joint_name`: index 31 of 31", &|a| (a.index, a.buf, a.buf_len, a.out_len) = (31, bp, 8, null_mut()), UNKNOWN_JOINT, ""),
+        ("`mab_model_joint_name`: index SIZE_MAX", &|a| (a.index, a.buf, a.buf_len, a.out_len) = (usize::MAX, bp, 8, null_mut()), UNKNOWN_JOINT, ""),
+    ]);
     let parents = f!(mab_model_parents: fn(H, *mut i32, usize, *mut c_char, usize) -> Status);
     let mut p = [0i32; 32];
     let s = unsafe { parents(model, p.as_mut_ptr(), 32, e.p(), e.len()) };
@@ -3367,25 +2181,47 @@ fn small_mocap_files() {
     let mut t = Table::new("files", "Mocap files");
     let mut e = Err::new();
     let dir = scratch().join("files");
-    std::fs::create_dir_all(&dir).unwrap();
-    let s = read_status(&dir.join("missing.bvh"), None, &mut e);
-    t.expect("a file that does not exist", IO, s, &e);
-    let sub = dir.join("folder.bvh");
-    std::fs::create_dir_all(&sub).unwrap();
-    let s = read_status(&sub, None, &mut e);
-    t.expect("a folder named `.bvh`", IO, s, &e);
-    let empty = dir.join("empty.bvh");
-    std::fs::write(&empty, "").unwrap();
-    let s = read_status(&empty, None, &mut e);
-    t.expect("an empty `.bvh`", PARSE, s, &e);
-    let binary = dir.join("binary.bvh");
-    std::fs::write(&binary, (0..=255u8).cycle().take(4096).collect::<Vec<u8>>()).unwrap();
-    let s = read_status(&binary, None, &mut e);
-    t.expect("4 KiB of binary bytes named `.bvh`", PARSE, s, &e);
-    let other = dir.join("take.txt");
-    std::fs::write(&other, "HIERARCHY\n").unwrap();
-    let s = read_status(&other, None, &mut e);
-    t.expect("a `.txt` file (neither BVH nor AMC)", INVALID_VALUE, s, &e);
+    std::fs::create_dir_all(dir.join("folder.bvh")).unwrap();
+    // Each case: the file read (written first with the given bytes, else as it is), the
+    // `.asf` named with it, the status.
+    type FileCase = (String, String, Option<Vec<u8>>, Option<PathBuf>, Status);
+    let mut cases: Vec<FileCase> = vec![
+        (
+            "a file that does not exist".into(),
+            "missing.bvh".into(),
+            None,
+            None,
+            IO,
+        ),
+        (
+            "a folder named `.bvh`".into(),
+            "folder.bvh".into(),
+            None,
+            None,
+            IO,
+        ),
+        (
+            "an empty `.bvh`".into(),
+            "empty.bvh".into(),
+            Some(vec![]),
+            None,
+            PARSE,
+        ),
+        (
+            "4 KiB of binary bytes named `.bvh`".into(),
+            "binary.bvh".into(),
+            Some((0..=255u8).cycle().take(4096).collect()),
+            None,
+            PARSE,
+        ),
+        (
+            "a `.txt` file (neither BVH nor AMC)".into(),
+            "take.txt".into(),
+            Some(b"HIERARCHY\n".to_vec()),
+            None,
+            INVALID_VALUE,
+        ),
+    ];
 
     // A real BVH take cut inside every part of its structure.
     let bvh_path = data().join("cmu/bvh/131_01.bvh");
@@ -3406,52 +2242,49 @@ fn small_mocap_files() {
     let whole = dir.join("whole.bvh");
     std::fs::write(&whole, &short).unwrap();
     assert_eq!(read_status(&whole, None, &mut e), OK, "{}", e.text());
+    let bvh = |case: String, name: &str, bytes: &[u8], want| {
+        (case, name.to_string(), Some(bytes.to_vec()), None, want)
+    };
     for (what, cut) in bvh_cuts(&short) {
-        let p = dir.join("cut.bvh");
-        std::fs::write(&p, &short.as_bytes()[..cut]).unwrap();
-        let s = read_status(&p, None, &mut e);
-        t.expect(format!("CMU 131_01 (20 frames) cut {what}"), PARSE, s, &e);
+        let case = format!("CMU 131_01 (20 frames) cut {what}");
+        cases.push(bvh(case, "cut.bvh", &short.as_bytes()[..cut], PARSE));
     }
     // A cut inside the last number leaves a shorter number: a valid file no reader can tell
     // from the whole one.
-    let p = dir.join("cut.bvh");
-    std::fs::write(&p, &short.as_bytes()[..short.len() - 2]).unwrap();
-    let s = read_status(&p, None, &mut e);
-    t.expect(
-        "CMU 131_01 (20 frames) cut one byte before the end (inside the last number)",
+    cases.push(bvh(
+        "CMU 131_01 (20 frames) cut one byte before the end (inside the last number)".into(),
+        "cut.bvh",
+        &short.as_bytes()[..short.len() - 2],
         OK,
-        s,
-        &e,
-    );
-    let more = dir.join("more.bvh");
-    std::fs::write(&more, short.replace("Frames: 20", "Frames: 21")).unwrap();
-    let s = read_status(&more, None, &mut e);
-    t.expect("`Frames: 21` over 20 frame lines", PARSE, s, &e);
-    let fewer = dir.join("fewer.bvh");
-    std::fs::write(&fewer, short.replace("Frames: 20", "Frames: 19")).unwrap();
-    let s = read_status(&fewer, None, &mut e);
-    t.expect("`Frames: 19` over 20 frame lines", PARSE, s, &e);
+    ));
+    for (frames, name) in [(21, "more.bvh"), (19, "fewer.bvh")] {
+        let case = format!("`Frames: {frames}` over 20 frame lines");
+        let bytes = short.replace("Frames: 20", &format!("Frames: {frames}"));
+        cases.push(bvh(case, name, bytes.as_bytes(), PARSE));
+    }
     for word in ["nan", "inf", "1e400"] {
         let mut lines: Vec<String> = short.lines().map(String::from).collect();
         let n = lines.len();
         let mut vals: Vec<String> = lines[n - 5].split_whitespace().map(String::from).collect();
         vals[4] = word.into();
         lines[n - 5] = vals.join(" ");
-        let p = dir.join(format!("{word}.bvh"));
-        std::fs::write(&p, lines.join("\n") + "\n").unwrap();
-        let s = read_status(&p, None, &mut e);
-        t.expect(
-            format!("a channel value `{word}` in frame 16"),
+        let case = format!("a channel value `{word}` in frame 16");
+        let name = format!("{word}.bvh");
+        cases.push(bvh(
+            case,
+            &name,
+            (lines.join("\n") + "\n").as_bytes(),
             PARSE,
-            s,
-            &e,
-        );
+        ));
     }
-    let zero_time = dir.join("zero_time.bvh");
     let ft = &short[short.find("Frame Time:").unwrap()..body_start];
-    std::fs::write(&zero_time, short.replacen(ft, "Frame Time: 0\n", 1)).unwrap();
-    let s = read_status(&zero_time, None, &mut e);
-    t.expect("`Frame Time: 0`", PARSE, s, &e);
+    let zero_time = short.replacen(ft, "Frame Time: 0\n", 1);
+    cases.push(bvh(
+        "`Frame Time: 0`".into(),
+        "zero_time.bvh",
+        zero_time.as_bytes(),
+        PARSE,
+    ));
 
     // ASF/AMC.
     let asf = data().join("cmu/subjects/02/02.asf");
@@ -3459,35 +2292,38 @@ fn small_mocap_files() {
     let amc_text = std::fs::read_to_string(amc_path()).unwrap();
     let cut_asf = dir.join("cut.asf");
     std::fs::write(&cut_asf, &asf_text[..asf_text.find(":hierarchy").unwrap()]).unwrap();
-    let amc = dir.join("02_01.amc");
-    std::fs::write(&amc, &amc_text).unwrap();
-    let s = read_status(&amc, Some(&cut_asf), &mut e);
-    t.expect("CMU 02.asf cut before `:hierarchy`", PARSE, s, &e);
-    let s = read_status(&amc, None, &mut e);
-    t.expect(
-        "an `.amc` without its `.asf` beside it",
-        INVALID_VALUE,
-        s,
-        &e,
-    );
     let frame3 = amc_text
         .find("\n3\r\n")
         .or_else(|| amc_text.find("\n3\n"))
         .unwrap()
         + 1;
-    let cut_amc = dir.join("cut.amc");
-    std::fs::write(&cut_amc, &amc_text[..frame3 + 40]).unwrap();
-    let s = read_status(&cut_amc, Some(&asf), &mut e);
-    t.expect("CMU 02_01.amc cut inside frame 3", PARSE, s, &e);
-    let unknown = dir.join("unknown.amc");
-    std::fs::write(&unknown, amc_text.replacen("lfemur", "lfemurx", 1)).unwrap();
-    let s = read_status(&unknown, Some(&asf), &mut e);
-    t.expect("an `.amc` naming a bone the `.asf` lacks", PARSE, s, &e);
-    let nan_amc = dir.join("nan.amc");
     let line = amc_text.lines().find(|l| l.starts_with("lfemur")).unwrap();
-    std::fs::write(&nan_amc, amc_text.replacen(line, "lfemur NaN 0 0", 1)).unwrap();
-    let s = read_status(&nan_amc, Some(&asf), &mut e);
-    t.expect("an `.amc` angle `NaN`", PARSE, s, &e);
+    let amc = |case: &str, name: &str, bytes: Option<String>, asf: Option<&Path>, want| {
+        let bytes = bytes.map(String::into_bytes);
+        (
+            case.to_string(),
+            name.to_string(),
+            bytes,
+            asf.map(Path::to_path_buf),
+            want,
+        )
+    };
+    #[rustfmt::skip]
+    cases.extend([
+        amc("CMU 02.asf cut before `:hierarchy`", "02_01.amc", Some(amc_text.clone()), Some(&cut_asf), PARSE),
+        amc("an `.amc` without its `.asf` beside it", "02_01.amc", None, None, INVALID_VALUE),
+        amc("CMU 02_01.amc cut inside frame 3", "cut.amc", Some(amc_text[..frame3 + 40].to_string()), Some(&asf), PARSE),
+        amc("an `.amc` naming a bone the `.asf` lacks", "unknown.amc", Some(amc_text.replacen("lfemur", "lfemurx", 1)), Some(&asf), PARSE),
+        amc("an `.amc` angle `NaN`", "nan.amc", Some(amc_text.replacen(line, "lfemur NaN 0 0", 1)), Some(&asf), PARSE),
+    ]);
+    for (case, name, bytes, asf, want) in cases {
+        let path = dir.join(name);
+        if let Some(b) = bytes {
+            std::fs::write(&path, b).unwrap();
+        }
+        let s = read_status(&path, asf.as_deref(), &mut e);
+        t.expect(case, want, s, &e);
+    }
     t.finish();
 }
 
@@ -3616,77 +2452,39 @@ fn small_model_files() {
         "`MAB_STATUS_CORRUPT_MODEL` (each)",
         "",
     );
-    // Representative messages for the three regions.
-    let mut one = bytes.to_vec();
-    one[7] ^= 0x80;
-    let s = load_status(&one, &mut e);
-    t.expect(
-        "`mab_model_load_bytes`: the top bit of the header length set (a 2⁶³-byte header)",
-        CORRUPT_MODEL,
-        s,
-        &e,
-    );
-    let mut one = bytes.to_vec();
-    one[header_end + 100] ^= 0x01;
-    let s = load_status(&one, &mut e);
-    t.expect(
-        "`mab_model_load_bytes`: bit 0 of tensor data byte 100 flipped",
-        CORRUPT_MODEL,
-        s,
-        &e,
-    );
-    let mut padded = bytes.to_vec();
-    padded.extend_from_slice(&[0u8; 16]);
-    let s = load_status(&padded, &mut e);
-    t.expect(
-        "`mab_model_load_bytes`: 16 zero bytes appended",
-        CORRUPT_MODEL,
-        s,
-        &e,
-    );
-    let mut huge = bytes.to_vec();
-    huge[..8].copy_from_slice(&(bytes.len() as u64 * 4).to_le_bytes());
-    let s = load_status(&huge, &mut e);
-    t.expect(
-        "`mab_model_load_bytes`: a header length 4× the file",
-        CORRUPT_MODEL,
-        s,
-        &e,
-    );
-    let s = load_status(b"{\"__metadata__\":{}}", &mut e);
-    t.expect(
-        "`mab_model_load_bytes`: a JSON object, no container",
-        CORRUPT_MODEL,
-        s,
-        &e,
-    );
+    // Representative messages for the three regions, and files that are no model at all.
+    let changed = |f: &dyn Fn(&mut Vec<u8>)| {
+        let mut v = bytes.to_vec();
+        f(&mut v);
+        v
+    };
     let bare = {
         let json = b"{}      ";
         let mut v = (json.len() as u64).to_le_bytes().to_vec();
         v.extend_from_slice(json);
         v
     };
-    let s = load_status(&bare, &mut e);
-    t.expect(
-        "`mab_model_load_bytes`: a valid safetensors file with no tensors nor metadata",
-        CORRUPT_MODEL,
-        s,
-        &e,
-    );
-
     // A forged file that passes the container and checksum checks: a NaN weight, planted in
-    // the bytes (saving refuses one) and sealed with a recomputed checksum.
-    {
-        use mab_model::modelfile;
-        let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-        let mut forged = bytes.to_vec();
-        // The first tensor's data starts right after the header. 0x7fc00000 little-endian is
-        // an f32 NaN, and read as two f16 values its second one is a NaN too.
-        forged[8 + header..8 + header + 4].copy_from_slice(&[0x00, 0x00, 0xc0, 0x7f]);
-        let forged = modelfile::reseal(&forged).unwrap();
-        let s = load_status(&forged, &mut e);
+    // the bytes (saving refuses one) and sealed with a recomputed checksum. The first tensor's
+    // data starts right after the header. 0x7fc00000 little-endian is an f32 NaN, and read as
+    // two f16 values its second one is a NaN too.
+    let forged =
+        changed(&|v| v[header_end..header_end + 4].copy_from_slice(&[0x00, 0x00, 0xc0, 0x7f]));
+    let forged = mab_model::modelfile::reseal(&forged).unwrap();
+    #[rustfmt::skip]
+    let damaged: [(&str, Vec<u8>); 7] = [
+        ("the top bit of the header length set (a 2⁶³-byte header)", changed(&|v| v[7] ^= 0x80)),
+        ("bit 0 of tensor data byte 100 flipped", changed(&|v| v[header_end + 100] ^= 0x01)),
+        ("16 zero bytes appended", changed(&|v| v.extend_from_slice(&[0u8; 16]))),
+        ("a header length 4× the file", changed(&|v| v[..8].copy_from_slice(&(bytes.len() as u64 * 4).to_le_bytes()))),
+        ("a JSON object, no container", b"{\"__metadata__\":{}}".to_vec()),
+        ("a valid safetensors file with no tensors nor metadata", bare),
+        ("a NaN weight under a valid checksum", forged),
+    ];
+    for (what, bytes) in damaged {
+        let s = load_status(&bytes, &mut e);
         t.expect(
-            "`mab_model_load_bytes`: a NaN weight under a valid checksum",
+            format!("`mab_model_load_bytes`: {what}"),
             CORRUPT_MODEL,
             s,
             &e,
@@ -3696,30 +2494,24 @@ fn small_model_files() {
     // Files on disk.
     let load_file =
         f!(mab_model_load_file: fn(*const c_char, *mut H, *mut c_char, usize) -> Status);
-    let file_status = |p: &Path, e: &mut Err| {
-        let cp = cpath(p);
-        let mut h: H = null_mut();
-        let s = unsafe { load_file(cp.as_ptr(), &mut h, e.p(), e.len()) };
-        if s == OK {
-            unsafe { model_free()(h) };
-        }
-        s
-    };
     let cut = scratch().join("cut.safetensors");
     std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
-    let s = file_status(&cut, &mut e);
-    t.expect(
-        "`mab_model_load_file`: a third of the tiny model",
-        CORRUPT_MODEL,
-        s,
-        &e,
-    );
-    let s = file_status(&scratch().join("absent.safetensors"), &mut e);
-    t.expect("`mab_model_load_file`: no such file", IO, s, &e);
-    let s = file_status(scratch(), &mut e);
-    t.expect("`mab_model_load_file`: a folder", IO, s, &e);
-    let s = file_status(&amc_path(), &mut e);
-    t.expect("`mab_model_load_file`: a mocap file", CORRUPT_MODEL, s, &e);
+    let files: [(&str, &Path, Status); 4] = [
+        ("a third of the tiny model", &cut, CORRUPT_MODEL),
+        ("no such file", &scratch().join("absent.safetensors"), IO),
+        ("a folder", scratch(), IO),
+        ("a mocap file", &amc_path(), CORRUPT_MODEL),
+    ];
+    for (what, path, want) in files {
+        let mut h: H = null_mut();
+        let s = unsafe { load_file(cpath(path).as_ptr(), &mut h, e.p(), e.len()) };
+        t.expect(
+            format!("`mab_model_load_file`: {what}"),
+            want,
+            made(s, h, "mab_model_free"),
+            &e,
+        );
+    }
 
     // The default model, once one is embedded, survives the same damage (not in the table: the
     // table must not depend on the build).
@@ -3764,6 +2556,18 @@ unsafe extern "C" fn stop_at(user: *mut c_void, epoch: usize, step: usize, loss:
     (epoch, step) != s.at
 }
 
+/// Runs `trainer`, its progress told to stop at (epoch, step) `at`, the model into `out`: the
+/// status and what the callback saw.
+fn run_stopping(trainer: H, at: (usize, usize), out: &mut H, e: &mut Err) -> (Status, Stop) {
+    let mut stop = Stop {
+        at,
+        seen: Vec::new(),
+    };
+    let user = &mut stop as *mut Stop as *mut c_void;
+    let s = unsafe { RunCall::new(trainer, Some(stop_at), user, out).run(e) };
+    (s, stop)
+}
+
 fn saved_bytes(model: H, name: &str) -> Vec<u8> {
     let save = f!(mab_model_save: fn(H, *const c_char, *mut c_char, usize) -> Status);
     let p = scratch().join(name);
@@ -3785,20 +2589,11 @@ fn network_fill(model: H) -> Vec<u32> {
         method: 3,
         ..fill_defaults()
     };
-    let case = FillCase {
-        model,
-        p: &p,
-        m: &m,
-        frames: 120,
-        points: 31,
-        parents: None,
-        o,
-        out_len: None,
-    };
+    let mut out = FillOut::new(120, 31);
+    let call = out.call(model, &p, &m, 120, &o);
     let mut e = Err::new();
-    let (s, out, _) = case.run(&mut e);
-    assert_eq!(s, OK, "{}", e.text());
-    out.iter().map(|v| v.to_bits()).collect()
+    assert_eq!(out.run(call, &mut e), OK, "{}", e.text());
+    bits(&out.positions[..p.len()])
 }
 
 #[test]
@@ -3810,24 +2605,10 @@ fn small_fine_tune_cancelled() {
     // Two epochs of three steps: every stage of a run is a step number.
     let o = quick_train(2, 3);
     let tr = trainer(source.0, &o);
-    let run = run_fn();
     let mut e = Err::new();
     // A finished run first, for comparison with the runs after cancelled ones.
     let mut out: H = null_mut();
-    let mut all = Stop {
-        at: (9, 9),
-        seen: Vec::new(),
-    };
-    let s = unsafe {
-        run(
-            tr.0,
-            Some(stop_at),
-            &mut all as *mut Stop as *mut c_void,
-            &mut out,
-            e.p(),
-            e.len(),
-        )
-    };
+    let (s, all) = run_stopping(tr.0, (9, 9), &mut out, &mut e);
     assert_eq!(s, OK, "{}", e.text());
     assert_eq!(
         all.seen,
@@ -3849,23 +2630,10 @@ fn small_fine_tune_cancelled() {
         ("at the last step of the run (step 3 of epoch 2)", (1, 3), 6),
     ];
     for (what, at, calls) in stages {
-        let mut stop = Stop {
-            at,
-            seen: Vec::new(),
-        };
         // A caller's value in `out`: it must survive the cancelled run.
         let sentinel = 0x5eed as H;
         let mut out: H = sentinel;
-        let s = unsafe {
-            run(
-                tr.0,
-                Some(stop_at),
-                &mut stop as *mut Stop as *mut c_void,
-                &mut out,
-                e.p(),
-                e.len(),
-            )
-        };
+        let (s, stop) = run_stopping(tr.0, at, &mut out, &mut e);
         t.expect(
             format!("`mab_trainer_run` cancelled {what}"),
             CANCELLED,
@@ -3886,21 +2654,8 @@ fn small_fine_tune_cancelled() {
         );
     }
     // After every cancel, the same trainer runs to the end and gives the first run's model.
-    let mut stop = Stop {
-        at: (9, 9),
-        seen: Vec::new(),
-    };
     let mut out: H = null_mut();
-    let s = unsafe {
-        run(
-            tr.0,
-            Some(stop_at),
-            &mut stop as *mut Stop as *mut c_void,
-            &mut out,
-            e.p(),
-            e.len(),
-        )
-    };
+    let (s, stop) = run_stopping(tr.0, (9, 9), &mut out, &mut e);
     t.expect(
         "`mab_trainer_run` after the five cancelled runs, not cancelled",
         OK,
@@ -3973,114 +2728,42 @@ fn million_child(case: &str) {
                 ..fo
             };
             caller = 4 * p.len() + m.len() + 4 * op.len() + of.len();
-            let (before, t0) = reset_peak();
-            let s = unsafe {
-                fill_fn()(
-                    null_mut(),
-                    p.as_ptr(),
-                    p.len(),
-                    m.as_ptr(),
-                    m.len(),
-                    MILLION,
-                    31,
-                    null(),
-                    0,
-                    &o,
-                    op.as_mut_ptr(),
-                    op.len(),
-                    of.as_mut_ptr(),
-                    of.len(),
-                    null_mut(),
-                    0,
-                    e.p(),
-                    e.len(),
-                )
-            };
-            let secs = t0.elapsed().as_secs_f64();
+            let call = FillCall::new(null_mut(), &p, &m, MILLION, &o, &mut op, &mut of);
+            let measured = measured(call, null_mut(), "", &mut e);
             assert_eq!(
                 of.iter().filter(|f| **f == 1).count(),
                 1000 * 30 * 3,
                 "{}",
                 e.text()
             );
-            (s, secs, before, vm_kib("VmHWM:"))
+            measured
         }
         "detect" => {
             let mut p = positions(MILLION);
             p[3 * (500_000 * 31 + 20)] += 0.06;
             caller = 4 * p.len();
-            let (before, t0) = reset_peak();
             let mut h: H = null_mut();
-            let s = unsafe {
-                f!(mab_detect: fn(*const f32, usize, *const u8, usize, usize, usize, *const i32, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status)(
-                    p.as_ptr(),
-                    p.len(),
-                    null(),
-                    0,
-                    MILLION,
-                    31,
-                    null(),
-                    0,
-                    120.0,
-                    null(),
-                    &mut h,
-                    e.p(),
-                    e.len(),
-                )
+            let call = DetectCall {
+                options: null(),
+                ..DetectCall::new(&p, MILLION, &detect_defaults(), &mut h)
             };
-            let secs = t0.elapsed().as_secs_f64();
-            let peak = vm_kib("VmHWM:");
-            if s == OK {
-                unsafe { f!(mab_ranges_free: fn(H))(h) };
-            }
-            (s, secs, before, peak)
+            measured(call, &mut h, "mab_ranges_free", &mut e)
         }
         "repair_spline" => {
             let take = repair_take(300);
-            let j = take.joints;
+            let j = take.info.joints;
             let mut r = Vec::with_capacity(REPAIR_FRAMES * j * 4);
             let mut tr = Vec::with_capacity(REPAIR_FRAMES * 3);
             while r.len() < REPAIR_FRAMES * j * 4 {
-                let n = ((REPAIR_FRAMES * j * 4 - r.len()) / (j * 4)).min(take.frames);
+                let n = ((REPAIR_FRAMES * j * 4 - r.len()) / (j * 4)).min(take.info.frames);
                 r.extend_from_slice(&take.rotations[..n * j * 4]);
                 tr.extend_from_slice(&take.translations[..n * 3]);
             }
-            let mut m = vec![1u8; REPAIR_FRAMES * j];
-            for g in 0..REPAIR_FRAMES / 1000 {
-                for f in g * 1000 + 500..g * 1000 + 530 {
-                    for k in 18..=20 {
-                        m[f * j + k] = 0;
-                    }
-                }
-            }
+            let m = gap_mask_every(REPAIR_FRAMES, j);
             caller = 4 * r.len() + 4 * tr.len() + m.len();
-            let (before, t0) = reset_peak();
             let mut h: H = null_mut();
-            let s = unsafe {
-                repair_fn()(
-                    null_mut(),
-                    take.skel.0,
-                    r.as_ptr(),
-                    r.len(),
-                    tr.as_ptr(),
-                    tr.len(),
-                    m.as_ptr(),
-                    m.len(),
-                    REPAIR_FRAMES,
-                    null(),
-                    0,
-                    null(),
-                    &mut h,
-                    e.p(),
-                    e.len(),
-                )
-            };
-            let secs = t0.elapsed().as_secs_f64();
-            let peak = vm_kib("VmHWM:");
-            if s == OK {
-                unsafe { f!(mab_repair_result_free: fn(H))(h) };
-            }
-            (s, secs, before, peak)
+            let call = RepairCall::new(null_mut(), take.skel.0, &r, &tr, &m, REPAIR_FRAMES, &mut h);
+            measured(call, &mut h, "mab_repair_result_free", &mut e)
         }
         other => panic!("unknown case {other}"),
     };
@@ -4089,6 +2772,19 @@ fn million_child(case: &str) {
         caller / 1024,
         e.text().replace('\n', " ")
     );
+}
+
+/// Calls `a` from a reset peak-memory counter: its status, seconds, the resident memory before
+/// and the peak (KiB); then frees, with `free` (unless ""), the handle it made in `*out`.
+fn measured<A: AbiCall>(a: A, out: *mut H, free: &str, e: &mut Err) -> (Status, f64, u64, u64) {
+    let (before, t0) = reset_peak();
+    let s = unsafe { a.run(e) };
+    let secs = t0.elapsed().as_secs_f64();
+    let peak = vm_kib("VmHWM:");
+    if s == OK && !free.is_empty() {
+        unsafe { sym::<unsafe extern "C" fn(H)>(&format!("{free}\0"))(*out) };
+    }
+    (s, secs, before, peak)
 }
 
 /// All observed but a 30-frame left-arm gap in every 1,000 frames.

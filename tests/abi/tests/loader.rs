@@ -61,15 +61,6 @@ fn thread_count_is_checked() {
 // ---------------------------------------------------------------------------------------------
 // Skeletons
 
-struct Skel(H);
-
-impl Drop for Skel {
-    fn drop(&mut self) {
-        let free = f!(mab_skeleton_free: fn(H));
-        unsafe { free(self.0) };
-    }
-}
-
 #[test]
 fn skeletons_from_arrays_and_their_misuse() {
     let counts =
@@ -90,8 +81,8 @@ fn skeletons_from_arrays_and_their_misuse() {
     let mut h: H = null_mut();
     unsafe {
         let full = SkeletonCall {
-            rotations: rots.as_ptr(),
-            rotations_len: 12,
+            rest_orientations: rots.as_ptr(),
+            rest_orientations_len: 12,
             ends: ends.as_ptr(),
             ends_len: 9,
             ..SkeletonCall::new(&name_ptrs, &parents, &offsets, &mut h)
@@ -200,7 +191,7 @@ fn skeletons_from_arrays_and_their_misuse() {
             ("NULL offsets", &|a| a.offsets = null(), NULL_ARGUMENT, ""),
             ("8 offsets", &|a| a.offsets_len = 8, BAD_SHAPE, ""),
             ("NaN offset", &|a| a.offsets = nan.as_ptr(), INVALID_VALUE, "offsets[4]"),
-            ("zero rest rotations", &|a| (a.rotations, a.rotations_len) = (zero_q.as_ptr(), 12), INVALID_VALUE, ""),
+            ("zero rest rotations", &|a| (a.rest_orientations, a.rest_orientations_len) = (zero_q.as_ptr(), 12), INVALID_VALUE, ""),
             ("NULL out", &|a| a.out = null_mut(), NULL_ARGUMENT, ""),
         ];
         check_cases(
@@ -213,59 +204,6 @@ fn skeletons_from_arrays_and_their_misuse() {
     }
 }
 // Motions
-
-struct Motion(H);
-
-impl Drop for Motion {
-    fn drop(&mut self) {
-        unsafe { f!(mab_motion_free: fn(H))(self.0) };
-    }
-}
-
-fn read_motion(path: &Path) -> Motion {
-    let read =
-        f!(mab_motion_read: fn(*const c_char, *const c_char, *mut H, *mut c_char, usize) -> Status);
-    let p = c(path.to_str().unwrap());
-    let mut h: H = null_mut();
-    let mut e = Err::new();
-    let s = unsafe { read(p.as_ptr(), null(), &mut h, e.p(), e.len()) };
-    assert_ok(s, &e);
-    Motion(h)
-}
-
-fn motion_info(m: &Motion) -> MotionInfo {
-    let get = f!(mab_motion_get_info: fn(H, *mut MotionInfo, *mut c_char, usize) -> Status);
-    let mut info = MotionInfo::default();
-    assert_eq!(unsafe { get(m.0, &mut info, null_mut(), 0) }, OK);
-    info
-}
-
-fn motion_skeleton(m: &Motion) -> Skel {
-    let sk = f!(mab_motion_skeleton: fn(H, *mut H, *mut c_char, usize) -> Status);
-    let mut h: H = null_mut();
-    assert_eq!(unsafe { sk(m.0, &mut h, null_mut(), 0) }, OK);
-    Skel(h)
-}
-
-fn pose_arrays(m: &Motion, info: &MotionInfo) -> (Vec<f32>, Vec<f32>) {
-    let arrays = f!(mab_motion_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut c_char, usize) -> Status);
-    let mut r = vec![0f32; info.frames * info.joints * 4];
-    let mut t = vec![0f32; info.frames * 3];
-    let mut e = Err::new();
-    let s = unsafe {
-        arrays(
-            m.0,
-            r.as_mut_ptr(),
-            r.len(),
-            t.as_mut_ptr(),
-            t.len(),
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_ok(s, &e);
-    (r, t)
-}
 
 fn motion_positions(m: &Motion, info: &MotionInfo) -> Vec<f32> {
     let pos = f!(mab_motion_positions: fn(H, *mut f32, usize, *mut c_char, usize) -> Status);
@@ -594,13 +532,13 @@ fn fill_misuse() {
         ("long mask", &|a| a.mask_len = ml + 1, BAD_SHAPE, ""),
         ("observed infinity", &|a| a.positions = inf.as_ptr(), INVALID_VALUE, ""),
         ("all missing", &|a| a.mask = none.as_ptr(), NOTHING_OBSERVED, ""),
-        ("NULL out", &|a| a.out = null_mut(), NULL_ARGUMENT, ""),
-        ("short out", &|a| a.out_len = opl - 3, BAD_SHAPE, ""),
+        ("NULL out", &|a| a.out_positions = null_mut(), NULL_ARGUMENT, ""),
+        ("short out", &|a| a.out_positions_len = opl - 3, BAD_SHAPE, ""),
         ("mask value 2", &|a| a.mask = two.as_ptr(), INVALID_VALUE, ""),
-        ("misaligned out", &|a| a.out = odd, INVALID_VALUE, ""),
-        ("NULL filled", &|a| a.filled = null_mut(), NULL_ARGUMENT, ""),
+        ("misaligned out", &|a| a.out_positions = odd, INVALID_VALUE, ""),
+        ("NULL filled", &|a| a.out_filled = null_mut(), NULL_ARGUMENT, ""),
         ("a frame too many", &|a| a.frames = frames + 1, BAD_SHAPE, ""),
-        ("no frames", &|a| (a.positions_len, a.mask_len, a.frames, a.out_len, a.filled_len) = (0, 0, 0, 0, 0), BAD_SHAPE, ""),
+        ("no frames", &|a| (a.positions_len, a.mask_len, a.frames, a.out_positions_len, a.out_filled_len) = (0, 0, 0, 0, 0), BAD_SHAPE, ""),
         // The message lists the methods (the registry's, by value).
         ("method 9", &|a| a.options = &bad_method, INVALID_VALUE, "3 mab, 4 blend"),
         ("edge 5", &|a| a.options = &bad_edge, INVALID_VALUE, ""),
@@ -627,28 +565,11 @@ impl Drop for Result_ {
     }
 }
 
-/// A take read through the ABI with its skeleton and pose arrays.
-struct PoseTake {
-    info: MotionInfo,
-    skel: Skel,
-    rot: Vec<f32>,
-    tr: Vec<f32>,
+fn pose_take(file: &str) -> AbiTake {
+    abi_take(&data().join(file))
 }
 
-fn pose_take(file: &str) -> PoseTake {
-    let m = read_motion(&data().join(file));
-    let info = motion_info(&m);
-    let skel = motion_skeleton(&m);
-    let (rot, tr) = pose_arrays(&m, &info);
-    PoseTake {
-        info,
-        skel,
-        rot,
-        tr,
-    }
-}
-
-impl PoseTake {
+impl AbiTake {
     /// A joint mask with `joint` missing over `frames`, everything else observed.
     fn gap(&self, joint: usize, frames: std::ops::Range<usize>) -> Vec<u8> {
         let joints = self.info.joints;
@@ -661,7 +582,7 @@ impl PoseTake {
 
     /// `mab_repair` of this take under `mask` (default options), the result into `out`.
     fn repair(&self, model: H, mask: &[u8], out: &mut H) -> RepairCall {
-        let (rot, tr, frames) = (&self.rot, &self.tr, self.info.frames);
+        let (rot, tr, frames) = (&self.rotations, &self.translations, self.info.frames);
         RepairCall::new(model, self.skel.0, rot, tr, mask, frames, out)
     }
 }
@@ -715,7 +636,7 @@ fn repair_through_the_abi() {
         "cmu/bvh/131_01.bvh",
     ] {
         let take = pose_take(file);
-        let (info, rot, tr) = (take.info, &take.rot, &take.tr);
+        let (info, rot, tr) = (take.info, &take.rotations, &take.translations);
         let names: Vec<String> = (0..info.joints)
             .map(|j| joint_name(&take.skel, j))
             .collect();
@@ -897,8 +818,8 @@ fn repair_misuse() {
         out: &mut h2,
         ..good
     };
-    let (rl, tl, ml) = (take.rot.len(), take.tr.len(), mask.len());
-    let mut nan = take.rot.clone();
+    let (rl, tl, ml) = (take.rotations.len(), take.translations.len(), mask.len());
+    let mut nan = take.rotations.clone();
     nan[4 * 5 + 2] = f32::NAN;
     let zero = vec![0u8; ml];
     let gap = take.gap(19, 10..20);
@@ -1052,7 +973,7 @@ fn skeleton_map_is_the_map_repair_uses() {
             let s = unsafe { call.run(&mut e) };
             assert_eq!(s, OK, "{file}: {}", e.text());
             let r = Result_(h);
-            let mut out = vec![0f32; take.rot.len()];
+            let mut out = vec![0f32; take.rotations.len()];
             let (op, ol) = (out.as_mut_ptr(), out.len());
             let s = unsafe { arrays(r.0, op, ol, null_mut(), 0, null_mut(), 0, e.p(), e.len()) };
             assert_eq!(s, OK, "{file}: {}", e.text());
@@ -1070,7 +991,7 @@ fn skeleton_map_is_the_map_repair_uses() {
             bits(&caller),
             "{file}: the built-in map and mab_skeleton_map's differ"
         );
-        assert_ne!(builtin, take.rot, "{file}: nothing was repaired");
+        assert_ne!(builtin, take.rotations, "{file}: nothing was repaired");
     }
 }
 
@@ -1435,7 +1356,7 @@ fn network_fill_and_eight_threads_agree() {
         positions_len: p.len(),
         mask_len: mask.len(),
         points: 31,
-        out_len: p.len().min(out.len()),
+        out_positions_len: p.len().min(out.len()),
         options: &bad,
         ..thirty
     };
@@ -1614,7 +1535,7 @@ fn fine_tuning_cancel_and_finish() {
         let cases: &[Case<AddClipCall>] = &[
             ("short positions", &|a| a.positions_len -= 1, BAD_SHAPE, ""),
             ("NaN position", &|a| a.positions = nan.as_ptr(), INVALID_VALUE, ""),
-            ("nothing valid", &|a| a.valid = none.as_ptr(), NOTHING_OBSERVED, ""),
+            ("nothing valid", &|a| a.mask = none.as_ptr(), NOTHING_OBSERVED, ""),
             ("fps 0", &|a| a.fps = 0.0, INVALID_VALUE, ""),
             ("NULL trainer", &|a| a.trainer = null_mut(), NULL_ARGUMENT, ""),
             ("NULL positions", &|a| a.positions = null(), NULL_ARGUMENT, ""),
@@ -1650,7 +1571,7 @@ fn fine_tuning_cancel_and_finish() {
         let cases: &[Case<TrainerCall>] = &[
             ("batch 0", &|a| a.options = &batch_0, INVALID_VALUE, ""),
             ("NaN learning rate", &|a| a.options = &nan_rate, INVALID_VALUE, ""),
-            ("NULL source", &|a| a.source = null_mut(), NULL_ARGUMENT, ""),
+            ("NULL source", &|a| a.model = null_mut(), NULL_ARGUMENT, ""),
             ("NULL out", &|a| a.out = null_mut(), NULL_ARGUMENT, ""),
         ];
         check_cases(empty, cases);
@@ -1680,22 +1601,15 @@ fn fine_tuning_a_new_joint_set() {
                 .map_or(-1, |p| keep.iter().position(|k| *k == p).unwrap() as i32)
         })
         .collect();
-    let (root, ls, rs, head, lf, rf) = (
+    let names6 = [
         c("root"),
         c("lclavicle"),
         c("rclavicle"),
         c("head"),
         c("ltibia"),
         c("rtibia"),
-    );
-    let layout = LayoutNames {
-        root: root.as_ptr(),
-        left_shoulder: ls.as_ptr(),
-        right_shoulder: rs.as_ptr(),
-        head: head.as_ptr(),
-        left_foot: lf.as_ptr(),
-        right_foot: rf.as_ptr(),
-    };
+    ];
+    let layout = layout_names(&names6);
     let o = TrainOptions {
         epochs: 1,
         batch: 4,
@@ -1728,7 +1642,7 @@ fn fine_tuning_a_new_joint_set() {
         };
         let lthumb = c("lthumb");
         let wrong = LayoutNames {
-            head: lf.as_ptr(),
+            head: names6[4].as_ptr(),
             left_shoulder: lthumb.as_ptr(),
             ..layout
         };
@@ -1826,15 +1740,12 @@ fn measure_throughput() {
             dt * 1e3
         );
     }
-    // One fine-tune epoch over 36,000 frames (five minutes at 120 fps) of training clips.
+    // One fine-tune epoch over 36,000 frames (five minutes at 120 fps) of training clips, in
+    // batches of the paper's 96 windows, the other settings the defaults.
     let o = TrainOptions {
         epochs: 1,
         batch: 96,
-        learning_rate: 1e-4,
-        lambda: 0.95,
-        seed: 0,
-        max_steps_per_epoch: 0,
-        mask_variants: 0,
+        ..defaults("mab_train_options_default")
     };
     let mut t: H = null_mut();
     let mut total = 0;

@@ -12,7 +12,7 @@
 mod common;
 use common::*;
 use std::ffi::{c_char, c_void};
-use std::ptr::{null, null_mut};
+use std::ptr::null_mut;
 
 use mab_model::config::Config;
 use mab_model::data::{self, ClipData};
@@ -69,15 +69,17 @@ fn fine_tuning_through_the_abi_memorises_a_fixed_batch() {
         ..Config::default()
     };
     let whole = data::load_clip(&data(), CLIP, 120.0).unwrap();
-    let clips: Vec<ClipData> = (0..4)
-        .map(|k| {
-            let mut p = mab_motion::Positions::zeros(cfg.window, whole.points);
-            let n = cfg.window * whole.points * 3;
-            p.data.copy_from_slice(&whole.data[k * n..(k + 1) * n]);
-            ClipData {
-                name: format!("{CLIP}:{k}"),
-                positions: p,
-            }
+    // The first 4 windows of the take, one clip each.
+    let n = cfg.window * whole.points * 3;
+    let clips: Vec<ClipData> = whole
+        .data
+        .chunks_exact(n)
+        .take(4)
+        .enumerate()
+        .map(|(k, w)| ClipData {
+            name: format!("{CLIP}:{k}"),
+            positions: mab_motion::Positions::from_vec(cfg.window, whole.points, w.to_vec())
+                .unwrap(),
         })
         .collect();
     let bytes = model_bytes(&clips, &cfg);
@@ -101,52 +103,22 @@ fn fine_tuning_through_the_abi_memorises_a_fixed_batch() {
         mask_variants: 1,
     };
     let mut trainer: H = null_mut();
-    let s = unsafe {
-        trainer_new_fn()(
-            model,
-            null(),
-            0,
-            null(),
-            0,
-            null(),
-            &opts,
-            &mut trainer,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK, "{}", e.text());
-    for c in &clips {
-        let p: Vec<f32> = c.positions.data.iter().map(|v| *v as f32).collect();
-        let valid = vec![1u8; cfg.window * c.positions.points];
-        let s = unsafe {
-            add_clip_fn()(
-                trainer,
-                p.as_ptr(),
-                p.len(),
-                valid.as_ptr(),
-                valid.len(),
-                cfg.window,
-                120.0,
-                e.p(),
-                e.len(),
-            )
-        };
-        assert_eq!(s, OK, "{}", e.text());
-    }
     let mut losses: Vec<f64> = Vec::new();
     let mut trained: H = null_mut();
-    let s = unsafe {
-        run_fn()(
-            trainer,
-            Some(record),
-            &mut losses as *mut Vec<f64> as *mut c_void,
-            &mut trained,
-            e.p(),
-            e.len(),
-        )
-    };
-    assert_eq!(s, OK, "{}", e.text());
+    unsafe {
+        assert_ok(TrainerCall::new(model, &opts, &mut trainer).run(&mut e), &e);
+        for c in &clips {
+            let p: Vec<f32> = c.positions.data.iter().map(|v| *v as f32).collect();
+            let valid = vec![1u8; cfg.window * c.positions.points];
+            assert_ok(
+                AddClipCall::new(trainer, &p, &valid, cfg.window).run(&mut e),
+                &e,
+            );
+        }
+        let user = &mut losses as *mut Vec<f64> as *mut c_void;
+        let s = RunCall::new(trainer, Some(record), user, &mut trained).run(&mut e);
+        assert_ok(s, &e);
+    }
     assert_eq!(losses.len(), epochs, "one step per epoch");
     let (first, last) = (losses[0], losses[epochs - 1]);
     eprintln!(

@@ -4,153 +4,52 @@
 //! from `mab_model_joint_name` without a model.
 
 use std::ffi::c_char;
-use std::path::Path;
-use std::ptr::{null, null_mut};
+use std::ptr::null_mut;
 
 #[macro_use]
 mod common;
 use common::*;
 
-/// A take read through the ABI, in `mab_repair`'s arrays, with its skeleton handle.
-struct Take {
-    motion: H,
-    skel: H,
-    info: MotionInfo,
-    rotations: Vec<f32>,
-    translations: Vec<f32>,
-}
-
-impl Drop for Take {
-    fn drop(&mut self) {
-        unsafe {
-            f!(mab_skeleton_free: fn(H))(self.skel);
-            f!(mab_motion_free: fn(H))(self.motion);
-        }
-    }
-}
-
-fn read_take(path: &Path) -> Take {
-    let read =
-        f!(mab_motion_read: fn(*const c_char, *const c_char, *mut H, *mut c_char, usize) -> Status);
-    let info_of = f!(mab_motion_get_info: fn(H, *mut MotionInfo, *mut c_char, usize) -> Status);
-    let arrays = f!(mab_motion_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut c_char, usize) -> Status);
-    let skeleton = f!(mab_motion_skeleton: fn(H, *mut H, *mut c_char, usize) -> Status);
-    let p = cpath(path);
-    let (mut motion, mut skel): (H, H) = (null_mut(), null_mut());
-    let mut e = Err::new();
-    let mut info = MotionInfo::default();
-    unsafe {
-        assert_eq!(
-            read(p.as_ptr(), null(), &mut motion, e.p(), e.len()),
-            OK,
-            "{}",
-            e.text()
-        );
-        assert_eq!(info_of(motion, &mut info, null_mut(), 0), OK);
-        assert_eq!(skeleton(motion, &mut skel, null_mut(), 0), OK);
-    }
-    let mut rotations = vec![0f32; info.frames * info.joints * 4];
-    let mut translations = vec![0f32; info.frames * 3];
-    let s = unsafe {
-        arrays(
-            motion,
-            rotations.as_mut_ptr(),
-            rotations.len(),
-            translations.as_mut_ptr(),
-            translations.len(),
-            null_mut(),
-            0,
-        )
-    };
-    assert_eq!(s, OK);
-    Take {
-        motion,
-        skel,
-        info,
-        rotations,
-        translations,
-    }
-}
-
-type PositionsFn = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    usize,
-    *mut f32,
-    usize,
-    *mut c_char,
-    usize,
-) -> Status;
-type DetectPosesFn = unsafe extern "C" fn(
-    H,
-    *const f32,
-    usize,
-    *const f32,
-    usize,
-    *const u8,
-    usize,
-    usize,
-    f64,
-    *const DetectOptions,
-    *mut H,
-    *mut c_char,
-    usize,
-) -> Status;
-
-fn positions_fn() -> PositionsFn {
-    f!(mab_skeleton_positions: fn(H, *const f32, usize, *const f32, usize, usize, *mut f32, usize, *mut c_char, usize) -> Status)
-}
-
-fn detect_poses_fn() -> DetectPosesFn {
-    f!(mab_detect_poses: fn(H, *const f32, usize, *const f32, usize, *const u8, usize, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status)
-}
-
-/// `mab_detect_poses` on a take's arrays: (status, message, ranges as (joint, first, last, kind)).
-fn detect_poses(t: &Take, rotations: &[f32], keyed: Option<&[u8]>) -> (Status, String, Vec<Range>) {
+/// `mab_detect_poses` on a take's arrays (`rotations` for its own): the status, the message
+/// and the ranges.
+fn detect_poses(
+    t: &AbiTake,
+    rotations: &[f32],
+    keyed: Option<&[u8]>,
+) -> (Status, String, Vec<Range>) {
     let mut h: H = null_mut();
     let mut e = Err::new();
-    let (kp, kl) = keyed.map_or((null(), 0), |k| (k.as_ptr(), k.len()));
-    let s = unsafe {
-        detect_poses_fn()(
-            t.skel,
-            rotations.as_ptr(),
-            rotations.len(),
-            t.translations.as_ptr(),
-            t.translations.len(),
-            kp,
-            kl,
+    let (keyed, keyed_len) = opt(keyed);
+    let call = DetectPosesCall {
+        keyed,
+        keyed_len,
+        ..DetectPosesCall::new(
+            t.skel.0,
+            rotations,
+            &t.translations,
             t.info.frames,
             t.info.fps,
-            null(),
             &mut h,
-            e.p(),
-            e.len(),
         )
     };
+    let s = unsafe { call.run(&mut e) };
     let mut out = Vec::new();
     if s == OK {
-        let count = f!(mab_ranges_count: fn(H, *mut usize, *mut c_char, usize) -> Status);
-        let get = f!(mab_ranges_get: fn(H, usize, *mut Range, *mut c_char, usize) -> Status);
-        let mut n = 0usize;
-        unsafe {
-            assert_eq!(count(h, &mut n, null_mut(), 0), OK);
-            for i in 0..n {
-                let mut r = Range::default();
-                assert_eq!(get(h, i, &mut r, null_mut(), 0), OK);
-                out.push(r);
-            }
-            f!(mab_ranges_free: fn(H))(h);
-        }
+        out = ranges_of(h);
+        unsafe { f!(mab_ranges_free: fn(H))(h) };
     }
     (s, e.text(), out)
 }
 
-fn joint_name(skel: H, j: usize) -> String {
+/// `mab_skeleton_positions` of a take posed by `rotations` into `out`.
+fn skeleton_positions(t: &AbiTake, rotations: &[f32], out: &mut [f32], e: &mut Err) -> Status {
+    let call = PositionsCall::new(t.skel.0, rotations, &t.translations, t.info.frames, out);
+    unsafe { call.run(e) }
+}
+
+fn joint_name(skel: &Skel, j: usize) -> String {
     let name = f!(mab_skeleton_joint_name: fn(H, usize, *mut c_char, usize, *mut usize, *mut c_char, usize) -> Status);
-    string_by_length(|b, l, n| unsafe { name(skel, j, b, l, n, null_mut(), 0) })
+    string_by_length(|b, l, n| unsafe { name(skel.0, j, b, l, n, null_mut(), 0) })
 }
 
 /// The library's forward kinematics on pose arrays gives the points `mab_motion_positions`
@@ -158,36 +57,20 @@ fn joint_name(skel: H, j: usize) -> String {
 #[test]
 fn skeleton_positions_are_the_takes_points() {
     for file in ["cmu/bvh/08_01_1.bvh", "cmu/subjects/02/02_01.amc"] {
-        let t = read_take(&data().join(file));
+        let t = abi_take(&data().join(file));
+        let motion = read_motion(&data().join(file));
         let n = t.info.frames * t.info.points * 3;
         let mut from_file = vec![0f32; n];
         let own = f!(mab_motion_positions: fn(H, *mut f32, usize, *mut c_char, usize) -> Status);
         assert_eq!(
-            unsafe { own(t.motion, from_file.as_mut_ptr(), n, null_mut(), 0) },
+            unsafe { own(motion.0, from_file.as_mut_ptr(), n, null_mut(), 0) },
             OK
         );
         let mut from_arrays = vec![f32::NAN; n];
         let mut e = Err::new();
-        let s = unsafe {
-            positions_fn()(
-                t.skel,
-                t.rotations.as_ptr(),
-                t.rotations.len(),
-                t.translations.as_ptr(),
-                t.translations.len(),
-                t.info.frames,
-                from_arrays.as_mut_ptr(),
-                n,
-                e.p(),
-                e.len(),
-            )
-        };
+        let s = skeleton_positions(&t, &t.rotations, &mut from_arrays, &mut e);
         assert_eq!(s, OK, "{file}: {}", e.text());
-        let worst = from_file
-            .iter()
-            .zip(&from_arrays)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let worst = max_abs_diff(&from_file, &from_arrays);
         // float32 quaternions: well under a tenth of a millimetre.
         assert!(worst < 1e-4, "{file}: {worst} m apart");
         // A bad rotation is refused, naming its frame, and the output is left alone.
@@ -195,20 +78,7 @@ fn skeleton_positions_are_the_takes_points() {
         let at = (7 * t.info.joints + 3) * 4;
         bad[at..at + 4].fill(0.0);
         let mut out = vec![-1f32; n];
-        let s = unsafe {
-            positions_fn()(
-                t.skel,
-                bad.as_ptr(),
-                bad.len(),
-                t.translations.as_ptr(),
-                t.translations.len(),
-                t.info.frames,
-                out.as_mut_ptr(),
-                n,
-                e.p(),
-                e.len(),
-            )
-        };
+        let s = skeleton_positions(&t, &bad, &mut out, &mut e);
         assert_eq!(s, INVALID_VALUE, "{file}");
         assert!(e.text().contains("frame 7"), "{}", e.text());
         assert!(out.iter().all(|v| *v == -1.0));
@@ -221,7 +91,7 @@ fn skeleton_positions_are_the_takes_points() {
 #[test]
 fn detect_poses_is_the_take_detection() {
     let path = data().join("cmu/bvh/131_01.bvh");
-    let t = read_take(&path);
+    let t = abi_take(&path);
     let (s, e, found) = detect_poses(&t, &t.rotations, None);
     assert_eq!(s, OK, "{e}");
     let (skel, clip) = mab_motion::io::read_motion(&path, None).unwrap();
@@ -234,7 +104,7 @@ fn detect_poses_is_the_take_detection() {
         .iter()
         .map(|r| {
             (
-                joint_name(t.skel, r.point),
+                joint_name(&t.skel, r.point),
                 r.first_frame,
                 r.last_frame,
                 r.kind,
@@ -259,13 +129,13 @@ fn detect_poses_is_the_take_detection() {
 /// it missing there, nothing is read there; key values other than 0 and 1 are refused.
 #[test]
 fn detect_poses_reads_the_keys() {
-    let t = read_take(&data().join("cmu/bvh/08_01_1.bvh"));
+    let t = abi_take(&data().join("cmu/bvh/08_01_1.bvh"));
     let joints = t.info.joints;
     let arm = (0..joints)
-        .find(|&j| joint_name(t.skel, j) == "LeftArm")
+        .find(|&j| joint_name(&t.skel, j) == "LeftArm")
         .unwrap();
     let shoulder = (0..joints)
-        .find(|&j| joint_name(t.skel, j) == "LeftShoulder")
+        .find(|&j| joint_name(&t.skel, j) == "LeftShoulder")
         .unwrap();
     let (s, e, clean) = detect_poses(&t, &t.rotations, None);
     assert_eq!(s, OK, "{e}");

@@ -1,7 +1,8 @@
-//! What `hostile.rs` and `loader.rs` both need to call `libmab.so` as a C caller would: the
-//! header's statuses and structs mirrored in Rust, the library found and loaded with
-//! libloading, its functions looked up by C signature, message buffers, the shared data and
-//! the tiny seeded model both suites exercise the network with.
+//! What the ABI suites (`hostile.rs`, `loader.rs`, `rig.rs`, `overfit.rs`) need to call
+//! `libmab.so` as a C caller would: the header's statuses and structs mirrored in Rust, the
+//! library found and loaded with libloading, its functions looked up by C signature, the long
+//! calls held as values, message buffers, takes read through the ABI, the shared data and the
+//! tiny seeded model the suites exercise the network with.
 //!
 //! Each test crate uses part of it.
 #![allow(dead_code)]
@@ -9,6 +10,7 @@
 use libloading::Library;
 use std::ffi::{c_char, c_void, CStr, CString};
 use std::path::{Path, PathBuf};
+use std::ptr::{null, null_mut};
 use std::sync::OnceLock;
 
 pub type H = *mut c_void;
@@ -46,9 +48,9 @@ impl Default for MethodInfo {
     fn default() -> Self {
         MethodInfo {
             value: 0,
-            name: std::ptr::null(),
-            label: std::ptr::null(),
-            description: std::ptr::null(),
+            name: null(),
+            label: null(),
+            description: null(),
             needs_model: 0,
         }
     }
@@ -307,41 +309,114 @@ pub fn seeded_model_bytes(cfg: mab_model::config::Config, seed: u64) -> Vec<u8> 
 }
 
 // ---------------------------------------------------------------------------------------------
-// Functions both suites hold by value: their long signatures, once.
+// Motions and skeletons, read through the ABI
 
-#[rustfmt::skip]
-pub type SkeletonNew = unsafe extern "C" fn(*const *const c_char, usize, *const i32, usize, *const f32, usize, *const f32, usize, *const f32, usize, *mut H, *mut c_char, usize) -> Status;
+pub struct Skel(pub H);
 
-pub fn skeleton_new() -> SkeletonNew {
-    sym("mab_skeleton_new\0")
+impl Drop for Skel {
+    fn drop(&mut self) {
+        let free = f!(mab_skeleton_free: fn(H));
+        unsafe { free(self.0) };
+    }
 }
 
-#[rustfmt::skip]
-pub type FillFn = unsafe extern "C" fn(H, *const f32, usize, *const u8, usize, usize, usize, *const i32, usize, *const FillOptions, *mut f32, usize, *mut u8, usize, *mut f32, usize, *mut c_char, usize) -> Status;
+pub struct Motion(pub H);
 
-pub fn fill_fn() -> FillFn {
-    sym("mab_fill\0")
+impl Drop for Motion {
+    fn drop(&mut self) {
+        unsafe { f!(mab_motion_free: fn(H))(self.0) };
+    }
 }
 
-#[rustfmt::skip]
-pub type RepairFn = unsafe extern "C" fn(H, H, *const f32, usize, *const f32, usize, *const u8, usize, usize, *const i32, usize, *const RepairOptions, *mut H, *mut c_char, usize) -> Status;
-
-pub fn repair_fn() -> RepairFn {
-    sym("mab_repair\0")
+pub fn read_motion(path: &Path) -> Motion {
+    let read =
+        f!(mab_motion_read: fn(*const c_char, *const c_char, *mut H, *mut c_char, usize) -> Status);
+    let p = cpath(path);
+    let mut h: H = null_mut();
+    let mut e = Err::new();
+    let s = unsafe { read(p.as_ptr(), null(), &mut h, e.p(), e.len()) };
+    assert_ok(s, &e);
+    Motion(h)
 }
 
-#[rustfmt::skip]
-pub type TrainerNew = unsafe extern "C" fn(H, *const *const c_char, usize, *const i32, usize, *const LayoutNames, *const TrainOptions, *mut H, *mut c_char, usize) -> Status;
-#[rustfmt::skip]
-pub type AddClip = unsafe extern "C" fn(H, *const f32, usize, *const u8, usize, usize, f64, *mut c_char, usize) -> Status;
+pub fn motion_info(m: &Motion) -> MotionInfo {
+    let get = f!(mab_motion_get_info: fn(H, *mut MotionInfo, *mut c_char, usize) -> Status);
+    let mut info = MotionInfo::default();
+    assert_eq!(unsafe { get(m.0, &mut info, null_mut(), 0) }, OK);
+    info
+}
+
+pub fn motion_skeleton(m: &Motion) -> Skel {
+    let sk = f!(mab_motion_skeleton: fn(H, *mut H, *mut c_char, usize) -> Status);
+    let mut h: H = null_mut();
+    assert_eq!(unsafe { sk(m.0, &mut h, null_mut(), 0) }, OK);
+    Skel(h)
+}
+
+pub fn pose_arrays(m: &Motion, info: &MotionInfo) -> (Vec<f32>, Vec<f32>) {
+    let arrays = f!(mab_motion_pose_arrays: fn(H, *mut f32, usize, *mut f32, usize, *mut c_char, usize) -> Status);
+    let mut r = vec![0f32; info.frames * info.joints * 4];
+    let mut t = vec![0f32; info.frames * 3];
+    let mut e = Err::new();
+    let s = unsafe {
+        arrays(
+            m.0,
+            r.as_mut_ptr(),
+            r.len(),
+            t.as_mut_ptr(),
+            t.len(),
+            e.p(),
+            e.len(),
+        )
+    };
+    assert_ok(s, &e);
+    (r, t)
+}
+
+/// The options an `*_options_default` export gives.
+pub fn defaults<T: Default>(export: &str) -> T {
+    let d: unsafe extern "C" fn(*mut T) -> Status = sym(&format!("{export}\0"));
+    let mut o = T::default();
+    assert_eq!(unsafe { d(&mut o) }, OK, "{export}");
+    o
+}
+
+/// A take read through the ABI: its skeleton and info and `mab_repair`'s pose arrays.
+pub struct AbiTake {
+    pub skel: Skel,
+    pub info: MotionInfo,
+    pub rotations: Vec<f32>,
+    pub translations: Vec<f32>,
+}
+
+pub fn abi_take(path: &Path) -> AbiTake {
+    let motion = read_motion(path);
+    let info = motion_info(&motion);
+    let (rotations, translations) = pose_arrays(&motion, &info);
+    AbiTake {
+        skel: motion_skeleton(&motion),
+        info,
+        rotations,
+        translations,
+    }
+}
+
+impl AbiTake {
+    /// Only its first `frames` frames.
+    pub fn first(mut self, frames: usize) -> AbiTake {
+        assert!(self.info.frames >= frames);
+        self.info.frames = frames;
+        self.rotations.truncate(frames * self.info.joints * 4);
+        self.translations.truncate(frames * 3);
+        self
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Functions held by value
+
 pub type Run = unsafe extern "C" fn(H, Progress, *mut c_void, *mut H, *mut c_char, usize) -> Status;
 
-pub fn trainer_new_fn() -> TrainerNew {
-    sym("mab_trainer_new\0")
-}
-pub fn add_clip_fn() -> AddClip {
-    sym("mab_trainer_add_clip\0")
-}
 pub fn run_fn() -> Run {
     sym("mab_trainer_run\0")
 }
@@ -356,11 +431,168 @@ pub type Case<'a, A> = (&'a str, &'a dyn Fn(&mut A), Status, &'a str);
 
 /// A call held as its arguments, which a case can spoil one by one.
 pub trait AbiCall: Copy {
-    /// Calls the library with these arguments, its message into `e`.
+    /// Calls the library with these arguments, its message into `err` (`err_len` bytes).
     ///
     /// # Safety
     /// Each pointer is valid for its length, unless the library is meant to refuse it.
-    unsafe fn run(&self, e: &mut Err) -> Status;
+    unsafe fn call(&self, err: *mut c_char, err_len: usize) -> Status;
+
+    /// The same call with the parameter the header names `param` NULL (a number stays what it
+    /// is; "" changes nothing; a name the export lacks panics).
+    fn without(self, param: &str) -> Self;
+
+    /// Calls the library with these arguments, its message into `e`.
+    ///
+    /// # Safety
+    /// As [`AbiCall::call`].
+    unsafe fn run(&self, e: &mut Err) -> Status {
+        self.call(e.p(), e.len())
+    }
+}
+
+/// A parameter of a held call: pointers have a NULL, numbers stay what they are.
+pub trait Param: Copy {
+    fn nulled(self) -> Self {
+        self
+    }
+}
+
+impl Param for usize {}
+impl Param for f64 {}
+impl<T> Param for *const T {
+    fn nulled(self) -> Self {
+        null()
+    }
+}
+impl<T> Param for *mut T {
+    fn nulled(self) -> Self {
+        null_mut()
+    }
+}
+impl Param for Progress {
+    fn nulled(self) -> Self {
+        None
+    }
+}
+
+/// Declares each held call once: a struct whose fields are the export's parameters in the
+/// header's order and under its names (the message buffer left out), and its [`AbiCall`].
+macro_rules! abi_calls {
+    ($($(#[$doc:meta])* $call:ident = $export:ident { $($field:ident: $ty:ty),* $(,)? })*) => {$(
+        $(#[$doc])*
+        #[derive(Clone, Copy)]
+        pub struct $call {
+            $(pub $field: $ty,)*
+        }
+
+        impl AbiCall for $call {
+            unsafe fn call(&self, err: *mut c_char, err_len: usize) -> Status {
+                let f: unsafe extern "C" fn($($ty,)* *mut c_char, usize) -> Status =
+                    sym(concat!(stringify!($export), "\0"));
+                f($(self.$field,)* err, err_len)
+            }
+
+            fn without(mut self, param: &str) -> Self {
+                let mut found = param.is_empty();
+                $(if param == stringify!($field) {
+                    self.$field = Param::nulled(self.$field);
+                    found = true;
+                })*
+                assert!(found, "{} has no parameter {param}", stringify!($export));
+                self
+            }
+        }
+    )*};
+}
+
+// A pointer and its length on one line, as the header pairs them.
+abi_calls! {
+    /// The arguments of one `mab_fill`.
+    FillCall = mab_fill {
+        model: H,
+        positions: *const f32, positions_len: usize,
+        mask: *const u8, mask_len: usize,
+        frames: usize, points: usize,
+        parents: *const i32, parents_len: usize,
+        options: *const FillOptions,
+        out_positions: *mut f32, out_positions_len: usize,
+        out_filled: *mut u8, out_filled_len: usize,
+        out_confidence: *mut f32, out_confidence_len: usize,
+    }
+
+    /// The arguments of one `mab_repair`.
+    RepairCall = mab_repair {
+        model: H, skeleton: H,
+        rotations: *const f32, rotations_len: usize,
+        translations: *const f32, translations_len: usize,
+        mask: *const u8, mask_len: usize,
+        frames: usize,
+        joint_map: *const i32, joint_map_len: usize,
+        options: *const RepairOptions,
+        out: *mut H,
+    }
+
+    /// The arguments of one `mab_skeleton_new`.
+    SkeletonCall = mab_skeleton_new {
+        names: *const *const c_char, joints: usize,
+        parents: *const i32, parents_len: usize,
+        offsets: *const f32, offsets_len: usize,
+        rest_orientations: *const f32, rest_orientations_len: usize,
+        ends: *const f32, ends_len: usize,
+        out: *mut H,
+    }
+
+    /// The arguments of one `mab_detect`.
+    DetectCall = mab_detect {
+        positions: *const f32, positions_len: usize,
+        mask: *const u8, mask_len: usize,
+        frames: usize, points: usize,
+        parents: *const i32, parents_len: usize,
+        fps: f64,
+        options: *const DetectOptions,
+        out: *mut H,
+    }
+
+    /// The arguments of one `mab_skeleton_positions`.
+    PositionsCall = mab_skeleton_positions {
+        skeleton: H,
+        rotations: *const f32, rotations_len: usize,
+        translations: *const f32, translations_len: usize,
+        frames: usize,
+        out_positions: *mut f32, out_positions_len: usize,
+    }
+
+    /// The arguments of one `mab_detect_poses`.
+    DetectPosesCall = mab_detect_poses {
+        skeleton: H,
+        rotations: *const f32, rotations_len: usize,
+        translations: *const f32, translations_len: usize,
+        keyed: *const u8, keyed_len: usize,
+        frames: usize, fps: f64,
+        options: *const DetectOptions,
+        out: *mut H,
+    }
+
+    /// The arguments of one `mab_trainer_new`.
+    TrainerCall = mab_trainer_new {
+        model: H,
+        joint_names: *const *const c_char, joints: usize,
+        parents: *const i32, parents_len: usize,
+        layout: *const LayoutNames,
+        options: *const TrainOptions,
+        out: *mut H,
+    }
+
+    /// The arguments of one `mab_trainer_run`.
+    RunCall = mab_trainer_run { trainer: H, progress: Progress, user: *mut c_void, out: *mut H }
+
+    /// The arguments of one `mab_trainer_add_clip`.
+    AddClipCall = mab_trainer_add_clip {
+        trainer: H,
+        positions: *const f32, positions_len: usize,
+        mask: *const u8, mask_len: usize,
+        frames: usize, fps: f64,
+    }
 }
 
 /// Calls the library with `good` spoiled by each case in turn and checks the status and
@@ -384,25 +616,9 @@ pub unsafe fn check_cases<A: AbiCall>(good: A, cases: &[Case<A>]) {
     }
 }
 
-/// The arguments of one `mab_fill`.
-#[derive(Clone, Copy)]
-pub struct FillCall {
-    pub model: H,
-    pub positions: *const f32,
-    pub positions_len: usize,
-    pub mask: *const u8,
-    pub mask_len: usize,
-    pub frames: usize,
-    pub points: usize,
-    pub parents: *const i32,
-    pub parents_len: usize,
-    pub options: *const FillOptions,
-    pub out: *mut f32,
-    pub out_len: usize,
-    pub filled: *mut u8,
-    pub filled_len: usize,
-    pub confidence: *mut f32,
-    pub confidence_len: usize,
+/// `(ptr, len)` of an optional slice: NULL and 0 for none.
+pub fn opt<T>(s: Option<&[T]>) -> (*const T, usize) {
+    s.map_or((null(), 0), |s| (s.as_ptr(), s.len()))
 }
 
 impl FillCall {
@@ -425,69 +641,26 @@ impl FillCall {
             mask_len: mask.len(),
             frames,
             points: mask.len().checked_div(frames).unwrap_or(0),
-            parents: std::ptr::null(),
+            parents: null(),
             parents_len: 0,
             options,
-            out: out.as_mut_ptr(),
-            out_len: out.len(),
-            filled: filled.as_mut_ptr(),
-            filled_len: filled.len(),
-            confidence: std::ptr::null_mut(),
-            confidence_len: 0,
+            out_positions: out.as_mut_ptr(),
+            out_positions_len: out.len(),
+            out_filled: filled.as_mut_ptr(),
+            out_filled_len: filled.len(),
+            out_confidence: null_mut(),
+            out_confidence_len: 0,
         }
     }
 
     /// The same call, asking for the confidence too.
     pub fn with_confidence(self, confidence: &mut [f32]) -> FillCall {
         FillCall {
-            confidence: confidence.as_mut_ptr(),
-            confidence_len: confidence.len(),
+            out_confidence: confidence.as_mut_ptr(),
+            out_confidence_len: confidence.len(),
             ..self
         }
     }
-}
-
-impl AbiCall for FillCall {
-    unsafe fn run(&self, e: &mut Err) -> Status {
-        fill_fn()(
-            self.model,
-            self.positions,
-            self.positions_len,
-            self.mask,
-            self.mask_len,
-            self.frames,
-            self.points,
-            self.parents,
-            self.parents_len,
-            self.options,
-            self.out,
-            self.out_len,
-            self.filled,
-            self.filled_len,
-            self.confidence,
-            self.confidence_len,
-            e.p(),
-            e.len(),
-        )
-    }
-}
-
-/// The arguments of one `mab_repair`.
-#[derive(Clone, Copy)]
-pub struct RepairCall {
-    pub model: H,
-    pub skeleton: H,
-    pub rotations: *const f32,
-    pub rotations_len: usize,
-    pub translations: *const f32,
-    pub translations_len: usize,
-    pub mask: *const u8,
-    pub mask_len: usize,
-    pub frames: usize,
-    pub joint_map: *const i32,
-    pub joint_map_len: usize,
-    pub options: *const RepairOptions,
-    pub out: *mut H,
 }
 
 impl RepairCall {
@@ -500,7 +673,7 @@ impl RepairCall {
         translations: &[f32],
         mask: &[u8],
         frames: usize,
-        out: &mut H,
+        out: *mut H,
     ) -> RepairCall {
         RepairCall {
             model,
@@ -512,92 +685,28 @@ impl RepairCall {
             mask: mask.as_ptr(),
             mask_len: mask.len(),
             frames,
-            joint_map: std::ptr::null(),
+            joint_map: null(),
             joint_map_len: 0,
-            options: std::ptr::null(),
+            options: null(),
             out,
         }
     }
 }
 
-impl AbiCall for RepairCall {
-    unsafe fn run(&self, e: &mut Err) -> Status {
-        repair_fn()(
-            self.model,
-            self.skeleton,
-            self.rotations,
-            self.rotations_len,
-            self.translations,
-            self.translations_len,
-            self.mask,
-            self.mask_len,
-            self.frames,
-            self.joint_map,
-            self.joint_map_len,
-            self.options,
-            self.out,
-            e.p(),
-            e.len(),
-        )
-    }
-}
-
-/// The arguments of one `mab_trainer_new`.
-#[derive(Clone, Copy)]
-pub struct TrainerCall {
-    pub source: H,
-    pub joint_names: *const *const c_char,
-    pub joints: usize,
-    pub parents: *const i32,
-    pub parents_len: usize,
-    pub layout: *const LayoutNames,
-    pub options: *const TrainOptions,
-    pub out: *mut H,
-}
-
 impl TrainerCall {
-    /// A trainer on `source`'s own joint set.
-    pub fn new(source: H, options: &TrainOptions, out: &mut H) -> TrainerCall {
+    /// A trainer on `model`'s own joint set.
+    pub fn new(model: H, options: &TrainOptions, out: *mut H) -> TrainerCall {
         TrainerCall {
-            source,
-            joint_names: std::ptr::null(),
+            model,
+            joint_names: null(),
             joints: 0,
-            parents: std::ptr::null(),
+            parents: null(),
             parents_len: 0,
-            layout: std::ptr::null(),
+            layout: null(),
             options,
             out,
         }
     }
-}
-
-impl AbiCall for TrainerCall {
-    unsafe fn run(&self, e: &mut Err) -> Status {
-        trainer_new_fn()(
-            self.source,
-            self.joint_names,
-            self.joints,
-            self.parents,
-            self.parents_len,
-            self.layout,
-            self.options,
-            self.out,
-            e.p(),
-            e.len(),
-        )
-    }
-}
-
-/// The arguments of one `mab_trainer_add_clip`.
-#[derive(Clone, Copy)]
-pub struct AddClipCall {
-    pub trainer: H,
-    pub positions: *const f32,
-    pub positions_len: usize,
-    pub valid: *const u8,
-    pub valid_len: usize,
-    pub frames: usize,
-    pub fps: f64,
 }
 
 impl AddClipCall {
@@ -607,66 +716,29 @@ impl AddClipCall {
             trainer,
             positions: positions.as_ptr(),
             positions_len: positions.len(),
-            valid: valid.as_ptr(),
-            valid_len: valid.len(),
+            mask: valid.as_ptr(),
+            mask_len: valid.len(),
             frames,
             fps: 120.0,
         }
     }
 }
 
-impl AbiCall for AddClipCall {
-    unsafe fn run(&self, e: &mut Err) -> Status {
-        add_clip_fn()(
-            self.trainer,
-            self.positions,
-            self.positions_len,
-            self.valid,
-            self.valid_len,
-            self.frames,
-            self.fps,
-            e.p(),
-            e.len(),
-        )
+impl RunCall {
+    /// A run of `trainer` telling `progress` each step (with `user`), its model into `out`.
+    pub fn new(trainer: H, progress: Progress, user: *mut c_void, out: *mut H) -> RunCall {
+        RunCall {
+            trainer,
+            progress,
+            user,
+            out,
+        }
     }
-}
-
-/// A text by the string convention: the length asked for first (`get` with a NULL buffer),
-/// then read into a buffer of that length and its NUL.
-pub fn string_by_length(get: impl Fn(*mut c_char, usize, *mut usize) -> Status) -> String {
-    let mut len = 0usize;
-    assert_eq!(get(std::ptr::null_mut(), 0, &mut len), OK, "length query");
-    let mut buf = vec![0 as c_char; len + 1];
-    assert_eq!(get(buf.as_mut_ptr(), buf.len(), std::ptr::null_mut()), OK);
-    unsafe { CStr::from_ptr(buf.as_ptr()) }
-        .to_string_lossy()
-        .into_owned()
-}
-
-/// The bit patterns of `v`, for comparisons that must be exact (NaN included).
-pub fn bits(v: &[f32]) -> Vec<u32> {
-    v.iter().map(|x| x.to_bits()).collect()
-}
-
-/// The arguments of one `mab_skeleton_new`.
-#[derive(Clone, Copy)]
-pub struct SkeletonCall {
-    pub names: *const *const c_char,
-    pub joints: usize,
-    pub parents: *const i32,
-    pub parents_len: usize,
-    pub offsets: *const f32,
-    pub offsets_len: usize,
-    pub rotations: *const f32,
-    pub rotations_len: usize,
-    pub ends: *const f32,
-    pub ends_len: usize,
-    pub out: *mut H,
 }
 
 impl SkeletonCall {
     /// Joints named `names` with their parents and offsets: no rest rotations, no ends.
-    pub fn new(names: &[*const c_char], parents: &[i32], offsets: &[f32], out: &mut H) -> Self {
+    pub fn new(names: &[*const c_char], parents: &[i32], offsets: &[f32], out: *mut H) -> Self {
         SkeletonCall {
             names: names.as_ptr(),
             joints: names.len(),
@@ -674,63 +746,27 @@ impl SkeletonCall {
             parents_len: parents.len(),
             offsets: offsets.as_ptr(),
             offsets_len: offsets.len(),
-            rotations: std::ptr::null(),
-            rotations_len: 0,
-            ends: std::ptr::null(),
+            rest_orientations: null(),
+            rest_orientations_len: 0,
+            ends: null(),
             ends_len: 0,
             out,
         }
     }
 }
 
-impl AbiCall for SkeletonCall {
-    unsafe fn run(&self, e: &mut Err) -> Status {
-        skeleton_new()(
-            self.names,
-            self.joints,
-            self.parents,
-            self.parents_len,
-            self.offsets,
-            self.offsets_len,
-            self.rotations,
-            self.rotations_len,
-            self.ends,
-            self.ends_len,
-            self.out,
-            e.p(),
-            e.len(),
-        )
-    }
-}
-
-/// The arguments of one `mab_detect`.
-#[derive(Clone, Copy)]
-pub struct DetectCall {
-    pub positions: *const f32,
-    pub positions_len: usize,
-    pub mask: *const u8,
-    pub mask_len: usize,
-    pub frames: usize,
-    pub points: usize,
-    pub parents: *const i32,
-    pub parents_len: usize,
-    pub fps: f64,
-    pub options: *const DetectOptions,
-    pub out: *mut H,
-}
-
 impl DetectCall {
     /// `positions` `(frames, 31, 3)` (CMU's joints, whose parents the library knows), all
     /// observed, at 120 fps.
-    pub fn new(positions: &[f32], frames: usize, options: &DetectOptions, out: &mut H) -> Self {
+    pub fn new(positions: &[f32], frames: usize, options: &DetectOptions, out: *mut H) -> Self {
         DetectCall {
             positions: positions.as_ptr(),
             positions_len: positions.len(),
-            mask: std::ptr::null(),
+            mask: null(),
             mask_len: 0,
             frames,
             points: 31,
-            parents: std::ptr::null(),
+            parents: null(),
             parents_len: 0,
             fps: 120.0,
             options,
@@ -739,23 +775,131 @@ impl DetectCall {
     }
 }
 
-impl AbiCall for DetectCall {
-    unsafe fn run(&self, e: &mut Err) -> Status {
-        let detect = f!(mab_detect: fn(*const f32, usize, *const u8, usize, usize, usize, *const i32, usize, f64, *const DetectOptions, *mut H, *mut c_char, usize) -> Status);
-        detect(
-            self.positions,
-            self.positions_len,
-            self.mask,
-            self.mask_len,
-            self.frames,
-            self.points,
-            self.parents,
-            self.parents_len,
-            self.fps,
-            self.options,
-            self.out,
-            e.p(),
-            e.len(),
-        )
+impl PositionsCall {
+    /// The points of `skeleton` posed by `rotations` and `translations` over `frames`, into
+    /// `out`.
+    pub fn new(
+        skeleton: H,
+        rotations: &[f32],
+        translations: &[f32],
+        frames: usize,
+        out: &mut [f32],
+    ) -> Self {
+        PositionsCall {
+            skeleton,
+            rotations: rotations.as_ptr(),
+            rotations_len: rotations.len(),
+            translations: translations.as_ptr(),
+            translations_len: translations.len(),
+            frames,
+            out_positions: out.as_mut_ptr(),
+            out_positions_len: out.len(),
+        }
     }
+}
+
+impl DetectPosesCall {
+    /// Detection on `skeleton` posed by `rotations` and `translations` over `frames`, every
+    /// key present (`keyed` NULL), the default options.
+    pub fn new(
+        skeleton: H,
+        rotations: &[f32],
+        translations: &[f32],
+        frames: usize,
+        fps: f64,
+        out: *mut H,
+    ) -> Self {
+        DetectPosesCall {
+            skeleton,
+            rotations: rotations.as_ptr(),
+            rotations_len: rotations.len(),
+            translations: translations.as_ptr(),
+            translations_len: translations.len(),
+            keyed: null(),
+            keyed_len: 0,
+            frames,
+            fps,
+            options: null(),
+            out,
+        }
+    }
+}
+
+/// The ranges of a `mab_ranges` handle, in order.
+pub fn ranges_of(h: H) -> Vec<Range> {
+    let count = f!(mab_ranges_count: fn(H, *mut usize, *mut c_char, usize) -> Status);
+    let get = f!(mab_ranges_get: fn(H, usize, *mut Range, *mut c_char, usize) -> Status);
+    let mut e = Err::new();
+    let mut n = 0usize;
+    assert_ok(unsafe { count(h, &mut n, e.p(), e.len()) }, &e);
+    (0..n)
+        .map(|i| {
+            let mut r = Range::default();
+            assert_ok(unsafe { get(h, i, &mut r, e.p(), e.len()) }, &e);
+            r
+        })
+        .collect()
+}
+
+/// A three-joint leg (hips, thigh, shin): the skeleton both suites build from arrays.
+pub struct Leg {
+    pub names: [CString; 3],
+    pub parents: [i32; 3],
+    pub offsets: [f32; 9],
+    pub ends: [f32; 9],
+}
+
+impl Leg {
+    pub fn new() -> Leg {
+        Leg {
+            names: [c("hips"), c("thigh"), c("shin")],
+            parents: [-1, 0, 1],
+            offsets: [0.0, 1.0, 0.0, 0.1, 0.0, 0.0, 0.0, -0.4, 0.0],
+            ends: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -0.4, 0.0],
+        }
+    }
+
+    /// The names as the C array `mab_skeleton_new` takes.
+    pub fn name_ptrs(&self) -> Vec<*const c_char> {
+        self.names.iter().map(|n| n.as_ptr()).collect()
+    }
+}
+
+/// The layout names of a joint set: root, left and right shoulder, head, left and right foot.
+pub fn layout_names(names: &[CString; 6]) -> LayoutNames {
+    let [root, left_shoulder, right_shoulder, head, left_foot, right_foot] =
+        names.each_ref().map(|n| n.as_ptr());
+    LayoutNames {
+        root,
+        left_shoulder,
+        right_shoulder,
+        head,
+        left_foot,
+        right_foot,
+    }
+}
+
+/// The largest absolute difference between `a` and `b`, entry by entry.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
+/// A text by the string convention: the length asked for first (`get` with a NULL buffer),
+/// then read into a buffer of that length and its NUL.
+pub fn string_by_length(get: impl Fn(*mut c_char, usize, *mut usize) -> Status) -> String {
+    let mut len = 0usize;
+    assert_eq!(get(null_mut(), 0, &mut len), OK, "length query");
+    let mut buf = vec![0 as c_char; len + 1];
+    assert_eq!(get(buf.as_mut_ptr(), buf.len(), null_mut()), OK);
+    unsafe { CStr::from_ptr(buf.as_ptr()) }
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// The bit patterns of `v`, for comparisons that must be exact (NaN included).
+pub fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
 }
