@@ -14,6 +14,9 @@
 
 use std::sync::{Mutex, MutexGuard};
 
+pub(crate) use crate::simd::wide;
+use crate::simd::Panels;
+
 use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Tensor};
 use candle_nn::VarBuilder;
 
@@ -351,6 +354,24 @@ fn forward_step(
     rec: Option<&[f32]>,
     buf: DirBufs<'_>,
 ) {
+    wide(
+        #[inline(always)]
+        || forward_gates(d, dir, s, slots, gx, bias, rec, buf),
+    )
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn forward_gates(
+    d: Dims,
+    dir: usize,
+    s: usize,
+    slots: Slots,
+    gx: Projection<'_>,
+    bias: &[f32],
+    rec: Option<&[f32]>,
+    buf: DirBufs<'_>,
+) {
     let (batch, time, h) = (d.batch, d.time, d.hidden);
     let g4 = 4 * h;
     let ti = frame_of(dir, s, time);
@@ -424,6 +445,24 @@ fn backward_step(
     saved: (&[f32], &[f32], &[f32]),
     dgates: &mut [f32],
 ) {
+    wide(
+        #[inline(always)]
+        || backward_gates(d, dir, s, grad_out, dh_rec, dc, saved, dgates),
+    )
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn backward_gates(
+    d: Dims,
+    dir: usize,
+    s: usize,
+    grad_out: &[f32],
+    dh_rec: &[f32],
+    dc: &mut [f32],
+    saved: (&[f32], &[f32], &[f32]),
+    dgates: &mut [f32],
+) {
     let (batch, time, h) = (d.batch, d.time, d.hidden);
     let g4 = 4 * h;
     let (gates, cells, tanh_c) = saved;
@@ -450,27 +489,6 @@ fn backward_step(
             dg[3 * h + k] = dh * tc[k] * o * (1.0 - o);
             dc[b * h + k] = dcv * f;
         }
-    }
-}
-
-/// `(2, B, K) @ (2, K, N)` through candle's matmul, which is the fastest gemm at hand; `lhs` is
-/// moved into the product's input, not copied.
-fn batched_matmul(lhs: Vec<f32>, rows: usize, rhs: &Tensor) -> candle_core::Result<Tensor> {
-    let k = rhs.dim(1)?;
-    Tensor::from_vec(lhs, (2, rows, k), &Device::Cpu)?.matmul(rhs)
-}
-
-/// Runs `f` on a contiguous f32 CPU tensor's values without copying them.
-fn read<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
-    let (st, layout) = t.storage_and_layout();
-    match &*st {
-        candle_core::Storage::Cpu(cpu) => {
-            let v = contiguous(cpu, layout, "matmul output")?;
-            Ok(f(v))
-        }
-        _ => Err(candle_core::Error::Msg(
-            "bilstm: the recurrence runs on the CPU".into(),
-        )),
     }
 }
 
@@ -505,13 +523,17 @@ pub(crate) fn lstm_forward(
     let mut hidden = alloc(t, h);
     // Each direction runs its whole recurrence on its own thread: one hand-over per call
     // instead of one per step (which, at two threads, cost more than the steps' gate work).
-    let whh_dir = [whh_t.get(0)?, whh_t.get(1)?];
+    // Its recurrent weights are packed once for the call's steps.
+    let whh_t = whh_t.flatten_all()?.to_vec1::<f32>()?;
+    let packed = |dir: usize| Panels::pack(&whh_t[dir * h * g4..(dir + 1) * h * g4], h, g4);
+    let whh_dir = [packed(0), packed(1)];
     let run_dir = |dir: usize,
                    gates: &mut [f32],
                    cells: &mut [f32],
                    tanh_c: &mut [f32],
                    hidden: &mut [f32]|
      -> candle_core::Result<()> {
+        let mut rec = vec![0f32; bsz * g4];
         for s in 0..t {
             let slots = if record {
                 Slots {
@@ -533,11 +555,9 @@ pub(crate) fn lstm_forward(
             if s == 0 {
                 forward_step(d, dir, s, slots, gx[dir], bias[dir], None, buf);
             } else {
-                let hprev = buf.hidden[(s - 1) * bsz * h..s * bsz * h].to_vec();
-                let rec = Tensor::from_vec(hprev, (bsz, h), &Device::Cpu)?.matmul(&whh_dir[dir])?;
-                read(&rec, |r| {
-                    forward_step(d, dir, s, slots, gx[dir], bias[dir], Some(r), buf)
-                })?;
+                let hprev = &buf.hidden[(s - 1) * bsz * h..s * bsz * h];
+                whh_dir[dir].product(hprev, bsz, &mut rec);
+                forward_step(d, dir, s, slots, gx[dir], bias[dir], Some(&rec), buf);
             }
         }
         Ok(())
@@ -594,7 +614,10 @@ pub(crate) fn lstm_backward(
     let mut dgates = [vec![0f32; t * bsz * g4], vec![0f32; t * bsz * g4]];
     let mut dh_rec = vec![0f32; 2 * bsz * h];
     let mut dc = vec![0f32; 2 * bsz * h];
-    let mut dg_step = vec![0f32; 2 * bsz * g4];
+    // The recurrent weights, packed once for the steps' products.
+    let whh_v = whh.flatten_all()?.to_vec1::<f32>()?;
+    let packed = |dir: usize| Panels::pack(&whh_v[dir * g4 * h..(dir + 1) * g4 * h], g4, h);
+    let whh_dir = [packed(0), packed(1)];
     for s in (0..t).rev() {
         let [dg0, dg1] = &mut dgates;
         let (dc0, dc1) = dc.split_at_mut(bsz * h);
@@ -611,14 +634,14 @@ pub(crate) fn lstm_backward(
             || backward_step(d, 1, s, grad_out, dh1, dc1, sv(1), dg1),
         );
         if s > 0 {
-            for (dir, dg) in dgates.iter().enumerate() {
-                let src = s * bsz * g4;
-                dg_step[dir * bsz * g4..(dir + 1) * bsz * g4]
-                    .copy_from_slice(&dg[src..src + bsz * g4]);
+            for (dir, (dg, dh)) in dgates
+                .iter()
+                .zip(dh_rec.chunks_exact_mut(bsz * h))
+                .enumerate()
+            {
+                let step = &dg[s * bsz * g4..(s + 1) * bsz * g4];
+                whh_dir[dir].product(step, bsz, dh);
             }
-            dh_rec = batched_matmul(dg_step.clone(), bsz, whh)?
-                .flatten_all()?
-                .to_vec1::<f32>()?;
         }
     }
     let mut dgx = [vec![0f32; bsz * t * g4], vec![0f32; bsz * t * g4]];

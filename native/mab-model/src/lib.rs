@@ -27,6 +27,8 @@ pub mod preprocess;
 #[cfg(feature = "network")]
 pub mod profile;
 #[cfg(feature = "network")]
+mod simd;
+#[cfg(feature = "network")]
 pub mod train;
 
 /// The default model's file, embedded at build time (see `build.rs`), if this build has one.

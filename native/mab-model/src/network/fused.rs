@@ -100,18 +100,34 @@ impl InplaceOp1 for BiasAct<'_> {
             .enumerate()
             .with_min_len(32)
             .for_each(|(r, o)| {
-                for (o, b) in o.iter_mut().zip(bias) {
-                    *o += b;
-                }
-                activate_in_place(o, act);
-                if let Some(a) = add {
-                    let src = &a.data[(r % a.rows) * w..(r % a.rows + 1) * w];
-                    for (o, s) in o.iter_mut().zip(src) {
-                        *o += s;
-                    }
-                }
+                wide(
+                    #[inline(always)]
+                    || bias_act_row(o, r, bias, act, add),
+                )
             });
         Ok(())
+    }
+}
+
+/// Row `r` of [`BiasAct`]: bias, activation, then the row added.
+#[inline(always)]
+fn bias_act_row(
+    o: &mut [f32],
+    r: usize,
+    bias: &[f32],
+    act: Option<Activation>,
+    add: Option<RowAdd<'_>>,
+) {
+    let w = bias.len();
+    for (o, b) in o.iter_mut().zip(bias) {
+        *o += b;
+    }
+    activate_in_place(o, act);
+    if let Some(a) = add {
+        let src = &a.data[(r % a.rows) * w..(r % a.rows + 1) * w];
+        for (o, s) in o.iter_mut().zip(src) {
+            *o += s;
+        }
     }
 }
 
@@ -151,22 +167,32 @@ impl InplaceOp1 for SoftmaxRows {
         p.par_chunks_mut(self.width)
             .with_min_len(64)
             .for_each(|row| {
-                let mx = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-                let mut sum = 0.0;
-                for e in row.iter_mut() {
-                    *e = fast_exp(*e - mx);
-                    sum += *e;
-                }
-                let inv = 1.0 / sum;
-                for e in row.iter_mut() {
-                    *e *= inv;
-                }
+                wide(
+                    #[inline(always)]
+                    || softmax_row(row),
+                )
             });
         Ok(())
     }
 }
 
+/// One row of [`SoftmaxRows`], in place.
+#[inline(always)]
+fn softmax_row(row: &mut [f32]) {
+    let mx = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sum = 0.0;
+    for e in row.iter_mut() {
+        *e = fast_exp(*e - mx);
+        sum += *e;
+    }
+    let inv = 1.0 / sum;
+    for e in row.iter_mut() {
+        *e *= inv;
+    }
+}
+
 /// The activation over a row, with the variant chosen outside the loop so each loop vectorises.
+#[inline(always)]
 fn activate_in_place(o: &mut [f32], act: Option<Activation>) {
     match act {
         None => {}

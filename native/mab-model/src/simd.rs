@@ -1,0 +1,242 @@
+//! Our own vector loops, compiled at run time for the widest unit the CPU has (pulp's dispatch:
+//! AVX2 + FMA or AVX-512 on x86; the build itself targets plain x86-64, whose loops run four
+//! floats at a time).
+//!
+//! - [`wide`]: runs a closure of elementwise loops in that mode.
+//! - [`Panels`]: a matrix packed once for many products by a few rows, the LSTM's recurrent step
+//!   (each step multiplies one `h` row per window by the same `H × 4H` weights). A general gemm
+//!   repacks nothing for so few rows but then streams the weights with a row's stride between
+//!   consecutive reads; packed in column panels they stream in order.
+
+use pulp::Simd;
+
+/// Runs `f` compiled for the widest vector unit the CPU has. Only what is inlined into `f` gains,
+/// so call it as `wide(#[inline(always)] || body(..))` with `body` `#[inline(always)]`. The
+/// loops it is used for are plain IEEE arithmetic (no fused multiply-add), so every path gives
+/// the same bits.
+#[inline(always)]
+pub(crate) fn wide<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
+/// Columns per panel.
+const PANEL: usize = 16;
+/// Rows of the left factor per block: the block's `ROWS × PANEL` sums stay in registers
+/// (12 AVX2 registers of 16 at 8 floats a lane).
+const ROWS: usize = 6;
+
+/// A `k × n` row-major matrix stored as panels of [`PANEL`] columns, each panel `k` rows of
+/// [`PANEL`] values (the columns past `n` in the last panel zero).
+pub(crate) struct Panels {
+    k: usize,
+    n: usize,
+    data: Vec<f32>,
+}
+
+impl Panels {
+    /// Packs `w`, a `k × n` matrix in row-major order.
+    pub(crate) fn pack(w: &[f32], k: usize, n: usize) -> Panels {
+        assert_eq!(
+            w.len(),
+            k * n,
+            "Panels::pack: {} values for {k} x {n}",
+            w.len()
+        );
+        let panels = n.div_ceil(PANEL);
+        let mut data = vec![0f32; panels * k * PANEL];
+        for (p, panel) in data.chunks_exact_mut(k * PANEL).enumerate() {
+            let c0 = p * PANEL;
+            let width = PANEL.min(n - c0);
+            for (row, dst) in panel.chunks_exact_mut(PANEL).enumerate() {
+                dst[..width].copy_from_slice(&w[row * n + c0..row * n + c0 + width]);
+            }
+        }
+        Panels { k, n, data }
+    }
+
+    /// `out = x · W` for `rows` rows of `x` (`rows × k`, row-major) into `out` (`rows × n`).
+    /// Each sum runs over `k` in order with fused multiply-adds where the CPU has them.
+    pub(crate) fn product(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+        assert!(
+            x.len() >= rows * self.k && out.len() >= rows * self.n,
+            "Panels::product: {} inputs, {} outputs for {rows} rows of {} x {}",
+            x.len(),
+            out.len(),
+            self.k,
+            self.n
+        );
+        pulp::Arch::new().dispatch(Product {
+            p: self,
+            x,
+            rows,
+            out,
+        });
+    }
+}
+
+struct Product<'a> {
+    p: &'a Panels,
+    x: &'a [f32],
+    rows: usize,
+    out: &'a mut [f32],
+}
+
+impl pulp::WithSimd for Product<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        // Vectors per panel row; a lane width that does not divide a panel takes plain loops.
+        match S::F32_LANES {
+            16 => blocks::<S, 1>(simd, self),
+            8 => blocks::<S, 2>(simd, self),
+            4 => blocks::<S, 4>(simd, self),
+            _ => plain(self),
+        }
+    }
+}
+
+/// The product panel by panel, each panel (`k × 16` values, in L1 for the recurrence's
+/// `k = 256`) times every block of [`ROWS`] rows in turn (the last block shorter): the matrix
+/// streams through the caches once per product.
+#[inline(always)]
+fn blocks<S: Simd, const NV: usize>(simd: S, job: Product<'_>) {
+    let Product { p, x, rows, out } = job;
+    let (k, n) = (p.k, p.n);
+    for (pi, panel) in p.data.chunks_exact(k * PANEL).enumerate() {
+        let (w, _) = S::as_simd_f32s(panel);
+        let w = &w[..k * NV];
+        let col = pi * PANEL;
+        for r0 in (0..rows).step_by(ROWS) {
+            let x = &x[r0 * k..rows * k];
+            let out = &mut out[r0 * n..];
+            match rows - r0 {
+                1 => block::<S, NV, 1>(simd, w, x, k, out, n, col),
+                2 => block::<S, NV, 2>(simd, w, x, k, out, n, col),
+                3 => block::<S, NV, 3>(simd, w, x, k, out, n, col),
+                4 => block::<S, NV, 4>(simd, w, x, k, out, n, col),
+                5 => block::<S, NV, 5>(simd, w, x, k, out, n, col),
+                _ => block::<S, NV, ROWS>(simd, w, x, k, out, n, col),
+            }
+        }
+    }
+}
+
+/// `R` rows of `x` (stride `k`) times one panel `w` (`k` rows of `NV` vectors) into columns
+/// `col..col + PANEL` of `out` (stride `n`; columns past `n` are not written).
+#[inline(always)]
+fn block<S: Simd, const NV: usize, const R: usize>(
+    simd: S,
+    w: &[S::f32s],
+    x: &[f32],
+    k: usize,
+    out: &mut [f32],
+    n: usize,
+    col: usize,
+) {
+    let xs: [&[f32]; R] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
+    let mut acc = [[simd.splat_f32s(0.0); NV]; R];
+    for kk in 0..k {
+        let wv = &w[kk * NV..(kk + 1) * NV];
+        for (acc, xr) in acc.iter_mut().zip(&xs) {
+            let xv = simd.splat_f32s(xr[kk]);
+            for (a, wv) in acc.iter_mut().zip(wv) {
+                *a = simd.mul_add_f32s(xv, *wv, *a);
+            }
+        }
+    }
+    let width = PANEL.min(n - col);
+    for (r, acc) in acc.iter().enumerate() {
+        let mut sums = [0f32; PANEL];
+        let (dst, _) = S::as_mut_simd_f32s(&mut sums);
+        dst.copy_from_slice(acc);
+        out[r * n + col..r * n + col + width].copy_from_slice(&sums[..width]);
+    }
+}
+
+/// The product without vectors (a CPU whose lane count does not divide a panel).
+fn plain(job: Product<'_>) {
+    let Product { p, x, rows, out } = job;
+    let (k, n) = (p.k, p.n);
+    for r in 0..rows {
+        let o = &mut out[r * n..(r + 1) * n];
+        o.fill(0.0);
+        for (pi, panel) in p.data.chunks_exact(k * PANEL).enumerate() {
+            let col = pi * PANEL;
+            let width = PANEL.min(n - col);
+            for kk in 0..k {
+                let xv = x[r * k + kk];
+                let wrow = &panel[kk * PANEL..kk * PANEL + width];
+                for (o, w) in o[col..col + width].iter_mut().zip(wrow) {
+                    *o = xv.mul_add(*w, *o);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Values in [-1, 1) from a small xorshift generator.
+    fn values(len: usize, mut state: u64) -> Vec<f32> {
+        (0..len)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    /// The packed product against the textbook triple loop in f64, at every row count from 1
+    /// to past two blocks and at widths that fill panels and that leave the last one short.
+    #[test]
+    fn packed_product_is_the_textbook_product() {
+        for (k, n) in [(256, 1024), (4, 16), (3, 8), (7, 37), (1, 1)] {
+            let w = values(k * n, 0x9E37_79B9 + (k * n) as u64);
+            let panels = Panels::pack(&w, k, n);
+            for rows in 1..=14 {
+                let x = values(rows * k, 77 + rows as u64);
+                let mut out = vec![f32::NAN; rows * n];
+                panels.product(&x, rows, &mut out);
+                for r in 0..rows {
+                    for j in 0..n {
+                        let want: f64 = (0..k)
+                            .map(|kk| f64::from(x[r * k + kk]) * f64::from(w[kk * n + j]))
+                            .sum();
+                        let got = f64::from(out[r * n + j]);
+                        assert!(
+                            (got - want).abs() <= 1e-5 * (k as f64).sqrt().max(1.0),
+                            "k {k} n {n} rows {rows}: [{r}][{j}] = {got}, want {want}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The lane-free path (what a CPU without a usable vector width runs) against the vector
+    /// path, on the recurrence's shape.
+    #[test]
+    fn plain_path_agrees_with_the_vector_path() {
+        let (k, n, rows) = (64, 96, 9);
+        let w = values(k * n, 5);
+        let x = values(rows * k, 6);
+        let panels = Panels::pack(&w, k, n);
+        let mut vector = vec![0f32; rows * n];
+        panels.product(&x, rows, &mut vector);
+        let mut scalar = vec![0f32; rows * n];
+        plain(Product {
+            p: &panels,
+            x: &x,
+            rows,
+            out: &mut scalar,
+        });
+        for (a, b) in vector.iter().zip(&scalar) {
+            assert!((a - b).abs() <= 1e-5, "{a} vs {b}");
+        }
+    }
+}
