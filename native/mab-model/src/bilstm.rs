@@ -342,27 +342,11 @@ struct Slots {
     prev: Option<usize>,
 }
 
-/// One forward step of one direction: gates from `gx + bias + rec`, then the cell update.
-#[allow(clippy::too_many_arguments)]
-fn forward_step(
-    d: Dims,
-    dir: usize,
-    s: usize,
-    slots: Slots,
-    gx: Projection<'_>,
-    bias: &[f32],
-    rec: Option<&[f32]>,
-    buf: DirBufs<'_>,
-) {
-    wide(
-        #[inline(always)]
-        || forward_gates(d, dir, s, slots, gx, bias, rec, buf),
-    )
-}
-
+/// One forward step of one direction: gates from `gx + bias + rec`, then the cell update (run
+/// through [`wide`], so its loops take the CPU's vector width).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn forward_gates(
+fn forward_step(
     d: Dims,
     dir: usize,
     s: usize,
@@ -433,27 +417,11 @@ fn forward_gates(
 }
 
 /// One backward step of one direction: from `dh` (output gradient plus the recurrent part) and
-/// the carried `dc`, the gradient of the gate pre-activations (into `dgates`) and the new `dc`.
-#[allow(clippy::too_many_arguments)]
-fn backward_step(
-    d: Dims,
-    dir: usize,
-    s: usize,
-    grad_out: &[f32],
-    dh_rec: &[f32],
-    dc: &mut [f32],
-    saved: (&[f32], &[f32], &[f32]),
-    dgates: &mut [f32],
-) {
-    wide(
-        #[inline(always)]
-        || backward_gates(d, dir, s, grad_out, dh_rec, dc, saved, dgates),
-    )
-}
-
+/// the carried `dc`, the gradient of the gate pre-activations (into `dgates`) and the new `dc`
+/// (run through [`wide`], as the forward step).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn backward_gates(
+fn backward_step(
     d: Dims,
     dir: usize,
     s: usize,
@@ -552,13 +520,16 @@ pub(crate) fn lstm_forward(
                 tanh_c: &mut *tanh_c,
                 hidden: &mut *hidden,
             };
-            if s == 0 {
-                forward_step(d, dir, s, slots, gx[dir], bias[dir], None, buf);
-            } else {
+            let rec = (s > 0).then(|| {
                 let hprev = &buf.hidden[(s - 1) * bsz * h..s * bsz * h];
                 whh_dir[dir].product(hprev, bsz, &mut rec);
-                forward_step(d, dir, s, slots, gx[dir], bias[dir], Some(&rec), buf);
-            }
+                &rec[..]
+            });
+            let (gx, bias) = (gx[dir], bias[dir]);
+            wide(
+                #[inline(always)]
+                || forward_step(d, dir, s, slots, gx, bias, rec, buf),
+            );
         }
         Ok(())
     };
@@ -630,8 +601,18 @@ pub(crate) fn lstm_backward(
             )
         };
         rayon::join(
-            || backward_step(d, 0, s, grad_out, dh0, dc0, sv(0), dg0),
-            || backward_step(d, 1, s, grad_out, dh1, dc1, sv(1), dg1),
+            || {
+                wide(
+                    #[inline(always)]
+                    || backward_step(d, 0, s, grad_out, dh0, dc0, sv(0), dg0),
+                )
+            },
+            || {
+                wide(
+                    #[inline(always)]
+                    || backward_step(d, 1, s, grad_out, dh1, dc1, sv(1), dg1),
+                )
+            },
         );
         if s > 0 {
             for (dir, (dg, dh)) in dgates

@@ -650,12 +650,12 @@ mod tests {
         pattern_weights(cfg, seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)
     }
 
+    /// The message of the model-file error that decoding `bytes` must give.
     fn corrupt(bytes: &[u8], what: &str) -> String {
-        match decode(bytes) {
-            Err(Error::ModelFile(m)) => m,
-            Err(e) => panic!("{what}: wrong error kind: {e}"),
-            Ok(_) => panic!("{what}: damaged bytes decoded"),
-        }
+        let Err(Error::ModelFile(m)) = decode(bytes) else {
+            panic!("{what}: no model-file error: {:?}", decode(bytes).err());
+        };
+        m
     }
 
     #[test]
