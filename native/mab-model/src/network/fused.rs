@@ -473,19 +473,18 @@ impl NetOp {
     /// of near-equal size, each group's whole pass (and, in training, its backward pass) a
     /// task on rayon's pool: each thread then runs its groups' products end to end, at the
     /// one-thread kernels' efficiency, instead of every product being split between the
-    /// threads and joined again dozens of times per pass. Inference at two threads or more
-    /// makes two groups per thread: a window's output does not depend on the rows beside it in
-    /// a product, so that grouping changes no bit of it (tested below). Training makes
+    /// threads and joined again dozens of times per pass. Inference makes one group per
+    /// thread (two per thread were 5-8% slower at two threads once the recurrence streamed
+    /// its packed weights once per group and step): a window's output does not depend on the
+    /// rows beside it in a product, so the grouping changes no bit of it (tested below). Training makes
     /// [`TRAINING_GROUPS`] groups at any thread count and adds their weight gradients in
     /// group order. The window ranges.
     fn groups(&self) -> Vec<Range<usize>> {
         let threads = rayon::current_num_threads();
         let parts = if self.record {
             TRAINING_GROUPS
-        } else if threads < 2 {
-            1
         } else {
-            2 * threads
+            threads
         }
         .min(self.batch)
         .max(1);
