@@ -37,13 +37,16 @@ asan_libdir="$asan_dir/$triple/debug"
 # every other dependency (16 min on 2 cores) instead of sharing them. What only the test
 # binaries need goes after `cargo rustc --`, which reaches their final crate alone.
 asan_env=(env RUSTC_BOOTSTRAP=1 RUSTFLAGS="-Zsanitizer=address" CARGO_TARGET_DIR="$asan_dir")
+# libmab on the system allocator (mab-ffi's `system-allocator` feature) in every build here: the
+# shipped library's mimalloc would hide its allocations from ASan and valgrind.
+alloc=(--features mab-ffi/system-allocator)
 export ASAN_OPTIONS="detect_leaks=1:halt_on_error=1:exitcode=23:detect_stack_use_after_return=1"
 
 # The tests' tiny seeded model (31 CMU joints), from the ordinary test build.
 hostile=""
 tiny_model() {
     [ -z "$hostile" ] || return 0
-    cargo test --profile test-release -p mab-abi-tests --test hostile --no-run 2>"$work/build.log" \
+    cargo test --profile test-release "${alloc[@]}" -p mab-abi-tests --test hostile --no-run 2>"$work/build.log" \
         || { cat "$work/build.log"; exit 1; }
     hostile="$(sed -n 's/.*Executable tests\/hostile.rs (\(.*\))$/\1/p' "$work/build.log" | tail -n1)"
     MAB_WRITE_TINY_MODEL="$work/tiny.safetensors" "$hostile" --ignored --exact write_tiny_model >/dev/null
@@ -57,7 +60,7 @@ asan_lib() {
     # The dev profile: an optimised ASan build of candle takes ~18 min on 2 cores, this one a
     # fraction of it; the calls made under ASan are small. --target keeps build scripts and
     # proc macros uninstrumented.
-    "${asan_env[@]}" cargo build -p mab-ffi --target "$triple"
+    "${asan_env[@]}" cargo build "${alloc[@]}" -p mab-ffi --target "$triple"
     # An uninstrumented library would pass every check below without checking anything.
     nm -D --undefined-only "$asan_libdir/libmab.so" >"$work/libmab-undefined.txt"
     grep -q " __asan_init" "$work/libmab-undefined.txt" \
@@ -119,7 +122,7 @@ asan_tests() {
     for t in hostile loader; do
         # -rdynamic: the ASan runtime is linked into the test binary (rustc does so for
         # executables) and the dlopened libmab.so resolves its __asan_* calls against it.
-        "${asan_env[@]}" cargo rustc -p mab-abi-tests --target "$triple" --test "$t" \
+        "${asan_env[@]}" cargo rustc "${alloc[@]}" -p mab-abi-tests --target "$triple" --test "$t" \
             --message-format=json-render-diagnostics -- -C link-arg=-rdynamic \
             >"$work/asan-build-$t.json" 2>"$work/asan-build-$t.log" \
             || { cat "$work/asan-build-$t.log"; exit 1; }
@@ -141,7 +144,7 @@ valgrind_tests() {
     tiny_model
     say "valgrind on the small libloading cases"
     command -v valgrind >/dev/null || { echo "sanitize: valgrind is not installed"; exit 1; }
-    cargo test --profile test-release -p mab-abi-tests --test loader --no-run 2>"$work/build2.log" \
+    cargo test --profile test-release "${alloc[@]}" -p mab-abi-tests --test loader --no-run 2>"$work/build2.log" \
         || { cat "$work/build2.log"; exit 1; }
     local loader
     loader="$(sed -n 's/.*Executable tests\/loader.rs (\(.*\))$/\1/p' "$work/build2.log" | tail -n1)"

@@ -12,6 +12,11 @@ mod npy;
 mod repair;
 mod train;
 
+/// mimalloc keeps the network's large buffers between calls where glibc returns and refaults
+/// them (bench/speed/README.md, "The allocator").
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;

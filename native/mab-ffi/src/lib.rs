@@ -27,6 +27,14 @@ mod motion;
 mod repair;
 mod train;
 
+/// libmab's own allocations go to mimalloc, not to the host's malloc: glibc returns the
+/// network's large buffers to the system and faults them in again on every call, about a sixth
+/// of a fill (bench/speed/README.md, "The allocator"). Every handle is freed by its own
+/// `*_free`, so no pointer crosses between the two heaps.
+#[cfg(not(feature = "system-allocator"))]
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::ffi::{c_char, CStr};
 use std::panic::{self, AssertUnwindSafe};
 

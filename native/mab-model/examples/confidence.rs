@@ -19,6 +19,10 @@
 #[path = "common/mod.rs"]
 mod common;
 
+/// The allocator the `mab` binary and libmab ship with, so the cost is theirs.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::time::Instant;
 
 use mab_model::infer::{self, InferOptions, LoadedModel};

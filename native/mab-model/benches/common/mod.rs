@@ -2,6 +2,11 @@
 //! and the CPU-time readers.
 #![allow(dead_code)]
 
+/// The benches run on the allocator the `mab` binary and libmab ship with (mimalloc; glibc's
+/// malloc returns and refaults the network's large buffers on every call).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
