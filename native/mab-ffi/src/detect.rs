@@ -231,16 +231,8 @@ pub unsafe extern "C" fn mab_detect_poses(
         let slot = unsafe { Slot::new(out, "out") }?;
         let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
         let o: mab_detect_options = unsafe { options_or_default(options) }?;
-        let poses = unsafe {
-            PoseArrays::new(
-                skel,
-                rotations,
-                rotations_len,
-                translations,
-                translations_len,
-                frames,
-            )
-        }?;
+        let (rot, tr) = ((rotations, rotations_len), (translations, translations_len));
+        let poses = unsafe { PoseArrays::new(skel, rot, tr, frames) }?;
         poses.check_values()?;
         let joints = skel.joints.len();
         let keys = unsafe { optional_input(keyed, keyed_len, [frames, joints], "keyed") }?

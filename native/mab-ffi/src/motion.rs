@@ -214,10 +214,8 @@ impl<'a> PoseArrays<'a> {
     /// (at least 1) frames of `skel`; the values are checked by [`PoseArrays::check_values`].
     pub unsafe fn new(
         skel: &'a Skeleton,
-        rotations: *const f32,
-        rotations_len: usize,
-        translations: *const f32,
-        translations_len: usize,
+        (rotations, rotations_len): (*const f32, usize),
+        (translations, translations_len): (*const f32, usize),
         frames: usize,
     ) -> Res<PoseArrays<'a>> {
         some_frames(frames)?;
@@ -650,16 +648,8 @@ pub unsafe extern "C" fn mab_skeleton_positions(
 ) -> mab_status {
     guard(err, err_len, || {
         let skel = &unsafe { handle(skeleton, "skeleton") }?.skel;
-        let poses = unsafe {
-            PoseArrays::new(
-                skel,
-                rotations,
-                rotations_len,
-                translations,
-                translations_len,
-                frames,
-            )
-        }?;
+        let (rot, tr) = ((rotations, rotations_len), (translations, translations_len));
+        let poses = unsafe { PoseArrays::new(skel, rot, tr, frames) }?;
         poses.check_values()?;
         let mut fk = Forward::new(skel)?;
         let out = unsafe {

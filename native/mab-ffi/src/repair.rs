@@ -138,16 +138,8 @@ pub unsafe extern "C" fn mab_repair(
         let opts: mab_repair_options = unsafe { options_or_default(options) }?;
         let s = settings(&opts.fill)?;
         let joints = skel.joints.len();
-        let source = unsafe {
-            PoseArrays::new(
-                skel,
-                rotations,
-                rotations_len,
-                translations,
-                translations_len,
-                frames,
-            )
-        }?;
+        let (rot, tr) = ((rotations, rotations_len), (translations, translations_len));
+        let source = unsafe { PoseArrays::new(skel, rot, tr, frames) }?;
         let mask = unsafe { input(mask, mask_len, [frames, joints], "mask") }?;
         let trusted = zero_one_mask(mask, frames, joints, "mask", "joint")?;
         source.check_values()?;
