@@ -14,8 +14,7 @@
 
 use std::sync::{Mutex, MutexGuard};
 
-pub(crate) use crate::simd::wide;
-use crate::simd::Panels;
+use crate::simd::{wide, Panels};
 
 use candle_core::{CpuStorage, CustomOp3, Device, Layout, Shape, Tensor};
 use candle_nn::VarBuilder;
