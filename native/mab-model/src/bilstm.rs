@@ -459,14 +459,25 @@ fn backward_step(
     }
 }
 
+/// The recurrent weights `w_hh` (`4H × H`, row-major, one per direction) packed for the forward
+/// steps' products `h · W_hhᵀ`.
+pub(crate) fn forward_panels(w_hh: [&[f32]; 2], h: usize) -> [Panels; 2] {
+    w_hh.map(|w| Panels::pack(w, h, 4 * h, (1, h)))
+}
+
+/// The same weights packed for the backward steps' products `dgates · W_hh`.
+pub(crate) fn backward_panels(w_hh: [&[f32]; 2], h: usize) -> [Panels; 2] {
+    w_hh.map(|w| Panels::pack(w, 4 * h, h, (h, 1)))
+}
+
 /// The recurrence of both directions over precomputed input projections. `bias[dir]` is the
-/// sum of both biases (`4H`), `whh_t (2, H, 4H)` the transposed recurrent weights. Returns the
+/// sum of both biases (`4H`), `whh` the recurrent weights as [`forward_panels`]. Returns the
 /// output `(B·T, 2H)` (row `b·T + t`) and, when `record`, what the backward pass needs.
 pub(crate) fn lstm_forward(
     d: Dims,
     gx: [Projection<'_>; 2],
     bias: [&[f32]; 2],
-    whh_t: &Tensor,
+    whh: &[Panels; 2],
     record: bool,
 ) -> candle_core::Result<(Vec<f32>, Option<LstmTape>)> {
     let (bsz, t, h) = (d.batch, d.time, d.hidden);
@@ -490,10 +501,6 @@ pub(crate) fn lstm_forward(
     let mut hidden = alloc(t, h);
     // Each direction runs its whole recurrence on its own thread: one hand-over per call
     // instead of one per step (which, at two threads, cost more than the steps' gate work).
-    // Its recurrent weights are packed once for the call's steps.
-    let whh_t = whh_t.flatten_all()?.to_vec1::<f32>()?;
-    let packed = |dir: usize| Panels::pack(&whh_t[dir * h * g4..(dir + 1) * h * g4], h, g4);
-    let whh_dir = [packed(0), packed(1)];
     let run_dir = |dir: usize,
                    gates: &mut [f32],
                    cells: &mut [f32],
@@ -521,7 +528,7 @@ pub(crate) fn lstm_forward(
             };
             let rec = (s > 0).then(|| {
                 let hprev = &buf.hidden[(s - 1) * bsz * h..s * bsz * h];
-                whh_dir[dir].product(hprev, bsz, &mut rec);
+                whh[dir].product(hprev, bsz, &mut rec);
                 &rec[..]
             });
             let (gx, bias) = (gx[dir], bias[dir]);
@@ -564,14 +571,14 @@ pub(crate) fn lstm_forward(
 /// Per direction: gradient of the input projection and of the bias; then of `w_hh (2, 4H, H)`.
 pub(crate) type LstmGrads = ([Vec<f32>; 2], [Vec<f32>; 2], Tensor);
 
-/// Backpropagation through time. `grad_out (B·T, 2H)`, `whh (2, 4H, H)`. Returns the gradient
+/// Backpropagation through time. `grad_out (B·T, 2H)`, `whh` as [`backward_panels`]. Returns the gradient
 /// of each direction's input projection (`(B·T, 4H)`, row `b·T + t`), of its bias (`4H`), and
 /// of the recurrent weights `(2, 4H, H)`.
 pub(crate) fn lstm_backward(
     d: Dims,
     tape: &LstmTape,
     grad_out: &[f32],
-    whh: &Tensor,
+    whh: &[Panels; 2],
 ) -> candle_core::Result<LstmGrads> {
     let (bsz, t, h) = (d.batch, d.time, d.hidden);
     let g4 = 4 * h;
@@ -584,10 +591,6 @@ pub(crate) fn lstm_backward(
     let mut dgates = [vec![0f32; t * bsz * g4], vec![0f32; t * bsz * g4]];
     let mut dh_rec = vec![0f32; 2 * bsz * h];
     let mut dc = vec![0f32; 2 * bsz * h];
-    // The recurrent weights, packed once for the steps' products.
-    let whh_v = whh.flatten_all()?.to_vec1::<f32>()?;
-    let packed = |dir: usize| Panels::pack(&whh_v[dir * g4 * h..(dir + 1) * g4 * h], g4, h);
-    let whh_dir = [packed(0), packed(1)];
     for s in (0..t).rev() {
         let [dg0, dg1] = &mut dgates;
         let (dc0, dc1) = dc.split_at_mut(bsz * h);
@@ -620,7 +623,7 @@ pub(crate) fn lstm_backward(
                 .enumerate()
             {
                 let step = &dg[s * bsz * g4..(s + 1) * bsz * g4];
-                whh_dir[dir].product(step, bsz, dh);
+                whh[dir].product(step, bsz, dh);
             }
         }
     }
@@ -703,16 +706,15 @@ impl CustomOp3 for BiLstmOp {
                 bias.len()
             )));
         }
-        let whh_t = Tensor::from_slice(whh, (2, g4, h), &Device::Cpu)?
-            .transpose(1, 2)?
-            .contiguous()?;
+        let (w0, w1) = whh.split_at(g4 * h);
+        let panels = forward_panels([w0, w1], h);
         let proj = |offset| Projection {
             data: gx,
             stride: 2 * g4,
             offset,
         };
         let (b0, b1) = bias.split_at(g4);
-        let (out, tape) = lstm_forward(d, [proj(0), proj(g4)], [b0, b1], &whh_t, self.record)?;
+        let (out, tape) = lstm_forward(d, [proj(0), proj(g4)], [b0, b1], &panels, self.record)?;
         if let Some(tape) = tape {
             self.saved.keep(tape);
         }
@@ -735,8 +737,13 @@ impl CustomOp3 for BiLstmOp {
             .to_device(&Device::Cpu)?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        let whh = w_hh.detach().to_device(&Device::Cpu)?.contiguous()?;
-        let (dgx, dbias, dwhh) = lstm_backward(d, &tape, &grad_out, &whh)?;
+        let whh = w_hh
+            .detach()
+            .to_device(&Device::Cpu)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let (w0, w1) = whh.split_at(g4 * h);
+        let (dgx, dbias, dwhh) = lstm_backward(d, &tape, &grad_out, &backward_panels([w0, w1], h))?;
         // Interleave the directions back into the op's input layout.
         let mut both = vec![0f32; bsz * t * 2 * g4];
         for (r, row) in both.chunks_exact_mut(2 * g4).enumerate() {

@@ -25,8 +25,8 @@ const PANEL: usize = 16;
 /// (12 AVX2 registers of 16 at 8 floats a lane).
 const ROWS: usize = 6;
 
-/// A `k × n` row-major matrix stored as panels of [`PANEL`] columns, each panel `k` rows of
-/// [`PANEL`] values (the columns past `n` in the last panel zero).
+/// A `k × n` matrix stored as panels of [`PANEL`] columns, each panel `k` rows of [`PANEL`]
+/// values (the columns past `n` in the last panel zero).
 pub(crate) struct Panels {
     k: usize,
     n: usize,
@@ -34,8 +34,11 @@ pub(crate) struct Panels {
 }
 
 impl Panels {
-    /// Packs `w`, a `k × n` matrix in row-major order.
-    pub(crate) fn pack(w: &[f32], k: usize, n: usize) -> Panels {
+    /// Packs the `k × n` matrix whose entry `(r, c)` is `w[r * rs + c * cs]`: `(rs, cs)` is
+    /// `(n, 1)` for `w` in row-major order, `(1, k)` for the transpose of a row-major `n × k`
+    /// matrix (read a panel at a time, 16 of its rows side by side, so no transposed copy is
+    /// needed first).
+    pub(crate) fn pack(w: &[f32], k: usize, n: usize, (rs, cs): (usize, usize)) -> Panels {
         assert_eq!(
             w.len(),
             k * n,
@@ -48,7 +51,9 @@ impl Panels {
             let c0 = p * PANEL;
             let width = PANEL.min(n - c0);
             for (row, dst) in panel.chunks_exact_mut(PANEL).enumerate() {
-                dst[..width].copy_from_slice(&w[row * n + c0..row * n + c0 + width]);
+                for (c, d) in dst[..width].iter_mut().enumerate() {
+                    *d = w[row * rs + (c0 + c) * cs];
+                }
             }
         }
         Panels { k, n, data }
@@ -197,7 +202,10 @@ mod tests {
     fn packed_product_is_the_textbook_product() {
         for (k, n) in [(256, 1024), (4, 16), (3, 8), (7, 37), (1, 1)] {
             let w = values(k * n, 0x9E37_79B9 + (k * n) as u64);
-            let panels = Panels::pack(&w, k, n);
+            // The same matrix packed from row-major values and from its transpose's.
+            let wt: Vec<f32> = (0..n * k).map(|i| w[(i % k) * n + i / k]).collect();
+            let panels = Panels::pack(&w, k, n, (n, 1));
+            assert_eq!(Panels::pack(&wt, k, n, (1, k)).data, panels.data);
             for rows in 1..=14 {
                 let x = values(rows * k, 77 + rows as u64);
                 let mut out = vec![f32::NAN; rows * n];
@@ -225,7 +233,7 @@ mod tests {
         let (k, n, rows) = (64, 96, 9);
         let w = values(k * n, 5);
         let x = values(rows * k, 6);
-        let panels = Panels::pack(&w, k, n);
+        let panels = Panels::pack(&w, k, n, (n, 1));
         let mut vector = vec![0f32; rows * n];
         panels.product(&x, rows, &mut vector);
         let mut scalar = vec![0f32; rows * n];

@@ -266,39 +266,6 @@ fn times(t: &Tensor, m: &[f32]) -> candle_core::Result<Tensor> {
     cpu_tensor(v, shape)
 }
 
-/// `(2, cols, rows)`: two `(rows, cols)` matrices, each transposed, stacked. A tiled loop:
-/// candle's strided copy goes element by element and cost about 2 ms per call here.
-fn transposed_pair(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    let (rows, cols) = a.dims2()?;
-    if b.dims2()? != (rows, cols) {
-        return Err(candle_core::Error::Msg(
-            "mab: recurrent weights of the two directions differ in shape".into(),
-        ));
-    }
-    let mut out = vec![0f32; 2 * rows * cols];
-    // Tiles of 8 output rows × 16 columns: each output cache line is written whole, and the
-    // 8 rows open at once stay within the L1's ways (output rows 4 KiB apart alias there).
-    const TILE_C: usize = 8;
-    const TILE_R: usize = 16;
-    for (m, dst) in [a, b].iter().zip(out.chunks_exact_mut(rows * cols)) {
-        let m = m.detach().contiguous()?;
-        read(&m, |src| {
-            for c0 in (0..cols).step_by(TILE_C) {
-                for r0 in (0..rows).step_by(TILE_R) {
-                    let r1 = (r0 + TILE_R).min(rows);
-                    for c in c0..(c0 + TILE_C).min(cols) {
-                        let d = &mut dst[c * rows + r0..c * rows + r1];
-                        for (i, dv) in d.iter_mut().enumerate() {
-                            *dv = src[(r0 + i) * cols + c];
-                        }
-                    }
-                }
-            }
-        })?;
-    }
-    cpu_tensor(out, (2, cols, rows))
-}
-
 /// The weights, as the fused passes want them.
 struct HostWeights {
     enc: Vec<(Tensor, Vec<f32>)>,
@@ -311,9 +278,10 @@ struct HostWeights {
     out_w: Tensor,
     out_b: Vec<f32>,
     w_ih: [Tensor; 2],
-    /// `(2, 4H, H)`, for the backward pass only.
-    whh: Option<Tensor>,
-    whh_t: Tensor,
+    /// The recurrent weights packed for the forward steps, once per call for all groups.
+    whh_fwd: [Panels; 2],
+    /// The same for the backward steps, for the backward pass only.
+    whh_bwd: Option<[Panels; 2]>,
     lstm_bias: [Vec<f32>; 2],
     dec: Vec<(Tensor, Vec<f32>)>,
 }
@@ -404,12 +372,10 @@ impl Mab {
             .collect::<candle_core::Result<Vec<_>>>()?
             .concat();
         let (f, b) = (&self.bilstm.fwd, &self.bilstm.bwd);
-        let whh = if backward {
-            Some(Tensor::stack(&[f.w_hh.detach(), b.w_hh.detach()], 0)?)
-        } else {
-            None
-        };
-        let whh_t = transposed_pair(&f.w_hh, &b.w_hh)?;
+        let (w0, w1) = (values(&f.w_hh)?, values(&b.w_hh)?);
+        let h = self.cfg.lstm_hidden;
+        let whh_fwd = forward_panels([&w0, &w1], h);
+        let whh_bwd = backward.then(|| backward_panels([&w0, &w1], h));
         let lb = |d: &LstmDirection| values(&(&d.b_ih.detach() + &d.b_hh.detach())?);
         Ok(HostWeights {
             enc: self
@@ -423,8 +389,8 @@ impl Mab {
             out_w: a.out_proj.weight.detach().contiguous()?,
             out_b: values(&a.out_proj.bias)?,
             w_ih: [f.w_ih.detach().contiguous()?, b.w_ih.detach().contiguous()?],
-            whh,
-            whh_t,
+            whh_fwd,
+            whh_bwd,
             lstm_bias: [lb(f)?, lb(b)?],
             dec: self
                 .decoder
@@ -852,7 +818,7 @@ impl NetOp {
                     d,
                     [proj(g0), proj(g1)],
                     [&hw.lstm_bias[0], &hw.lstm_bias[1]],
-                    &hw.whh_t,
+                    &hw.whh_fwd,
                     record,
                 )
             })
@@ -896,7 +862,7 @@ impl NetOp {
         let hw = self.net.host_weights(true)?;
         let missing = || candle_core::Error::Msg("mab: backward weights not prepared".into());
         let qkv_w = hw.qkv_w.as_ref().ok_or_else(missing)?;
-        let whh = hw.whh.as_ref().ok_or_else(missing)?;
+        let whh = hw.whh_bwd.as_ref().ok_or_else(missing)?;
         let mut marks = Marks::start();
         let nf = n as f64;
         // Each weight's gradient and the input's: twice the forward products.

@@ -39,10 +39,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::attention::SelfAttention;
 use crate::bilstm::{
-    contiguous, fast_exp, lstm_backward, lstm_forward, BiLstm, Dims, LstmDirection, LstmTape,
-    Projection, SavedTape,
+    backward_panels, contiguous, fast_exp, forward_panels, lstm_backward, lstm_forward, BiLstm,
+    Dims, LstmDirection, LstmTape, Projection, SavedTape,
 };
-use crate::simd::wide;
+use crate::simd::{wide, Panels};
 // Lives in config (it needs no tensors, so the candle-free model-file decoder uses it too).
 pub use crate::config::expected_shapes;
 use crate::config::{Activation, Config, PositionEncoding};
