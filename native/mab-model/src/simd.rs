@@ -159,7 +159,8 @@ fn block<S: Simd, const NV: usize, const R: usize>(
     }
 }
 
-/// The product without vectors (a CPU whose lane count does not divide a panel).
+/// The product without vectors (pulp's scalar path: an x86-64 without AVX2, or another
+/// architecture). Plain multiply and add: `f32::mul_add` there would be a libm call per term.
 fn plain(job: Product<'_>) {
     let Product { p, x, rows, out } = job;
     let (k, n) = (p.k, p.n);
@@ -173,7 +174,7 @@ fn plain(job: Product<'_>) {
                 let xv = x[r * k + kk];
                 let wrow = &panel[kk * PANEL..kk * PANEL + width];
                 for (o, w) in o[col..col + width].iter_mut().zip(wrow) {
-                    *o = xv.mul_add(*w, *o);
+                    *o += xv * w;
                 }
             }
         }
