@@ -13,9 +13,9 @@ mod repair;
 mod train;
 
 /// mimalloc keeps the network's large buffers between calls where glibc returns and refaults
-/// them (bench/speed/README.md, "The allocator").
+/// them (bench/speed/README.md, "The allocator"); `main` raises its purge delay first.
 #[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static ALLOCATOR: mab_alloc::MiMalloc = mab_alloc::MiMalloc;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -96,6 +96,7 @@ fn list_methods(json: bool) -> Result<(), String> {
 }
 
 fn main() -> ExitCode {
+    mab_alloc::tune();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Inspect { file, asf, joints } => inspect::run(&file, asf.as_deref(), joints),

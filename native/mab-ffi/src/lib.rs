@@ -29,11 +29,12 @@ mod train;
 
 /// libmab's own allocations go to mimalloc, not to the host's malloc: glibc returns the
 /// network's large buffers to the system and faults them in again on every call, about a sixth
-/// of a fill (bench/speed/README.md, "The allocator"). Every handle is freed by its own
-/// `*_free`, so no pointer crosses between the two heaps.
+/// of a fill (bench/speed/README.md, "The allocator"); [`guard`] raises mimalloc's purge delay
+/// on the first call. Every handle is freed by its own `*_free`, so no pointer crosses between
+/// the two heaps.
 #[cfg(not(feature = "system-allocator"))]
 #[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static ALLOCATOR: mab_alloc::MiMalloc = mab_alloc::MiMalloc;
 
 use std::ffi::{c_char, CStr};
 use std::panic::{self, AssertUnwindSafe};
@@ -215,6 +216,8 @@ pub(crate) fn guard(
     err_len: usize,
     body: impl FnOnce() -> Res<()>,
 ) -> mab_status {
+    #[cfg(not(feature = "system-allocator"))]
+    mab_alloc::tune();
     let fail = match panic::catch_unwind(AssertUnwindSafe(body)) {
         Ok(Ok(())) => return mab_status::Ok,
         Ok(Err(f)) => f,

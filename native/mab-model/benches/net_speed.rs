@@ -57,6 +57,7 @@ fn shapes(n: usize, reps: usize) {
 }
 
 fn main() {
+    mab_alloc::tune();
     if std::env::args().any(|a| a == "shapes") {
         let n = std::env::args()
             .filter_map(|a| a.parse::<usize>().ok())

@@ -83,13 +83,14 @@ fn fill(net: &Mab, x: &[f32], m: &[f32], c: usize, window: usize, hop: usize) ->
         }
         let xt = tensor(bx, &[n, window, c]);
         let mt = tensor(bm, &[n, window, c]);
-        let y = net
-            .forward(&xt, &mt, None)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        // As the fill does: the frames the windows share go through the per-frame layers once.
+        let frames: Vec<usize> = batch.iter().flat_map(|&s| s..s + window).collect();
+        let y = if hop == window || std::env::var_os("MAB_AB_PLAIN").is_some() {
+            net.forward(&xt, &mt, None)
+        } else {
+            net.forward_frames(&xt, &mt, &frames)
+        };
+        let y = y.unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for (b, &s) in batch.iter().enumerate() {
             for (k, &w) in weights.iter().enumerate() {
                 total[s + k] += w;
@@ -109,6 +110,7 @@ fn fill(net: &Mab, x: &[f32], m: &[f32], c: usize, window: usize, hop: usize) ->
 }
 
 fn main() {
+    mab_alloc::tune();
     // `cargo bench` passes `--bench`; the first number among the arguments is the repetitions.
     let reps = std::env::args()
         .skip(1)

@@ -21,7 +21,7 @@ mod common;
 
 /// The allocator the `mab` binary and libmab ship with, so the cost is theirs.
 #[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static ALLOCATOR: mab_alloc::MiMalloc = mab_alloc::MiMalloc;
 
 use std::time::Instant;
 
@@ -45,6 +45,7 @@ fn load() -> String {
 }
 
 fn main() {
+    mab_alloc::tune();
     let model = LoadedModel::load(std::env::args().nth(1).expect("MODEL")).expect("model");
     let clips = common::validation_clips(2);
     let passes: usize = std::env::args()

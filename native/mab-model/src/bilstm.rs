@@ -341,42 +341,32 @@ struct Slots {
     prev: Option<usize>,
 }
 
-/// One forward step of one direction: gates from `gx + bias + rec`, then the cell update (run
-/// through [`wide`], so its loops take the CPU's vector width).
+/// The gates' pre-activations of one step before the recurrent product adds to them:
+/// `gx + bias`, into the step's rows `gates` (`batch × 4H`).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn forward_step(
-    d: Dims,
-    dir: usize,
-    s: usize,
-    slots: Slots,
-    gx: Projection<'_>,
-    bias: &[f32],
-    rec: Option<&[f32]>,
-    buf: DirBufs<'_>,
-) {
-    let (batch, time, h) = (d.batch, d.time, d.hidden);
+fn gate_inputs(d: Dims, dir: usize, s: usize, gx: Projection<'_>, bias: &[f32], gates: &mut [f32]) {
+    let g4 = 4 * d.hidden;
+    let ti = frame_of(dir, s, d.time);
+    for (b, g) in gates.chunks_exact_mut(g4).enumerate() {
+        let start = (b * d.time + ti) * gx.stride + gx.offset;
+        let gx_row = &gx.data[start..start + g4];
+        for ((g, x), bv) in g.iter_mut().zip(gx_row).zip(bias) {
+            *g = x + bv;
+        }
+    }
+}
+
+/// One forward step of one direction once its gates' pre-activations are in place
+/// ([`gate_inputs`] plus the recurrent product): the nonlinearities, then the cell update
+/// (run through [`wide`], so its loops take the CPU's vector width).
+#[inline(always)]
+fn forward_step(d: Dims, s: usize, slots: Slots, buf: DirBufs<'_>) {
+    let (batch, h) = (d.batch, d.hidden);
     let g4 = 4 * h;
-    let ti = frame_of(dir, s, time);
     let zeros = vec![0f32; h];
     for b in 0..batch {
-        let start = (b * time + ti) * gx.stride + gx.offset;
-        let gx_row = &gx.data[start..start + g4];
         let row = (slots.now * batch + b) * g4;
         let g = &mut buf.gates[row..row + g4];
-        match rec {
-            Some(rec) => {
-                let rec = &rec[b * g4..(b + 1) * g4];
-                for j in 0..g4 {
-                    g[j] = gx_row[j] + bias[j] + rec[j];
-                }
-            }
-            None => {
-                for j in 0..g4 {
-                    g[j] = gx_row[j] + bias[j];
-                }
-            }
-        }
         for v in &mut g[..2 * h] {
             *v = sigmoid(*v);
         }
@@ -507,7 +497,6 @@ pub(crate) fn lstm_forward(
                    tanh_c: &mut [f32],
                    hidden: &mut [f32]|
      -> candle_core::Result<()> {
-        let mut rec = vec![0f32; bsz * g4];
         for s in 0..t {
             let slots = if record {
                 Slots {
@@ -520,21 +509,25 @@ pub(crate) fn lstm_forward(
                     prev: (s > 0).then_some((s + 1) % 2),
                 }
             };
+            let step = &mut gates[slots.now * bsz * g4..(slots.now + 1) * bsz * g4];
+            let (gx, bias) = (gx[dir], bias[dir]);
+            wide(
+                #[inline(always)]
+                || gate_inputs(d, dir, s, gx, bias, step),
+            );
+            if s > 0 {
+                let hprev = &hidden[(s - 1) * bsz * h..s * bsz * h];
+                whh[dir].product_add(hprev, bsz, step);
+            }
             let buf = DirBufs {
                 gates: &mut *gates,
                 cells: &mut *cells,
                 tanh_c: &mut *tanh_c,
                 hidden: &mut *hidden,
             };
-            let rec = (s > 0).then(|| {
-                let hprev = &buf.hidden[(s - 1) * bsz * h..s * bsz * h];
-                whh[dir].product(hprev, bsz, &mut rec);
-                &rec[..]
-            });
-            let (gx, bias) = (gx[dir], bias[dir]);
             wide(
                 #[inline(always)]
-                || forward_step(d, dir, s, slots, gx, bias, rec, buf),
+                || forward_step(d, s, slots, buf),
             );
         }
         Ok(())

@@ -540,8 +540,20 @@ fn fill_native(
         }
         let xt = Tensor::from_slice(&x, (n, window, xw), &device)?;
         let mt = Tensor::from_slice(&m, (n, window, c), &device)?;
+        // Overlapping windows hold the same frames: the network's per-frame layers then run
+        // once per frame. (Chosen by the options alone, so a window's output never depends
+        // on which windows share its batch.)
+        let frames_of: Option<Vec<usize>> = (overlap > 0).then(|| {
+            batch
+                .iter()
+                .flat_map(|&start| (0..window).map(move |k| (start + k).min(frames - 1)))
+                .collect()
+        });
         let ys: Vec<Tensor> = if rngs.is_empty() {
-            vec![model.mab.forward(&xt, &mt, None)?]
+            vec![match &frames_of {
+                Some(f) => model.mab.forward_frames(&xt, &mt, f)?,
+                None => model.mab.forward(&xt, &mt, None)?,
+            }]
         } else {
             // The dropout passes redo only the rows of frames with a gap: no other row's
             // output is read.
@@ -549,7 +561,9 @@ fn fill_native(
                 .iter()
                 .flat_map(|&start| (start..start + window).map(|f| f < frames && open[f]))
                 .collect();
-            model.mab.forward_passes(&xt, &mt, rngs, Some(&rows))?
+            model
+                .mab
+                .forward_passes(&xt, &mt, rngs, Some(&rows), frames_of.as_deref())?
         };
         stats.batches += 1;
         stats.largest_batch = stats.largest_batch.max(n);

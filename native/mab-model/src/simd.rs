@@ -62,6 +62,16 @@ impl Panels {
     /// `out = x · W` for `rows` rows of `x` (`rows × k`, row-major) into `out` (`rows × n`).
     /// Each sum runs over `k` in order with fused multiply-adds where the CPU has them.
     pub(crate) fn product(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+        self.run(x, rows, out, false);
+    }
+
+    /// `out += x · W`, as [`Panels::product`] with each sum starting from `out`'s value (the
+    /// LSTM's gates: input projection and bias written first, no second pass to add them).
+    pub(crate) fn product_add(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+        self.run(x, rows, out, true);
+    }
+
+    fn run(&self, x: &[f32], rows: usize, out: &mut [f32], add: bool) {
         assert!(
             x.len() >= rows * self.k && out.len() >= rows * self.n,
             "Panels::product: {} inputs, {} outputs for {rows} rows of {} x {}",
@@ -75,6 +85,7 @@ impl Panels {
             x,
             rows,
             out,
+            add,
         });
     }
 }
@@ -84,6 +95,8 @@ struct Product<'a> {
     x: &'a [f32],
     rows: usize,
     out: &'a mut [f32],
+    /// Start each sum from `out` instead of zero.
+    add: bool,
 }
 
 impl pulp::WithSimd for Product<'_> {
@@ -102,45 +115,76 @@ impl pulp::WithSimd for Product<'_> {
 }
 
 /// The product panel by panel, each panel (`k × 16` values, in L1 for the recurrence's
-/// `k = 256`) times every block of [`ROWS`] rows in turn (the last block shorter): the matrix
-/// streams through the caches once per product.
+/// `k = 256`) times every block of rows in turn: the matrix streams through the caches once
+/// per product. The rows are cut into as few blocks of at most [`ROWS`] as they need, of
+/// near-equal size (21 rows: 6, 5, 5, 5 rather than 6, 6, 6, 3: a block of 3 rows waits on
+/// its loads, one of 5 still on its multiply-adds).
 #[inline(always)]
 fn blocks<S: Simd, const NV: usize>(simd: S, job: Product<'_>) {
-    let Product { p, x, rows, out } = job;
+    let Product {
+        p,
+        x,
+        rows,
+        out,
+        add,
+    } = job;
     let (k, n) = (p.k, p.n);
+    let count = rows.div_ceil(ROWS);
+    let (base, extra) = (rows / count.max(1), rows % count.max(1));
     for (pi, panel) in p.data.chunks_exact(k * PANEL).enumerate() {
         let (w, _) = S::as_simd_f32s(panel);
         let w = &w[..k * NV];
         let col = pi * PANEL;
-        for r0 in (0..rows).step_by(ROWS) {
+        let mut r0 = 0;
+        for b in 0..count {
+            let len = base + usize::from(b < extra);
             let x = &x[r0 * k..rows * k];
             let out = &mut out[r0 * n..];
-            match rows - r0 {
-                1 => block::<S, NV, 1>(simd, w, x, k, out, n, col),
-                2 => block::<S, NV, 2>(simd, w, x, k, out, n, col),
-                3 => block::<S, NV, 3>(simd, w, x, k, out, n, col),
-                4 => block::<S, NV, 4>(simd, w, x, k, out, n, col),
-                5 => block::<S, NV, 5>(simd, w, x, k, out, n, col),
-                _ => block::<S, NV, ROWS>(simd, w, x, k, out, n, col),
+            let at = Block { k, n, col, add };
+            match len {
+                1 => block::<S, NV, 1>(simd, w, x, out, at),
+                2 => block::<S, NV, 2>(simd, w, x, out, at),
+                3 => block::<S, NV, 3>(simd, w, x, out, at),
+                4 => block::<S, NV, 4>(simd, w, x, out, at),
+                5 => block::<S, NV, 5>(simd, w, x, out, at),
+                _ => block::<S, NV, ROWS>(simd, w, x, out, at),
             }
+            r0 += len;
         }
     }
 }
 
-/// `R` rows of `x` (stride `k`) times one panel `w` (`k` rows of `NV` vectors) into columns
-/// `col..col + PANEL` of `out` (stride `n`; columns past `n` are not written).
+/// Where a block's sums go: columns `col..col + PANEL` of an output of `n` columns (those
+/// past `n` not written), the sums over `k`, started from the output when `add`.
+#[derive(Clone, Copy)]
+struct Block {
+    k: usize,
+    n: usize,
+    col: usize,
+    add: bool,
+}
+
+/// `R` rows of `x` (stride `k`) times one panel `w` (`k` rows of `NV` vectors) into `out`
+/// (stride `n`) as [`Block`] says.
 #[inline(always)]
 fn block<S: Simd, const NV: usize, const R: usize>(
     simd: S,
     w: &[S::f32s],
     x: &[f32],
-    k: usize,
     out: &mut [f32],
-    n: usize,
-    col: usize,
+    Block { k, n, col, add }: Block,
 ) {
     let xs: [&[f32]; R] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
+    let width = PANEL.min(n - col);
     let mut acc = [[simd.splat_f32s(0.0); NV]; R];
+    if add {
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let mut start = [0f32; PANEL];
+            start[..width].copy_from_slice(&out[r * n + col..r * n + col + width]);
+            let (src, _) = S::as_simd_f32s(&start);
+            acc.copy_from_slice(src);
+        }
+    }
     for kk in 0..k {
         let wv = &w[kk * NV..(kk + 1) * NV];
         for (acc, xr) in acc.iter_mut().zip(&xs) {
@@ -150,7 +194,6 @@ fn block<S: Simd, const NV: usize, const R: usize>(
             }
         }
     }
-    let width = PANEL.min(n - col);
     for (r, acc) in acc.iter().enumerate() {
         let mut sums = [0f32; PANEL];
         let (dst, _) = S::as_mut_simd_f32s(&mut sums);
@@ -162,11 +205,19 @@ fn block<S: Simd, const NV: usize, const R: usize>(
 /// The product without vectors (pulp's scalar path: an x86-64 without AVX2, or another
 /// architecture). Plain multiply and add: `f32::mul_add` there would be a libm call per term.
 fn plain(job: Product<'_>) {
-    let Product { p, x, rows, out } = job;
+    let Product {
+        p,
+        x,
+        rows,
+        out,
+        add,
+    } = job;
     let (k, n) = (p.k, p.n);
     for r in 0..rows {
         let o = &mut out[r * n..(r + 1) * n];
-        o.fill(0.0);
+        if !add {
+            o.fill(0.0);
+        }
         for (pi, panel) in p.data.chunks_exact(k * PANEL).enumerate() {
             let col = pi * PANEL;
             let width = PANEL.min(n - col);
@@ -207,19 +258,28 @@ mod tests {
             let wt: Vec<f32> = (0..n * k).map(|i| w[(i % k) * n + i / k]).collect();
             let panels = Panels::pack(&w, k, n, (n, 1));
             assert_eq!(Panels::pack(&wt, k, n, (1, k)).data, panels.data);
-            for rows in 1..=14 {
+            for rows in 1..=23 {
                 let x = values(rows * k, 77 + rows as u64);
+                let start = values(rows * n, 99 + rows as u64);
                 let mut out = vec![f32::NAN; rows * n];
                 panels.product(&x, rows, &mut out);
+                let mut added = start.clone();
+                panels.product_add(&x, rows, &mut added);
                 for r in 0..rows {
                     for j in 0..n {
                         let want: f64 = (0..k)
                             .map(|kk| f64::from(x[r * k + kk]) * f64::from(w[kk * n + j]))
                             .sum();
+                        let tol = 1e-5 * (k as f64).sqrt().max(1.0);
                         let got = f64::from(out[r * n + j]);
                         assert!(
-                            (got - want).abs() <= 1e-5 * (k as f64).sqrt().max(1.0),
+                            (got - want).abs() <= tol,
                             "k {k} n {n} rows {rows}: [{r}][{j}] = {got}, want {want}"
+                        );
+                        let got = f64::from(added[r * n + j]) - f64::from(start[r * n + j]);
+                        assert!(
+                            (got - want).abs() <= tol,
+                            "k {k} n {n} rows {rows}, added: [{r}][{j}] = {got}, want {want}"
                         );
                     }
                 }
@@ -243,9 +303,23 @@ mod tests {
             x: &x,
             rows,
             out: &mut scalar,
+            add: false,
         });
         for (a, b) in vector.iter().zip(&scalar) {
             assert!((a - b).abs() <= 1e-5, "{a} vs {b}");
+        }
+        let start = values(rows * n, 7);
+        let (mut vector, mut scalar) = (start.clone(), start);
+        panels.product_add(&x, rows, &mut vector);
+        plain(Product {
+            p: &panels,
+            x: &x,
+            rows,
+            out: &mut scalar,
+            add: true,
+        });
+        for (a, b) in vector.iter().zip(&scalar) {
+            assert!((a - b).abs() <= 1e-5, "added: {a} vs {b}");
         }
     }
 }

@@ -153,7 +153,9 @@ fn dropout_passes_share_the_trunk() {
     let rows: Vec<bool> = (0..b * t).map(|r| r % 4 != 1).collect();
     for pick in [None, Some(&rows[..])] {
         let mut rngs: Vec<DropoutRng> = (0..3).map(|i| DropoutRng::new(40 + i)).collect();
-        let outs = net.forward_passes(&x, &mask, &mut rngs, pick).unwrap();
+        let outs = net
+            .forward_passes(&x, &mask, &mut rngs, pick, None)
+            .unwrap();
         assert_eq!(outs.len(), 4);
         let plain = net.forward(&x, &mask, None).unwrap();
         assert!(max_abs(&(&outs[0] - &plain).unwrap()) < 1e-6);
@@ -178,4 +180,74 @@ fn dropout_passes_share_the_trunk() {
             assert!(moved > 0, "pass {i}: dropout changed nothing");
         }
     }
+}
+
+/// Overlapping windows cut from one clip (`forward_frames`: the per-frame layers once per
+/// frame) give `forward`'s output to rounding, and the dropout passes' plain output is the
+/// same; rows named the same frame with different inputs are refused. (Same bits at any
+/// thread count: the unit test `grouped_inference_is_each_window_alone`.)
+#[test]
+fn shared_frames_give_the_windows_output() {
+    let cfg = Config {
+        stacked: 1,
+        dropout: 0.3,
+        ..small()
+    };
+    let (_, net) = init_varmap(&cfg, 21).unwrap();
+    let (t, hop, frames) = (6, 4, 19);
+    let (xw, c) = (cfg.position_input(), cfg.channels());
+    let mut rng = DropoutRng::new(22);
+    let clip_x = random(&mut rng, &[frames, xw], 1.0)
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let clip_m: Vec<f32> = (0..frames * c)
+        .map(|_| (rng.next_f32() < 0.6) as u8 as f32)
+        .collect();
+    // Windows every `hop` frames, the last flush with the end, and one repeated.
+    let mut starts: Vec<usize> = (0..frames - t).step_by(hop).collect();
+    starts.extend([frames - t, 0]);
+    let labels: Vec<usize> = starts.iter().flat_map(|&s| s..s + t).collect();
+    let b = starts.len();
+    let gather = |src: &[f32], w: usize| -> Vec<f32> {
+        labels
+            .iter()
+            .flat_map(|&f| src[f * w..(f + 1) * w].to_vec())
+            .collect()
+    };
+    let x = Tensor::from_vec(gather(&clip_x, xw), (b, t, xw), &Device::Cpu).unwrap();
+    let mask = Tensor::from_vec(gather(&clip_m, c), (b, t, c), &Device::Cpu).unwrap();
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let plain = flat(&net.forward(&x, &mask, None).unwrap());
+    let shared = flat(&net.forward_frames(&x, &mask, &labels).unwrap());
+    let worst = plain
+        .iter()
+        .zip(&shared)
+        .map(|(a, s)| (a - s).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst < 1e-5,
+        "shared frames off the plain output by {worst}"
+    );
+    assert!(plain != shared, "the shared path was not taken");
+    let mut rngs = [DropoutRng::new(5)];
+    let passes = net
+        .forward_passes(&x, &mask, &mut rngs, None, Some(&labels))
+        .unwrap();
+    let pass0 = flat(&passes[0]);
+    assert!(pass0.iter().zip(&shared).all(|(a, s)| (a - s).abs() < 1e-6));
+    // The last window names frames 0..t again; say one of them is another frame.
+    let mut wrong = labels.clone();
+    wrong[(b - 1) * t] = frames - 1;
+    let err = net
+        .forward_frames(&x, &mask, &wrong)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("inputs differ"), "{err}");
+    let err = net
+        .forward_frames(&x, &mask, &labels[1..])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("frame labels"), "{err}");
 }

@@ -4,8 +4,9 @@
 
 /// The benches run on the allocator the `mab` binary and libmab ship with (mimalloc; glibc's
 /// malloc returns and refaults the network's large buffers on every call).
+/// Each bench's `main` calls [`mab_alloc::tune`] first, as the binary and libmab do.
 #[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static ALLOCATOR: mab_alloc::MiMalloc = mab_alloc::MiMalloc;
 
 use std::time::Instant;
 

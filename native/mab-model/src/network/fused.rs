@@ -284,6 +284,9 @@ struct HostWeights {
     whh_bwd: Option<[Panels; 2]>,
     lstm_bias: [Vec<f32>; 2],
     dec: Vec<(Tensor, Vec<f32>)>,
+    /// The positions' share of q, k and v (`pe · W`, `(T, D)` each), when rows that are the
+    /// same frame share the per-frame layers ([`NetOp::with_frames`]).
+    pe_qkv: Option<[Vec<f32>; 3]>,
 }
 
 /// What the forward pass keeps for the backward pass.
@@ -301,6 +304,8 @@ pub(super) struct NetOp {
     time: usize,
     drop: Option<Vec<f32>>,
     record: bool,
+    /// The frame of each row (`b·T + t`), when windows overlap ([`NetOp::with_frames`]).
+    frames: Option<Vec<usize>>,
     /// Each group's tape ([`NetOp::groups`]), for the backward pass.
     saved: SavedTape<Vec<NetTape>>,
 }
@@ -321,8 +326,56 @@ impl NetOp {
             time,
             drop,
             record,
+            frames: None,
             saved: SavedTape::new("mab"),
         }
+    }
+
+    /// Inference on overlapping windows: `frames` names the frame of each row, rows of one
+    /// frame having the same input. The layers before the positions are added (the encoder)
+    /// then run once per frame, and so do the attention's input products, through their
+    /// linearity: `(h + pe_t)·W = h·W + pe_t·W`, the second term made once per call.
+    pub(super) fn with_frames(mut self, frames: Vec<usize>) -> NetOp {
+        self.frames = Some(frames);
+        self
+    }
+}
+
+/// The rows of a batch that are the same frame ([`NetOp::with_frames`]).
+struct SharedRows {
+    /// The first row of each distinct frame, in order of appearance.
+    first: Vec<usize>,
+    /// For each row, its frame's index in `first`.
+    of_row: Vec<usize>,
+}
+
+impl SharedRows {
+    /// The distinct frames of `frames`; an error if two rows of a frame differ in `x` (`xw`
+    /// per row) or `m` (`c` per row).
+    fn new(
+        frames: &[usize],
+        (x, xw): (&[f32], usize),
+        (m, c): (&[f32], usize),
+    ) -> candle_core::Result<SharedRows> {
+        let mut at = std::collections::HashMap::with_capacity(frames.len());
+        let mut first = Vec::new();
+        let mut of_row = Vec::with_capacity(frames.len());
+        for (r, f) in frames.iter().enumerate() {
+            let u = *at.entry(*f).or_insert_with(|| {
+                first.push(r);
+                first.len() - 1
+            });
+            let r0 = first[u];
+            let same = x[r * xw..(r + 1) * xw] == x[r0 * xw..(r0 + 1) * xw]
+                && m[r * c..(r + 1) * c] == m[r0 * c..(r0 + 1) * c];
+            if !same {
+                return Err(candle_core::Error::Msg(format!(
+                    "mab: rows {r0} and {r} are both frame {f} but their inputs differ"
+                )));
+            }
+            of_row.push(u);
+        }
+        Ok(SharedRows { first, of_row })
     }
 }
 
@@ -397,7 +450,22 @@ impl Mab {
                 .iter()
                 .map(dense)
                 .collect::<candle_core::Result<_>>()?,
+            pe_qkv: None,
         })
+    }
+
+    /// [`Mab::host_weights`] for an inference pass of `op`, with the positions' share of q,
+    /// k and v when its rows share frames.
+    fn inference_weights(&self, op: &NetOp) -> candle_core::Result<HostWeights> {
+        let mut hw = self.host_weights(false)?;
+        let (t, dim) = (op.time, self.cfg.model_dim());
+        if op.frames.is_some() && self.cfg.position == PositionEncoding::Sinusoidal {
+            let pe = cpu_tensor(sinusoidal_values(t, dim, self.cfg.position_scale), (t, dim))?;
+            let part = |w: &Tensor| values(&pe.matmul(&w.t()?)?);
+            let [wq, wk, wv] = &hw.qkv_parts;
+            hw.pe_qkv = Some([part(wq)?, part(wk)?, part(wv)?]);
+        }
+        Ok(hw)
     }
 }
 
@@ -487,7 +555,8 @@ impl NetOp {
             .enumerate()
             .map(|(i, g)| {
                 let drop = self.drop.as_ref().map(|d| d[self.rows(&g, width)].to_vec());
-                let op = NetOp::new(&self.net, g.len(), self.time, drop, self.record);
+                let mut op = NetOp::new(&self.net, g.len(), self.time, drop, self.record);
+                op.frames = self.frames.as_ref().map(|f| f[self.rows(&g, 1)].to_vec());
                 f(&op, i, &g)
             })
             .collect()
@@ -495,7 +564,7 @@ impl NetOp {
 
     /// The output, and in training each group's tape.
     fn forward(&self, x: &[f32], m: &[f32]) -> candle_core::Result<(Vec<f32>, Vec<NetTape>)> {
-        let hw = self.net.host_weights(false)?;
+        let hw = self.net.inference_weights(self)?;
         let (xw, c) = (self.net.cfg.position_input(), self.net.cfg.channels());
         let parts = self.per_group(|op, _, g| {
             op.forward_with(&hw, &x[self.rows(g, xw)], &m[self.rows(g, c)])
@@ -560,7 +629,7 @@ impl NetOp {
         rows: Option<&[bool]>,
     ) -> candle_core::Result<Vec<Vec<f32>>> {
         let cfg = &self.net.cfg;
-        let hw = self.net.host_weights(false)?;
+        let hw = self.net.inference_weights(self)?;
         let (xw, c) = (cfg.position_input(), cfg.channels());
         let hl = self
             .per_group(|op, _, g| Ok(op.trunk(&hw, &x[self.rows(g, xw)], &m[self.rows(g, c)])?.hl))?
@@ -680,15 +749,23 @@ impl NetOp {
         let record = self.record;
         let mut marks = Marks::start();
         let nf = n as f64;
+        // Rows of one frame go through the per-frame layers once (inference only: the tape
+        // keeps every row's activations).
+        let shared = match (&self.frames, record) {
+            (Some(frames), false) => Some(SharedRows::new(frames, (x, xw), (m, c))?),
+            _ => None,
+        };
+        let enc_rows = shared.as_ref().map_or(n, |s| s.first.len());
 
-        let mut inp = vec![0f32; n * iw];
-        for (r, row) in inp.chunks_exact_mut(iw).enumerate() {
+        let mut inp = vec![0f32; enc_rows * iw];
+        for (u, row) in inp.chunks_exact_mut(iw).enumerate() {
+            let r = shared.as_ref().map_or(u, |s| s.first[u]);
             let xr = &x[r * xw..(r + 1) * xw];
             row[..c].copy_from_slice(&xr[..c]);
             row[c..2 * c].copy_from_slice(&m[r * c..(r + 1) * c]);
             row[2 * c..].copy_from_slice(&xr[c..]);
         }
-        let inp = cpu_tensor(inp, (n, iw))?;
+        let inp = cpu_tensor(inp, (enc_rows, iw))?;
         let dim = cfg.model_dim();
         let pe = match cfg.position {
             PositionEncoding::Sinusoidal => Some(sinusoidal_values(t, dim, cfg.position_scale)),
@@ -696,7 +773,8 @@ impl NetOp {
         };
         // Without a tape the positions go into the last encoder layer's pass; the tape keeps
         // that layer's activations without them (its gradient is read off them).
-        let fuse_pe = !record && hw.enc.last().is_some_and(|(_, bias)| bias.len() == dim);
+        let fuse_pe =
+            !record && shared.is_none() && hw.enc.last().is_some_and(|(_, bias)| bias.len() == dim);
         let mut h = inp.clone();
         let mut enc = Vec::new();
         let ne = hw.enc.len();
@@ -710,8 +788,26 @@ impl NetOp {
                 enc.push(h.clone());
             }
         }
-        let a0 = match &pe {
-            Some(pe) if !fuse_pe => {
+        let a0 = match (&pe, &shared) {
+            (_, Some(sh)) => {
+                // Each row: its frame's encoder output plus its slot's position.
+                let v = read(&h, |hv| {
+                    let mut out = vec![0f32; n * dim];
+                    out.par_chunks_mut(dim).enumerate().for_each(|(r, o)| {
+                        let u = sh.of_row[r];
+                        o.copy_from_slice(&hv[u * dim..(u + 1) * dim]);
+                        if let Some(pe) = &pe {
+                            let ti = r % t;
+                            for (o, p) in o.iter_mut().zip(&pe[ti * dim..(ti + 1) * dim]) {
+                                *o += p;
+                            }
+                        }
+                    });
+                    out
+                })?;
+                cpu_tensor(v, (n, dim))?
+            }
+            (Some(pe), None) if !fuse_pe => {
                 let rows = RowAdd { data: pe, rows: t };
                 let v = read(&h, |hv| {
                     let mut out = hv.to_vec();
@@ -727,42 +823,67 @@ impl NetOp {
             }
             _ => h.clone(),
         };
-        marks.mark("fwd encoder", layers_flop(&hw.enc, n));
+        marks.mark("fwd encoder", layers_flop(&hw.enc, enc_rows));
 
         // Attention: q, k, v as three products, heads folded into the batch.
         let (nh, hd) = (cfg.attention_heads, cfg.head_dim);
         let scale = 1.0 / (hd as f32).sqrt();
         let window = t * dim;
         // (N, D) rows `b·T + t` -> (B·heads, T, d), plus bias, times `sc`; a window at a time.
-        let split = |w: &Tensor, bias: &[f32], sc: f32| -> candle_core::Result<Tensor> {
-            let proj = a0.matmul(&w.t()?)?;
+        // With shared frames the product runs over the frames, and each row adds its slot's
+        // share of the positions (`pe_w`).
+        let split = |w: &Tensor,
+                     bias: &[f32],
+                     sc: f32,
+                     pe_w: Option<&[f32]>|
+         -> candle_core::Result<Tensor> {
+            let proj = match &shared {
+                Some(_) => h.matmul(&w.t()?)?,
+                None => a0.matmul(&w.t()?)?,
+            };
             let v = read(&proj, |s| {
                 let mut o = vec![0f32; n * dim];
-                o.par_chunks_mut(window)
-                    .zip(s.par_chunks(window))
-                    .for_each(|(o, s)| {
-                        for ti in 0..t {
-                            let row = &s[ti * dim..(ti + 1) * dim];
-                            for hh in 0..nh {
-                                let dst = &mut o[(hh * t + ti) * hd..(hh * t + ti + 1) * hd];
-                                let src = &row[hh * hd..(hh + 1) * hd];
-                                let bb = &bias[hh * hd..(hh + 1) * hd];
-                                for ((d, x), bv) in dst.iter_mut().zip(src).zip(bb) {
-                                    *d = (x + bv) * sc;
+                o.par_chunks_mut(window).enumerate().for_each(|(wi, o)| {
+                    for ti in 0..t {
+                        let r = wi * t + ti;
+                        let src_row = shared.as_ref().map_or(r, |sh| sh.of_row[r]);
+                        let row = &s[src_row * dim..(src_row + 1) * dim];
+                        for hh in 0..nh {
+                            let dst = &mut o[(hh * t + ti) * hd..(hh * t + ti + 1) * hd];
+                            let src = &row[hh * hd..(hh + 1) * hd];
+                            let bb = &bias[hh * hd..(hh + 1) * hd];
+                            match pe_w {
+                                Some(pw) => {
+                                    let pw = &pw[ti * dim + hh * hd..ti * dim + (hh + 1) * hd];
+                                    for (((d, x), p), bv) in dst.iter_mut().zip(src).zip(pw).zip(bb)
+                                    {
+                                        *d = (x + p + bv) * sc;
+                                    }
+                                }
+                                None => {
+                                    for ((d, x), bv) in dst.iter_mut().zip(src).zip(bb) {
+                                        *d = (x + bv) * sc;
+                                    }
                                 }
                             }
                         }
-                    });
+                    }
+                });
                 o
             })?;
             cpu_tensor(v, (b * nh, t, hd))
         };
         let [wq, wk, wv] = &hw.qkv_parts;
-        let q = split(wq, &hw.qkv_b[..dim], scale)?;
-        let k = split(wk, &hw.qkv_b[dim..2 * dim], 1.0)?;
-        let v = split(wv, &hw.qkv_b[2 * dim..3 * dim], 1.0)?;
+        let pe_w = |i: usize| match (&shared, &hw.pe_qkv) {
+            (Some(_), Some(p)) => Some(&p[i][..]),
+            _ => None,
+        };
+        let q = split(wq, &hw.qkv_b[..dim], scale, pe_w(0))?;
+        let k = split(wk, &hw.qkv_b[dim..2 * dim], 1.0, pe_w(1))?;
+        let v = split(wv, &hw.qkv_b[2 * dim..3 * dim], 1.0, pe_w(2))?;
         let square = 2.0 * nf * (dim * dim) as f64;
-        marks.mark("fwd attention q, k, v", 3.0 * square);
+        let qkv_rows = enc_rows as f64 / nf;
+        marks.mark("fwd attention q, k, v", 3.0 * square * qkv_rows);
         let p = par_bmm(&q, &k.t()?)?;
         p.inplace_op1(&SoftmaxRows { width: t })?;
         let o = par_bmm(&p, &v)?;
@@ -845,14 +966,17 @@ impl NetOp {
         })
     }
 
-    /// Gradients of `x`, `mask` and the flat weights from the output's gradient.
+    /// Gradients of the flat weights and, when `inputs`, of `x` and `mask` (training takes
+    /// its inputs from data, so their gradients, the first layer's largest product among
+    /// them, are skipped there).
     fn backward(
         &self,
         tape: &NetTape,
         x: &[f32],
         m: &[f32],
         dout: &[f32],
-    ) -> candle_core::Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        inputs: bool,
+    ) -> candle_core::Result<(Option<(Vec<f32>, Vec<f32>)>, Vec<f32>)> {
         let cfg = &self.net.cfg;
         let (b, t) = (self.batch, self.time);
         let n = b * t;
@@ -1020,22 +1144,36 @@ impl NetOp {
             };
             let db = col_sum(&dpre, bias.len())?;
             let dw = dpre.t()?.matmul(input)?;
-            g = dpre.matmul(w)?;
+            if i > 0 || inputs {
+                g = dpre.matmul(w)?;
+            }
             enc_grads.push((values(&dw)?, db));
         }
-        marks.mark("bwd encoder", twice(&hw.enc));
-        let dinp = values(&g)?;
-        let (xw, iw) = (cfg.position_input(), cfg.input_dim());
-        let mut dx = vec![0f32; n * xw];
-        let mut dm = vec![0f32; n * c];
-        for r in 0..n {
-            for j in 0..c {
-                let (i, o) = (r * c + j, r * ow + j);
-                dx[r * xw + j] = dinp[r * iw + j] + m[i] * dout[o];
-                dm[i] = dinp[r * iw + c + j] + dout[o] * (x[r * xw + j] - pred_v[o]);
+        let first = hw
+            .enc
+            .first()
+            .map_or(0.0, |(w, _)| 2.0 * nf * w.elem_count() as f64);
+        marks.mark(
+            "bwd encoder",
+            twice(&hw.enc) - if inputs { 0.0 } else { first },
+        );
+        let dinputs = if inputs {
+            let dinp = values(&g)?;
+            let (xw, iw) = (cfg.position_input(), cfg.input_dim());
+            let mut dx = vec![0f32; n * xw];
+            let mut dm = vec![0f32; n * c];
+            for r in 0..n {
+                for j in 0..c {
+                    let (i, o) = (r * c + j, r * ow + j);
+                    dx[r * xw + j] = dinp[r * iw + j] + m[i] * dout[o];
+                    dm[i] = dinp[r * iw + c + j] + dout[o] * (x[r * xw + j] - pred_v[o]);
+                }
+                dx[r * xw + c..(r + 1) * xw].copy_from_slice(&dinp[r * iw + 2 * c..(r + 1) * iw]);
             }
-            dx[r * xw + c..(r + 1) * xw].copy_from_slice(&dinp[r * iw + 2 * c..(r + 1) * iw]);
-        }
+            Some((dx, dm))
+        } else {
+            None
+        };
 
         // Flatten in `params()` order.
         for (dw, db) in enc_grads.into_iter().rev() {
@@ -1062,7 +1200,7 @@ impl NetOp {
         }
         let flat = grads.concat();
         marks.mark("bwd input gradients, gather", 0.0);
-        Ok((dx, dm, flat))
+        Ok((dinputs, flat))
     }
 }
 
@@ -1118,6 +1256,7 @@ impl CustomOp3 for NetOp {
         let (xv, mv, gv) = (values(x)?, values(mask)?, values(grad_res)?);
         let cfg = &self.net.cfg;
         let (xw, c, ow) = (cfg.position_input(), cfg.channels(), cfg.output_dim());
+        let inputs = x.track_op() || mask.track_op();
         let parts = rayon::scope(|_| {
             self.per_group(|op, i, g| {
                 let tape = tapes.get(i).ok_or_else(|| {
@@ -1128,13 +1267,16 @@ impl CustomOp3 for NetOp {
                     &xv[self.rows(g, xw)],
                     &mv[self.rows(g, c)],
                     &gv[self.rows(g, ow)],
+                    inputs,
                 )
             })
         })?;
         let (mut dx, mut dm, mut dw) = (Vec::new(), Vec::new(), Vec::new());
-        for (gx, gm, gw) in parts {
-            dx.extend_from_slice(&gx);
-            dm.extend_from_slice(&gm);
+        for (dinputs, gw) in parts {
+            if let Some((gx, gm)) = dinputs {
+                dx.extend_from_slice(&gx);
+                dm.extend_from_slice(&gm);
+            }
             if dw.is_empty() {
                 dw = gw;
             } else {
@@ -1150,11 +1292,15 @@ impl CustomOp3 for NetOp {
                 flat.elem_count()
             )));
         }
-        Ok((
-            Some(cpu_tensor(dx, x.shape().clone())?),
-            Some(cpu_tensor(dm, mask.shape().clone())?),
-            Some(cpu_tensor(dw, flat.elem_count())?),
-        ))
+        let (dx, dm) = if inputs {
+            (
+                Some(cpu_tensor(dx, x.shape().clone())?),
+                Some(cpu_tensor(dm, mask.shape().clone())?),
+            )
+        } else {
+            (None, None)
+        };
+        Ok((dx, dm, Some(cpu_tensor(dw, flat.elem_count())?)))
     }
 }
 
@@ -1236,7 +1382,49 @@ mod tests {
         );
         // The dropout passes share the grouped trunk: pass 0 is the plain output.
         let mut rngs = [DropoutRng::new(9)];
-        let passes = net.forward_passes(&xt, &mt, &mut rngs, None).unwrap();
+        let passes = net.forward_passes(&xt, &mt, &mut rngs, None, None).unwrap();
         assert_eq!(values_of(&passes[0]), all);
+        // Overlapping windows (frames shared between rows, `with_frames`): the same bits at
+        // one thread and at several, and the grouped output near the plain one.
+        let starts = [0, 48, 96, 144, 192, 240, 288, 336, 350];
+        let frames: Vec<usize> = starts.iter().flat_map(|&s| s..s + t).collect();
+        let clip: Vec<f32> = (0..(350 + t) * (xw + c))
+            .map(|_| 2.0 * rng.next_f32() - 1.0)
+            .collect();
+        let (xs, ms): (Vec<f32>, Vec<f32>) = (
+            frames
+                .iter()
+                .flat_map(|&f| clip[f * (xw + c)..f * (xw + c) + xw].to_vec())
+                .collect(),
+            frames
+                .iter()
+                .flat_map(|&f| {
+                    clip[f * (xw + c) + xw..(f + 1) * (xw + c)]
+                        .iter()
+                        .map(|v| (*v > -0.4) as u8 as f32)
+                })
+                .collect(),
+        );
+        let xt = Tensor::from_slice(&xs, (b, t, xw), &Device::Cpu).unwrap();
+        let mt = Tensor::from_slice(&ms, (b, t, c), &Device::Cpu).unwrap();
+        let shared = values_of(&net.forward_frames(&xt, &mt, &frames).unwrap());
+        let one = pool.install(|| values_of(&net.forward_frames(&xt, &mt, &frames).unwrap()));
+        assert!(
+            shared
+                .iter()
+                .zip(&one)
+                .all(|(a, s)| a.to_bits() == s.to_bits()),
+            "shared frames: one thread and several give different bits"
+        );
+        let plain = values_of(&net.forward(&xt, &mt, None).unwrap());
+        let worst = plain
+            .iter()
+            .zip(&shared)
+            .map(|(a, r)| (a - r).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst < 1e-5,
+            "shared frames off the plain output by {worst}"
+        );
     }
 }

@@ -283,29 +283,70 @@ impl Mab {
         }
     }
 
+    /// [`Mab::forward`] for inference on overlapping windows: `frames[b·T + t]` names the
+    /// frame in row `t` of window `b`, and rows naming the same frame must hold the same
+    /// input (an error otherwise). The encoder and the attention's input products then run
+    /// once per frame instead of once per row; the output is `forward`'s to rounding (the
+    /// positions' share of q, k and v is added after the product instead of before). The
+    /// second term costs `T` rows of those products per call, so this pays when windows
+    /// overlap; a row's output does not depend on which other windows share the call.
+    pub fn forward_frames(&self, x: &Tensor, mask: &Tensor, frames: &[usize]) -> Result<Tensor> {
+        let (b, t) = self.check_input(x, mask)?;
+        self.check_frames(b, t, frames)?;
+        if !x.device().is_cpu() {
+            return self.forward_reference(x, mask, None);
+        }
+        let x = x.to_dtype(DType::F32)?.contiguous()?;
+        let mask = mask.to_dtype(DType::F32)?.contiguous()?;
+        let op = NetOp::new(self, b, t, None, false).with_frames(frames.to_vec());
+        let none = Tensor::zeros(1, DType::F32, &Device::Cpu)?;
+        Ok(x.apply_op3_no_bwd(&mask, &none, &op)?)
+    }
+
+    fn check_frames(&self, b: usize, t: usize, frames: &[usize]) -> Result<()> {
+        if frames.len() != b * t {
+            return Err(Error::Shape(format!(
+                "{} frame labels for {b} windows of {t} frames",
+                frames.len()
+            )));
+        }
+        Ok(())
+    }
+
     /// [`Mab::forward`] without dropout, then once with dropout per generator in `rngs`
     /// (Monte Carlo dropout), for inference: the encoder, attention and BiLSTM, which the
     /// dropout comes after, run once, and only the decoder runs again, on every pass's rows
     /// stacked into one product. Pass `i`'s output is `forward(x, mask, Some(&mut rngs[i]))`'s
     /// (each generator advances as that call would advance it) except that rows (window ×
     /// frame, `b·T + t`) that `rows` leaves out keep the output without dropout. Without
-    /// dropout in the config every pass is the plain output.
+    /// dropout in the config every pass is the plain output. `frames`, when given, is as
+    /// [`Mab::forward_frames`]'s.
     pub fn forward_passes(
         &self,
         x: &Tensor,
         mask: &Tensor,
         rngs: &mut [DropoutRng],
         rows: Option<&[bool]>,
+        frames: Option<&[usize]>,
     ) -> Result<Vec<Tensor>> {
         let (b, t) = self.check_input(x, mask)?;
+        if let Some(f) = frames {
+            self.check_frames(b, t, f)?;
+        }
         if !x.device().is_cpu() || self.cfg.dropout <= 0.0 {
-            let mut outs = vec![self.forward(x, mask, None)?];
+            let mut outs = vec![match frames {
+                Some(f) => self.forward_frames(x, mask, f)?,
+                None => self.forward(x, mask, None)?,
+            }];
             for rng in rngs.iter_mut() {
                 outs.push(self.forward(x, mask, Some(rng))?);
             }
             return Ok(outs);
         }
-        let op = NetOp::new(self, b, t, None, false);
+        let mut op = NetOp::new(self, b, t, None, false);
+        if let Some(f) = frames {
+            op = op.with_frames(f.to_vec());
+        }
         let f32s = |t: &Tensor| values(&t.to_dtype(DType::F32)?);
         let (xv, mv) = (f32s(x)?, f32s(mask)?);
         let outs = rayon::scope(|_| op.forward_passes(&xv, &mv, rngs, rows))?;
