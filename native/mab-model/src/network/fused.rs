@@ -284,6 +284,8 @@ struct HostWeights {
     whh_bwd: Option<[Panels; 2]>,
     lstm_bias: [Vec<f32>; 2],
     dec: Vec<(Tensor, Vec<f32>)>,
+    /// The sinusoidal positions `(T, D)` of a forward pass, made once per call.
+    pe: Option<Vec<f32>>,
     /// The positions' share of q, k and v (`pe · W`, `(T, D)` each), when rows that are the
     /// same frame share the per-frame layers ([`NetOp::with_frames`]).
     pe_qkv: Option<[Vec<f32>; 3]>,
@@ -450,20 +452,25 @@ impl Mab {
                 .iter()
                 .map(dense)
                 .collect::<candle_core::Result<_>>()?,
+            pe: None,
             pe_qkv: None,
         })
     }
 
-    /// [`Mab::host_weights`] for an inference pass of `op`, with the positions' share of q,
-    /// k and v when its rows share frames.
-    fn inference_weights(&self, op: &NetOp) -> candle_core::Result<HostWeights> {
+    /// [`Mab::host_weights`] for a forward pass of `op`: with the positions, and their share
+    /// of q, k and v when the rows share frames.
+    fn pass_weights(&self, op: &NetOp) -> candle_core::Result<HostWeights> {
         let mut hw = self.host_weights(false)?;
         let (t, dim) = (op.time, self.cfg.model_dim());
-        if op.frames.is_some() && self.cfg.position == PositionEncoding::Sinusoidal {
-            let pe = cpu_tensor(sinusoidal_values(t, dim, self.cfg.position_scale), (t, dim))?;
-            let part = |w: &Tensor| values(&pe.matmul(&w.t()?)?);
-            let [wq, wk, wv] = &hw.qkv_parts;
-            hw.pe_qkv = Some([part(wq)?, part(wk)?, part(wv)?]);
+        if self.cfg.position == PositionEncoding::Sinusoidal {
+            let pe = sinusoidal_values(t, dim, self.cfg.position_scale);
+            if op.frames.is_some() && !op.record {
+                let pe = cpu_tensor(pe.clone(), (t, dim))?;
+                let part = |w: &Tensor| values(&pe.matmul(&w.t()?)?);
+                let [wq, wk, wv] = &hw.qkv_parts;
+                hw.pe_qkv = Some([part(wq)?, part(wk)?, part(wv)?]);
+            }
+            hw.pe = Some(pe);
         }
         Ok(hw)
     }
@@ -564,7 +571,7 @@ impl NetOp {
 
     /// The output, and in training each group's tape.
     fn forward(&self, x: &[f32], m: &[f32]) -> candle_core::Result<(Vec<f32>, Vec<NetTape>)> {
-        let hw = self.net.inference_weights(self)?;
+        let hw = self.net.pass_weights(self)?;
         let (xw, c) = (self.net.cfg.position_input(), self.net.cfg.channels());
         let parts = self.per_group(|op, _, g| {
             op.forward_with(&hw, &x[self.rows(g, xw)], &m[self.rows(g, c)])
@@ -629,7 +636,7 @@ impl NetOp {
         rows: Option<&[bool]>,
     ) -> candle_core::Result<Vec<Vec<f32>>> {
         let cfg = &self.net.cfg;
-        let hw = self.net.inference_weights(self)?;
+        let hw = self.net.pass_weights(self)?;
         let (xw, c) = (cfg.position_input(), cfg.channels());
         let hl = self
             .per_group(|op, _, g| Ok(op.trunk(&hw, &x[self.rows(g, xw)], &m[self.rows(g, c)])?.hl))?
@@ -767,10 +774,7 @@ impl NetOp {
         }
         let inp = cpu_tensor(inp, (enc_rows, iw))?;
         let dim = cfg.model_dim();
-        let pe = match cfg.position {
-            PositionEncoding::Sinusoidal => Some(sinusoidal_values(t, dim, cfg.position_scale)),
-            PositionEncoding::None => None,
-        };
+        let pe = hw.pe.as_deref();
         // Without a tape the positions go into the last encoder layer's pass; the tape keeps
         // that layer's activations without them (its gradient is read off them).
         let fuse_pe =
