@@ -114,18 +114,20 @@ impl Adam {
                 .zip(v.par_chunks_mut(16384))
                 .zip(g.par_chunks(16384))
                 .map(|(((th, m), v), g)| {
-                    let mut s = [0f64; 3];
-                    for i in 0..th.len() {
-                        m[i] = m[i] * b1 + g[i] * c1;
-                        v[i] = v[i] * b2 + g[i] * g[i] * c2;
-                        let adjusted = (m[i] * scale_m) / ((v[i] * scale_v).sqrt() + eps);
-                        let du = adjusted * lr;
-                        th[i] -= du;
-                        s[0] += (g[i] as f64) * (g[i] as f64);
-                        s[1] += (du as f64) * (du as f64);
-                        s[2] += (th[i] as f64) * (th[i] as f64);
-                    }
-                    s
+                    let k = AdamConsts {
+                        b1,
+                        b2,
+                        c1,
+                        c2,
+                        scale_m,
+                        scale_v,
+                        lr,
+                        eps,
+                    };
+                    wide(
+                        #[inline(always)]
+                        || adam_chunk(k, th, m, v, g),
+                    )
                 })
                 .collect();
             let total = sums
@@ -142,4 +144,52 @@ impl Adam {
         marks.mark("Adam update", 0.0);
         Ok(())
     }
+}
+
+/// The update's constants, in f32.
+#[derive(Clone, Copy)]
+struct AdamConsts {
+    b1: f32,
+    b2: f32,
+    c1: f32,
+    c2: f32,
+    scale_m: f32,
+    scale_v: f32,
+    lr: f32,
+    eps: f32,
+}
+
+/// Lanes of the norms' partial sums: eight f64 sums per norm side by side, so the loop
+/// vectorises instead of waiting on one chain of additions per norm.
+const LANES: usize = 8;
+
+/// Adam on one chunk of a variable (`th` the weights, `m` and `v` the moments, `g` the
+/// gradient), returning the sums of squares of the gradient, the update and the new weights.
+#[inline(always)]
+fn adam_chunk(k: AdamConsts, th: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) -> [f64; 3] {
+    let mut acc = [[0f64; LANES]; 3];
+    let one = |i: usize, th: &mut [f32], m: &mut [f32], v: &mut [f32]| -> [f64; 3] {
+        m[i] = m[i] * k.b1 + g[i] * k.c1;
+        v[i] = v[i] * k.b2 + g[i] * g[i] * k.c2;
+        let adjusted = (m[i] * k.scale_m) / ((v[i] * k.scale_v).sqrt() + k.eps);
+        let du = adjusted * k.lr;
+        th[i] -= du;
+        [g[i] as f64, du as f64, th[i] as f64]
+    };
+    let whole = th.len() / LANES * LANES;
+    for base in (0..whole).step_by(LANES) {
+        for lane in 0..LANES {
+            let vals = one(base + lane, th, m, v);
+            for (a, x) in acc.iter_mut().zip(vals) {
+                a[lane] += x * x;
+            }
+        }
+    }
+    for i in whole..th.len() {
+        let vals = one(i, th, m, v);
+        for (a, x) in acc.iter_mut().zip(vals) {
+            a[0] += x * x;
+        }
+    }
+    acc.map(|a| a.iter().sum())
 }
