@@ -38,7 +38,24 @@ impl Panels {
     /// `(n, 1)` for `w` in row-major order, `(1, k)` for the transpose of a row-major `n × k`
     /// matrix (read a panel at a time, 16 of its rows side by side, so no transposed copy is
     /// needed first).
-    pub(crate) fn pack(w: &[f32], k: usize, n: usize, (rs, cs): (usize, usize)) -> Panels {
+    pub(crate) fn pack(w: &[f32], k: usize, n: usize, strides: (usize, usize)) -> Panels {
+        let mut p = Panels::empty();
+        p.repack(w, k, n, strides);
+        p
+    }
+
+    /// A matrix of nothing, to [`Panels::repack`] into.
+    pub(crate) fn empty() -> Panels {
+        Panels {
+            k: 0,
+            n: 0,
+            data: Vec::new(),
+        }
+    }
+
+    /// [`Panels::pack`] into this buffer, which grows only when the matrix does: the attention
+    /// core packs several small matrices per head, and an allocation each would add up.
+    pub(crate) fn repack(&mut self, w: &[f32], k: usize, n: usize, (rs, cs): (usize, usize)) {
         assert_eq!(
             w.len(),
             k * n,
@@ -46,17 +63,42 @@ impl Panels {
             w.len()
         );
         let panels = n.div_ceil(PANEL);
-        let mut data = vec![0f32; panels * k * PANEL];
-        for (p, panel) in data.chunks_exact_mut(k * PANEL).enumerate() {
+        // Every value below is written, padding included, so old contents need no clearing.
+        self.data.resize(panels * k * PANEL, 0.0);
+        self.k = k;
+        self.n = n;
+        for (p, panel) in self.data.chunks_exact_mut(k * PANEL).enumerate() {
             let c0 = p * PANEL;
             let width = PANEL.min(n - c0);
-            for (row, dst) in panel.chunks_exact_mut(PANEL).enumerate() {
-                for (c, d) in dst[..width].iter_mut().enumerate() {
-                    *d = w[row * rs + (c0 + c) * cs];
+            if rs == 1 && width == PANEL {
+                // A transpose: each of the panel's columns is a run of `w`, read side by side.
+                let cols: [&[f32]; PANEL] = std::array::from_fn(|c| &w[(c0 + c) * cs..][..k]);
+                for (row, dst) in (0..k).zip(panel.chunks_exact_mut(PANEL)) {
+                    for (d, col) in dst.iter_mut().zip(&cols) {
+                        *d = col[row];
+                    }
                 }
+                continue;
+            }
+            for (row, dst) in panel.chunks_exact_mut(PANEL).enumerate() {
+                let (dst, pad) = dst.split_at_mut(width);
+                if cs == 1 {
+                    // Row-major: a panel row is a plain copy (of a constant length when the
+                    // panel is full, so moves inline rather than a call to memmove).
+                    let src = &w[row * rs + c0..];
+                    if let Ok(full) = <&mut [f32; PANEL]>::try_from(&mut *dst) {
+                        full.copy_from_slice(&src[..PANEL]);
+                    } else {
+                        dst.copy_from_slice(&src[..width]);
+                    }
+                } else {
+                    for (c, d) in dst.iter_mut().enumerate() {
+                        *d = w[row * rs + (c0 + c) * cs];
+                    }
+                }
+                pad.fill(0.0);
             }
         }
-        Panels { k, n, data }
     }
 
     /// `out = x · W` for `rows` rows of `x` (`rows × k`, row-major) into `out` (`rows × n`).
@@ -151,11 +193,22 @@ fn block<S: Simd, const NV: usize, const R: usize>(
         }
     }
     let width = PANEL.min(n - col);
-    for (r, acc) in acc.iter().enumerate() {
+    // The sums leave by value, vector by vector: copying them out as a slice of `acc` kept
+    // `acc` in memory, and the loop above then stored every sum back to the stack each step
+    // (a third of the speed).
+    for (r, acc) in acc.into_iter().enumerate() {
         let mut sums = [0f32; PANEL];
         let (dst, _) = S::as_mut_simd_f32s(&mut sums);
-        dst.copy_from_slice(acc);
-        out[r * n + col..r * n + col + width].copy_from_slice(&sums[..width]);
+        for (d, a) in dst.iter_mut().zip(acc) {
+            *d = a;
+        }
+        let dst = &mut out[r * n + col..r * n + col + width];
+        // A constant length for a full panel: inline moves, not a call to memmove.
+        if let Ok(full) = <&mut [f32; PANEL]>::try_from(&mut *dst) {
+            *full = sums;
+        } else {
+            dst.copy_from_slice(&sums[..width]);
+        }
     }
 }
 
@@ -223,6 +276,21 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// Packing into a buffer that held a larger matrix gives what a fresh pack gives (the
+    /// padding columns zeroed again).
+    #[test]
+    fn repacking_reuses_the_buffer() {
+        let mut p = Panels::pack(&values(40 * 50, 3), 40, 50, (50, 1));
+        for (k, n) in [(7, 5), (3, 17), (40, 50)] {
+            let w = values(k * n, 11 + k as u64);
+            for strides in [(n, 1), (1, k)] {
+                p.repack(&w, k, n, strides);
+                let fresh = Panels::pack(&w, k, n, strides);
+                assert_eq!((p.k, p.n, &p.data), (fresh.k, fresh.n, &fresh.data));
             }
         }
     }

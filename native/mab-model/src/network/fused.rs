@@ -5,11 +5,14 @@
 // network as plain ops is several dozen nodes over (B·T, 512) tensors; most of a training step
 // went there and to page faults. So `Mab::forward` runs the network as a single custom op whose
 // forward and backward are written out here: matmuls go through candle (the AVX-512 gemm),
-// everything between them (bias, activation, positions, head split, softmax, residual, LSTM
-// gates, dropout, copy-through) is one fused pass over the rows. `Mab::forward_reference`
-// is the same function in candle ops; tests hold the two together.
+// except the attention core's small per-head products, which run on our packed kernel with
+// their softmax ([`super::attention_core`]); everything between them (bias, activation,
+// positions, head split, residual, LSTM gates, dropout, copy-through) is one fused pass over
+// the rows. `Mab::forward_reference` is the same function in candle ops; tests hold the two
+// together.
 // ---------------------------------------------------------------------------------------------
 
+use super::attention_core::{core_backward, core_forward};
 use super::*;
 use std::ops::Range;
 
@@ -131,59 +134,39 @@ fn bias_act_row(
     }
 }
 
-/// A batched product `a (N, m, k) × b (N, k, n)` with the batch split over the rayon
-/// threads: candle runs the batch of a product one matrix after another, and the attention's
-/// matrices (64 × 128 × 64 per window and head) are too small for one product to spread over
-/// threads by itself. Each matrix is computed exactly as in `a.matmul(b)`.
-fn par_bmm(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    let n = a.dim(0)?;
-    let parts = rayon::current_num_threads().min(n);
-    if parts <= 1 {
-        return a.matmul(b);
-    }
-    let chunk = n.div_ceil(parts);
-    let outs: Vec<Tensor> = (0..n.div_ceil(chunk))
-        .into_par_iter()
-        .map(|i| {
-            let (start, len) = (i * chunk, chunk.min(n - i * chunk));
-            a.narrow(0, start, len)?.matmul(&b.narrow(0, start, len)?)
-        })
-        .collect::<candle_core::Result<_>>()?;
-    Tensor::cat(&outs, 0)
-}
-
-/// Softmax over rows of `width`, in place (the attention scores).
-struct SoftmaxRows {
-    width: usize,
-}
-
-impl InplaceOp1 for SoftmaxRows {
-    fn name(&self) -> &'static str {
-        "mab-softmax"
-    }
-
-    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
-        let p = values_mut(storage, layout)?;
-        p.par_chunks_mut(self.width)
-            .with_min_len(64)
-            .for_each(|row| {
-                wide(
-                    #[inline(always)]
-                    || softmax_row(row),
-                )
-            });
-        Ok(())
-    }
-}
-
-/// One row of [`SoftmaxRows`], in place.
+/// Softmax over one row of attention scores, in place.
 #[inline(always)]
-fn softmax_row(row: &mut [f32]) {
-    let mx = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-    let mut sum = 0.0;
+pub(super) fn softmax_row(row: &mut [f32]) {
+    // The maximum and the sum run as eight interleaved partial results, and the exponentials
+    // in a loop of their own: a single running value is a chain kept in order, which held
+    // the whole row (exponentials included) to one lane.
+    const LANES: usize = 8;
+    let mut part = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (m, x) in part.iter_mut().zip(c) {
+            *m = m.max(*x);
+        }
+    }
+    // Plain loops to finish, not iterator folds: those are calls that run outside the wide
+    // mode.
+    let mut mx = f32::NEG_INFINITY;
+    for x in part.iter().chain(chunks.remainder()) {
+        mx = mx.max(*x);
+    }
     for e in row.iter_mut() {
         *e = fast_exp(*e - mx);
-        sum += *e;
+    }
+    let mut part = [0f32; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (s, x) in part.iter_mut().zip(c) {
+            *s += x;
+        }
+    }
+    let mut sum = 0.0;
+    for x in part.iter().chain(chunks.remainder()) {
+        sum += x;
     }
     let inv = 1.0 / sum;
     for e in row.iter_mut() {
@@ -406,10 +389,11 @@ struct TrunkKept {
     inp: Tensor,
     enc: Vec<Tensor>,
     a0: Tensor,
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    p: Tensor,
+    /// q (scaled), k, v `(B·heads, T, d)` and the softmax `(B·heads, T, T)`, row-major.
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    p: Vec<f32>,
     om: Tensor,
     a1: Tensor,
 }
@@ -734,9 +718,9 @@ impl NetOp {
         let scale = 1.0 / (hd as f32).sqrt();
         let window = t * dim;
         // (N, D) rows `b·T + t` -> (B·heads, T, d), plus bias, times `sc`; a window at a time.
-        let split = |w: &Tensor, bias: &[f32], sc: f32| -> candle_core::Result<Tensor> {
+        let split = |w: &Tensor, bias: &[f32], sc: f32| -> candle_core::Result<Vec<f32>> {
             let proj = a0.matmul(&w.t()?)?;
-            let v = read(&proj, |s| {
+            read(&proj, |s| {
                 let mut o = vec![0f32; n * dim];
                 o.par_chunks_mut(window)
                     .zip(s.par_chunks(window))
@@ -754,8 +738,7 @@ impl NetOp {
                         }
                     });
                 o
-            })?;
-            cpu_tensor(v, (b * nh, t, hd))
+            })
         };
         let [wq, wk, wv] = &hw.qkv_parts;
         let q = split(wq, &hw.qkv_b[..dim], scale)?;
@@ -763,25 +746,20 @@ impl NetOp {
         let v = split(wv, &hw.qkv_b[2 * dim..3 * dim], 1.0)?;
         let square = 2.0 * nf * (dim * dim) as f64;
         marks.mark("fwd attention q, k, v", 3.0 * square);
-        let p = par_bmm(&q, &k.t()?)?;
-        p.inplace_op1(&SoftmaxRows { width: t })?;
-        let o = par_bmm(&p, &v)?;
+        let (p, o) = core_forward(&q, &k, &v, b * nh, t, hd);
         let core = 2.0 * 2.0 * nf * (t * dim) as f64;
         marks.mark("fwd attention scores, softmax, values", core);
-        let om = read(&o, |o| {
-            let mut om = vec![0f32; n * dim];
-            om.par_chunks_mut(window)
-                .zip(o.par_chunks(window))
-                .for_each(|(om, o)| {
-                    for (ti, row) in om.chunks_exact_mut(dim).enumerate() {
-                        for hh in 0..nh {
-                            let src = (hh * t + ti) * hd;
-                            row[hh * hd..(hh + 1) * hd].copy_from_slice(&o[src..src + hd]);
-                        }
+        let mut om = vec![0f32; n * dim];
+        om.par_chunks_mut(window)
+            .zip(o.par_chunks(window))
+            .for_each(|(om, o)| {
+                for (ti, row) in om.chunks_exact_mut(dim).enumerate() {
+                    for hh in 0..nh {
+                        let src = (hh * t + ti) * hd;
+                        row[hh * hd..(hh + 1) * hd].copy_from_slice(&o[src..src + hd]);
                     }
-                });
-            om
-        })?;
+                }
+            });
         drop(o);
         let om = cpu_tensor(om, (n, dim))?;
         let a1 = read(&a0, |a0v| -> candle_core::Result<Tensor> {
@@ -951,54 +929,29 @@ impl NetOp {
                 });
             o
         })?;
-        let d_o = cpu_tensor(d_o, (b * nh, t, hd))?;
-        let dp = par_bmm(&d_o, &tape.trunk.v.t()?)?;
-        let dv = par_bmm(&tape.trunk.p.t()?, &d_o)?;
-        let ds = read(&dp, |dp| {
-            read(&tape.trunk.p, |p| {
-                let mut ds = vec![0f32; dp.len()];
-                ds.par_chunks_mut(t)
-                    .zip(dp.par_chunks(t).zip(p.par_chunks(t)))
-                    .with_min_len(64)
-                    .for_each(|(o, (g, y))| {
-                        let dot: f32 = g.iter().zip(y).map(|(a, b)| a * b).sum();
-                        for i in 0..o.len() {
-                            o[i] = y[i] * (g[i] - dot);
-                        }
-                    });
-                ds
-            })
-        })??;
-        let ds = cpu_tensor(ds, (b * nh, t, t))?;
-        let dq = par_bmm(&ds, &tape.trunk.k)?;
-        let dk = par_bmm(&ds.t()?, &tape.trunk.q)?;
+        let kept = &tape.trunk;
+        let (dq, dk, dv) = core_backward(&d_o, &kept.p, &kept.q, &kept.k, &kept.v, b * nh, t, hd);
         marks.mark(
             "bwd attention scores, softmax, values",
             4.0 * 2.0 * nf * (t * dim) as f64,
         );
-        let dqkv = read(&dq, |dq| {
-            read(&dk, |dk| {
-                read(&dv, |dv| {
-                    let mut out = vec![0f32; n * 3 * dim];
-                    out.par_chunks_mut(3 * dim)
-                        .enumerate()
-                        .with_min_len(t)
-                        .for_each(|(r, row)| {
-                            let (bi, ti) = (r / t, r % t);
-                            for hh in 0..nh {
-                                let src = ((bi * nh + hh) * t + ti) * hd;
-                                for e in 0..hd {
-                                    let j = hh * hd + e;
-                                    row[j] = dq[src + e] * scale;
-                                    row[dim + j] = dk[src + e];
-                                    row[2 * dim + j] = dv[src + e];
-                                }
-                            }
-                        });
-                    out
-                })
-            })
-        })???;
+        let mut dqkv = vec![0f32; n * 3 * dim];
+        dqkv.par_chunks_mut(3 * dim)
+            .enumerate()
+            .with_min_len(t)
+            .for_each(|(r, row)| {
+                let (bi, ti) = (r / t, r % t);
+                for hh in 0..nh {
+                    let src = ((bi * nh + hh) * t + ti) * hd;
+                    for e in 0..hd {
+                        let j = hh * hd + e;
+                        row[j] = dq[src + e] * scale;
+                        row[dim + j] = dk[src + e];
+                        row[2 * dim + j] = dv[src + e];
+                    }
+                }
+            });
+        drop((dq, dk, dv));
         let dqkv = cpu_tensor(dqkv, (n, 3 * dim))?;
         let dbqkv = col_sum(&dqkv, 3 * dim)?;
         let dwqkv = values(&dqkv.t()?.matmul(&tape.trunk.a0)?)?;

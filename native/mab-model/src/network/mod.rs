@@ -52,6 +52,7 @@ use crate::profile::Marks;
 pub use crate::dense::Dense;
 
 mod adam;
+mod attention_core;
 mod fused;
 mod init;
 
