@@ -85,7 +85,7 @@ fn fill(net: &Mab, x: &[f32], m: &[f32], c: usize, window: usize, hop: usize) ->
         let mt = tensor(bm, &[n, window, c]);
         // As the fill does: the frames the windows share go through the per-frame layers once.
         let frames: Vec<usize> = batch.iter().flat_map(|&s| s..s + window).collect();
-        let y = if hop == window || std::env::var_os("MAB_AB_PLAIN").is_some() {
+        let y = if hop == window {
             net.forward(&xt, &mt, None)
         } else {
             net.forward_frames(&xt, &mt, &frames)
