@@ -15,8 +15,9 @@
 //!   function that takes it `const`); the trainer is the one handle that is used by one thread
 //!   at a time.
 //!
-//! This is the only crate of the workspace with `unsafe`: each block is a pointer the caller
-//! handed over, checked for NULL, alignment and length before it is turned into a slice.
+//! Besides mab-alloc's one call setting an allocator option, this is the only crate of the
+//! workspace with `unsafe`: each block is a pointer the caller handed over, checked for NULL,
+//! alignment and length before it is turned into a slice.
 #![allow(non_camel_case_types)]
 #![allow(clippy::missing_safety_doc)]
 

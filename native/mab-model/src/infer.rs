@@ -13,7 +13,8 @@
 //!    the network in batches of at most `max_batch` windows, so the working memory is that of
 //!    one batch whatever the clip's length: beyond the output itself, the clip costs only its
 //!    per-frame transform and one weight per frame. A window with nothing missing is not run:
-//!    none of its output would be used.
+//!    none of its output would be used. When windows overlap, the frames they share go
+//!    through the network's per-frame layers once ([`Mab::forward_frames`]).
 //! 5. Each window's output is mapped back to world positions and accumulated with a raised-
 //!    cosine cross-fade over the overlaps (weights normalised per frame, so a frame covered by
 //!    one window takes that window's value).

@@ -43,11 +43,25 @@ pub(super) fn values(t: &Tensor) -> candle_core::Result<Vec<f32>> {
 }
 
 /// Something added row-wise after the activation: row `r` of the output gets row
-/// `r % rows` of `data`.
+/// `r % rows` of `data` (or row `map[r]` with a map), and row `r % rows` of `then` when given.
 #[derive(Clone, Copy)]
 struct RowAdd<'a> {
     data: &'a [f32],
     rows: usize,
+    map: Option<&'a [usize]>,
+    then: Option<&'a [f32]>,
+}
+
+impl<'a> RowAdd<'a> {
+    /// Row `r % rows` of `data`.
+    fn cyclic(data: &'a [f32], rows: usize) -> RowAdd<'a> {
+        RowAdd {
+            data,
+            rows,
+            map: None,
+            then: None,
+        }
+    }
 }
 
 /// `act(pre + bias) (+ add)` over rows of width `bias.len()`, written over `pre` (a fresh
@@ -127,9 +141,15 @@ fn bias_act_row(
     }
     activate_in_place(o, act);
     if let Some(a) = add {
-        let src = &a.data[(r % a.rows) * w..(r % a.rows + 1) * w];
-        for (o, s) in o.iter_mut().zip(src) {
+        let at = a.map.map_or(r % a.rows, |m| m[r]);
+        for (o, s) in o.iter_mut().zip(&a.data[at * w..(at + 1) * w]) {
             *o += s;
+        }
+        if let Some(then) = a.then {
+            let at = r % a.rows;
+            for (o, s) in o.iter_mut().zip(&then[at * w..(at + 1) * w]) {
+                *o += s;
+            }
         }
     }
 }
@@ -771,7 +791,7 @@ impl NetOp {
         let ne = hw.enc.len();
         for (i, (w, bias)) in hw.enc.iter().enumerate() {
             let add = match &pe {
-                Some(pe) if fuse_pe && i + 1 == ne => Some(RowAdd { data: pe, rows: t }),
+                Some(pe) if fuse_pe && i + 1 == ne => Some(RowAdd::cyclic(pe, t)),
                 _ => None,
             };
             h = bias_act(h.matmul(&w.t()?)?, bias, Some(act), add)?;
@@ -779,27 +799,12 @@ impl NetOp {
                 enc.push(h.clone());
             }
         }
+        // With shared frames the attention's input is not made (its products run over the
+        // frames, and its residual reads each row's frame and slot).
         let a0 = match (&pe, &shared) {
-            (_, Some(sh)) => {
-                // Each row: its frame's encoder output plus its slot's position.
-                let v = read(&h, |hv| {
-                    let mut out = vec![0f32; n * dim];
-                    out.par_chunks_mut(dim).enumerate().for_each(|(r, o)| {
-                        let u = sh.of_row[r];
-                        o.copy_from_slice(&hv[u * dim..(u + 1) * dim]);
-                        if let Some(pe) = &pe {
-                            let ti = r % t;
-                            for (o, p) in o.iter_mut().zip(&pe[ti * dim..(ti + 1) * dim]) {
-                                *o += p;
-                            }
-                        }
-                    });
-                    out
-                })?;
-                cpu_tensor(v, (n, dim))?
-            }
+            (_, Some(_)) => h.clone(),
             (Some(pe), None) if !fuse_pe => {
-                let rows = RowAdd { data: pe, rows: t };
+                let rows = RowAdd::cyclic(pe, t);
                 let v = read(&h, |hv| {
                     let mut out = hv.to_vec();
                     out.par_chunks_mut(dim).enumerate().for_each(|(r, o)| {
@@ -891,12 +896,17 @@ impl NetOp {
         drop(o);
         let om = cpu_tensor(om, (n, dim))?;
         let a1 = read(&a0, |a0v| -> candle_core::Result<Tensor> {
-            bias_act(
-                om.matmul(&hw.out_w.t()?)?,
-                &hw.out_b,
-                None,
-                Some(RowAdd { data: a0v, rows: n }),
-            )
+            let residual = match &shared {
+                // The frame's encoder output, then the slot's position.
+                Some(sh) => RowAdd {
+                    data: a0v,
+                    rows: t,
+                    map: Some(&sh.of_row),
+                    then: pe,
+                },
+                None => RowAdd::cyclic(a0v, n),
+            };
+            bias_act(om.matmul(&hw.out_w.t()?)?, &hw.out_b, None, Some(residual))
         })??;
         marks.mark("fwd attention output", square);
 
