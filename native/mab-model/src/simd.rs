@@ -104,19 +104,28 @@ impl Panels {
     /// `out = x · W` for `rows` rows of `x` (`rows × k`, row-major) into `out` (`rows × n`).
     /// Each sum runs over `k` in order with fused multiply-adds where the CPU has them.
     pub(crate) fn product(&self, x: &[f32], rows: usize, out: &mut [f32]) {
-        self.run(x, rows, out, false);
+        self.run(x, rows, (out, self.n), false);
+    }
+
+    /// [`Panels::product`] into rows `stride` apart (`stride ≥ n`): a block of columns of a
+    /// wider matrix (one head's part of the attention's rows).
+    pub(crate) fn product_strided(&self, x: &[f32], rows: usize, out: &mut [f32], stride: usize) {
+        self.run(x, rows, (out, stride), false);
     }
 
     /// `out += x · W`, as [`Panels::product`] with each sum starting from `out`'s value (the
     /// LSTM's gates: input projection and bias written first, no second pass to add them).
     pub(crate) fn product_add(&self, x: &[f32], rows: usize, out: &mut [f32]) {
-        self.run(x, rows, out, true);
+        self.run(x, rows, (out, self.n), true);
     }
 
-    fn run(&self, x: &[f32], rows: usize, out: &mut [f32], add: bool) {
+    fn run(&self, x: &[f32], rows: usize, (out, stride): (&mut [f32], usize), add: bool) {
         assert!(
-            x.len() >= rows * self.k && out.len() >= rows * self.n,
-            "Panels::product: {} inputs, {} outputs for {rows} rows of {} x {}",
+            stride >= self.n
+                && x.len() >= rows * self.k
+                && (rows == 0 || out.len() >= (rows - 1) * stride + self.n),
+            "Panels::product: {} inputs, {} outputs (rows {stride} apart) for {rows} rows of \
+             {} x {}",
             x.len(),
             out.len(),
             self.k,
@@ -127,6 +136,7 @@ impl Panels {
             x,
             rows,
             out,
+            stride,
             add,
         });
     }
@@ -137,6 +147,8 @@ struct Product<'a> {
     x: &'a [f32],
     rows: usize,
     out: &'a mut [f32],
+    /// Values from one output row to the next.
+    stride: usize,
     /// Start each sum from `out` instead of zero.
     add: bool,
 }
@@ -168,6 +180,7 @@ fn blocks<S: Simd, const NV: usize>(simd: S, job: Product<'_>) {
         x,
         rows,
         out,
+        stride,
         add,
     } = job;
     let (k, n) = (p.k, p.n);
@@ -181,8 +194,14 @@ fn blocks<S: Simd, const NV: usize>(simd: S, job: Product<'_>) {
         for b in 0..count {
             let len = base + usize::from(b < extra);
             let x = &x[r0 * k..rows * k];
-            let out = &mut out[r0 * n..];
-            let at = Block { k, n, col, add };
+            let out = &mut out[r0 * stride..];
+            let at = Block {
+                k,
+                n,
+                stride,
+                col,
+                add,
+            };
             match len {
                 1 => block::<S, NV, 1>(simd, w, x, out, at),
                 2 => block::<S, NV, 2>(simd, w, x, out, at),
@@ -202,6 +221,8 @@ fn blocks<S: Simd, const NV: usize>(simd: S, job: Product<'_>) {
 struct Block {
     k: usize,
     n: usize,
+    /// Values from one output row to the next.
+    stride: usize,
     col: usize,
     add: bool,
 }
@@ -214,7 +235,13 @@ fn block<S: Simd, const NV: usize, const R: usize>(
     w: &[S::f32s],
     x: &[f32],
     out: &mut [f32],
-    Block { k, n, col, add }: Block,
+    Block {
+        k,
+        n,
+        stride,
+        col,
+        add,
+    }: Block,
 ) {
     let xs: [&[f32]; R] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
     let width = PANEL.min(n - col);
@@ -223,7 +250,7 @@ fn block<S: Simd, const NV: usize, const R: usize>(
         // Into the sums by value (as they leave below), so they stay in registers.
         for (r, acc) in acc.iter_mut().enumerate() {
             let mut start = [0f32; PANEL];
-            start[..width].copy_from_slice(&out[r * n + col..r * n + col + width]);
+            start[..width].copy_from_slice(&out[r * stride + col..r * stride + col + width]);
             let (src, _) = S::as_simd_f32s(&start);
             for (a, s) in acc.iter_mut().zip(src) {
                 *a = *s;
@@ -248,7 +275,7 @@ fn block<S: Simd, const NV: usize, const R: usize>(
         for (d, a) in dst.iter_mut().zip(acc) {
             *d = a;
         }
-        let dst = &mut out[r * n + col..r * n + col + width];
+        let dst = &mut out[r * stride + col..r * stride + col + width];
         // A constant length for a full panel: inline moves, not a call to memmove.
         if let Ok(full) = <&mut [f32; PANEL]>::try_from(&mut *dst) {
             *full = sums;
@@ -266,11 +293,12 @@ fn plain(job: Product<'_>) {
         x,
         rows,
         out,
+        stride,
         add,
     } = job;
     let (k, n) = (p.k, p.n);
     for r in 0..rows {
-        let o = &mut out[r * n..(r + 1) * n];
+        let o = &mut out[r * stride..r * stride + n];
         if !add {
             o.fill(0.0);
         }
@@ -321,6 +349,20 @@ mod tests {
                 panels.product(&x, rows, &mut out);
                 let mut added = start.clone();
                 panels.product_add(&x, rows, &mut added);
+                // Into every other block of `n` columns of rows `2n + 3` apart.
+                let stride = 2 * n + 3;
+                let mut wide_out = vec![f32::NAN; rows * stride];
+                panels.product_strided(&x, rows, &mut wide_out[n..], stride);
+                for r in 0..rows {
+                    assert_eq!(
+                        wide_out[r * stride + n..r * stride + 2 * n],
+                        out[r * n..(r + 1) * n],
+                        "strided rows {rows}"
+                    );
+                    assert!(wide_out[r * stride..r * stride + n]
+                        .iter()
+                        .all(|v| v.is_nan()));
+                }
                 for r in 0..rows {
                     for j in 0..n {
                         let want: f64 = (0..k)
@@ -374,6 +416,7 @@ mod tests {
             x: &x,
             rows,
             out: &mut scalar,
+            stride: n,
             add: false,
         });
         for (a, b) in vector.iter().zip(&scalar) {
@@ -387,6 +430,7 @@ mod tests {
             x: &x,
             rows,
             out: &mut scalar,
+            stride: n,
             add: true,
         });
         for (a, b) in vector.iter().zip(&scalar) {

@@ -22,6 +22,7 @@ fn heads_per_task(t: usize, hd: usize) -> usize {
 
 /// `(p, o)` for `bh` heads of `q`, `k`, `v` (`(bh, t, hd)` each, `q` already scaled):
 /// `p = softmax_rows(q · kᵀ)` `(bh, t, t)` and `o = p · v` `(bh, t, hd)`.
+#[cfg(test)]
 pub(super) fn core_forward(
     q: &[f32],
     k: &[f32],
@@ -30,6 +31,23 @@ pub(super) fn core_forward(
     t: usize,
     hd: usize,
 ) -> (Vec<f32>, Vec<f32>) {
+    // One head per window: the rows layout is the heads' layout.
+    core_forward_rows(q, k, v, (bh, 1), t, hd)
+}
+
+/// [`core_forward`] for `windows × heads` heads (window-major), with `o` written in the rows
+/// layout the attention's output product reads: `(windows · t, heads · hd)`, row `w·t + i`
+/// holding every head's values of frame `i` of window `w` side by side (no separate pass to
+/// gather the heads).
+pub(super) fn core_forward_rows(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    (windows, heads): (usize, usize),
+    t: usize,
+    hd: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let bh = windows * heads;
     let (tt, th) = (t * t, t * hd);
     assert!(
         q.len() == bh * th && k.len() == bh * th && v.len() == bh * th,
@@ -43,29 +61,32 @@ pub(super) fn core_forward(
     if bh == 0 || t == 0 || hd == 0 {
         return (p, o);
     }
-    p.par_chunks_mut(tt)
-        .zip(o.par_chunks_mut(th))
+    let dim = heads * hd;
+    p.par_chunks_mut(heads * tt)
+        .zip(o.par_chunks_mut(heads * th))
         .enumerate()
-        .with_min_len(heads_per_task(t, hd))
+        .with_min_len(heads_per_task(t, hd).div_ceil(heads))
         .for_each_init(
             || (Panels::empty(), Panels::empty()),
-            |(kt, vp), (h, (p, o))| {
-                let head = h * th..(h + 1) * th;
-                // kᵀ (hd × t) packed straight from k's rows.
-                kt.repack(&k[head.clone()], hd, t, (1, hd));
-                kt.product(&q[head.clone()], t, p);
-                wide(
-                    #[inline(always)]
-                    || {
-                        // A `for` loop: `for_each` is a fold call that would run outside
-                        // the wide mode.
-                        for row in p.chunks_exact_mut(t) {
-                            softmax_row(row);
-                        }
-                    },
-                );
-                vp.repack(&v[head], t, hd, (hd, 1));
-                vp.product(p, t, o);
+            |(kt, vp), (w, (p, o))| {
+                for (hh, p) in p.chunks_exact_mut(tt).enumerate() {
+                    let head = (w * heads + hh) * th..(w * heads + hh + 1) * th;
+                    // kᵀ (hd × t) packed straight from k's rows.
+                    kt.repack(&k[head.clone()], hd, t, (1, hd));
+                    kt.product(&q[head.clone()], t, p);
+                    wide(
+                        #[inline(always)]
+                        || {
+                            // A `for` loop: `for_each` is a fold call that would run outside
+                            // the wide mode.
+                            for row in p.chunks_exact_mut(t) {
+                                softmax_row(row);
+                            }
+                        },
+                    );
+                    vp.repack(&v[head], t, hd, (hd, 1));
+                    vp.product_strided(p, t, &mut o[hh * hd..], dim);
+                }
             },
         );
     (p, o)
@@ -363,6 +384,29 @@ mod tests {
         (5, 7, 5),
         (2, 19, 33),
     ];
+
+    /// Several heads per window: `p` as one head at a time gives it, `o` the same values with
+    /// each window's heads side by side in its rows.
+    #[test]
+    fn rows_layout_is_the_heads_side_by_side() {
+        for (windows, heads, t, hd) in [(3, 4, 64, 128), (2, 3, 7, 5)] {
+            let bh = windows * heads;
+            let [q, k, v, _] = inputs(bh, t, hd);
+            let (p1, o1) = core_forward(&q, &k, &v, bh, t, hd);
+            let (p, o) = core_forward_rows(&q, &k, &v, (windows, heads), t, hd);
+            assert_eq!(p, p1);
+            let dim = heads * hd;
+            for w in 0..windows {
+                for hh in 0..heads {
+                    for i in 0..t {
+                        let row = (w * t + i) * dim + hh * hd;
+                        let src = ((w * heads + hh) * t + i) * hd;
+                        assert_eq!(o[row..row + hd], o1[src..src + hd], "window {w} head {hh}");
+                    }
+                }
+            }
+        }
+    }
 
     /// Forward and backward against the path they replaced, at the default shape and at
     /// shapes that leave panels and row blocks short.

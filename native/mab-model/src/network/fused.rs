@@ -12,7 +12,7 @@
 // together.
 // ---------------------------------------------------------------------------------------------
 
-use super::attention_core::{core_backward, core_forward};
+use super::attention_core::{core_backward, core_forward_rows};
 use super::*;
 use std::ops::Range;
 
@@ -879,21 +879,9 @@ impl NetOp {
         let square = 2.0 * nf * (dim * dim) as f64;
         let qkv_rows = enc_rows as f64 / nf;
         marks.mark("fwd attention q, k, v", 3.0 * square * qkv_rows);
-        let (p, o) = core_forward(&q, &k, &v, b * nh, t, hd);
+        let (p, om) = core_forward_rows(&q, &k, &v, (b, nh), t, hd);
         let core = 2.0 * 2.0 * nf * (t * dim) as f64;
         marks.mark("fwd attention scores, softmax, values", core);
-        let mut om = vec![0f32; n * dim];
-        om.par_chunks_mut(window)
-            .zip(o.par_chunks(window))
-            .for_each(|(om, o)| {
-                for (ti, row) in om.chunks_exact_mut(dim).enumerate() {
-                    for hh in 0..nh {
-                        let src = (hh * t + ti) * hd;
-                        row[hh * hd..(hh + 1) * hd].copy_from_slice(&o[src..src + hd]);
-                    }
-                }
-            });
-        drop(o);
         let om = cpu_tensor(om, (n, dim))?;
         let a1 = read(&a0, |a0v| -> candle_core::Result<Tensor> {
             let residual = match &shared {
