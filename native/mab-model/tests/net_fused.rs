@@ -193,7 +193,7 @@ fn shared_frames_give_the_windows_output() {
         dropout: 0.3,
         ..small()
     };
-    let (_, net) = init_varmap(&cfg, 21).unwrap();
+    let (vm, net) = init_varmap(&cfg, 21).unwrap();
     let (t, hop, frames) = (6, 4, 19);
     let (xw, c) = (cfg.position_input(), cfg.channels());
     let mut rng = DropoutRng::new(22);
@@ -250,4 +250,26 @@ fn shared_frames_give_the_windows_output() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("frame labels"), "{err}");
+    // The positions' share of q, k and v is kept between calls: a weight changed in place
+    // (as training does) must not meet the old share.
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        if name.contains("k_proj.weight") {
+            var.set(&random(&mut rng, var.dims(), 0.5)).unwrap();
+        }
+    }
+    let plain = flat(&net.forward(&x, &mask, None).unwrap());
+    let again = flat(&net.forward_frames(&x, &mask, &labels).unwrap());
+    assert!(
+        again != shared,
+        "the changed weight did not reach the output"
+    );
+    let worst = plain
+        .iter()
+        .zip(&again)
+        .map(|(a, s)| (a - s).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst < 1e-5,
+        "after the change: shared frames off by {worst}"
+    );
 }

@@ -468,15 +468,62 @@ impl Mab {
         if self.cfg.position == PositionEncoding::Sinusoidal {
             let pe = sinusoidal_values(t, dim, self.cfg.position_scale);
             if op.frames.is_some() && !op.record {
-                let pe = cpu_tensor(pe.clone(), (t, dim))?;
-                let part = |w: &Tensor| values(&pe.matmul(&w.t()?)?);
-                let [wq, wk, wv] = &hw.qkv_parts;
-                hw.pe_qkv = Some([part(wq)?, part(wk)?, part(wv)?]);
+                hw.pe_qkv = Some(pe_qkv(
+                    &hw.qkv_parts,
+                    &pe,
+                    (t, dim),
+                    self.cfg.position_scale,
+                )?);
             }
             hw.pe = Some(pe);
         }
         Ok(hw)
     }
+}
+
+/// The positions' share of q, k and v last made, with the weights it was made from: a fill
+/// makes one network call per batch of windows, and callers fill take after take with one
+/// model, so the same `T` rows of products would be made again each call (about 1% of a
+/// 1,000-frame fill at one thread).
+struct PeQkvCache {
+    key: (usize, usize, u32),
+    weights: [Vec<f32>; 3],
+    pe_qkv: [Vec<f32>; 3],
+}
+
+static PE_QKV: std::sync::Mutex<Option<PeQkvCache>> = std::sync::Mutex::new(None);
+
+/// `pe · W` for the q, k and v weights `w` (`(D, D)` each) and positions `pe` (`(T, D)`),
+/// from [`PE_QKV`] when the weights are the ones it was made from (compared value for value:
+/// a model being trained changes its weights in place).
+fn pe_qkv(
+    w: &[Tensor; 3],
+    pe: &[f32],
+    (t, dim): (usize, usize),
+    scale: f32,
+) -> candle_core::Result<[Vec<f32>; 3]> {
+    let key = (t, dim, scale.to_bits());
+    let mut cache = PE_QKV
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some(c) = cache.as_ref() {
+        let mut same = c.key == key;
+        for (w, kept) in w.iter().zip(&c.weights) {
+            same = same && read(w, |w| w == &kept[..])?;
+        }
+        if same {
+            return Ok(c.pe_qkv.clone());
+        }
+    }
+    let pe_t = cpu_tensor(pe.to_vec(), (t, dim))?;
+    let part = |w: &Tensor| values(&pe_t.matmul(&w.t()?)?);
+    let made = [part(&w[0])?, part(&w[1])?, part(&w[2])?];
+    *cache = Some(PeQkvCache {
+        key,
+        weights: [values(&w[0])?, values(&w[1])?, values(&w[2])?],
+        pe_qkv: made.clone(),
+    });
+    Ok(made)
 }
 
 /// The gradients of a pass's positions and mask.
