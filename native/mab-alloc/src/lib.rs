@@ -5,9 +5,19 @@
 //! Why the setting: mimalloc hands memory that was freed back to the system ("purges" it)
 //! after 10 ms by default. A training step frees and allocates again, one step later, tens of
 //! megabytes of tapes and gradients, so every step faulted them in again and the kernel zeroed
-//! them: about 100,000 page faults and 8% of a step in `clear_page` at one thread
-//! (bench/speed/README.md, "The allocator"). With a delay of a second the memory of one step
-//! is reused by the next; memory left unused for longer still goes back.
+//! them: about 95,000 page faults and 8% of a step in `clear_page` at one thread
+//! (bench/speed/README.md, "What changed in the ninth session"). The delay is a trade: memory
+//! held longer raises the peak of a long call that frees and allocates a lot. Measured
+//! (`torch_compare 2`, 1 thread; hostile.rs `large_one_million_frames`, `mab_repair` spline of
+//! 1,000,000 frames, peak growth against its bound of 2,100 MiB):
+//!
+//! | delay | page faults | training step | repair's peak growth |
+//! | --- | ---: | ---: | ---: |
+//! | 10 ms (mimalloc's) | 93k-95k | 1,750-1,785 ms | 1,636 MiB |
+//! | 200 ms | 30.5k | 1,689-1,708 ms | 1,722 MiB |
+//! | 1 s | 3.5k-5.2k | 1,706-1,713 ms | 2,138 MiB (over) |
+//!
+//! So 200 ms: most of the step's gain for 5% more peak.
 
 // The one unsafe call of this crate: setting an integer option of the C allocator.
 #![deny(unsafe_op_in_unsafe_fn)]
@@ -22,7 +32,7 @@ pub use mimalloc::MiMalloc;
 const PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 /// Milliseconds freed memory stays with the process before it is purged.
-pub const PURGE_DELAY_MS: c_long = 1000;
+pub const PURGE_DELAY_MS: c_long = 200;
 
 /// Raises mimalloc's purge delay to [`PURGE_DELAY_MS`], once per process. A delay the user set
 /// in the environment (`MIMALLOC_PURGE_DELAY`, mimalloc's own variable) is left as it is.

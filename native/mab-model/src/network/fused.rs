@@ -371,8 +371,14 @@ impl SharedRows {
                 first.len() - 1
             });
             let r0 = first[u];
-            let same = x[r * xw..(r + 1) * xw] == x[r0 * xw..(r0 + 1) * xw]
-                && m[r * c..(r + 1) * c] == m[r0 * c..(r0 + 1) * c];
+            // Bit for bit (a NaN equals itself here).
+            let same_bits = |v: &[f32], w: usize| {
+                v[r * w..(r + 1) * w]
+                    .iter()
+                    .zip(&v[r0 * w..(r0 + 1) * w])
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            };
+            let same = same_bits(x, xw) && same_bits(m, c);
             if !same {
                 return Err(candle_core::Error::Msg(format!(
                     "mab: rows {r0} and {r} are both frame {f} but their inputs differ"
