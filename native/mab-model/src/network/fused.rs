@@ -735,21 +735,29 @@ impl NetOp {
                 .zip(rows_picked.par_iter())
                 .with_min_len(16)
                 .for_each(|(out, &r)| {
-                    out.copy_from_slice(&z0[r * d0..(r + 1) * d0]);
-                    for (j, (h, d)) in hl[r * w..(r + 1) * w]
-                        .iter()
-                        .zip(&drop[r * w..(r + 1) * w])
-                        .enumerate()
-                    {
-                        if *d == 0.0 {
-                            for (o, wj) in out.iter_mut().zip(&w0t[j * d0..(j + 1) * d0]) {
-                                *o -= h * wj;
+                    // At the CPU's vector width (plain multiply and subtract: the same bits
+                    // at any width).
+                    wide(
+                        #[inline(always)]
+                        || {
+                            out.copy_from_slice(&z0[r * d0..(r + 1) * d0]);
+                            for (j, (h, d)) in hl[r * w..(r + 1) * w]
+                                .iter()
+                                .zip(&drop[r * w..(r + 1) * w])
+                                .enumerate()
+                            {
+                                if *d == 0.0 {
+                                    let wj = &w0t[j * d0..(j + 1) * d0];
+                                    for (o, wv) in out.iter_mut().zip(wj) {
+                                        *o -= h * wv;
+                                    }
+                                }
                             }
-                        }
-                    }
-                    for o in out.iter_mut() {
-                        *o *= keep;
-                    }
+                            for o in out.iter_mut() {
+                                *o *= keep;
+                            }
+                        },
+                    )
                 });
             picks.extend(rows_picked.iter().map(|&r| (i, r)));
         }
