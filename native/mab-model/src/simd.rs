@@ -408,33 +408,25 @@ mod tests {
         let w = values(k * n, 5);
         let x = values(rows * k, 6);
         let panels = Panels::pack(&w, k, n, (n, 1));
-        let mut vector = vec![0f32; rows * n];
-        panels.product(&x, rows, &mut vector);
-        let mut scalar = vec![0f32; rows * n];
-        plain(Product {
-            p: &panels,
-            x: &x,
-            rows,
-            out: &mut scalar,
-            stride: n,
-            add: false,
-        });
-        for (a, b) in vector.iter().zip(&scalar) {
-            assert!((a - b).abs() <= 1e-5, "{a} vs {b}");
-        }
-        let start = values(rows * n, 7);
-        let (mut vector, mut scalar) = (start.clone(), start);
-        panels.product_add(&x, rows, &mut vector);
-        plain(Product {
-            p: &panels,
-            x: &x,
-            rows,
-            out: &mut scalar,
-            stride: n,
-            add: true,
-        });
-        for (a, b) in vector.iter().zip(&scalar) {
-            assert!((a - b).abs() <= 1e-5, "added: {a} vs {b}");
+        // Into zeros (the product), then adding to values already there.
+        for (add, start) in [(false, vec![0f32; rows * n]), (true, values(rows * n, 7))] {
+            let (mut vector, mut scalar) = (start.clone(), start);
+            if add {
+                panels.product_add(&x, rows, &mut vector);
+            } else {
+                panels.product(&x, rows, &mut vector);
+            }
+            plain(Product {
+                p: &panels,
+                x: &x,
+                rows,
+                out: &mut scalar,
+                stride: n,
+                add,
+            });
+            for (a, b) in vector.iter().zip(&scalar) {
+                assert!((a - b).abs() <= 1e-5, "add {add}: {a} vs {b}");
+            }
         }
     }
 }

@@ -182,6 +182,13 @@ fn dropout_passes_share_the_trunk() {
     }
 }
 
+fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max)
+}
+
 /// Overlapping windows cut from one clip (`forward_frames`: the per-frame layers once per
 /// frame) give `forward`'s output to rounding, and the dropout passes' plain output is the
 /// same; rows named the same frame with different inputs are refused. (Same bits at any
@@ -221,11 +228,7 @@ fn shared_frames_give_the_windows_output() {
     let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let plain = flat(&net.forward(&x, &mask, None).unwrap());
     let shared = flat(&net.forward_frames(&x, &mask, &labels).unwrap());
-    let worst = plain
-        .iter()
-        .zip(&shared)
-        .map(|(a, s)| (a - s).abs())
-        .fold(0f32, f32::max);
+    let worst = largest_difference(&plain, &shared);
     assert!(
         worst < 1e-5,
         "shared frames off the plain output by {worst}"
@@ -263,11 +266,7 @@ fn shared_frames_give_the_windows_output() {
         again != shared,
         "the changed weight did not reach the output"
     );
-    let worst = plain
-        .iter()
-        .zip(&again)
-        .map(|(a, s)| (a - s).abs())
-        .fold(0f32, f32::max);
+    let worst = largest_difference(&plain, &again);
     assert!(
         worst < 1e-5,
         "after the change: shared frames off by {worst}"

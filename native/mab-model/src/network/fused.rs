@@ -339,7 +339,8 @@ impl NetOp {
     /// Inference on overlapping windows: `frames` names the frame of each row, rows of one
     /// frame having the same input. The layers before the positions are added (the encoder)
     /// then run once per frame, and so do the attention's input products, through their
-    /// linearity: `(h + pe_t)·W = h·W + pe_t·W`, the second term made once per call.
+    /// linearity: `(h + pe_t)·W = h·W + pe_t·W`, the second term made for the `T` slots
+    /// and kept between calls ([`pe_qkv`]).
     pub(super) fn with_frames(mut self, frames: Vec<usize>) -> NetOp {
         self.frames = Some(frames);
         self
@@ -1332,6 +1333,17 @@ mod tests {
         t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
     }
 
+    fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max)
+    }
+
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits())
+    }
+
     /// Inference runs a batch as groups of windows ([`NetOp::groups`], at two threads or
     /// more): the result must be the reference network's, and each window's output, bit for
     /// bit, the one it gets on its own (one window, one group, 64 rows per product).
@@ -1361,11 +1373,7 @@ mod tests {
         }
         let all = values_of(&net.forward(&xt, &mt, None).unwrap());
         let reference = values_of(&net.forward_reference(&xt, &mt, None).unwrap());
-        let worst = all
-            .iter()
-            .zip(&reference)
-            .map(|(a, r)| (a - r).abs())
-            .fold(0f32, f32::max);
+        let worst = largest_difference(&all, &reference);
         assert!(worst < 1e-5, "grouped output off the reference by {worst}");
         let ow = cfg.output_dim();
         for w in 0..b {
@@ -1394,9 +1402,7 @@ mod tests {
             values_of(&net.forward(&xt, &mt, None).unwrap())
         });
         assert!(
-            all.iter()
-                .zip(&single)
-                .all(|(a, s)| a.to_bits() == s.to_bits()),
+            same_bits(&all, &single),
             "one thread and several give different bits"
         );
         // The dropout passes share the grouped trunk: pass 0 is the plain output.
@@ -1429,18 +1435,11 @@ mod tests {
         let shared = values_of(&net.forward_frames(&xt, &mt, &frames).unwrap());
         let one = pool.install(|| values_of(&net.forward_frames(&xt, &mt, &frames).unwrap()));
         assert!(
-            shared
-                .iter()
-                .zip(&one)
-                .all(|(a, s)| a.to_bits() == s.to_bits()),
+            same_bits(&shared, &one),
             "shared frames: one thread and several give different bits"
         );
         let plain = values_of(&net.forward(&xt, &mt, None).unwrap());
-        let worst = plain
-            .iter()
-            .zip(&shared)
-            .map(|(a, r)| (a - r).abs())
-            .fold(0f32, f32::max);
+        let worst = largest_difference(&plain, &shared);
         assert!(
             worst < 1e-5,
             "shared frames off the plain output by {worst}"

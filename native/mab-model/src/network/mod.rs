@@ -288,9 +288,9 @@ impl Mab {
     /// frame in row `t` of window `b`, and rows naming the same frame must hold the same
     /// input (an error otherwise). The encoder and the attention's input products then run
     /// once per frame instead of once per row; the output is `forward`'s to rounding (the
-    /// positions' share of q, k and v is added after the product instead of before). The
-    /// second term costs `T` rows of those products per call, so this pays when windows
-    /// overlap; a row's output does not depend on which other windows share the call.
+    /// positions' share of q, k and v is added after the product instead of before). That
+    /// share costs `T` rows of those products whenever the weights change, so this pays when
+    /// windows overlap; a row's output does not depend on which other windows share the call.
     pub fn forward_frames(&self, x: &Tensor, mask: &Tensor, frames: &[usize]) -> Result<Tensor> {
         let (b, t) = self.check_input(x, mask)?;
         self.check_frames(b, t, frames)?;
